@@ -1,0 +1,1 @@
+"""Agents that train in the dream and run in the real twin, installed as ``gwm_gym.agents``."""
