@@ -79,13 +79,15 @@ class Gaussians:
             value = getattr(self, f.name)
             if not value.is_floating_point():
                 raise ValueError(f"{f.name} must be a floating-point tensor, got {value.dtype}")
+            if value.dtype != self.means.dtype:
+                raise ValueError(f"{f.name} is {value.dtype} but means are {self.means.dtype}")
             if value.device != self.means.device:
                 raise ValueError(f"{f.name} is on {value.device} but means are on {self.means.device}")
         with torch.no_grad():
             for f in fields(self):
                 if not torch.isfinite(getattr(self, f.name)).all():
                     raise ValueError(f"{f.name} contains NaN or inf")
-            if N == 0:
+            if B == 0 or N == 0:
                 return
             if (self.scales <= 0).any():
                 raise ValueError(f"scales must be > 0, min is {self.scales.min().item():.3g}")
@@ -125,6 +127,8 @@ class Gaussians:
     def __getitem__(self, index: int | slice | Tensor | Sequence[int]) -> Gaussians:
         """Select scenes along B; an int keeps the batch dimension (``g[0]`` has B = 1)."""
         if isinstance(index, int):
+            if not -self.batch_size <= index < self.batch_size:
+                raise IndexError(f"scene index {index} is out of range for B={self.batch_size}")
             index = slice(index, index + 1) if index != -1 else slice(-1, None)
         return self._map(lambda t: t[index])
 
@@ -135,12 +139,20 @@ class Gaussians:
             index: ``[B, K]`` int64 indices into N (or ``[B, N]`` bool mask with the same count per scene).
         """
         if index.dtype == torch.bool:
+            if tuple(index.shape) != (self.batch_size, self.num_splats):
+                expected = [self.batch_size, self.num_splats]
+                raise ValueError(f"a boolean mask must be [B, N] = {expected}, got {list(index.shape)}")
             counts = index.sum(dim=1)
-            if (counts != counts[0]).any():
+            if counts.numel() and (counts != counts[0]).any():
                 raise ValueError(f"a boolean mask must keep the same number per scene, got {counts.tolist()}")
             index = index.nonzero()[:, 1].reshape(self.batch_size, -1)
-        if index.shape[0] != self.batch_size or index.ndim != 2:
+        if index.ndim != 2 or index.shape[0] != self.batch_size:
             raise ValueError(f"index must be [B={self.batch_size}, K], got {tuple(index.shape)}")
+        if index.is_floating_point() or index.is_complex():
+            raise ValueError(f"index must be an integer or bool tensor, got {index.dtype}")
+        index = index.to(torch.int64)
+        if index.numel() and ((index < 0) | (index >= self.num_splats)).any():
+            raise ValueError(f"index values must lie in [0, N={self.num_splats})")
 
         def gather(t: Tensor) -> Tensor:
             idx = index.reshape(*index.shape, *([1] * (t.ndim - 2))).expand(*index.shape, *t.shape[2:])

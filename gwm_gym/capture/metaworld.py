@@ -1,0 +1,304 @@
+"""MetaWorld tasks under the gwm-gym protocol: fresh seeded layouts, action repeat, RGB-D capture, exact state restore.
+
+Dimensions: C cameras, H x W pixels. Observations are MetaWorld's 39-dim task state with the goal (hand xyz,
+gripper opening, two padded objects, the previous frame's 18 values, goal xyz).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from functools import cache
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from gwm_gym.camera import Camera
+from gwm_gym.capture.rgbd import RGBDRenderer, camera_id, upright_cameras
+
+OBS_DIM = 39
+ACTION_DIM = 4
+_HIDDEN_SITE_GROUP = 5  # goal markers are moved to this site group, which no image draws
+
+
+@cache
+def list_tasks() -> tuple[str, ...]:
+    """Names of every MetaWorld MT1 task (the 50 v3 environments), sorted."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    return tuple(sorted(ALL_V3_ENVIRONMENTS))
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """One real task under the capture protocol (DESIGN §2).
+
+    Attributes:
+        task: MetaWorld task name, one of :func:`list_tasks`.
+        width: image width W in pixels.
+        height: image height H in pixels.
+        cameras: MetaWorld camera names; the first is the policy camera, the rest feed reconstruction.
+        action_repeat: simulator steps per agent step (each of 5 MuJoCo substeps of 2.5 ms).
+        max_episode_steps: agent steps before the episode is truncated.
+        supersample: odd s; anti-aliasing by s x s samples per pixel (colour averaged, depth at the centre).
+        hide_goal: leave the task's goal marker sites (names containing "goal") out of every image; the state
+            observation keeps the goal.
+    """
+
+    task: str = "reach-v3"
+    width: int = 64
+    height: int = 64
+    cameras: tuple[str, ...] = ("corner", "corner2")
+    action_repeat: int = 2
+    max_episode_steps: int = 100
+    supersample: int = 3
+    hide_goal: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        if self.task not in list_tasks():
+            raise ValueError(f"unknown task {self.task!r}; available: {', '.join(list_tasks())}")
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"width and height must be >= 1, got {self.width}x{self.height}")
+        if not self.cameras:
+            raise ValueError("cameras is empty; name at least the policy camera, e.g. ('corner',)")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras has duplicates: {self.cameras}")
+        if self.supersample < 1 or self.supersample % 2 == 0:
+            raise ValueError(f"supersample must be odd and >= 1, got {self.supersample}")
+        if self.action_repeat < 1 or self.max_episode_steps < 1:
+            raise ValueError(
+                f"action_repeat and max_episode_steps must be >= 1, got {self.action_repeat}, {self.max_episode_steps}"
+            )
+
+
+@dataclass
+class Frame:
+    """One capture of every camera.
+
+    Attributes:
+        rgb: ``[C, H, W, 3]`` uint8, upright.
+        depth: ``[C, H, W]`` float32 metric depth along each camera's view axis (background at the far plane).
+        camera: the C cameras (OpenCV axes, float64).
+        segmentation: ``[C, H, W]`` int32 MuJoCo geom id, -1 where no geom, if requested.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    camera: Camera
+    segmentation: np.ndarray | None = None
+
+
+@dataclass
+class SimState:
+    """Everything a MetaWorld task needs to continue exactly where it was.
+
+    Attributes:
+        qpos: joint positions. qvel: joint velocities.
+        mocap_pos, mocap_quat: the hand's mocap target (``[1, 3]``, ``[1, 4]``), which leads the hand.
+        layout: the task vector that placed objects and goal at reset.
+        prev_obs: the previous frame's 18 observation values (frame stacking).
+        step: agent steps taken in the episode.
+    """
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+    layout: np.ndarray
+    prev_obs: np.ndarray
+    step: int
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Arrays by field name (``step`` as an int64 scalar), for storage."""
+        return {f.name: np.array(getattr(self, f.name), dtype=np.int64 if f.name == "step" else np.float64)
+                for f in fields(self)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SimState:
+        """Inverse of :meth:`to_arrays`.
+
+        Raises:
+            ValueError: a field is missing.
+        """
+        missing = [f.name for f in fields(cls) if f.name not in arrays]
+        if missing:
+            raise ValueError(f"sim state lacks {missing}")
+        values = {f.name: np.array(arrays[f.name], dtype=np.float64) for f in fields(cls) if f.name != "step"}
+        return cls(step=int(arrays["step"]), **values)
+
+
+class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
+    """A MetaWorld task with the gwm-gym protocol and cameras.
+
+    Each seeded reset draws a fresh layout from a generator seeded by the reset seed (not one of MetaWorld's
+    50 cycled layouts). The observation is the 39-dim state with the goal; ``info["state"]`` repeats it and
+    ``info["success"]`` is MetaWorld's success at any simulator step of the agent step. Rewards are summed over
+    the repeated steps.
+
+    Args:
+        config: task and capture protocol.
+        render_mode: ``"rgb_array"`` (the policy camera) or None.
+
+    Example:
+        >>> env = MetaWorldTask(CaptureConfig(task="reach-v3"))
+        >>> obs, info = env.reset(seed=0)
+        >>> env.capture().rgb.shape
+        (2, 64, 64, 3)
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 40}
+
+    def __init__(self, config: CaptureConfig = CaptureConfig(), render_mode: str | None = None):
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.config = config
+        self.render_mode = render_mode
+        raw = ALL_V3_ENVIRONMENTS[config.task]()
+        raw._set_task_called = True
+        raw._freeze_rand_vec = False
+        raw.seeded_rand_vec = True
+        raw._partially_observable = False
+        raw.__dict__.pop("sawyer_observation_space", None)  # a cached property that depends on observability
+        raw.max_path_length = config.max_episode_steps * config.action_repeat
+        self._raw = raw
+        self.metadata = {**self.metadata, "render_fps": round(1 / (raw.dt * config.action_repeat))}
+        space = raw.sawyer_observation_space
+        self.observation_space = gym.spaces.Box(space.low, space.high, dtype=np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
+        self._cam_ids = [camera_id(raw.model, name) for name in config.cameras]
+        if config.hide_goal:
+            for i in range(raw.model.nsite):
+                if "goal" in raw.model.site(i).name:  # goal, goal_open, mug_goal, ...: markers, not objects
+                    raw.model.site_group[i] = _HIDDEN_SITE_GROUP
+        self._renderer = RGBDRenderer(raw.model, config.width, config.height, config.supersample, _HIDDEN_SITE_GROUP)
+        self._steps = 0
+        self._needs_reset = True
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The MuJoCo model."""
+        return self._raw.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """The MuJoCo data."""
+        return self._raw.data
+
+    @property
+    def layout(self) -> np.ndarray:
+        """The task vector MetaWorld drew at the last reset (object and goal placement)."""
+        return np.array(self._raw._last_rand_vec, dtype=np.float64)
+
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per agent step."""
+        return float(self._raw.dt * self.config.action_repeat)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        """Start an episode on a fresh layout drawn from ``seed`` (or from the env's generator)."""
+        super().reset(seed=seed)
+        self._raw.seed(int(self.np_random.integers(2**31)))
+        obs, _ = self._raw.reset()
+        self._steps = 0
+        self._needs_reset = False
+        obs = self._clip(obs)
+        return obs, {"success": False, "state": obs.copy()}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Apply ``action`` (clipped to [-1, 1]) for ``action_repeat`` simulator steps.
+
+        Raises:
+            ValueError: the action is not numeric, has the wrong shape, or holds NaN or inf.
+            RuntimeError: the episode has ended (or never started); call :meth:`reset`.
+        """
+        if self._needs_reset:
+            raise RuntimeError("the episode is over or has not started; call reset() first")
+        action = validate_action(action, self.action_space)
+        total, success = 0.0, False
+        for _ in range(self.config.action_repeat):
+            obs, reward, _, _, info = self._raw.step(action)
+            total += float(reward)
+            success = success or bool(info["success"])
+        self._steps += 1
+        truncated = self._steps >= self.config.max_episode_steps
+        self._needs_reset = truncated
+        obs = self._clip(obs)
+        return obs, total, False, truncated, {**info, "success": success, "state": obs.copy()}
+
+    def capture(self, cameras: tuple[str, ...] | None = None, segmentation: bool = False) -> Frame:
+        """RGB-D of ``cameras`` (default: the config's) at the current state, in one pass per camera."""
+        ids = self._cam_ids if cameras is None else [camera_id(self.model, c) for c in cameras]
+        rgb, depth, seg = self._renderer.render(self.data, ids, segmentation)
+        return Frame(rgb, depth, upright_cameras(self.model, self.data, ids, self.config.width, self.config.height), seg)
+
+    def render(self) -> np.ndarray | None:
+        """The policy camera's upright ``[H, W, 3]`` uint8 frame when ``render_mode="rgb_array"``."""
+        if self.render_mode is None:
+            return None
+        return self.capture(self.config.cameras[:1]).rgb[0]
+
+    def get_state(self) -> SimState:
+        """A copy of the full simulation state."""
+        raw = self._raw
+        return SimState(
+            qpos=raw.data.qpos.copy(),
+            qvel=raw.data.qvel.copy(),
+            mocap_pos=raw.data.mocap_pos.copy(),
+            mocap_quat=raw.data.mocap_quat.copy(),
+            layout=self.layout,
+            prev_obs=np.array(raw._prev_obs, dtype=np.float64),
+            step=self._steps,
+        )
+
+    def set_state(self, state: SimState) -> None:
+        """Continue from ``state``: the layout is re-applied by a reset, then every dynamic quantity restored."""
+        raw = self._raw
+        if state.qpos.shape != raw.data.qpos.shape or state.qvel.shape != raw.data.qvel.shape:
+            raise ValueError(
+                f"state is of another task: qpos {state.qpos.shape} and qvel {state.qvel.shape}, "
+                f"{self.config.task} has {raw.data.qpos.shape} and {raw.data.qvel.shape}"
+            )
+        if not 0 <= state.step <= self.config.max_episode_steps:
+            raise ValueError(f"state step {state.step} is outside [0, {self.config.max_episode_steps}]")
+        raw._freeze_rand_vec, raw._last_rand_vec = True, np.array(state.layout)
+        try:
+            raw.reset()
+        finally:
+            raw._freeze_rand_vec = False
+        raw.set_state(state.qpos, state.qvel)
+        raw.data.mocap_pos[:], raw.data.mocap_quat[:] = state.mocap_pos, state.mocap_quat
+        mujoco.mj_forward(raw.model, raw.data)
+        raw._prev_obs = np.array(state.prev_obs)
+        raw.curr_path_length = state.step * self.config.action_repeat
+        raw._did_see_sim_exception = False
+        self._steps = state.step
+        self._needs_reset = state.step >= self.config.max_episode_steps
+
+    def close(self) -> None:
+        """Free the renderer and the MuJoCo env."""
+        self._renderer.close()
+        self._raw.close()
+
+    def _clip(self, obs: np.ndarray) -> np.ndarray:
+        """The observation inside the declared space, as MetaWorld clips it after every step."""
+        return np.clip(obs, self.observation_space.low, self.observation_space.high).astype(np.float64)
+
+
+def validate_action(action: Any, space: gym.spaces.Box) -> np.ndarray:
+    """``action`` as a float32 array clipped to ``space``.
+
+    Raises:
+        ValueError: non-numeric dtype, wrong shape, NaN or inf; the message names which.
+    """
+    array = np.asarray(action)
+    if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
+        raise ValueError(f"action must be numeric, got dtype {array.dtype}")
+    if array.shape != space.shape:
+        raise ValueError(f"action must have shape {space.shape}, got {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"action contains NaN or inf: {array}")
+    return np.clip(array.astype(np.float32), space.low, space.high)

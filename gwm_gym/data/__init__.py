@@ -1,0 +1,48 @@
+"""Episode datasets: collection from the real tasks, the on-disk format, loading, and training windows.
+
+Reading needs only numpy and torch; the collection names (``collect``, ``CollectConfig``, ...) import the
+MuJoCo capture stack on first use.
+"""
+
+from typing import Any
+
+from gwm_gym.data.episode import (
+    FORMAT_VERSION,
+    Behaviour,
+    Dataset,
+    Episode,
+    EpisodeRecord,
+    Manifest,
+    load_episode,
+    open_dataset,
+    save_episode,
+)
+from gwm_gym.data.exploration import ExplorationConfig, plan_behaviour
+from gwm_gym.data.sequences import SequenceDataset, episode_split
+
+_COLLECTION_NAMES = ("CollectConfig", "ProtocolConfig", "collect", "episode_seeds", "record_episode")
+
+__all__ = [
+    "FORMAT_VERSION",
+    "Behaviour",
+    "Dataset",
+    "Episode",
+    "EpisodeRecord",
+    "ExplorationConfig",
+    "Manifest",
+    "SequenceDataset",
+    "episode_split",
+    "load_episode",
+    "open_dataset",
+    "plan_behaviour",
+    "save_episode",
+    *_COLLECTION_NAMES,
+]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _COLLECTION_NAMES:
+        from gwm_gym.data import collection
+
+        return getattr(collection, name)
+    raise AttributeError(f"module 'gwm_gym.data' has no attribute {name!r}")

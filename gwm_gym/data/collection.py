@@ -1,0 +1,348 @@
+"""Collect episode datasets from the real tasks in parallel worker processes, with resume and append.
+
+Dimensions: T agent steps, A action dims.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import time
+import traceback
+import warnings
+import zlib
+from dataclasses import asdict, dataclass, field, fields
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from gwm_gym.capture import CaptureConfig, MetaWorldTask, list_tasks
+from gwm_gym.data.episode import (
+    EPISODES_DIR,
+    MANIFEST_NAME,
+    TEMP_SUFFIX,
+    Episode,
+    EpisodeRecord,
+    Manifest,
+    episode_path,
+    read_arrays,
+    read_meta,
+    save_episode,
+    settings_differences,
+)
+from gwm_gym.data.exploration import ExplorationConfig, choose_action, plan_behaviour
+
+_VERSIONED_PACKAGES = ("gwm-gym", "mujoco", "metaworld", "numpy", "torch")
+
+
+def _capture_default(name: str) -> Callable[[], Any]:
+    """Default factory that reads one field's default from :class:`CaptureConfig`, its single source."""
+    spec = next(f for f in fields(CaptureConfig) if f.name == name)
+    return lambda: spec.default
+
+
+@dataclass
+class ProtocolConfig:
+    """Capture settings shared by every task of a dataset: :class:`CaptureConfig` without the task.
+
+    Attributes:
+        width: image width in pixels.
+        height: image height in pixels.
+        cameras: MetaWorld camera names, the policy camera first.
+        action_repeat: simulator steps per agent step.
+        max_episode_steps: agent steps per episode (T).
+        supersample: anti-aliasing samples per pixel edge (odd).
+        hide_goal: hide the goal site in images.
+    """
+
+    width: int = field(default_factory=_capture_default("width"))
+    height: int = field(default_factory=_capture_default("height"))
+    cameras: tuple[str, ...] = field(default_factory=_capture_default("cameras"))
+    action_repeat: int = field(default_factory=_capture_default("action_repeat"))
+    max_episode_steps: int = field(default_factory=_capture_default("max_episode_steps"))
+    supersample: int = field(default_factory=_capture_default("supersample"))
+    hide_goal: bool = field(default_factory=_capture_default("hide_goal"))
+
+    def __post_init__(self) -> None:
+        self.cameras = tuple(self.cameras)
+        self.for_task(list_tasks()[0])  # CaptureConfig validates every setting
+
+    def for_task(self, task: str) -> CaptureConfig:
+        """The capture config of one task under this protocol."""
+        return CaptureConfig(task=task, **asdict(self))
+
+
+@dataclass
+class CollectConfig:
+    """A collection: which tasks, how many episodes, the capture protocol and the behaviour policy.
+
+    Episode ``index`` of ``task`` is seeded from ``(seed, task, index)`` alone, so a dataset does not
+    depend on the number of workers or on how often the collection was interrupted.
+
+    Attributes:
+        tasks: task names (see :func:`gwm_gym.capture.list_tasks`).
+        episodes: episodes per task; the dataset then holds indices 0 .. episodes - 1 of each task.
+        seed: collection seed.
+        workers: worker processes, >= 1 (each renders with its own GL context).
+        capture: the capture protocol.
+        exploration: the behaviour policy around the scripted expert.
+    """
+
+    tasks: tuple[str, ...] = ("reach-v3",)
+    episodes: int = 10
+    seed: int = 0
+    workers: int = 1
+    capture: ProtocolConfig = field(default_factory=ProtocolConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+
+    def __post_init__(self) -> None:
+        self.tasks = tuple(self.tasks)
+        if not self.tasks:
+            raise ValueError("CollectConfig.tasks is empty; name at least one task")
+        available = list_tasks()
+        unknown = [t for t in self.tasks if t not in available]
+        if unknown:
+            raise ValueError(f"unknown task(s) {unknown}; available: {', '.join(available)}")
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"CollectConfig.tasks has duplicates: {self.tasks}")
+        if self.episodes < 0:
+            raise ValueError(f"CollectConfig.episodes must be >= 0, got {self.episodes}")
+        if self.workers < 1:
+            raise ValueError(f"CollectConfig.workers must be >= 1, got {self.workers}")
+        if self.seed < 0:
+            raise ValueError(f"CollectConfig.seed must be >= 0, got {self.seed}")
+
+    def protocol(self) -> dict[str, Any]:
+        """What the manifest records as ``protocol``; appending requires it to match."""
+        return asdict(self.capture)
+
+    def exploration_settings(self) -> dict[str, Any]:
+        """What the manifest records as ``exploration``; appending requires it to match."""
+        return {"seed": self.seed, **asdict(self.exploration)}
+
+
+def episode_seeds(seed: int, task: str, index: int) -> tuple[int, np.random.Generator]:
+    """The task's reset seed and the behaviour generator of one episode, from ``(seed, task, index)``."""
+    env_seq, action_seq = np.random.SeedSequence([seed, zlib.crc32(task.encode()), index]).spawn(2)
+    return int(env_seq.generate_state(1)[0]), np.random.default_rng(action_seq)
+
+
+def record_episode(
+    env: MetaWorldTask, config: CollectConfig, task: str, index: int, on_frame: Callable[[], None] = lambda: None
+) -> Episode:
+    """Run one episode of ``task`` with the behaviour policy and record everything.
+
+    Args:
+        env: the task, made with ``config.capture.for_task(task)``.
+        config: the collection.
+        task: task name.
+        index: episode number within the task.
+        on_frame: called after every captured frame (T + 1 times).
+
+    Returns:
+        The recorded :class:`Episode`.
+    """
+    from metaworld.policies import ENV_POLICY_MAP
+
+    seed, rng = episode_seeds(config.seed, task, index)
+    expert = ENV_POLICY_MAP[task]()
+    _, info = env.reset(seed=seed)
+    layout = np.asarray(env.layout, dtype=np.float64)
+    steps = config.capture.max_episode_steps
+    plan = plan_behaviour(config.exploration, index, steps, env.action_space.shape[0], rng)
+    frames, states, obs = [env.capture()], [env.get_state().to_arrays()], [np.asarray(info["state"])]
+    on_frame()
+    actions, rewards, successes = [], [], []
+    for t in range(steps):
+        action = choose_action(plan, t, np.asarray(expert.get_action(obs[-1])), config.exploration, rng)
+        _, reward, terminated, truncated, info = env.step(action)
+        actions.append(action)
+        rewards.append(reward)
+        successes.append(bool(info["success"]))
+        frames.append(env.capture())
+        states.append(env.get_state().to_arrays())
+        obs.append(np.asarray(info["state"]))
+        on_frame()
+        if terminated or truncated:
+            break
+    T = len(actions)
+    return Episode(
+        task=task,
+        index=index,
+        seed=seed,
+        kind="random" if config.exploration.is_random_episode(index) else "expert",
+        layout=layout,
+        camera=frames[0].camera,
+        rgb=np.stack([f.rgb for f in frames]),
+        depth=np.stack([f.depth for f in frames]).astype(np.float32),
+        action=np.stack(actions),
+        reward=np.asarray(rewards, dtype=np.float32),
+        success=np.asarray(successes, dtype=bool),
+        obs=np.stack(obs).astype(np.float64),
+        behaviour=plan.behaviour[:T],
+        state={k: np.stack([s[k] for s in states]) for k in states[0]},
+    )
+
+
+def _worker(root: str, config: CollectConfig, jobs: mp.Queue, results: mp.Queue) -> None:
+    """Worker process: record the (task, index) jobs until the ``None`` sentinel, reporting every frame."""
+    import torch
+
+    torch.set_num_threads(1)
+    envs: dict[str, MetaWorldTask] = {}
+    try:
+        while (job := jobs.get()) is not None:
+            task, index = job
+            if task not in envs:
+                envs[task] = MetaWorldTask(config.capture.for_task(task))
+            episode = record_episode(envs[task], config, task, index, lambda: results.put(("frame", None)))
+            results.put(("done", asdict(save_episode(root, episode))))
+    except BaseException:
+        results.put(("error", traceback.format_exc()))
+    finally:
+        for env in envs.values():
+            env.close()
+
+
+def package_versions() -> dict[str, str]:
+    """Installed versions of the packages that shape the data."""
+    versions = {}
+    for name in _VERSIONED_PACKAGES:
+        try:
+            versions[name] = version(name)
+        except PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def _record_from_file(root: Path, config: CollectConfig, task: str, index: int) -> EpisodeRecord | None:
+    """The record of an episode file that is on disk but not in the manifest, or None if it is unusable."""
+    path = root / episode_path(task, index)
+    try:
+        meta = read_meta(path)
+        arrays = read_arrays(path, ["behaviour", "success"])
+    except (FileNotFoundError, ValueError):
+        return None
+    if (meta["task"], meta["index"], meta["seed"]) != (task, index, episode_seeds(config.seed, task, index)[0]):
+        return None
+    return EpisodeRecord(
+        task=task,
+        index=index,
+        seed=meta["seed"],
+        file=episode_path(task, index),
+        steps=int(meta["steps"]),
+        kind=meta["kind"],
+        off_expert_steps=int((arrays["behaviour"] != 0).sum()),
+        success=bool(arrays["success"].any()),
+    )
+
+
+def _prepare(root: Path, config: CollectConfig) -> tuple[Manifest, list[tuple[str, int]]]:
+    """Load or start the manifest, reconcile it with the files on disk, and list the episodes to record."""
+    if (root / MANIFEST_NAME).exists():
+        manifest = Manifest.read(root)
+        for section, stored, wanted in (
+            ("protocol", manifest.protocol, config.protocol()),
+            ("exploration", manifest.exploration, config.exploration_settings()),
+        ):
+            differences = settings_differences(stored, wanted)
+            if differences:
+                raise ValueError(
+                    f"cannot add to {root}: its {section} differs from this collection's: " + "; ".join(differences)
+                )
+        if manifest.versions != package_versions():
+            warnings.warn(
+                f"{root} was collected with {manifest.versions}, now running {package_versions()}", stacklevel=3
+            )
+    else:
+        manifest = Manifest(config.protocol(), config.exploration_settings(), package_versions())
+    for temp in (root / EPISODES_DIR).rglob("*" + TEMP_SUFFIX):
+        temp.unlink()  # an interrupted write; its episode is recorded again
+    records = {(r.task, r.index): r for r in manifest.episodes if (root / r.file).is_file()}
+    todo = []
+    for task in config.tasks:
+        for index in range(config.episodes):
+            if (task, index) in records:
+                continue
+            record = _record_from_file(root, config, task, index)
+            if record is None:
+                todo.append((task, index))
+            else:
+                records[task, index] = record
+    manifest.episodes = sorted(records.values(), key=lambda r: (r.task, r.index))
+    return manifest, todo
+
+
+def collect(root: str | Path, config: CollectConfig, progress: bool = True) -> Manifest:
+    """Collect (or resume, or extend) the dataset at ``root``.
+
+    Episodes already on disk are kept; an episode file written before an interruption but not yet in the
+    manifest is adopted as is; missing episodes and interrupted writes are recorded again. A root that
+    already holds a dataset must have the same protocol and exploration settings.
+
+    Args:
+        root: dataset directory (created if needed).
+        config: the collection.
+        progress: show a tqdm bar of frames with frames/s.
+
+    Returns:
+        The manifest as written to ``root/manifest.json``.
+
+    Raises:
+        ValueError: the dataset at ``root`` has another protocol or exploration (names the settings).
+        RuntimeError: a worker failed (carries its traceback).
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    manifest, todo = _prepare(root, config)
+    manifest.write(root)
+    if not todo:
+        return manifest
+    frames_per_episode = config.capture.max_episode_steps + 1
+    context = mp.get_context("spawn")
+    jobs, results = context.Queue(), context.Queue()
+    num_workers = min(config.workers, len(todo))
+    for job in todo:
+        jobs.put(job)
+    for _ in range(num_workers):
+        jobs.put(None)
+    workers = [
+        context.Process(target=_worker, args=(str(root), config, jobs, results), daemon=True)
+        for _ in range(num_workers)
+    ]
+    bar = tqdm(total=len(todo) * frames_per_episode, unit="frame", disable=not progress, desc=f"collect {root.name}")
+    start, frames, remaining = time.perf_counter(), 0, len(todo)
+    try:
+        for worker in workers:
+            worker.start()
+        while remaining:
+            try:
+                kind, payload = results.get(timeout=1.0)
+            except queue.Empty:
+                dead = [w for w in workers if w.exitcode not in (None, 0)]
+                if dead or not any(w.is_alive() for w in workers):
+                    raise RuntimeError(f"collection worker died (exit codes {[w.exitcode for w in workers]})")
+                continue
+            if kind == "error":
+                raise RuntimeError(f"collection worker failed:\n{payload}")
+            if kind == "frame":
+                frames += 1
+                bar.update(1)
+            else:
+                manifest.episodes.append(EpisodeRecord(**payload))
+                manifest.episodes.sort(key=lambda r: (r.task, r.index))
+                manifest.write(root)
+                remaining -= 1
+                bar.set_postfix(episodes=len(todo) - remaining, fps=f"{frames / (time.perf_counter() - start):.1f}")
+        for worker in workers:
+            worker.join()
+    finally:
+        bar.close()
+        for worker in workers:
+            if worker.is_alive():
+                worker.terminate()
+                worker.join()
+    return manifest

@@ -1,0 +1,309 @@
+"""Tests for gwm_gym.data: episode format, manifest, collection (resume, append), windows and exploration."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gwm_gym.camera import Camera
+from gwm_gym.data import (
+    Behaviour,
+    CollectConfig,
+    Episode,
+    EpisodeRecord,
+    ExplorationConfig,
+    Manifest,
+    ProtocolConfig,
+    SequenceDataset,
+    collect,
+    episode_split,
+    load_episode,
+    open_dataset,
+    plan_behaviour,
+    save_episode,
+)
+from gwm_gym.data.episode import MANIFEST_NAME, episode_path, write_arrays
+
+
+def synthetic_episode(task: str, index: int, steps: int, seed: int = 0) -> Episode:
+    """A random but well-formed episode of two 8x6 views."""
+    rng = np.random.default_rng([seed, index])
+    F, C, H, W = steps + 1, 2, 6, 8
+    camera = Camera.look_at([1.0, 0.0, 0.5], [0.0, 0.0, 0.0], 45.0, W, H)
+    camera = Camera(camera.K.repeat(C, 1, 1), camera.world_to_cam.repeat(C, 1, 1), W, H)
+    return Episode(
+        task=task,
+        index=index,
+        seed=int(rng.integers(2**31)),
+        kind="expert",
+        layout=rng.normal(size=6),
+        camera=camera,
+        rgb=rng.integers(0, 256, size=(F, C, H, W, 3), dtype=np.uint8),
+        depth=rng.uniform(0.5, 113.0, size=(F, C, H, W)).astype(np.float32),
+        action=rng.uniform(-1, 1, size=(steps, 4)).astype(np.float32),
+        reward=rng.normal(size=steps).astype(np.float32),
+        success=rng.random(steps) < 0.3,
+        obs=rng.normal(size=(F, 39)),
+        behaviour=rng.integers(0, 3, size=steps).astype(np.int8),
+        state={"qpos": rng.normal(size=(F, 9)), "step": np.arange(F)},
+    )
+
+
+def synthetic_dataset(root: Path, tasks: tuple[str, ...], episodes: int, steps: int) -> list[Episode]:
+    """Write synthetic episodes and their manifest under ``root``."""
+    written = [synthetic_episode(t, i, steps) for t in tasks for i in range(episodes)]
+    records = [save_episode(root, e) for e in written]
+    Manifest({"width": 8}, {"seed": 0}, {"numpy": np.__version__}, records).write(root)
+    return written
+
+
+def assert_episodes_equal(a: Episode, b: Episode) -> None:
+    for name in ("rgb", "depth", "action", "reward", "success", "obs", "behaviour", "layout"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.state.keys() == b.state.keys()
+    for key in a.state:
+        np.testing.assert_array_equal(a.state[key], b.state[key], err_msg=key)
+    assert a.camera.to_dict() == b.camera.to_dict()
+    assert (a.task, a.index, a.seed, a.kind) == (b.task, b.index, b.seed, b.kind)
+
+
+def file_digests(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in root.rglob("*.npz")}
+
+
+# ---------------------------------------------------------------- format
+
+
+@pytest.mark.parametrize("steps", [1, 7])
+def test_episode_round_trip(tmp_path: Path, steps: int) -> None:
+    """save_episode then load_episode gives back every array, the camera and the metadata exactly."""
+    episode = synthetic_episode("reach-v3", 3, steps)
+    record = save_episode(tmp_path, episode)
+    assert record.file == "episodes/reach-v3/000003.npz"
+    assert record.off_expert_steps == int((episode.behaviour != 0).sum())
+    assert_episodes_equal(load_episode(tmp_path / record.file), episode)
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_episode_files_are_byte_reproducible(tmp_path: Path) -> None:
+    """Writing the same episode twice gives identical bytes (no zip timestamps)."""
+    episode = synthetic_episode("reach-v3", 0, 4)
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    write_arrays(a, episode.to_arrays())
+    os.utime(tmp_path, (0, 0))
+    write_arrays(b, episode.to_arrays())
+    assert a.read_bytes() == b.read_bytes()
+
+
+@pytest.mark.parametrize(
+    "field_name, bad",
+    [("depth", np.zeros((5, 2, 6, 8), np.float16)), ("reward", np.zeros(3, np.float32)), ("kind", "noisy")],
+)
+def test_episode_rejects_inconsistent_arrays(field_name: str, bad: object) -> None:
+    """An Episode with a wrong shape, dtype or kind raises a ValueError naming the field."""
+    kwargs = synthetic_episode("reach-v3", 0, 4).__dict__ | {field_name: bad}
+    with pytest.raises(ValueError, match=field_name):
+        Episode(**kwargs)
+
+
+def test_open_dataset_lists_episodes(tmp_path: Path) -> None:
+    """open_dataset reads the manifest and loads each listed episode."""
+    written = synthetic_dataset(tmp_path, ("push-v3", "reach-v3"), 2, 3)
+    dataset = open_dataset(tmp_path)
+    assert len(dataset) == 4 and dataset.tasks == ["push-v3", "reach-v3"]
+    for i, episode in enumerate(written):
+        assert_episodes_equal(dataset[i], episode)
+
+
+def test_open_dataset_errors(tmp_path: Path) -> None:
+    """Missing root, missing or corrupt manifest, other format version and missing episodes name the problem."""
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        open_dataset(tmp_path / "nowhere")
+    with pytest.raises(FileNotFoundError, match=MANIFEST_NAME):
+        open_dataset(tmp_path)
+    synthetic_dataset(tmp_path, ("reach-v3",), 2, 3)
+    manifest = json.loads((tmp_path / MANIFEST_NAME).read_text())
+    (tmp_path / MANIFEST_NAME).write_text(json.dumps(manifest | {"format_version": 99}))
+    with pytest.raises(ValueError, match="format version 99"):
+        open_dataset(tmp_path)
+    (tmp_path / MANIFEST_NAME).write_text(json.dumps(manifest)[:-20])
+    with pytest.raises(ValueError, match="manifest.json is corrupt"):
+        open_dataset(tmp_path)
+    (tmp_path / MANIFEST_NAME).write_text(json.dumps(manifest))
+    (tmp_path / episode_path("reach-v3", 1)).unlink()
+    with pytest.raises(FileNotFoundError, match="000001.npz"):
+        open_dataset(tmp_path)
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "version"])
+def test_load_episode_errors(tmp_path: Path, damage: str) -> None:
+    """A truncated, garbage or other-version episode file raises a ValueError naming the file."""
+    episode = synthetic_episode("reach-v3", 0, 4)
+    path = tmp_path / save_episode(tmp_path, episode).file
+    if damage == "truncate":
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    elif damage == "garbage":
+        path.write_bytes(b"not a zip file at all")
+    else:
+        arrays = episode.to_arrays()
+        arrays["meta"] = np.array(json.dumps(episode.meta() | {"format_version": 0}))
+        write_arrays(path, arrays)
+    with pytest.raises(ValueError, match="000000.npz"):
+        load_episode(path)
+    with pytest.raises(FileNotFoundError, match="missing"):
+        load_episode(tmp_path / "absent.npz")
+
+
+# ---------------------------------------------------------------- windows and split
+
+
+@pytest.mark.parametrize("context, horizon", [(1, 1), (2, 3), (2, 8)])
+def test_sequence_windows_match_episodes(tmp_path: Path, context: int, horizon: int) -> None:
+    """Every window is the right slice of its episode, and every start of every episode appears once."""
+    written = synthetic_dataset(tmp_path, ("reach-v3",), 4, 9)
+    data = SequenceDataset(tmp_path, context, horizon, split="train", val_fraction=0.0)
+    L = context + horizon
+    assert len(data) == 4 * (10 - L + 1)
+    seen = set()
+    for item in data:
+        episode, start = written[int(item["episode"])], int(item["start"])
+        seen.add((int(item["episode"]), start))
+        frames, steps = slice(start, start + L), slice(start, start + L - 1)
+        assert item["rgb"].shape == (L, 2, 6, 8, 3) and item["rgb"].dtype == torch.uint8
+        assert item["action"].shape == (L - 1, 4)
+        np.testing.assert_array_equal(item["rgb"].numpy(), episode.rgb[frames])
+        np.testing.assert_array_equal(item["depth"].numpy(), episode.depth[frames])
+        np.testing.assert_array_equal(item["obs"].numpy(), episode.obs[frames].astype(np.float32))
+        np.testing.assert_array_equal(item["action"].numpy(), episode.action[steps])
+        np.testing.assert_array_equal(item["reward"].numpy(), episode.reward[steps])
+        np.testing.assert_array_equal(item["success"].numpy(), episode.success[steps])
+    assert len(seen) == len(data)
+
+
+@pytest.mark.parametrize("val_fraction, seed", [(0.3, 0), (0.5, 7)])
+def test_split_is_disjoint_and_stable(tmp_path: Path, val_fraction: float, seed: int) -> None:
+    """Train and val hold disjoint episodes that together cover the dataset; appending moves none."""
+    synthetic_dataset(tmp_path, ("reach-v3", "push-v3"), 12, 3)
+    train = SequenceDataset(tmp_path, 1, 1, "train", val_fraction, seed)
+    val = SequenceDataset(tmp_path, 1, 1, "val", val_fraction, seed)
+    assert not set(train.episodes) & set(val.episodes)
+    assert sorted(train.episodes + val.episodes) == list(range(24))
+    assert {int(train[i]["episode"]) for i in range(len(train))} == set(train.episodes)
+    assert 0.1 < len(val.episodes) / 24 < 0.9
+    val_before = {(r.task, r.index) for r in val.records}
+    grown = {(t, i) for t in ("reach-v3", "push-v3") for i in range(40)}
+    val_after = {key for key in grown if episode_split(*key, val_fraction, seed) == "val"}
+    assert val_before == {key for key in val_after if key[1] < 12}
+
+
+def test_sequence_dataset_errors_and_cache(tmp_path: Path) -> None:
+    """Too-long windows and bad arguments raise; a bounded cache keeps at most that many episodes."""
+    synthetic_dataset(tmp_path, ("reach-v3",), 3, 4)
+    with pytest.raises(ValueError, match="none has 9 frames"):
+        SequenceDataset(tmp_path, 2, 7, val_fraction=0.0)
+    with pytest.raises(ValueError, match="split"):
+        SequenceDataset(tmp_path, split="test")  # type: ignore[arg-type]
+    data = SequenceDataset(tmp_path, 1, 2, val_fraction=0.0, max_cached_episodes=1)
+    first = data[0]["rgb"].clone()
+    for item in data:
+        item["rgb"].zero_()
+    assert len(data._cache) == 1
+    assert torch.equal(data[0]["rgb"], first)
+
+
+# ---------------------------------------------------------------- exploration
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        ExplorationConfig(),
+        ExplorationConfig(random_episode_share=0.25, segment_share=0.5, segment_steps=5, segment_random_share=0.2),
+        ExplorationConfig(random_episode_share=0.0, segment_share=0.0),
+        ExplorationConfig(random_episode_share=1.0),
+    ],
+)
+def test_off_expert_share_matches_config(config: ExplorationConfig) -> None:
+    """Random episodes, segment counts, lengths and kinds are exactly what the config asks for."""
+    steps, episodes = 100, 40
+    rng = np.random.default_rng(0)
+    plans = [plan_behaviour(config, i, steps, 4, rng) for i in range(episodes)]
+    random_episodes = [i for i, p in enumerate(plans) if (p.behaviour == Behaviour.RANDOM).all()]
+    assert len(random_episodes) == round(episodes * config.random_episode_share)
+    k = round(config.segment_share * steps / config.segment_steps)
+    for i, plan in enumerate(plans):
+        if i in random_episodes:
+            continue
+        off = plan.behaviour != Behaviour.EXPERT
+        assert off.sum() == k * config.segment_steps
+        assert (plan.behaviour == Behaviour.RANDOM).sum() == round(k * config.segment_random_share) * config.segment_steps
+        perturbed = plan.behaviour == Behaviour.PERTURBED
+        assert (plan.offset[~perturbed] == 0).all() and (np.abs(plan.offset[perturbed]).sum(1) > 0).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"tasks": ("reach-v9",)}, "available: .*reach-v3"),
+        ({"tasks": ()}, "empty"),
+        ({"workers": 0}, "workers"),
+        ({"exploration": {"segment_share": 1.5}}, "segment_share"),
+        ({"exploration": {"expert_noise_std": -0.1}}, "expert_noise_std"),
+        ({"exploration": {"segment_steps": 0}}, "segment_steps"),
+    ],
+)
+def test_collect_config_errors(kwargs: dict, message: str) -> None:
+    """Unknown tasks (listing the available ones) and out-of-range settings raise ValueError."""
+    with pytest.raises(ValueError, match=message):
+        if "exploration" in kwargs:
+            CollectConfig(exploration=ExplorationConfig(**kwargs["exploration"]))
+        else:
+            CollectConfig(**kwargs)
+
+
+# ---------------------------------------------------------------- real collection
+
+
+def test_collect_resume_append_and_replay(tmp_path: Path) -> None:
+    """Real episodes replay from their recorded states; resume and append lose nothing and redo only what is missing."""
+    from gwm_gym.capture import MetaWorldTask, SimState
+
+    protocol = ProtocolConfig(max_episode_steps=6)
+    config = CollectConfig(tasks=("reach-v3",), episodes=2, workers=2, capture=protocol)
+    manifest = collect(tmp_path, config, progress=False)
+    assert [(r.task, r.index, r.steps) for r in manifest.episodes] == [("reach-v3", 0, 6), ("reach-v3", 1, 6)]
+    episode = load_episode(tmp_path / manifest.episodes[1].file)
+    assert episode.rgb.shape == (7, 2, 64, 64, 3) and episode.depth.shape == (7, 2, 64, 64)
+    assert episode.action.shape == (6, 4) and episode.obs.shape == (7, 39) and episode.state["qpos"].shape[0] == 7
+
+    env = MetaWorldTask(protocol.for_task("reach-v3"))
+    env.reset(seed=0)
+    env.set_state(SimState.from_arrays({k: v[2] for k, v in episode.state.items()}))
+    for t in range(2, 6):
+        obs, reward, *_ = env.step(episode.action[t])
+        np.testing.assert_allclose(obs, episode.obs[t + 1], atol=1e-10, rtol=0)
+        assert reward == pytest.approx(float(episode.reward[t]), abs=1e-5)
+    np.testing.assert_array_equal(env.capture().rgb, episode.rgb[6])
+    env.close()
+
+    digests = file_digests(tmp_path)
+    (tmp_path / manifest.episodes[0].file).unlink()  # lost file, still listed in the manifest
+    (tmp_path / "episodes" / "reach-v3" / "000009.npz.tmp").write_bytes(b"interrupted")
+    resumed = collect(tmp_path, CollectConfig(tasks=("reach-v3",), episodes=2, workers=1, capture=protocol), False)
+    assert resumed.episodes == manifest.episodes
+    assert file_digests(tmp_path) == digests  # re-recorded with 1 worker, byte-identical to the 2-worker file
+    assert not list(tmp_path.rglob("*.tmp"))
+
+    appended = collect(tmp_path, CollectConfig(tasks=("reach-v3",), episodes=3, capture=protocol), progress=False)
+    assert [r.index for r in appended.episodes] == [0, 1, 2]
+    assert {k: v for k, v in file_digests(tmp_path).items() if k in digests} == digests
+
+    with pytest.raises(ValueError, match="protocol differs.*max_episode_steps"):
+        collect(tmp_path, CollectConfig(tasks=("reach-v3",), episodes=3, capture=ProtocolConfig(max_episode_steps=7)))
