@@ -59,6 +59,26 @@ class Camera:
             index = [index]
         return Camera(self.K[index], self.world_to_cam[index], self.width, self.height)
 
+    @staticmethod
+    def cat(cameras: list[Camera]) -> Camera:
+        """The cameras of several ``Camera`` objects of one image size, in order.
+
+        Raises:
+            ValueError: no cameras, or image sizes differ.
+        """
+        if not cameras:
+            raise ValueError("Camera.cat needs at least one Camera")
+        sizes = {(c.width, c.height) for c in cameras}
+        if len(sizes) > 1:
+            raise ValueError(f"Camera.cat needs one image size, got {sorted(sizes)}")
+        dtype = cameras[0].K.dtype
+        return Camera(
+            torch.cat([c.K.to(dtype) for c in cameras]),
+            torch.cat([c.world_to_cam.to(dtype) for c in cameras]),
+            cameras[0].width,
+            cameras[0].height,
+        )
+
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Camera:
         return Camera(self.K.to(device, dtype), self.world_to_cam.to(device, dtype), self.width, self.height)
 

@@ -26,7 +26,7 @@ from gwm_gym.splats import Gaussians
 BACKENDS = ("auto", "torch", "gsplat")
 _FOV_MARGIN = 0.3  # Jacobian evaluated at most 30 % of the half field of view beyond the image edge
 _BIN_MARGIN = 1e-3  # pixels added to each splat's bounding box so rounding never drops a pixel it reaches
-_GSPLAT_CONSTANTS = {"alpha_min": 1 / 255, "alpha_max": 0.99, "min_transmittance": 1e-4}  # compiled in gsplat
+_GSPLAT_CONSTANTS = {"alpha_min": 1 / 255, "alpha_max": 0.999, "min_transmittance": 1e-4}  # compiled in gsplat
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ class RenderConfig:
     eps2d: float = 0.3
     near: float = 0.01
     alpha_min: float = 1 / 255
-    alpha_max: float = 0.99
+    alpha_max: float = 0.999
     backend: str = "auto"
 
     def __post_init__(self) -> None:

@@ -503,3 +503,15 @@ def test_quat_to_rotmat_is_a_proper_rotation() -> None:
     torch.testing.assert_close((R @ vectors[..., None])[..., 0], _rotate(quats, vectors))
     quarter_turn = torch.tensor([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])
     torch.testing.assert_close(quat_to_rotmat(quarter_turn) @ torch.tensor([1.0, 0, 0]), torch.tensor([0.0, 1, 0]))
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_fps_compiled_path_matches_torch_path(masked: bool) -> None:
+    """The fpsample path (CPU float32) and the vectorised torch path pick the same sequence."""
+    from gwm_gym.splats.fps import _fps_fpsample, _fps_torch
+
+    gen = torch.Generator().manual_seed(3)
+    points = torch.rand(3, 700, 3, generator=gen)
+    mask = torch.rand(3, 700, generator=gen) > 0.3 if masked else None
+    start = torch.tensor([0, 5, 9]) if not masked else mask.float().argmax(dim=1)
+    torch.testing.assert_close(_fps_fpsample(points, 300, start, mask), _fps_torch(points, 300, start, mask))

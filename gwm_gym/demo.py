@@ -1,0 +1,96 @@
+"""The main job on a small default: collect a dataset, reconstruct one of its frames as splats, compare to real.
+
+Writes ``<out>/dataset`` (resumable), ``<out>/real_vs_splats.png`` (real | splat render | error for both
+capture views and a novel view), ``<out>/scene.ply`` (the splats, for any 3DGS viewer) and
+``<out>/metrics.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gwm_gym.camera import Camera
+from gwm_gym.data import CollectConfig, collect, load_episode
+
+NOVEL_VIEW = "corner3"
+
+
+@dataclass
+class DemoArgs:
+    """Options of ``gwm-gym demo``."""
+
+    out: Path = Path("runs/demo")
+    """output directory (the dataset goes to <out>/dataset)"""
+    collect: CollectConfig = field(default_factory=lambda: CollectConfig(tasks=("reach-v3",), episodes=2))
+    """the dataset to collect"""
+    frame: int = 40
+    """which frame of the first episode to reconstruct"""
+    progress: bool = True
+    """show progress bars"""
+
+
+def run(args: DemoArgs) -> dict[str, float]:
+    """Run the demo; returns the metrics it writes to ``metrics.json``."""
+    from gwm_gym.capture import MetaWorldTask, SimState
+    from gwm_gym.metrics import psnr
+    from gwm_gym.reconstruct import PixelAlignedReconstructor
+    from gwm_gym.render import RenderConfig, rasterize
+    from gwm_gym.splats import save_ply
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    manifest = collect(args.out / "dataset", args.collect, progress=args.progress)
+    record = manifest.episodes[0]
+    episode = load_episode(args.out / "dataset" / record.file)
+    t = min(args.frame, episode.num_frames - 1)
+
+    # The novel view comes from the real task restored to the recorded state of frame t.
+    env = MetaWorldTask(args.collect.capture.for_task(record.task))
+    env.reset(seed=record.seed)
+    env.set_state(SimState.from_arrays({k: v[t] for k, v in episode.state.items()}))
+    novel = env.capture(cameras=(NOVEL_VIEW,))
+    env.close()
+
+    scene = PixelAlignedReconstructor()(episode.rgb[t], episode.depth[t], episode.camera)
+    views = [*args.collect.capture.cameras, NOVEL_VIEW]
+    camera = Camera.cat([episode.camera, novel.camera]).to(dtype=torch.float32)
+    out = rasterize(scene.scene(), camera, scene.background, RenderConfig(eps2d=0.0))
+    real = torch.from_numpy(np.concatenate([episode.rgb[t], novel.rgb])).float() / 255
+    rendered = out.rgb[0].clamp(0, 1)
+    metrics = {f"psnr_{v}": round(psnr(rendered[c], real[c]).item(), 2) for c, v in enumerate(views)}
+    metrics["foreground_splats"] = scene.foreground.num_splats
+    metrics["backdrop_splats"] = scene.backdrop.num_splats
+
+    save_ply(args.out / "scene.ply", scene.scene())
+    _figure(args.out / "real_vs_splats.png", real, rendered, views, metrics, f"{record.task}, frame {t}")
+    (args.out / "metrics.json").write_text(json.dumps({"collect": asdict(args.collect), **metrics}, indent=1, default=str))
+    return metrics
+
+
+def _figure(path: Path, real: torch.Tensor, rendered: torch.Tensor, views: list[str], metrics: dict, title: str) -> None:
+    """Rows of real | splats | |error| per view, saved as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(views), 3, figsize=(6.6, 2.3 * len(views)), squeeze=False)
+    for row, view in enumerate(views):
+        error = (rendered[row] - real[row]).abs().mean(-1)
+        for col, (image, label) in enumerate(
+            [(real[row], f"real {view}"), (rendered[row], f"splats ({metrics[f'psnr_{view}']:.1f} dB)"), (error, "|error|")]
+        ):
+            ax = axes[row, col]
+            ax.imshow(image.numpy(), cmap="magma" if col == 2 else None, vmin=0, vmax=1 if col < 2 else 0.5)
+            ax.set_title(label + (" (novel)" if view == NOVEL_VIEW and col == 0 else ""), fontsize=8)
+            ax.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)

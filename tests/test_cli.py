@@ -1,0 +1,48 @@
+"""Tests for the gwm-gym command: every subcommand has --help, and the main job writes its outputs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from gwm_gym.cli import main
+from gwm_gym.data import open_dataset
+from gwm_gym.splats import load_ply
+
+
+@pytest.mark.parametrize("subcommand", [[], ["collect"], ["demo"]])
+def test_help(subcommand: list[str]) -> None:
+    """``gwm-gym [sub] --help`` exits 0 and documents the options."""
+    result = subprocess.run(
+        [sys.executable, "-m", "gwm_gym.cli", *subcommand, "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert "usage: gwm-gym" in result.stdout
+    if subcommand:
+        assert "--tasks" in result.stdout and "--max-episode-steps" in result.stdout
+
+
+def test_unknown_task_is_a_clear_error(capsys: pytest.CaptureFixture) -> None:
+    """A task that MetaWorld lacks stops the command with a message listing the available tasks."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(["collect", "--tasks", "reach-v9", "--no-progress"])
+    assert exit_info.value.code == 2
+    message = " ".join(capsys.readouterr().err.replace("│", " ").split())
+    assert "unknown task(s) ['reach-v9']; available:" in message and "reach-v3" in message
+
+
+def test_demo_writes_picture_ply_and_metrics(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """The main job collects a dataset, writes a picture, a loadable .ply and metrics with high capture PSNR."""
+    main(["demo", "--out", str(tmp_path), "--episodes", "1", "--max-episode-steps", "6", "--frame", "4",
+          "--no-progress"])
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["psnr_corner"] > 30 and metrics["psnr_corner2"] > 30 and metrics["psnr_corner3"] > 10
+    assert (tmp_path / "real_vs_splats.png").stat().st_size > 10_000
+    scene = load_ply(tmp_path / "scene.ply")
+    assert scene.num_splats == metrics["foreground_splats"] + metrics["backdrop_splats"]
+    assert len(open_dataset(tmp_path / "dataset")) == 1
+    assert "real_vs_splats.png" in capsys.readouterr().out
