@@ -11,15 +11,17 @@ import tyro
 
 from gwm_gym.data import CollectConfig
 from gwm_gym.demo import DemoArgs
+from gwm_gym.evaluate import EvaluateConfig
+from gwm_gym.train import TrainConfig
 
 
 @dataclass
 class CollectArgs:
-    """Options of ``gwm-gym collect``."""
+    """Collect, resume or extend an episode dataset from the real MetaWorld tasks."""
 
     root: Path = Path("runs/dataset")
     """dataset directory; an existing dataset there is resumed or extended"""
-    config: CollectConfig = field(default_factory=CollectConfig)
+    config: tyro.conf.OmitArgPrefixes[CollectConfig] = field(default_factory=CollectConfig)
     """tasks, episodes, workers, capture protocol and exploration"""
     progress: bool = True
     """show a progress bar"""
@@ -43,15 +45,35 @@ def demo(args: DemoArgs) -> None:
     print(f"wrote {args.out / 'real_vs_splats.png'}, {args.out / 'scene.ply'} and {args.out / 'metrics.json'}")
 
 
+def train(args: TrainConfig) -> None:
+    """Collect a task's dataset if needed, then train the world model's VAE, dynamics and reward head (resumable)."""
+    from gwm_gym.train import train as run_train
+
+    run_train(args)
+    print(f"wrote the model to {args.out}")
+
+
+def evaluate(args: EvaluateConfig) -> None:
+    """Open-loop rollouts of a trained model on its held-out episodes, with baselines, a plot and a video."""
+    from gwm_gym.evaluate import evaluate as run_evaluate, format_table
+
+    result = run_evaluate(args)
+    print(format_table(result))
+    print(f"reward MAE {result['reward_mae']:.3f}, correlation {result['reward_corr']:.3f}, "
+          f"success accuracy {result['success_acc']:.3f}; wrote {args.out}")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``gwm-gym`` console script."""
-    tyro.extras.subcommand_cli_from_dict(
-        {"collect": collect, "demo": demo},
+    jobs = {"collect": (CollectArgs, collect), "demo": (DemoArgs, demo), "train": (TrainConfig, train),
+            "evaluate": (EvaluateConfig, evaluate)}
+    args = tyro.extras.subcommand_cli_from_dict(
+        {name: kind for name, (kind, _) in jobs.items()},
         prog="gwm-gym",
         description="Gaussian World Model dream environments for Gymnasium.",
         args=argv,
-        config=(tyro.conf.OmitArgPrefixes,),
     )
+    next(run for kind, run in jobs.values() if isinstance(args, kind))(args)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 
 from gwm_gym.camera import Camera
 from gwm_gym.data import CollectConfig, collect, load_episode
@@ -22,11 +23,11 @@ NOVEL_VIEW = "corner3"
 
 @dataclass
 class DemoArgs:
-    """Options of ``gwm-gym demo``."""
+    """Collect a small dataset and compare real frames with their splat reconstruction (picture, .ply, metrics)."""
 
     out: Path = Path("runs/demo")
     """output directory (the dataset goes to <out>/dataset)"""
-    collect: CollectConfig = field(default_factory=lambda: CollectConfig(tasks=("reach-v3",), episodes=2))
+    collect: tyro.conf.OmitArgPrefixes[CollectConfig] = field(default_factory=lambda: CollectConfig(tasks=("reach-v3",), episodes=2))
     """the dataset to collect"""
     frame: int = 40
     """which frame of the first episode to reconstruct"""

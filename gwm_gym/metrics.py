@@ -31,3 +31,22 @@ def psnr(pred: Tensor, target: Tensor, mask: Tensor | None = None, max_value: fl
             raise ValueError("mask selects no pixel in at least one image")
         mse = (sq.sum(dim=-1) * mask).sum(dim=(-2, -1)) / (count * pred.shape[-1])
     return 10 * torch.log10(max_value**2 / mse)
+
+
+def ssim(pred: Tensor, target: Tensor, max_value: float = 1.0) -> Tensor:
+    """Structural similarity (11x11 Gaussian window, sigma 1.5, as Wang et al. 2004), one value per image.
+
+    Args:
+        pred: ``[..., H, W, 3]`` float in [0, max_value], H and W >= 11.
+        target: same shape as ``pred``.
+
+    Returns:
+        ``[...]`` SSIM in [-1, 1].
+    """
+    from pytorch_msssim import ssim as _ssim
+
+    if pred.shape != target.shape:
+        raise ValueError(f"pred and target shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+    lead = pred.shape[:-3]
+    to_nchw = lambda x: x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2).double()  # noqa: E731
+    return _ssim(to_nchw(pred), to_nchw(target), data_range=max_value, size_average=False).reshape(lead)

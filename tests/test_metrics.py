@@ -32,3 +32,16 @@ def test_psnr_errors() -> None:
         psnr(torch.zeros(1, 4, 4, 3), torch.zeros(1, 4, 5, 3))
     with pytest.raises(ValueError, match="no pixel"):
         psnr(torch.zeros(1, 4, 4, 3), torch.zeros(1, 4, 4, 3), torch.zeros(1, 4, 4, dtype=torch.bool))
+
+
+def test_ssim_identity_noise_and_structure() -> None:
+    """SSIM is 1 for identical images, below 1 with noise, and lower with more noise; one value per image."""
+    from gwm_gym.metrics import ssim
+
+    gen = torch.Generator().manual_seed(0)
+    image = torch.rand(2, 32, 32, 3, generator=gen)
+    assert torch.allclose(ssim(image, image), torch.ones(2, dtype=torch.float64))
+    light = (image + 0.05 * torch.randn(image.shape, generator=gen)).clamp(0, 1)
+    heavy = (image + 0.3 * torch.randn(image.shape, generator=gen)).clamp(0, 1)
+    assert (ssim(heavy, image) < ssim(light, image)).all() and (ssim(light, image) < 1).all()
+    assert ssim(image[None], image[None]).shape == (1, 2)

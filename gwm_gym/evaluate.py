@@ -1,0 +1,206 @@
+"""``gwm-gym evaluate``: open-loop rollouts on held-out episodes against the real frames, and baselines.
+
+Dimensions: S rollouts (held-out episode x start), H horizon, M tokens, C channels, V cameras, H x W pixels.
+
+From each start frame t0 the model gets the real context (frames t0-1, t0, or frame 0 twice at t0 = 0)
+and then only the recorded actions; its H predicted frames are decoded, rendered over the static background
+and compared with the real frames t0+1..t0+H of the policy camera. ``copy_last`` shows frame t0 for every
+horizon; ``vae`` decodes the real frame t0+h (the VAE's reconstruction: the best a perfect dynamics could
+reach with this decoder).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from gwm_gym.data import open_dataset
+from gwm_gym.data.scenes import EpisodeScenes, build_task_scenes
+from gwm_gym.metrics import psnr, ssim
+from gwm_gym.models.chamfer import chamfer_distance
+from gwm_gym.models.rollout import autoregressive_rollout
+from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.splats import Gaussians
+
+METHODS = ("gwm", "copy_last", "vae")
+
+
+@dataclass
+class EvaluateConfig:
+    """Evaluate a trained world model on its held-out episodes."""
+
+    model: Path = Path("runs/models/reach-v3")
+    """checkpoint directory"""
+    data: Path = Path("runs/data")
+    """the dataset it was trained on (its held-out episodes are listed in the checkpoint)"""
+    out: Path | None = None
+    """output directory; default <model>/eval"""
+    horizon: int = 20
+    """open-loop steps per rollout"""
+    starts: tuple[int, ...] = (0, 20, 40, 60)
+    """start frames t0 of the rollouts in every held-out episode"""
+    report_horizons: tuple[int, ...] = (1, 5, 10, 20)
+    """horizons listed in the table"""
+    seed: int = 0
+    """sampler seed"""
+    threads: int = 2
+    """torch CPU threads"""
+    progress: bool = True
+    """show a progress bar"""
+
+    def __post_init__(self) -> None:
+        if self.out is None:
+            self.out = self.model / "eval"
+        if any(h < 1 or h > self.horizon for h in self.report_horizons):
+            raise ValueError(f"report_horizons {self.report_horizons} must lie in [1, horizon={self.horizon}]")
+
+
+@torch.no_grad()
+def evaluate(config: EvaluateConfig) -> dict:
+    """Run the rollouts; write ``metrics.json``, ``metrics.png`` and ``rollout.gif`` to ``config.out``."""
+    torch.set_num_threads(config.threads)
+    model = GaussianWorldModel.load(config.model)
+    training = model.meta["training"]
+    dataset = open_dataset(config.data)
+    task = model.config.task
+    scenes = build_task_scenes(dataset, task, model.config.scenes, progress=config.progress)
+    held_out = [e for e in scenes.episodes if e.index in set(training["val_episodes"])]
+    if not held_out:
+        raise ValueError(f"none of the held-out episodes {training['val_episodes']} of {task} is in {config.data}")
+    generator = torch.Generator().manual_seed(config.seed)
+    H = config.horizon
+    per_step = {m: {k: [] for k in ("psnr", "ssim", "depth_error")} for m in METHODS}
+    chamfer, reward_pred, reward_true, success_hit = [], [], [], []
+    gif_frames = None
+    jobs = [(e, t0) for e in held_out for t0 in config.starts if t0 + H <= e.action.shape[0]]
+    for episode, t0 in tqdm(jobs, desc=f"evaluate {task}", disable=not config.progress):
+        real = episode.rgb[t0 : t0 + H + 1, 0].float() / 255  # [H+1, h, w, 3] policy camera
+        real_depth = episode.depth[t0 : t0 + H + 1, 0]
+        latents, anchors = _encode_episode(model, episode, t0 + H)
+        T, A = model.config.dit.context_frames, model.config.dit.action_history
+        index = torch.arange(t0 - T + 1, t0 + 1).clamp(min=0)
+        context = latents[index][None]
+        past = torch.stack([episode.action[i] if i >= 0 else torch.zeros_like(episode.action[0])
+                            for i in range(t0 - A + 1, t0)])[None] if A > 1 else episode.action[:0][None]  # fmt: skip
+        actions = episode.action[t0 : t0 + H][None]
+        cond = anchors[None] if model.config.dit.positions == "xyz" else None
+        predicted = autoregressive_rollout(model.denoiser, context, actions, past, model.config.edm, generator, cond)[0]
+
+        decoded = model.decode(predicted)  # H scenes
+        render = model.render(decoded)
+        truth = model.decode(latents[t0 + 1 : t0 + H + 1])
+        vae_render = model.render(truth)
+        images = {"gwm": render.rgb[:, 0], "vae": vae_render.rgb[:, 0], "copy_last": real[:1].expand(H, -1, -1, -1)}
+        depths = {"gwm": render.depth[:, 0], "vae": vae_render.depth[:, 0], "copy_last": real_depth[:1].expand(H, -1, -1)}
+        foreground = (real_depth[1:] < model.config.scenes.reconstruct.max_depth) & (
+            (render.alpha[:, 0] > 0.5) | (vae_render.alpha[:, 0] > 0.5))  # fmt: skip
+        for m in METHODS:
+            image = images[m].clamp(0, 1)
+            per_step[m]["psnr"].append(psnr(image, real[1:]))
+            per_step[m]["ssim"].append(ssim(image, real[1:]))
+            error = (depths[m] - real_depth[1:]).abs() * foreground
+            per_step[m]["depth_error"].append(error.sum((-2, -1)) / foreground.sum((-2, -1)).clamp(min=1))
+        target = Gaussians.unpack(episode.foreground[t0 + 1 : t0 + H + 1])
+        chamfer.append(chamfer_distance(decoded.means, target.means, target_mask=target.opacities > 0))
+
+        warm = max(0, t0 - 1)  # the context transition warms the LSTM up; then the model's own predictions
+        prev_true = torch.cat([episode.reward.new_zeros(1), episode.reward])
+        state = None
+        if t0 > 0:
+            state = model.reward(latents[warm : t0 + 1][None], episode.action[warm:t0][None],
+                                 prev_true[warm:t0][None], anchors[None]).state  # fmt: skip
+        frames = torch.cat([latents[t0 : t0 + 1], predicted])[None]
+        previous = prev_true[t0 : t0 + 1].clone()
+        rewards, logits = [], []
+        for h in range(H):
+            out = model.reward(frames[:, h : h + 2], actions[:, h : h + 1], previous[None], anchors[None], state)
+            state, previous = out.state, out.reward[0]
+            rewards.append(out.reward[0, 0])
+            logits.append(out.success_logit[0, 0])
+        reward_pred.append(torch.stack(rewards))
+        reward_true.append(episode.reward[t0 : t0 + H])
+        success_hit.append((torch.stack(logits) > 0) == episode.success[t0 : t0 + H])
+        if gif_frames is None:
+            gif_frames = (real[1:], render.rgb[:, 0].clamp(0, 1))
+
+    result = _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config, len(jobs))
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(result, indent=1))
+    _plot(result, out / "metrics.png", task)
+    _gif(*gif_frames, out / "rollout.gif")
+    return result
+
+
+def _encode_episode(model: GaussianWorldModel, episode: EpisodeScenes, last: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised latents of frames 0..last with the episode's frame-0 anchors."""
+    frames = Gaussians.unpack(episode.foreground[: last + 1])
+    anchors = model.vae.anchors(frames[0])
+    chunks = [model.encode(frames[i : i + 64], anchors.expand(min(64, last + 1 - i), -1, -1))[0]
+              for i in range(0, last + 1, 64)]  # fmt: skip
+    return torch.cat(chunks), anchors[0]
+
+
+def _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config, rollouts) -> dict:
+    table = {}
+    for m, metrics in per_step.items():
+        table[m] = {k: torch.stack(v).mean(0).tolist() for k, v in metrics.items()}  # [H] mean over rollouts
+    rp, rt = torch.cat(reward_pred), torch.cat(reward_true)
+    corr = float(np.corrcoef(rp.numpy(), rt.numpy())[0, 1]) if rt.std() > 0 and rp.std() > 0 else float("nan")
+    return {
+        "rollouts": rollouts,
+        "horizon": config.horizon,
+        "report_horizons": list(config.report_horizons),
+        "per_horizon": table,
+        "chamfer_m": torch.stack(chamfer).mean(0).tolist(),
+        "reward_mae": float((rp - rt).abs().mean()),
+        "reward_corr": corr,
+        "success_acc": float(torch.cat(success_hit).float().mean()),
+    }
+
+
+def format_table(result: dict) -> str:
+    """Markdown table of PSNR / SSIM / depth error at the report horizons for every method."""
+    hs = result["report_horizons"]
+    lines = ["| method | metric | " + " | ".join(f"h={h}" for h in hs) + " |", "|---|---|" + "---|" * len(hs)]
+    for m, metrics in result["per_horizon"].items():
+        for k, values in metrics.items():
+            lines.append(f"| {m} | {k} | " + " | ".join(f"{values[h - 1]:.4g}" for h in hs) + " |")
+    lines.append(f"| gwm | chamfer (m) | " + " | ".join(f"{result['chamfer_m'][h - 1]:.4g}" for h in hs) + " |")
+    return "\n".join(lines)
+
+
+def _plot(result: dict, path: Path, task: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics = ("psnr", "ssim", "depth_error")
+    fig, axes = plt.subplots(1, len(metrics), figsize=(11, 3))
+    horizons = np.arange(1, result["horizon"] + 1)
+    for ax, k in zip(axes, metrics):
+        for m, values in result["per_horizon"].items():
+            ax.plot(horizons, values[k], label=m)
+        ax.set_xlabel("horizon (agent steps)")
+        ax.set_title(k)
+    axes[0].legend()
+    fig.suptitle(f"{task}: open-loop rollouts on held-out episodes ({result['rollouts']})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _gif(real: torch.Tensor, dream: torch.Tensor, path: Path) -> None:
+    """real | dream | error frames, upscaled 3x, as a looping GIF."""
+    import imageio.v2 as imageio
+
+    error = (dream - real).abs().mean(-1, keepdim=True).expand(-1, -1, -1, 3).clamp(0, 0.5) * 2
+    strip = torch.cat([real, dream, error], dim=2)
+    frames = (strip.repeat_interleave(3, 1).repeat_interleave(3, 2) * 255).round().byte().numpy()
+    imageio.mimsave(path, list(frames), duration=0.1, loop=0)

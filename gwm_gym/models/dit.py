@@ -1,0 +1,284 @@
+"""The latent Diffusion Transformer F(x_in, c_noise, context, actions) that denoises the next frame's tokens.
+
+Dimensions: B batch, M latent tokens per frame, C latent channels, T context frames, A actions in the history,
+D action dimension, W model width, h heads, d = W / h head width.
+
+Each block refines the M noisy target tokens with RoPE self-attention, cross-attention to the T x M context
+tokens (RoPE on both sides, so target token i finds context token i by relative position), cross-attention to
+the A action tokens and an MLP. The noise level enters through adaLN-Zero on every sublayer.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+POSITION_MODES = ("index", "xyz")
+_ROPE_INDEX_BASE = 10000.0
+_NOISE_MAX_FREQUENCY = 100.0  # rad per unit of c_noise = log(sigma) / 4, which spans about [-2, 1]
+
+Rope = tuple[Tensor, Tensor]  # (cos, sin), each [B, 1, L, R] for R rotated pairs of a head
+
+
+@dataclass(frozen=True)
+class DiTConfig:
+    """Size and conditioning of the latent DiT.
+
+    Attributes:
+        token_dim: C, channels of a latent token.
+        num_tokens: M, latent tokens per frame.
+        context_frames: T, past frames seen as conditioning tokens.
+        action_dim: D, size of one action.
+        action_history: A, past actions seen (the last one is the action taken at the last context frame);
+            ``None`` means ``context_frames``.
+        width: W, the model width; a multiple of ``heads``.
+        depth: number of blocks.
+        heads: attention heads; the head width W / heads must be even (``"xyz"``: at least 6).
+        mlp_ratio: MLP hidden width over W.
+        dropout: dropout on attention weights and MLP outputs, in [0, 1).
+        positions: ``"index"`` (1-D RoPE over the token index) or ``"xyz"`` (3-D RoPE over per-token anchor
+            positions passed to ``forward``; each axis rotates d // 6 pairs of every head).
+        xyz_max_frequency: highest RoPE frequency for ``"xyz"``, in radians per unit of the anchor positions
+            (metres); the frequencies of each axis are geometric from 1 up to it.
+    """
+
+    token_dim: int
+    num_tokens: int
+    context_frames: int = 2
+    action_dim: int = 4
+    action_history: int | None = None
+    width: int = 128
+    depth: int = 4
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+    positions: Literal["index", "xyz"] = "index"
+    xyz_max_frequency: float = 100.0
+
+    def __post_init__(self) -> None:
+        if self.action_history is None:
+            object.__setattr__(self, "action_history", self.context_frames)
+        for name in ("token_dim", "num_tokens", "context_frames", "action_dim", "action_history", "width",
+                     "depth", "heads"):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} must be a multiple of heads {self.heads}")
+        if self.positions not in POSITION_MODES:
+            raise ValueError(f"positions must be one of {POSITION_MODES}, got {self.positions!r}")
+        min_head = 6 if self.positions == "xyz" else 2
+        if self.head_dim % 2 or self.head_dim < min_head:
+            raise ValueError(f"head width {self.head_dim} must be even and >= {min_head} for {self.positions!r}")
+        if self.mlp_ratio <= 0:
+            raise ValueError(f"mlp_ratio must be > 0, got {self.mlp_ratio}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout must lie in [0, 1), got {self.dropout}")
+        if self.xyz_max_frequency < 1:
+            raise ValueError(f"xyz_max_frequency must be >= 1, got {self.xyz_max_frequency}")
+
+    @property
+    def head_dim(self) -> int:
+        return self.width // self.heads
+
+
+def rope_frequencies(config: DiTConfig) -> Tensor:
+    """RoPE frequencies ``[P, R / P]`` for P position axes (1 for ``"index"``, 3 for ``"xyz"``)."""
+    if config.positions == "index":
+        n = config.head_dim // 2
+        return (_ROPE_INDEX_BASE ** (-torch.arange(n, dtype=torch.float64) / n)).float()[None]
+    n = config.head_dim // 6
+    freqs = config.xyz_max_frequency ** (torch.arange(n, dtype=torch.float64) / max(n - 1, 1))
+    return freqs.float().expand(3, n).clone()
+
+
+def rope(positions: Tensor, freqs: Tensor) -> Rope:
+    """Rotation tables of ``positions [B, L, P]`` for ``freqs [P, n]``: cos and sin, each ``[B, 1, L, P n]``."""
+    angles = (positions[..., None] * freqs).flatten(-2)[:, None]
+    return angles.cos(), angles.sin()
+
+
+def apply_rope(x: Tensor, table: Rope) -> Tensor:
+    """Rotate the first 2R channels of ``x [B, h, L, d]`` in R pairs (half-split); the rest pass through."""
+    cos, sin = table
+    R = cos.shape[-1]
+    x1, x2, rest = x[..., :R], x[..., R : 2 * R], x[..., 2 * R :]
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos, rest], dim=-1)
+
+
+class Attention(nn.Module):
+    """Multi-head attention from queries ``x`` to a memory, RMSNorm on queries and keys, optional RoPE."""
+
+    def __init__(self, config: DiTConfig) -> None:
+        super().__init__()
+        self.heads, self.dropout = config.heads, config.dropout
+        self.query = nn.Linear(config.width, config.width, bias=False)
+        self.key_value = nn.Linear(config.width, 2 * config.width, bias=False)
+        self.query_norm = nn.RMSNorm(config.head_dim)
+        self.key_norm = nn.RMSNorm(config.head_dim)
+        self.proj = nn.Linear(config.width, config.width)
+
+    def forward(self, x: Tensor, memory: Tensor, rope_q: Rope | None = None, rope_k: Rope | None = None) -> Tensor:
+        """``x [B, L, W]`` attends to ``memory [B, S, W]``; returns ``[B, L, W]``."""
+        B, L, W = x.shape
+        S = memory.shape[1]
+        q = self.query_norm(self.query(x).view(B, L, self.heads, -1).transpose(1, 2))  # [B, h, L, d]
+        k, v = self.key_value(memory).view(B, S, 2, self.heads, -1).permute(2, 0, 3, 1, 4)  # [B, h, S, d] each
+        k = self.key_norm(k)
+        if rope_q is not None:
+            q = apply_rope(q, rope_q)
+        if rope_k is not None:
+            k = apply_rope(k, rope_k)
+        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.proj(out.transpose(1, 2).reshape(B, L, W))
+
+
+class MLP(nn.Module):
+    """Two-layer GELU MLP ``[..., W] -> [..., W]``."""
+
+    def __init__(self, config: DiTConfig) -> None:
+        super().__init__()
+        hidden = round(config.mlp_ratio * config.width)
+        self.fc = nn.Linear(config.width, hidden)
+        self.proj = nn.Linear(hidden, config.width)
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.dropout(self.proj(F.gelu(self.fc(x), approximate="tanh")))
+
+
+class Block(nn.Module):
+    """Self-attention, context cross-attention, action cross-attention and MLP, each under adaLN-Zero."""
+
+    SUBLAYERS = 4
+
+    def __init__(self, config: DiTConfig) -> None:
+        super().__init__()
+        self.norms = nn.ModuleList(nn.RMSNorm(config.width) for _ in range(self.SUBLAYERS))
+        self.self_attn = Attention(config)
+        self.context_attn = Attention(config)
+        self.action_attn = Attention(config)
+        self.mlp = MLP(config)
+        self.modulation = nn.Linear(config.width, 3 * self.SUBLAYERS * config.width)  # shift, scale, gate each
+
+    def forward(self, x: Tensor, noise: Tensor, context: Tensor, actions: Tensor, rope_x: Rope, rope_c: Rope) -> Tensor:
+        """``x [B, M, W]``, ``noise [B, W]``, ``context [B, T M, W]``, ``actions [B, A, W]`` -> ``[B, M, W]``."""
+        mods = self.modulation(F.silu(noise))[:, None].chunk(3 * self.SUBLAYERS, dim=-1)  # each [B, 1, W]
+
+        def modulated(i: int, h: Tensor) -> Tensor:
+            return self.norms[i](h) * (1 + mods[3 * i + 1]) + mods[3 * i]
+
+        h = modulated(0, x)
+        x = x + mods[2] * self.self_attn(h, h, rope_x, rope_x)
+        x = x + mods[5] * self.context_attn(modulated(1, x), context, rope_x, rope_c)
+        x = x + mods[8] * self.action_attn(modulated(2, x), actions)
+        return x + mods[11] * self.mlp(modulated(3, x))
+
+
+class DiT(nn.Module):
+    """The network F of the EDM denoiser over one frame's latent tokens.
+
+    Example:
+        >>> cfg = DiTConfig(token_dim=8, num_tokens=16, width=32, depth=1)
+        >>> net = DiT(cfg)
+        >>> net(torch.zeros(2, 16, 8), torch.zeros(2), torch.zeros(2, 2, 16, 8), torch.zeros(2, 2, 4)).shape
+        torch.Size([2, 16, 8])
+    """
+
+    def __init__(self, config: DiTConfig) -> None:
+        super().__init__()
+        self.config = config
+        W = config.width
+        self.token_in = nn.Linear(config.token_dim, W)
+        self.context_in = nn.Linear(config.token_dim, W)
+        self.frame_embedding = nn.Parameter(torch.empty(config.context_frames, W))
+        self.context_norm = nn.RMSNorm(W)
+        self.action_in = nn.Linear(config.action_dim, W)
+        self.action_time_embedding = nn.Parameter(torch.empty(config.action_history, W))
+        self.action_norm = nn.RMSNorm(W)
+        noise_freqs = _NOISE_MAX_FREQUENCY ** (torch.arange(W // 2, dtype=torch.float64) / max(W // 2 - 1, 1))
+        self.register_buffer("noise_freqs", noise_freqs.float(), persistent=False)
+        self.register_buffer("rope_freqs", rope_frequencies(config), persistent=False)
+        self.noise_mlp = nn.Sequential(nn.Linear(W, W), nn.SiLU(), nn.Linear(W, W))
+        self.blocks = nn.ModuleList(Block(config) for _ in range(config.depth))
+        self.out_norm = nn.RMSNorm(W)
+        self.out_modulation = nn.Linear(W, 2 * W)
+        self.token_out = nn.Linear(W, config.token_dim)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        """Xavier linears, small embeddings, and the adaLN-Zero zeros: every gate and the output layer start at 0,
+        so F is exactly 0 and the denoiser starts as c_skip x."""
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+        nn.init.normal_(self.frame_embedding, std=0.02)
+        nn.init.normal_(self.action_time_embedding, std=0.02)
+        nn.init.normal_(self.noise_mlp[0].weight, std=0.02)
+        nn.init.normal_(self.noise_mlp[2].weight, std=0.02)
+        for layer in [*(block.modulation for block in self.blocks), self.out_modulation, self.token_out]:
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def _check_inputs(
+        self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None
+    ) -> None:
+        cfg = self.config
+        B = x.shape[0]
+        M, C, T, A, D = cfg.num_tokens, cfg.token_dim, cfg.context_frames, cfg.action_history, cfg.action_dim
+        expected = {"x": (x, (B, M, C)), "c_noise": (c_noise, (B,)), "context": (context, (B, T, M, C)),
+                    "actions": (actions, (B, A, D))}  # fmt: skip
+        if cfg.positions == "xyz":
+            if positions is None:
+                raise ValueError("positions [B, M, 3] are required when config.positions is 'xyz'")
+            expected["positions"] = (positions, (B, M, 3))
+        elif positions is not None:
+            raise ValueError("positions must be None when config.positions is 'index' (RoPE uses the token index)")
+        for name, (value, shape) in expected.items():
+            if tuple(value.shape) != shape:
+                raise ValueError(f"{name} must be {list(shape)} (B, M, C, T, A, D = {B}, {M}, {C}, {T}, {A}, {D}), "
+                                 f"got {list(value.shape)}")  # fmt: skip
+
+    def forward(
+        self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None = None
+    ) -> Tensor:
+        """Network output F for the noisy next frame.
+
+        Args:
+            x: ``[B, M, C]`` noisy target tokens, already scaled by c_in.
+            c_noise: ``[B]`` noise conditioning, log(sigma) / 4.
+            context: ``[B, T, M, C]`` clean past frames, oldest first, the last one at time t.
+            actions: ``[B, A, D]`` actions a_{t-A+1..t}, oldest first (see ``gwm_gym.models.rollout``).
+            positions: ``[B, M, 3]`` anchor positions of the tokens (metres) for ``"xyz"``, else None.
+
+        Returns:
+            ``[B, M, C]``.
+
+        Raises:
+            ValueError: on a shape that does not match the config, naming the input.
+        """
+        self._check_inputs(x, c_noise, context, actions, positions)
+        B, M, _ = x.shape
+        T = self.config.context_frames
+        if positions is None:
+            positions = torch.arange(M, device=x.device, dtype=x.dtype)[None, :, None].expand(B, M, 1)
+        rope_x = rope(positions, self.rope_freqs)  # cos, sin [B, 1, M, R]
+        rope_c = tuple(t.repeat(1, 1, T, 1) for t in rope_x)  # [B, 1, T M, R], frame-major like the context
+
+        angles = c_noise[:, None] * self.noise_freqs  # [B, W / 2]
+        noise = self.noise_mlp(torch.cat([angles.cos(), angles.sin()], dim=-1))  # [B, W]
+        ctx = self.context_in(context) + self.frame_embedding[:, None]  # [B, T, M, W]
+        ctx = self.context_norm(ctx.flatten(1, 2))  # [B, T M, W]
+        act = self.action_norm(self.action_in(actions) + self.action_time_embedding)  # [B, A, W]
+
+        h = self.token_in(x)  # [B, M, W]
+        for block in self.blocks:
+            h = block(h, noise, ctx, act, rope_x, rope_c)
+        shift, scale = self.out_modulation(F.silu(noise))[:, None].chunk(2, dim=-1)  # [B, 1, W] each
+        return self.token_out(self.out_norm(h) * (1 + scale) + shift)

@@ -1,0 +1,111 @@
+"""The reward and success head: an LSTM over latent transitions (x_t, a_t, x_t+1), warmed up on the context.
+
+Dimensions: B batch, L transitions, M tokens, C latent channels, D action dimension, W width.
+
+Tokens are pooled without regard to their order (mean and max of a per-token MLP over the token and the
+Fourier embedding of its anchor), because anchors differ from episode to episode. The previous step's reward
+is an input too: goals are hidden in the images, and the rewards of the context transitions are what tells
+the head how far from the goal the scene is. Rewards are regressed in symlog space (DreamerV3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from gwm_gym.models.vae import fourier_embedding
+
+
+def symlog(x: Tensor) -> Tensor:
+    """sign(x) log(1 + |x|)."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: Tensor) -> Tensor:
+    """Inverse of :func:`symlog`."""
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+@dataclass(frozen=True)
+class RewardHeadConfig:
+    """Size of the reward head.
+
+    Attributes:
+        token_dim: C. action_dim: D.
+        width: W, per-token MLP and LSTM width.
+        fourier_frequencies: of the anchor embedding.
+        success_weight: weight of the success cross-entropy against the symlog reward MSE.
+    """
+
+    token_dim: int
+    action_dim: int = 4
+    width: int = 128
+    fourier_frequencies: int = 4
+    success_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        if min(self.token_dim, self.action_dim, self.width) < 1 or self.fourier_frequencies < 0:
+            raise ValueError(f"token_dim, action_dim and width must be >= 1 and fourier_frequencies >= 0: {self}")
+        if self.success_weight < 0:
+            raise ValueError(f"success_weight must be >= 0, got {self.success_weight}")
+
+
+@dataclass
+class RewardOutput:
+    """Predictions for L transitions: ``reward [B, L]`` (task units), ``success_logit [B, L]``, LSTM ``state``."""
+
+    reward: Tensor
+    success_logit: Tensor
+    state: tuple[Tensor, Tensor]
+
+
+class RewardHead(nn.Module):
+    """r_t, success_t = head(x_t, a_t, x_t+1, r_t-1; LSTM state)."""
+
+    def __init__(self, config: RewardHeadConfig) -> None:
+        super().__init__()
+        self.config = config
+        W = config.width
+        position_dim = 3 + 6 * config.fourier_frequencies
+        self.token_mlp = nn.Sequential(nn.Linear(config.token_dim + position_dim, W), nn.SiLU(), nn.Linear(W, W))
+        self.step_in = nn.Sequential(nn.Linear(4 * W + config.action_dim + 1, W), nn.SiLU())
+        self.lstm = nn.LSTM(W, W, batch_first=True)
+        self.out = nn.Linear(W, 2)
+
+    def pool(self, latents: Tensor, anchors: Tensor) -> Tensor:
+        """``latents [B, L, M, C]``, ``anchors [B, M, 3]`` -> ``[B, L, 2 W]`` mean and max over tokens."""
+        position = fourier_embedding(anchors, self.config.fourier_frequencies)[:, None]  # [B, 1, M, P]
+        h = self.token_mlp(torch.cat([latents, position.expand(*latents.shape[:3], -1)], dim=-1))
+        return torch.cat([h.mean(dim=2), h.amax(dim=2)], dim=-1)
+
+    def forward(
+        self,
+        latents: Tensor,
+        actions: Tensor,
+        previous_reward: Tensor,
+        anchors: Tensor,
+        state: tuple[Tensor, Tensor] | None = None,
+    ) -> RewardOutput:
+        """Predict L transitions.
+
+        Args:
+            latents: ``[B, L + 1, M, C]`` frames x_t..x_t+L (normalised latents).
+            actions: ``[B, L, D]`` a_t..a_t+L-1.
+            previous_reward: ``[B, L]`` r_t-1..r_t+L-2 in task units (0 before the first step).
+            anchors: ``[B, M, 3]`` token anchors, metres.
+            state: LSTM state carried from earlier transitions, or None to start afresh.
+        """
+        pooled = self.pool(latents, anchors)  # [B, L + 1, 2 W]
+        x = torch.cat([pooled[:, :-1], pooled[:, 1:], actions, symlog(previous_reward)[..., None]], dim=-1)
+        h, state = self.lstm(self.step_in(x), state)
+        reward, success = self.out(h).unbind(-1)
+        return RewardOutput(symexp(reward), success, state)
+
+    def loss(self, output: RewardOutput, reward: Tensor, success: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(total, symlog MSE, success BCE)`` against ``reward [B, L]`` and ``success [B, L]`` bool."""
+        mse = (symlog(output.reward) - symlog(reward)).square().mean()
+        bce = F.binary_cross_entropy_with_logits(output.success_logit, success.float())
+        return mse + self.config.success_weight * bce, mse, bce

@@ -1,0 +1,383 @@
+"""``gwm-gym train``: collect (or reuse) a dataset, then train the VAE, the latent dynamics and the reward head.
+
+Dimensions: E episodes, F frames per episode, N Gaussians, M tokens, C latent channels, T context frames,
+A action history, D action dimension, V cameras, H x W pixels.
+
+Stages run in order and each is resumable: every ``checkpoint_every`` steps the stage's weights, optimiser
+and generator state go to ``<out>/train_state.pt`` (written atomically, loaded with ``weights_only=True``),
+and a restarted run continues from there. The finished model is ``<out>`` as a checkpoint directory.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from gwm_gym.data import CollectConfig, ProtocolConfig, collect, episode_split, open_dataset
+from gwm_gym.data.scenes import EpisodeScenes, SceneConfig, TaskScenes, build_task_scenes
+from gwm_gym.metrics import psnr
+from gwm_gym.models.dit import DiTConfig
+from gwm_gym.models.edm import edm_loss
+from gwm_gym.models.rollout import dynamics_windows
+from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
+from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig
+from gwm_gym.render import RenderOutput
+from gwm_gym.splats import Gaussians
+
+STATE_FILE = "train_state.pt"
+
+
+@dataclass
+class StageConfig:
+    """One optimisation stage."""
+
+    steps: int
+    """optimiser steps (0 skips the stage)"""
+    batch: int
+    """samples per step"""
+    lr: float
+    """peak learning rate (linear warm-up over the first 5 %, cosine decay to 10 %)"""
+
+
+@dataclass
+class TrainConfig:
+    """Train a task's world model: collect data if needed, then the VAE, the dynamics and the reward head (resumable)."""
+
+    task: str = "reach-v3"
+    """MetaWorld task"""
+    data: Path = Path("runs/data")
+    """dataset root; collected (or extended) to ``episodes`` episodes of the task first"""
+    out: Path | None = None
+    """checkpoint directory; default runs/models/<task>"""
+    episodes: int = 60
+    """episodes of the task in the dataset"""
+    workers: int = 2
+    """collection worker processes"""
+    max_episode_steps: int = 100
+    """agent steps per episode of the collected data"""
+    val_fraction: float = 0.1
+    """share of episodes held out for validation and evaluation"""
+    seed: int = 0
+    """seed of collection, initialisation and batches"""
+    threads: int = 2
+    """torch CPU threads"""
+    scenes: SceneConfig = field(default_factory=SceneConfig)
+    vae: GaussianVAEConfig = field(default_factory=lambda: GaussianVAEConfig(latent_dim=16))
+    dit_width: int = 128
+    """latent DiT width"""
+    dit_depth: int = 4
+    """latent DiT blocks"""
+    positions: str = "xyz"
+    """RoPE over token anchors ("xyz") or token index ("index")"""
+    vae_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=1500, batch=8, lr=1e-3))
+    dynamics_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=4000, batch=32, lr=5e-4))
+    reward_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=600, batch=16, lr=1e-3))
+    reward_window: int = 32
+    """transitions per reward-head training sequence"""
+    bank_size: int = 64
+    """start contexts stored in the checkpoint"""
+    checkpoint_every: int = 250
+    """steps between resumable saves (and validations)"""
+    progress: bool = True
+    """show progress bars"""
+
+    def __post_init__(self) -> None:
+        if self.out is None:
+            self.out = Path("runs/models") / self.task
+        if self.episodes < 2:
+            raise ValueError(f"episodes must be >= 2 (one for validation), got {self.episodes}")
+
+
+@dataclass
+class Split:
+    """Training and validation episodes of one task's scenes, with their anchors."""
+
+    train: list[EpisodeScenes]
+    val: list[EpisodeScenes]
+
+
+def train(config: TrainConfig) -> GaussianWorldModel:
+    """Run every stage (resuming a previous run in ``config.out``) and save the model there."""
+    torch.set_num_threads(config.threads)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    protocol = ProtocolConfig(max_episode_steps=config.max_episode_steps)
+    collect(config.data, CollectConfig(tasks=(config.task,), episodes=config.episodes, seed=config.seed,
+                                       workers=config.workers, capture=protocol), progress=config.progress)  # fmt: skip
+    timings["collect_s"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    dataset = open_dataset(config.data)
+    scenes = build_task_scenes(dataset, config.task, config.scenes, progress=config.progress)
+    split = Split([], [])
+    for episode in scenes.episodes[: config.episodes]:
+        getattr(split, episode_split(config.task, episode.index, config.val_fraction, config.seed)).append(episode)
+    if not split.train or not split.val:
+        raise ValueError(f"{len(split.train)} training and {len(split.val)} validation episodes; collect more")
+    timings["scenes_s"] = time.perf_counter() - start
+
+    model_config = WorldModelConfig(
+        task=config.task,
+        protocol=asdict(protocol),
+        scenes=config.scenes,
+        vae=config.vae,
+        dit=DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
+                      depth=config.dit_depth, positions=config.positions),  # fmt: skip
+    )
+    torch.manual_seed(config.seed)
+    model = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=0)
+    state = _load_state(out)
+    if state is not None:
+        model.load_state_dict(state["model"], strict=False)
+    anchors = {e.index: _episode_anchors(model, e) for e in split.train + split.val}
+
+    history: dict[str, Any] = state["history"] if state else {}
+    stages: list[tuple[str, StageConfig, Callable]] = [
+        ("vae", config.vae_stage, lambda: _vae_stage(model, scenes, split, anchors, config, history)),
+        ("dynamics", config.dynamics_stage, lambda: _dynamics_stage(model, split, anchors, config, history)),
+        ("reward", config.reward_stage, lambda: _reward_stage(model, split, anchors, config, history)),
+    ]
+    for name, _, run in stages:
+        if name in history.get("done", []):
+            if name == "vae":
+                _encode_all(model, split, anchors)
+            continue
+        start = time.perf_counter()
+        run()
+        history.setdefault("done", []).append(name)
+        history.setdefault("seconds", {})[name] = history.get("seconds", {}).get(name, 0) + time.perf_counter() - start
+        _save_state(out, model, None, name, 0, None, history)
+
+    final = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=min(config.bank_size,
+                                                                                               len(split.train)))
+    final.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("bank_")}, strict=False)
+    _fill_bank(final, split.train, anchors)
+    extra = {"training": {"config": asdict(config), "history": history, **timings,
+                          "train_episodes": [e.index for e in split.train],
+                          "val_episodes": [e.index for e in split.val]}}  # fmt: skip
+    final.save(out, extra=extra)
+    return final
+
+
+# ------------------------------------------------------------------------------------------- helpers
+
+
+def _episode_anchors(model: GaussianWorldModel, episode: EpisodeScenes) -> Tensor:
+    """``[M, 3]`` FPS anchors of the episode's first frame (fixed for the whole episode)."""
+    return model.vae.anchors(Gaussians.unpack(episode.foreground[:1]))[0]
+
+
+def _schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:
+    warm = max(1, stage.steps // 20)
+    if step < warm:
+        factor = (step + 1) / warm
+    else:
+        factor = 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, stage.steps - warm)))
+    for group in optimizer.param_groups:
+        group["lr"] = stage.lr * factor
+
+
+def _run_stage(
+    name: str, model: GaussianWorldModel, params: list[torch.nn.Parameter], stage: StageConfig,
+    config: TrainConfig, history: dict, loss_fn: Callable[[torch.Generator], tuple[Tensor, dict]],
+    validate: Callable[[], dict[str, float]],
+) -> None:  # fmt: skip
+    """The loop shared by all stages: AdamW, schedule, clipping, progress, validation, resumable saves."""
+    optimizer = torch.optim.AdamW(params, lr=stage.lr, weight_decay=1e-4)
+    generator = torch.Generator().manual_seed(config.seed * 1000 + len(name))
+    step = 0
+    state = _load_state(Path(config.out))
+    if state is not None and state["stage"] == name and state["optimizer"] is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+        step = state["step"]
+    log = history.setdefault(name, [])
+    bar = tqdm(total=stage.steps, initial=step, desc=f"train {name}", disable=not config.progress)
+    while step < stage.steps:
+        _schedule(optimizer, stage, step)
+        loss, terms = loss_fn(generator)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix({k: f"{v:.4g}" for k, v in terms.items()})
+        if step % config.checkpoint_every == 0 or step == stage.steps:
+            log.append({"step": step, **terms, **validate()})
+            bar.write(f"{name} step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in log[-1].items() if k != "step"))
+            _save_state(Path(config.out), model, optimizer, name, step, generator, history)
+    bar.close()
+
+
+def _vae_stage(model: GaussianWorldModel, scenes: TaskScenes, split: Split, anchors: dict, config: TrainConfig,
+               history: dict) -> None:  # fmt: skip
+    loss_config = VAELossConfig(render=config.scenes.render)
+    frames = [(e, t) for e in split.train for t in range(e.foreground.shape[0])]
+    val_frames = [(e, t) for e in split.val for t in range(0, e.foreground.shape[0], 20)][:16]
+    camera = scenes.camera
+
+    def batch(items: list[tuple[EpisodeScenes, int]]) -> tuple[Gaussians, Tensor, Tensor, RenderOutput]:
+        g = Gaussians.unpack(torch.stack([e.foreground[t] for e, t in items]))
+        a = torch.stack([anchors[e.index] for e, _ in items])
+        rgb = torch.stack([e.rgb[t] for e, t in items]).float() / 255
+        depth = torch.stack([e.depth[t] for e, t in items])
+        bg = scenes.background.expand(len(items), *scenes.background.shape)
+        return g, a, bg, RenderOutput(rgb=rgb, depth=depth, alpha=torch.ones_like(depth))
+
+    def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
+        pick = torch.randint(len(frames), (config.vae_stage.batch,), generator=generator).tolist()
+        g, a, bg, target = batch([frames[i] for i in pick])
+        out = vae_loss(model.vae, g, camera, generator, loss_config, anchors=a, background=bg, target=target)
+        return out.total, {"chamfer": out.chamfer.item(), "l1": out.render.item(), "kl": out.kl.item()}
+
+    @torch.no_grad()
+    def validate() -> dict[str, float]:
+        g, a, bg, target = batch(val_frames)
+        out = vae_loss(model.vae, g, camera, None, loss_config, anchors=a, background=bg, target=target)
+        return {"val_chamfer": out.chamfer.item(), "val_psnr": psnr(out.prediction.rgb.clamp(0, 1), target.rgb).mean().item()}
+
+    params = list(model.vae.parameters())
+    _run_stage("vae", model, params, config.vae_stage, config, history, loss_fn, validate)
+    _encode_all(model, split, anchors)
+
+
+@torch.no_grad()
+def _encode_all(model: GaussianWorldModel, split: Split, anchors: dict) -> None:
+    """Posterior means of every frame (``episode.latents``, raw) and the normaliser fitted on training ones."""
+    model.eval()
+    for episode in split.train + split.val:
+        means = []
+        for chunk in episode.foreground.split(64):
+            a = anchors[episode.index].expand(len(chunk), -1, -1)
+            means.append(model.vae.encode(Gaussians.unpack(chunk), anchors=a).mean)
+        episode.latents = torch.cat(means)  # type: ignore[attr-defined]
+    model.normalizer.fit(torch.cat([e.latents for e in split.train]))  # type: ignore[attr-defined]
+    model.train()
+
+
+def padded_windows(model: GaussianWorldModel, episode: EpisodeScenes) -> tuple[Tensor, Tensor, Tensor]:
+    """Dynamics windows of one episode, including its start: frame 0 repeated and zero actions before it,
+    exactly the context a dream gets after a reset."""
+    cfg = model.config.dit
+    x = model.normalizer.normalize(episode.latents)  # type: ignore[attr-defined]
+    frames = torch.cat([x[:1].expand(cfg.context_frames - 1, -1, -1), x])
+    actions = torch.cat([episode.action.new_zeros(cfg.action_history - 1, cfg.action_dim), episode.action])
+    offset = cfg.context_frames - cfg.action_history
+    if offset > 0:  # equalise the padding so frame i and action i line up
+        actions = torch.cat([actions.new_zeros(offset, cfg.action_dim), actions])
+    elif offset < 0:
+        frames = torch.cat([x[:1].expand(-offset, -1, -1), frames])
+    return dynamics_windows(frames[None], actions[None], cfg.context_frames, cfg.action_history)
+
+
+def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
+                    history: dict) -> None:  # fmt: skip
+    def windows(episodes: list[EpisodeScenes]) -> tuple[Tensor, ...]:
+        parts = [(*padded_windows(model, e), anchors[e.index]) for e in episodes]
+        ctx, act, target = (torch.cat([p[i] for p in parts]) for i in range(3))
+        pos = torch.cat([p[3].expand(len(p[0]), -1, -1) for p in parts])
+        return ctx, act, target, pos
+
+    with torch.no_grad():
+        train_w, val_w = windows(split.train), windows(split.val)
+    positions = model.config.dit.positions == "xyz"
+
+    def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
+        pick = torch.randint(len(train_w[0]), (config.dynamics_stage.batch,), generator=generator)
+        ctx, act, target, pos = (w[pick] for w in train_w)
+        cond = {"positions": pos} if positions else {}
+        loss = edm_loss(model.denoiser, target, generator, model.config.edm, context=ctx, actions=act, **cond)
+        return loss, {"edm": loss.item()}
+
+    @torch.no_grad()
+    def validate() -> dict[str, float]:
+        ctx, act, target, pos = (w[::7][:256] for w in val_w)
+        pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0))
+        return {"val_mse": (pred - target).square().mean().item(),
+                "copy_last_mse": (ctx[:, -1] - target).square().mean().item()}  # fmt: skip
+
+    _run_stage("dynamics", model, list(model.denoiser.parameters()), config.dynamics_stage, config, history,
+               loss_fn, validate)  # fmt: skip
+
+
+def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
+                  history: dict) -> None:  # fmt: skip
+    L = config.reward_window
+
+    def sequence(episode: EpisodeScenes, start: int, length: int) -> tuple[Tensor, ...]:
+        x = model.normalizer.normalize(episode.latents[start : start + length + 1])  # type: ignore[attr-defined]
+        reward = episode.reward[start : start + length]
+        previous = torch.cat([episode.reward.new_zeros(1), episode.reward[:-1]])[start : start + length]
+        return x, episode.action[start : start + length], previous, reward, episode.success[start : start + length]
+
+    def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
+        items = []
+        for _ in range(config.reward_stage.batch):
+            e = split.train[int(torch.randint(len(split.train), (1,), generator=generator))]
+            start = int(torch.randint(max(1, e.action.shape[0] - L + 1), (1,), generator=generator))
+            items.append((*sequence(e, start, L), anchors[e.index]))
+        x, a, prev, r, s, pos = (torch.stack([it[i] for it in items]) for i in range(6))
+        out = model.reward_head(x, a, prev, pos)
+        total, mse, bce = model.reward_head.loss(out, r, s)
+        return total, {"symlog_mse": mse.item(), "bce": bce.item()}
+
+    @torch.no_grad()
+    def validate() -> dict[str, float]:
+        errors, hits, count = [], 0, 0
+        for e in split.val:
+            x, a, prev, r, s = sequence(e, 0, e.action.shape[0])
+            out = model.reward_head(x[None], a[None], prev[None], anchors[e.index][None])
+            errors.append((out.reward[0] - r).abs())
+            hits += int(((out.success_logit[0] > 0) == s).sum())
+            count += s.numel()
+        return {"val_reward_mae": torch.cat(errors).mean().item(), "val_success_acc": hits / count}
+
+    _run_stage("reward", model, list(model.reward_head.parameters()), config.reward_stage, config, history,
+               loss_fn, validate)  # fmt: skip
+
+
+@torch.no_grad()
+def _fill_bank(model: GaussianWorldModel, episodes: list[EpisodeScenes], anchors: dict) -> None:
+    """Start contexts: each episode's first frame repeated T times, no past actions, no previous reward."""
+    T = model.config.dit.context_frames
+    for k, episode in enumerate(episodes[: model.bank_latents.shape[0]]):
+        x0 = model.normalizer.normalize(episode.latents[0])  # type: ignore[attr-defined]
+        model.bank_latents[k] = x0.expand(T, -1, -1)
+        model.bank_anchors[k] = anchors[episode.index]
+
+
+def _save_state(out: Path, model: GaussianWorldModel, optimizer: torch.optim.Optimizer | None, stage: str,
+                step: int, generator: torch.Generator | None, history: dict) -> None:  # fmt: skip
+    state = {
+        "model": model.state_dict(),
+        "optimizer": None if optimizer is None else optimizer.state_dict(),
+        "stage": stage,
+        "step": step,
+        "generator": None if generator is None else generator.get_state(),
+        "history": json.loads(json.dumps(history)),
+    }
+    tmp = out / (STATE_FILE + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, out / STATE_FILE)
+
+
+def _load_state(out: Path) -> dict | None:
+    path = out / STATE_FILE
+    if not path.is_file():
+        return None
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable state is reported the same way
+        raise ValueError(f"{path} is corrupt ({exc!r}); delete it to train from scratch") from exc
