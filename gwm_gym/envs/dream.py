@@ -1,0 +1,219 @@
+"""``GWMDream-MetaWorld-v0``: the world model as a simulator, one env or natively batched.
+
+Dimensions: B envs, T context frames, A action history, D action dims, M tokens, C latent channels.
+
+One batched model call advances every env: the DiT samples the next latents of all B envs at once, the
+reward head scores the B transitions, and (in ``rgb`` mode) one rasterizer call renders the B scenes.
+All sampling noise comes from a torch generator seeded from the env's ``np_random``, so the same seed and
+the same actions give the same dream.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from torch import Tensor
+
+from gwm_gym.capture import validate_action
+from gwm_gym.envs.models import resolve_model
+from gwm_gym.envs.observations import check_obs_mode, observation_space, observe, render_policy_view
+from gwm_gym.models.world_model import GaussianWorldModel
+
+
+class DreamBatch:
+    """The state of B dreams and the batched step that advances them (no Gymnasium API of its own)."""
+
+    def __init__(self, model: GaussianWorldModel, num_envs: int, obs_mode: str) -> None:
+        if model.bank_latents.shape[0] == 0:
+            raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
+        self.model, self.num_envs, self.obs_mode = model, num_envs, obs_mode
+        cfg = model.config.dit
+        T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
+        self.context = torch.zeros(num_envs, T, M, C)
+        self.anchors = torch.zeros(num_envs, M, 3)
+        self.past_actions = torch.zeros(num_envs, A - 1, D)
+        self.previous_reward = torch.zeros(num_envs)
+        width = model.config.reward.width
+        self.lstm = (torch.zeros(1, num_envs, width), torch.zeros(1, num_envs, width))
+        self.steps = np.zeros(num_envs, dtype=np.int64)
+        self.horizon = int(model.config.protocol["max_episode_steps"])
+        self.generator = torch.Generator()
+
+    def reset(self, envs: np.ndarray, rng: np.random.Generator, from_real: Sequence[Any] | None = None) -> None:
+        """Start the dreams ``envs`` (indices) from the bank, or from real envs' last frames, one per index."""
+        for k, i in enumerate(envs):
+            if from_real is None:
+                j = int(rng.integers(self.model.bank_latents.shape[0]))
+                self.context[i] = self.model.bank_latents[j]
+                self.anchors[i] = self.model.bank_anchors[j]
+                self.past_actions[i] = self.model.bank_actions[j]
+                self.previous_reward[i] = self.model.bank_rewards[j]
+            else:
+                real = from_real[k].unwrapped
+                if real.model.config.task != self.model.config.task:
+                    raise ValueError(f"from_real runs {real.model.config.task}, the dream {self.model.config.task}")
+                self.context[i] = real.context_latents()[0]
+                self.anchors[i] = real.anchors[0]
+                if self.past_actions.shape[1]:
+                    self.past_actions[i] = torch.from_numpy(np.stack(list(real.actions)))[-self.past_actions.shape[1] :]
+                self.previous_reward[i] = real.last_reward
+            self.lstm[0][:, i] = 0
+            self.lstm[1][:, i] = 0
+            self.steps[i] = 0
+
+    @torch.no_grad()
+    def step(self, actions: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Advance every dream by ``actions [B, D]``; returns ``(reward [B], success [B])``."""
+        history = torch.cat([self.past_actions, actions[:, None]], dim=1)  # [B, A, D]
+        nxt = self.model.predict(self.context, history, self.anchors, self.generator)  # [B, M, C]
+        frames = torch.stack([self.context[:, -1], nxt], dim=1)
+        out = self.model.reward(frames, actions[:, None], self.previous_reward[:, None], self.anchors, self.lstm)
+        self.lstm = out.state
+        reward = out.reward[:, 0]
+        self.context = torch.cat([self.context[:, 1:], nxt[:, None]], dim=1)
+        self.past_actions = history[:, 1:]
+        self.previous_reward = reward
+        self.steps += 1
+        return reward.numpy().astype(np.float64), (out.success_logit[:, 0] > 0).numpy()
+
+    @torch.no_grad()
+    def observe(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """Observations of the current frames of ``envs``."""
+        latents = self.context[envs, -1]
+        foreground = self.model.decode(latents) if self.obs_mode != "latent" else None
+        return observe(self.model, self.obs_mode, foreground, latents)
+
+    @torch.no_grad()
+    def frames(self) -> np.ndarray:
+        """``[B, H, W, 3]`` uint8 splat renders of the current frames from the policy camera."""
+        return render_policy_view(self.model, self.model.decode(self.context[:, -1]))
+
+
+def _seed_generator(batch: DreamBatch, rng: np.random.Generator) -> None:
+    batch.generator.manual_seed(int(rng.integers(2**63 - 1)))
+
+
+class DreamEnv(gym.Env[np.ndarray, np.ndarray]):
+    """One dream of a task.
+
+    Args:
+        task: MetaWorld task with a model; default ``"reach-v3"``.
+        obs_mode: ``"rgb"`` (the splat render of the policy camera), ``"splat"`` or ``"latent"``.
+        render_mode: ``"rgb_array"`` or None.
+        model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
+
+    ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env's last frames.
+    ``info["success"]`` is the predicted success and the reward the predicted reward.
+
+    Example:
+        >>> env = gym.make("GWMDream-MetaWorld-v0", task="reach-v3")   # doctest: +SKIP
+        >>> obs, info = env.reset(seed=0)                                 # doctest: +SKIP
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 40}
+
+    def __init__(self, task: str = "reach-v3", obs_mode: str = "rgb", render_mode: str | None = None,
+                 model: str | GaussianWorldModel | None = None) -> None:  # fmt: skip
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.model = resolve_model(task, model)
+        self.task, self.obs_mode, self.render_mode = task, check_obs_mode(obs_mode), render_mode
+        self.observation_space = observation_space(self.model, obs_mode)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.model.config.dit.action_dim,), dtype=np.float32)
+        self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
+        self._batch = DreamBatch(self.model, 1, obs_mode)
+        self._needs_reset = True
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        _seed_generator(self._batch, self.np_random)
+        real = (options or {}).get("from_real")
+        self._batch.reset(np.array([0]), self.np_random, None if real is None else [real])
+        self._needs_reset = False
+        return self._batch.observe()[0], {"success": False}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._needs_reset:
+            raise RuntimeError("the episode is over or has not started; call reset() first")
+        action = validate_action(action, self.action_space)
+        reward, success = self._batch.step(torch.from_numpy(action)[None])
+        truncated = bool(self._batch.steps[0] >= self._batch.horizon)
+        self._needs_reset = truncated
+        return self._batch.observe()[0], float(reward[0]), False, truncated, {"success": bool(success[0])}
+
+    def render(self) -> np.ndarray | None:
+        """The splat render of the dream's current frame from the policy camera, ``[H, W, 3]`` uint8."""
+        return None if self.render_mode is None else self._batch.frames()[0]
+
+    def render_comparison(self, real: gym.Env) -> np.ndarray:
+        """``[H, 3 W, 3]`` uint8: the real env's frame | this dream's frame | their absolute difference."""
+        return side_by_side(real.unwrapped.last_frame.rgb[0], self._batch.frames()[0])
+
+
+class DreamVectorEnv(VectorEnv):
+    """B dreams advanced by one batched model call per step, with same-step autoreset.
+
+    Truncated dreams restart from the bank within the same ``step``; their last observation is in
+    ``info["final_obs"]`` (an object array, with the ``info["_final_obs"]`` mask).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 40, "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int = 1, task: str = "reach-v3", obs_mode: str = "rgb",
+                 render_mode: str | None = None, model: str | GaussianWorldModel | None = None) -> None:  # fmt: skip
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.model = resolve_model(task, model)
+        self.num_envs, self.task, self.obs_mode, self.render_mode = num_envs, task, check_obs_mode(obs_mode), render_mode
+        self.single_observation_space = observation_space(self.model, obs_mode)
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (self.model.config.dit.action_dim,), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
+        self._batch = DreamBatch(self.model, num_envs, obs_mode)
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        if isinstance(seed, list):
+            seed = seed[0]
+        super().reset(seed=seed)
+        _seed_generator(self._batch, self.np_random)
+        real = (options or {}).get("from_real")
+        if real is not None and not isinstance(real, (list, tuple)):
+            real = [real] * self.num_envs
+        self._batch.reset(np.arange(self.num_envs), self.np_random, real)
+        return self._batch.observe(), {}
+
+    def step(self, actions: np.ndarray):
+        actions = validate_action(actions, self.action_space)
+        reward, success = self._batch.step(torch.from_numpy(actions))
+        truncated = self._batch.steps >= self._batch.horizon
+        obs = self._batch.observe()
+        info: dict[str, Any] = {"success": success, "_success": np.ones(self.num_envs, bool)}
+        if truncated.any():
+            done = np.flatnonzero(truncated)
+            final = np.full(self.num_envs, None, dtype=object)
+            for i in done:
+                final[i] = obs[i]
+            info["final_obs"], info["_final_obs"] = final, truncated.copy()
+            self._batch.reset(done, self.np_random)
+            obs[done] = self._batch.observe(done)
+        return obs, reward, np.zeros(self.num_envs, bool), truncated, info
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        return None if self.render_mode is None else tuple(self._batch.frames())
+
+
+def side_by_side(real: np.ndarray, dream: np.ndarray) -> np.ndarray:
+    """``[H, 3 W, 3]`` uint8: real | dream | |real - dream| (scaled 2x)."""
+    error = np.clip(np.abs(real.astype(np.int16) - dream.astype(np.int16)) * 2, 0, 255).astype(np.uint8)
+    return np.concatenate([real, dream, error], axis=1)
+
+
+def _render_fps(model: GaussianWorldModel) -> int:
+    """Agent steps per simulated second: 1 / (2.5 ms x 5 substeps x action repeat)."""
+    return round(1 / (0.0125 * int(model.config.protocol["action_repeat"])))

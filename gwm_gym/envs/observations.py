@@ -1,0 +1,57 @@
+"""The observation pipeline shared by the dream env and its real twin: modes, spaces and conversions.
+
+Dimensions: B envs, N splats (the model's decoded count M k), M tokens, C latent channels, H x W pixels.
+
+Both envs hold their scene as foreground Gaussians and produce every mode from them in the same way:
+``rgb`` renders them over the task's static background from the policy camera, ``splat`` packs them, and
+``latent`` encodes them with the episode's anchors. The real twin's Gaussians come from its own capture
+(reconstruction resampled to N), the dream's from the VAE decoder, so a policy moves between them as is.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor
+
+from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.splats import PACKED_DIM, Gaussians
+
+OBS_MODES = ("rgb", "splat", "latent")
+
+
+def check_obs_mode(obs_mode: str) -> str:
+    """``obs_mode`` itself, or a ValueError that lists the modes."""
+    if obs_mode not in OBS_MODES:
+        raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r} (no state head is trained)")
+    return obs_mode
+
+
+def observation_space(model: GaussianWorldModel, obs_mode: str) -> gym.spaces.Box:
+    """The single-env observation space of ``obs_mode`` for ``model``."""
+    check_obs_mode(obs_mode)
+    width, height = model.image_size
+    if obs_mode == "rgb":
+        return gym.spaces.Box(0, 255, (height, width, 3), dtype=np.uint8)
+    if obs_mode == "splat":
+        n = model.config.vae.num_tokens * model.config.vae.gaussians_per_token
+        return gym.spaces.Box(-np.inf, np.inf, (n, PACKED_DIM), dtype=np.float32)
+    return gym.spaces.Box(-np.inf, np.inf, (model.config.vae.num_tokens, model.config.vae.latent_dim), np.float32)
+
+
+@torch.no_grad()
+def render_policy_view(model: GaussianWorldModel, foreground: Gaussians) -> np.ndarray:
+    """``[B, H, W, 3]`` uint8 frames of the policy camera (the protocol's first camera)."""
+    out = model.render(foreground)
+    return (out.rgb[:, 0].clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+
+
+@torch.no_grad()
+def observe(model: GaussianWorldModel, obs_mode: str, foreground: Gaussians, latents: Tensor) -> np.ndarray:
+    """Observations ``[B, ...]`` of B scenes given as Gaussians and their normalised latents."""
+    if obs_mode == "rgb":
+        return render_policy_view(model, foreground)
+    if obs_mode == "splat":
+        return foreground.pack().float().numpy()
+    return latents.float().numpy()

@@ -1,0 +1,110 @@
+"""Tests for gwm_gym.models.world_model: composition, determinism, and checkpoints with their errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+import gwm_gym
+from gwm_gym.camera import Camera
+from gwm_gym.models.dit import DiTConfig
+from gwm_gym.models.vae import GaussianVAEConfig
+from gwm_gym.models.world_model import CONFIG_FILE, WEIGHTS_FILE, GaussianWorldModel, WorldModelConfig
+from gwm_gym.splats import Gaussians
+
+M, C, N = 8, 4, 64
+
+
+def tiny_model(bank: int = 3) -> GaussianWorldModel:
+    torch.manual_seed(0)
+    config = WorldModelConfig(
+        task="reach-v3",
+        protocol={"width": 16, "height": 12},
+        vae=GaussianVAEConfig(num_tokens=M, gaussians_per_token=4, latent_dim=C, width=32, heads=2,
+                              encoder_layers=1, decoder_layers=1),
+        dit=DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz"),
+    )
+    camera = Camera.cat([Camera.look_at([1.0, -1.0, 1.0], [0.0, 0.0, 0.0], 45.0, 16, 12),
+                         Camera.look_at([-1.0, -1.0, 1.0], [0.0, 0.0, 0.0], 45.0, 16, 12)])
+    model = GaussianWorldModel(config, camera, torch.rand(2, 12, 16, 3), bank_size=bank)
+    model.bank_latents.normal_()
+    model.normalizer.mean.fill_(0.1)
+    return model
+
+
+def scene(batch: int = 2) -> Gaussians:
+    gen = torch.Generator().manual_seed(1)
+    return Gaussians(
+        means=torch.rand(batch, N, 3, generator=gen) * 0.4 - 0.2,
+        scales=torch.full((batch, N, 3), 0.02),
+        quats=torch.tensor([1.0, 0, 0, 0]).expand(batch, N, 4),
+        opacities=torch.full((batch, N), 0.9),
+        colors=torch.rand(batch, N, 3, generator=gen),
+    )
+
+
+def test_encode_decode_render_predict_shapes() -> None:
+    """Encode gives normalised [B, M, C] latents with anchors; decode and render give full frames."""
+    model = tiny_model()
+    latents, anchors = model.encode(scene())
+    assert latents.shape == (2, M, C) and anchors.shape == (2, M, 3)
+    out = model.render(model.decode(latents))
+    assert out.rgb.shape == (2, 2, 12, 16, 3)
+    context = torch.stack([latents, latents], dim=1)
+    history = torch.zeros(2, 2, 4)
+    a = model.predict(context, history, anchors, torch.Generator().manual_seed(5))
+    b = model.predict(context, history, anchors, torch.Generator().manual_seed(5))
+    c = model.predict(context, history, anchors, torch.Generator().manual_seed(6))
+    assert a.shape == (2, M, C) and torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_save_load_round_trip(tmp_path: Path) -> None:
+    """A saved model loads with identical tensors, config and outputs; gwm_gym.load accepts the path."""
+    model = tiny_model()
+    model.save(tmp_path / "ckpt", extra={"note": "test"})
+    loaded = gwm_gym.load(tmp_path / "ckpt")
+    assert loaded.config == model.config and loaded.meta["note"] == "test"
+    for key, value in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    latents, _ = model.encode(scene())
+    torch.testing.assert_close(loaded.render(loaded.decode(latents)).rgb, model.render(model.decode(latents)).rgb)
+    assert not list((tmp_path / "ckpt").glob("*.tmp"))
+
+
+def test_load_errors(tmp_path: Path) -> None:
+    """Missing files, another format version, corrupt JSON or weights, and missing or extra tensors are named."""
+    with pytest.raises(FileNotFoundError, match="not a shipped model"):
+        gwm_gym.load(tmp_path / "nowhere")
+    path = tiny_model().save(tmp_path / "ckpt")
+    meta = json.loads((path / CONFIG_FILE).read_text())
+    (path / CONFIG_FILE).write_text(json.dumps({**meta, "format_version": 0}))
+    with pytest.raises(ValueError, match="format version 0"):
+        GaussianWorldModel.load(path)
+    (path / CONFIG_FILE).write_text("{not json")
+    with pytest.raises(ValueError, match="config.json is corrupt"):
+        GaussianWorldModel.load(path)
+    (path / CONFIG_FILE).write_text(json.dumps(meta))
+    tensors = {k: v.clone() for k, v in load_file(path / WEIGHTS_FILE).items()}  # not mmapped: the file changes
+    weights = (path / WEIGHTS_FILE).read_bytes()
+    (path / WEIGHTS_FILE).write_bytes(weights[: len(weights) // 2])
+    with pytest.raises(ValueError, match="model.safetensors is corrupt"):
+        GaussianWorldModel.load(path)
+    removed = next(k for k in tensors if k.startswith("vae."))
+    save_file({**{k: v for k, v in tensors.items() if k != removed}, "extra.weight": torch.zeros(1)},
+              path / WEIGHTS_FILE)
+    with pytest.raises(ValueError, match=rf"missing \['{removed}'\], unexpected \['extra.weight'\]"):
+        GaussianWorldModel.load(path)
+    (path / WEIGHTS_FILE).unlink()
+    with pytest.raises(FileNotFoundError, match="model.safetensors is missing"):
+        GaussianWorldModel.load(path)
+
+
+def test_config_must_share_the_vae_tokens() -> None:
+    """A dynamics config with another token count than the VAE is refused."""
+    with pytest.raises(ValueError, match="must use the VAE's tokens"):
+        WorldModelConfig(task="reach-v3", protocol={}, vae=GaussianVAEConfig(num_tokens=8, latent_dim=4),
+                         dit=DiTConfig(token_dim=4, num_tokens=16))
