@@ -7,13 +7,12 @@ Prints a markdown table of medians over ``--repeats`` timed runs after ``--warmu
 from __future__ import annotations
 
 import math
-import statistics
-import time
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Literal
 
 import torch
 import tyro
+from timing import median_seconds
 
 from gwm_gym.camera import Camera
 from gwm_gym.render import RenderConfig, rasterize, rasterize_reference
@@ -66,17 +65,6 @@ def table_cameras(C: int, size: int) -> Camera:
         eye = [1.2 * math.cos(angle), 1.2 * math.sin(angle), 0.9]
         cams.append(Camera.look_at(eye=eye, target=[0.0, 0.0, 0.0], fovy_deg=45, width=size, height=size))
     return Camera(torch.cat([c.K for c in cams]), torch.cat([c.world_to_cam for c in cams]), size, size)
-
-
-def median_seconds(fn: Callable[[], None], warmup: int, repeats: int) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 if __name__ == "__main__":

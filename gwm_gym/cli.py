@@ -37,12 +37,13 @@ def collect(args: CollectArgs) -> None:
 
 
 def demo(args: DemoArgs) -> None:
-    """Collect a small dataset and compare real frames to their splat reconstruction (picture, .ply, metrics)."""
+    """Dream rollout beside the real one (video, metrics) and a frame as splats against real (picture, .ply)."""
     from gwm_gym.demo import run
 
     metrics = run(args)
     print(json.dumps(metrics, indent=1))
-    print(f"wrote {args.out / 'real_vs_splats.png'}, {args.out / 'scene.ply'} and {args.out / 'metrics.json'}")
+    written = [p.name for p in sorted(args.out.iterdir()) if p.is_file()]
+    print(f"wrote {', '.join(written)} to {args.out}")
 
 
 def train(args: TrainConfig) -> None:

@@ -1,7 +1,9 @@
-"""The main job on a small default: collect a dataset, reconstruct one of its frames as splats, compare to real.
+"""The main job on a small default: a dream rollout beside the real one, and a frame as splats against real.
 
-Writes ``<out>/dataset`` (resumable), ``<out>/real_vs_splats.png`` (real | splat render | error for both
-capture views and a novel view), ``<out>/scene.ply`` (the splats, for any 3DGS viewer) and
+Writes ``<out>/dream_vs_real.gif`` (real | dream | error, the scripted expert driving the real twin and the
+same actions fed to the dream, which never sees a real frame after the reset) when the task has a model,
+``<out>/dataset`` (a small collection, resumable), ``<out>/real_vs_splats.png`` (real | splat render | error
+for both capture views and a novel view), ``<out>/scene.ply`` (the splats, for any 3DGS viewer) and
 ``<out>/metrics.json``.
 """
 
@@ -23,7 +25,7 @@ NOVEL_VIEW = "corner3"
 
 @dataclass
 class DemoArgs:
-    """Collect a small dataset and compare real frames with their splat reconstruction (picture, .ply, metrics)."""
+    """Run the main job: a dream rollout beside the real one, and a real frame as splats (video, picture, .ply)."""
 
     out: Path = Path("runs/demo")
     """output directory (the dataset goes to <out>/dataset)"""
@@ -31,6 +33,10 @@ class DemoArgs:
     """the dataset to collect"""
     frame: int = 40
     """which frame of the first episode to reconstruct"""
+    model: str | None = None
+    """world model for the dream rollout: shipped name or checkpoint; default the task's shipped model"""
+    rollout_steps: int = 100
+    """agent steps of the dream-vs-real rollout"""
     progress: bool = True
     """show progress bars"""
 
@@ -68,8 +74,35 @@ def run(args: DemoArgs) -> dict[str, float]:
 
     save_ply(args.out / "scene.ply", scene.scene())
     _figure(args.out / "real_vs_splats.png", real, rendered, views, metrics, f"{record.task}, frame {t}")
+    metrics.update(_dream_vs_real(args, record.task))
     (args.out / "metrics.json").write_text(json.dumps({"collect": asdict(args.collect), **metrics}, indent=1, default=str))
     return metrics
+
+
+def _dream_vs_real(args: DemoArgs, task: str) -> dict[str, float]:
+    """The side-by-side rollout video and its metrics, or nothing when the task has no model."""
+    import gymnasium as gym
+
+    import gwm_gym
+    from gwm_gym.envs.compare import compare_rollout, expert_policy, write_video
+
+    if args.model is None and task not in gwm_gym.available_models():
+        print(f"no world model for {task} (shipped: {gwm_gym.available_models()}); skipping the dream rollout")
+        return {}
+    kw = {"task": task, "model": args.model, "render_mode": "rgb_array"}
+    real, dream = gym.make("GWMReal-MetaWorld-v0", **kw), gym.make("GWMDream-MetaWorld-v0", **kw)
+    result = compare_rollout(real, dream, expert_policy(task), args.rollout_steps, seed=args.collect.seed)
+    real.close()
+    write_video(result.frames, args.out / "dream_vs_real.gif", fps=real.metadata["render_fps"] // 4)
+    horizons = [h for h in (1, 5, 10, 20, 50, 100) if h <= len(result.psnr)]
+    return {
+        **{f"dream_psnr_h{h}": round(float(result.psnr[h - 1]), 2) for h in horizons},
+        "dream_psnr_mean": round(float(result.psnr.mean()), 2),
+        "real_return": round(float(result.real_reward.sum()), 2),
+        "dream_return": round(float(result.dream_reward.sum()), 2),
+        "real_success": bool(result.real_success.any()),
+        "dream_success": bool(result.dream_success.any()),
+    }
 
 
 def _figure(path: Path, real: torch.Tensor, rendered: torch.Tensor, views: list[str], metrics: dict, title: str) -> None:

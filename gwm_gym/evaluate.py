@@ -134,7 +134,49 @@ def evaluate(config: EvaluateConfig) -> dict:
     (out / "metrics.json").write_text(json.dumps(result, indent=1))
     _plot(result, out / "metrics.png", task)
     _gif(*gif_frames, out / "rollout.gif")
+    (Path(config.model) / "MODEL_CARD.md").write_text(model_card(model.meta, result))
     return result
+
+
+def model_card(meta: dict, result: dict) -> str:
+    """Markdown model card: what the model is, its data, its training, and the evaluation table."""
+    cfg, training = meta["config"], meta["training"]
+    history, tc = training["history"], training["config"]
+    minutes = {k: v / 60 for k, v in history.get("seconds", {}).items()}
+    vae, dit = cfg["vae"], cfg["dit"]
+    final = {stage: history[stage][-1] for stage in ("vae", "dynamics", "reward") if history.get(stage)}
+    lines = [
+        f"# gwm-gym world model: {cfg['task']}",
+        "",
+        f"Gaussian World Model for MetaWorld `{cfg['task']}` (package {meta['package_version']}, checkpoint format "
+        f"{meta['format_version']}), trained by `gwm-gym train --task {cfg['task']}` with the CPU defaults.",
+        "",
+        "## Data",
+        f"- {len(training['train_episodes'])} training and {len(training['val_episodes'])} held-out episodes of "
+        f"{tc['max_episode_steps']} agent steps (scripted expert with exploration noise and off-expert segments), "
+        f"collected with seed {tc['seed']}; protocol {cfg['protocol']}.",
+        "",
+        "## Model",
+        f"- VAE: {vae['num_tokens']} tokens x {vae['latent_dim']} channels, {vae['gaussians_per_token']} Gaussians "
+        f"per token, width {vae['width']}; DiT width {dit['width']}, depth {dit['depth']}, RoPE over "
+        f"{dit['positions']}; EDM sampler {cfg['edm']['sampler']}, {cfg['edm']['num_steps']} steps.",
+        "",
+        "## Training",
+        f"- Steps: VAE {tc['vae_stage']['steps']}, dynamics {tc['dynamics_stage']['steps']}, reward head "
+        f"{tc['reward_stage']['steps']}; minutes per stage (2 CPU cores): "
+        + ", ".join(f"{k} {v:.1f}" for k, v in minutes.items()) + ".",
+        "- Last validation: " + "; ".join(f"{k}: " + ", ".join(f"{m} {v:.4g}" for m, v in vals.items() if m != "step")
+                                         for k, vals in final.items()) + ".",
+        "",
+        f"## Evaluation ({result['rollouts']} open-loop rollouts on held-out episodes, policy camera)",
+        "",
+        format_table(result),
+        "",
+        f"Reward MAE {result['reward_mae']:.3f}, reward correlation {result['reward_corr']:.3f}, success accuracy "
+        f"{result['success_acc']:.3f}. Made by `gwm-gym evaluate --model <this directory>`.",
+        "",
+    ]
+    return "\n".join(lines)
 
 
 def _encode_episode(model: GaussianWorldModel, episode: EpisodeScenes, last: int) -> tuple[torch.Tensor, torch.Tensor]:

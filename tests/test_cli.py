@@ -14,7 +14,7 @@ from gwm_gym.data import open_dataset
 from gwm_gym.splats import load_ply
 
 
-@pytest.mark.parametrize("subcommand", [[], ["collect"], ["demo"]])
+@pytest.mark.parametrize("subcommand", [[], ["collect"], ["demo"], ["train"], ["evaluate"]])
 def test_help(subcommand: list[str]) -> None:
     """``gwm-gym [sub] --help`` exits 0 and documents the options."""
     result = subprocess.run(
@@ -22,8 +22,10 @@ def test_help(subcommand: list[str]) -> None:
     )
     assert result.returncode == 0, result.stderr
     assert "usage: gwm-gym" in result.stdout
-    if subcommand:
+    if subcommand in (["collect"], ["demo"]):
         assert "--tasks" in result.stdout and "--max-episode-steps" in result.stdout
+    if subcommand == ["train"]:
+        assert "--vae-stage.steps" in result.stdout and "--dynamics-stage.steps" in result.stdout
 
 
 def test_unknown_task_is_a_clear_error(capsys: pytest.CaptureFixture) -> None:
@@ -35,10 +37,13 @@ def test_unknown_task_is_a_clear_error(capsys: pytest.CaptureFixture) -> None:
     assert "unknown task(s) ['reach-v9']; available:" in message and "reach-v3" in message
 
 
-def test_demo_writes_picture_ply_and_metrics(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    """The main job collects a dataset, writes a picture, a loadable .ply and metrics with high capture PSNR."""
+def test_demo_writes_video_picture_ply_and_metrics(
+    tmp_path: Path, tiny_model_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """The main job writes the dream-vs-real video with its metrics, the reconstruction picture, a loadable .ply,
+    and a dataset; capture views come back above 30 dB."""
     main(["demo", "--out", str(tmp_path), "--episodes", "1", "--max-episode-steps", "6", "--frame", "4",
-          "--no-progress"])
+          "--model", str(tiny_model_path), "--rollout-steps", "5", "--no-progress"])
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["psnr_corner"] > 30 and metrics["psnr_corner2"] > 30 and metrics["psnr_corner3"] > 10
     assert (tmp_path / "real_vs_splats.png").stat().st_size > 10_000
@@ -46,3 +51,5 @@ def test_demo_writes_picture_ply_and_metrics(tmp_path: Path, capsys: pytest.Capt
     assert scene.num_splats == metrics["foreground_splats"] + metrics["backdrop_splats"]
     assert len(open_dataset(tmp_path / "dataset")) == 1
     assert "real_vs_splats.png" in capsys.readouterr().out
+    assert (tmp_path / "dream_vs_real.gif").stat().st_size > 10_000
+    assert 0 < metrics["dream_psnr_h5"] < 60 and isinstance(metrics["real_success"], bool)

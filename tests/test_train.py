@@ -8,21 +8,9 @@ from pathlib import Path
 import torch
 
 import gwm_gym
+from conftest import tiny_config
 from gwm_gym.cli import main
-from gwm_gym.models.vae import GaussianVAEConfig
-from gwm_gym.train import StageConfig, TrainConfig, train
-
-TINY_VAE = GaussianVAEConfig(num_tokens=16, gaussians_per_token=8, latent_dim=4, width=32, heads=2,
-                             encoder_layers=1, decoder_layers=1)
-
-
-def tiny_config(root: Path, **kw) -> TrainConfig:
-    return TrainConfig(
-        task="reach-v3", data=root / "data", out=root / "model", episodes=3, max_episode_steps=8,
-        val_fraction=0.34, seed=1, vae=TINY_VAE, dit_width=24, dit_depth=1, bank_size=4,
-        vae_stage=StageConfig(4, 2, 1e-3), dynamics_stage=StageConfig(6, 4, 1e-3),
-        reward_stage=StageConfig(4, 2, 1e-3), reward_window=4, checkpoint_every=2, progress=False, **kw,
-    )
+from gwm_gym.train import train
 
 
 def test_train_resume_and_evaluate(tmp_path: Path, capsys) -> None:

@@ -278,6 +278,17 @@ class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
         self._steps = state.step
         self._needs_reset = state.step >= self.config.max_episode_steps
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Config, generator and simulation state; GL and MuJoCo objects are rebuilt on unpickling."""
+        state = None if self._needs_reset else self.get_state()
+        return {"config": self.config, "render_mode": self.render_mode, "np_random": self._np_random, "sim": state}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["config"], state["render_mode"])
+        self._np_random = state["np_random"]
+        if state["sim"] is not None:
+            self.set_state(state["sim"])
+
     def close(self) -> None:
         """Free the renderer and the MuJoCo env."""
         self._renderer.close()

@@ -48,17 +48,20 @@ FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 EPISODES_DIR = "episodes"
 TEMP_SUFFIX = ".tmp"
+EPISODE_KINDS = ("expert", "random", "agent")
 STATE_PREFIX = "state."
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 _READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError, ValueError)
 
 
 class Behaviour(enum.IntEnum):
-    """Who chose an action: the scripted expert (plus small noise), uniform random, or a perturbed expert."""
+    """Who chose an action: the scripted expert (plus small noise), uniform random, a perturbed expert, or an
+    agent (real transitions recorded while an agent trains, see ``gwm_gym.wrappers.RealDreamSwitch``)."""
 
     EXPERT = 0
     RANDOM = 1
     PERTURBED = 2
+    AGENT = 3
 
 
 def episode_path(task: str, index: int) -> str:
@@ -74,7 +77,8 @@ class Episode:
         task: MetaWorld task name, e.g. ``"reach-v3"``.
         index: episode number within its task.
         seed: the seed the task was reset with.
-        kind: ``"expert"`` (expert with off-expert segments) or ``"random"`` (uniform random actions).
+        kind: ``"expert"`` (expert with off-expert segments), ``"random"`` (uniform random actions) or
+            ``"agent"`` (a learning agent's episode).
         layout: ``[D]`` float64 task vector (object and goal positions) the task drew.
         camera: the C cameras of every frame.
         rgb: ``[F, C, H, W, 3]`` uint8.
@@ -124,8 +128,8 @@ class Episode:
         for name, value in self.state.items():
             if value.shape[:1] != (F,):
                 raise ValueError(f"Episode.state[{name!r}] must have {F} frames first, got {value.shape}")
-        if self.kind not in ("expert", "random"):
-            raise ValueError(f"Episode.kind must be 'expert' or 'random', got {self.kind!r}")
+        if self.kind not in EPISODE_KINDS:
+            raise ValueError(f"Episode.kind must be one of {EPISODE_KINDS}, got {self.kind!r}")
 
     @property
     def num_steps(self) -> int:

@@ -44,6 +44,14 @@ class DreamBatch:
         self.horizon = int(model.config.protocol["max_episode_steps"])
         self.generator = torch.Generator()
 
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "generator": self.generator.get_state()}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        generator = torch.Generator()
+        generator.set_state(state.pop("generator"))
+        self.__dict__.update(state, generator=generator)
+
     def reset(self, envs: np.ndarray, rng: np.random.Generator, from_real: Sequence[Any] | None = None) -> None:
         """Start the dreams ``envs`` (indices) from the bank, or from real envs' last frames, one per index."""
         for k, i in enumerate(envs):
@@ -198,7 +206,7 @@ class DreamVectorEnv(VectorEnv):
             done = np.flatnonzero(truncated)
             final = np.full(self.num_envs, None, dtype=object)
             for i in done:
-                final[i] = obs[i]
+                final[i] = obs[i].copy()  # obs[i] is overwritten by the reset below
             info["final_obs"], info["_final_obs"] = final, truncated.copy()
             self._batch.reset(done, self.np_random)
             obs[done] = self._batch.observe(done)

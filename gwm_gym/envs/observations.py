@@ -15,7 +15,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gwm_gym.capture import Frame
 from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
 from gwm_gym.splats import PACKED_DIM, Gaussians
 
 OBS_MODES = ("rgb", "splat", "latent")
@@ -54,4 +56,56 @@ def observe(model: GaussianWorldModel, obs_mode: str, foreground: Gaussians, lat
         return render_policy_view(model, foreground)
     if obs_mode == "splat":
         return foreground.pack().float().numpy()
-    return latents.float().numpy()
+    return latents.float().numpy().copy()  # the caller keeps it; the env's state tensors change in place
+
+
+class FramePipeline:
+    """Real captures -> the model's inputs and observations, the same for the real twin and the wrappers.
+
+    Args:
+        model: the world model whose scene settings (reconstruction, N) and encoder are used.
+    """
+
+    def __init__(self, model: GaussianWorldModel) -> None:
+        self.model = model
+        scenes, vae = model.config.scenes, model.config.vae
+        base = scenes.reconstruct.__dict__
+        self._encode_recon = PixelAlignedReconstructor(ReconstructConfig(**{**base, "num_gaussians": scenes.num_gaussians}))
+        self._splat_recon = PixelAlignedReconstructor(
+            ReconstructConfig(**{**base, "num_gaussians": vae.num_tokens * vae.gaussians_per_token})
+        )
+
+    @torch.no_grad()
+    def foreground(self, frame: Frame) -> Gaussians:
+        """The frame's foreground as the encoder takes it (B = 1, N = the model's scene size)."""
+        return self._encode_recon(frame.rgb, frame.depth, frame.camera).foreground
+
+    @torch.no_grad()
+    def splats(self, frame: Frame) -> np.ndarray:
+        """``[M k, 14]`` float32 packed foreground, the size the dream decodes."""
+        return self._splat_recon(frame.rgb, frame.depth, frame.camera).foreground.pack()[0].float().numpy()
+
+    @torch.no_grad()
+    def anchors(self, foreground: Gaussians) -> Tensor:
+        """``[1, M, 3]`` token anchors of an episode's first foreground."""
+        return self.model.vae.anchors(foreground)
+
+    @torch.no_grad()
+    def latents(self, foregrounds: list[Gaussians], anchors: Tensor) -> Tensor:
+        """``[L, M, C]`` normalised latents of L foregrounds with the episode's anchors."""
+        frames = Gaussians.cat(foregrounds, dim=0)
+        return self.model.encode(frames, anchors.expand(len(foregrounds), -1, -1))[0]
+
+
+def current_frame(env: gym.Env) -> Frame:
+    """The RGB-D capture of an env's current state: a real twin's last capture, or a MetaWorld task's.
+
+    Raises:
+        TypeError: the env cannot capture RGB-D.
+    """
+    inner = env.unwrapped
+    if hasattr(inner, "last_frame"):
+        return inner.last_frame
+    if hasattr(inner, "capture"):
+        return inner.capture()
+    raise TypeError(f"{type(inner).__name__} cannot capture RGB-D; use GWMReal-MetaWorld-v0 or a MetaWorldTask")

@@ -10,14 +10,12 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
-import torch
 from torch import Tensor
 
 from gwm_gym.capture import CaptureConfig, Frame, MetaWorldTask
 from gwm_gym.envs.models import resolve_model
-from gwm_gym.envs.observations import check_obs_mode, observation_space, observe
+from gwm_gym.envs.observations import FramePipeline, check_obs_mode, observation_space
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
 from gwm_gym.splats import Gaussians
 
 
@@ -51,14 +49,7 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
         self.metadata = {**self.metadata, "render_fps": self.real.metadata["render_fps"]}
         self.observation_space = observation_space(self.model, obs_mode)
         self.action_space = self.real.action_space
-        vae = self.model.config.vae
-        scenes = self.model.config.scenes
-        self._encode_recon = PixelAlignedReconstructor(
-            ReconstructConfig(**{**scenes.reconstruct.__dict__, "num_gaussians": scenes.num_gaussians})
-        )
-        self._splat_recon = PixelAlignedReconstructor(
-            ReconstructConfig(**{**scenes.reconstruct.__dict__, "num_gaussians": vae.num_tokens * vae.gaussians_per_token})
-        )
+        self.pipeline = FramePipeline(self.model)
         T, A = self.model.config.dit.context_frames, self.model.config.dit.action_history
         self.frames: deque[Gaussians] = deque(maxlen=T)  # foreground Gaussians of the last T frames
         self.actions: deque[np.ndarray] = deque(maxlen=max(A - 1, 1))
@@ -70,7 +61,7 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         _, info = self.real.reset(seed=int(self.np_random.integers(2**31)))
         foreground = self._capture()
-        self.anchors = self.model.vae.anchors(foreground)  # [1, M, 3], fixed for the episode
+        self.anchors = self.pipeline.anchors(foreground)  # [1, M, 3], fixed for the episode
         self.frames.clear()
         self.frames.extend([foreground] * self.frames.maxlen)
         self.actions.clear()
@@ -98,23 +89,18 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def context_latents(self) -> Tensor:
         """``[1, T, M, C]`` normalised latents of the last T frames, encoded with the episode's anchors."""
-        frames = Gaussians.cat(list(self.frames), dim=0)
-        latents, _ = self.model.encode(frames, self.anchors.expand(len(self.frames), -1, -1))
-        return latents[None]
+        return self.pipeline.latents(list(self.frames), self.anchors)[None]
 
     def close(self) -> None:
         self.real.close()
 
-    @torch.no_grad()
     def _capture(self) -> Gaussians:
         self._frame = self.real.capture()
-        return self._encode_recon(self._frame.rgb, self._frame.depth, self._frame.camera).foreground
+        return self.pipeline.foreground(self._frame)
 
-    @torch.no_grad()
     def _observation(self) -> np.ndarray:
         if self.obs_mode == "rgb":
             return self._frame.rgb[0].copy()
         if self.obs_mode == "splat":
-            fg = self._splat_recon(self._frame.rgb, self._frame.depth, self._frame.camera).foreground
-            return observe(self.model, "splat", fg, torch.empty(0))[0]
+            return self.pipeline.splats(self._frame)
         return self.context_latents()[0, -1].numpy()

@@ -1,0 +1,72 @@
+"""Benchmark: steps/s of the batched dream vector env at several sizes against the real twin, same obs mode.
+
+    python bench/envs.py                                   # shipped reach-v3 model, rgb observations
+    python bench/envs.py --obs-mode latent --model runs/models/reach-v3
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+import tyro
+
+import gwm_gym  # noqa: F401 - registers the IDs
+
+
+@dataclass
+class Args:
+    task: str = "reach-v3"
+    """task with a model"""
+    model: str | None = None
+    """checkpoint path or shipped name; default the task's shipped model"""
+    obs_mode: str = "rgb"
+    """observation mode of both envs"""
+    num_envs: tuple[int, ...] = (1, 8, 32, 64)
+    """dream batch sizes"""
+    steps: int = 20
+    """timed steps per size (after 2 warm-up steps)"""
+    repeats: int = 3
+    """timed repeats (median reported)"""
+    threads: int = 2
+    """torch threads"""
+
+
+def steps_per_second(env: gym.Env | gym.vector.VectorEnv, n: int, steps: int, repeats: int) -> float:
+    rng = np.random.default_rng(0)
+    shape = env.action_space.shape
+    env.reset(seed=0)
+    for _ in range(2):
+        env.step(rng.uniform(-1, 1, shape).astype(np.float32))
+    rates = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(steps):
+            _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, shape).astype(np.float32))
+            if n == 1 and (terminated or truncated):
+                env.reset()
+        rates.append(n * steps / (time.perf_counter() - start))
+    return statistics.median(rates)
+
+
+def main(args: Args) -> None:
+    torch.set_num_threads(args.threads)
+    kw = {"task": args.task, "obs_mode": args.obs_mode, "model": args.model}
+    real = gym.make("GWMReal-MetaWorld-v0", **kw)
+    real_rate = steps_per_second(real, 1, args.steps, args.repeats)
+    real.close()
+    print(f"{args.task}, obs_mode={args.obs_mode}, torch threads {torch.get_num_threads()}\n")
+    print(f"| env | envs | steps/s | ratio to real |\n|---|---|---|---|\n| real twin | 1 | {real_rate:.1f} | 1.00 |")
+    for n in args.num_envs:
+        envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=n, **kw)
+        rate = steps_per_second(envs, n, args.steps, args.repeats)
+        print(f"| dream (batched) | {n} | {rate:.1f} | {rate / real_rate:.2f} |")
+        envs.close()
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

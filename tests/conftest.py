@@ -1,0 +1,31 @@
+"""Shared fixtures: a tiny world model trained end to end on a few short real episodes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from gwm_gym.models.vae import GaussianVAEConfig
+from gwm_gym.train import StageConfig, TrainConfig, train
+
+TINY_VAE = GaussianVAEConfig(num_tokens=16, gaussians_per_token=8, latent_dim=4, width=32, heads=2,
+                             encoder_layers=1, decoder_layers=1)
+
+
+def tiny_config(root: Path, **kw) -> TrainConfig:
+    """A training run of a few seconds: 3 episodes of 8 steps, a few optimiser steps per stage."""
+    return TrainConfig(
+        task="reach-v3", data=root / "data", out=root / "model", episodes=3, max_episode_steps=8,
+        val_fraction=0.34, seed=1, vae=TINY_VAE, dit_width=24, dit_depth=1, bank_size=4,
+        vae_stage=StageConfig(4, 2, 1e-3), dynamics_stage=StageConfig(6, 4, 1e-3),
+        reward_stage=StageConfig(4, 2, 1e-3), reward_window=4, checkpoint_every=2, progress=False, **kw,
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Checkpoint directory of a tiny reach-v3 model (episodes of 8 steps), trained once per test process."""
+    root = tmp_path_factory.mktemp("tiny_model")
+    train(tiny_config(root))
+    return root / "model"

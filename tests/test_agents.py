@@ -1,0 +1,269 @@
+"""Tests for gwm_gym.agents: SB3 compatibility of the envs, the vector adapter, the extractors, the agent job."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+import tyro
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_checker import check_env
+from stable_baselines3.common.preprocessing import get_obs_shape
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from gwm_gym.agents import (AgentArgs, AgentConfig, DreamVecEnv, LatentExtractor, SplatExtractor,
+                            policy_kwargs_for)  # fmt: skip
+from gwm_gym.agents.extractors import OPACITY
+from gwm_gym.agents.train import REPORT_FILE, VIDEO_FILE, run
+from gwm_gym.envs import DREAM_ID, REAL_ID
+from gwm_gym.splats import PACKED_DIM
+
+HORIZON = 8  # agent steps per episode of the tiny model's protocol (tests/conftest.py)
+
+
+@pytest.fixture(scope="module")
+def model_path(tiny_model_path: Path) -> str:
+    """The shared tiny reach-v3 checkpoint (64x64, corner + corner2), with torch back on one thread."""
+    torch.set_num_threads(1)  # training the shared model may have raised it
+    return str(tiny_model_path)
+
+
+def dream_vec(model_path: str, num_envs: int = 3, obs_mode: str = "latent") -> DreamVecEnv:
+    return DreamVecEnv(gym.make_vec(DREAM_ID, num_envs=num_envs, obs_mode=obs_mode, model=model_path))
+
+
+@pytest.mark.parametrize("obs_mode", ["rgb", "splat", "latent"])
+def test_sb3_check_env_dream_and_real(model_path: str, obs_mode: str) -> None:
+    """SB3's check_env passes on the dream env and its real twin, which share their spaces."""
+    dream = gym.make(DREAM_ID, obs_mode=obs_mode, model=model_path)
+    real = gym.make(REAL_ID, obs_mode=obs_mode, model=model_path)
+    assert dream.observation_space == real.observation_space and dream.action_space == real.action_space
+    for env in (dream, real):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_env(env)
+        # Sets of splats or tokens are 2-D on purpose: the extractors pool them instead of flattening.
+        assert [str(w.message) for w in caught if "unconventional shape" not in str(w.message)] == []
+        env.close()
+
+
+def test_adapter_matches_native_vector_env(model_path: str) -> None:
+    """Through the adapter the dream gives the native env's obs and rewards, SB3 dones, and its final obs."""
+    native = gym.make_vec(DREAM_ID, num_envs=3, obs_mode="latent", model=model_path)
+    adapted = dream_vec(model_path)
+    adapted.seed(7)
+    obs = adapted.reset()
+    native_obs, _ = native.reset(seed=7)
+    assert obs.shape == (3, *adapted.observation_space.shape) and np.array_equal(obs, native_obs)
+    actions = np.random.default_rng(0).uniform(-1, 1, (HORIZON, 3, 4)).astype(np.float32)
+    for t, action in enumerate(actions):
+        obs, rewards, dones, infos = adapted.step(action)
+        native_obs, native_rewards, _, truncated, native_info = native.step(action)
+        np.testing.assert_array_equal(obs, native_obs)
+        np.testing.assert_allclose(rewards, native_rewards, rtol=1e-6)
+        assert rewards.dtype == np.float32 and dones.dtype == bool and len(infos) == 3
+        assert all(info["is_success"] == info["success"] for info in infos)
+        assert dones.tolist() == [t == HORIZON - 1] * 3 == truncated.tolist()
+    for i, info in enumerate(infos):
+        assert info["TimeLimit.truncated"] is True
+        np.testing.assert_array_equal(info["terminal_observation"], native_info["final_obs"][i])
+    adapted.close()
+
+
+def test_terminal_observation_is_not_the_next_start(model_path: str) -> None:
+    """The terminal observation of a truncated dream is its last frame, not the first of the episode that follows."""
+    venv = dream_vec(model_path, num_envs=2)
+    venv.seed(0)
+    venv.reset()
+    for _ in range(HORIZON):
+        obs, _, _, infos = venv.step(np.zeros((2, 4), np.float32))
+    assert not any(np.array_equal(info["terminal_observation"], o) for info, o in zip(infos, obs))
+
+
+def test_adapter_same_seed_same_rollout(model_path: str) -> None:
+    """The same seed and actions give the same dream through the adapter; another seed gives another."""
+
+    def rollout(seed: int) -> tuple[np.ndarray, np.ndarray]:
+        venv = dream_vec(model_path, num_envs=2)
+        venv.seed(seed)
+        observations, rewards = [venv.reset()], []
+        for _ in range(3):
+            obs, reward, _, _ = venv.step(np.full((2, 4), 0.5, np.float32))
+            observations.append(obs)
+            rewards.append(reward)
+        return np.stack(observations), np.stack(rewards)
+
+    first, again, other = rollout(3), rollout(3), rollout(4)
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(first[0], other[0])
+
+
+def test_adapter_render_and_attributes_of_the_batched_dream(model_path: str) -> None:
+    """render() tiles the B dream frames; attributes of the one batched env read per index and set for all only."""
+    venv = DreamVecEnv(gym.make_vec(DREAM_ID, num_envs=2, obs_mode="latent", render_mode="rgb_array",
+                                    model=model_path))  # fmt: skip
+    venv.reset()
+    frames = venv.get_images()
+    assert len(frames) == 2 and frames[0].shape == (64, 64, 3) and frames[0].dtype == np.uint8
+    assert venv.render().shape == (64, 128, 3)
+    assert venv.get_attr("obs_mode", indices=[1]) == ["latent"] and venv.render_mode == "rgb_array"
+    with pytest.raises(ValueError, match="subset"):
+        venv.set_attr("obs_mode", "rgb", indices=0)
+    venv.close()
+
+
+def test_adapter_matches_dummy_vec_env_on_sync_envs() -> None:
+    """Over SyncVectorEnv(SAME_STEP), the adapter reproduces SB3's DummyVecEnv: terminations, truncations, infos."""
+
+    def make() -> gym.Env:
+        return gym.make("CartPole-v1", max_episode_steps=12)
+
+    adapted = DreamVecEnv(SyncVectorEnv([make, make], autoreset_mode=AutoresetMode.SAME_STEP))
+    reference = DummyVecEnv([make, make])
+    adapted.seed(5)
+    reference.seed(5)
+    np.testing.assert_array_equal(adapted.reset(), reference.reset())
+    terminated_seen = truncated_seen = False
+    for action in np.random.default_rng(1).integers(0, 2, (60, 2)):
+        obs, rewards, dones, infos = adapted.step(action)
+        ref_obs, ref_rewards, ref_dones, ref_infos = reference.step(action)
+        np.testing.assert_array_equal(obs, ref_obs)
+        np.testing.assert_array_equal(rewards, ref_rewards)
+        np.testing.assert_array_equal(dones, ref_dones)
+        for info, ref in zip(infos, ref_infos):
+            assert info.keys() == ref.keys()
+            if "terminal_observation" in ref:
+                np.testing.assert_array_equal(info["terminal_observation"], ref["terminal_observation"])
+                assert info["TimeLimit.truncated"] == ref["TimeLimit.truncated"]
+                terminated_seen |= not ref["TimeLimit.truncated"]
+                truncated_seen |= ref["TimeLimit.truncated"]
+    assert terminated_seen and truncated_seen
+    assert adapted.get_attr("spec", indices=1)[0].id == "CartPole-v1"
+    assert adapted.env_is_wrapped(gym.wrappers.TimeLimit) == [True, True]
+    adapted.close()
+
+
+def test_adapter_on_real_twin_reports_the_last_step(model_path: str) -> None:
+    """On a finished real episode the info is the last step's (final_info), the next reset's goes to reset_infos."""
+    same_step = {"autoreset_mode": AutoresetMode.SAME_STEP}
+    venv = DreamVecEnv(gym.make_vec(REAL_ID, num_envs=2, vectorization_mode="sync", vector_kwargs=same_step,
+                                    obs_mode="latent", model=model_path))  # fmt: skip
+    venv.seed(0)
+    venv.reset()
+    start_states = [info["state"] for info in venv.reset_infos]
+    for _ in range(HORIZON):
+        obs, _, dones, infos = venv.step(np.full((2, 4), 0.5, np.float32))
+    assert dones.all()
+    for i, info in enumerate(infos):
+        assert {"terminal_observation", "TimeLimit.truncated", "success", "is_success", "state"} <= info.keys()
+        assert "final_info" not in info and "final_obs" not in info
+        assert info["terminal_observation"].shape == obs[i].shape
+        assert not np.array_equal(info["state"], venv.reset_infos[i]["state"])  # the hand moved
+        assert not np.array_equal(venv.reset_infos[i]["state"], start_states[i])  # a fresh layout
+    assert venv.get_attr("obs_mode") == ["latent", "latent"]
+    venv.close()
+
+
+def test_adapter_rejects_next_step_autoreset() -> None:
+    """A vector env with NEXT_STEP autoreset is refused with a message naming SAME_STEP."""
+    with pytest.raises(ValueError, match="SAME_STEP"):
+        DreamVecEnv(gym.make_vec("CartPole-v1", num_envs=2, vectorization_mode="sync"))
+
+
+SPACES = {
+    "rgb": gym.spaces.Box(0, 255, (3, 64, 64), np.uint8),  # SB3 hands images to the CNN channel-first
+    "splat": gym.spaces.Box(-np.inf, np.inf, (128, PACKED_DIM), np.float32),
+    "latent": gym.spaces.Box(-np.inf, np.inf, (16, 4), np.float32),
+}
+
+
+@pytest.mark.parametrize("obs_mode", list(SPACES))
+def test_extractor_forward_shapes(obs_mode: str) -> None:
+    """Each obs mode's extractor maps a batch of observations to [B, features_dim]."""
+    kwargs = policy_kwargs_for(obs_mode, features_dim=32)
+    space = SPACES[obs_mode]
+    extractor = kwargs["features_extractor_class"](space, **kwargs["features_extractor_kwargs"])
+    obs = torch.rand(5, *get_obs_shape(space))
+    assert extractor(obs).shape == (5, 32) and extractor.features_dim == 32
+
+
+@pytest.mark.parametrize("cls, space", [(SplatExtractor, SPACES["splat"]), (LatentExtractor, SPACES["latent"])])
+def test_set_extractors_ignore_element_order(cls: type, space: gym.spaces.Box) -> None:
+    """Splat and latent features do not depend on the order of the splats or tokens."""
+    torch.manual_seed(0)
+    extractor = cls(space, features_dim=16)
+    obs = torch.randn(3, *space.shape)
+    if cls is SplatExtractor:
+        obs[..., OPACITY] = torch.rand(3, space.shape[0])
+    shuffled = obs[:, torch.randperm(space.shape[0])]
+    torch.testing.assert_close(extractor(shuffled), extractor(obs))
+
+
+def test_splat_extractor_ignores_transparent_padding() -> None:
+    """Padding a frame with splats of opacity below 1/255 leaves its features unchanged."""
+    torch.manual_seed(0)
+    splats = torch.randn(2, 40, PACKED_DIM)
+    splats[..., OPACITY] = torch.rand(2, 40) * 0.9 + 0.1
+    padding = torch.randn(2, 24, PACKED_DIM) * 5
+    padding[..., OPACITY] = torch.rand(2, 24) * 0.003
+    padded = torch.cat([splats, padding], dim=1)
+    small = SplatExtractor(gym.spaces.Box(-np.inf, np.inf, (40, PACKED_DIM), np.float32), features_dim=16)
+    large = SplatExtractor(gym.spaces.Box(-np.inf, np.inf, (64, PACKED_DIM), np.float32), features_dim=16)
+    large.load_state_dict(small.state_dict())
+    torch.testing.assert_close(large(padded), small(splats))
+    assert torch.isfinite(large(torch.zeros(1, 64, PACKED_DIM))).all()  # a fully transparent frame
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: policy_kwargs_for("state"), "obs_mode must be one of"),
+        (lambda: SplatExtractor(gym.spaces.Box(0, 1, (8, 3))), "14 features"),
+        (lambda: AgentConfig(algo="dqn"), "algo must be one of"),
+        (lambda: AgentConfig(obs_mode="pixels"), "obs_mode must be one of"),
+        (lambda: AgentConfig(num_envs=0), "num_envs"),
+        (lambda: AgentConfig(gradient_steps=0), "gradient_steps"),
+        (lambda: AgentConfig(gamma=1.5), "gamma"),
+    ],
+)
+def test_invalid_settings_are_named(make, message: str) -> None:
+    """Unknown modes or algorithms and out-of-range settings raise a ValueError that names them."""
+    with pytest.raises(ValueError, match=message):
+        make()
+
+
+def test_cli_args_fill_the_config_and_its_default_out() -> None:
+    """Parsed agent options fill the config, and the default output directory follows task, algo and obs mode."""
+    args = tyro.cli(AgentArgs, args=["--algo", "ppo", "--obs-mode", "rgb", "--num-envs", "4", "--verbose", "0"])
+    assert args.config.algo == "ppo" and args.config.num_envs == 4 and args.verbose == 0
+    assert args.config.run_dir == Path("runs/agents/reach-v3-ppo-rgb")
+    assert AgentConfig(out=Path("elsewhere")).run_dir == Path("elsewhere")
+
+
+def test_agent_job_writes_report_video_and_agent(model_path: str, tmp_path: Path, capsys) -> None:
+    """A tiny PPO run on latents trains in the dream, scores agent and random policy in the real twin, and saves all."""
+    config = AgentConfig(model=model_path, algo="ppo", obs_mode="latent", num_envs=4, total_timesteps=200,
+                         eval_episodes=2, n_steps=16, batch_size=32, out=tmp_path, progress=False)  # fmt: skip
+    report = run(AgentArgs(config=config, verbose=0))
+    assert json.loads((tmp_path / REPORT_FILE).read_text()) == json.loads(json.dumps(report, default=str))
+    expected = {"task", "algo", "obs_mode", "train", "agent", "random", "eval_seeds", "out", "files", "config"}
+    assert expected <= report.keys()
+    assert report["train"]["timesteps"] >= 200 and report["train"]["steps_per_s"] > 0
+    assert report["train"]["dream_episodes"] >= 200 // HORIZON - 4
+    for policy in ("agent", "random"):
+        result = report[policy]
+        assert len(result["returns"]) == len(result["successes"]) == 2
+        assert result["mean_return"] == pytest.approx(np.mean(result["returns"]))
+        assert 0 <= result["success_rate"] <= 1
+    assert iio.imread(tmp_path / VIDEO_FILE).shape == (HORIZON + 1, 64, 64, 3)
+    agent = PPO.load(tmp_path / "agent.zip", device="cpu")
+    assert agent.predict(np.zeros((16, 4), np.float32))[0].shape == (4,)
+    assert "steps/s" in capsys.readouterr().out

@@ -1,0 +1,72 @@
+"""Tests for gwm_gym.wrappers: splat and latent observations, the learned reward, and real/dream switching."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import gwm_gym  # noqa: F401 - registers the IDs
+from gwm_gym.capture import CaptureConfig, MetaWorldTask
+from gwm_gym.data import open_dataset
+from gwm_gym.wrappers import LatentObservation, RealDreamSwitch, RewardHead, SplatObservation
+
+
+def test_observation_wrappers_match_the_real_twin(tiny_model_path: Path) -> None:
+    """Wrapping a plain MetaWorld task gives exactly the real twin's splat and latent observations."""
+    for wrapper, mode in ((SplatObservation, "splat"), (LatentObservation, "latent")):
+        twin = gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode=mode, model=str(tiny_model_path))
+        protocol = twin.unwrapped.model.config.protocol
+        task = MetaWorldTask(CaptureConfig(task="reach-v3", **protocol))
+        wrapped = wrapper(task, model=str(tiny_model_path))
+        assert wrapped.observation_space == twin.observation_space
+        twin_obs, _ = twin.reset(seed=3)
+        # the twin seeds its task with the first draw of its own generator: replay that draw on the plain task
+        twin_seed = int(np.random.Generator(np.random.PCG64(3)).integers(2**31))
+        obs, _ = wrapped.reset(seed=twin_seed)
+        np.testing.assert_allclose(obs, twin_obs, atol=1e-5)
+        action = np.array([0.5, -0.2, 0.1, 0.0], np.float32)
+        np.testing.assert_allclose(wrapped.step(action)[0], twin.step(action)[0], atol=1e-5)
+        twin.close()
+        wrapped.close()
+
+
+def test_reward_head_replaces_reward_and_keeps_the_env_values(tiny_model_path: Path) -> None:
+    """The wrapper returns the head's reward and success and keeps the env's own in info."""
+    env = RewardHead(gym.make("GWMReal-MetaWorld-v0", task="reach-v3", model=str(tiny_model_path)), model=str(tiny_model_path))
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(np.zeros(4, np.float32))
+    assert isinstance(reward, float) and isinstance(info["success"], bool)
+    assert "env_reward" in info and info["env_reward"] != reward
+    env.close()
+
+
+def test_switch_runs_both_worlds_and_records_real_episodes(tiny_model_path: Path, tmp_path: Path) -> None:
+    """Forced and ratio-chosen worlds; dream episodes start from the real scene; real ones are recorded."""
+    real = gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=str(tiny_model_path))
+    dream = gym.make("GWMDream-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=str(tiny_model_path))
+    env = RealDreamSwitch(real, dream, dream_ratio=0.5, record_to=tmp_path / "agent_data")
+    horizon = real.unwrapped.model.config.protocol["max_episode_steps"]
+    for world in ("real", "dream"):
+        env.use(world)
+        obs, info = env.reset(seed=1)
+        assert info["world"] == world and env.observation_space.contains(obs)
+        if world == "dream":
+            np.testing.assert_allclose(obs, real.unwrapped.context_latents()[0, -1].numpy(), atol=1e-5)
+        for t in range(horizon):
+            obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+            assert info["world"] == world
+        assert truncated
+    dataset = open_dataset(tmp_path / "agent_data")
+    assert len(dataset) == 1 and dataset.records[0].kind == "agent" and dataset.records[0].steps == horizon
+    env.use(None)
+    worlds = {env.reset(seed=s)[1]["world"] for s in range(12)}
+    assert worlds == {"real", "dream"}
+    with pytest.raises(ValueError, match="dream_ratio"):
+        RealDreamSwitch(real, dream, dream_ratio=1.5)
+    with pytest.raises(ValueError, match="identical observation"):
+        RealDreamSwitch(gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode="rgb", model=str(tiny_model_path)),
+                        dream)
+    env.close()

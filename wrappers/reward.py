@@ -1,0 +1,52 @@
+"""A wrapper that replaces an env's reward and success by the world model's learned reward head."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from gwm_gym.envs.models import resolve_model
+from gwm_gym.envs.observations import FramePipeline, current_frame
+from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.wrappers.observations import task_of
+
+
+class RewardHead(gym.Wrapper):
+    """Reward and ``info["success"]`` from the learned head over the env's own captures, as in the dream.
+
+    The env's own values stay in ``info["env_reward"]`` and ``info["env_success"]``.
+
+    Args:
+        env: an env that captures RGB-D (``GWMReal-MetaWorld-v0`` or a MetaWorld task).
+        model: the world model; default the task's model.
+    """
+
+    def __init__(self, env: gym.Env, model: str | GaussianWorldModel | None = None) -> None:
+        super().__init__(env)
+        self.model = resolve_model(task_of(env), model)
+        self.pipeline = FramePipeline(self.model)
+        self._latents = self._anchors = self._state = None
+        self._previous = torch.zeros(1, 1)
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict]:
+        obs, info = self.env.reset(**kwargs)
+        foreground = self.pipeline.foreground(current_frame(self.env))
+        self._anchors = self.pipeline.anchors(foreground)
+        self._latents = self.pipeline.latents([foreground], self._anchors)
+        self._state, self._previous = None, torch.zeros(1, 1)
+        return obs, info
+
+    @torch.no_grad()
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        nxt = self.pipeline.latents([self.pipeline.foreground(current_frame(self.env))], self._anchors)
+        act = torch.as_tensor(np.clip(np.asarray(action, np.float32), -1, 1))[None, None]
+        out = self.model.reward(torch.stack([self._latents[0], nxt[0]])[None], act, self._previous, self._anchors,
+                                self._state)  # fmt: skip
+        self._latents, self._state, self._previous = nxt, out.state, out.reward
+        info = {**info, "env_reward": reward, "env_success": info.get("success"),
+                "success": bool(out.success_logit[0, 0] > 0)}  # fmt: skip
+        return obs, float(out.reward[0, 0]), terminated, truncated, info
