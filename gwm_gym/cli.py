@@ -11,6 +11,7 @@ import tyro
 
 from gwm_gym.data import CollectConfig
 from gwm_gym.demo import DemoArgs
+from gwm_gym.agents.train import AgentArgs
 from gwm_gym.evaluate import EvaluateConfig
 from gwm_gym.train import TrainConfig
 
@@ -64,10 +65,17 @@ def evaluate(args: EvaluateConfig) -> None:
           f"success accuracy {result['success_acc']:.3f}; wrote {args.out}")
 
 
+def agent(args: AgentArgs) -> None:
+    """Train an SB3 agent (SAC or PPO) in the batched dream, then score it and a random policy in the real twin."""
+    from gwm_gym.agents.train import run
+
+    run(args)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``gwm-gym`` console script."""
     jobs = {"collect": (CollectArgs, collect), "demo": (DemoArgs, demo), "train": (TrainConfig, train),
-            "evaluate": (EvaluateConfig, evaluate)}
+            "evaluate": (EvaluateConfig, evaluate), "agent": (AgentArgs, agent)}
     args = tyro.extras.subcommand_cli_from_dict(
         {name: kind for name, (kind, _) in jobs.items()},
         prog="gwm-gym",

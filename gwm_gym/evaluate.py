@@ -21,6 +21,8 @@ from tqdm.auto import tqdm
 
 from gwm_gym.data import open_dataset
 from gwm_gym.data.scenes import EpisodeScenes, build_task_scenes
+from gwm_gym.envs.compare import write_video
+from gwm_gym.envs.dream import side_by_side
 from gwm_gym.metrics import psnr, ssim
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.rollout import autoregressive_rollout
@@ -62,7 +64,7 @@ class EvaluateConfig:
 
 @torch.no_grad()
 def evaluate(config: EvaluateConfig) -> dict:
-    """Run the rollouts; write ``metrics.json``, ``metrics.png`` and ``rollout.gif`` to ``config.out``."""
+    """Run the rollouts; write ``metrics.json``, ``metrics.png`` and ``rollout.gif`` (real | dream | error) to ``config.out``."""
     torch.set_num_threads(config.threads)
     model = GaussianWorldModel.load(config.model)
     training = model.meta["training"]
@@ -133,7 +135,8 @@ def evaluate(config: EvaluateConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(result, indent=1))
     _plot(result, out / "metrics.png", task)
-    _gif(*gif_frames, out / "rollout.gif")
+    real_u8, dream_u8 = ((f * 255).round().byte().numpy() for f in gif_frames)
+    write_video(np.stack([side_by_side(a, b) for a, b in zip(real_u8, dream_u8)]), out / "rollout.gif", fps=4)
     (Path(config.model) / "MODEL_CARD.md").write_text(model_card(model.meta, result))
     return result
 
@@ -236,13 +239,3 @@ def _plot(result: dict, path: Path, task: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
-
-
-def _gif(real: torch.Tensor, dream: torch.Tensor, path: Path) -> None:
-    """real | dream | error frames, upscaled 3x, as a looping GIF."""
-    import imageio.v2 as imageio
-
-    error = (dream - real).abs().mean(-1, keepdim=True).expand(-1, -1, -1, 3).clamp(0, 0.5) * 2
-    strip = torch.cat([real, dream, error], dim=2)
-    frames = (strip.repeat_interleave(3, 1).repeat_interleave(3, 2) * 255).round().byte().numpy()
-    imageio.mimsave(path, list(frames), duration=0.1, loop=0)

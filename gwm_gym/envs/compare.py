@@ -70,5 +70,5 @@ def write_video(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 3) -
 
     big = frames.repeat(scale, axis=1).repeat(scale, axis=2)
     tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    imageio.mimsave(tmp, list(big), duration=1 / fps, loop=0)
+    imageio.mimsave(tmp, list(big), duration=round(1000 / fps, -1), loop=0)  # milliseconds, in 10 ms steps
     tmp.replace(path)

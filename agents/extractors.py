@@ -1,0 +1,129 @@
+"""SB3 feature extractors for the dream's observation modes: splats and latent tokens as unordered sets.
+
+Dimensions: B batch, N splats, M latent tokens, C latent channels, F features per element, H hidden width.
+
+Both set modes are pooled, not flattened: the splats of a frame come in no meaningful order, and latent
+tokens are anchored per episode, so token i sits at a different place in another episode. Each element goes
+through a shared MLP; the max and the mean over the set make a permutation-invariant summary that a linear
+head maps to the features. ``rgb`` uses SB3's ``NatureCNN`` (a 64x64 image leaves a 4x4 map after its
+three convolutions).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import torch
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
+from torch import Tensor, nn
+
+from gwm_gym.splats import PACKED_DIM, PACKED_LAYOUT
+
+OPACITY = PACKED_LAYOUT.index("opacity")
+MIN_OPACITY = 1 / 255
+"""splats below this opacity are padding: they change no pixel of an 8-bit render"""
+
+
+def masked_max_mean(h: Tensor, weights: Tensor) -> Tensor:
+    """Max over elements with positive weight and weighted mean over all, concatenated.
+
+    Args:
+        h: ``[B, N, H]`` element features.
+        weights: ``[B, N]`` non-negative weights; 0 marks padding.
+
+    Returns:
+        ``[B, 2 H]``; a set with no weighted element pools to zeros.
+    """
+    present = weights > 0  # [B, N]
+    maximum = h.masked_fill(~present[..., None], float("-inf")).amax(dim=1)  # [B, H]
+    maximum = torch.where(present.any(dim=1, keepdim=True), maximum, torch.zeros_like(maximum))
+    mean = (h * weights[..., None]).sum(dim=1) / weights.sum(dim=1, keepdim=True).clamp_min(1e-6)  # [B, H]
+    return torch.cat([maximum, mean], dim=-1)
+
+
+def _element_mlp(in_features: int, hidden: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(in_features, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+
+
+def _check_set_space(observation_space: gym.spaces.Space, name: str) -> tuple[int, int]:
+    if not isinstance(observation_space, gym.spaces.Box) or len(observation_space.shape) != 2:
+        raise ValueError(f"{name} needs a Box observation space of shape [elements, features], got {observation_space}")
+    return observation_space.shape
+
+
+class SplatExtractor(BaseFeaturesExtractor):
+    """PointNet over packed Gaussians ``[B, N, 14]``, pooled with the splats' opacities.
+
+    Args:
+        observation_space: ``Box`` of shape ``(N, 14)`` in the packed layout of :mod:`gwm_gym.splats`.
+        features_dim: output width.
+        hidden: width H of the per-splat MLP.
+
+    The mean is weighted by opacity and splats with opacity < 1/255 are left out of the max, so transparent
+    padding (however many splats a frame was padded with) does not change the features.
+    """
+
+    def __init__(self, observation_space: gym.spaces.Box, features_dim: int = 128, hidden: int = 64) -> None:
+        _, features = _check_set_space(observation_space, "SplatExtractor")
+        if features != PACKED_DIM:
+            raise ValueError(f"SplatExtractor needs {PACKED_DIM} features per splat, got {features}")
+        super().__init__(observation_space, features_dim)
+        self.splat_mlp = _element_mlp(PACKED_DIM, hidden)
+        self.head = nn.Sequential(nn.Linear(2 * hidden, features_dim), nn.ReLU())
+
+    def forward(self, observations: Tensor) -> Tensor:
+        """``[B, N, 14]`` packed splats -> ``[B, features_dim]``."""
+        opacity = observations[..., OPACITY]  # [B, N]
+        weights = torch.where(opacity >= MIN_OPACITY, opacity, torch.zeros_like(opacity))
+        h = self.splat_mlp(observations)  # [B, N, H]
+        return self.head(masked_max_mean(h, weights))
+
+
+class LatentExtractor(BaseFeaturesExtractor):
+    """Per-token MLP over the VAE's latent tokens ``[B, M, C]``, max- and mean-pooled over the tokens.
+
+    Args:
+        observation_space: ``Box`` of shape ``(M, C)``.
+        features_dim: output width.
+        hidden: width H of the per-token MLP.
+    """
+
+    def __init__(self, observation_space: gym.spaces.Box, features_dim: int = 128, hidden: int = 64) -> None:
+        _, channels = _check_set_space(observation_space, "LatentExtractor")
+        super().__init__(observation_space, features_dim)
+        self.token_mlp = _element_mlp(channels, hidden)
+        self.head = nn.Sequential(nn.Linear(2 * hidden, features_dim), nn.ReLU())
+
+    def forward(self, observations: Tensor) -> Tensor:
+        """``[B, M, C]`` latents -> ``[B, features_dim]``."""
+        h = self.token_mlp(observations)  # [B, M, H]
+        return self.head(masked_max_mean(h, torch.ones_like(h[..., 0])))
+
+
+EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {
+    "rgb": NatureCNN,
+    "splat": SplatExtractor,
+    "latent": LatentExtractor,
+}
+
+
+def policy_kwargs_for(obs_mode: str, features_dim: int = 128) -> dict[str, Any]:
+    """SB3 ``policy_kwargs`` that give a policy the extractor of ``obs_mode``.
+
+    Args:
+        obs_mode: ``"rgb"``, ``"splat"`` or ``"latent"``.
+        features_dim: width of the extracted features.
+
+    Raises:
+        ValueError: an unknown ``obs_mode``; the message lists the modes.
+
+    Example:
+        >>> PPO("MlpPolicy", venv, policy_kwargs=policy_kwargs_for("latent"))   # doctest: +SKIP
+    """
+    if obs_mode not in EXTRACTORS:
+        raise ValueError(f"obs_mode must be one of {tuple(EXTRACTORS)}, got {obs_mode!r}")
+    return {
+        "features_extractor_class": EXTRACTORS[obs_mode],
+        "features_extractor_kwargs": {"features_dim": features_dim},
+    }
