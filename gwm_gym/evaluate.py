@@ -91,7 +91,8 @@ def evaluate(config: EvaluateConfig) -> dict:
                             for i in range(t0 - A + 1, t0)])[None] if A > 1 else episode.action[:0][None]  # fmt: skip
         actions = episode.action[t0 : t0 + H][None]
         cond = anchors[None] if model.config.dit.positions == "xyz" else None
-        predicted = autoregressive_rollout(model.denoiser, context, actions, past, model.config.edm, generator, cond)[0]
+        predicted = autoregressive_rollout(model.denoiser, context, actions, past, model.config.edm, generator, cond,
+                                           to_frame=model.to_frame)[0]  # fmt: skip
 
         decoded = model.decode(predicted)  # H scenes
         render = model.render(decoded)

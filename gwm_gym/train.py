@@ -292,6 +292,8 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
 
     with torch.no_grad():
         train_w, val_w = windows(split.train), windows(split.val)
+        model.delta_normalizer.fit(train_w[2] - train_w[0][:, -1])
+        train_w = (*train_w[:2], model.diffusion_target(train_w[2], train_w[0][:, -1]), train_w[3])
     positions = model.config.dit.positions == "xyz"
 
     def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:

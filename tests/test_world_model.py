@@ -108,3 +108,13 @@ def test_config_must_share_the_vae_tokens() -> None:
     with pytest.raises(ValueError, match="must use the VAE's tokens"):
         WorldModelConfig(task="reach-v3", protocol={}, vae=GaussianVAEConfig(num_tokens=8, latent_dim=4),
                          dit=DiTConfig(token_dim=4, num_tokens=16))
+
+
+def test_residual_target_round_trip() -> None:
+    """The diffusion target of a transition maps back to the next frame; zero change maps to copying."""
+    model = tiny_model()
+    model.delta_normalizer.std.fill_(0.02)
+    last, nxt = torch.randn(3, M, C), torch.randn(3, M, C)
+    torch.testing.assert_close(model.to_frame(model.diffusion_target(nxt, last), last), nxt)
+    torch.testing.assert_close(model.to_frame(model.diffusion_target(last, last), last), last)
+    assert model.diffusion_target(nxt, last).std() > 10 * (nxt - last).std()  # changes are scaled up to unit size

@@ -10,6 +10,8 @@ T context frames, A action history, D action dimension.
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 from torch import Tensor
 
@@ -63,6 +65,7 @@ def autoregressive_rollout(
     config: EDMConfig,
     generator: torch.Generator,
     positions: Tensor | None = None,
+    to_frame: Callable[[Tensor, Tensor], Tensor] | None = None,
 ) -> Tensor:
     """Imagine H frames ahead, batched over B: sample each next frame, then shift it into the context window.
 
@@ -79,6 +82,8 @@ def autoregressive_rollout(
         config: sampler settings.
         generator: source of all sampling noise; a fixed state gives the same rollout.
         positions: ``[B, M, 3]`` token anchor positions, passed to the denoiser when not None.
+        to_frame: maps ``(sample [B, M, C], last context frame [B, M, C])`` to the next frame, for a denoiser
+            trained on another target than the frame itself (e.g. the normalised change); None: the sample.
 
     Returns:
         ``[B, H, M, C]`` predicted frames x_{t+1..t+H}.
@@ -100,6 +105,8 @@ def autoregressive_rollout(
         history = all_actions[:, h : h + A]  # [B, A, D] = a_{t+h-A+1..t+h}
         next_frame = sample(denoiser, (B, M, C), config, generator, device=context.device, dtype=context.dtype,
                             context=window, actions=history, **cond)  # fmt: skip
+        if to_frame is not None:
+            next_frame = to_frame(next_frame, window[:, -1])
         frames.append(next_frame)
         window = torch.cat([window[:, 1:], next_frame[:, None]], dim=1)
     return torch.stack(frames, dim=1)

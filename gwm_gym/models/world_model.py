@@ -47,6 +47,9 @@ class WorldModelConfig:
         scenes: how frames become scenes (reconstruction, N, rendering).
         vae: the Gaussian VAE. dit: the latent DiT. edm: diffusion training and sampling.
         reward: the reward and success head.
+        residual: the diffusion models the change x_t+1 - x_t (normalised by its own dataset statistics), not
+            x_t+1; copying the last frame is then the zero prediction. One training step of the DiT on reach-v3
+            was 27x worse than copying in latent MSE after 250 steps when predicting x_t+1 directly.
     """
 
     task: str
@@ -56,6 +59,7 @@ class WorldModelConfig:
     dit: DiTConfig | None = None
     edm: EDMConfig = field(default_factory=EDMConfig)
     reward: RewardHeadConfig | None = None
+    residual: bool = True
 
     def __post_init__(self) -> None:
         C, M = self.vae.latent_dim, self.vae.num_tokens
@@ -85,6 +89,7 @@ class WorldModelConfig:
             dit=DiTConfig(**d["dit"]),
             edm=EDMConfig(**d["edm"]),
             reward=RewardHeadConfig(**d["reward"]),
+            residual=d["residual"],
         )
 
 
@@ -103,6 +108,7 @@ class GaussianWorldModel(nn.Module):
         self.config = config
         self.vae = GaussianVAE(config.vae)
         self.normalizer = LatentNormalizer(config.vae.latent_dim, config.edm.sigma_data)
+        self.delta_normalizer = LatentNormalizer(config.vae.latent_dim, config.edm.sigma_data)
         self.denoiser = Denoiser(DiT(config.dit), config.edm.sigma_data)
         self.reward_head = RewardHead(config.reward)
         T, A, D = config.dit.context_frames, config.dit.action_history, config.dit.action_dim
@@ -138,11 +144,22 @@ class GaussianWorldModel(nn.Module):
         background = self.background.to(foreground.dtype).expand(foreground.batch_size, *self.background.shape)
         return rasterize(foreground, self.camera.to(foreground.device), background, self.config.scenes.render)
 
+    def diffusion_target(self, next_latents: Tensor, last_latents: Tensor) -> Tensor:
+        """What the diffusion models for a transition: the normalised change (residual) or the next frame."""
+        if self.config.residual:
+            return self.delta_normalizer.normalize(next_latents - last_latents)
+        return next_latents
+
+    def to_frame(self, sampled: Tensor, last_latents: Tensor) -> Tensor:
+        """Inverse of :meth:`diffusion_target`: the next frame's latents from a sample."""
+        return last_latents + self.delta_normalizer.denormalize(sampled) if self.config.residual else sampled
+
     def predict(self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator) -> Tensor:
         """Sample the next frame's latents ``[B, M, C]`` from ``context [B, T, M, C]`` and ``history [B, A, D]``."""
         cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
-        return sample(self.denoiser, tuple(context[:, 0].shape), self.config.edm, generator,
-                      device=context.device, dtype=context.dtype, context=context, actions=history, **cond)  # fmt: skip
+        sampled = sample(self.denoiser, tuple(context[:, 0].shape), self.config.edm, generator,
+                         device=context.device, dtype=context.dtype, context=context, actions=history, **cond)  # fmt: skip
+        return self.to_frame(sampled, context[:, -1])
 
     def reward(
         self, latents: Tensor, actions: Tensor, previous_reward: Tensor, anchors: Tensor,
