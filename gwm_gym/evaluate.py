@@ -12,7 +12,7 @@ reach with this decoder).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,11 +25,12 @@ from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import side_by_side
 from gwm_gym.metrics import psnr, ssim
 from gwm_gym.models.chamfer import chamfer_distance
+from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import autoregressive_rollout
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
 
-METHODS = ("gwm", "copy_last", "vae")
+METHODS = ("gwm", "gwm_memory", "copy_last", "vae")
 
 
 @dataclass
@@ -50,6 +51,8 @@ class EvaluateConfig:
     """horizons listed in the table"""
     seed: int = 0
     """sampler seed"""
+    sampling_steps: int | None = None
+    """EDM sampler steps; default the model's own (3)"""
     threads: int = 2
     """torch CPU threads"""
     progress: bool = True
@@ -67,6 +70,8 @@ def evaluate(config: EvaluateConfig) -> dict:
     """Run the rollouts; write ``metrics.json``, ``metrics.png`` and ``rollout.gif`` (real | dream | error) to ``config.out``."""
     torch.set_num_threads(config.threads)
     model = GaussianWorldModel.load(config.model)
+    if config.sampling_steps is not None:
+        model.config = replace(model.config, edm=replace(model.config.edm, num_steps=config.sampling_steps))
     training = model.meta["training"]
     dataset = open_dataset(config.data)
     task = model.config.task
@@ -98,8 +103,12 @@ def evaluate(config: EvaluateConfig) -> dict:
         render = model.render(decoded)
         truth = model.decode(latents[t0 + 1 : t0 + H + 1])
         vae_render = model.render(truth)
-        images = {"gwm": render.rgb[:, 0], "vae": vae_render.rgb[:, 0], "copy_last": real[:1].expand(H, -1, -1, -1)}
-        depths = {"gwm": render.depth[:, 0], "vae": vae_render.depth[:, 0], "copy_last": real_depth[:1].expand(H, -1, -1)}
+        start_render = model.render(model.decode(latents[t0 : t0 + 1])).rgb[:, 0].clamp(0, 1)
+        memory = memory_composite(render.rgb[:, 0].clamp(0, 1), start_render, real[:1])
+        images = {"gwm": render.rgb[:, 0], "gwm_memory": memory, "vae": vae_render.rgb[:, 0],
+                  "copy_last": real[:1].expand(H, -1, -1, -1)}  # fmt: skip
+        depths = {"gwm": render.depth[:, 0], "gwm_memory": render.depth[:, 0], "vae": vae_render.depth[:, 0],
+                  "copy_last": real_depth[:1].expand(H, -1, -1)}  # fmt: skip
         foreground = (real_depth[1:] < model.config.scenes.reconstruct.max_depth) & (
             (render.alpha[:, 0] > 0.5) | (vae_render.alpha[:, 0] > 0.5))  # fmt: skip
         for m in METHODS:
@@ -145,6 +154,8 @@ def evaluate(config: EvaluateConfig) -> dict:
 def model_card(meta: dict, result: dict) -> str:
     """Markdown model card: what the model is, its data, its training, and the evaluation table."""
     cfg, training = meta["config"], meta["training"]
+    if "max_episode_steps" not in training.get("config", {}):
+        return ""  # not made by gwm-gym train
     history, tc = training["history"], training["config"]
     minutes = {k: v / 60 for k, v in history.get("seconds", {}).items()}
     vae, dit = cfg["vae"], cfg["dit"]

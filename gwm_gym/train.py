@@ -358,6 +358,7 @@ def _fill_bank(model: GaussianWorldModel, episodes: list[EpisodeScenes], anchors
         x0 = model.normalizer.normalize(episode.latents[0])  # type: ignore[attr-defined]
         model.bank_latents[k] = x0.expand(T, -1, -1)
         model.bank_anchors[k] = anchors[episode.index]
+        model.bank_rgb[k] = episode.rgb[0, 0]
 
 
 def _save_state(out: Path, model: GaussianWorldModel, optimizer: torch.optim.Optimizer | None, stage: str,

@@ -21,14 +21,15 @@ from torch import Tensor
 
 from gwm_gym.capture import validate_action
 from gwm_gym.envs.models import resolve_model
-from gwm_gym.envs.observations import check_obs_mode, observation_space, observe, render_policy_view
+from gwm_gym.envs.observations import check_obs_mode, observation_space, observe
+from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.world_model import GaussianWorldModel
 
 
 class DreamBatch:
     """The state of B dreams and the batched step that advances them (no Gymnasium API of its own)."""
 
-    def __init__(self, model: GaussianWorldModel, num_envs: int, obs_mode: str) -> None:
+    def __init__(self, model: GaussianWorldModel, num_envs: int, obs_mode: str, appearance_memory: bool = True) -> None:
         if model.bank_latents.shape[0] == 0:
             raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
         self.model, self.num_envs, self.obs_mode = model, num_envs, obs_mode
@@ -41,6 +42,10 @@ class DreamBatch:
         width = model.config.reward.width
         self.lstm = (torch.zeros(1, num_envs, width), torch.zeros(1, num_envs, width))
         self.steps = np.zeros(num_envs, dtype=np.int64)
+        width, height = model.image_size
+        self.memory = torch.zeros(num_envs, height, width, 3)  # real policy-camera frame at the dream's start
+        self.memory_render = torch.zeros(num_envs, height, width, 3)  # the model's render of that start
+        self.appearance_memory = appearance_memory
         self.horizon = int(model.config.protocol["max_episode_steps"])
         self.generator = torch.Generator()
 
@@ -61,6 +66,7 @@ class DreamBatch:
                 self.anchors[i] = self.model.bank_anchors[j]
                 self.past_actions[i] = self.model.bank_actions[j]
                 self.previous_reward[i] = self.model.bank_rewards[j]
+                self.memory[i] = self.model.bank_rgb[j].float() / 255
             else:
                 real = from_real[k].unwrapped
                 if real.model.config.task != self.model.config.task:
@@ -70,9 +76,12 @@ class DreamBatch:
                 if self.past_actions.shape[1]:
                     self.past_actions[i] = torch.from_numpy(np.stack(list(real.actions)))[-self.past_actions.shape[1] :]
                 self.previous_reward[i] = real.last_reward
+                self.memory[i] = torch.from_numpy(real.last_frame.rgb[0]).float() / 255
             self.lstm[0][:, i] = 0
             self.lstm[1][:, i] = 0
             self.steps[i] = 0
+        if self.appearance_memory:
+            self.memory_render[envs] = self._render(self.context[envs, -1])
 
     @torch.no_grad()
     def step(self, actions: Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -93,13 +102,23 @@ class DreamBatch:
     def observe(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
         """Observations of the current frames of ``envs``."""
         latents = self.context[envs, -1]
-        foreground = self.model.decode(latents) if self.obs_mode != "latent" else None
-        return observe(self.model, self.obs_mode, foreground, latents)
+        if self.obs_mode == "rgb":
+            return self.frames(envs)
+        foreground = self.model.decode(latents) if self.obs_mode == "splat" else None
+        return observe(self.obs_mode, foreground, latents)
 
     @torch.no_grad()
-    def frames(self) -> np.ndarray:
-        """``[B, H, W, 3]`` uint8 splat renders of the current frames from the policy camera."""
-        return render_policy_view(self.model, self.model.decode(self.context[:, -1]))
+    def frames(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """``[B, H, W, 3]`` uint8 dream frames of the policy camera: the splat render, shown through the
+        appearance memory (the real start frame wherever the model predicts no change) when it is on."""
+        rgb = self._render(self.context[envs, -1])
+        if self.appearance_memory:
+            rgb = memory_composite(rgb, self.memory_render[envs], self.memory[envs])
+        return (rgb * 255).round().to(torch.uint8).numpy()
+
+    def _render(self, latents: Tensor) -> Tensor:
+        """``[B, H, W, 3]`` float renders of the policy camera of decoded latents."""
+        return self.model.render(self.model.decode(latents)).rgb[:, 0].clamp(0, 1)
 
 
 def _seed_generator(batch: DreamBatch, rng: np.random.Generator) -> None:
@@ -114,6 +133,8 @@ class DreamEnv(gym.Env[np.ndarray, np.ndarray]):
         obs_mode: ``"rgb"`` (the splat render of the policy camera), ``"splat"`` or ``"latent"``.
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
+        appearance_memory: show the real start frame wherever the model predicts no change (rgb frames and
+            observations; see :mod:`gwm_gym.models.memory`); False shows the bare splat render.
 
     ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env's last frames.
     ``info["success"]`` is the predicted success and the reward the predicted reward.
@@ -126,7 +147,7 @@ class DreamEnv(gym.Env[np.ndarray, np.ndarray]):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 40}
 
     def __init__(self, task: str = "reach-v3", obs_mode: str = "rgb", render_mode: str | None = None,
-                 model: str | GaussianWorldModel | None = None) -> None:  # fmt: skip
+                 model: str | GaussianWorldModel | None = None, appearance_memory: bool = True) -> None:  # fmt: skip
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.model = resolve_model(task, model)
@@ -134,7 +155,7 @@ class DreamEnv(gym.Env[np.ndarray, np.ndarray]):
         self.observation_space = observation_space(self.model, obs_mode)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.model.config.dit.action_dim,), dtype=np.float32)
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
-        self._batch = DreamBatch(self.model, 1, obs_mode)
+        self._batch = DreamBatch(self.model, 1, obs_mode, appearance_memory)
         self._needs_reset = True
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
@@ -173,7 +194,8 @@ class DreamVectorEnv(VectorEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 40, "autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int = 1, task: str = "reach-v3", obs_mode: str = "rgb",
-                 render_mode: str | None = None, model: str | GaussianWorldModel | None = None) -> None:  # fmt: skip
+                 render_mode: str | None = None, model: str | GaussianWorldModel | None = None,
+                 appearance_memory: bool = True) -> None:  # fmt: skip
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.model = resolve_model(task, model)
@@ -183,7 +205,7 @@ class DreamVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
-        self._batch = DreamBatch(self.model, num_envs, obs_mode)
+        self._batch = DreamBatch(self.model, num_envs, obs_mode, appearance_memory)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
         if isinstance(seed, list):

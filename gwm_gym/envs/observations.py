@@ -3,8 +3,8 @@
 Dimensions: B envs, N splats (the model's decoded count M k), M tokens, C latent channels, H x W pixels.
 
 Both envs hold their scene as foreground Gaussians and produce every mode from them in the same way:
-``rgb`` renders them over the task's static background from the policy camera, ``splat`` packs them, and
-``latent`` encodes them with the episode's anchors. The real twin's Gaussians come from its own capture
+``rgb`` is the policy camera's frame (the real twin's capture; the dream's render over the task's static
+background), ``splat`` packs the Gaussians, and ``latent`` encodes them with the episode's anchors. The real twin's Gaussians come from its own capture
 (reconstruction resampled to N), the dream's from the VAE decoder, so a policy moves between them as is.
 """
 
@@ -43,17 +43,9 @@ def observation_space(model: GaussianWorldModel, obs_mode: str) -> gym.spaces.Bo
 
 
 @torch.no_grad()
-def render_policy_view(model: GaussianWorldModel, foreground: Gaussians) -> np.ndarray:
-    """``[B, H, W, 3]`` uint8 frames of the policy camera (the protocol's first camera)."""
-    out = model.render(foreground)
-    return (out.rgb[:, 0].clamp(0, 1) * 255).round().to(torch.uint8).numpy()
-
-
-@torch.no_grad()
-def observe(model: GaussianWorldModel, obs_mode: str, foreground: Gaussians, latents: Tensor) -> np.ndarray:
-    """Observations ``[B, ...]`` of B scenes given as Gaussians and their normalised latents."""
-    if obs_mode == "rgb":
-        return render_policy_view(model, foreground)
+def observe(obs_mode: str, foreground: Gaussians | None, latents: Tensor) -> np.ndarray:
+    """``splat`` or ``latent`` observations ``[B, ...]`` of B scenes given as Gaussians and normalised latents
+    (``rgb`` frames come from the env's renderer)."""
     if obs_mode == "splat":
         return foreground.pack().float().numpy()
     return latents.float().numpy().copy()  # the caller keeps it; the env's state tensors change in place

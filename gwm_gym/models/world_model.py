@@ -100,7 +100,8 @@ class GaussianWorldModel(nn.Module):
         config: the model's configuration.
         camera: the V capture cameras of the task.
         background: ``[V, H, W, 3]`` render of the static backdrop, composited behind every prediction.
-        bank_size: K, start contexts held (filled by training, stored in the checkpoint).
+        bank_size: K, start contexts held (filled by training, stored in the checkpoint): latents, anchors,
+            past actions, previous reward, and the real policy-camera frame (the dream's appearance memory).
     """
 
     def __init__(self, config: WorldModelConfig, camera: Camera, background: Tensor, bank_size: int = 0) -> None:
@@ -121,6 +122,8 @@ class GaussianWorldModel(nn.Module):
         self.register_buffer("bank_anchors", torch.zeros(bank_size, M, 3))
         self.register_buffer("bank_actions", torch.zeros(bank_size, A - 1, D))
         self.register_buffer("bank_rewards", torch.zeros(bank_size))
+        width, height = camera.width, camera.height
+        self.register_buffer("bank_rgb", torch.zeros(bank_size, height, width, 3, dtype=torch.uint8))  # policy view
 
     @property
     def camera(self) -> Camera:
