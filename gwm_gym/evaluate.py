@@ -6,7 +6,10 @@ From each start frame t0 the model gets the real context (frames t0-1, t0, or fr
 and then only the recorded actions; its H predicted frames are decoded, rendered over the static background
 and compared with the real frames t0+1..t0+H of the policy camera. ``copy_last`` shows frame t0 for every
 horizon; ``vae`` decodes the real frame t0+h (the VAE's reconstruction: the best a perfect dynamics could
-reach with this decoder).
+reach with this decoder); ``gwm_memory`` is the prediction seen through the appearance memory (the real
+frame t0 wherever the model predicts no change, see :mod:`gwm_gym.models.memory`), as the dream env shows it.
+Depth error is the median absolute error (metres, depths clipped at the far limit) over pixels that are
+foreground in the real frame and covered by the prediction or the VAE reconstruction.
 """
 
 from __future__ import annotations
@@ -109,14 +112,16 @@ def evaluate(config: EvaluateConfig) -> dict:
                   "copy_last": real[:1].expand(H, -1, -1, -1)}  # fmt: skip
         depths = {"gwm": render.depth[:, 0], "gwm_memory": render.depth[:, 0], "vae": vae_render.depth[:, 0],
                   "copy_last": real_depth[:1].expand(H, -1, -1)}  # fmt: skip
-        foreground = (real_depth[1:] < model.config.scenes.reconstruct.max_depth) & (
+        max_depth = model.config.scenes.reconstruct.max_depth
+        foreground = (real_depth[1:] < max_depth) & (
             (render.alpha[:, 0] > 0.5) | (vae_render.alpha[:, 0] > 0.5))  # fmt: skip
         for m in METHODS:
             image = images[m].clamp(0, 1)
             per_step[m]["psnr"].append(psnr(image, real[1:]))
             per_step[m]["ssim"].append(ssim(image, real[1:]))
-            error = (depths[m] - real_depth[1:]).abs() * foreground
-            per_step[m]["depth_error"].append(error.sum((-2, -1)) / foreground.sum((-2, -1)).clamp(min=1))
+            error = (depths[m].clamp(max=max_depth) - real_depth[1:]).abs()
+            per_step[m]["depth_error"].append(torch.stack([e[f].median() if f.any() else e.new_tensor(0.0)
+                                                           for e, f in zip(error, foreground)]))  # fmt: skip
         target = Gaussians.unpack(episode.foreground[t0 + 1 : t0 + H + 1])
         chamfer.append(chamfer_distance(decoded.means, target.means, target_mask=target.opacities > 0))
 
@@ -141,6 +146,7 @@ def evaluate(config: EvaluateConfig) -> dict:
             gif_frames = (real[1:], render.rgb[:, 0].clamp(0, 1))
 
     result = _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config, len(jobs))
+    result["sampling_steps"] = model.config.edm.num_steps
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(result, indent=1))
@@ -164,7 +170,7 @@ def model_card(meta: dict, result: dict) -> str:
         f"# gwm-gym world model: {cfg['task']}",
         "",
         f"Gaussian World Model for MetaWorld `{cfg['task']}` (package {meta['package_version']}, checkpoint format "
-        f"{meta['format_version']}), trained by `gwm-gym train --task {cfg['task']}` with the CPU defaults.",
+        f"{meta['format_version']}), trained by `gwm-gym train --task {cfg['task']}` (its options are in `config.json`).",
         "",
         "## Data",
         f"- {len(training['train_episodes'])} training and {len(training['val_episodes'])} held-out episodes of "
@@ -183,7 +189,8 @@ def model_card(meta: dict, result: dict) -> str:
         "- Last validation: " + "; ".join(f"{k}: " + ", ".join(f"{m} {v:.4g}" for m, v in vals.items() if m != "step")
                                          for k, vals in final.items()) + ".",
         "",
-        f"## Evaluation ({result['rollouts']} open-loop rollouts on held-out episodes, policy camera)",
+        f"## Evaluation ({result['rollouts']} open-loop rollouts on held-out episodes, policy camera, "
+        f"{result['sampling_steps']} sampling steps)",
         "",
         format_table(result),
         "",
@@ -211,6 +218,7 @@ def _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config,
     corr = float(np.corrcoef(rp.numpy(), rt.numpy())[0, 1]) if rt.std() > 0 and rp.std() > 0 else float("nan")
     return {
         "rollouts": rollouts,
+        "sampling_steps": None,
         "horizon": config.horizon,
         "report_horizons": list(config.report_horizons),
         "per_horizon": table,

@@ -153,10 +153,8 @@ def train(config: TrainConfig) -> GaussianWorldModel:
             if name == "vae":
                 _encode_all(model, split, anchors)
             continue
-        start = time.perf_counter()
         run()
         history.setdefault("done", []).append(name)
-        history.setdefault("seconds", {})[name] = history.get("seconds", {}).get(name, 0) + time.perf_counter() - start
         _save_state(out, model, None, name, 0, None, history)
 
     final = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=min(config.bank_size,
@@ -203,6 +201,8 @@ def _run_stage(
         generator.set_state(state["generator"])
         step = state["step"]
     log = history.setdefault(name, [])
+    seconds = history.setdefault("seconds", {})
+    before, start = seconds.get(name, 0.0), time.perf_counter()  # time of earlier, interrupted runs included
     bar = tqdm(total=stage.steps, initial=step, desc=f"train {name}", disable=not config.progress)
     while step < stage.steps:
         _schedule(optimizer, stage, step)
@@ -215,6 +215,7 @@ def _run_stage(
         bar.update(1)
         bar.set_postfix({k: f"{v:.4g}" for k, v in terms.items()})
         if step % config.checkpoint_every == 0 or step == stage.steps:
+            seconds[name] = before + time.perf_counter() - start
             log.append({"step": step, **terms, **validate()})
             bar.write(f"{name} step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in log[-1].items() if k != "step"))
             _save_state(Path(config.out), model, optimizer, name, step, generator, history)

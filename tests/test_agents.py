@@ -267,3 +267,17 @@ def test_agent_job_writes_report_video_and_agent(model_path: str, tmp_path: Path
     agent = PPO.load(tmp_path / "agent.zip", device="cpu")
     assert agent.predict(np.zeros((16, 4), np.float32))[0].shape == (4,)
     assert "steps/s" in capsys.readouterr().out
+
+
+def test_dream_trained_policy_beats_random_in_the_real_twin(tmp_path: Path) -> None:
+    """SAC trained only in the shipped reach-v3 dream (4000 dream steps, latent observations) earns more real
+    return than a random policy on the same four real layouts (measured 435 against 330)."""
+    import gwm_gym
+
+    if "reach-v3" not in gwm_gym.available_models():
+        pytest.fail("needs the shipped reach-v3 model in gwm_gym/checkpoints")
+    report = train_in_dream(AgentConfig(task="reach-v3", algo="sac", obs_mode="latent", total_timesteps=4000,
+                                        eval_episodes=4, seed=0, out=tmp_path))  # fmt: skip
+    agent, rand = report["agent"]["mean_return"], report["random"]["mean_return"]
+    assert report["train"]["timesteps"] == 4000
+    assert agent > 1.15 * rand, f"dream-trained agent {agent:.1f} vs random {rand:.1f} real return"
