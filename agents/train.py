@@ -110,7 +110,7 @@ class AgentConfig:
         Resolved here, not in ``__post_init__``: the CLI builds the config from a default instance, whose
         resolved directory would ignore the ``--task``, ``--algo`` and ``--obs-mode`` given after it.
         """
-        return self.out if self.out is not None else Path("runs/agents") / f"{self.task}-{self.algo}-{self.obs_mode}"
+        return Path(self.out) if self.out is not None else Path("runs/agents") / f"{self.task}-{self.algo}-{self.obs_mode}"
 
 
 @dataclass

@@ -29,3 +29,11 @@ def tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("tiny_model")
     train(tiny_config(root))
     return root / "model"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """One torch thread per test process: the suite runs one process per core (``-n 2``), and more threads
+    than cores slow the small models here by an order of magnitude."""
+    import torch
+
+    torch.set_num_threads(1)

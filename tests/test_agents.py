@@ -21,7 +21,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from gwm_gym.agents import (AgentArgs, AgentConfig, DreamVecEnv, LatentExtractor, SplatExtractor,
                             policy_kwargs_for)  # fmt: skip
 from gwm_gym.agents.extractors import OPACITY
-from gwm_gym.agents.train import REPORT_FILE, VIDEO_FILE, run
+from gwm_gym.agents.train import REPORT_FILE, VIDEO_FILE, run, train_in_dream
 from gwm_gym.envs import DREAM_ID, REAL_ID
 from gwm_gym.splats import PACKED_DIM
 

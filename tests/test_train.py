@@ -32,7 +32,7 @@ def test_train_resume_and_evaluate(tmp_path: Path, capsys) -> None:
     main(["evaluate", "--model", str(tmp_path / "model"), "--data", str(tmp_path / "data"), "--horizon", "3",
           "--starts", "0", "2", "--report-horizons", "1", "3", "--no-progress"])
     result = json.loads((tmp_path / "model" / "eval" / "metrics.json").read_text())
-    assert set(result["per_horizon"]) == {"gwm", "copy_last", "vae"}
+    assert set(result["per_horizon"]) == {"gwm", "gwm_memory", "copy_last", "vae"}
     for metrics in result["per_horizon"].values():
         assert all(len(v) == 3 for v in metrics.values())
     copy = result["per_horizon"]["copy_last"]["psnr"]
