@@ -79,7 +79,7 @@ class TrainConfig:
     positions: str = "xyz"
     """RoPE over token anchors ("xyz") or token index ("index")"""
     vae_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=1500, batch=8, lr=1e-3))
-    dynamics_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=4000, batch=32, lr=5e-4))
+    dynamics_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=2500, batch=32, lr=5e-4))
     reward_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=600, batch=16, lr=1e-3))
     reward_window: int = 32
     """transitions per reward-head training sequence"""
