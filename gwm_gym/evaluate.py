@@ -203,11 +203,8 @@ def model_card(meta: dict, result: dict) -> str:
 
 def _encode_episode(model: GaussianWorldModel, episode: EpisodeScenes, last: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Normalised latents of frames 0..last with the episode's frame-0 anchors."""
-    frames = Gaussians.unpack(episode.foreground[: last + 1])
-    anchors = model.vae.anchors(frames[0])
-    chunks = [model.encode(frames[i : i + 64], anchors.expand(min(64, last + 1 - i), -1, -1))[0]
-              for i in range(0, last + 1, 64)]  # fmt: skip
-    return torch.cat(chunks), anchors[0]
+    anchors = model.vae.anchors(Gaussians.unpack(episode.foreground[:1]))[0]
+    return model.normalizer.normalize(model.encode_frames(episode.foreground[: last + 1], anchors)), anchors
 
 
 def _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config, rollouts) -> dict:
@@ -236,7 +233,7 @@ def format_table(result: dict) -> str:
     for m, metrics in result["per_horizon"].items():
         for k, values in metrics.items():
             lines.append(f"| {m} | {k} | " + " | ".join(f"{values[h - 1]:.4g}" for h in hs) + " |")
-    lines.append(f"| gwm | chamfer (m) | " + " | ".join(f"{result['chamfer_m'][h - 1]:.4g}" for h in hs) + " |")
+    lines.append("| gwm | chamfer (m) | " + " | ".join(f"{result['chamfer_m'][h - 1]:.4g}" for h in hs) + " |")
     return "\n".join(lines)
 
 

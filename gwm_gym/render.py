@@ -131,7 +131,7 @@ def rasterize_reference(
     Memory grows as B * C * H * W * N: meant for tests and as the baseline in ``bench/render.py``.
     """
     camera, background = _check_inputs(gaussians, camera, background)
-    B, N = gaussians.batch_size, gaussians.num_splats
+    B = gaussians.batch_size
     H, W = camera.height, camera.width
     rot, trans = camera.world_to_cam[:, :3, :3], camera.world_to_cam[:, :3, 3]  # [C,3,3], [C,3]
     cam_pts = torch.einsum("cij,bnj->bcni", rot, gaussians.means) + trans[None, :, None]  # [B,C,N,3]

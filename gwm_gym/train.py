@@ -259,11 +259,7 @@ def _encode_all(model: GaussianWorldModel, split: Split, anchors: dict) -> None:
     """Posterior means of every frame (``episode.latents``, raw) and the normaliser fitted on training ones."""
     model.eval()
     for episode in split.train + split.val:
-        means = []
-        for chunk in episode.foreground.split(64):
-            a = anchors[episode.index].expand(len(chunk), -1, -1)
-            means.append(model.vae.encode(Gaussians.unpack(chunk), anchors=a).mean)
-        episode.latents = torch.cat(means)  # type: ignore[attr-defined]
+        episode.latents = model.encode_frames(episode.foreground, anchors[episode.index])  # type: ignore[attr-defined]
     model.normalizer.fit(torch.cat([e.latents for e in split.train]))  # type: ignore[attr-defined]
     model.train()
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 import pytest
 import torch
@@ -54,14 +53,13 @@ def test_passes_gymnasium_env_checker(reach: MetaWorldTask) -> None:
 
 def test_reset_observation_and_fresh_layouts(reach: MetaWorldTask) -> None:
     """The 39-dim observation carries the goal; each seed draws its own layout and the same seed repeats it."""
-    layouts, goals = [], []
+    layouts = []
     for seed in range(6):
         obs, info = reach.reset(seed=seed)
         assert obs.shape == (39,) and obs.dtype == np.float64 and reach.observation_space.contains(obs)
         np.testing.assert_array_equal(info["state"], obs)
         np.testing.assert_allclose(obs[36:], reach.layout[3:], atol=1e-12)  # reach's goal is layout[3:]
         layouts.append(reach.layout)
-        goals.append(obs[36:])
     assert len({tuple(np.round(v, 9)) for v in layouts}) == 6
     reach.reset(seed=3)
     np.testing.assert_array_equal(reach.layout, layouts[3])

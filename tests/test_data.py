@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,6 @@ from gwm_gym.data import (
     Behaviour,
     CollectConfig,
     Episode,
-    EpisodeRecord,
     ExplorationConfig,
     Manifest,
     ProtocolConfig,

@@ -7,7 +7,6 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from torch import Tensor
 
 from gwm_gym.camera import Camera
 from gwm_gym.metrics import psnr

@@ -10,7 +10,6 @@ the A action tokens and an MLP. The noise level enters through adaLN-Zero on eve
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Literal
 

@@ -138,6 +138,13 @@ class GaussianWorldModel(nn.Module):
         encoding = self.vae.encode(foreground, anchors=anchors)
         return self.normalizer.normalize(encoding.mean), encoding.anchors
 
+    @torch.no_grad()
+    def encode_frames(self, foreground: Tensor, anchors: Tensor, chunk: int = 64) -> Tensor:
+        """Raw (unnormalised) posterior means ``[F, M, C]`` of one episode's packed foregrounds ``[F, N, 14]``,
+        all encoded with the episode's ``anchors [M, 3]``, ``chunk`` frames at a time."""
+        return torch.cat([self.vae.encode(Gaussians.unpack(part), anchors=anchors.expand(len(part), -1, -1)).mean
+                          for part in foreground.split(chunk)])  # fmt: skip
+
     def decode(self, latents: Tensor) -> Gaussians:
         """Normalised latents ``[B, M, C]`` -> foreground Gaussians."""
         return self.vae.decode(self.normalizer.denormalize(latents))
