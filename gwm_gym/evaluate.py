@@ -29,7 +29,6 @@ from gwm_gym.envs.dream import side_by_side
 from gwm_gym.metrics import psnr, ssim
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.memory import memory_composite
-from gwm_gym.models.rollout import autoregressive_rollout
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
 
@@ -98,9 +97,7 @@ def evaluate(config: EvaluateConfig) -> dict:
         past = torch.stack([episode.action[i] if i >= 0 else torch.zeros_like(episode.action[0])
                             for i in range(t0 - A + 1, t0)])[None] if A > 1 else episode.action[:0][None]  # fmt: skip
         actions = episode.action[t0 : t0 + H][None]
-        cond = anchors[None] if model.config.dit.positions == "xyz" else None
-        predicted = autoregressive_rollout(model.denoiser, context, actions, past, model.config.edm, generator, cond,
-                                           to_frame=model.to_frame)[0]  # fmt: skip
+        predicted = model.rollout(context, actions, past, anchors[None], generator)[0]
 
         decoded = model.decode(predicted)  # H scenes
         render = model.render(decoded)

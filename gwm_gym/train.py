@@ -297,7 +297,8 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         pick = torch.randint(len(train_w[0]), (config.dynamics_stage.batch,), generator=generator)
         ctx, act, target, pos = (w[pick] for w in train_w)
         cond = {"positions": pos} if positions else {}
-        loss = edm_loss(model.denoiser, target, generator, model.config.edm, context=ctx, actions=act, **cond)
+        loss = edm_loss(model.denoiser, target, generator, model.config.edm, context=model.dynamics_context(ctx),
+                        actions=act, **cond)  # fmt: skip
         return loss, {"edm": loss.item()}
 
     @torch.no_grad()

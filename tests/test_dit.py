@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import pytest
 import torch
 from torch import Tensor, nn
 
 from gwm_gym.models.dit import DiT, DiTConfig, apply_rope, rope, rope_frequencies
 from gwm_gym.models.edm import Denoiser, EDMConfig, edm_loss, sample
-from gwm_gym.models.rollout import autoregressive_rollout, dynamics_windows
+from gwm_gym.models.rollout import StepFn, autoregressive_rollout, dynamics_windows
 
 M, C, D = 4, 2, 2  # tokens, channels, action size of the toy problems
 
@@ -197,6 +199,15 @@ def test_dynamics_windows_reject_episodes_too_short() -> None:
         dynamics_windows(torch.zeros(1, 2, M, C), torch.zeros(1, 1, D), context_frames=2, action_history=2)
 
 
+def sampler(denoiser: Callable[..., Tensor], edm: EDMConfig, generator: torch.Generator) -> StepFn:
+    """The one-step model of a denoiser: sample x_{t+1} given the window and the action history."""
+
+    def step(window: Tensor, history: Tensor) -> Tensor:
+        return sample(denoiser, tuple(window[:, -1].shape), edm, generator, context=window, actions=history)
+
+    return step
+
+
 def true_episode(context: Tensor, past_actions: Tensor, actions: Tensor) -> Tensor:
     """Frames x_{t+1..t+H} of the toy dynamics, stepped exactly: ``[B, H, M, C]``."""
     window, all_actions, A = context, torch.cat([past_actions, actions], dim=1), past_actions.shape[1] + 1
@@ -219,7 +230,7 @@ def test_rollout_with_an_oracle_denoiser_reproduces_the_true_dynamics(T: int, A:
     def oracle(x: Tensor, sigma: Tensor, context: Tensor, actions: Tensor) -> Tensor:
         return toy_next(context, actions)
 
-    frames = autoregressive_rollout(oracle, context, actions, past_actions, EDMConfig(), torch.Generator())
+    frames = autoregressive_rollout(sampler(oracle, EDMConfig(), torch.Generator()), context, actions, past_actions)
     torch.testing.assert_close(frames, true_episode(context, past_actions, actions))
 
 
@@ -231,8 +242,8 @@ def test_rollout_is_deterministic_for_a_generator_state() -> None:
     actions = torch.rand(3, 4, D)
 
     def run(seed: int) -> Tensor:
-        return autoregressive_rollout(denoiser, context, actions, history[:, :1], EDMConfig(),
-                                      torch.Generator().manual_seed(seed))  # fmt: skip
+        step = sampler(denoiser, EDMConfig(), torch.Generator().manual_seed(seed))
+        return autoregressive_rollout(step, context, actions, history[:, :1])
 
     torch.testing.assert_close(run(1), run(1), rtol=0, atol=0)
     assert not torch.allclose(run(1), run(2))
@@ -241,15 +252,17 @@ def test_rollout_is_deterministic_for_a_generator_state() -> None:
 def test_rollout_rejects_mismatched_actions() -> None:
     """Future and past actions of different sizes raise a ValueError naming both shapes."""
     with pytest.raises(ValueError, match="past_actions"):
-        autoregressive_rollout(lambda x, s, **kw: x, torch.zeros(2, 2, M, C), torch.zeros(2, 3, D),
-                               torch.zeros(2, 1, D + 1), EDMConfig(), torch.Generator())  # fmt: skip
+        autoregressive_rollout(lambda window, history: window[:, -1], torch.zeros(2, 2, M, C), torch.zeros(2, 3, D),
+                               torch.zeros(2, 1, D + 1))  # fmt: skip
 
 
-def test_tiny_dit_learns_toy_latent_dynamics() -> None:
+@pytest.mark.parametrize("stack_context", [True, False])
+def test_tiny_dit_learns_toy_latent_dynamics(stack_context: bool) -> None:
     """A tiny DiT trained with the EDM loss predicts the toy dynamics with the 3-step Euler sampler, one step
-    and in a 3-step autoregressive rollout, well below the error of copying the last frame."""
+    and in a 3-step autoregressive rollout, well below the error of copying the last frame, whether the
+    context reaches the target tokens stacked on them and by cross-attention or by cross-attention alone."""
     torch.manual_seed(0)
-    cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, width=32, depth=2, heads=2)
+    cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, width=32, depth=2, heads=2, stack_context=stack_context)
     denoiser = Denoiser(DiT(cfg))
     edm = EDMConfig()
     opt = torch.optim.Adam(denoiser.parameters(), lr=3e-3)
@@ -271,7 +284,8 @@ def test_tiny_dit_learns_toy_latent_dynamics() -> None:
 
     actions = torch.rand(512, 3, D, generator=torch.Generator().manual_seed(9)) * 2 - 1
     truth = true_episode(context, history[:, 1:], actions)
-    rollout = autoregressive_rollout(denoiser, context, actions, history[:, 1:], edm, torch.Generator().manual_seed(6))
+    rollout = autoregressive_rollout(sampler(denoiser, edm, torch.Generator().manual_seed(6)), context, actions,
+                                     history[:, 1:])  # fmt: skip
     rollout_mse = (rollout - truth).square().mean(dim=(0, 2, 3))  # [H]
     copy_rollout_mse = (context[:, -1:] - truth).square().mean(dim=(0, 2, 3))
     # Errors compound through the momentum term (it doubles a deviation of the last frame), so later horizons

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -11,7 +12,8 @@ from safetensors.torch import load_file, save_file
 
 import gwm_gym
 from gwm_gym.camera import Camera
-from gwm_gym.models.dit import DiTConfig
+from gwm_gym.models.dit import DiT, DiTConfig
+from gwm_gym.models.edm import Denoiser
 from gwm_gym.models.vae import GaussianVAEConfig
 from gwm_gym.models.world_model import CONFIG_FILE, WEIGHTS_FILE, GaussianWorldModel, WorldModelConfig
 from gwm_gym.splats import Gaussians
@@ -118,3 +120,51 @@ def test_residual_target_round_trip() -> None:
     torch.testing.assert_close(model.to_frame(model.diffusion_target(nxt, last), last), nxt)
     torch.testing.assert_close(model.to_frame(model.diffusion_target(last, last), last), last)
     assert model.diffusion_target(nxt, last).std() > 10 * (nxt - last).std()  # changes are scaled up to unit size
+
+
+def test_dynamics_context_is_the_normalised_changes_then_the_last_frame() -> None:
+    """With delta_context the DiT sees (x_1 - x_0) / delta std * sigma_data, ..., then x_{T-1} itself;
+    without it the window as it is."""
+    model = tiny_model()
+    model.delta_normalizer.std.fill_(0.02)
+    window = torch.randn(2, 3, M, C)
+    out = model.dynamics_context(window)
+    assert out.shape == window.shape
+    torch.testing.assert_close(out[:, :2], (window[:, 1:] - window[:, :-1]) / 0.02 * 0.5)
+    torch.testing.assert_close(out[:, 2], window[:, 2])
+    model.config = replace(model.config, delta_context=False)
+    assert torch.equal(model.dynamics_context(window), window)
+
+
+def test_rollout_steps_predict_and_shifts_the_window() -> None:
+    """``rollout`` is ``predict`` applied H times, each prediction pushed into the context and the actions
+    taken in order: the same generator seed gives exactly the hand-stepped frames."""
+    model = tiny_model()
+    latents, anchors = model.encode(scene())
+    context = torch.stack([latents, latents + 0.1], dim=1)
+    past, actions = torch.rand(2, 1, 4), torch.rand(2, 3, 4)
+    frames = model.rollout(context, actions, past, anchors, torch.Generator().manual_seed(3))
+    assert frames.shape == (2, 3, M, C)
+    gen, window, history = torch.Generator().manual_seed(3), context, torch.cat([past, actions], dim=1)
+    for h in range(3):
+        nxt = model.predict(window, history[:, h : h + 2], anchors, gen)
+        torch.testing.assert_close(frames[:, h], nxt, rtol=0, atol=0)
+        window = torch.stack([window[:, 1], nxt], dim=1)
+
+
+def test_configs_without_the_context_options_load_as_the_older_architecture(tmp_path: Path) -> None:
+    """A checkpoint saved before ``delta_context`` and ``stack_context`` existed loads with both off and
+    predicts exactly as before."""
+    model = tiny_model()
+    model.config = replace(model.config, delta_context=False, dit=replace(model.config.dit, stack_context=False))
+    model.denoiser = Denoiser(DiT(model.config.dit), model.config.edm.sigma_data)
+    model.save(tmp_path)
+    meta = json.loads((tmp_path / CONFIG_FILE).read_text())
+    del meta["config"]["delta_context"], meta["config"]["dit"]["stack_context"]
+    (tmp_path / CONFIG_FILE).write_text(json.dumps(meta))
+    loaded = GaussianWorldModel.load(tmp_path)
+    assert not loaded.config.delta_context and not loaded.config.dit.stack_context
+    context, anchors = torch.randn(2, 2, M, C), torch.rand(2, M, 3)
+    args = (context, torch.zeros(2, 2, 4), anchors)
+    torch.testing.assert_close(loaded.predict(*args, torch.Generator().manual_seed(1)),
+                               model.eval().predict(*args, torch.Generator().manual_seed(1)))  # fmt: skip

@@ -42,6 +42,9 @@ class DiTConfig:
         dropout: dropout on attention weights and MLP outputs, in [0, 1).
         positions: ``"index"`` (1-D RoPE over the token index) or ``"xyz"`` (3-D RoPE over per-token anchor
             positions passed to ``forward``; each axis rotates d // 6 pairs of every head).
+        stack_context: also concatenate every noisy target token with the same token of each context frame
+            before the input projection (tokens are anchored, so token i covers the same place in every frame),
+            as DIAMOND stacks its context frames as channels; the context tokens stay in the cross-attention.
         xyz_max_frequency: highest RoPE frequency for ``"xyz"``, in radians per unit of the anchor positions
             (metres); the frequencies of each axis are geometric from 1 up to it.
     """
@@ -58,6 +61,7 @@ class DiTConfig:
     dropout: float = 0.0
     positions: Literal["index", "xyz"] = "index"
     xyz_max_frequency: float = 100.0
+    stack_context: bool = True
 
     def __post_init__(self) -> None:
         if self.action_history is None:
@@ -192,7 +196,7 @@ class DiT(nn.Module):
         super().__init__()
         self.config = config
         W = config.width
-        self.token_in = nn.Linear(config.token_dim, W)
+        self.token_in = nn.Linear(config.token_dim * (1 + config.context_frames * config.stack_context), W)
         self.context_in = nn.Linear(config.token_dim, W)
         self.frame_embedding = nn.Parameter(torch.empty(config.context_frames, W))
         self.context_norm = nn.RMSNorm(W)
@@ -276,7 +280,7 @@ class DiT(nn.Module):
         ctx = self.context_norm(ctx.flatten(1, 2))  # [B, T M, W]
         act = self.action_norm(self.action_in(actions) + self.action_time_embedding)  # [B, A, W]
 
-        h = self.token_in(x)  # [B, M, W]
+        h = self.token_in(torch.cat([x, *context.unbind(1)], dim=-1) if self.config.stack_context else x)  # [B, M, W]
         for block in self.blocks:
             h = block(h, noise, ctx, act, rope_x, rope_c)
         shift, scale = self.out_modulation(F.silu(noise))[:, None].chunk(2, dim=-1)  # [B, 1, W] each

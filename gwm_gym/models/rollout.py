@@ -15,8 +15,6 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from gwm_gym.models.edm import DenoiserFn, EDMConfig, sample
-
 
 def dynamics_windows(
     frames: Tensor, actions: Tensor, context_frames: int, action_history: int
@@ -56,34 +54,25 @@ def dynamics_windows(
     return context.flatten(0, 1), history.flatten(0, 1), target.flatten(0, 1)
 
 
+StepFn = Callable[[Tensor, Tensor], Tensor]
+"""``step(window [B, T, M, C], history [B, A, D]) -> next frame [B, M, C]``, e.g.
+:meth:`gwm_gym.models.world_model.GaussianWorldModel.predict` with its anchors and generator bound."""
+
+
 @torch.no_grad()
-def autoregressive_rollout(
-    denoiser: DenoiserFn,
-    context: Tensor,
-    actions: Tensor,
-    past_actions: Tensor,
-    config: EDMConfig,
-    generator: torch.Generator,
-    positions: Tensor | None = None,
-    to_frame: Callable[[Tensor, Tensor], Tensor] | None = None,
-) -> Tensor:
-    """Imagine H frames ahead, batched over B: sample each next frame, then shift it into the context window.
+def autoregressive_rollout(step: StepFn, context: Tensor, actions: Tensor, past_actions: Tensor) -> Tensor:
+    """Imagine H frames ahead, batched over B: predict each next frame, then shift it into the context window.
 
     Step h predicts x_{t+h+1} from the last T frames (true ones first, then the model's own) and the actions
     ``a_{t+h-A+1..t+h}``, taken from ``past_actions`` followed by ``actions``.
 
     Args:
-        denoiser: ``D(x [B, M, C], sigma [B], context=[B, T, M, C], actions=[B, A, D], positions=...)``,
-            e.g. a :class:`~gwm_gym.models.edm.Denoiser` around a :class:`~gwm_gym.models.dit.DiT`.
+        step: the one-step model (see :data:`StepFn`); all its randomness comes from its own generator, so a
+            fixed generator state gives the same rollout.
         context: ``[B, T, M, C]`` frames x_{t-T+1..t}, oldest first.
         actions: ``[B, H, D]`` future actions a_t..a_{t+H-1}; ``actions[:, 0]`` is taken at the last context
             frame.
         past_actions: ``[B, A - 1, D]`` actions a_{t-A+1..t-1} (zeros right after a reset, when there were none).
-        config: sampler settings.
-        generator: source of all sampling noise; a fixed state gives the same rollout.
-        positions: ``[B, M, 3]`` token anchor positions, passed to the denoiser when not None.
-        to_frame: maps ``(sample [B, M, C], last context frame [B, M, C])`` to the next frame, for a denoiser
-            trained on another target than the frame itself (e.g. the normalised change); None: the sample.
 
     Returns:
         ``[B, H, M, C]`` predicted frames x_{t+1..t+H}.
@@ -93,20 +82,15 @@ def autoregressive_rollout(
     """
     if context.ndim != 4:
         raise ValueError(f"context must be [B, T, M, C], got {list(context.shape)}")
-    B, T, M, C = context.shape
+    B = context.shape[0]
     if actions.ndim != 3 or actions.shape[0] != B or past_actions.shape[::2] != actions.shape[::2]:
         raise ValueError(f"actions must be [B={B}, H, D] and past_actions [B, A-1, D] with the same D, got "
                          f"{list(actions.shape)} and {list(past_actions.shape)}")  # fmt: skip
     A = past_actions.shape[1] + 1
-    cond = {} if positions is None else {"positions": positions}
     all_actions = torch.cat([past_actions, actions], dim=1)  # [B, A - 1 + H, D]
     window, frames = context, []
     for h in range(actions.shape[1]):
-        history = all_actions[:, h : h + A]  # [B, A, D] = a_{t+h-A+1..t+h}
-        next_frame = sample(denoiser, (B, M, C), config, generator, device=context.device, dtype=context.dtype,
-                            context=window, actions=history, **cond)  # fmt: skip
-        if to_frame is not None:
-            next_frame = to_frame(next_frame, window[:, -1])
+        next_frame = step(window, all_actions[:, h : h + A])  # history a_{t+h-A+1..t+h}
         frames.append(next_frame)
         window = torch.cat([window[:, 1:], next_frame[:, None]], dim=1)
     return torch.stack(frames, dim=1)

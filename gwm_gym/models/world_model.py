@@ -27,6 +27,7 @@ from gwm_gym.data.scenes import SceneConfig
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput
+from gwm_gym.models.rollout import autoregressive_rollout
 from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig
 from gwm_gym.reconstruct import ReconstructConfig, Workspace
 from gwm_gym.render import RenderConfig, RenderOutput, rasterize
@@ -50,6 +51,9 @@ class WorldModelConfig:
         residual: the diffusion models the change x_t+1 - x_t (normalised by its own dataset statistics), not
             x_t+1; copying the last frame is then the zero prediction. One training step of the DiT on reach-v3
             was 27x worse than copying in latent MSE after 250 steps when predicting x_t+1 directly.
+        delta_context: the DiT sees its T context frames as the T - 1 normalised changes between consecutive
+            frames followed by the last frame (see :meth:`GaussianWorldModel.dynamics_context`): the motion is
+            then on the same unit scale as the target instead of a few percent of each token.
     """
 
     task: str
@@ -60,6 +64,7 @@ class WorldModelConfig:
     edm: EDMConfig = field(default_factory=EDMConfig)
     reward: RewardHeadConfig | None = None
     residual: bool = True
+    delta_context: bool = True
 
     def __post_init__(self) -> None:
         C, M = self.vae.latent_dim, self.vae.num_tokens
@@ -75,7 +80,8 @@ class WorldModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WorldModelConfig:
-        """Inverse of :meth:`to_dict` (nested configs rebuilt, tuples restored)."""
+        """Inverse of :meth:`to_dict` (nested configs rebuilt, tuples restored). Configs written before
+        ``delta_context`` and the DiT's ``stack_context`` existed lack them and mean both off."""
         scenes = dict(d["scenes"])
         recon = dict(scenes["reconstruct"])
         recon["workspace"] = Workspace(**{k: tuple(v) for k, v in recon["workspace"].items()})
@@ -86,10 +92,11 @@ class WorldModelConfig:
             protocol=d["protocol"],
             scenes=SceneConfig(**scenes),
             vae=GaussianVAEConfig(**d["vae"]),
-            dit=DiTConfig(**d["dit"]),
+            dit=DiTConfig(**{"stack_context": False, **d["dit"]}),
             edm=EDMConfig(**d["edm"]),
             reward=RewardHeadConfig(**d["reward"]),
             residual=d["residual"],
+            delta_context=d.get("delta_context", False),
         )
 
 
@@ -164,12 +171,27 @@ class GaussianWorldModel(nn.Module):
         """Inverse of :meth:`diffusion_target`: the next frame's latents from a sample."""
         return last_latents + self.delta_normalizer.denormalize(sampled) if self.config.residual else sampled
 
+    def dynamics_context(self, window: Tensor) -> Tensor:
+        """What the DiT is conditioned on for a window of frames ``[B, T, M, C]`` (same shape): with
+        ``delta_context`` the normalised changes ``x_{i+1} - x_i`` of consecutive frames, then the last frame."""
+        if not self.config.delta_context:
+            return window
+        return torch.cat([self.delta_normalizer.normalize(window[:, 1:] - window[:, :-1]), window[:, -1:]], dim=1)
+
     def predict(self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator) -> Tensor:
         """Sample the next frame's latents ``[B, M, C]`` from ``context [B, T, M, C]`` and ``history [B, A, D]``."""
         cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
-        sampled = sample(self.denoiser, tuple(context[:, 0].shape), self.config.edm, generator,
-                         device=context.device, dtype=context.dtype, context=context, actions=history, **cond)  # fmt: skip
+        sampled = sample(self.denoiser, tuple(context[:, 0].shape), self.config.edm, generator, device=context.device,
+                         dtype=context.dtype, context=self.dynamics_context(context), actions=history, **cond)  # fmt: skip
         return self.to_frame(sampled, context[:, -1])
+
+    def rollout(
+        self, context: Tensor, actions: Tensor, past_actions: Tensor, anchors: Tensor, generator: torch.Generator
+    ) -> Tensor:  # fmt: skip
+        """Open-loop ``[B, H, M, C]`` from ``context [B, T, M, C]``, future ``actions [B, H, D]`` and
+        ``past_actions [B, A - 1, D]``: :meth:`predict` stepped by :func:`~gwm_gym.models.rollout.autoregressive_rollout`."""
+        return autoregressive_rollout(lambda window, history: self.predict(window, history, anchors, generator),
+                                      context, actions, past_actions)  # fmt: skip
 
     def reward(
         self, latents: Tensor, actions: Tensor, previous_reward: Tensor, anchors: Tensor,
