@@ -42,11 +42,11 @@ class DiTConfig:
         dropout: dropout on attention weights and MLP outputs, in [0, 1).
         positions: ``"index"`` (1-D RoPE over the token index) or ``"xyz"`` (3-D RoPE over per-token anchor
             positions passed to ``forward``; each axis rotates d // 6 pairs of every head).
+        xyz_max_frequency: highest RoPE frequency for ``"xyz"``, in radians per unit of the anchor positions
+            (metres); the frequencies of each axis are geometric from 1 up to it.
         stack_context: also concatenate every noisy target token with the same token of each context frame
             before the input projection (tokens are anchored, so token i covers the same place in every frame),
             as DIAMOND stacks its context frames as channels; the context tokens stay in the cross-attention.
-        xyz_max_frequency: highest RoPE frequency for ``"xyz"``, in radians per unit of the anchor positions
-            (metres); the frequencies of each axis are geometric from 1 up to it.
     """
 
     token_dim: int
