@@ -181,7 +181,7 @@ def model_card(meta: dict, result: dict) -> str:
         "",
         "## Training",
         f"- Steps: VAE {tc['vae_stage']['steps']}, dynamics {tc['dynamics_stage']['steps']}, reward head "
-        f"{tc['reward_stage']['steps']}; minutes per stage (2 CPU cores): "
+        f"{tc['reward_stage']['steps']}; wall-clock minutes per stage on the training machine: "
         + ", ".join(f"{k} {v:.1f}" for k, v in minutes.items()) + ".",
         "- Last validation: " + "; ".join(f"{k}: " + ", ".join(f"{m} {v:.4g}" for m, v in vals.items() if m != "step")
                                          for k, vals in final.items()) + ".",

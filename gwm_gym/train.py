@@ -26,7 +26,7 @@ from gwm_gym.data import CollectConfig, ProtocolConfig, collect, episode_split, 
 from gwm_gym.data.scenes import EpisodeScenes, SceneConfig, TaskScenes, build_task_scenes
 from gwm_gym.metrics import psnr
 from gwm_gym.models.dit import DiTConfig
-from gwm_gym.models.edm import edm_loss
+from gwm_gym.models.edm import EDMConfig, edm_loss
 from gwm_gym.models.rollout import dynamics_windows
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
 from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig
@@ -78,6 +78,9 @@ class TrainConfig:
     """latent DiT blocks"""
     positions: str = "xyz"
     """RoPE over token anchors ("xyz") or token index ("index")"""
+    edm: EDMConfig = field(default_factory=lambda: EDMConfig(p_mean=0.5))
+    """diffusion noise and sampler; the training noise sits higher than the paper's P_mean -0.4 because a
+    3-step sampler from sigma 5 returns mostly what the network learned at high noise, the residual's mean"""
     vae_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=1500, batch=8, lr=1e-3))
     dynamics_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=2500, batch=32, lr=5e-4))
     reward_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=600, batch=16, lr=1e-3))
@@ -134,6 +137,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         vae=config.vae,
         dit=DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
                       depth=config.dit_depth, positions=config.positions),  # fmt: skip
+        edm=config.edm,
     )
     torch.manual_seed(config.seed)
     model = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=0)

@@ -271,7 +271,7 @@ def test_agent_job_writes_report_video_and_agent(model_path: str, tmp_path: Path
 
 def test_dream_trained_policy_beats_random_in_the_real_twin(tmp_path: Path) -> None:
     """SAC trained only in the shipped reach-v3 dream (4000 dream steps, latent observations) earns more real
-    return than a random policy on the same four real layouts (measured 932 against 330, success 2 of 4 against 0)."""
+    return than a random policy on the same four real layouts (measured 1186 against 330, success 2 of 4 against 0)."""
     import gwm_gym
 
     if "reach-v3" not in gwm_gym.available_models():

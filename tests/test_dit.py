@@ -159,6 +159,21 @@ def test_index_dit_tells_tokens_apart() -> None:
     assert not torch.allclose(net(**permuted), net(**inputs)[:, perm], atol=1e-6)
 
 
+@pytest.mark.parametrize("stack_actions", [True, False])
+def test_stacked_actions_reach_the_tokens_without_the_action_attention(stack_actions: bool) -> None:
+    """With the action cross-attention cut, the output still depends on the actions exactly when they are
+    stacked on the tokens."""
+    cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, width=24, depth=2, heads=2, stack_actions=stack_actions)
+    net = randomized(DiT(cfg))
+    with torch.no_grad():
+        for block in net.blocks:
+            block.action_attn.proj.weight.zero_()
+            block.action_attn.proj.bias.zero_()
+    inputs = dit_inputs(cfg)
+    change = (net(**dict(inputs, actions=inputs["actions"] + 1)) - net(**inputs)).abs().max().item()
+    assert (change > 1e-3) if stack_actions else (change == 0)
+
+
 def test_gradients_reach_every_parameter_once_the_gates_open() -> None:
     """After two optimiser steps (adaLN-Zero opens the output layer, then the gates) every parameter learns."""
     cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, width=24, depth=2, heads=2)
@@ -256,13 +271,15 @@ def test_rollout_rejects_mismatched_actions() -> None:
                                torch.zeros(2, 1, D + 1))  # fmt: skip
 
 
-@pytest.mark.parametrize("stack_context", [True, False])
-def test_tiny_dit_learns_toy_latent_dynamics(stack_context: bool) -> None:
+@pytest.mark.parametrize("stacked", [True, False], ids=["stacked", "cross-attention-only"])
+def test_tiny_dit_learns_toy_latent_dynamics(stacked: bool) -> None:
     """A tiny DiT trained with the EDM loss predicts the toy dynamics with the 3-step Euler sampler, one step
     and in a 3-step autoregressive rollout, well below the error of copying the last frame, whether the
-    context reaches the target tokens stacked on them and by cross-attention or by cross-attention alone."""
+    context and actions reach the target tokens stacked on them and by cross-attention or by cross-attention
+    alone."""
     torch.manual_seed(0)
-    cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, width=32, depth=2, heads=2, stack_context=stack_context)
+    cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, width=32, depth=2, heads=2, stack_context=stacked,
+                    stack_actions=stacked)  # fmt: skip
     denoiser = Denoiser(DiT(cfg))
     edm = EDMConfig()
     opt = torch.optim.Adam(denoiser.parameters(), lr=3e-3)

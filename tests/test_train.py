@@ -15,7 +15,8 @@ from gwm_gym.train import train
 
 def test_train_resume_and_evaluate(tmp_path: Path, capsys) -> None:
     """Training writes a loadable checkpoint with its history; a rerun resumes (nothing retrained);
-    evaluation reports every method at every horizon and writes its plot and video."""
+    evaluation reports every method at every horizon and writes its plot and video; the checkpoint keeps the
+    run's diffusion settings."""
     config = tiny_config(tmp_path)
     model = train(config)
     meta = json.loads((tmp_path / "model" / "config.json").read_text())
@@ -39,4 +40,5 @@ def test_train_resume_and_evaluate(tmp_path: Path, capsys) -> None:
     assert copy[0] > 20  # the real frame t0 is a fair guess of t0 + 1
     assert (tmp_path / "model" / "eval" / "rollout.gif").stat().st_size > 1000
     assert "| gwm | psnr |" in capsys.readouterr().out
-    assert gwm_gym.load(tmp_path / "model").config.task == "reach-v3"
+    loaded = gwm_gym.load(tmp_path / "model")
+    assert loaded.config.task == "reach-v3" and loaded.config.edm == config.edm  # the run's noise and sampler

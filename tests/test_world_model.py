@@ -153,17 +153,18 @@ def test_rollout_steps_predict_and_shifts_the_window() -> None:
 
 
 def test_configs_without_the_context_options_load_as_the_older_architecture(tmp_path: Path) -> None:
-    """A checkpoint saved before ``delta_context`` and ``stack_context`` existed loads with both off and
-    predicts exactly as before."""
+    """A checkpoint saved before ``delta_context``, ``stack_context`` and ``stack_actions`` existed loads with
+    them off and predicts exactly as before."""
     model = tiny_model()
-    model.config = replace(model.config, delta_context=False, dit=replace(model.config.dit, stack_context=False))
+    dit = replace(model.config.dit, stack_context=False, stack_actions=False)
+    model.config = replace(model.config, delta_context=False, dit=dit)
     model.denoiser = Denoiser(DiT(model.config.dit), model.config.edm.sigma_data)
     model.save(tmp_path)
     meta = json.loads((tmp_path / CONFIG_FILE).read_text())
-    del meta["config"]["delta_context"], meta["config"]["dit"]["stack_context"]
+    del meta["config"]["delta_context"], meta["config"]["dit"]["stack_context"], meta["config"]["dit"]["stack_actions"]
     (tmp_path / CONFIG_FILE).write_text(json.dumps(meta))
     loaded = GaussianWorldModel.load(tmp_path)
-    assert not loaded.config.delta_context and not loaded.config.dit.stack_context
+    assert not (loaded.config.delta_context or loaded.config.dit.stack_context or loaded.config.dit.stack_actions)
     context, anchors = torch.randn(2, 2, M, C), torch.rand(2, M, 3)
     args = (context, torch.zeros(2, 2, 4), anchors)
     torch.testing.assert_close(loaded.predict(*args, torch.Generator().manual_seed(1)),

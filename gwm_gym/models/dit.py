@@ -47,6 +47,9 @@ class DiTConfig:
         stack_context: also concatenate every noisy target token with the same token of each context frame
             before the input projection (tokens are anchored, so token i covers the same place in every frame),
             as DIAMOND stacks its context frames as channels; the context tokens stay in the cross-attention.
+        stack_actions: also concatenate every noisy target token with the flattened action history before the
+            input projection, so each token's MLPs can mix its own content with the actions (the action tokens
+            stay in the cross-attention); the motion of a token is mostly its own response to the actions.
     """
 
     token_dim: int
@@ -62,6 +65,7 @@ class DiTConfig:
     positions: Literal["index", "xyz"] = "index"
     xyz_max_frequency: float = 100.0
     stack_context: bool = True
+    stack_actions: bool = True
 
     def __post_init__(self) -> None:
         if self.action_history is None:
@@ -196,7 +200,8 @@ class DiT(nn.Module):
         super().__init__()
         self.config = config
         W = config.width
-        self.token_in = nn.Linear(config.token_dim * (1 + config.context_frames * config.stack_context), W)
+        stacked = config.token_dim * (1 + config.context_frames * config.stack_context)
+        self.token_in = nn.Linear(stacked + config.action_history * config.action_dim * config.stack_actions, W)
         self.context_in = nn.Linear(config.token_dim, W)
         self.frame_embedding = nn.Parameter(torch.empty(config.context_frames, W))
         self.context_norm = nn.RMSNorm(W)
@@ -280,7 +285,10 @@ class DiT(nn.Module):
         ctx = self.context_norm(ctx.flatten(1, 2))  # [B, T M, W]
         act = self.action_norm(self.action_in(actions) + self.action_time_embedding)  # [B, A, W]
 
-        h = self.token_in(torch.cat([x, *context.unbind(1)], dim=-1) if self.config.stack_context else x)  # [B, M, W]
+        stacked = [x, *context.unbind(1)] if self.config.stack_context else [x]
+        if self.config.stack_actions:
+            stacked.append(actions.flatten(1)[:, None].expand(B, M, -1))
+        h = self.token_in(torch.cat(stacked, dim=-1))  # [B, M, W]
         for block in self.blocks:
             h = block(h, noise, ctx, act, rope_x, rope_c)
         shift, scale = self.out_modulation(F.silu(noise))[:, None].chunk(2, dim=-1)  # [B, 1, W] each

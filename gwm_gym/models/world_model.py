@@ -81,7 +81,7 @@ class WorldModelConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WorldModelConfig:
         """Inverse of :meth:`to_dict` (nested configs rebuilt, tuples restored). Configs written before
-        ``delta_context`` and the DiT's ``stack_context`` existed lack them and mean both off."""
+        ``delta_context`` and the DiT's ``stack_context`` and ``stack_actions`` existed lack them and mean off."""
         scenes = dict(d["scenes"])
         recon = dict(scenes["reconstruct"])
         recon["workspace"] = Workspace(**{k: tuple(v) for k, v in recon["workspace"].items()})
@@ -92,7 +92,7 @@ class WorldModelConfig:
             protocol=d["protocol"],
             scenes=SceneConfig(**scenes),
             vae=GaussianVAEConfig(**d["vae"]),
-            dit=DiTConfig(**{"stack_context": False, **d["dit"]}),
+            dit=DiTConfig(**{"stack_context": False, "stack_actions": False, **d["dit"]}),
             edm=EDMConfig(**d["edm"]),
             reward=RewardHeadConfig(**d["reward"]),
             residual=d["residual"],
