@@ -23,7 +23,7 @@ import torch
 from tqdm.auto import tqdm
 
 from gwm_gym.data import open_dataset
-from gwm_gym.data.scenes import EpisodeScenes, build_task_scenes
+from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import side_by_side
 from gwm_gym.metrics import psnr, ssim
@@ -87,10 +87,15 @@ def evaluate(config: EvaluateConfig) -> dict:
     chamfer, reward_pred, reward_true, success_hit = [], [], [], []
     gif_frames = None
     jobs = [(e, t0) for e in held_out for t0 in config.starts if t0 + H <= e.action.shape[0]]
+    encoded: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # episode index -> (normalised latents, anchors)
     for episode, t0 in tqdm(jobs, desc=f"evaluate {task}", disable=not config.progress):
         real = episode.rgb[t0 : t0 + H + 1, 0].float() / 255  # [H+1, h, w, 3] policy camera
         real_depth = episode.depth[t0 : t0 + H + 1, 0]
-        latents, anchors = _encode_episode(model, episode, t0 + H)
+        if episode.index not in encoded:  # every start of an episode shares one encoding of all its frames
+            anchors = model.episode_anchors(episode.foreground)
+            latents = model.normalizer.normalize(model.encode_frames(episode.foreground, anchors))
+            encoded[episode.index] = latents, anchors
+        latents, anchors = encoded[episode.index]
         T, A = model.config.dit.context_frames, model.config.dit.action_history
         index = torch.arange(t0 - T + 1, t0 + 1).clamp(min=0)
         context = latents[index][None]
@@ -196,12 +201,6 @@ def model_card(meta: dict, result: dict) -> str:
         "",
     ]
     return "\n".join(lines)
-
-
-def _encode_episode(model: GaussianWorldModel, episode: EpisodeScenes, last: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Normalised latents of frames 0..last with the episode's frame-0 anchors."""
-    anchors = model.vae.anchors(Gaussians.unpack(episode.foreground[:1]))[0]
-    return model.normalizer.normalize(model.encode_frames(episode.foreground[: last + 1], anchors)), anchors
 
 
 def _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config, rollouts) -> dict:

@@ -144,7 +144,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     state = _load_state(out)
     if state is not None:
         model.load_state_dict(state["model"], strict=False)
-    anchors = {e.index: _episode_anchors(model, e) for e in split.train + split.val}
+    anchors = {e.index: model.episode_anchors(e.foreground) for e in split.train + split.val}
 
     history: dict[str, Any] = state["history"] if state else {}
     stages: list[tuple[str, StageConfig, Callable]] = [
@@ -173,11 +173,6 @@ def train(config: TrainConfig) -> GaussianWorldModel:
 
 
 # ------------------------------------------------------------------------------------------- helpers
-
-
-def _episode_anchors(model: GaussianWorldModel, episode: EpisodeScenes) -> Tensor:
-    """``[M, 3]`` FPS anchors of the episode's first frame (fixed for the whole episode)."""
-    return model.vae.anchors(Gaussians.unpack(episode.foreground[:1]))[0]
 
 
 def _schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:

@@ -145,6 +145,11 @@ class GaussianWorldModel(nn.Module):
         encoding = self.vae.encode(foreground, anchors=anchors)
         return self.normalizer.normalize(encoding.mean), encoding.anchors
 
+    def episode_anchors(self, foreground: Tensor) -> Tensor:
+        """``[M, 3]`` FPS anchors of the first of an episode's packed foregrounds ``[F, N, 14]``, used for every
+        frame of the episode (see :meth:`encode_frames`)."""
+        return self.vae.anchors(Gaussians.unpack(foreground[:1]))[0]
+
     @torch.no_grad()
     def encode_frames(self, foreground: Tensor, anchors: Tensor, chunk: int = 64) -> Tensor:
         """Raw (unnormalised) posterior means ``[F, M, C]`` of one episode's packed foregrounds ``[F, N, 14]``,
