@@ -85,11 +85,11 @@ if __name__ == "__main__":
             for name in ("means", "scales", "quats", "opacities", "colors"):
                 getattr(gaussians, name).requires_grad_(True)
 
-            def forward(render=rasterize) -> None:
+            def forward(render=rasterize, gaussians=gaussians, camera=camera) -> None:
                 with torch.no_grad():
                     render(gaussians, camera, config=config)
 
-            def forward_backward(render=rasterize) -> None:
+            def forward_backward(render=rasterize, gaussians=gaussians, camera=camera) -> None:
                 out = render(gaussians, camera, config=config)
                 (out.rgb.square().mean() + out.alpha.mean()).backward()
 

@@ -52,7 +52,8 @@ def default_model() -> GaussianWorldModel:
 
 def scene(batch: int, n: int) -> Gaussians:
     gen = torch.Generator().manual_seed(0)
-    return Gaussians(torch.rand(batch, n, 3, generator=gen) * torch.tensor([1.0, 0.8, 0.6]) + torch.tensor([-0.5, 0.2, 0.0]),
+    means = torch.rand(batch, n, 3, generator=gen) * torch.tensor([1.0, 0.8, 0.6]) + torch.tensor([-0.5, 0.2, 0.0])
+    return Gaussians(means,
                      torch.full((batch, n, 3), 0.006), torch.tensor([1.0, 0, 0, 0]).expand(batch, n, 4),
                      torch.full((batch, n), 0.9), torch.rand(batch, n, 3, generator=gen))  # fmt: skip
 
@@ -102,7 +103,7 @@ def main(args: Args) -> None:
                 context, history, anchors = torch.randn(b, T, M, C), torch.randn(b, A, 4), torch.rand(b, M, 3)
 
                 @torch.no_grad()
-                def dream_step() -> None:
+                def dream_step(context=context, history=history, anchors=anchors, b=b, obs=obs) -> None:
                     nxt = model.predict(context, history, anchors, gen)
                     model.reward(torch.stack([context[:, -1], nxt], 1), history[:, -1:], torch.zeros(b, 1), anchors)
                     if obs == "rgb":

@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import tyro
 
+from gwm_gym.agents.train import AgentArgs
 from gwm_gym.data import CollectConfig
 from gwm_gym.demo import DemoArgs
-from gwm_gym.agents.train import AgentArgs
 from gwm_gym.evaluate import EvaluateConfig
 from gwm_gym.train import TrainConfig
 
@@ -57,7 +57,8 @@ def train(args: TrainConfig) -> None:
 
 def evaluate(args: EvaluateConfig) -> None:
     """Open-loop rollouts of a trained model on its held-out episodes, with baselines, a plot and a video."""
-    from gwm_gym.evaluate import evaluate as run_evaluate, format_table
+    from gwm_gym.evaluate import evaluate as run_evaluate
+    from gwm_gym.evaluate import format_table
 
     result = run_evaluate(args)
     print(format_table(result))

@@ -256,7 +256,7 @@ def _bin(
         ``splat_ids [L_total]`` flat indices into I * N, grouped by tile and depth-sorted inside each tile;
         ``tile_start [I * K]`` and ``tile_count [I * K]`` locating each tile's run in ``splat_ids``.
     """
-    I, N = z.shape
+    I, N = z.shape  # noqa: E741 - I counts images (B x C), the module's dimension name
     ts = config.tile_size
     tiles_x, tiles_y = -(-width // ts), -(-height // ts)
     # alpha >= alpha_min needs d^T Sigma^-1 d <= 2 ln(opacity / alpha_min): an ellipse, boxed per axis.
@@ -298,7 +298,7 @@ def _rasterize_tiles(gaussians: Gaussians, camera: Camera, config: RenderConfig)
     """Tiled front-to-back compositing in depth chunks; returns premultiplied rgb, sum(w z) and alpha."""
     B, N, C = gaussians.batch_size, gaussians.num_splats, len(camera)
     H, W, ts = camera.height, camera.width, config.tile_size
-    I, tiles_x, tiles_y, P = B * C, -(-W // ts), -(-H // ts), ts * ts
+    I, tiles_x, tiles_y, P = B * C, -(-W // ts), -(-H // ts), ts * ts  # noqa: E741 - I counts images (B x C)
     K = tiles_x * tiles_y
     dev, dtype = gaussians.device, gaussians.dtype
 

@@ -62,7 +62,8 @@ def test_select_cat_dict_and_dtype() -> None:
 @pytest.mark.parametrize(
     ("make", "message"),
     [
-        (lambda: Camera(torch.eye(3)[None], torch.eye(4)[None].repeat(2, 1, 1), 8, 8), "K has 1 cameras but world_to_cam has 2"),
+        (lambda: Camera(torch.eye(3)[None], torch.eye(4)[None].repeat(2, 1, 1), 8, 8),
+         "K has 1 cameras but world_to_cam has 2"),
         (lambda: Camera(torch.eye(3)[None], torch.eye(4)[None], 0, 8), "image size"),
         (lambda: Camera.cat([]), "at least one"),
         (lambda: Camera.cat([Camera.look_at([1, 0, 0], [0, 0, 0], 45, 8, 8),

@@ -19,6 +19,8 @@ def test_notebook_executes(path: Path, tmp_path: Path) -> None:
     if "reach-v3" not in gwm_gym.available_models():
         pytest.fail("the quickstart needs the shipped reach-v3 model in gwm_gym/checkpoints")
     notebook = nbformat.read(path, as_version=4)
-    NotebookClient(notebook, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
-    errors = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs if o.output_type == "error"]
+    resources = {"metadata": {"path": str(tmp_path)}}
+    NotebookClient(notebook, timeout=600, kernel_name="python3", resources=resources).execute()
+    code = [cell for cell in notebook.cells if cell.cell_type == "code"]
+    errors = [o for cell in code for o in cell.outputs if o.output_type == "error"]
     assert not errors

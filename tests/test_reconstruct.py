@@ -67,7 +67,8 @@ def test_config_errors() -> None:
     """Invalid workspace boxes and reconstructor settings are refused."""
     with pytest.raises(ValueError, match="low < high"):
         Workspace(low=(0, 0, 1), high=(1, 1, 0))
-    for kwargs, message in [({"scale_px": 0}, "scale_px"), ({"opacity": 1.0}, "opacity"), ({"num_gaussians": 0}, "num")]:
+    bad = [({"scale_px": 0}, "scale_px"), ({"opacity": 1.0}, "opacity"), ({"num_gaussians": 0}, "num")]
+    for kwargs, message in bad:
         with pytest.raises(ValueError, match=message):
             ReconstructConfig(**kwargs)
 

@@ -64,7 +64,7 @@ def with_awkward_splats(g: Gaussians, camera: Camera) -> Gaussians:
 def assert_outputs_close(a: RenderOutput, b: RenderOutput, **tol: float) -> None:
     """assert_close on rgb, depth and alpha, naming the field that differs."""
     for name in ("rgb", "depth", "alpha"):
-        torch.testing.assert_close(getattr(a, name), getattr(b, name), msg=lambda m: f"{name}: {m}", **tol)
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), msg=lambda m, name=name: f"{name}: {m}", **tol)
 
 
 def loss_and_grads(render, g: Gaussians, camera: Camera, config: RenderConfig) -> tuple[RenderOutput, list[Tensor]]:
@@ -93,7 +93,7 @@ def test_tiled_matches_reference(seed: int, B: int, C: int, width: int, height: 
     assert_outputs_close(out, ref, rtol=1e-9, atol=1e-11)
     for name, grad, ref_grad in zip(FIELDS, grads, ref_grads):
         assert ref_grad.abs().max() > 0, f"{name} has no gradient to compare"
-        torch.testing.assert_close(grad, ref_grad, rtol=1e-7, atol=1e-9, msg=lambda m: f"d/d{name}: {m}")
+        torch.testing.assert_close(grad, ref_grad, rtol=1e-7, atol=1e-9, msg=lambda m, name=name: f"d/d{name}: {m}")
 
 
 def test_float32_close_to_float64() -> None:

@@ -105,7 +105,7 @@ class RGBDRenderer:
 
     def __init__(self, model: mujoco.MjModel, width: int, height: int, supersample: int, hidden_site_group: int):
         if supersample < 1 or supersample % 2 == 0:
-            raise ValueError(f"supersample must be odd and >= 1 so a sample sits at the pixel centre, got {supersample}")
+            raise ValueError(f"supersample must be odd and >= 1 (a sample at the pixel centre), got {supersample}")
         self.model = model
         self.width = width
         self.height = height

@@ -6,8 +6,9 @@ Noise levels ``sigma`` are standard deviations in the units of the (normalised) 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
 import torch
 from torch import Tensor, nn

@@ -6,8 +6,8 @@ Dimensions: B scenes, N Gaussians per scene. Packed layout (last axis, 14 channe
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Sequence
 
 import torch
 from torch import Tensor
