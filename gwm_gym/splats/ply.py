@@ -10,13 +10,13 @@ coefficients ``f_rest_*`` are written as zeros and ignored on load.
 from __future__ import annotations
 
 import os
-import uuid
 from pathlib import Path
 
 import numpy as np
 import torch
 from plyfile import PlyData, PlyElement, PlyParseError
 
+from gwm_gym.atomic import write_atomic
 from gwm_gym.splats.gaussians import Gaussians
 
 SH_C0 = 0.28209479177387814
@@ -28,7 +28,7 @@ PLY_PROPERTIES: tuple[str, ...] = (
     "opacity",
     *(f"scale_{i}" for i in range(3)),
     *(f"rot_{i}" for i in range(4)),
-)  # fmt: skip
+)
 # Properties load_ply needs; normals and f_rest_* may be absent (files with SH degree 0 omit them).
 REQUIRED_PROPERTIES: tuple[str, ...] = tuple(
     name for name in PLY_PROPERTIES if not name.startswith(("nx", "ny", "nz", "f_rest_"))
@@ -38,7 +38,7 @@ _OPACITY_EPS = 1e-6
 
 
 def save_ply(path: str | os.PathLike, g: Gaussians, index: int | None = None) -> Path:
-    """Write one scene to ``path`` atomically (a temporary file in the same folder, then ``os.replace``).
+    """Write one scene to ``path`` atomically (see :func:`gwm_gym.atomic.write_atomic`).
 
     Args:
         path: destination file; its folder must exist. An existing file is replaced.
@@ -81,16 +81,7 @@ def save_ply(path: str | os.PathLike, g: Gaussians, index: int | None = None) ->
         vertices[name] = column.numpy()
     ply = PlyData([PlyElement.describe(vertices, "vertex")], text=False, byte_order="<")
 
-    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
-    try:
-        with open(temporary, "xb") as stream:
-            ply.write(stream)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
-    return path
+    return write_atomic(path, ply.write)
 
 
 def load_ply(path: str | os.PathLike) -> Gaussians:
