@@ -28,7 +28,9 @@ def load(name_or_path: str | os.PathLike, device: str = "cpu") -> GaussianWorldM
 
     Raises:
         FileNotFoundError: neither a checkpoint directory nor a shipped name; the message lists the names.
-        ValueError: the checkpoint is corrupt or of another format version.
+        ValueError: the checkpoint is corrupt, of another format version, has a malformed config field or
+            NaN or inf weights, or its weights do not match the ``weights_sha256`` of its config; the message
+            names the field or tensors (see :meth:`~gwm_gym.models.world_model.GaussianWorldModel.load`).
     """
     from gwm_gym.models.world_model import GaussianWorldModel
 

@@ -3,19 +3,30 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+import math
+import shutil
+from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
 import gwm_gym
+from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.camera import Camera
+from gwm_gym.data.collection import ProtocolConfig
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser
 from gwm_gym.models.vae import GaussianVAEConfig
-from gwm_gym.models.world_model import CONFIG_FILE, WEIGHTS_FILE, GaussianWorldModel, WorldModelConfig
+from gwm_gym.models.world_model import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    GaussianWorldModel,
+    WorldModelConfig,
+    state_dict_sha256,
+)
 from gwm_gym.splats import Gaussians
 
 M, C, N = 8, 4, 64
@@ -25,7 +36,7 @@ def tiny_model(bank: int = 3) -> GaussianWorldModel:
     torch.manual_seed(0)
     config = WorldModelConfig(
         task="reach-v3",
-        protocol={"width": 16, "height": 12},
+        protocol=asdict(ProtocolConfig(width=16, height=12)),
         vae=GaussianVAEConfig(num_tokens=M, gaussians_per_token=4, latent_dim=C, width=32, heads=2,
                               encoder_layers=1, decoder_layers=1),
         dit=DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz"),
@@ -74,7 +85,7 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
         assert torch.equal(loaded.state_dict()[key], value), key
     latents, _ = model.encode(scene())
     torch.testing.assert_close(loaded.render(loaded.decode(latents)).rgb, model.render(model.decode(latents)).rgb)
-    assert not list((tmp_path / "ckpt").glob("*.tmp"))
+    assert not list((tmp_path / "ckpt").glob(f"*{TEMP_SUFFIX}"))
 
 
 def test_load_errors(tmp_path: Path) -> None:
@@ -169,3 +180,142 @@ def test_configs_without_the_context_options_load_as_the_older_architecture(tmp_
     args = (context, torch.zeros(2, 2, 4), anchors)
     torch.testing.assert_close(loaded.predict(*args, torch.Generator().manual_seed(1)),
                                model.eval().predict(*args, torch.Generator().manual_seed(1)))  # fmt: skip
+
+
+def copy_checkpoint(source: Path, tmp_path: Path) -> tuple[Path, dict[str, Any]]:
+    """A private copy of a checkpoint directory (to alter) and its config.json."""
+    path = Path(shutil.copytree(source, tmp_path / "ckpt"))
+    return path, json.loads((path / CONFIG_FILE).read_text())
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_nonfinite_weights_are_refused_naming_the_tensors(tiny_model_path: Path, tmp_path: Path, value: float) -> None:
+    """A checkpoint whose weights hold NaN or inf (here in two tensors) is refused, naming exactly those."""
+    path, _ = copy_checkpoint(tiny_model_path, tmp_path)
+    model = GaussianWorldModel.load(path)
+    name = next(k for k, _ in model.named_parameters() if k.startswith("vae."))
+    with torch.no_grad():
+        model.get_parameter(name).view(-1)[0] = value
+        model.bank_latents.view(-1)[-1] = value
+    model.save(path)  # with its own (matching) hash: the values alone are the problem
+    with pytest.raises(ValueError, match=rf"holds NaN or inf values in \['bank_latents', '{name}'\]$"):
+        GaussianWorldModel.load(path)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        pytest.param(lambda p: p.pop("supersample"), r" has missing keys \['supersample'\] and unknown keys \[\]",
+                     id="missing"),
+        pytest.param(lambda p: p.update(fps=30), r" has missing keys \[\] and unknown keys \['fps'\]", id="unknown"),
+        pytest.param(lambda p: p.update(width="64"), r"\.width must be int, got '64'", id="mistyped"),
+        pytest.param(lambda p: p.update(cameras="corner"), r"\.cameras must be a list, got 'corner'", id="not-a-list"),
+        pytest.param(lambda p: p.update(supersample=2), r": supersample must be odd", id="invalid"),
+    ],
+)
+def test_malformed_protocols_are_refused_naming_the_keys(
+    tiny_model_path: Path, tmp_path: Path, edit: Any, message: str
+) -> None:
+    """A protocol with a missing, unknown, mistyped or invalid setting is refused on load, not in gym.make."""
+    path, meta = copy_checkpoint(tiny_model_path, tmp_path)
+    edit(meta["config"]["protocol"])
+    (path / CONFIG_FILE).write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=rf"config.json is malformed: config\.protocol{message}"):
+        GaussianWorldModel.load(path)
+
+
+def set_path(meta: dict[str, Any], dotted: str, value: Any) -> None:
+    """Set (or with ``...`` delete) the entry at a dotted path of a config.json."""
+    *parents, key = dotted.split(".")
+    for name in parents:
+        meta = meta[name]
+    if value is ...:
+        del meta[key]
+    else:
+        meta[key] = value
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("config", [], r"config must be a JSON object, got \[\]"),
+        ("config.vae", 5, r"config.vae must be a JSON object, got 5"),
+        ("config.scenes", None, r"config.scenes must be a JSON object, got None"),
+        ("config.dit.width", "big", r"config.dit.width must be int, got 'big'"),
+        ("config.dit.width", 128.0, r"config.dit.width must be int, got 128.0"),
+        ("config.dit.positions", "polar", r"config.dit.positions must be one of \['index', 'xyz'\], got 'polar'"),
+        ("config.dit.heads", 5, r"config.dit: width 24 must be a multiple of heads 5"),
+        ("config.residual", "yes", r"config.residual must be bool, got 'yes'"),
+        ("config.task", 3, r"config.task must be str, got 3"),
+        ("config.edm.num_steps", True, r"config.edm.num_steps must be int, got True"),
+        ("config.edm.sigma_data", math.nan, r"config.edm.sigma_data must be a finite number, got nan"),
+        ("config.scenes.reconstruct.workspace", [0, 1], r"config.scenes.reconstruct.workspace must be a JSON object"),
+        ("config.scenes.reconstruct.workspace.low", [0, 0], r"workspace.low must be a list of 3 items, got \[0, 0\]"),
+        ("config.scenes.reconstruct.num_gaussians", "all", r"reconstruct.num_gaussians must be int, got 'all'"),
+        ("config.scenes.render.backend", None, r"config.scenes.render.backend must be str, got None"),
+        ("config.vae.depth", 3, r"config.vae has missing keys \[\] and unknown keys \['depth'\]"),
+        ("config.vae.width", ..., r"config.vae has missing keys \['width'\] and unknown keys \[\]"),
+        ("config.edm", ..., r"config has missing keys \['edm'\] and unknown keys \[\]"),
+        ("image_size", [64], r"image_size must be a list of 2 items, got \[64\]"),
+        ("bank_size", 4.5, r"bank_size must be int, got 4.5"),
+        ("bank_size", -1, r"need image_size >= 1 and bank_size >= 0"),
+        ("weights_sha256", 7, r"weights_sha256 must be str, got 7"),
+    ],
+)
+def test_malformed_config_fields_are_refused_naming_the_field(
+    tiny_model_path: Path, tmp_path: Path, field: str, value: Any, message: str
+) -> None:
+    """Every kind of malformed config.json field (wrong type, invalid value, unknown or missing key) gives a
+    ValueError naming the file and the field's path."""
+    path, meta = copy_checkpoint(tiny_model_path, tmp_path)
+    set_path(meta, field, value)
+    (path / CONFIG_FILE).write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=rf"config.json is malformed: .*{message}"):
+        GaussianWorldModel.load(path)
+
+
+def test_changed_weights_are_refused_by_their_hash(tiny_model_path: Path, tmp_path: Path) -> None:
+    """Weights rewritten behind the config's back (one value changed, names and shapes intact) are refused."""
+    path, meta = copy_checkpoint(tiny_model_path, tmp_path)
+    tensors = {k: v.clone() for k, v in load_file(path / WEIGHTS_FILE).items()}
+    name = next(k for k in tensors if k.startswith("reward_head."))
+    tensors[name].view(-1)[0] += 1e-3
+    save_file(tensors, path / WEIGHTS_FILE)
+    with pytest.raises(ValueError, match=r"does not match its config \(changed or corrupted\).*"
+                                         rf"records weights_sha256 {meta['weights_sha256']}"):
+        GaussianWorldModel.load(path)
+
+
+def test_config_without_a_hash_still_loads(tiny_model_path: Path, tmp_path: Path) -> None:
+    """A checkpoint written before weights_sha256 existed loads, and its hash is computed from its weights."""
+    path, meta = copy_checkpoint(tiny_model_path, tmp_path)
+    recorded = meta.pop("weights_sha256")
+    (path / CONFIG_FILE).write_text(json.dumps(meta))
+    assert GaussianWorldModel.load(path).weights_sha256 == recorded
+
+
+def test_weights_sha256_follows_the_weights(tmp_path: Path) -> None:
+    """The hash is the same for a model, its checkpoint and the reloaded model, is the canonical hash of the
+    weights, and changes when a weight changes in place or the model is replaced by another."""
+    model = tiny_model()
+    fresh = model.weights_sha256
+    assert fresh == state_dict_sha256(model.state_dict())
+    model.save(tmp_path)
+    meta = json.loads((tmp_path / CONFIG_FILE).read_text())
+    loaded = GaussianWorldModel.load(tmp_path)
+    assert meta["weights_sha256"] == loaded.weights_sha256 == model.weights_sha256 == fresh
+    assert state_dict_sha256(load_file(tmp_path / WEIGHTS_FILE)) == fresh
+    loaded.normalizer.mean.add_(1.0)
+    assert loaded.weights_sha256 == state_dict_sha256(loaded.state_dict()) != fresh
+    other = tiny_model()
+    other.bank_rewards.fill_(1.0)
+    assert other.weights_sha256 != fresh
+
+
+@pytest.mark.parametrize("name", ["reach-v3", "button-press-topdown-v3"])
+def test_shipped_models_load_with_their_recorded_hash(name: str) -> None:
+    """Each shipped checkpoint records weights_sha256, and its weights match it."""
+    meta = json.loads((gwm_gym.CHECKPOINTS / name / CONFIG_FILE).read_text())
+    model = gwm_gym.load(name)
+    assert len(meta["weights_sha256"]) == 64
+    assert model.weights_sha256 == meta["weights_sha256"] == state_dict_sha256(model.state_dict())

@@ -5,23 +5,32 @@ D action dimension, K start contexts in the bank, V cameras, H x W pixels.
 
 Latents outside this module's :meth:`GaussianWorldModel.encode` / :meth:`decode` pair are always the
 normalised ones the dynamics works in.
+
+A checkpoint's ``config.json`` records ``weights_sha256``, the hash of its weights in a canonical form (see
+:func:`state_dict_sha256`); loading refuses weights that do not match it, NaN or inf weights, and malformed configs.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
-import tempfile
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+import typing
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
+from types import NoneType, UnionType
 from typing import Any
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as safetensors_bytes
 from torch import Tensor, nn
 
 from gwm_gym import __version__
+from gwm_gym.atomic import write_bytes_atomic, write_text_atomic
 from gwm_gym.camera import Camera
 from gwm_gym.data.scenes import SceneConfig
 from gwm_gym.models.dit import DiT, DiTConfig
@@ -29,13 +38,16 @@ from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import autoregressive_rollout
 from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig
-from gwm_gym.reconstruct import ReconstructConfig, Workspace
-from gwm_gym.render import RenderConfig, RenderOutput, rasterize
+from gwm_gym.render import RenderOutput, rasterize
 from gwm_gym.splats import Gaussians
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
+LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.stack_context": False,
+                                   "config.dit.stack_actions": False}
+"""What a config field lacking from a checkpoint written before the field existed means, by its path in
+``config.json``; every other field must be present (a field added later gets its entry here)."""
 
 
 @dataclass(frozen=True)
@@ -79,25 +91,21 @@ class WorldModelConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> WorldModelConfig:
-        """Inverse of :meth:`to_dict` (nested configs rebuilt, tuples restored). Configs written before
-        ``delta_context`` and the DiT's ``stack_context`` and ``stack_actions`` existed lack them and mean off."""
-        scenes = dict(d["scenes"])
-        recon = dict(scenes["reconstruct"])
-        recon["workspace"] = Workspace(**{k: tuple(v) for k, v in recon["workspace"].items()})
-        scenes["reconstruct"] = ReconstructConfig(**recon)
-        scenes["render"] = RenderConfig(**scenes["render"])
-        return cls(
-            task=d["task"],
-            protocol=d["protocol"],
-            scenes=SceneConfig(**scenes),
-            vae=GaussianVAEConfig(**d["vae"]),
-            dit=DiTConfig(**{"stack_context": False, "stack_actions": False, **d["dit"]}),
-            edm=EDMConfig(**d["edm"]),
-            reward=RewardHeadConfig(**d["reward"]),
-            residual=d["residual"],
-            delta_context=d.get("delta_context", False),
-        )
+    def from_dict(cls, d: Any) -> WorldModelConfig:
+        """Inverse of :meth:`to_dict`: nested configs rebuilt, tuples restored, every field checked against its
+        annotated type and its config's own validation, and ``protocol`` against ``gwm_gym.data.ProtocolConfig``.
+        Configs written before ``delta_context`` and the DiT's ``stack_context`` and ``stack_actions`` existed
+        lack them and mean off (:data:`LEGACY_DEFAULTS`).
+
+        Raises:
+            ValueError: a field is missing, unknown, of the wrong type or out of range; the message names it
+                by its path (``config.dit.width``).
+        """
+        # The capture stack this imports (about a second, once) is loaded by the envs that read the protocol anyway.
+        from gwm_gym.data.collection import ProtocolConfig
+
+        config = _from_json(cls, d, "config")
+        return replace(config, protocol=asdict(_from_json(ProtocolConfig, config.protocol, "config.protocol")))
 
 
 class GaussianWorldModel(nn.Module):
@@ -131,6 +139,24 @@ class GaussianWorldModel(nn.Module):
         self.register_buffer("bank_rewards", torch.zeros(bank_size))
         width, height = camera.width, camera.height
         self.register_buffer("bank_rgb", torch.zeros(bank_size, height, width, 3, dtype=torch.uint8))  # policy view
+        self._sha256_cache: tuple[tuple, str] | None = None  # (tensor fingerprint, hash), see weights_sha256
+
+    @property
+    def weights_sha256(self) -> str:
+        """SHA-256 of the current weights (:func:`state_dict_sha256`); equal hashes mean the same checkpoint.
+
+        The hash known from :meth:`load` or :meth:`save` is reused while no tensor has been replaced, moved or
+        changed in place (torch's version counters; a write through ``Tensor.data`` bypasses them).
+        """
+        fingerprint = self._fingerprint()
+        if self._sha256_cache is None or self._sha256_cache[0] != fingerprint:
+            self._sha256_cache = (fingerprint, state_dict_sha256(self.state_dict()))
+        return self._sha256_cache[1]
+
+    def _fingerprint(self) -> tuple:
+        """Identity and version of every tensor: it changes when one is replaced, moved or written in place."""
+        return tuple((name, id(t), t.data_ptr(), t._version, t.dtype, t.device)
+                     for name, t in self.state_dict(keep_vars=True).items())
 
     @property
     def camera(self) -> Camera:
@@ -155,7 +181,7 @@ class GaussianWorldModel(nn.Module):
         """Raw (unnormalised) posterior means ``[F, M, C]`` of one episode's packed foregrounds ``[F, N, 14]``,
         all encoded with the episode's ``anchors [M, 3]``, ``chunk`` frames at a time."""
         return torch.cat([self.vae.encode(Gaussians.unpack(part), anchors=anchors.expand(len(part), -1, -1)).mean
-                          for part in foreground.split(chunk)])  # fmt: skip
+                          for part in foreground.split(chunk)])
 
     def decode(self, latents: Tensor) -> Gaussians:
         """Normalised latents ``[B, M, C]`` -> foreground Gaussians."""
@@ -187,28 +213,39 @@ class GaussianWorldModel(nn.Module):
         """Sample the next frame's latents ``[B, M, C]`` from ``context [B, T, M, C]`` and ``history [B, A, D]``."""
         cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
         sampled = sample(self.denoiser, tuple(context[:, 0].shape), self.config.edm, generator, device=context.device,
-                         dtype=context.dtype, context=self.dynamics_context(context), actions=history, **cond)  # fmt: skip
+                         dtype=context.dtype, context=self.dynamics_context(context), actions=history, **cond)
         return self.to_frame(sampled, context[:, -1])
 
     def rollout(
         self, context: Tensor, actions: Tensor, past_actions: Tensor, anchors: Tensor, generator: torch.Generator
-    ) -> Tensor:  # fmt: skip
+    ) -> Tensor:
         """Open-loop ``[B, H, M, C]`` from ``context [B, T, M, C]``, future ``actions [B, H, D]`` and
-        ``past_actions [B, A - 1, D]``: :meth:`predict` stepped by :func:`~gwm_gym.models.rollout.autoregressive_rollout`."""
+        ``past_actions [B, A - 1, D]``: :meth:`predict` stepped by
+        :func:`~gwm_gym.models.rollout.autoregressive_rollout`."""
         return autoregressive_rollout(lambda window, history: self.predict(window, history, anchors, generator),
-                                      context, actions, past_actions)  # fmt: skip
+                                      context, actions, past_actions)
 
     def reward(
         self, latents: Tensor, actions: Tensor, previous_reward: Tensor, anchors: Tensor,
         state: tuple[Tensor, Tensor] | None = None,
-    ) -> RewardOutput:  # fmt: skip
+    ) -> RewardOutput:
         """Reward and success of transitions; see :meth:`gwm_gym.models.reward.RewardHead.forward`."""
         return self.reward_head(latents, actions, previous_reward, anchors, state)
 
     def save(self, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
-        """Write ``path/model.safetensors`` and ``path/config.json`` atomically (each via a temporary file)."""
+        """Write ``path/model.safetensors`` and ``path/config.json`` atomically, the config recording the
+        weights' :attr:`weights_sha256`.
+
+        Args:
+            path: the checkpoint directory (created if needed).
+            extra: further JSON-ready entries of ``config.json`` (dataclasses and paths are converted).
+
+        Returns:
+            ``path`` as a Path.
+        """
         path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        sha256 = state_dict_sha256(tensors)
         meta = {
             "format_version": FORMAT_VERSION,
             "package_version": __version__,
@@ -216,20 +253,26 @@ class GaussianWorldModel(nn.Module):
             "image_size": list(self.image_size),
             "bank_size": int(self.bank_latents.shape[0]),
             **(extra or {}),
+            "weights_sha256": sha256,
         }
-        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        _atomic(path / WEIGHTS_FILE, lambda tmp: save_file(tensors, tmp, metadata={"format_version": str(FORMAT_VERSION)}))
-        _atomic(path / CONFIG_FILE, lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=1, default=_jsonable)))
+        weights = safetensors_bytes(tensors, metadata={"format_version": str(FORMAT_VERSION)})
+        write_bytes_atomic(path / WEIGHTS_FILE, weights)
+        write_text_atomic(path / CONFIG_FILE, json.dumps(meta, indent=1, default=_jsonable))
+        self._sha256_cache = (self._fingerprint(), sha256)
         return path
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> GaussianWorldModel:
         """Rebuild a model from a checkpoint directory written by :meth:`save`.
 
+        Checkpoints written before ``weights_sha256`` was recorded load without the hash check.
+
         Raises:
             FileNotFoundError: the directory or one of its two files is missing.
-            ValueError: the config is corrupt or of another format version, the weights file is corrupt, or
-                tensors are missing, unexpected or of the wrong shape (the message names them).
+            ValueError: the config is corrupt, of another format version or has a malformed field (named by its
+                path); the weights file is corrupt, has tensors missing, unexpected or of the wrong shape, or NaN
+                or inf values (the message names the tensors), or does not match the ``weights_sha256`` of its
+                config (changed or corrupted).
         """
         path = Path(path)
         for name in (CONFIG_FILE, WEIGHTS_FILE):
@@ -246,14 +289,21 @@ class GaussianWorldModel(nn.Module):
                 f"this gwm_gym ({__version__}) reads version {FORMAT_VERSION}"
             )
         try:
+            config = WorldModelConfig.from_dict(meta.get("config"))
+            width, height = _check(tuple[int, int], meta.get("image_size"), "image_size")
+            bank_size = _check(int, meta.get("bank_size"), "bank_size")
+            recorded_sha256 = _check(str | None, meta.get("weights_sha256"), "weights_sha256")
+            if min(width, height) < 1 or bank_size < 0:
+                raise ValueError(f"need image_size >= 1 and bank_size >= 0, got {[width, height]}, {bank_size}")
+        except ValueError as exc:
+            raise ValueError(f"{path / CONFIG_FILE} is malformed: {exc}") from exc
+        try:
             tensors = load_file(path / WEIGHTS_FILE)
         except (SafetensorError, OSError, ValueError) as exc:
             raise ValueError(f"{path / WEIGHTS_FILE} is corrupt: {exc}") from exc
         try:
-            config = WorldModelConfig.from_dict(meta["config"])
-            width, height = meta["image_size"]
             camera = Camera(tensors["camera_K"], tensors["camera_world_to_cam"], width, height)
-            model = cls(config, camera, tensors["background"], bank_size=int(meta["bank_size"]))
+            model = cls(config, camera, tensors["background"], bank_size=bank_size)
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{path} has an unusable config or misses core tensors: {exc!r}") from exc
         expected = model.state_dict()
@@ -265,22 +315,107 @@ class GaussianWorldModel(nn.Module):
                 f"{path / WEIGHTS_FILE} does not match its config: missing {missing}, unexpected {unexpected}, "
                 f"wrong shape {wrong}"
             )
+        # A NaN or inf weight would load and then silently turn every dream into NaN observations.
+        nonfinite = sorted(k for k, t in tensors.items() if t.is_floating_point() and not torch.isfinite(t).all())
+        if nonfinite:
+            raise ValueError(f"{path / WEIGHTS_FILE} holds NaN or inf values in {nonfinite}")
         model.load_state_dict(tensors)
+        sha256 = state_dict_sha256(model.state_dict())
+        if recorded_sha256 is not None and sha256 != recorded_sha256:
+            raise ValueError(
+                f"{path / WEIGHTS_FILE} does not match its config (changed or corrupted): its weights hash to "
+                f"{sha256}, {CONFIG_FILE} records weights_sha256 {recorded_sha256}"
+            )
         model.meta = meta
-        return model.to(device).eval()
+        model = model.to(device).eval()
+        model._sha256_cache = (model._fingerprint(), sha256)
+        return model
 
 
-def _atomic(path: Path, write: Any) -> None:
-    """Call ``write(tmp_path)`` then move the temporary file onto ``path``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
+def state_dict_sha256(tensors: Mapping[str, Tensor]) -> str:
+    """SHA-256 (hex) of a state dict in a canonical form, independent of the file format and its metadata: for
+    each tensor in name order, the JSON ``[name, dtype, shape]`` then its raw bytes (C order, little-endian as
+    on every platform torch runs on), each part preceded by its 8-byte length."""
+    digest = hashlib.sha256()
+    for name in sorted(tensors):
+        tensor = tensors[name].detach().cpu().contiguous()
+        header = json.dumps([name, str(tensor.dtype).removeprefix("torch."), list(tensor.shape)]).encode()
+        data = tensor.reshape(-1).view(torch.uint8).numpy()
+        for part in (header, data):
+            digest.update(len(part).to_bytes(8, "little"))
+            digest.update(part)
+    return digest.hexdigest()
+
+
+def _from_json(cls: type, value: Any, where: str) -> Any:
+    """The config dataclass ``cls`` from its JSON form, each field type-checked by :func:`_check`.
+
+    A field absent from ``value`` takes its :data:`LEGACY_DEFAULTS` entry; without one it is an error.
+
+    Raises:
+        ValueError: ``value`` is not an object, lacks or adds keys, or a field is malformed; the message names
+            the keys or the field by its path under ``where``.
+    """
+    if not isinstance(value, dict):
+        raise ValueError(f"{where} must be a JSON object, got {value!r}")
+    names = [f.name for f in fields(cls) if f.init]
+    missing = [n for n in names if n not in value and f"{where}.{n}" not in LEGACY_DEFAULTS]
+    unknown = sorted(set(value) - set(names))
+    if missing or unknown:
+        raise ValueError(f"{where} has missing keys {missing} and unknown keys {unknown} (keys: {names})")
+    hints = typing.get_type_hints(cls)
+    kwargs = {n: _check(hints[n], value[n], f"{where}.{n}") if n in value else LEGACY_DEFAULTS[f"{where}.{n}"]
+              for n in names}
     try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes files private; checkpoints are ordinary files
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: {exc}") from exc
+
+
+_JSON_TYPES: dict[type, tuple[type, ...]] = {bool: (bool,), int: (int,), float: (int, float), str: (str,)}
+
+
+def _check(hint: Any, value: Any, where: str) -> Any:
+    """``value`` read from JSON (or :meth:`WorldModelConfig.to_dict`) as the annotated type ``hint``: lists
+    become tuples, ints become floats.
+
+    Raises:
+        ValueError: ``value`` is not of that type (a bool is no number, and floats must be finite); the
+            message names ``where``.
+    """
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if is_dataclass(hint):
+        return _from_json(hint, value, where)
+    if origin is UnionType or origin is typing.Union:  # X | None, the only unions of the configs
+        if value is None and NoneType in args:
+            return None
+        (inner,) = (a for a in args if a is not NoneType)
+        return _check(inner, value, where)
+    if origin is typing.Literal:
+        if isinstance(value, str) and value in args:
+            return value
+        raise ValueError(f"{where} must be one of {list(args)}, got {value!r}")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where} must be a list, got {value!r}")
+        items = args[:1] * len(value) if args[-1:] == (Ellipsis,) else args
+        if len(value) != len(items):
+            raise ValueError(f"{where} must be a list of {len(items)} items, got {value!r}")
+        return tuple(_check(item, v, f"{where}[{i}]") for i, (item, v) in enumerate(zip(items, value)))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ValueError(f"{where} must be a JSON object, got {value!r}")
+        return value
+    types = _JSON_TYPES.get(hint)
+    if types is None:
+        raise TypeError(f"{where} is annotated {hint}, which has no JSON form here")
+    if not isinstance(value, types) or (isinstance(value, bool) and hint is not bool):
+        raise ValueError(f"{where} must be {hint.__name__}, got {value!r}")
+    if hint is float:
+        if not math.isfinite(value):
+            raise ValueError(f"{where} must be a finite number, got {value!r}")
+        return float(value)
+    return value
 
 
 def _jsonable(value: Any) -> Any:
