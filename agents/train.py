@@ -3,11 +3,12 @@
 Dimensions: B dream envs.
 
 The story: load the world model once; B dreams advance in one batched model call per step behind
-:class:`~gwm_gym.agents.vec_env.DreamVecEnv`; SAC or PPO learns from the dream's predicted rewards; the
-agent then plays ``eval_episodes`` episodes of the real MetaWorld task through the same observation
-pipeline, and a uniform random policy plays the same layouts (same seeds) as the floor. ``<out>`` receives
-``report.json``, the agent (``agent.zip``, loadable with ``SAC.load`` / ``PPO.load``) and a GIF of the
-agent's first real episode.
+:class:`~gwm_gym.agents.vec_env.DreamVecEnv`; SAC or PPO learns from the dream's predicted rewards, saving a
+checkpoint every ``checkpoint_every`` dream steps; the agent then plays ``eval_episodes`` episodes of the real
+MetaWorld task through the same observation pipeline, and a uniform random policy plays the same layouts (same
+seeds) as the floor. ``<out>`` receives ``run.json`` (the settings), ``report.json``, the agent (``agent.zip``,
+loadable with ``SAC.load`` / ``PPO.load``), SAC's ``replay_buffer.pkl`` and a GIF of the agent's first real
+episode. A rerun with the same ``out`` and settings continues from the saved agent (and buffer).
 """
 
 from __future__ import annotations
@@ -15,28 +16,36 @@ from __future__ import annotations
 import importlib.util
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 import tyro
 from stable_baselines3 import PPO, SAC
-from stable_baselines3.common.vec_env import VecMonitor
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
 from gwm_gym.agents.extractors import policy_kwargs_for
 from gwm_gym.agents.vec_env import DreamVecEnv
+from gwm_gym.atomic import write_atomic, write_json_atomic
 from gwm_gym.envs import DREAM_ID, REAL_ID
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import OBS_MODES
 
-ALGOS = ("sac", "ppo")
+ALGOS = {"sac": SAC, "ppo": PPO}
 REPORT_FILE = "report.json"
+RUN_FILE = "run.json"
 AGENT_FILE = "agent.zip"
+REPLAY_FILE = "replay_buffer.pkl"
 VIDEO_FILE = "real_episode.gif"
+RESUME_FREE = ("out", "device", "threads", "progress", "eval_episodes", "checkpoint_every")
+"""Settings a resume may change: they do not change what the agent learns."""
 
 
 @dataclass
@@ -60,7 +69,7 @@ class AgentConfig:
     seed: int = 0
     """seed of the agent, the dreams and the evaluation layouts"""
     out: Path | None = None
-    """output directory; default runs/agents/<task>-<algo>-<obs_mode>"""
+    """output directory, where a run with the same settings is resumed; default runs/agents/<task>-<algo>-<obs_mode>"""
     device: str = "cpu"
     """torch device of the agent"""
     threads: int = 1
@@ -81,17 +90,22 @@ class AgentConfig:
     """SAC: transitions collected before the first update"""
     gradient_steps: int = 1
     """SAC: gradient steps per batched dream step (-1: one per transition)"""
+    checkpoint_every: int = 5_000
+    """dream transitions between saves of the agent (and SAC's replay buffer) to out; a rerun resumes there"""
     progress: bool = True
     """show SB3's progress bar (needs rich and tqdm; off when rich is missing)"""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
-            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+            raise ValueError(f"algo must be one of {tuple(ALGOS)}, got {self.algo!r}")
         if self.obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
-        counts = {"num_envs": self.num_envs, "total_timesteps": self.total_timesteps, "threads": self.threads,
-                  "eval_episodes": self.eval_episodes, "batch_size": self.batch_size, "n_steps": self.n_steps,
-                  "features_dim": self.features_dim, "buffer_size": self.buffer_size}  # fmt: skip
+        counts = {
+            "num_envs": self.num_envs, "total_timesteps": self.total_timesteps, "threads": self.threads,
+            "eval_episodes": self.eval_episodes, "batch_size": self.batch_size, "n_steps": self.n_steps,
+            "features_dim": self.features_dim, "buffer_size": self.buffer_size,
+            "checkpoint_every": self.checkpoint_every,
+        }
         small = {k: v for k, v in counts.items() if v < 1}
         if small:
             raise ValueError(f"these must be >= 1: {small}")
@@ -110,7 +124,9 @@ class AgentConfig:
         Resolved here, not in ``__post_init__``: the CLI builds the config from a default instance, whose
         resolved directory would ignore the ``--task``, ``--algo`` and ``--obs-mode`` given after it.
         """
-        return Path(self.out) if self.out is not None else Path("runs/agents") / f"{self.task}-{self.algo}-{self.obs_mode}"
+        if self.out is not None:
+            return Path(self.out)
+        return Path("runs/agents") / f"{self.task}-{self.algo}-{self.obs_mode}"
 
 
 @dataclass
@@ -123,73 +139,169 @@ class AgentArgs:
     """SB3 log level: 0 quiet, 1 training statistics (time/fps: dream transitions per second)"""
 
 
-def train_in_dream(config: AgentConfig, verbose: int = 0) -> dict[str, Any]:
-    """Train in the dream, evaluate in the real twin, write ``<out>/report.json``; returns the report.
+def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback | None = None) -> dict[str, Any]:
+    """Train in the dream (resuming a run in ``out``), evaluate in the real twin, write ``<out>/report.json``.
+
+    The agent (and SAC's buffer) is saved every ``checkpoint_every`` dream steps and at the end; an interrupted
+    run keeps its last checkpoint, and the dream and real envs are closed whatever happens.
 
     Args:
         config: the run.
-        verbose: SB3 log level.
+        verbose: SB3 log level; from 1 on, a resume is announced.
+        callback: an extra SB3 callback called during training.
 
     Returns:
-        The report: ``train`` (timesteps, seconds, ``steps_per_s``, the dream's mean episode return),
-        ``agent`` and ``random`` (real-twin ``success_rate``, ``mean_return``, per-episode ``returns`` and
-        ``successes``), ``eval_seeds``, ``out``, the written ``files`` and the config.
+        The report: ``train`` (``timesteps`` in all, ``resumed_from`` (0 for a fresh run), seconds,
+        ``steps_per_s`` (None when nothing was left to train) and the mean return and count of the dream episodes
+        finished in this call), ``agent`` and ``random`` (real-twin ``success_rate``, ``mean_return``, per-episode
+        ``returns`` and ``successes``), ``eval_seeds``, ``out``, the written ``files`` and the config.
+
+    Raises:
+        ValueError: ``out`` holds a run with other settings (those outside :data:`RESUME_FREE`; the message names
+            them), or an agent without its ``run.json``.
+        FileNotFoundError: a SAC run to resume lacks its replay buffer.
     """
     torch.set_num_threads(config.threads)
     out = config.run_dir
-    out.mkdir(parents=True, exist_ok=True)
+    resume = _resumable(config, out)
     world_model = resolve_model(config.task, config.model)
+    write_json_atomic(out / RUN_FILE, _settings(config), indent=1)
 
     # Train in the dream: B dreams, one batched world-model call per step.
     dream = VecMonitor(DreamVecEnv(gym.make_vec(DREAM_ID, num_envs=config.num_envs, task=config.task,
-                                                obs_mode=config.obs_mode, model=world_model)))  # fmt: skip
-    policy = "CnnPolicy" if config.obs_mode == "rgb" else "MlpPolicy"
-    common = dict(learning_rate=config.learning_rate, batch_size=config.batch_size, gamma=config.gamma,
-                  policy_kwargs=policy_kwargs_for(config.obs_mode, config.features_dim), seed=config.seed,
-                  device=config.device, verbose=verbose)  # fmt: skip
-    if config.algo == "sac":
-        agent = SAC(policy, dream, buffer_size=config.buffer_size, learning_starts=config.learning_starts,
-                    gradient_steps=config.gradient_steps, **common)  # fmt: skip
-    else:
-        agent = PPO(policy, dream, n_steps=config.n_steps, **common)
-    start = time.perf_counter()
-    agent.learn(config.total_timesteps, progress_bar=config.progress and _progress_bar_available())
-    train_s = time.perf_counter() - start
-    dream_returns = [float(e["r"]) for e in agent.ep_info_buffer]
-    dream.close()
-    agent.save(out / AGENT_FILE)
+                                                obs_mode=config.obs_mode, model=world_model)))
+    try:
+        agent = _load_agent(config, out, dream, verbose) if resume else _new_agent(config, dream, verbose)
+        resumed_from = agent.num_timesteps
+        if resume and verbose:
+            print(f"resuming {out / AGENT_FILE} at {resumed_from} of {config.total_timesteps} dream steps")
+        progress = DreamProgress(lambda: save_checkpoint(agent, out), config.checkpoint_every)
+        start = time.perf_counter()
+        if resumed_from < config.total_timesteps:
+            agent.learn(config.total_timesteps - resumed_from, callback=[progress, *([callback] if callback else [])],
+                        reset_num_timesteps=False, progress_bar=config.progress and _progress_bar_available())
+        train_s = time.perf_counter() - start
+        save_checkpoint(agent, out)
+    finally:
+        dream.close()
 
     # Evaluate in the real twin: the agent, then a random policy on the same layouts.
     real = gym.make(REAL_ID, task=config.task, obs_mode=config.obs_mode, model=world_model, render_mode="rgb_array")
     seeds = [config.seed + k for k in range(config.eval_episodes)]
     frames: list[np.ndarray] = []
-    agent_result = run_real_episodes(real, lambda obs: agent.predict(obs, deterministic=True)[0], seeds, frames)
-    real.action_space.seed(config.seed)
-    random_result = run_real_episodes(real, lambda obs: real.action_space.sample(), seeds)
-    fps = int(real.metadata["render_fps"])
-    real.close()
+    try:
+        agent_result = run_real_episodes(real, lambda obs: agent.predict(obs, deterministic=True)[0], seeds, frames)
+        real.action_space.seed(config.seed)
+        random_result = run_real_episodes(real, lambda obs: real.action_space.sample(), seeds)
+        fps = int(real.metadata["render_fps"])
+    finally:
+        real.close()
     write_video(np.stack(frames), out / VIDEO_FILE, fps=fps, scale=1)
 
+    trained = agent.num_timesteps - resumed_from
     report = {
         "task": config.task,
         "algo": config.algo,
         "obs_mode": config.obs_mode,
         "train": {
             "timesteps": int(agent.num_timesteps),
+            "resumed_from": int(resumed_from),
             "seconds": round(train_s, 2),
-            "steps_per_s": round(agent.num_timesteps / train_s, 1),
-            "dream_mean_return": float(np.mean(dream_returns)) if dream_returns else None,
-            "dream_episodes": len(dream_returns),
+            "steps_per_s": round(trained / train_s, 1) if trained else None,
+            "dream_mean_return": float(np.mean(progress.returns)) if progress.returns else None,
+            "dream_episodes": len(progress.returns),
         },
         "agent": agent_result,
         "random": random_result,
         "eval_seeds": seeds,
         "out": str(out),
-        "files": {"agent": AGENT_FILE, "video": VIDEO_FILE},
+        "files": {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE,
+                  **({"replay_buffer": REPLAY_FILE} if config.algo == "sac" else {})},
         "config": asdict(config),
     }
-    (out / REPORT_FILE).write_text(json.dumps(report, indent=1, default=str))
+    write_json_atomic(out / REPORT_FILE, report, indent=1, default=str)
     return report
+
+
+class DreamProgress(BaseCallback):
+    """Records the return of every finished dream episode and checkpoints the run every ``every`` dream steps.
+
+    Args:
+        save: writes the checkpoint.
+        every: dream transitions (all envs together) between checkpoints.
+    """
+
+    def __init__(self, save: Callable[[], None], every: int) -> None:
+        super().__init__()
+        self.save, self.every = save, every
+        self.returns: list[float] = []
+        self.saved_at = 0
+
+    def _on_training_start(self) -> None:
+        self.saved_at = self.model.num_timesteps
+
+    def _on_rollout_start(self) -> None:
+        # Between rollouts every counted transition is in SAC's buffer and PPO has trained on its rollout, so
+        # the checkpoint holds what its step count says.
+        if self.model.num_timesteps - self.saved_at >= self.every:
+            self.save()
+            self.saved_at = self.model.num_timesteps
+
+    def _on_step(self) -> bool:
+        self.returns.extend(float(info["episode"]["r"]) for info in self.locals["infos"] if "episode" in info)
+        return True
+
+
+def save_checkpoint(agent: BaseAlgorithm, out: Path) -> None:
+    """Write SAC's replay buffer, then the agent, each atomically, into ``out``."""
+    # The buffer goes first: an interruption between the two renames leaves the agent with a buffer at least as
+    # full as the one it trained on, never an older one.
+    if isinstance(agent, SAC):
+        write_atomic(out / REPLAY_FILE, agent.save_replay_buffer)
+    write_atomic(out / AGENT_FILE, agent.save)
+
+
+def _new_agent(config: AgentConfig, dream: VecEnv, verbose: int) -> BaseAlgorithm:
+    policy = "CnnPolicy" if config.obs_mode == "rgb" else "MlpPolicy"
+    common = dict(learning_rate=config.learning_rate, batch_size=config.batch_size, gamma=config.gamma,
+                  policy_kwargs=policy_kwargs_for(config.obs_mode, config.features_dim), seed=config.seed,
+                  device=config.device, verbose=verbose)
+    if config.algo == "sac":
+        return SAC(policy, dream, buffer_size=config.buffer_size, learning_starts=config.learning_starts,
+                   gradient_steps=config.gradient_steps, **common)
+    return PPO(policy, dream, n_steps=config.n_steps, **common)
+
+
+def _load_agent(config: AgentConfig, out: Path, dream: VecEnv, verbose: int) -> BaseAlgorithm:
+    agent = ALGOS[config.algo].load(out / AGENT_FILE, env=dream, device=config.device, verbose=verbose)
+    if isinstance(agent, SAC):
+        agent.load_replay_buffer(out / REPLAY_FILE)
+    # A fresh seed per resume point: the continued run is reproducible, and not a replay of the first dreams.
+    agent.set_random_seed(config.seed + agent.num_timesteps)
+    return agent
+
+
+def _settings(config: AgentConfig) -> dict[str, Any]:
+    """The config as JSON values (paths as strings)."""
+    return json.loads(json.dumps(asdict(config), default=str))
+
+
+def _resumable(config: AgentConfig, out: Path) -> bool:
+    """Whether ``out`` holds an agent of this run to continue; raises where it holds another run."""
+    if not (out / RUN_FILE).is_file():
+        if (out / AGENT_FILE).exists():
+            raise ValueError(f"{out} holds {AGENT_FILE} but no {RUN_FILE} with its settings; use another out")
+        return False
+    saved, given = json.loads((out / RUN_FILE).read_text()), _settings(config)
+    differ = {k: (saved.get(k), v) for k, v in given.items() if k not in RESUME_FREE and saved.get(k) != v}
+    if differ:
+        raise ValueError(f"{out} holds a run with other settings, (saved, given): {differ}; rerun with the saved "
+                         "settings to resume it, or use another out")
+    if not (out / AGENT_FILE).is_file():
+        return False  # interrupted before its first checkpoint
+    if config.algo == "sac" and not (out / REPLAY_FILE).is_file():
+        raise FileNotFoundError(f"{out / AGENT_FILE} has no {REPLAY_FILE} beside it to resume SAC with")
+    return True
 
 
 def run_real_episodes(
@@ -224,17 +336,19 @@ def run_real_episodes(
         returns.append(total)
         successes.append(success)
     return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
-            "returns": returns, "successes": successes}  # fmt: skip
+            "returns": returns, "successes": successes}
 
 
 def run(args: AgentArgs) -> dict[str, Any]:
     """The ``agent`` subcommand: train, evaluate, print the summary; returns the report."""
     report = train_in_dream(args.config, verbose=args.verbose)
     train, agent, rand = report["train"], report["agent"], report["random"]
-    print(f"trained {train['timesteps']} dream steps in {train['seconds']} s ({train['steps_per_s']} steps/s)")
+    resumed = f", resumed from step {train['resumed_from']}" if train["resumed_from"] else ""
+    print(f"trained {train['timesteps']} dream steps{resumed}; this run {train['seconds']} s "
+          f"({train['steps_per_s']} steps/s)")
     print(f"real twin, {len(report['eval_seeds'])} episodes: agent success {agent['success_rate']:.2f}, "
           f"return {agent['mean_return']:.1f}; random success {rand['success_rate']:.2f}, "
-          f"return {rand['mean_return']:.1f}")  # fmt: skip
+          f"return {rand['mean_return']:.1f}")
     print(f"wrote {Path(report['out']) / REPORT_FILE}")
     return report
 

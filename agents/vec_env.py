@@ -11,7 +11,8 @@ autoreset already restarts finished envs inside ``step`` and keeps their last ob
 
 from __future__ import annotations
 
-from typing import Any, Iterable, Sequence
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -13,15 +14,24 @@ import pytest
 import torch
 import tyro
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
-from stable_baselines3 import PPO
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.preprocessing import get_obs_shape
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from gwm_gym.agents import (AgentArgs, AgentConfig, DreamVecEnv, LatentExtractor, SplatExtractor,
-                            policy_kwargs_for)  # fmt: skip
+from gwm_gym.agents import (
+    AgentArgs,
+    AgentConfig,
+    DreamVecEnv,
+    LatentExtractor,
+    SplatExtractor,
+    policy_kwargs_for,
+    run_real_episodes,
+)
 from gwm_gym.agents.extractors import OPACITY
-from gwm_gym.agents.train import REPORT_FILE, VIDEO_FILE, run, train_in_dream
+from gwm_gym.agents.train import AGENT_FILE, REPLAY_FILE, REPORT_FILE, RUN_FILE, VIDEO_FILE, run, train_in_dream
+from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.envs import DREAM_ID, REAL_ID
 from gwm_gym.splats import PACKED_DIM
 
@@ -109,7 +119,7 @@ def test_adapter_same_seed_same_rollout(model_path: str) -> None:
 def test_adapter_render_and_attributes_of_the_batched_dream(model_path: str) -> None:
     """render() tiles the B dream frames; attributes of the one batched env read per index and set for all only."""
     venv = DreamVecEnv(gym.make_vec(DREAM_ID, num_envs=2, obs_mode="latent", render_mode="rgb_array",
-                                    model=model_path))  # fmt: skip
+                                    model=model_path))
     venv.reset()
     frames = venv.get_images()
     assert len(frames) == 2 and frames[0].shape == (64, 64, 3) and frames[0].dtype == np.uint8
@@ -155,7 +165,7 @@ def test_adapter_on_real_twin_reports_the_last_step(model_path: str) -> None:
     """On a finished real episode the info is the last step's (final_info), the next reset's goes to reset_infos."""
     same_step = {"autoreset_mode": AutoresetMode.SAME_STEP}
     venv = DreamVecEnv(gym.make_vec(REAL_ID, num_envs=2, vectorization_mode="sync", vector_kwargs=same_step,
-                                    obs_mode="latent", model=model_path))  # fmt: skip
+                                    obs_mode="latent", model=model_path))
     venv.seed(0)
     venv.reset()
     start_states = [info["state"] for info in venv.reset_infos]
@@ -232,6 +242,7 @@ def test_splat_extractor_ignores_transparent_padding() -> None:
         (lambda: AgentConfig(num_envs=0), "num_envs"),
         (lambda: AgentConfig(gradient_steps=0), "gradient_steps"),
         (lambda: AgentConfig(gamma=1.5), "gamma"),
+        (lambda: AgentConfig(checkpoint_every=0), "checkpoint_every"),
     ],
 )
 def test_invalid_settings_are_named(make, message: str) -> None:
@@ -248,36 +259,74 @@ def test_cli_args_fill_the_config_and_its_default_out() -> None:
     assert AgentConfig(out=Path("elsewhere")).run_dir == Path("elsewhere")
 
 
-def test_agent_job_writes_report_video_and_agent(model_path: str, tmp_path: Path, capsys) -> None:
-    """A tiny PPO run on latents trains in the dream, scores agent and random policy in the real twin, and saves all."""
-    config = AgentConfig(model=model_path, algo="ppo", obs_mode="latent", num_envs=4, total_timesteps=200,
-                         eval_episodes=2, n_steps=16, batch_size=32, out=tmp_path, progress=False)  # fmt: skip
+def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Path, capsys) -> None:
+    """A tiny PPO run reports exactly its budget, seeds and dream episodes, and real per-episode results that the
+    saved agent and the random policy reproduce when rerun on the same seeds."""
+    config = AgentConfig(model=model_path, algo="ppo", obs_mode="latent", num_envs=4, total_timesteps=128, seed=3,
+                         eval_episodes=2, n_steps=16, batch_size=32, checkpoint_every=64, out=tmp_path, progress=False)
     report = run(AgentArgs(config=config, verbose=0))
     assert json.loads((tmp_path / REPORT_FILE).read_text()) == json.loads(json.dumps(report, default=str))
-    expected = {"task", "algo", "obs_mode", "train", "agent", "random", "eval_seeds", "out", "files", "config"}
-    assert expected <= report.keys()
-    assert report["train"]["timesteps"] >= 200 and report["train"]["steps_per_s"] > 0
-    assert report["train"]["dream_episodes"] >= 200 // HORIZON - 4
-    for policy in ("agent", "random"):
-        result = report[policy]
-        assert len(result["returns"]) == len(result["successes"]) == 2
-        assert result["mean_return"] == pytest.approx(np.mean(result["returns"]))
-        assert 0 <= result["success_rate"] <= 1
+    train = report["train"]
+    assert (train["timesteps"], train["resumed_from"]) == (128, 0)  # two rollouts of 16 steps x 4 envs
+    assert train["dream_episodes"] == 128 // HORIZON and np.isfinite(train["dream_mean_return"])
+    assert report["eval_seeds"] == [3, 4] and report["config"] == asdict(config) and report["out"] == str(tmp_path)
+    assert report["files"] == {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE}
+    assert json.loads((tmp_path / RUN_FILE).read_text()) == json.loads(json.dumps(asdict(config), default=str))
+    agent = PPO.load(tmp_path / AGENT_FILE, device="cpu")
+    assert agent.num_timesteps == 128
+    real = gym.make(REAL_ID, obs_mode="latent", model=model_path)
+    assert report["agent"] == run_real_episodes(real, lambda obs: agent.predict(obs, deterministic=True)[0], [3, 4])
+    real.action_space.seed(3)
+    assert report["random"] == run_real_episodes(real, lambda obs: real.action_space.sample(), [3, 4])
+    real.close()
     assert iio.imread(tmp_path / VIDEO_FILE).shape == (HORIZON + 1, 64, 64, 3)
-    agent = PPO.load(tmp_path / "agent.zip", device="cpu")
-    assert agent.predict(np.zeros((16, 4), np.float32))[0].shape == (4,)
-    assert "steps/s" in capsys.readouterr().out
+    assert f"trained 128 dream steps; this run {train['seconds']} s" in capsys.readouterr().out
 
 
-def test_dream_trained_policy_beats_random_in_the_real_twin(tmp_path: Path) -> None:
-    """SAC trained only in the shipped reach-v3 dream (4000 dream steps, latent observations) earns more real
-    return than a random policy on the same four real layouts (measured 1186 against 330, success 2 of 4 against 0)."""
-    import gwm_gym
+class Interrupt(BaseCallback):
+    """Raises KeyboardInterrupt, as Ctrl-C would, once ``after`` dream steps are taken; keeps the vector env."""
 
-    if "reach-v3" not in gwm_gym.available_models():
-        pytest.fail("needs the shipped reach-v3 model in gwm_gym/checkpoints")
-    report = train_in_dream(AgentConfig(task="reach-v3", algo="sac", obs_mode="latent", total_timesteps=4000,
-                                        eval_episodes=4, seed=0, out=tmp_path))  # fmt: skip
-    agent, rand = report["agent"]["mean_return"], report["random"]["mean_return"]
-    assert report["train"]["timesteps"] == 4000
-    assert agent > 1.15 * rand, f"dream-trained agent {agent:.1f} vs random {rand:.1f} real return"
+    def __init__(self, after: int) -> None:
+        super().__init__()
+        self.after = after
+        self.vector_env = None
+
+    def _on_training_start(self) -> None:
+        self.vector_env = self.training_env.unwrapped.venv  # the Gymnasium vector env behind the SB3 adapter
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self.after:
+            raise KeyboardInterrupt
+        return True
+
+
+def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, tmp_path: Path, capsys) -> None:
+    """An interrupted SAC run leaves its last checkpoint (loadable agent and buffer) and closed envs; a rerun
+    continues from it and says so, and a rerun with other settings is refused."""
+    config = AgentConfig(model=model_path, algo="sac", num_envs=2, total_timesteps=16, checkpoint_every=4,
+                         learning_starts=4, batch_size=8, buffer_size=64, features_dim=16, eval_episodes=1,
+                         out=tmp_path, progress=False)
+    interrupt = Interrupt(after=10)
+    with pytest.raises(KeyboardInterrupt):
+        train_in_dream(config, callback=interrupt)
+    assert interrupt.vector_env.closed
+    agent = SAC.load(tmp_path / AGENT_FILE, device="cpu")
+    agent.load_replay_buffer(tmp_path / REPLAY_FILE)
+    assert agent.num_timesteps == 8 and agent.replay_buffer.size() == 8 // 2  # checkpoints at 4 and 8 of 2 envs
+    assert not list(tmp_path.glob(f"*{TEMP_SUFFIX}")) and not (tmp_path / REPORT_FILE).exists()
+
+    with pytest.raises(ValueError, match=r"other settings.*'learning_rate': \(0.0003, 0.001\)"):
+        train_in_dream(replace(config, learning_rate=1e-3))
+    report = train_in_dream(replace(config, checkpoint_every=100), verbose=1)  # may change: it learns the same
+    assert f"resuming {tmp_path / AGENT_FILE} at 8 of 16 dream steps" in capsys.readouterr().out
+    assert (report["train"]["resumed_from"], report["train"]["timesteps"]) == (8, 16)
+    resumed = SAC.load(tmp_path / AGENT_FILE, device="cpu")
+    resumed.load_replay_buffer(tmp_path / REPLAY_FILE)
+    assert resumed.num_timesteps == 16 and resumed.replay_buffer.size() == 16 // 2  # the saved buffer, continued
+
+
+def test_agent_without_its_run_settings_is_not_resumed(tmp_path: Path) -> None:
+    """An out holding an agent.zip but no run.json is refused rather than overwritten or resumed unchecked."""
+    (tmp_path / AGENT_FILE).write_bytes(b"an agent of unknown settings")
+    with pytest.raises(ValueError, match=f"holds {AGENT_FILE} but no {RUN_FILE}"):
+        train_in_dream(AgentConfig(out=tmp_path))

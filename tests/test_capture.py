@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
 from gwm_gym.capture import CaptureConfig, MetaWorldTask, SimState, list_tasks
+from gwm_gym.capture.metaworld import METAWORLD_PRIVATE, METAWORLD_TESTED
 
 
 @pytest.fixture(scope="module")
@@ -183,3 +186,24 @@ def test_set_state_of_another_task_is_refused() -> None:
     with pytest.raises(ValueError, match="state is of another task"):
         env.set_state(state)
     env.close()
+
+
+@pytest.mark.parametrize("attribute", ["_freeze_rand_vec", "_last_rand_vec", "_partially_observable"])
+def test_missing_metaworld_private_attribute_is_named(monkeypatch: pytest.MonkeyPatch, attribute: str) -> None:
+    """A MetaWorld env lacking a private attribute the task relies on is refused, naming it, the version and range."""
+    from importlib.metadata import version
+
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    class Renamed(ALL_V3_ENVIRONMENTS["reach-v3"]):
+        """reach-v3 as a release that renamed one private attribute would build it."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            delattr(self, attribute)
+
+    assert attribute in METAWORLD_PRIVATE
+    monkeypatch.setitem(ALL_V3_ENVIRONMENTS, "reach-v3", Renamed)
+    expected = rf"metaworld {re.escape(version('metaworld'))} lacks .*\['{attribute}'\].*{re.escape(METAWORLD_TESTED)}"
+    with pytest.raises(RuntimeError, match=expected):
+        MetaWorldTask(CaptureConfig(task="reach-v3"))

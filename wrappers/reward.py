@@ -44,9 +44,9 @@ class RewardHead(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(action)
         nxt = self.pipeline.latents([self.pipeline.foreground(current_frame(self.env))], self._anchors)
         act = torch.as_tensor(np.clip(np.asarray(action, np.float32), -1, 1))[None, None]
-        out = self.model.reward(torch.stack([self._latents[0], nxt[0]])[None], act, self._previous, self._anchors,
-                                self._state)  # fmt: skip
+        pair = torch.stack([self._latents[0], nxt[0]])[None]  # [1, 2, M, C]: this transition's two frames
+        out = self.model.reward(pair, act, self._previous, self._anchors, self._state)
         self._latents, self._state, self._previous = nxt, out.state, out.reward
         info = {**info, "env_reward": reward, "env_success": info.get("success"),
-                "success": bool(out.success_logit[0, 0] > 0)}  # fmt: skip
+                "success": bool(out.success_logit[0, 0] > 0)}
         return obs, float(out.reward[0, 0]), terminated, truncated, info

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 from functools import cache
+from importlib.metadata import version
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -20,6 +21,12 @@ from gwm_gym.capture.rgbd import RGBDRenderer, camera_id, upright_cameras
 OBS_DIM = 39
 ACTION_DIM = 4
 _HIDDEN_SITE_GROUP = 5  # goal markers are moved to this site group, which no image draws
+METAWORLD_TESTED = ">=3.1,<3.2"
+"""The MetaWorld releases whose private env attributes (:data:`METAWORLD_PRIVATE`) this module was tested with."""
+METAWORLD_PRIVATE = ("_set_task_called", "_freeze_rand_vec", "_last_rand_vec", "_partially_observable", "_prev_obs",
+                     "_did_see_sim_exception", "seeded_rand_vec", "curr_path_length", "sawyer_observation_space")
+"""Attributes of MetaWorld's ``SawyerXYZEnv`` that the layouts, observability and state restore rely on; the
+underscored ones are private, so another release may drop or rename them without notice."""
 
 
 @cache
@@ -158,6 +165,11 @@ class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
         self.config = config
         self.render_mode = render_mode
         raw = ALL_V3_ENVIRONMENTS[config.task]()
+        try:
+            check_metaworld_env(raw)
+        except RuntimeError:
+            raw.close()
+            raise
         raw._set_task_called = True
         raw._freeze_rand_vec = False
         raw.seeded_rand_vec = True
@@ -233,7 +245,8 @@ class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
         """RGB-D of ``cameras`` (default: the config's) at the current state, in one pass per camera."""
         ids = self._cam_ids if cameras is None else [camera_id(self.model, c) for c in cameras]
         rgb, depth, seg = self._renderer.render(self.data, ids, segmentation)
-        return Frame(rgb, depth, upright_cameras(self.model, self.data, ids, self.config.width, self.config.height), seg)
+        views = upright_cameras(self.model, self.data, ids, self.config.width, self.config.height)
+        return Frame(rgb, depth, views, seg)
 
     def render(self) -> np.ndarray | None:
         """The policy camera's upright ``[H, W, 3]`` uint8 frame when ``render_mode="rgb_array"``."""
@@ -297,6 +310,28 @@ class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
     def _clip(self, obs: np.ndarray) -> np.ndarray:
         """The observation inside the declared space, as MetaWorld clips it after every step."""
         return np.clip(obs, self.observation_space.low, self.observation_space.high).astype(np.float64)
+
+
+def check_metaworld_env(raw: Any) -> None:
+    """Check that a MetaWorld env has every attribute of :data:`METAWORLD_PRIVATE`.
+
+    Setting a private attribute that a release renamed would silently do nothing (fixed layouts, a partial
+    observation), so its absence is an error instead.
+
+    Args:
+        raw: a MetaWorld ``SawyerXYZEnv`` instance, freshly made.
+
+    Raises:
+        RuntimeError: attributes are missing; the message names them, the installed MetaWorld version and the
+            tested range.
+    """
+    missing = [name for name in METAWORLD_PRIVATE if not hasattr(raw, name)]
+    if missing:
+        raise RuntimeError(
+            f"metaworld {version('metaworld')} lacks the {type(raw).__name__} attribute(s) {missing} that "
+            f"gwm_gym.capture uses; it is tested with metaworld{METAWORLD_TESTED}: "
+            f"pip install 'metaworld{METAWORLD_TESTED}'"
+        )
 
 
 def validate_action(action: Any, space: gym.spaces.Box) -> np.ndarray:
