@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import multiprocessing as mp
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -27,10 +30,17 @@ from gwm_gym.data import (
     plan_behaviour,
     save_episode,
 )
-from gwm_gym.data.episode import MANIFEST_NAME, episode_path, write_arrays
+from gwm_gym.data.collection import package_versions
+from gwm_gym.data.episode import (
+    AGENT_INDEX_START,
+    MANIFEST_NAME,
+    append_agent_episode,
+    episode_path,
+    write_arrays,
+)
 
 
-def synthetic_episode(task: str, index: int, steps: int, seed: int = 0) -> Episode:
+def synthetic_episode(task: str, index: int, steps: int, seed: int = 0, kind: str = "expert") -> Episode:
     """A random but well-formed episode of two 8x6 views."""
     rng = np.random.default_rng([seed, index])
     F, C, H, W = steps + 1, 2, 6, 8
@@ -40,7 +50,7 @@ def synthetic_episode(task: str, index: int, steps: int, seed: int = 0) -> Episo
         task=task,
         index=index,
         seed=int(rng.integers(2**31)),
-        kind="expert",
+        kind=kind,
         layout=rng.normal(size=6),
         camera=camera,
         rgb=rng.integers(0, 256, size=(F, C, H, W, 3), dtype=np.uint8),
@@ -49,7 +59,7 @@ def synthetic_episode(task: str, index: int, steps: int, seed: int = 0) -> Episo
         reward=rng.normal(size=steps).astype(np.float32),
         success=rng.random(steps) < 0.3,
         obs=rng.normal(size=(F, 39)),
-        behaviour=rng.integers(0, 3, size=steps).astype(np.int8),
+        behaviour=np.where(kind == "agent", Behaviour.AGENT, rng.integers(0, 3, size=steps)).astype(np.int8),
         state={"qpos": rng.normal(size=(F, 9)), "step": np.arange(F)},
     )
 
@@ -74,6 +84,30 @@ def assert_episodes_equal(a: Episode, b: Episode) -> None:
 
 def file_digests(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in root.rglob("*.npz")}
+
+
+def append_synthetic_agent_episodes(root: str, protocol: dict, versions: dict, writer: int, count: int) -> None:
+    """Append ``count`` synthetic agent episodes of reach-v3, with seeds ``100 * writer + k`` (a writer process)."""
+    for k in range(count):
+        append_agent_episode(
+            root,
+            "reach-v3",
+            lambda index, k=k: dataclasses.replace(
+                synthetic_episode("reach-v3", index, 3, kind="agent"), seed=100 * writer + k
+            ),
+            protocol,
+            versions,
+        )
+
+
+def rewrite_member(path: Path, name: str, data: bytes) -> None:
+    """Replace one member of a zip file by ``data``, keeping the zip itself valid."""
+    with zipfile.ZipFile(path) as zf:
+        members = {info.filename: zf.read(info) for info in zf.infolist()}
+    members[name] = data
+    with zipfile.ZipFile(path, "w") as zf:
+        for member, content in members.items():
+            zf.writestr(member, content)
 
 
 # ---------------------------------------------------------------- format
@@ -140,23 +174,76 @@ def test_open_dataset_errors(tmp_path: Path) -> None:
         open_dataset(tmp_path)
 
 
-@pytest.mark.parametrize("damage", ["truncate", "garbage", "version"])
+@pytest.mark.parametrize(
+    "damage", ["truncate", "garbage", "version", "meta_json", "meta_type", "array_bytes", "array_shape", "array_dtype"]
+)
 def test_load_episode_errors(tmp_path: Path, damage: str) -> None:
-    """A truncated, garbage or other-version episode file raises a ValueError naming the file."""
+    """A truncated, garbage or other-version episode file, a corrupt meta, or one array damaged inside a
+    valid zip raises a ValueError naming the file."""
     episode = synthetic_episode("reach-v3", 0, 4)
     path = tmp_path / save_episode(tmp_path, episode).file
+    arrays = episode.to_arrays()
     if damage == "truncate":
         path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     elif damage == "garbage":
         path.write_bytes(b"not a zip file at all")
+    elif damage == "array_bytes":
+        rewrite_member(path, "rgb.npy", b"\x93NUMPY garbage where the array was")
     else:
-        arrays = episode.to_arrays()
-        arrays["meta"] = np.array(json.dumps(episode.meta() | {"format_version": 0}))
+        arrays["meta"] = {
+            "version": np.array(json.dumps(episode.meta() | {"format_version": 0})),
+            "meta_json": np.array('{"format_version": 1, "task": '),
+            "meta_type": np.array(5),
+        }.get(damage, arrays["meta"])
+        if damage == "array_shape":
+            arrays["rgb"] = arrays["rgb"][:, :1]
+        if damage == "array_dtype":
+            arrays["depth"] = arrays["depth"].astype(np.float16)
         write_arrays(path, arrays)
     with pytest.raises(ValueError, match="000000.npz"):
         load_episode(path)
     with pytest.raises(FileNotFoundError, match="missing"):
         load_episode(tmp_path / "absent.npz")
+
+
+@pytest.mark.parametrize("entry", ["../outside.npz", "absolute", "episodes/reach-v3/000000.npz"])
+def test_manifest_entries_stay_inside_the_dataset(tmp_path: Path, entry: str) -> None:
+    """A manifest entry whose file is not the format's path (outside the dataset, absolute, another
+    episode's) is refused with a ValueError naming it, even where that file exists."""
+    root = tmp_path / "data"
+    synthetic_dataset(root, ("reach-v3",), 2, 3)
+    outside = tmp_path / "outside.npz"
+    outside.write_bytes((root / episode_path("reach-v3", 1)).read_bytes())
+    entry = str(outside) if entry == "absolute" else entry
+    manifest = json.loads((root / MANIFEST_NAME).read_text())
+    manifest["episodes"][1]["file"] = entry
+    (root / MANIFEST_NAME).write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=f"episode 1: file '{entry}' is not"):
+        open_dataset(root)
+
+
+def test_agent_episodes_take_their_own_indices(tmp_path: Path) -> None:
+    """Agent episodes number from AGENT_INDEX_START in their own directory, start a dataset without exploration
+    settings, refuse another protocol, and an index outside its kind's range is refused."""
+    protocol = {"width": 8}
+    for _ in range(2):
+        append_synthetic_agent_episodes(str(tmp_path), protocol, {}, writer=1, count=1)
+    manifest = Manifest.read(tmp_path)
+    assert manifest.exploration == {} and manifest.protocol == protocol
+    assert [(r.index, r.kind, r.file) for r in manifest.episodes] == [
+        (AGENT_INDEX_START + k, "agent", f"episodes/reach-v3/agent/{AGENT_INDEX_START + k}.npz") for k in range(2)
+    ]
+    assert load_episode(tmp_path / manifest.episodes[1].file).index == AGENT_INDEX_START + 1
+    with pytest.raises(ValueError, match="protocol differs.*width: dataset has 8, requested 16"):
+        append_synthetic_agent_episodes(str(tmp_path), {"width": 16}, {}, writer=1, count=1)
+    with pytest.raises(ValueError, match="index 3 is outside the range of kind 'agent'"):
+        synthetic_episode("reach-v3", 3, 2, kind="agent")
+    with pytest.raises(ValueError, match=f"index {AGENT_INDEX_START} is outside the range of kind 'expert'"):
+        synthetic_episode("reach-v3", AGENT_INDEX_START, 2)
+    stored = manifest.to_dict()
+    stored["episodes"][0] |= {"index": 0, "file": episode_path("reach-v3", 0)}
+    with pytest.raises(ValueError, match="manifest entry of reach-v3 episode 0: index 0 is outside"):
+        Manifest.from_dict(stored)
 
 
 # ---------------------------------------------------------------- windows and split
@@ -241,7 +328,8 @@ def test_off_expert_share_matches_config(config: ExplorationConfig) -> None:
             continue
         off = plan.behaviour != Behaviour.EXPERT
         assert off.sum() == k * config.segment_steps
-        assert (plan.behaviour == Behaviour.RANDOM).sum() == round(k * config.segment_random_share) * config.segment_steps
+        random_steps = round(k * config.segment_random_share) * config.segment_steps
+        assert (plan.behaviour == Behaviour.RANDOM).sum() == random_steps
         perturbed = plan.behaviour == Behaviour.PERTURBED
         assert (plan.offset[~perturbed] == 0).all() and (np.abs(plan.offset[perturbed]).sum(1) > 0).all()
 
@@ -305,3 +393,59 @@ def test_collect_resume_append_and_replay(tmp_path: Path) -> None:
 
     with pytest.raises(ValueError, match="protocol differs.*max_episode_steps"):
         collect(tmp_path, CollectConfig(tasks=("reach-v3",), episodes=3, capture=ProtocolConfig(max_episode_steps=7)))
+
+
+def test_concurrent_writers_lose_nothing_and_collection_skips_agent_episodes(tmp_path: Path) -> None:
+    """Two recorder processes and a collector writing one dataset at once keep every record under distinct
+    indices; extending the collection neither counts nor overwrites agent episodes, and drops lost ones."""
+    config = CollectConfig(tasks=("reach-v3",), episodes=1, capture=ProtocolConfig(max_episode_steps=1))
+    context = mp.get_context("spawn")
+    recorders = [
+        context.Process(
+            target=append_synthetic_agent_episodes,
+            args=(str(tmp_path), config.protocol(), package_versions(), writer, 3),
+        )
+        for writer in (1, 2)
+    ]
+    for recorder in recorders:
+        recorder.start()
+    collect(tmp_path, config, progress=False)
+    for recorder in recorders:
+        recorder.join()
+    assert [recorder.exitcode for recorder in recorders] == [0, 0]
+    dataset = open_dataset(tmp_path)
+    assert dataset.manifest.exploration == json.loads(json.dumps(config.exploration_settings()))
+    assert [(r.index, r.kind) for r in dataset.records[:1]] == [(0, "expert")]
+    assert [r.index for r in dataset.records[1:]] == list(range(AGENT_INDEX_START, AGENT_INDEX_START + 6))
+    assert {dataset[i].seed for i in range(1, 7)} == {100 * writer + k for writer in (1, 2) for k in range(3)}
+
+    (tmp_path / dataset.records[1].file).unlink()
+    agent_files = {k: v for k, v in file_digests(tmp_path).items() if "/agent/" in k}
+    with pytest.warns(UserWarning, match="agent episode files .*1000000.npz.* are missing"):
+        extended = collect(tmp_path, dataclasses.replace(config, episodes=2), progress=False)
+    assert [(r.index, r.kind) for r in extended.episodes[:2]] == [(0, "expert"), (1, "expert")]
+    assert extended.episodes[2:] == dataset.records[2:]
+    assert {k: v for k, v in file_digests(tmp_path).items() if "/agent/" in k} == agent_files
+    assert len(open_dataset(tmp_path)) == 7 and not list(tmp_path.rglob("*.tmp"))
+
+
+def test_collect_reports_a_failing_worker(tmp_path: Path) -> None:
+    """A worker that fails (a file stands where its task's episode directory goes) raises RuntimeError with
+    the worker's traceback."""
+    (tmp_path / "episodes").mkdir()
+    (tmp_path / "episodes" / "reach-v3").write_text("in the way")
+    config = CollectConfig(tasks=("reach-v3",), episodes=1, capture=ProtocolConfig(max_episode_steps=1))
+    with pytest.raises(RuntimeError, match="(?s)collection worker failed:.*Traceback.*FileExistsError"):
+        collect(tmp_path, config, progress=False)
+    assert not mp.active_children()
+
+
+def test_collect_gives_up_on_stalled_workers(tmp_path: Path) -> None:
+    """Workers that report no frame within stall_timeout_s (here: still starting up) are terminated and
+    collect raises RuntimeError saying so; a non-positive timeout is refused."""
+    config = CollectConfig(tasks=("reach-v3",), episodes=1, capture=ProtocolConfig(max_episode_steps=1))
+    with pytest.raises(RuntimeError, match="no frame arrived from the collection workers for 0.01 s"):
+        collect(tmp_path, config, progress=False, stall_timeout_s=0.01)
+    assert not mp.active_children()
+    with pytest.raises(ValueError, match="stall_timeout_s must be > 0"):
+        collect(tmp_path, config, progress=False, stall_timeout_s=0)

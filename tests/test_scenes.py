@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
-from gwm_gym.data import CollectConfig, ProtocolConfig, collect, open_dataset
+from gwm_gym.data import Behaviour, CollectConfig, ProtocolConfig, collect, load_episode, open_dataset
+from gwm_gym.data.episode import AGENT_INDEX_START, append_agent_episode
 from gwm_gym.data.scenes import SceneConfig, build_task_scenes, merge_backdrops
 from gwm_gym.metrics import psnr
 from gwm_gym.render import rasterize
@@ -49,3 +53,18 @@ def test_unknown_task_lists_the_dataset_tasks(dataset_root: Path) -> None:
     """Asking for a task the dataset lacks names the tasks it holds."""
     with pytest.raises(ValueError, match=r"no episode of 'push-v3'; it holds \['reach-v3'\]"):
         build_task_scenes(open_dataset(dataset_root), "push-v3", progress=False)
+
+
+def test_task_scenes_use_collected_and_agent_episodes(dataset_root: Path, tmp_path: Path) -> None:
+    """``collected=n`` keeps collected episodes 0 .. n - 1 and adds every agent episode after them."""
+    root = tmp_path / "data"
+    shutil.copytree(dataset_root, root)
+    dataset = open_dataset(root)
+    source = load_episode(dataset.path(1))
+    agent = dataclasses.replace(source, kind="agent", index=AGENT_INDEX_START,
+                                behaviour=np.full(source.num_steps, Behaviour.AGENT, np.int8))
+    append_agent_episode(root, "reach-v3", lambda index: dataclasses.replace(agent, index=index),
+                         dataset.manifest.protocol, dataset.manifest.versions)
+    scenes = build_task_scenes(open_dataset(root), "reach-v3", SceneConfig(num_gaussians=64), False, collected=1)
+    assert [e.index for e in scenes.episodes] == [0, AGENT_INDEX_START]
+    assert torch.equal(scenes.episodes[1].rgb, torch.from_numpy(source.rgb))

@@ -15,8 +15,10 @@ class RealDreamSwitch(gym.Env):
     """Each episode runs in ``dream`` or ``real``, chosen per episode by a dream/real ratio or forced by :meth:`use`.
 
     A dream episode branches from the real twin's state right after a real reset with the same seed, so both
-    worlds start from the same real scene. Real episodes are written, when ``record_to`` is set, as episodes
-    of the dataset format (kind ``"agent"``) under that root, ready for ``gwm-gym train`` to update the model.
+    worlds start from the same real scene. Real episodes are written, when ``record_to`` is set, as agent
+    episodes of the dataset format under that root (see :func:`gwm_gym.data.append_agent_episode`;
+    several recorders and a collector may share one root), ready for ``gwm-gym train`` to update the model:
+    it collects its episodes into the same root and trains on both.
 
     Args:
         real: a ``GWMReal-MetaWorld-v0`` env.
@@ -104,30 +106,27 @@ class _Recorder:
         self.obs.append(np.asarray(info["state"]))
 
     def save(self, root: Path) -> None:
-        from gwm_gym.data import Behaviour, Episode, Manifest, save_episode
+        """Append the episode to the dataset at ``root`` as its task's next agent episode (safe beside other
+        recorders and collectors of that dataset)."""
+        from gwm_gym.data import Behaviour, Episode, append_agent_episode
         from gwm_gym.data.collection import package_versions
 
-        task = self.env.task
-        root.mkdir(parents=True, exist_ok=True)
-        manifest_file = root / "manifest.json"
-        manifest = Manifest.read(root) if manifest_file.exists() else Manifest(
-            dict(self.env.model.config.protocol), {"agent": True}, package_versions())  # fmt: skip
-        index = 1 + max((r.index for r in manifest.episodes if r.task == task), default=-1)
-        episode = Episode(
-            task=task,
-            index=index,
-            seed=self.seed,
-            kind="agent",
-            layout=self.env.real.layout,
-            camera=self.frames[0].camera,
-            rgb=np.stack([f.rgb for f in self.frames]),
-            depth=np.stack([f.depth for f in self.frames]).astype(np.float32),
-            action=np.stack(self.actions),
-            reward=np.asarray(self.rewards, dtype=np.float32),
-            success=np.asarray(self.successes, dtype=bool),
-            obs=np.stack(self.obs).astype(np.float64),
-            behaviour=np.full(len(self.actions), Behaviour.AGENT, dtype=np.int8),
-            state={k: np.stack([s[k] for s in self.states]) for k in self.states[0]},
-        )
-        manifest.episodes.append(save_episode(root, episode))
-        manifest.write(root)
+        def build(index: int) -> Episode:
+            return Episode(
+                task=self.env.task,
+                index=index,
+                seed=self.seed,
+                kind="agent",
+                layout=self.env.real.layout,
+                camera=self.frames[0].camera,
+                rgb=np.stack([f.rgb for f in self.frames]),
+                depth=np.stack([f.depth for f in self.frames]).astype(np.float32),
+                action=np.stack(self.actions),
+                reward=np.asarray(self.rewards, dtype=np.float32),
+                success=np.asarray(self.successes, dtype=bool),
+                obs=np.stack(self.obs).astype(np.float64),
+                behaviour=np.full(len(self.actions), Behaviour.AGENT, dtype=np.int8),
+                state={k: np.stack([s[k] for s in self.states]) for k in self.states[0]},
+            )
+
+        append_agent_episode(root, self.env.task, build, dict(self.env.model.config.protocol), package_versions())

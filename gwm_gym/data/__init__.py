@@ -7,12 +7,14 @@ MuJoCo capture stack on first use.
 from typing import Any
 
 from gwm_gym.data.episode import (
+    AGENT_INDEX_START,
     FORMAT_VERSION,
     Behaviour,
     Dataset,
     Episode,
     EpisodeRecord,
     Manifest,
+    append_agent_episode,
     load_episode,
     open_dataset,
     save_episode,
@@ -23,6 +25,7 @@ from gwm_gym.data.sequences import SequenceDataset, episode_split
 _COLLECTION_NAMES = ("CollectConfig", "ProtocolConfig", "collect", "episode_seeds", "record_episode")
 
 __all__ = [
+    "AGENT_INDEX_START",
     "FORMAT_VERSION",
     "Behaviour",
     "Dataset",
@@ -31,6 +34,7 @@ __all__ = [
     "ExplorationConfig",
     "Manifest",
     "SequenceDataset",
+    "append_agent_episode",
     "episode_split",
     "load_episode",
     "open_dataset",

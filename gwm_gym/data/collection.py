@@ -11,22 +11,24 @@ import time
 import traceback
 import warnings
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
+from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.capture import CaptureConfig, MetaWorldTask, list_tasks
 from gwm_gym.data.episode import (
-    EPISODES_DIR,
+    AGENT_INDEX_START,
     MANIFEST_NAME,
-    TEMP_SUFFIX,
     Episode,
     EpisodeRecord,
     Manifest,
+    dataset_lock,
     episode_path,
     read_arrays,
     read_meta,
@@ -84,7 +86,8 @@ class CollectConfig:
 
     Attributes:
         tasks: task names (see :func:`gwm_gym.capture.list_tasks`).
-        episodes: episodes per task; the dataset then holds indices 0 .. episodes - 1 of each task.
+        episodes: episodes per task; the dataset then holds indices 0 .. episodes - 1 of each task (at most
+            ``AGENT_INDEX_START``: higher indices belong to agent episodes).
         seed: collection seed.
         workers: worker processes, >= 1 (each renders with its own GL context).
         capture: the capture protocol.
@@ -108,8 +111,8 @@ class CollectConfig:
             raise ValueError(f"unknown task(s) {unknown}; available: {', '.join(available)}")
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"CollectConfig.tasks has duplicates: {self.tasks}")
-        if self.episodes < 0:
-            raise ValueError(f"CollectConfig.episodes must be >= 0, got {self.episodes}")
+        if not 0 <= self.episodes <= AGENT_INDEX_START:
+            raise ValueError(f"CollectConfig.episodes must be in [0, {AGENT_INDEX_START}], got {self.episodes}")
         if self.workers < 1:
             raise ValueError(f"CollectConfig.workers must be >= 1, got {self.workers}")
         if self.seed < 0:
@@ -199,9 +202,12 @@ def _worker(root: str, config: CollectConfig, jobs: mp.Queue, results: mp.Queue)
             if task not in envs:
                 envs[task] = MetaWorldTask(config.capture.for_task(task))
             episode = record_episode(envs[task], config, task, index, lambda: results.put(("frame", None)))
-            results.put(("done", asdict(save_episode(root, episode))))
+            with dataset_lock(root, shared=True):
+                record = save_episode(root, episode)
+            results.put(("done", asdict(record)))
     except BaseException:
         results.put(("error", traceback.format_exc()))
+        raise
     finally:
         for env in envs.values():
             env.close()
@@ -241,9 +247,14 @@ def _record_from_file(root: Path, config: CollectConfig, task: str, index: int) 
 
 
 def _prepare(root: Path, config: CollectConfig) -> tuple[Manifest, list[tuple[str, int]]]:
-    """Load or start the manifest, reconcile it with the files on disk, and list the episodes to record."""
+    """Load or start the manifest, reconcile it with the files on disk, and list the episodes to record.
+
+    The caller holds the exclusive :func:`dataset_lock`, so every temporary file is a dead writer's.
+    """
     if (root / MANIFEST_NAME).exists():
         manifest = Manifest.read(root)
+        if not manifest.exploration:  # only agent episodes so far: this collection sets the exploration
+            manifest.exploration = config.exploration_settings()
         for section, stored, wanted in (
             ("protocol", manifest.protocol, config.protocol()),
             ("exploration", manifest.exploration, config.exploration_settings()),
@@ -259,8 +270,11 @@ def _prepare(root: Path, config: CollectConfig) -> tuple[Manifest, list[tuple[st
             )
     else:
         manifest = Manifest(config.protocol(), config.exploration_settings(), package_versions())
-    for temp in (root / EPISODES_DIR).rglob("*" + TEMP_SUFFIX):
+    for temp in root.rglob("*" + TEMP_SUFFIX):
         temp.unlink()  # an interrupted write; its episode is recorded again
+    lost_agent = [r.file for r in manifest.episodes if r.kind == "agent" and not (root / r.file).is_file()]
+    if lost_agent:
+        warnings.warn(f"{root}: agent episode files {lost_agent} are missing; dropped from the manifest", stacklevel=3)
     records = {(r.task, r.index): r for r in manifest.episodes if (root / r.file).is_file()}
     todo = []
     for task in config.tasks:
@@ -276,29 +290,36 @@ def _prepare(root: Path, config: CollectConfig) -> tuple[Manifest, list[tuple[st
     return manifest, todo
 
 
-def collect(root: str | Path, config: CollectConfig, progress: bool = True) -> Manifest:
+def collect(root: str | Path, config: CollectConfig, progress: bool = True, stall_timeout_s: float = 300.0) -> Manifest:
     """Collect (or resume, or extend) the dataset at ``root``.
 
     Episodes already on disk are kept; an episode file written before an interruption but not yet in the
     manifest is adopted as is; missing episodes and interrupted writes are recorded again. A root that
-    already holds a dataset must have the same protocol and exploration settings.
+    already holds a dataset must have the same protocol and exploration settings (a dataset of agent
+    episodes alone has no exploration yet and takes this collection's). Agent episodes are kept and never
+    counted. Other collectors and recorders may write the same root meanwhile (see
+    :func:`gwm_gym.data.episode.dataset_lock`).
 
     Args:
         root: dataset directory (created if needed).
         config: the collection.
         progress: show a tqdm bar of frames with frames/s.
+        stall_timeout_s: give up when no worker reports a frame for this long, seconds (> 0).
 
     Returns:
-        The manifest as written to ``root/manifest.json``.
+        The manifest as written to ``root/manifest.json``, with other writers' records merged in.
 
     Raises:
-        ValueError: the dataset at ``root`` has another protocol or exploration (names the settings).
-        RuntimeError: a worker failed (carries its traceback).
+        ValueError: the dataset at ``root`` has another protocol or exploration (names the settings), or
+            ``stall_timeout_s`` is not positive.
+        RuntimeError: a worker failed (carries its traceback), died, or stalled (the workers are terminated).
     """
+    if not stall_timeout_s > 0:
+        raise ValueError(f"stall_timeout_s must be > 0, got {stall_timeout_s}")
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    manifest, todo = _prepare(root, config)
-    manifest.write(root)
+    with dataset_lock(root):
+        manifest, todo = _prepare(root, config)
+        manifest.write(root)
     if not todo:
         return manifest
     frames_per_episode = config.capture.max_episode_steps + 1
@@ -318,23 +339,31 @@ def collect(root: str | Path, config: CollectConfig, progress: bool = True) -> M
     try:
         for worker in workers:
             worker.start()
+        last_report = time.monotonic()
         while remaining:
+            exit_codes = [w.exitcode for w in workers]  # read first: a worker's reports reach the queue before it exits
             try:
-                kind, payload = results.get(timeout=1.0)
+                kind, payload = results.get(timeout=min(1.0, stall_timeout_s))
             except queue.Empty:
-                dead = [w for w in workers if w.exitcode not in (None, 0)]
-                if dead or not any(w.is_alive() for w in workers):
-                    raise RuntimeError(f"collection worker died (exit codes {[w.exitcode for w in workers]})")
+                if any(code not in (None, 0) for code in exit_codes) or None not in exit_codes:
+                    raise RuntimeError(f"collection worker died (exit codes {exit_codes})") from None
+                if time.monotonic() - last_report > stall_timeout_s:
+                    raise RuntimeError(
+                        f"no frame arrived from the collection workers for {stall_timeout_s:g} s; a worker hangs, "
+                        "so the workers were terminated"
+                    ) from None
                 continue
+            last_report = time.monotonic()
             if kind == "error":
                 raise RuntimeError(f"collection worker failed:\n{payload}")
             if kind == "frame":
                 frames += 1
                 bar.update(1)
             else:
-                manifest.episodes.append(EpisodeRecord(**payload))
-                manifest.episodes.sort(key=lambda r: (r.task, r.index))
-                manifest.write(root)
+                with dataset_lock(root):  # merge into the manifest as it is now: other writers may have added
+                    manifest = Manifest.read(root)
+                    manifest.add([EpisodeRecord(**payload)])
+                    manifest.write(root)
                 remaining -= 1
                 bar.set_postfix(episodes=len(todo) - remaining, fps=f"{frames / (time.perf_counter() - start):.1f}")
         for worker in workers:

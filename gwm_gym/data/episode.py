@@ -3,8 +3,24 @@
 Dimensions: T agent steps, F = T + 1 frames (frame 0 follows the reset, frame t + 1 follows action t),
 C cameras, H x W pixels, A action dims, D layout dims.
 
-A dataset root holds ``manifest.json`` and one ``.npz`` (zip, deflate) per episode at
-``episodes/<task>/<index:06d>.npz``. Arrays in an episode file, format version 1:
+A dataset root holds ``manifest.json``, the lock file ``.lock`` and one ``.npz`` (zip, deflate) per
+episode. Each task has one index space with two disjoint ranges:
+
+- collected episodes (kind ``"expert"`` or ``"random"``, written by :func:`gwm_gym.data.collect`) take
+  indices ``0 .. AGENT_INDEX_START - 1`` and live at ``episodes/<task>/<index:06d>.npz``; ``collect`` counts,
+  resumes and extends only these;
+- agent episodes (kind ``"agent"``, real episodes recorded while an agent trains, see
+  :func:`append_agent_episode` and ``gwm_gym.wrappers.RealDreamSwitch``) take indices from
+  ``AGENT_INDEX_START`` up, in recording order, and live at ``episodes/<task>/agent/<index>.npz``;
+  collection never counts nor overwrites them.
+
+So ``(task, index)`` names one episode of either kind, and everything keyed by it (the train/val split of
+:func:`gwm_gym.data.episode_split`, a model's list of training and held-out episodes) covers both. Training
+(:func:`gwm_gym.data.scenes.build_task_scenes`, ``gwm-gym train``) uses the task's collected episodes
+``0 .. episodes - 1`` plus all its agent episodes; each goes to train or val by its own (task, index), so the
+split is deterministic and recording more agent episodes moves no episode between splits.
+
+Arrays in an episode file, format version 1:
 
 ============== ================== ========= ==========================================================
 key            shape              dtype     meaning
@@ -24,31 +40,45 @@ meta           []                 str       JSON: format_version, task, index, s
 Depth stays float32: float16 spacing is 0.98 mm between 1 and 2 m, where the table sits from the
 cameras, so rounding would reach 0.5 mm, not well under 1 mm. Zip entries carry a fixed timestamp, so an
 episode collected twice gives byte-identical files. ``manifest.json`` holds ``format_version``, the
-capture ``protocol``, the ``exploration`` settings, package ``versions`` and the ``episodes`` list of
-:class:`EpisodeRecord`. Every file is written to a temporary name and moved into place with ``os.replace``.
+capture ``protocol``, the ``exploration`` settings (empty while the dataset holds only agent episodes: the
+first collection fills them in), package ``versions`` and the ``episodes`` list of :class:`EpisodeRecord`,
+whose ``file`` must be the path above (never a path outside the dataset).
+
+Every file is written through :func:`gwm_gym.atomic.write_atomic` (a unique temporary name, then
+``os.replace``). Several processes may write one dataset at once (collectors, recorders): each manifest
+update re-reads the manifest and merges its records while holding the exclusive ``flock`` of ``.lock``
+(:func:`dataset_lock`), and every temporary file in the dataset is created while its writer holds that lock,
+shared or exclusive. So a holder of the exclusive lock knows that every temporary file it sees was left by a
+writer that died, and only it removes them.
 """
 
 from __future__ import annotations
 
 import enum
+import fcntl
 import io
 import json
-import os
 import zipfile
 import zlib
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
+from gwm_gym.atomic import write_atomic, write_json_atomic
 from gwm_gym.camera import Camera
 
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 EPISODES_DIR = "episodes"
-TEMP_SUFFIX = ".tmp"
+AGENT_DIR = "agent"
+LOCK_NAME = ".lock"
 EPISODE_KINDS = ("expert", "random", "agent")
+AGENT_INDEX_START = 1_000_000
+"""First index of a task's agent episodes; collected episodes stay below it (see the module docstring)."""
 STATE_PREFIX = "state."
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 _READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError, ValueError)
@@ -65,8 +95,22 @@ class Behaviour(enum.IntEnum):
 
 
 def episode_path(task: str, index: int) -> str:
-    """Path of an episode file relative to the dataset root."""
+    """Path of an episode file relative to the dataset root (agent episodes in their own directory)."""
+    if index >= AGENT_INDEX_START:
+        return f"{EPISODES_DIR}/{task}/{AGENT_DIR}/{index:06d}.npz"
     return f"{EPISODES_DIR}/{task}/{index:06d}.npz"
+
+
+def _check_identity(task: str, index: int, kind: str, what: str) -> None:
+    """Raise ValueError unless ``kind`` is known and ``index`` lies in the range of its kind."""
+    if kind not in EPISODE_KINDS:
+        raise ValueError(f"{what}: kind must be one of {EPISODE_KINDS}, got {kind!r}")
+    if index < 0 or (kind == "agent") != (index >= AGENT_INDEX_START):
+        raise ValueError(
+            f"{what}: index {index} is outside the range of kind {kind!r}; agent episodes take indices "
+            f">= {AGENT_INDEX_START}, collected ones 0 .. {AGENT_INDEX_START - 1} (agent episodes recorded by an "
+            "older gwm_gym at collected indices must be recorded again)"
+        )
 
 
 @dataclass
@@ -75,7 +119,8 @@ class Episode:
 
     Attributes:
         task: MetaWorld task name, e.g. ``"reach-v3"``.
-        index: episode number within its task.
+        index: episode number within its task, below ``AGENT_INDEX_START`` exactly when ``kind`` is not
+            ``"agent"``.
         seed: the seed the task was reset with.
         kind: ``"expert"`` (expert with off-expert segments), ``"random"`` (uniform random actions) or
             ``"agent"`` (a learning agent's episode).
@@ -128,8 +173,7 @@ class Episode:
         for name, value in self.state.items():
             if value.shape[:1] != (F,):
                 raise ValueError(f"Episode.state[{name!r}] must have {F} frames first, got {value.shape}")
-        if self.kind not in EPISODE_KINDS:
-            raise ValueError(f"Episode.kind must be one of {EPISODE_KINDS}, got {self.kind!r}")
+        _check_identity(self.task, self.index, self.kind, "Episode.kind")
 
     @property
     def num_steps(self) -> int:
@@ -169,13 +213,17 @@ class EpisodeRecord:
 
     Attributes:
         task: task name.
-        index: episode number within its task.
+        index: episode number within its task (agent episodes from ``AGENT_INDEX_START`` up).
         seed: the seed the task was reset with.
-        file: episode file path relative to the dataset root.
+        file: episode file path relative to the dataset root: ``episode_path(task, index)``.
         steps: T, the number of actions.
-        kind: ``"expert"`` or ``"random"``.
-        off_expert_steps: how many actions were uniform random or perturbed.
+        kind: ``"expert"``, ``"random"`` or ``"agent"``.
+        off_expert_steps: how many actions were not the expert's (all of an agent episode's).
         success: whether ``info["success"]`` was true at any step.
+
+    Raises:
+        ValueError: the kind is unknown or its index out of its range, or ``file`` is not the format's path
+            (such as ``../outside.npz`` or an absolute path: a manifest never points outside its dataset).
     """
 
     task: str
@@ -186,6 +234,15 @@ class EpisodeRecord:
     kind: str
     off_expert_steps: int
     success: bool
+
+    def __post_init__(self) -> None:
+        what = f"manifest entry of {self.task} episode {self.index}"
+        _check_identity(self.task, self.index, self.kind, what)
+        if self.file != episode_path(self.task, self.index):
+            raise ValueError(
+                f"{what}: file {self.file!r} is not {episode_path(self.task, self.index)!r}; refusing a path that "
+                "may lead outside the dataset"
+            )
 
     @classmethod
     def of(cls, episode: Episode) -> EpisodeRecord:
@@ -207,7 +264,8 @@ class Manifest:
 
     Attributes:
         protocol: capture settings shared by every episode (image size, cameras, action repeat, ...).
-        exploration: seed and behaviour settings of the collection.
+        exploration: seed and behaviour settings of the collection; empty while no collection has run (a
+            dataset begun by an agent recorder), and then taken from the first collection.
         versions: package name -> version of the collection that created the dataset.
         episodes: records sorted by (task, index).
         format_version: the episode file format.
@@ -238,10 +296,16 @@ class Manifest:
             format_version=int(d["format_version"]),
         )
 
+    def add(self, records: Iterable[EpisodeRecord]) -> None:
+        """Merge ``records`` into the episode list (a record replaces one of the same task and index)."""
+        merged = {(r.task, r.index): r for r in self.episodes}
+        merged.update({(r.task, r.index): r for r in records})
+        self.episodes = sorted(merged.values(), key=lambda r: (r.task, r.index))
+
     def write(self, root: str | Path) -> None:
-        """Write ``root/manifest.json`` atomically."""
-        data = json.dumps(self.to_dict(), indent=1, sort_keys=True).encode()
-        _write_atomic(Path(root) / MANIFEST_NAME, lambda f: f.write(data))
+        """Write ``root/manifest.json`` atomically; the caller holds :func:`dataset_lock` where other writers
+        may run, and has re-read the manifest under that lock."""
+        write_json_atomic(Path(root) / MANIFEST_NAME, self.to_dict(), indent=1, sort_keys=True)
 
     @classmethod
     def read(cls, root: str | Path) -> Manifest:
@@ -280,15 +344,20 @@ def settings_differences(stored: dict[str, Any], wanted: dict[str, Any]) -> list
     ]
 
 
-def _write_atomic(path: Path, write: Any) -> None:
-    """Call ``write(file)`` on a temporary sibling of ``path``, sync it, then move it onto ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(path.name + TEMP_SUFFIX)
-    with open(temp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(temp, path)
+@contextmanager
+def dataset_lock(root: str | Path, shared: bool = False) -> Iterator[None]:
+    """Hold the ``flock`` of ``root/.lock``: exclusive for a manifest update or temporary-file cleanup, shared
+    to write episode files beside other writers. Not reentrant: a process takes it once at a time.
+
+    Args:
+        root: the dataset directory (created if needed).
+        shared: take the shared lock instead of the exclusive one.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / LOCK_NAME, "ab") as lock:  # the file only carries the lock; it stays empty
+        fcntl.flock(lock, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
+        yield
 
 
 def write_arrays(path: str | Path, arrays: dict[str, np.ndarray], compresslevel: int = 6) -> None:
@@ -308,7 +377,7 @@ def write_arrays(path: str | Path, arrays: dict[str, np.ndarray], compresslevel:
                 with zf.open(info, "w", force_zip64=True) as entry:
                     np.lib.format.write_array(entry, np.asanyarray(value), allow_pickle=False)
 
-    _write_atomic(Path(path), write)
+    write_atomic(path, write)
 
 
 def read_arrays(path: str | Path, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
@@ -339,7 +408,12 @@ def read_meta(path: str | Path) -> dict[str, Any]:
         FileNotFoundError: the file does not exist.
         ValueError: the file is corrupt or of another format version.
     """
-    meta = json.loads(str(read_arrays(path, ["meta"])["meta"]))
+    try:
+        meta = json.loads(str(read_arrays(path, ["meta"])["meta"]))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"episode file {path} has a corrupt meta: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ValueError(f"episode file {path} has a corrupt meta: {type(meta).__name__}, not a JSON object")
     if meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(
             f"episode file {path} has format version {meta.get('format_version')}; "
@@ -349,9 +423,57 @@ def read_meta(path: str | Path) -> dict[str, Any]:
 
 
 def save_episode(root: str | Path, episode: Episode) -> EpisodeRecord:
-    """Write an episode file under ``root`` atomically and return its manifest record."""
+    """Write an episode file under ``root`` atomically and return its manifest record (the manifest is left
+    as it is); the caller holds :func:`dataset_lock` where other writers may run."""
     record = EpisodeRecord.of(episode)
     write_arrays(Path(root) / record.file, episode.to_arrays())
+    return record
+
+
+def append_agent_episode(
+    root: str | Path, task: str, build: Callable[[int], Episode], protocol: dict[str, Any], versions: dict[str, str]
+) -> EpisodeRecord:
+    """Add an agent episode of ``task`` to the dataset at ``root`` under the next free agent index.
+
+    Safe beside other writers of the dataset: the index is chosen, the file written and the manifest
+    updated under the exclusive :func:`dataset_lock`. A root without a manifest becomes a dataset with this
+    protocol and no exploration settings yet (a later :func:`gwm_gym.data.collect` adopts its own).
+
+    Args:
+        root: the dataset directory (created if needed).
+        task: the episode's task.
+        build: makes the episode (kind ``"agent"``, of ``task``) given its index.
+        protocol: the capture protocol the episode was recorded with (``ProtocolConfig`` as a dict).
+        versions: package versions, recorded when the dataset is new.
+
+    Returns:
+        The episode's manifest record.
+
+    Raises:
+        ValueError: the dataset has another protocol (names the settings), or the manifest is corrupt, or
+            ``build`` returned an episode of another task or index.
+    """
+    root = Path(root)
+    with dataset_lock(root):
+        if (root / MANIFEST_NAME).exists():
+            manifest = Manifest.read(root)
+            differences = settings_differences(manifest.protocol, protocol)
+            if differences:
+                raise ValueError(
+                    f"cannot add agent episodes to {root}: its protocol differs from the recording's: "
+                    + "; ".join(differences)
+                )
+        else:
+            manifest = Manifest(protocol, {}, versions)
+        index = 1 + max(
+            (r.index for r in manifest.episodes if r.task == task and r.kind == "agent"), default=AGENT_INDEX_START - 1
+        )
+        episode = build(index)
+        if (episode.task, episode.index) != (task, index):
+            raise ValueError(f"build({index}) made episode {episode.index} of {episode.task}, not {index} of {task}")
+        record = save_episode(root, episode)
+        manifest.add([record])
+        manifest.write(root)
     return record
 
 
@@ -423,7 +545,7 @@ def open_dataset(root: str | Path) -> Dataset:
     missing = [r.file for r in manifest.episodes if not (root / r.file).is_file()]
     if missing:
         raise FileNotFoundError(
-            f"dataset {root}: {len(missing)} episode file(s) listed in {MANIFEST_NAME} are missing, e.g. {missing[:3]}; "
-            "run collect() again on this root to redo them"
+            f"dataset {root}: {len(missing)} episode file(s) listed in {MANIFEST_NAME} are missing, e.g. "
+            f"{missing[:3]}; run collect() again on this root to redo them"
         )
     return Dataset(root, manifest)

@@ -44,9 +44,10 @@ class SequenceDataset(torch.utils.data.Dataset):
     - ``reward`` ``[L - 1]`` float32, ``success`` ``[L - 1]`` bool of those transitions;
     - ``episode`` (position in the manifest) and ``start`` (first frame), int64 scalars.
 
-    Every start from 0 to F - L of each episode of the split is one item. Decompressed episodes are
-    kept in memory (only the arrays above, not the simulator state), so after the first pass reading a
-    window is a slice; ``max_cached_episodes`` bounds that memory (least recently used go first).
+    Every start from 0 to F - L of each episode of the split (collected and agent episodes alike) is one
+    item. Decompressed episodes are kept in memory (only the arrays above, not the simulator state), so after
+    the first pass reading a window is a slice; ``max_cached_episodes`` bounds that memory (least recently
+    used go first).
 
     Args:
         root: dataset directory written by :func:`gwm_gym.data.collect`.
