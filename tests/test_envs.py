@@ -1,19 +1,41 @@
-"""Tests for gwm_gym.envs: registration, spaces, checkers, determinism, batching, branching, errors, pickling."""
+"""Tests for gwm_gym.envs: registration, spaces, checkers, determinism, batching, branching, errors, pickling,
+worker processes and memory."""
 
 from __future__ import annotations
 
+import os
 import pickle
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 
-import gwm_gym  # noqa: F401 - registers the IDs
-from gwm_gym.envs.dream import DreamVectorEnv, side_by_side
+import gwm_gym
+from gwm_gym.capture import CaptureConfig, MetaWorldTask
+from gwm_gym.envs.dream import DreamBatch, DreamVectorEnv, side_by_side
+from gwm_gym.models.rollout import context_window
 
 MODES = ["rgb", "splat", "latent"]
+DREAM, REAL = "GWMDream-MetaWorld-v0", "GWMReal-MetaWorld-v0"
+
+
+def rss_mb() -> float:
+    """This process's resident memory now, MiB (not the peak: earlier tests must not hide growth)."""
+    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def assert_no_autograd(batch: DreamBatch) -> None:
+    """No state tensor of the dreams records autograd history (which would keep every earlier graph alive)."""
+    for name, value in vars(batch).items():
+        for tensor in value if isinstance(value, tuple) else (value,):
+            if isinstance(tensor, torch.Tensor):
+                assert tensor.grad_fn is None and not tensor.requires_grad, name
 
 
 @pytest.mark.parametrize("obs_mode", MODES)
@@ -42,6 +64,7 @@ def test_module_id_form_and_unknown_task(tiny_model_path: Path) -> None:
 
 def test_same_seed_same_dream_and_truncation(tiny_model_path: Path) -> None:
     """The same seed and actions give the same rollout, another seed another; episodes truncate at the horizon."""
+
     def rollout(seed: int) -> tuple[np.ndarray, list[float], bool]:
         env = gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=str(tiny_model_path))
         obs, _ = env.reset(seed=seed)
@@ -87,12 +110,12 @@ def test_out_of_bounds_actions_are_clipped(tiny_model_path: Path) -> None:
 
 
 def test_vector_env_is_native_batched_with_same_step_autoreset(tiny_model_path: Path) -> None:
-    """make_vec gives the native batched env; one env of a batch equals the single env; truncation autoresets."""
+    """make_vec gives the native batched env; truncation autoresets within the step; bad actions raise."""
     envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=3, obs_mode="latent", model=str(tiny_model_path))
     assert isinstance(envs.unwrapped, DreamVectorEnv) and envs.observation_space.shape[0] == 3
     obs, _ = envs.reset(seed=0)
     horizon = envs.unwrapped.model.config.protocol["max_episode_steps"]
-    for t in range(horizon):
+    for _ in range(horizon):
         obs, reward, terminated, truncated, info = envs.step(np.zeros((3, 4), np.float32))
         assert reward.shape == (3,) and info["success"].shape == (3,)
     assert truncated.all() and info["_final_obs"].all()
@@ -113,26 +136,253 @@ def test_branch_from_real_render_and_comparison(tiny_model_path: Path) -> None:
     np.testing.assert_allclose(obs, real_obs, atol=1e-5)
     assert real.render().shape == dream.render().shape == (64, 64, 3) and dream.render().dtype == np.uint8
     assert dream.metadata["render_fps"] == real.metadata["render_fps"] == 40
+    for env in (real, dream):  # at the branch the appearance memory shows the real frame itself; step away
+        env.step(np.array([0.5, 0.5, 0.0, 0.0], np.float32))
     frame = dream.unwrapped.render_comparison(real)
-    assert frame.shape == (64, 192, 3)
-    np.testing.assert_array_equal(side_by_side(frame[:, :64], frame[:, :64])[:, 128:], 0)
+    real_frame, dream_frame = real.render(), dream.render()
+    error = np.minimum(2 * np.abs(real_frame.astype(int) - dream_frame.astype(int)), 255)
+    assert error.any()  # the panel is checked against a real difference, not a trivial 0
+    np.testing.assert_array_equal(frame, np.concatenate([real_frame, dream_frame, error], axis=1))
+    np.testing.assert_array_equal(side_by_side(real_frame, dream_frame), frame)
     real.close()
 
 
-def test_envs_pickle_and_run_under_async_vector_env(tiny_model_path: Path) -> None:
-    """A stepped env survives pickling with its state; both IDs run in AsyncVectorEnv worker processes."""
-    for env_id in ("GWMDream-MetaWorld-v0", "GWMReal-MetaWorld-v0"):
+def test_envs_pickle_with_their_state(tiny_model_path: Path) -> None:
+    """A stepped env survives pickling with its state: the copy steps as the original does."""
+    for env_id in (DREAM, REAL):
         env = gym.make(env_id, obs_mode="latent", model=str(tiny_model_path))
         env.reset(seed=0)
         env.step(np.ones(4, np.float32))
         twin = pickle.loads(pickle.dumps(env))
         action = np.array([0.2, -0.3, 0.1, 0.0], np.float32)
         np.testing.assert_allclose(env.step(action)[0], twin.step(action)[0], atol=1e-6)
-        envs = gym.vector.AsyncVectorEnv(
-            [lambda: gym.make(f"gwm_gym:{env_id}", obs_mode="latent", model=str(tiny_model_path))] * 2,
-            context="spawn",  # fresh workers: the module:ID form imports gwm_gym there
-        )
-        obs, _ = envs.reset(seed=0)
+        env.close()
+
+
+WORKERS_SCRIPT = """
+import sys
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import gwm_gym  # registers the IDs (and the fork hook)
+
+
+def make(env_id, model, task="reach-v3"):
+    return gym.make(f"gwm_gym:{env_id}", task=task, obs_mode="latent", model=model)
+
+
+if __name__ == "__main__":
+    model, context = sys.argv[1], None if sys.argv[2] == "default" else sys.argv[2]
+    torch.set_num_threads(2)  # the parent runs torch's thread pool before the workers start
+    torch.nn.init.zeros_(torch.empty(1000, 1000))
+    for env_id in ("GWMDream-MetaWorld-v0", "GWMReal-MetaWorld-v0"):
+        envs = gym.vector.AsyncVectorEnv([lambda: make(env_id, model)] * 2, context=context)
+        envs.reset(seed=0)
         obs, reward, *_ = envs.step(np.zeros((2, 4), np.float32))
-        assert obs.shape[0] == 2 and reward.shape == (2,)
         envs.close()
+        print(env_id, obs.shape, reward.shape, flush=True)
+    if context is None:  # a worker whose env cannot be made ends the vector env with an error
+        try:
+            gym.vector.AsyncVectorEnv([lambda: make(env_id, model), lambda: make(env_id, model, "reach-v9")])
+        except (ValueError, OSError, EOFError) as exc:
+            print("worker error:", type(exc).__name__, flush=True)
+"""
+
+
+@pytest.mark.parametrize("context", ["default", "spawn"])
+def test_both_ids_run_in_async_vector_env_workers_after_torch_used_threads(
+    tiny_model_path: Path, tmp_path: Path, context: str
+) -> None:
+    """AsyncVectorEnv workers of both IDs start and step with the default start method (fork on Linux) and
+    with spawn, after the parent ran torch's thread pool with 2 threads (fork used to hang the workers in their
+    first parallel op); a worker that cannot make its env fails with an error instead of hanging."""
+    script = tmp_path / "workers.py"
+    script.write_text(WORKERS_SCRIPT)
+    command = [sys.executable, str(script), str(tiny_model_path), context]
+    process = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )  # its own process group: a hang is killed with its workers
+    try:
+        stdout, stderr = process.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        stdout, stderr = process.communicate()
+        pytest.fail(f"AsyncVectorEnv workers ({context}) hung: {stdout} {stderr}")
+    assert process.returncode == 0, stderr
+    for env_id in (DREAM, REAL):
+        assert f"{env_id} (2, 16, 4) (2,)" in stdout
+    if context == "default":
+        assert "worker error:" in stdout and "unknown task 'reach-v9'" in stderr
+
+
+def test_repeated_branching_keeps_no_autograd_state_and_bounded_memory(tiny_model_path: Path) -> None:
+    """Branching a vector dream from the real twin again and again neither records autograd history in the
+    dream state nor grows the process's memory (each reset used to keep its render graph alive)."""
+    real = gym.make(REAL, obs_mode="latent", model=str(tiny_model_path))
+    real.reset(seed=0)
+    real.step(np.full(4, 0.5, np.float32))
+    envs = DreamVectorEnv(4, obs_mode="latent", model=str(tiny_model_path))
+    for _ in range(3):  # warm-up: allocator pools and lazy buffers
+        envs.reset(seed=0, options={"from_real": real})
+    before = rss_mb()
+    for _ in range(15):
+        envs.reset(options={"from_real": real})
+    assert_no_autograd(envs._batch)
+    assert rss_mb() - before < 16
+    real.close()
+
+
+def test_long_dream_run_with_autoresets_keeps_bounded_memory(tiny_model_path: Path) -> None:
+    """64 batched steps of 4 dreams (8 autoresets of each) record no autograd history and keep memory bounded
+    (10,000 steps would take minutes on CPU; the leak grew by tens of MB in these 64)."""
+    envs = DreamVectorEnv(4, obs_mode="latent", model=str(tiny_model_path))
+    envs.reset(seed=0)
+    actions = np.full((4, 4), 0.3, np.float32)
+    for _ in range(16):
+        envs.step(actions)
+    before = rss_mb()
+    for _ in range(64):
+        envs.step(actions)
+    assert_no_autograd(envs._batch)
+    assert rss_mb() - before < 16
+
+
+def test_vector_env_seeds_each_env_as_a_single_env(tiny_model_path: Path) -> None:
+    """Env i of a batch reset with seed s_i dreams what a single env reset with s_i dreams (observations and
+    rewards, through an autoreset); ``seed=s`` means seeds s + i; another seed of one env changes only it."""
+    seeds, model = [1, 2, 99], str(tiny_model_path)
+    envs = gym.make_vec(DREAM, num_envs=3, obs_mode="rgb", model=model)
+    horizon = envs.unwrapped.model.config.protocol["max_episode_steps"]
+    actions = np.random.default_rng(0).uniform(-1, 1, (horizon + 3, 3, 4)).astype(np.float32)
+    obs, _ = envs.reset(seed=seeds)
+    batch_obs, batch_rewards = [obs], []
+    for action in actions:
+        obs, reward, _, truncated, _ = envs.step(action)
+        batch_obs.append(obs)
+        batch_rewards.append(reward)
+    assert truncated.sum() == 0 and len(batch_rewards) > horizon  # the last steps are after an autoreset
+    for i, seed in enumerate(seeds):
+        env = gym.make(DREAM, obs_mode="rgb", model=model)
+        obs, _ = env.reset(seed=seed)
+        for t, action in enumerate(actions):
+            np.testing.assert_array_equal(obs, batch_obs[t][i])
+            obs, reward, _, truncated, _ = env.step(action[i])
+            assert reward == pytest.approx(batch_rewards[t][i], abs=1e-5)
+            if truncated:
+                obs, _ = env.reset()
+        np.testing.assert_array_equal(obs, batch_obs[-1][i])
+    first, _ = envs.reset(seed=1)
+    np.testing.assert_array_equal(first, envs.reset(seed=[1, 2, 3])[0])
+    a = envs.step(actions[0])[1]
+    envs.reset(seed=[1, 2, 4])
+    b = envs.step(actions[0])[1]
+    np.testing.assert_array_equal(a[:2], b[:2])
+    assert a[2] != b[2]  # the rewards of the env whose seed changed
+
+
+def test_vector_env_refuses_bad_seeds_render_modes_and_steps_before_reset(tiny_model_path: Path) -> None:
+    """A seed list of the wrong length, a render mode other than rgb_array, and a step before reset raise."""
+    envs = DreamVectorEnv(2, obs_mode="latent", model=str(tiny_model_path))
+    with pytest.raises(RuntimeError, match=r"call reset\(\) first"):
+        envs.step(np.zeros((2, 4), np.float32))
+    with pytest.raises(ValueError, match="seed holds 3 seeds; it must hold num_envs=2"):
+        envs.reset(seed=[1, 2, 3])
+    with pytest.raises(ValueError, match="seeds must be ints or None, got 'a'"):
+        envs.reset(seed=[1, "a"])
+    with pytest.raises(ValueError, match="render_mode must be None or 'rgb_array', got 'human'"):
+        gym.make_vec(DREAM, num_envs=2, render_mode="human", model=str(tiny_model_path))
+
+
+@pytest.mark.parametrize("env_id", [DREAM, REAL, "vector"])
+def test_unknown_reset_options_raise(tiny_model_path: Path, env_id: str) -> None:
+    """A reset option an env does not take raises a ValueError naming it (the real twin takes none)."""
+    if env_id == "vector":
+        env = DreamVectorEnv(2, obs_mode="latent", model=str(tiny_model_path))
+    else:
+        env = gym.make(env_id, obs_mode="latent", model=str(tiny_model_path), disable_env_checker=True)
+    with pytest.raises(ValueError, match=r"unknown reset option\(s\) \['form_real'\]"):
+        env.reset(seed=0, options={"form_real": None})
+    if env_id == REAL:
+        with pytest.raises(ValueError, match=r"\['from_real'\]; this env takes none"):
+            env.reset(seed=0, options={"from_real": None})
+    env.close()
+
+
+def test_from_real_refuses_other_checkpoints_and_objects_that_are_not_real_twins(tiny_model_path: Path) -> None:
+    """from_real must be a reset real twin of the dream's very weights: another checkpoint of the task (another
+    VAE), an un-reset twin, a string, a dream env or a bare MetaWorld task raise a ValueError that says so."""
+    dream = gym.make(DREAM, obs_mode="latent", model=str(tiny_model_path))
+    other = gwm_gym.load(tiny_model_path)
+    with torch.no_grad():
+        next(other.vae.parameters()).add_(1e-3)
+    stranger = gym.make(REAL, obs_mode="latent", model=other)
+    stranger.reset(seed=0)
+    with pytest.raises(ValueError, match="another reach-v3 checkpoint than the dream"):
+        dream.reset(seed=0, options={"from_real": stranger})
+    fresh = gym.make(REAL, obs_mode="latent", model=str(tiny_model_path))
+    with pytest.raises(ValueError, match="from_real has not been reset"):
+        dream.reset(seed=0, options={"from_real": fresh})
+    task = MetaWorldTask(CaptureConfig(task="reach-v3"))
+    for thing, name in [("real", "str"), (dream, "OrderEnforcing"), (task, "MetaWorldTask"), ([fresh], "list")]:
+        with pytest.raises(ValueError, match=f"from_real must be a GWMReal-MetaWorld-v0 env, got {name}"):
+            dream.reset(seed=0, options={"from_real": thing})
+    for env in (stranger, fresh, task):
+        env.close()
+
+
+def test_vector_env_branches_from_one_real_twin_or_one_per_env(tiny_model_path: Path) -> None:
+    """from_real on the vector env: one twin starts every env at its frame, a list starts env i at twin i's,
+    and a list of another length than num_envs raises."""
+    reals, latest = [], []
+    for seed, steps in [(0, 1), (3, 2)]:
+        real = gym.make(REAL, obs_mode="latent", model=str(tiny_model_path))
+        obs, _ = real.reset(seed=seed)
+        for _ in range(steps):
+            obs, *_ = real.step(np.array([0.4, -0.2, 0.1, 0.0], np.float32))
+        reals.append(real)
+        latest.append(obs)
+    envs = gym.make_vec(DREAM, num_envs=2, obs_mode="latent", model=str(tiny_model_path))
+    obs, _ = envs.reset(seed=0, options={"from_real": reals[1]})
+    np.testing.assert_allclose(obs, np.stack([latest[1]] * 2), atol=1e-5)
+    obs, _ = envs.reset(seed=0, options={"from_real": reals})
+    np.testing.assert_allclose(obs, np.stack(latest), atol=1e-5)
+    with pytest.raises(ValueError, match="from_real holds 1 envs; pass one, or num_envs=2"):
+        envs.reset(seed=0, options={"from_real": reals[:1]})
+    for real in reals:
+        real.close()
+
+
+def test_dream_steps_are_the_models_rollout_and_reward(tiny_model_path: Path) -> None:
+    """A dream branched from the real twin predicts what model.rollout and model.reward give by hand for the
+    real episode's context window (context_window at its last frame) under the same generator state."""
+    real = gym.make(REAL, obs_mode="latent", model=str(tiny_model_path))
+    dream = gym.make(DREAM, obs_mode="latent", model=str(tiny_model_path))
+    rng = np.random.default_rng(1)
+    past_actions = rng.uniform(-1, 1, (3, 4)).astype(np.float32)
+    obs, _ = real.reset(seed=2)
+    latents = [obs]
+    for action in past_actions:
+        obs, real_reward, *_ = real.step(action)
+        latents.append(obs)
+    dream.reset(seed=5, options={"from_real": real})
+    model, cfg = dream.unwrapped.model, dream.unwrapped.model.config.dit
+    generator = torch.Generator()
+    generator.set_state(dream.unwrapped._batch.generators[0].get_state())
+    actions = rng.uniform(-1, 1, (4, 4)).astype(np.float32)
+    steps = [dream.step(action) for action in actions]
+
+    context, past = context_window(
+        torch.from_numpy(np.stack(latents)), torch.from_numpy(past_actions), 3, cfg.context_frames, cfg.action_history
+    )
+    anchors, future = real.unwrapped.anchors, torch.from_numpy(actions)[None]
+    with torch.no_grad():
+        predicted = model.rollout(context[None], future, past[None], anchors, generator)
+        dream_rewards = torch.tensor([s[1] for s in steps], dtype=torch.float32)
+        previous = torch.cat([torch.tensor([real_reward], dtype=torch.float32), dream_rewards[:-1]])[None]
+        out = model.reward(torch.cat([context[None, -1:], predicted], dim=1), future, previous, anchors)
+    np.testing.assert_allclose(np.stack([s[0] for s in steps]), predicted[0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(dream_rewards.numpy(), out.reward[0].numpy(), rtol=1e-5, atol=1e-5)
+    assert [s[4]["success"] for s in steps] == (out.success_logit[0] > 0).tolist()
+    real.close()

@@ -3,6 +3,9 @@
 Importing ``gwm_gym`` registers the IDs; the env modules (and torch, MuJoCo) load only when one is made.
 """
 
+import os
+import sys
+
 from gymnasium.envs.registration import register, registry
 
 DREAM_ID = "GWMDream-MetaWorld-v0"
@@ -22,6 +25,20 @@ def register_envs() -> None:
         register(id=REAL_ID, entry_point="gwm_gym.envs.real:RealEnv", kwargs={"task": "reach-v3"})
 
 
+def _single_torch_thread_after_fork() -> None:
+    """In a forked child (e.g. an ``AsyncVectorEnv`` worker), run torch on one thread.
+
+    The OpenMP thread pool torch used in the parent does not survive ``fork``: the child's first parallel op
+    (a weight init, a matmul) waits forever on threads that do not exist. One thread never enters the pool.
+    Torch is not imported here; a process that has not loaded it has no pool to lose.
+    """
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
 register_envs()
+if hasattr(os, "register_at_fork"):  # POSIX; spawned workers start fresh and need nothing
+    os.register_at_fork(after_in_child=_single_torch_thread_after_fork)
 
 __all__ = ["DREAM_ID", "REAL_ID", "register_envs"]

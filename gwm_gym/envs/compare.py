@@ -66,9 +66,10 @@ def compare_rollout(real: gym.Env, dream: gym.Env, policy: Callable[[dict], np.n
 
 def write_video(frames: np.ndarray, path: Path, fps: int = 10, scale: int = 3) -> None:
     """Frames ``[T, H, W, 3]`` uint8 as a looping GIF (or MP4 when ``path`` ends in .mp4), upscaled."""
-    import imageio.v2 as imageio
+    import imageio.v3 as imageio
+
+    from gwm_gym.atomic import write_atomic
 
     big = frames.repeat(scale, axis=1).repeat(scale, axis=2)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    imageio.mimsave(tmp, list(big), duration=round(1000 / fps, -1), loop=0)  # milliseconds, in 10 ms steps
-    tmp.replace(path)
+    write_atomic(path, lambda f: imageio.imwrite(f, list(big), extension=Path(path).suffix,
+                                                 duration=round(1000 / fps, -1), loop=0))  # ms, in 10 ms steps

@@ -1,14 +1,19 @@
-"""The observation pipeline shared by the dream env and its real twin: modes, spaces and conversions.
+"""The observation pipeline shared by the dream env and its real twin: modes, spaces, conversions and the
+argument checks both apply.
 
 Dimensions: B envs, N splats (the model's decoded count M k), M tokens, C latent channels, H x W pixels.
 
 Both envs hold their scene as foreground Gaussians and produce every mode from them in the same way:
 ``rgb`` is the policy camera's frame (the real twin's capture; the dream's render over the task's static
-background), ``splat`` packs the Gaussians, and ``latent`` encodes them with the episode's anchors. The real twin's Gaussians come from its own capture
-(reconstruction resampled to N), the dream's from the VAE decoder, so a policy moves between them as is.
+background), ``splat`` packs the Gaussians, and ``latent`` encodes them with the episode's anchors. The real
+twin's Gaussians come from its own capture (reconstruction resampled to N), the dream's from the VAE decoder, so
+a policy moves between them as is.
 """
 
 from __future__ import annotations
+
+from collections.abc import Collection
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -21,6 +26,7 @@ from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
 from gwm_gym.splats import PACKED_DIM, Gaussians
 
 OBS_MODES = ("rgb", "splat", "latent")
+RENDER_MODES = (None, "rgb_array")
 
 
 def check_obs_mode(obs_mode: str) -> str:
@@ -28,6 +34,24 @@ def check_obs_mode(obs_mode: str) -> str:
     if obs_mode not in OBS_MODES:
         raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r} (no state head is trained)")
     return obs_mode
+
+
+def check_render_mode(render_mode: str | None) -> str | None:
+    """``render_mode`` itself, or a ValueError naming it: the envs render ``"rgb_array"`` frames or nothing."""
+    if render_mode not in RENDER_MODES:
+        raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+    return render_mode
+
+
+def check_reset_options(options: dict[str, Any] | None, known: Collection[str]) -> dict[str, Any]:
+    """``reset``'s ``options`` as a dict (``{}`` for None), or a ValueError naming the keys not in ``known``."""
+    options = {} if options is None else options
+    if not isinstance(options, dict):
+        raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
+    unknown = sorted(str(k) for k in options if k not in known)
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {unknown}; this env takes {sorted(known) or 'none'}")
+    return options
 
 
 def observation_space(model: GaussianWorldModel, obs_mode: str) -> gym.spaces.Box:
@@ -62,7 +86,9 @@ class FramePipeline:
         self.model = model
         scenes, vae = model.config.scenes, model.config.vae
         base = scenes.reconstruct.__dict__
-        self._encode_recon = PixelAlignedReconstructor(ReconstructConfig(**{**base, "num_gaussians": scenes.num_gaussians}))
+        self._encode_recon = PixelAlignedReconstructor(
+            ReconstructConfig(**{**base, "num_gaussians": scenes.num_gaussians})
+        )
         self._splat_recon = PixelAlignedReconstructor(
             ReconstructConfig(**{**base, "num_gaussians": vae.num_tokens * vae.gaussians_per_token})
         )

@@ -10,11 +10,19 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
+import torch
 from torch import Tensor
 
 from gwm_gym.capture import CaptureConfig, Frame, MetaWorldTask
 from gwm_gym.envs.models import resolve_model
-from gwm_gym.envs.observations import FramePipeline, check_obs_mode, observation_space
+from gwm_gym.envs.observations import (
+    FramePipeline,
+    check_obs_mode,
+    check_render_mode,
+    check_reset_options,
+    observation_space,
+)
+from gwm_gym.models.rollout import context_window
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
 
@@ -29,6 +37,7 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
         model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
 
     ``info["state"]`` is the task's 39-dim observation with the goal, ``info["success"]`` MetaWorld's flag.
+    ``reset`` takes no options.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 40}
@@ -40,9 +49,9 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
         render_mode: str | None = None,
         model: str | GaussianWorldModel | None = None,
     ) -> None:
+        self.render_mode = check_render_mode(render_mode)
         self.model = resolve_model(task, model)
         self.obs_mode = check_obs_mode(obs_mode)
-        self.render_mode = render_mode
         self.task = task
         protocol = {k: v for k, v in self.model.config.protocol.items()}
         self.real = MetaWorldTask(CaptureConfig(task=task, **protocol), render_mode=render_mode)
@@ -50,29 +59,28 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
         self.observation_space = observation_space(self.model, obs_mode)
         self.action_space = self.real.action_space
         self.pipeline = FramePipeline(self.model)
-        T, A = self.model.config.dit.context_frames, self.model.config.dit.action_history
-        self.frames: deque[Gaussians] = deque(maxlen=T)  # foreground Gaussians of the last T frames
-        self.actions: deque[np.ndarray] = deque(maxlen=max(A - 1, 1))
+        self._foregrounds: deque[Gaussians] = deque(maxlen=self.model.config.dit.context_frames)  # the last T
+        self._actions: list[np.ndarray] = []  # a_0..a_{t-1} of the episode
         self.last_reward = 0.0
         self.anchors: Tensor | None = None
         self._frame: Frame | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        check_reset_options(options, ())
         super().reset(seed=seed)
         _, info = self.real.reset(seed=int(self.np_random.integers(2**31)))
         foreground = self._capture()
         self.anchors = self.pipeline.anchors(foreground)  # [1, M, 3], fixed for the episode
-        self.frames.clear()
-        self.frames.extend([foreground] * self.frames.maxlen)
-        self.actions.clear()
-        self.actions.extend([np.zeros(self.action_space.shape, np.float32)] * self.actions.maxlen)
+        self._foregrounds.clear()
+        self._foregrounds.append(foreground)
+        self._actions.clear()
         self.last_reward = 0.0
         return self._observation(), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         _, reward, terminated, truncated, info = self.real.step(action)
-        self.frames.append(self._capture())
-        self.actions.append(np.clip(np.asarray(action, np.float32), -1, 1))
+        self._foregrounds.append(self._capture())
+        self._actions.append(np.clip(np.asarray(action, np.float32), -1, 1))
         self.last_reward = float(reward)
         return self._observation(), reward, terminated, truncated, info
 
@@ -88,8 +96,23 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
         return self._frame
 
     def context_latents(self) -> Tensor:
-        """``[1, T, M, C]`` normalised latents of the last T frames, encoded with the episode's anchors."""
-        return self.pipeline.latents(list(self.frames), self.anchors)[None]
+        """``[1, T, M, C]`` normalised latents of the dream context at the current frame, encoded with the
+        episode's anchors (start padded: frame 0 repeated; see :func:`~gwm_gym.models.rollout.context_window`)."""
+        frame_index, _ = self._context()
+        first = len(self._actions) + 1 - len(self._foregrounds)  # the episode index of the oldest frame held
+        return self.pipeline.latents([self._foregrounds[i - first] for i in frame_index.tolist()], self.anchors)[None]
+
+    def past_actions(self) -> Tensor:
+        """``[1, A - 1, D]`` float32 actions before the current frame, oldest first (zeros before the start)."""
+        return self._context()[1][None]
+
+    def _context(self) -> tuple[Tensor, Tensor]:
+        """Episode indices ``[T]`` of the context frames and the past actions ``[A - 1, D]`` at the current frame."""
+        if self.anchors is None:
+            raise RuntimeError("the real env has not been reset; call reset() first")
+        cfg, t = self.model.config.dit, len(self._actions)
+        actions = torch.from_numpy(np.stack(self._actions)) if self._actions else torch.zeros(0, cfg.action_dim)
+        return context_window(torch.arange(t + 1), actions, t, cfg.context_frames, cfg.action_history)
 
     def close(self) -> None:
         self.real.close()
@@ -103,4 +126,4 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
             return self._frame.rgb[0].copy()
         if self.obs_mode == "splat":
             return self.pipeline.splats(self._frame)
-        return self.context_latents()[0, -1].numpy()
+        return self.pipeline.latents([self._foregrounds[-1]], self.anchors)[0].numpy()

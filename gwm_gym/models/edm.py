@@ -6,7 +6,7 @@ Noise levels ``sigma`` are standard deviations in the units of the (normalised) 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -200,7 +200,7 @@ def sample(
     denoiser_fn: DenoiserFn,
     shape: tuple[int, ...],
     config: EDMConfig,
-    generator: torch.Generator,
+    generator: torch.Generator | Sequence[torch.Generator],
     *,
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
@@ -217,7 +217,8 @@ def sample(
         denoiser_fn: any callable ``D(x [B, ...], sigma [B], **cond) -> [B, ...]``, e.g. a :class:`Denoiser`.
         shape: ``(B, ...)`` of the sample.
         config: schedule and sampler.
-        generator: source of the starting noise (drawn on its own device, then moved to ``device``).
+        generator: source of the starting noise (drawn on its own device, then moved to ``device``); a sequence
+            of B generators draws row b's noise from generator b alone, as a sample of that row by itself would.
         device: where the sample lives; defaults to the generator's device.
         dtype: floating dtype of the sample.
         callback: called as ``callback(step, sigma, x)`` after each step with the step's starting sigma.
@@ -226,9 +227,15 @@ def sample(
     Returns:
         ``[*shape]`` sample at sigma = 0.
     """
-    device = generator.device if device is None else device
+    if isinstance(generator, torch.Generator):
+        noise = torch.randn(shape, generator=generator, device=generator.device, dtype=dtype)
+    elif len(generator) == shape[0]:
+        noise = torch.stack([torch.randn(shape[1:], generator=g, device=g.device, dtype=dtype) for g in generator])
+    else:
+        raise ValueError(f"need one generator or one per row ({shape[0]}), got {len(generator)}")
+    device = noise.device if device is None else device
     sigmas = karras_sigmas(config.num_steps, config.sigma_min, config.sigma_max, config.rho).tolist()
-    x = torch.randn(shape, generator=generator, device=generator.device, dtype=dtype).to(device) * sigmas[0]
+    x = noise.to(device) * sigmas[0]
     ones = x.new_ones(shape[0])
     for step, (sigma, sigma_next) in enumerate(zip(sigmas[:-1], sigmas[1:])):
         slope = (x - denoiser_fn(x, sigma * ones, **cond)) / sigma
