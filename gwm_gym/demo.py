@@ -9,7 +9,6 @@ for both capture views and a novel view), ``<out>/scene.ply`` (the splats, for a
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 import torch
 import tyro
 
+from gwm_gym.atomic import write_atomic, write_json_atomic
 from gwm_gym.camera import Camera
 from gwm_gym.data import CollectConfig, collect, load_episode
 
@@ -29,7 +29,9 @@ class DemoArgs:
 
     out: Path = Path("runs/demo")
     """output directory (the dataset goes to <out>/dataset)"""
-    collect: tyro.conf.OmitArgPrefixes[CollectConfig] = field(default_factory=lambda: CollectConfig(tasks=("reach-v3",), episodes=2))
+    collect: tyro.conf.OmitArgPrefixes[CollectConfig] = field(
+        default_factory=lambda: CollectConfig(tasks=("reach-v3",), episodes=2)
+    )
     """the dataset to collect"""
     frame: int = 40
     """which frame of the first episode to reconstruct"""
@@ -75,7 +77,7 @@ def run(args: DemoArgs) -> dict[str, float]:
     save_ply(args.out / "scene.ply", scene.scene())
     _figure(args.out / "real_vs_splats.png", real, rendered, views, metrics, f"{record.task}, frame {t}")
     metrics.update(_dream_vs_real(args, record.task))
-    (args.out / "metrics.json").write_text(json.dumps({"collect": asdict(args.collect), **metrics}, indent=1, default=str))
+    write_json_atomic(args.out / "metrics.json", {"collect": asdict(args.collect), **metrics}, indent=1, default=str)
     return metrics
 
 
@@ -105,7 +107,9 @@ def _dream_vs_real(args: DemoArgs, task: str) -> dict[str, float]:
     }
 
 
-def _figure(path: Path, real: torch.Tensor, rendered: torch.Tensor, views: list[str], metrics: dict, title: str) -> None:
+def _figure(
+    path: Path, real: torch.Tensor, rendered: torch.Tensor, views: list[str], metrics: dict, title: str
+) -> None:
     """Rows of real | splats | |error| per view, saved as a PNG."""
     import matplotlib
 
@@ -115,16 +119,14 @@ def _figure(path: Path, real: torch.Tensor, rendered: torch.Tensor, views: list[
     fig, axes = plt.subplots(len(views), 3, figsize=(6.6, 2.3 * len(views)), squeeze=False)
     for row, view in enumerate(views):
         error = (rendered[row] - real[row]).abs().mean(-1)
-        for col, (image, label) in enumerate(
-            [(real[row], f"real {view}"), (rendered[row], f"splats ({metrics[f'psnr_{view}']:.1f} dB)"), (error, "|error|")]
-        ):
+        panels = [(real[row], f"real {view}"), (rendered[row], f"splats ({metrics[f'psnr_{view}']:.1f} dB)"),
+                  (error, "|error|")]
+        for col, (image, label) in enumerate(panels):
             ax = axes[row, col]
             ax.imshow(image.numpy(), cmap="magma" if col == 2 else None, vmin=0, vmax=1 if col < 2 else 0.5)
             ax.set_title(label + (" (novel)" if view == NOVEL_VIEW and col == 0 else ""), fontsize=8)
             ax.axis("off")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
-    tmp.replace(path)

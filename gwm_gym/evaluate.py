@@ -10,11 +10,13 @@ reach with this decoder); ``gwm_memory`` is the prediction seen through the appe
 frame t0 wherever the model predicts no change, see :mod:`gwm_gym.models.memory`), as the dream env shows it.
 Depth error is the median absolute error (metres, depths clipped at the far limit) over pixels that are
 foreground in the real frame and covered by the prediction or the VAE reconstruction.
+
+Everything it writes (``metrics.json``, ``metrics.png``, ``rollout.gif``, ``MODEL_CARD.md``) goes to the output
+directory, never into the model it reads: a shipped model's card is a copy of that file placed by hand.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -22,6 +24,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from gwm_gym import CHECKPOINTS
+from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
 from gwm_gym.data import open_dataset
 from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.envs.compare import write_video
@@ -29,10 +33,14 @@ from gwm_gym.envs.dream import side_by_side
 from gwm_gym.metrics import psnr, ssim
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.memory import memory_composite
+from gwm_gym.models.rollout import context_window
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
 
 METHODS = ("gwm", "gwm_memory", "copy_last", "vae")
+CARD_METRICS = ("rollouts", "sampling_steps", "report_horizons", "per_horizon", "chamfer_m", "reward_mae",
+                "reward_corr", "success_acc")
+"""the evaluation results a model card reports"""
 
 
 @dataclass
@@ -44,7 +52,8 @@ class EvaluateConfig:
     data: Path = Path("runs/data")
     """the dataset it was trained on (its held-out episodes are listed in the checkpoint)"""
     out: Path | None = None
-    """output directory; default <model>/eval"""
+    """output directory of metrics, plot, video and model card; default runs/eval/<model directory name>;
+    never the model directory, inside it, or inside the package's shipped checkpoints"""
     horizon: int = 20
     """open-loop steps per rollout"""
     starts: tuple[int, ...] = (0, 20, 40, 60)
@@ -62,19 +71,30 @@ class EvaluateConfig:
 
     def __post_init__(self) -> None:
         if self.out is None:
-            self.out = self.model / "eval"
+            self.out = Path("runs/eval") / Path(self.model).resolve().name
+        _check_out(Path(self.model), Path(self.out))
         if any(h < 1 or h > self.horizon for h in self.report_horizons):
             raise ValueError(f"report_horizons {self.report_horizons} must lie in [1, horizon={self.horizon}]")
 
 
 @torch.no_grad()
 def evaluate(config: EvaluateConfig) -> dict:
-    """Run the rollouts; write ``metrics.json``, ``metrics.png`` and ``rollout.gif`` (real | dream | error) to ``config.out``."""
+    """Run the rollouts; write ``metrics.json``, ``metrics.png``, ``rollout.gif`` (real | dream | error) and
+    ``MODEL_CARD.md`` to ``config.out``.
+
+    Raises:
+        ValueError: no held-out episode of the model is in ``config.data``, no start leaves room for the
+            horizon, or the model was not made by ``gwm-gym train`` (see :func:`model_card`); nothing is
+            written then.
+    """
     torch.set_num_threads(config.threads)
     model = GaussianWorldModel.load(config.model)
     if config.sampling_steps is not None:
         model.config = replace(model.config, edm=replace(model.config.edm, num_steps=config.sampling_steps))
-    training = model.meta["training"]
+    training = model.meta.get("training", {})
+    if "val_episodes" not in training:
+        raise ValueError(f"{config.model} records no held-out episodes; only a model made by `gwm-gym train` "
+                         "can be evaluated")
     dataset = open_dataset(config.data)
     task = model.config.task
     scenes = build_task_scenes(dataset, task, model.config.scenes, progress=config.progress)
@@ -87,6 +107,9 @@ def evaluate(config: EvaluateConfig) -> dict:
     chamfer, reward_pred, reward_true, success_hit = [], [], [], []
     gif_frames = None
     jobs = [(e, t0) for e in held_out for t0 in config.starts if t0 + H <= e.action.shape[0]]
+    if not jobs:
+        raise ValueError(f"no start of {config.starts} leaves {H} steps in a held-out episode "
+                         f"(lengths {sorted({e.action.shape[0] for e in held_out})}); lower --starts or --horizon")
     encoded: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # episode index -> (normalised latents, anchors)
     for episode, t0 in tqdm(jobs, desc=f"evaluate {task}", disable=not config.progress):
         real = episode.rgb[t0 : t0 + H + 1, 0].float() / 255  # [H+1, h, w, 3] policy camera
@@ -96,11 +119,9 @@ def evaluate(config: EvaluateConfig) -> dict:
             latents = model.normalizer.normalize(model.encode_frames(episode.foreground, anchors))
             encoded[episode.index] = latents, anchors
         latents, anchors = encoded[episode.index]
-        T, A = model.config.dit.context_frames, model.config.dit.action_history
-        index = torch.arange(t0 - T + 1, t0 + 1).clamp(min=0)
-        context = latents[index][None]
-        past = torch.stack([episode.action[i] if i >= 0 else torch.zeros_like(episode.action[0])
-                            for i in range(t0 - A + 1, t0)])[None] if A > 1 else episode.action[:0][None]  # fmt: skip
+        context, past = context_window(latents, episode.action, t0, model.config.dit.context_frames,
+                                       model.config.dit.action_history)
+        context, past = context[None], past[None]
         actions = episode.action[t0 : t0 + H][None]
         predicted = model.rollout(context, actions, past, anchors[None], generator)[0]
 
@@ -149,21 +170,48 @@ def evaluate(config: EvaluateConfig) -> dict:
 
     result = _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config, len(jobs))
     result["sampling_steps"] = model.config.edm.num_steps
+    card = model_card(model.meta, result)  # whole, or an error before anything is written
     out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(result, indent=1))
+    write_json_atomic(out / "metrics.json", result, indent=1)
     _plot(result, out / "metrics.png", task)
     real_u8, dream_u8 = ((f * 255).round().byte().numpy() for f in gif_frames)
     write_video(np.stack([side_by_side(a, b) for a, b in zip(real_u8, dream_u8)]), out / "rollout.gif", fps=4)
-    (Path(config.model) / "MODEL_CARD.md").write_text(model_card(model.meta, result))
+    write_text_atomic(out / "MODEL_CARD.md", card)
     return result
 
 
+def _check_out(model: Path, out: Path) -> None:
+    """Refuse an output directory that would write into the model or into the package's shipped checkpoints.
+
+    Raises:
+        ValueError: ``out`` is ``model``, lies inside it, or lies inside :data:`gwm_gym.CHECKPOINTS`.
+    """
+    target = out.resolve()
+    protected_dirs = ((model.resolve(), "the model directory"), (CHECKPOINTS.resolve(), "the shipped checkpoints"))
+    for protected, what in protected_dirs:
+        if target == protected or protected in target.parents:
+            raise ValueError(f"--out {out} lies in {what} {protected}; evaluation never writes into a model, "
+                             "choose another --out")
+
+
 def model_card(meta: dict, result: dict) -> str:
-    """Markdown model card: what the model is, its data, its training, and the evaluation table."""
-    cfg, training = meta["config"], meta["training"]
+    """Markdown model card: what the model is, its data, its training, and the evaluation table.
+
+    Args:
+        meta: the checkpoint's ``config.json`` (``GaussianWorldModel.meta``).
+        result: what :func:`evaluate` returns.
+
+    Raises:
+        ValueError: ``meta`` records no ``gwm-gym train`` run, or ``result`` lacks a metric of
+            :data:`CARD_METRICS`, a method of :data:`METHODS` or any rollout.
+    """
+    cfg, training = meta["config"], meta.get("training", {})
     if "max_episode_steps" not in training.get("config", {}):
-        return ""  # not made by gwm-gym train
+        raise ValueError("the model records no `gwm-gym train` run, so no model card can describe its training")
+    missing = [k for k in CARD_METRICS if result.get(k) is None]
+    missing += [m for m in METHODS if m not in result.get("per_horizon", {})]
+    if missing or not result["rollouts"]:
+        raise ValueError(f"the evaluation lacks {missing or 'rollouts'}; a model card needs every metric")
     history, tc = training["history"], training["config"]
     minutes = {k: v / 60 for k, v in history.get("seconds", {}).items()}
     vae, dit = cfg["vae"], cfg["dit"]
@@ -172,7 +220,8 @@ def model_card(meta: dict, result: dict) -> str:
         f"# gwm-gym world model: {cfg['task']}",
         "",
         f"Gaussian World Model for MetaWorld `{cfg['task']}` (package {meta['package_version']}, checkpoint format "
-        f"{meta['format_version']}), trained by `gwm-gym train --task {cfg['task']}` (its options are in `config.json`).",
+        f"{meta['format_version']}), trained by `gwm-gym train --task {cfg['task']}` (its options are in the model's "
+        "`config.json`).",
         "",
         "## Data",
         f"- {len(training['train_episodes'])} training and {len(training['val_episodes'])} held-out episodes of "
@@ -197,7 +246,7 @@ def model_card(meta: dict, result: dict) -> str:
         format_table(result),
         "",
         f"Reward MAE {result['reward_mae']:.3f}, reward correlation {result['reward_corr']:.3f}, success accuracy "
-        f"{result['success_acc']:.3f}. Made by `gwm-gym evaluate --model <this directory>`.",
+        f"{result['success_acc']:.3f}. Made by `gwm-gym evaluate --model <model directory>`.",
         "",
     ]
     return "\n".join(lines)
@@ -250,5 +299,5 @@ def _plot(result: dict, path: Path, task: str) -> None:
     axes[0].legend()
     fig.suptitle(f"{task}: open-loop rollouts on held-out episodes ({result['rollouts']})")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=100))
     plt.close(fig)

@@ -26,6 +26,20 @@ def test_help(subcommand: list[str]) -> None:
         assert "--tasks" in result.stdout and "--max-episode-steps" in result.stdout
     if subcommand == ["train"]:
         assert "--vae-stage.steps" in result.stdout and "--dynamics-stage.steps" in result.stdout
+    if subcommand == ["evaluate"]:  # the report goes beside the model, never into it
+        text = " ".join(result.stdout.replace("│", " ").split())
+        assert "--out" in text and "default runs/eval/<model directory name>" in text
+
+
+def test_agent_help_documents_training_and_checkpoints() -> None:
+    """``gwm-gym agent --help`` exits 0 and documents the algorithm, the budget, the checkpoints and the output."""
+    result = subprocess.run(
+        [sys.executable, "-m", "gwm_gym.cli", "agent", "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert "usage: gwm-gym agent" in result.stdout
+    for option in ("--algo", "--obs-mode", "--total-timesteps", "--eval-episodes", "--checkpoint-every", "--out"):
+        assert option in result.stdout, option
 
 
 def test_unknown_task_is_a_clear_error(capsys: pytest.CaptureFixture) -> None:
