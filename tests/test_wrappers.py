@@ -7,6 +7,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 import gwm_gym  # noqa: F401 - registers the IDs
 from gwm_gym.capture import CaptureConfig, MetaWorldTask
@@ -33,21 +34,48 @@ def test_observation_wrappers_match_the_real_twin(tiny_model_path: Path) -> None
         wrapped.close()
 
 
-def test_reward_head_replaces_reward_and_keeps_the_env_values(tiny_model_path: Path) -> None:
-    """The wrapper returns the head's reward and success and keeps the env's own in info."""
-    env = RewardHead(gym.make("GWMReal-MetaWorld-v0", task="reach-v3", model=str(tiny_model_path)), model=str(tiny_model_path))
-    env.reset(seed=0)
-    _, reward, _, _, info = env.step(np.zeros(4, np.float32))
-    assert isinstance(reward, float) and isinstance(info["success"], bool)
-    assert "env_reward" in info and info["env_reward"] != reward
+def test_reward_head_is_the_heads_prediction_and_keeps_the_env_values(tiny_model_path: Path) -> None:
+    """Step by step the wrapper returns the head's reward and success on the twin's latents, clipped actions and its
+    own previous reward, with the LSTM state carried (one call over the whole episode gives the same), and keeps the
+    env's own reward and success in info."""
+    path = str(tiny_model_path)
+    env = RewardHead(gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=path), model=path)
+    actions = np.random.default_rng(0).uniform(-1.5, 1.5, (6, 4)).astype(np.float32)  # partly beyond [-1, 1]
+    obs, _ = env.reset(seed=0)
+    latents, rewards, successes, env_values = [obs], [], [], []
+    for action in actions:
+        obs, reward, _, _, info = env.step(action)
+        assert isinstance(reward, float) and isinstance(info["success"], bool)
+        latents.append(obs)
+        rewards.append(reward)
+        successes.append(info["success"])
+        env_values.append((info["env_reward"], info["env_success"]))
+    clipped = torch.from_numpy(np.clip(actions, -1, 1))[None]
+    with torch.no_grad():
+        head = env.model.reward(torch.from_numpy(np.stack(latents))[None], clipped,
+                                torch.tensor([[0.0, *rewards[:-1]]]), env.unwrapped.anchors)
+    np.testing.assert_allclose(rewards, head.reward[0].numpy(), rtol=1e-4, atol=1e-5)
+    assert successes == (head.success_logit[0] > 0).tolist()
+    plain = gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=path)
+    plain.reset(seed=0)
+    assert env_values == [(step[1], step[4]["success"]) for step in map(plain.step, actions)]
     env.close()
+    plain.close()
 
 
 def test_switch_runs_both_worlds_and_records_real_episodes(tiny_model_path: Path, tmp_path: Path) -> None:
-    """Forced and ratio-chosen worlds; dream episodes start from the real scene; real ones are recorded."""
+    """Forced and ratio-chosen worlds; dream episodes start from the real scene; real ones are recorded as
+    agent episodes that ``gwm-gym train`` then collects beside and trains on."""
+    import json
+
+    from conftest import tiny_config
+
+    from gwm_gym.data.episode import AGENT_INDEX_START
+    from gwm_gym.train import train
+
     real = gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=str(tiny_model_path))
     dream = gym.make("GWMDream-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=str(tiny_model_path))
-    env = RealDreamSwitch(real, dream, dream_ratio=0.5, record_to=tmp_path / "agent_data")
+    env = RealDreamSwitch(real, dream, dream_ratio=0.5, record_to=tmp_path / "data")
     horizon = real.unwrapped.model.config.protocol["max_episode_steps"]
     for world in ("real", "dream"):
         env.use(world)
@@ -55,12 +83,12 @@ def test_switch_runs_both_worlds_and_records_real_episodes(tiny_model_path: Path
         assert info["world"] == world and env.observation_space.contains(obs)
         if world == "dream":
             np.testing.assert_allclose(obs, real.unwrapped.context_latents()[0, -1].numpy(), atol=1e-5)
-        for t in range(horizon):
+        for _ in range(horizon):
             obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
             assert info["world"] == world
         assert truncated
-    dataset = open_dataset(tmp_path / "agent_data")
-    assert len(dataset) == 1 and dataset.records[0].kind == "agent" and dataset.records[0].steps == horizon
+    (record,) = open_dataset(tmp_path / "data").records
+    assert (record.kind, record.index, record.steps) == ("agent", AGENT_INDEX_START, horizon)
     env.use(None)
     worlds = {env.reset(seed=s)[1]["world"] for s in range(12)}
     assert worlds == {"real", "dream"}
@@ -70,3 +98,6 @@ def test_switch_runs_both_worlds_and_records_real_episodes(tiny_model_path: Path
         RealDreamSwitch(gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode="rgb", model=str(tiny_model_path)),
                         dream)
     env.close()
+    train(tiny_config(tmp_path))  # collects 3 episodes into the recorder's dataset, then trains on all 4
+    training = json.loads((tmp_path / "model" / "config.json").read_text())["training"]
+    assert sorted(training["train_episodes"] + training["val_episodes"]) == [0, 1, 2, AGENT_INDEX_START]
