@@ -1,39 +1,51 @@
-"""``gwm-gym train``: collect (or reuse) a dataset, then train the VAE, the latent dynamics and the reward head.
+"""``gwm-gym train``: collect (or reuse) a dataset, then train the VAE, the state head, the latent dynamics and the
+reward head.
 
 Dimensions: E episodes, F frames per episode, N Gaussians, M tokens, C latent channels, T context frames,
 A action history, D action dimension, V cameras, H x W pixels.
 
 Stages run in order and each is resumable: every ``checkpoint_every`` steps the stage's weights, optimiser
 and generator state go to ``<out>/train_state.pt`` (written atomically, loaded with ``weights_only=True``),
-and a restarted run continues from there. The finished model is ``<out>`` as a checkpoint directory.
+and a restarted run continues from there, ending with exactly the weights of an uninterrupted run. The state
+records the run's settings (:func:`run_record`) and its training and validation episodes; a resume whose
+settings differ is refused with the list of differences, except for the settings that shape no weights
+(:data:`RESUME_FREE`) and the stage settings of a stage the state has not started yet (nothing trained so far
+depends on them), and so is a resume on other episodes (a dataset that gained agent episodes, say). The
+finished model is ``<out>`` as a checkpoint directory.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from gwm_gym.atomic import write_atomic
 from gwm_gym.data import CollectConfig, ProtocolConfig, collect, episode_split, open_dataset
 from gwm_gym.data.scenes import EpisodeScenes, SceneConfig, TaskScenes, build_task_scenes
 from gwm_gym.metrics import psnr
 from gwm_gym.models.dit import DiTConfig
 from gwm_gym.models.edm import EDMConfig, edm_loss
 from gwm_gym.models.rollout import dynamics_windows
+from gwm_gym.models.state import CURRENT, GOAL, StateHeadConfig, position_errors
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
 from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig
 from gwm_gym.render import RenderOutput
 from gwm_gym.splats import Gaussians
 
 STATE_FILE = "train_state.pt"
+STAGES = ("vae", "state", "dynamics", "reward")
+"""the stages in training order; stage ``name`` is configured by ``TrainConfig.<name>_stage``"""
+RESUME_FREE = ("out", "progress", "threads", "workers")
+"""TrainConfig fields a resume may change: where the run lives and how fast it goes, not what it learns"""
 
 
 @dataclass
@@ -50,7 +62,8 @@ class StageConfig:
 
 @dataclass
 class TrainConfig:
-    """Train a task's world model: collect data if needed, then the VAE, the dynamics and the reward head (resumable)."""
+    """Train a task's world model: collect data if needed, then the VAE, state head, dynamics and reward head
+    (resumable)."""
 
     task: str = "reach-v3"
     """MetaWorld task"""
@@ -82,6 +95,9 @@ class TrainConfig:
     """diffusion noise and sampler; the training noise sits higher than the paper's P_mean -0.4 because a
     3-step sampler from sigma 5 returns mostly what the network learned at high noise, the residual's mean"""
     vae_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=1500, batch=8, lr=1e-3))
+    state_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=600, batch=32, lr=1e-3))
+    """the state head (frames' latents -> robot and object state); 0 steps: a model without a state head, whose
+    reward head takes no state observation"""
     dynamics_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=2500, batch=32, lr=5e-4))
     reward_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=600, batch=16, lr=1e-3))
     reward_window: int = 32
@@ -113,21 +129,31 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     torch.set_num_threads(config.threads)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
+    path = out / STATE_FILE
+    state = _load_state(path)  # checked before the collection, which may take long
+    if state is not None:
+        _check_resume(state, config, path)
     timings: dict[str, float] = {}
     start = time.perf_counter()
     protocol = ProtocolConfig(max_episode_steps=config.max_episode_steps)
     collect(config.data, CollectConfig(tasks=(config.task,), episodes=config.episodes, seed=config.seed,
-                                       workers=config.workers, capture=protocol), progress=config.progress)  # fmt: skip
+                                       workers=config.workers, capture=protocol), progress=config.progress)
     timings["collect_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
     dataset = open_dataset(config.data)
-    scenes = build_task_scenes(dataset, config.task, config.scenes, progress=config.progress)
+    # the collected episodes 0 .. episodes - 1 plus every recorded agent episode of the task
+    scenes = build_task_scenes(dataset, config.task, config.scenes, config.progress, collected=config.episodes)
     split = Split([], [])
-    for episode in scenes.episodes[: config.episodes]:
+    for episode in scenes.episodes:
         getattr(split, episode_split(config.task, episode.index, config.val_fraction, config.seed)).append(episode)
     if not split.train or not split.val:
         raise ValueError(f"{len(split.train)} training and {len(split.val)} validation episodes; collect more")
+    episodes = {"train": [e.index for e in split.train], "val": [e.index for e in split.val]}
+    if state is not None and state.get("episodes") != episodes:
+        raise ValueError(f"{path} was trained on other episodes of {config.data} (stored vs requested): "
+                         f"{state.get('episodes')} vs {episodes}; {_start_over(out)}")
+    checkpoint = Checkpoint(path, run_record(config), episodes, state)
     timings["scenes_s"] = time.perf_counter() - start
 
     model_config = WorldModelConfig(
@@ -136,43 +162,84 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         scenes=config.scenes,
         vae=config.vae,
         dit=DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
-                      depth=config.dit_depth, positions=config.positions),  # fmt: skip
+                      depth=config.dit_depth, positions=config.positions),
         edm=config.edm,
+        state=StateHeadConfig(token_dim=config.vae.latent_dim) if config.state_stage.steps > 0 else None,
     )
     torch.manual_seed(config.seed)
     model = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=0)
-    state = _load_state(out)
     if state is not None:
-        model.load_state_dict(state["model"], strict=False)
+        try:
+            model.load_state_dict(state["model"])
+        except RuntimeError as exc:  # same settings, other code: the weights no longer fit the model
+            raise ValueError(f"{path} does not fit this model ({exc}); {_start_over(out)}") from exc
     anchors = {e.index: model.episode_anchors(e.foreground) for e in split.train + split.val}
 
     history: dict[str, Any] = state["history"] if state else {}
-    stages: list[tuple[str, StageConfig, Callable]] = [
-        ("vae", config.vae_stage, lambda: _vae_stage(model, scenes, split, anchors, config, history)),
-        ("dynamics", config.dynamics_stage, lambda: _dynamics_stage(model, split, anchors, config, history)),
-        ("reward", config.reward_stage, lambda: _reward_stage(model, split, anchors, config, history)),
-    ]
-    for name, _, run in stages:
+    stages: dict[str, Callable[[], None]] = {
+        "vae": lambda: _vae_stage(model, scenes, split, anchors, config, history, checkpoint),
+        "state": lambda: _state_stage(model, split, anchors, config, history, checkpoint),
+        "dynamics": lambda: _dynamics_stage(model, split, anchors, config, history, checkpoint),
+        "reward": lambda: _reward_stage(model, split, anchors, config, history, checkpoint),
+    }
+    for name in STAGES:
         if name in history.get("done", []):
             if name == "vae":
                 _encode_all(model, split, anchors)
             continue
-        run()
+        stages[name]()
         history.setdefault("done", []).append(name)
-        _save_state(out, model, None, name, 0, None, history)
+        checkpoint.save(model, None, name, 0, None, history)
 
     final = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=min(config.bank_size,
                                                                                                len(split.train)))
-    final.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("bank_")}, strict=False)
+    trained = model.state_dict()  # everything but the start bank, which is filled below
+    final.load_state_dict({k: v if k.startswith("bank_") else trained[k] for k, v in final.state_dict().items()})
     _fill_bank(final, split.train, anchors)
     extra = {"training": {"config": asdict(config), "history": history, **timings,
-                          "train_episodes": [e.index for e in split.train],
-                          "val_episodes": [e.index for e in split.val]}}  # fmt: skip
+                          "train_episodes": episodes["train"], "val_episodes": episodes["val"]}}
     final.save(out, extra=extra)
     return final
 
 
 # ------------------------------------------------------------------------------------------- helpers
+
+
+@dataclass
+class Checkpoint:
+    """The resumable state of one run, ``<out>/train_state.pt``.
+
+    Attributes:
+        path: the state file.
+        record: the run's settings (:func:`run_record`).
+        episodes: indices of the training and validation episodes, ``{"train": [...], "val": [...]}``.
+        loaded: the state the run started from (already checked against ``record`` and ``episodes``), or None.
+    """
+
+    path: Path
+    record: dict[str, Any]
+    episodes: dict[str, list[int]]
+    loaded: dict | None
+
+    def resume(self, stage: str) -> dict | None:
+        """The loaded state if it stopped in the middle of ``stage`` (its optimiser, generator and step), else None."""
+        state = self.loaded
+        return state if state is not None and state["stage"] == stage and state["optimizer"] is not None else None
+
+    def save(self, model: GaussianWorldModel, optimizer: torch.optim.Optimizer | None, stage: str, step: int,
+             generator: torch.Generator | None, history: dict) -> None:
+        """Write the state after ``step`` steps of ``stage`` (optimiser and generator None: the stage is done)."""
+        state = {
+            "config": self.record,
+            "episodes": self.episodes,
+            "model": model.state_dict(),
+            "optimizer": None if optimizer is None else optimizer.state_dict(),
+            "stage": stage,
+            "step": step,
+            "generator": None if generator is None else generator.get_state(),
+            "history": json.loads(json.dumps(history)),
+        }
+        write_atomic(self.path, lambda f: torch.save(state, f))
 
 
 def _schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:
@@ -188,17 +255,17 @@ def _schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -
 def _run_stage(
     name: str, model: GaussianWorldModel, params: list[torch.nn.Parameter], stage: StageConfig,
     config: TrainConfig, history: dict, loss_fn: Callable[[torch.Generator], tuple[Tensor, dict]],
-    validate: Callable[[], dict[str, float]],
-) -> None:  # fmt: skip
+    validate: Callable[[], dict[str, float]], checkpoint: Checkpoint,
+) -> None:
     """The loop shared by all stages: AdamW, schedule, clipping, progress, validation, resumable saves."""
     optimizer = torch.optim.AdamW(params, lr=stage.lr, weight_decay=1e-4)
     generator = torch.Generator().manual_seed(config.seed * 1000 + len(name))
     step = 0
-    state = _load_state(Path(config.out))
-    if state is not None and state["stage"] == name and state["optimizer"] is not None:
-        optimizer.load_state_dict(state["optimizer"])
-        generator.set_state(state["generator"])
-        step = state["step"]
+    resume = checkpoint.resume(name)
+    if resume is not None:
+        optimizer.load_state_dict(resume["optimizer"])
+        generator.set_state(resume["generator"])
+        step = resume["step"]
     log = history.setdefault(name, [])
     seconds = history.setdefault("seconds", {})
     before, start = seconds.get(name, 0.0), time.perf_counter()  # time of earlier, interrupted runs included
@@ -217,12 +284,12 @@ def _run_stage(
             seconds[name] = before + time.perf_counter() - start
             log.append({"step": step, **terms, **validate()})
             bar.write(f"{name} step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in log[-1].items() if k != "step"))
-            _save_state(Path(config.out), model, optimizer, name, step, generator, history)
+            checkpoint.save(model, optimizer, name, step, generator, history)
     bar.close()
 
 
 def _vae_stage(model: GaussianWorldModel, scenes: TaskScenes, split: Split, anchors: dict, config: TrainConfig,
-               history: dict) -> None:  # fmt: skip
+               history: dict, checkpoint: Checkpoint) -> None:
     loss_config = VAELossConfig(render=config.scenes.render)
     frames = [(e, t) for e in split.train for t in range(e.foreground.shape[0])]
     val_frames = [(e, t) for e in split.val for t in range(0, e.foreground.shape[0], 20)][:16]
@@ -246,10 +313,11 @@ def _vae_stage(model: GaussianWorldModel, scenes: TaskScenes, split: Split, anch
     def validate() -> dict[str, float]:
         g, a, bg, target = batch(val_frames)
         out = vae_loss(model.vae, g, camera, None, loss_config, anchors=a, background=bg, target=target)
-        return {"val_chamfer": out.chamfer.item(), "val_psnr": psnr(out.prediction.rgb.clamp(0, 1), target.rgb).mean().item()}
+        val_psnr = psnr(out.prediction.rgb.clamp(0, 1), target.rgb).mean().item()
+        return {"val_chamfer": out.chamfer.item(), "val_psnr": val_psnr}
 
     params = list(model.vae.parameters())
-    _run_stage("vae", model, params, config.vae_stage, config, history, loss_fn, validate)
+    _run_stage("vae", model, params, config.vae_stage, config, history, loss_fn, validate, checkpoint)
     _encode_all(model, split, anchors)
 
 
@@ -258,28 +326,21 @@ def _encode_all(model: GaussianWorldModel, split: Split, anchors: dict) -> None:
     """Posterior means of every frame (``episode.latents``, raw) and the normaliser fitted on training ones."""
     model.eval()
     for episode in split.train + split.val:
-        episode.latents = model.encode_frames(episode.foreground, anchors[episode.index])  # type: ignore[attr-defined]
-    model.normalizer.fit(torch.cat([e.latents for e in split.train]))  # type: ignore[attr-defined]
+        episode.latents = model.encode_frames(episode.foreground, anchors[episode.index])
+    model.normalizer.fit(torch.cat([e.latents for e in split.train]))
     model.train()
 
 
 def padded_windows(model: GaussianWorldModel, episode: EpisodeScenes) -> tuple[Tensor, Tensor, Tensor]:
     """Dynamics windows of one episode, including its start: frame 0 repeated and zero actions before it,
-    exactly the context a dream gets after a reset."""
+    exactly the context a dream gets after a reset (see :func:`~gwm_gym.models.rollout.context_window`)."""
     cfg = model.config.dit
-    x = model.normalizer.normalize(episode.latents)  # type: ignore[attr-defined]
-    frames = torch.cat([x[:1].expand(cfg.context_frames - 1, -1, -1), x])
-    actions = torch.cat([episode.action.new_zeros(cfg.action_history - 1, cfg.action_dim), episode.action])
-    offset = cfg.context_frames - cfg.action_history
-    if offset > 0:  # equalise the padding so frame i and action i line up
-        actions = torch.cat([actions.new_zeros(offset, cfg.action_dim), actions])
-    elif offset < 0:
-        frames = torch.cat([x[:1].expand(-offset, -1, -1), frames])
-    return dynamics_windows(frames[None], actions[None], cfg.context_frames, cfg.action_history)
+    x = model.normalizer.normalize(episode.latents)
+    return dynamics_windows(x[None], episode.action[None], cfg.context_frames, cfg.action_history, padded=True)
 
 
 def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
-                    history: dict) -> None:  # fmt: skip
+                    history: dict, checkpoint: Checkpoint) -> None:
     def windows(episodes: list[EpisodeScenes]) -> tuple[Tensor, ...]:
         parts = [(*padded_windows(model, e), anchors[e.index]) for e in episodes]
         ctx, act, target = (torch.cat([p[i] for p in parts]) for i in range(3))
@@ -297,7 +358,7 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         ctx, act, target, pos = (w[pick] for w in train_w)
         cond = {"positions": pos} if positions else {}
         loss = edm_loss(model.denoiser, target, generator, model.config.edm, context=model.dynamics_context(ctx),
-                        actions=act, **cond)  # fmt: skip
+                        actions=act, **cond)
         return loss, {"edm": loss.item()}
 
     @torch.no_grad()
@@ -305,30 +366,75 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         ctx, act, target, pos = (w[::7][:256] for w in val_w)
         pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0))
         return {"val_mse": (pred - target).square().mean().item(),
-                "copy_last_mse": (ctx[:, -1] - target).square().mean().item()}  # fmt: skip
+                "copy_last_mse": (ctx[:, -1] - target).square().mean().item()}
 
     _run_stage("dynamics", model, list(model.denoiser.parameters()), config.dynamics_stage, config, history,
-               loss_fn, validate)  # fmt: skip
+               loss_fn, validate, checkpoint)
+
+
+def _state_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
+                 history: dict, checkpoint: Checkpoint) -> None:
+    """Regress each frame's current state (``obs[:, :18]``) from its latents, the VAE frozen; validated by the
+    hand and object position errors (cm) on held-out episodes, beside those of the constant training mean."""
+    head = model.state_head
+    if head is None:  # state_stage.steps == 0: a model without a state head
+        return
+
+    def frames(episodes: list[EpisodeScenes]) -> tuple[Tensor, Tensor, Tensor]:
+        x = torch.cat([model.normalizer.normalize(e.latents) for e in episodes])
+        pos = torch.cat([anchors[e.index].expand(len(e.latents), -1, -1) for e in episodes])
+        return x, pos, torch.cat([e.obs[:, CURRENT] for e in episodes])
+
+    train_f, val_f = frames(split.train), frames(split.val)
+    head.fit(train_f[2])
+
+    def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
+        pick = torch.randint(len(train_f[0]), (config.state_stage.batch,), generator=generator)
+        loss = head.loss(*(f[pick] for f in train_f))
+        return loss, {"state_mse": loss.item()}
+
+    @torch.no_grad()
+    def validate() -> dict[str, float]:
+        x, pos, real = val_f
+        hand, obj = position_errors(head(x, pos), real)
+        const_hand, const_obj = position_errors(head.mean.expand_as(real), real)
+        return {"val_hand_cm": hand.mean().item(), "val_object_cm": obj.mean().item(),
+                "const_hand_cm": const_hand.mean().item(), "const_object_cm": const_obj.mean().item()}
+
+    _run_stage("state", model, list(head.parameters()), config.state_stage, config, history, loss_fn, validate,
+               checkpoint)
 
 
 def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
-                  history: dict) -> None:  # fmt: skip
+                  history: dict, checkpoint: Checkpoint) -> None:
+    """Train the reward head on windows of real transitions; a head that takes the state observation gets it as
+    the dream gives it: the state head's predictions from the true latents and the episode's real goal."""
     L = config.reward_window
+    observed: dict[int, Tensor] = {}
+    if model.config.reward.state_dim:
+        with torch.no_grad():
+            for e in split.train + split.val:
+                x = model.normalizer.normalize(e.latents)
+                observed[e.index] = model.observations(x[None], anchors[e.index][None], e.obs[:1, GOAL])[0]
 
     def sequence(episode: EpisodeScenes, start: int, length: int) -> tuple[Tensor, ...]:
-        x = model.normalizer.normalize(episode.latents[start : start + length + 1])  # type: ignore[attr-defined]
+        x = model.normalizer.normalize(episode.latents[start : start + length + 1])
         reward = episode.reward[start : start + length]
         previous = torch.cat([episode.reward.new_zeros(1), episode.reward[:-1]])[start : start + length]
         return x, episode.action[start : start + length], previous, reward, episode.success[start : start + length]
 
+    def observation(episode: EpisodeScenes, start: int, length: int) -> Tensor | None:
+        return observed[episode.index][start : start + length + 1] if observed else None
+
     def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
-        items = []
+        items, obs = [], []
         for _ in range(config.reward_stage.batch):
             e = split.train[int(torch.randint(len(split.train), (1,), generator=generator))]
             start = int(torch.randint(max(1, e.action.shape[0] - L + 1), (1,), generator=generator))
             items.append((*sequence(e, start, L), anchors[e.index]))
+            obs.append(observation(e, start, L))
         x, a, prev, r, s, pos = (torch.stack([it[i] for it in items]) for i in range(6))
-        out = model.reward_head(x, a, prev, pos)
+        out = model.reward_head(x, a, prev, pos, observation=torch.stack(obs) if observed else None)
         total, mse, bce = model.reward_head.loss(out, r, s)
         return total, {"symlog_mse": mse.item(), "bce": bce.item()}
 
@@ -337,44 +443,85 @@ def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, config
         errors, hits, count = [], 0, 0
         for e in split.val:
             x, a, prev, r, s = sequence(e, 0, e.action.shape[0])
-            out = model.reward_head(x[None], a[None], prev[None], anchors[e.index][None])
+            o = observation(e, 0, e.action.shape[0])
+            out = model.reward_head(x[None], a[None], prev[None], anchors[e.index][None],
+                                    observation=None if o is None else o[None])
             errors.append((out.reward[0] - r).abs())
             hits += int(((out.success_logit[0] > 0) == s).sum())
             count += s.numel()
         return {"val_reward_mae": torch.cat(errors).mean().item(), "val_success_acc": hits / count}
 
     _run_stage("reward", model, list(model.reward_head.parameters()), config.reward_stage, config, history,
-               loss_fn, validate)  # fmt: skip
+               loss_fn, validate, checkpoint)
 
 
 @torch.no_grad()
 def _fill_bank(model: GaussianWorldModel, episodes: list[EpisodeScenes], anchors: dict) -> None:
-    """Start contexts: each episode's first frame repeated T times, no past actions, no previous reward."""
+    """Start contexts: each episode's first frame repeated T times, no past actions, and its real observation
+    (with a state head).
+
+    ``bank_rewards`` is the dream's first previous-reward input r_-1 of the reward head; a frame-0 start has had
+    no step, and training feeds 0 there (see :func:`_reward_stage`), so 0 is the right value, not a missing one.
+    """
     T = model.config.dit.context_frames
     for k, episode in enumerate(episodes[: model.bank_latents.shape[0]]):
-        x0 = model.normalizer.normalize(episode.latents[0])  # type: ignore[attr-defined]
+        x0 = model.normalizer.normalize(episode.latents[0])
         model.bank_latents[k] = x0.expand(T, -1, -1)
         model.bank_anchors[k] = anchors[episode.index]
+        model.bank_actions[k] = 0  # the zero actions before a start that training's padded windows use
+        model.bank_rewards[k] = 0
         model.bank_rgb[k] = episode.rgb[0, 0]
+        if model.state_head is not None:
+            model.bank_obs[k] = episode.obs[0]
 
 
-def _save_state(out: Path, model: GaussianWorldModel, optimizer: torch.optim.Optimizer | None, stage: str,
-                step: int, generator: torch.Generator | None, history: dict) -> None:  # fmt: skip
-    state = {
-        "model": model.state_dict(),
-        "optimizer": None if optimizer is None else optimizer.state_dict(),
-        "stage": stage,
-        "step": step,
-        "generator": None if generator is None else generator.get_state(),
-        "history": json.loads(json.dumps(history)),
-    }
-    tmp = out / (STATE_FILE + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, out / STATE_FILE)
+def run_record(config: TrainConfig) -> dict[str, Any]:
+    """The settings of a run that shape its weights, as stored in ``train_state.pt`` (JSON types only).
+
+    Every TrainConfig field but :data:`RESUME_FREE`, nested configs included; the dataset root is absolute,
+    so a resume from another working directory reads the same record.
+    """
+    record = {k: v for k, v in asdict(config).items() if k not in RESUME_FREE}
+    record["data"] = Path(config.data).resolve()
+    return json.loads(json.dumps(record, default=str))
 
 
-def _load_state(out: Path) -> dict | None:
-    path = out / STATE_FILE
+def _start_over(out: Path) -> str:
+    return f"to train from scratch delete {out / STATE_FILE} or choose another --out"
+
+
+def _check_resume(state: dict, config: TrainConfig, path: Path) -> None:
+    """Refuse to resume ``state`` under ``config`` where a setting that shaped its weights differs.
+
+    Raises:
+        ValueError: the state records no settings, or some differ; the message lists each as
+            ``setting: stored vs requested`` and says how to start over.
+    """
+    if "config" not in state:
+        raise ValueError(f"{path} records no run settings (an older gwm-gym wrote it); {_start_over(path.parent)}")
+    started = {*state["history"].get("done", []), state["stage"]}
+    unshaped = {f"{name}_stage" for name in STAGES if name not in started}  # nothing trained depends on them
+    stored, requested = dict(_flatten(state["config"])), dict(_flatten(run_record(config)))
+    differ = [f"  {key}: {stored.get(key, '<absent>')!r} vs {requested.get(key, '<absent>')!r}"
+              for key in sorted(stored.keys() | requested.keys())
+              if stored.get(key) != requested.get(key) and key.split(".")[0] not in unshaped]
+    if differ:
+        raise ValueError(f"{path} is the state of another run; these settings differ (stored vs requested):\n"
+                         + "\n".join(differ) + f"\nResume with the stored settings, or {_start_over(path.parent)}.")
+
+
+def _flatten(record: dict, prefix: str = "") -> list[tuple[str, Any]]:
+    """Nested settings as ``("vae_stage.steps", 4)`` pairs."""
+    pairs = []
+    for key, value in record.items():
+        if isinstance(value, dict):
+            pairs += _flatten(value, f"{prefix}{key}.")
+        else:
+            pairs.append((f"{prefix}{key}", value))
+    return pairs
+
+
+def _load_state(path: Path) -> dict | None:
     if not path.is_file():
         return None
     try:

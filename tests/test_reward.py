@@ -1,10 +1,12 @@
-"""Tests for gwm_gym.models.reward: symlog, shapes, state carry, and learning a reward from latents."""
+"""Tests for gwm_gym.models.reward: symlog, shapes, state carry, the observation input, and learning rewards."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, symexp, symlog
+from gwm_gym.models.state import GOAL, HAND, OBS_DIM
 
 
 def test_symlog_inverts() -> None:
@@ -51,3 +53,50 @@ def test_learns_reward_and_success_from_latents() -> None:
     mae, baseline = (out.reward - r).abs().mean(), (r - r.mean()).abs().mean()
     assert mae < 0.35 * baseline, f"MAE {mae:.3f} vs constant {baseline:.3f}"
     assert ((out.success_logit > 0) == s).float().mean() > 0.9
+
+
+def test_observation_input_is_used_and_required() -> None:
+    """A head with ``state_dim > 0`` changes its prediction with the goal in the observation, and refuses a missing
+    or misshaped observation; a head without one refuses an observation rather than ignore it."""
+    torch.manual_seed(0)
+    head = RewardHead(RewardHeadConfig(token_dim=4, width=16, state_dim=OBS_DIM))
+    x, a, prev, anchors = torch.randn(2, 4, 5, 4), torch.randn(2, 3, 4), torch.rand(2, 3), torch.rand(2, 5, 3)
+    obs = torch.rand(2, 4, OBS_DIM)
+    moved = obs.clone()
+    moved[..., GOAL] += 0.2
+    assert not torch.allclose(head(x, a, prev, anchors, observation=obs).reward,
+                              head(x, a, prev, anchors, observation=moved).reward)
+    with pytest.raises(ValueError, match=r"needs observation \[B, L \+ 1, S\] = \[2, 4, 39\], got None"):
+        head(x, a, prev, anchors)
+    with pytest.raises(ValueError, match=r"= \[2, 4, 39\], got \[2, 3, 39\]"):
+        head(x, a, prev, anchors, observation=obs[:, 1:])
+    with pytest.raises(ValueError, match="takes no observation"):
+        RewardHead(RewardHeadConfig(token_dim=4, width=16))(x, a, prev, anchors, observation=obs)
+
+
+def test_learns_hand_to_goal_reward_from_the_observation() -> None:
+    """A reach-style reward (a function of the hand-to-goal distance, invisible in the latents) is learned from the
+    observation input far better than the constant baseline."""
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(0)
+    head = RewardHead(RewardHeadConfig(token_dim=4, width=32, state_dim=OBS_DIM))
+    opt = torch.optim.Adam(head.parameters(), 3e-3)
+
+    def batch(n: int) -> tuple[torch.Tensor, ...]:
+        obs = torch.rand(n, 9, OBS_DIM, generator=gen) * 0.4
+        distance = (obs[:, 1:, HAND] - obs[:, 1:, GOAL]).norm(dim=-1)
+        reward = 10 * torch.exp(-5 * distance)  # like reach-v3's: high near the goal
+        x = torch.randn(n, 9, 6, 4, generator=gen)
+        return x, torch.randn(n, 8, 4, generator=gen), torch.zeros(n, 8), reward, distance < 0.15, obs
+
+    for _ in range(500):
+        x, a, prev, r, s, obs = batch(32)
+        loss, _, _ = head.loss(head(x, a, prev, torch.zeros(32, 6, 3), observation=obs), r, s)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    x, a, prev, r, s, obs = batch(256)
+    with torch.no_grad():
+        out = head(x, a, prev, torch.zeros(256, 6, 3), observation=obs)
+    mae, baseline = (out.reward - r).abs().mean(), (r - r.mean()).abs().mean()
+    assert mae < 0.4 * baseline, f"MAE {mae:.3f} vs constant {baseline:.3f}"

@@ -19,6 +19,8 @@ from gwm_gym.camera import Camera
 from gwm_gym.data.collection import ProtocolConfig
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser
+from gwm_gym.models.reward import RewardHeadConfig
+from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS, StateHeadConfig
 from gwm_gym.models.vae import GaussianVAEConfig
 from gwm_gym.models.world_model import (
     CONFIG_FILE,
@@ -32,7 +34,8 @@ from gwm_gym.splats import Gaussians
 M, C, N = 8, 4, 64
 
 
-def tiny_model(bank: int = 3) -> GaussianWorldModel:
+def tiny_model(bank: int = 3, state: bool = True) -> GaussianWorldModel:
+    """A random tiny model; ``state=False`` builds one as trained before state heads existed."""
     torch.manual_seed(0)
     config = WorldModelConfig(
         task="reach-v3",
@@ -40,6 +43,7 @@ def tiny_model(bank: int = 3) -> GaussianWorldModel:
         vae=GaussianVAEConfig(num_tokens=M, gaussians_per_token=4, latent_dim=C, width=32, heads=2,
                               encoder_layers=1, decoder_layers=1),
         dit=DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz"),
+        **({} if state else {"state": None}),
     )
     camera = Camera.cat([Camera.look_at([1.0, -1.0, 1.0], [0.0, 0.0, 0.0], 45.0, 16, 12),
                          Camera.look_at([-1.0, -1.0, 1.0], [0.0, 0.0, 0.0], 45.0, 16, 12)])
@@ -260,6 +264,9 @@ def set_path(meta: dict[str, Any], dotted: str, value: Any) -> None:
         ("bank_size", 4.5, r"bank_size must be int, got 4.5"),
         ("bank_size", -1, r"need image_size >= 1 and bank_size >= 0"),
         ("weights_sha256", 7, r"weights_sha256 must be str, got 7"),
+        ("config.state.queries", 0, r"config.state: token_dim, width, depth and queries must be >= 1"),
+        ("config.reward.state_dim", 7, r"config.reward: state_dim must be 0 or 39"),
+        ("heads", "state", r"heads must be a list, got 'state'"),
     ],
 )
 def test_malformed_config_fields_are_refused_naming_the_field(
@@ -319,3 +326,91 @@ def test_shipped_models_load_with_their_recorded_hash(name: str) -> None:
     model = gwm_gym.load(name)
     assert len(meta["weights_sha256"]) == 64
     assert model.weights_sha256 == meta["weights_sha256"] == state_dict_sha256(model.state_dict())
+
+
+@pytest.mark.parametrize("state", [True, False], ids=["state-head", "no-state-head"])
+def test_config_and_checkpoint_round_trip_with_and_without_a_state_head(tmp_path: Path, state: bool) -> None:
+    """The config survives to_dict/from_dict and a checkpoint with or without a state head; config.json lists the
+    model's heads, and the bank holds the start observations exactly when there is a state head."""
+    model = tiny_model(state=state)
+    assert WorldModelConfig.from_dict(json.loads(json.dumps(model.config.to_dict()))) == model.config
+    heads = ["dynamics", "reward", "state"] if state else ["dynamics", "reward"]
+    assert model.heads == heads and model.config.reward.state_dim == (OBS_DIM if state else 0)
+    if state:
+        model.bank_obs.uniform_()
+    model.save(tmp_path)
+    assert json.loads((tmp_path / CONFIG_FILE).read_text())["heads"] == heads
+    loaded = GaussianWorldModel.load(tmp_path)
+    assert loaded.config == model.config and (loaded.state_head is None) == (not state)
+    assert ("bank_obs" in loaded.state_dict()) == state
+    for key, value in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+
+
+def test_checkpoint_from_before_state_heads_loads_without_one(tmp_path: Path) -> None:
+    """A config.json without ``state``, ``reward.state_dim`` and ``heads`` (written before state heads existed)
+    loads with no state head and a reward head without the observation input, rewards as before, and asking it
+    for a state says that it has no state head."""
+    model = tiny_model(state=False).eval()
+    model.save(tmp_path)
+    meta = json.loads((tmp_path / CONFIG_FILE).read_text())
+    del meta["config"]["state"], meta["config"]["reward"]["state_dim"], meta["heads"]
+    (tmp_path / CONFIG_FILE).write_text(json.dumps(meta))
+    loaded = GaussianWorldModel.load(tmp_path)
+    assert loaded.state_head is None and loaded.config.reward.state_dim == 0 and loaded.heads == ["dynamics", "reward"]
+    latents, anchors = torch.randn(2, 3, M, C), torch.rand(2, M, 3)
+    args = (latents, torch.rand(2, 2, 4), torch.rand(2, 2), anchors)
+    torch.testing.assert_close(loaded.reward(*args).reward, model.reward(*args).reward)
+    with pytest.raises(ValueError, match=r"this model has no state head \(checkpoint trained before state heads "
+                                         r"existed\); retrain it with `gwm-gym train`"):
+        loaded.predict_state(latents[:, 0], anchors)
+
+
+def test_observations_shift_the_predicted_state_and_carry_the_goal() -> None:
+    """The dream's observations of a frame sequence hold each frame's predicted state, the previous frame's as
+    the previous half (the frame itself at an episode start, or the given previous state), and the goal."""
+    model = tiny_model()
+    latents, anchors, goal = torch.randn(2, 4, M, C), torch.rand(2, M, 3), torch.rand(2, 3)
+    obs = model.observations(latents, anchors, goal)
+    assert obs.shape == (2, 4, OBS_DIM)
+    for t in range(4):
+        torch.testing.assert_close(obs[:, t, CURRENT], model.predict_state(latents[:, t], anchors))
+    torch.testing.assert_close(obs[:, 1:, PREVIOUS], obs[:, :-1, CURRENT])
+    torch.testing.assert_close(obs[:, 0, PREVIOUS], obs[:, 0, CURRENT])
+    assert torch.equal(obs[..., GOAL], goal[:, None].expand(2, 4, 3))
+    previous = torch.rand(2, 18)
+    assert torch.equal(model.observations(latents, anchors, goal, previous)[:, 0, PREVIOUS], previous)
+
+
+def test_state_and_reward_configs_must_fit_together() -> None:
+    """A reward head taking the observation needs a state head, its observation must be MetaWorld's 39 dims,
+    and the state head must read the VAE's tokens."""
+    vae = GaussianVAEConfig(num_tokens=8, latent_dim=4)
+    with pytest.raises(ValueError, match="reward.state_dim 39 needs a state head"):
+        WorldModelConfig(task="reach-v3", protocol={}, vae=vae, state=None,
+                         reward=RewardHeadConfig(token_dim=4, state_dim=OBS_DIM))
+    with pytest.raises(ValueError, match="state_dim must be 0 or 39"):
+        RewardHeadConfig(token_dim=4, state_dim=7)
+    with pytest.raises(ValueError, match="must use the VAE's tokens"):
+        WorldModelConfig(task="reach-v3", protocol={}, vae=vae, state=StateHeadConfig(token_dim=16))
+
+
+def test_heads_that_do_not_match_the_config_are_refused(tmp_path: Path) -> None:
+    """A config.json whose ``heads`` list disagrees with its config is refused, naming both."""
+    path = tiny_model().save(tmp_path)
+    meta = json.loads((path / CONFIG_FILE).read_text())
+    (path / CONFIG_FILE).write_text(json.dumps({**meta, "heads": ["dynamics", "reward"]}))
+    with pytest.raises(ValueError, match=r"heads \['dynamics', 'reward'\] do not match the config's "
+                                         r"\['dynamics', 'reward', 'state'\]"):
+        GaussianWorldModel.load(path)
+
+
+@pytest.mark.parametrize("name", ["reach-v3", "button-press-topdown-v3"])
+def test_shipped_models_load_as_models_without_a_state_head(name: str) -> None:
+    """The shipped checkpoints (trained before state heads) load with no state head, a reward head without the
+    observation input and their old tensor set (no ``bank_obs``), and refuse ``predict_state``."""
+    model = gwm_gym.load(name)
+    assert model.state_head is None and model.config.state is None and model.config.reward.state_dim == 0
+    assert model.heads == ["dynamics", "reward"] and "bank_obs" not in model.state_dict()
+    with pytest.raises(ValueError, match="this model has no state head"):
+        model.predict_state(model.bank_latents[:1, -1], model.bank_anchors[:1])

@@ -56,11 +56,12 @@ class EpisodeScenes:
     """One episode as scenes.
 
     Attributes:
-        index: episode number within its task.
+        index: episode number within its task (agent episodes from ``AGENT_INDEX_START`` up).
         foreground: ``[F, N, 14]`` float32 packed Gaussians (transparent rows are padding).
         rgb: ``[F, C, H, W, 3]`` uint8 real frames.
         depth: ``[F, C, H, W]`` float32 real depth, metres.
         action: ``[T, A]`` float32. reward: ``[T]`` float32. success: ``[T]`` bool.
+        obs: ``[F, 39]`` float32 the task's state observation with the goal (``gwm_gym.models.state`` layout).
     """
 
     index: int
@@ -70,6 +71,7 @@ class EpisodeScenes:
     action: Tensor
     reward: Tensor
     success: Tensor
+    obs: Tensor
 
 
 @dataclass
@@ -83,7 +85,7 @@ class TaskScenes:
         background: ``[C, H, W, 3]`` float32 render of the backdrop over the sky colour: what every
             foreground render is composited over.
         sky: ``[3]`` sky colour.
-        episodes: the episodes, in dataset order.
+        episodes: the episodes, in dataset order (by index: collected ones, then agent ones).
     """
 
     task: str
@@ -105,15 +107,32 @@ def merge_backdrops(backdrops: list[Gaussians], voxel: float) -> Gaussians:
 
 
 def build_task_scenes(
-    dataset: Dataset, task: str, config: SceneConfig = SceneConfig(), progress: bool = True
+    dataset: Dataset,
+    task: str,
+    config: SceneConfig = SceneConfig(),
+    progress: bool = True,
+    *,
+    collected: int | None = None,
 ) -> TaskScenes:
-    """Reconstruct every frame of ``task``'s episodes in ``dataset``.
+    """Reconstruct every frame of ``task``'s collected episodes and all its agent episodes in ``dataset``.
+
+    Args:
+        dataset: the opened dataset.
+        task: task name.
+        config: how frames become scenes.
+        progress: show a tqdm bar of frames.
+        collected: use the collected episodes ``0 .. collected - 1`` only; None uses every collected episode.
+            Agent episodes (indices from ``AGENT_INDEX_START`` up) are always all used, after the collected ones.
 
     Raises:
         ValueError: the dataset has no episode of ``task`` (the message lists its tasks), or its episodes
             were captured with different cameras.
     """
-    indices = [i for i, r in enumerate(dataset.records) if r.task == task]
+    indices = [
+        i
+        for i, r in enumerate(dataset.records)
+        if r.task == task and (collected is None or r.kind == "agent" or r.index < collected)
+    ]
     if not indices:
         raise ValueError(f"the dataset has no episode of {task!r}; it holds {dataset.tasks}")
     recon = PixelAlignedReconstructor(
@@ -147,6 +166,7 @@ def build_task_scenes(
                 action=torch.from_numpy(episode.action).float(),
                 reward=torch.from_numpy(episode.reward).float(),
                 success=torch.from_numpy(episode.success),
+                obs=torch.from_numpy(episode.obs).float(),
             )
         )
     bar.close()

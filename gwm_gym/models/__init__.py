@@ -1,9 +1,10 @@
-"""Learned models of the world model: the Gaussian VAE, the latent DiT, EDM diffusion and rollouts."""
+"""Learned models of the world model: the Gaussian VAE, the latent DiT, EDM diffusion, rollouts and the state head."""
 
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, edm_loss, karras_sigmas, preconditioning, sample
 from gwm_gym.models.rollout import autoregressive_rollout, dynamics_windows
+from gwm_gym.models.state import StateHead, StateHeadConfig, position_errors, state_observation
 from gwm_gym.models.vae import (
     GaussianVAE,
     GaussianVAEConfig,
@@ -23,6 +24,8 @@ __all__ = [
     "GaussianVAE",
     "GaussianVAEConfig",
     "LatentNormalizer",
+    "StateHead",
+    "StateHeadConfig",
     "VAEEncoding",
     "VAELoss",
     "VAELossConfig",
@@ -32,8 +35,10 @@ __all__ = [
     "edm_loss",
     "fourier_embedding",
     "karras_sigmas",
+    "position_errors",
     "preconditioning",
     "sample",
+    "state_observation",
     "vae_loss",
     "valid_mask",
 ]

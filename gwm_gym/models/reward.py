@@ -5,7 +5,12 @@ Dimensions: B batch, L transitions, M tokens, C latent channels, D action dimens
 Tokens are pooled without regard to their order (mean and max of a per-token MLP over the token and the
 Fourier embedding of its anchor), because anchors differ from episode to episode. The previous step's reward
 is an input too: goals are hidden in the images, and the rewards of the context transitions are what tells
-the head how far from the goal the scene is. Rewards are regressed in symlog space (DreamerV3).
+the head how far from the goal the scene is. A head with ``state_dim > 0`` also takes each frame's state
+observation (MetaWorld's 39 dims, goal included: in the dream the state head's predictions and the episode's
+real goal), through a per-frame MLP over it and the hand, object and goal offsets of
+:func:`~gwm_gym.models.state.relation_features`, so rewards that are functions of the hand-to-goal distance
+(reach-v3's) become predictable; ``state_dim`` 0 is the head of checkpoints trained before state heads
+existed. Rewards are regressed in symlog space (DreamerV3).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gwm_gym.models.state import OBS_DIM, RELATION_DIM, relation_features
 from gwm_gym.models.vae import fourier_embedding
 
 
@@ -38,6 +44,9 @@ class RewardHeadConfig:
         width: W, per-token MLP and LSTM width.
         fourier_frequencies: of the anchor embedding.
         success_weight: weight of the success cross-entropy against the symlog reward MSE.
+        state_dim: S, dims of the per-frame observation input: 0 (none) or MetaWorld's 39
+            (:data:`~gwm_gym.models.state.OBS_DIM`), which the head extends by the hand, object and goal offsets
+            of :func:`~gwm_gym.models.state.relation_features`.
     """
 
     token_dim: int
@@ -45,10 +54,13 @@ class RewardHeadConfig:
     width: int = 128
     fourier_frequencies: int = 4
     success_weight: float = 1.0
+    state_dim: int = 0
 
     def __post_init__(self) -> None:
         if min(self.token_dim, self.action_dim, self.width) < 1 or self.fourier_frequencies < 0:
             raise ValueError(f"token_dim, action_dim and width must be >= 1 and fourier_frequencies >= 0: {self}")
+        if self.state_dim not in (0, OBS_DIM):
+            raise ValueError(f"state_dim must be 0 or {OBS_DIM} (MetaWorld's observation), got {self.state_dim}")
         if self.success_weight < 0:
             raise ValueError(f"success_weight must be >= 0, got {self.success_weight}")
 
@@ -71,7 +83,10 @@ class RewardHead(nn.Module):
         W = config.width
         position_dim = 3 + 6 * config.fourier_frequencies
         self.token_mlp = nn.Sequential(nn.Linear(config.token_dim + position_dim, W), nn.SiLU(), nn.Linear(W, W))
-        self.step_in = nn.Sequential(nn.Linear(4 * W + config.action_dim + 1, W), nn.SiLU())
+        S = config.state_dim
+        self.observation_mlp = nn.Sequential(nn.Linear(S + RELATION_DIM, W), nn.SiLU(), nn.Linear(W, W)) if S else None
+        observed = 2 * W if S else 0  # the embeddings of frames t and t+1
+        self.step_in = nn.Sequential(nn.Linear(4 * W + observed + config.action_dim + 1, W), nn.SiLU())
         self.lstm = nn.LSTM(W, W, batch_first=True)
         self.out = nn.Linear(W, 2)
 
@@ -88,6 +103,8 @@ class RewardHead(nn.Module):
         previous_reward: Tensor,
         anchors: Tensor,
         state: tuple[Tensor, Tensor] | None = None,
+        *,
+        observation: Tensor | None = None,
     ) -> RewardOutput:
         """Predict L transitions.
 
@@ -97,9 +114,24 @@ class RewardHead(nn.Module):
             previous_reward: ``[B, L]`` r_t-1..r_t+L-2 in task units (0 before the first step).
             anchors: ``[B, M, 3]`` token anchors, metres.
             state: LSTM state carried from earlier transitions, or None to start afresh.
+            observation: ``[B, L + 1, S]`` each frame's state observation (``config.state_dim`` S > 0 only).
+
+        Raises:
+            ValueError: ``observation`` is missing for a head with ``state_dim > 0``, given to one without, or
+                not ``[B, L + 1, S]``.
         """
         pooled = self.pool(latents, anchors)  # [B, L + 1, 2 W]
-        x = torch.cat([pooled[:, :-1], pooled[:, 1:], actions, symlog(previous_reward)[..., None]], dim=-1)
+        parts = [pooled[:, :-1], pooled[:, 1:]]
+        if self.observation_mlp is not None:
+            B, L1, S = *latents.shape[:2], self.config.state_dim
+            if observation is None or observation.shape != (B, L1, S):
+                got = None if observation is None else list(observation.shape)
+                raise ValueError(f"this reward head needs observation [B, L + 1, S] = {[B, L1, S]}, got {got}")
+            h = self.observation_mlp(relation_features(observation.to(pooled.dtype)))  # [B, L + 1, W]
+            parts += [h[:, :-1], h[:, 1:]]
+        elif observation is not None:
+            raise ValueError("this reward head takes no observation (its state_dim is 0)")
+        x = torch.cat([*parts, actions, symlog(previous_reward)[..., None]], dim=-1)
         h, state = self.lstm(self.step_in(x), state)
         reward, success = self.out(h).unbind(-1)
         return RewardOutput(symexp(reward), success, state)

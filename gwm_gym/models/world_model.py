@@ -8,6 +8,8 @@ normalised ones the dynamics works in.
 
 A checkpoint's ``config.json`` records ``weights_sha256``, the hash of its weights in a canonical form (see
 :func:`state_dict_sha256`); loading refuses weights that do not match it, NaN or inf weights, and malformed configs.
+It also records ``heads``, the model's heads besides the VAE (``["dynamics", "reward", "state"]``; checkpoints
+trained before state heads existed have no state head and no ``heads`` entry).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import autoregressive_rollout
+from gwm_gym.models.state import OBS_DIM, StateHead, StateHeadConfig, state_observation
 from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig
 from gwm_gym.render import RenderOutput, rasterize
 from gwm_gym.splats import Gaussians
@@ -45,9 +48,12 @@ FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.stack_context": False,
-                                   "config.dit.stack_actions": False}
+                                   "config.dit.stack_actions": False, "config.state": None,
+                                   "config.reward.state_dim": 0}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
+_DEFAULT_HEAD: Any = object()
+"""Default of ``WorldModelConfig.state``, replaced by a state head sized from the other configs (None means none)."""
 
 
 @dataclass(frozen=True)
@@ -59,7 +65,10 @@ class WorldModelConfig:
         protocol: the capture protocol of its data (``gwm_gym.data.ProtocolConfig`` as a dict).
         scenes: how frames become scenes (reconstruction, N, rendering).
         vae: the Gaussian VAE. dit: the latent DiT. edm: diffusion training and sampling.
-        reward: the reward and success head.
+        reward: the reward and success head; by default it takes the state observation (``state_dim`` 39)
+            when the model has a state head, and none otherwise.
+        state: the state head; by default one sized like the reward head; None: no state head (checkpoints
+            trained before state heads existed).
         residual: the diffusion models the change x_t+1 - x_t (normalised by its own dataset statistics), not
             x_t+1; copying the last frame is then the zero prediction. One training step of the DiT on reach-v3
             was 27x worse than copying in latent MSE after 250 steps when predicting x_t+1 directly.
@@ -77,15 +86,33 @@ class WorldModelConfig:
     reward: RewardHeadConfig | None = None
     residual: bool = True
     delta_context: bool = True
+    state: StateHeadConfig | None = _DEFAULT_HEAD
 
     def __post_init__(self) -> None:
         C, M = self.vae.latent_dim, self.vae.num_tokens
         if self.dit is None:
             object.__setattr__(self, "dit", DiTConfig(token_dim=C, num_tokens=M))
+        if self.state is _DEFAULT_HEAD:
+            width, frequencies = (self.reward.width, self.reward.fourier_frequencies) if self.reward else (128, 4)
+            object.__setattr__(self, "state", StateHeadConfig(token_dim=C, width=width,
+                                                              fourier_frequencies=frequencies))
         if self.reward is None:
-            object.__setattr__(self, "reward", RewardHeadConfig(token_dim=C, action_dim=self.dit.action_dim))
-        if (self.dit.token_dim, self.dit.num_tokens, self.reward.token_dim) != (C, M, C):
-            raise ValueError(f"dit and reward must use the VAE's tokens (M={M}, C={C}): {self.dit}, {self.reward}")
+            state_dim = 0 if self.state is None else OBS_DIM
+            object.__setattr__(self, "reward", RewardHeadConfig(token_dim=C, action_dim=self.dit.action_dim,
+                                                                state_dim=state_dim))
+        if (self.dit.token_dim, self.dit.num_tokens, self.reward.token_dim) != (C, M, C) or (
+            self.state is not None and self.state.token_dim != C
+        ):
+            raise ValueError(f"dit, reward and state must use the VAE's tokens (M={M}, C={C}): {self.dit}, "
+                             f"{self.reward}, {self.state}")
+        if self.reward.state_dim and self.state is None:
+            raise ValueError(f"reward.state_dim {self.reward.state_dim} needs a state head (the dream feeds the "
+                             "reward head the state head's predictions); pass state= or reward.state_dim=0")
+
+    @property
+    def heads(self) -> list[str]:
+        """The model's heads besides the VAE: ``"dynamics"``, ``"reward"`` and, with a state head, ``"state"``."""
+        return ["dynamics", "reward"] + (["state"] if self.state is not None else [])
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -95,7 +122,8 @@ class WorldModelConfig:
         """Inverse of :meth:`to_dict`: nested configs rebuilt, tuples restored, every field checked against its
         annotated type and its config's own validation, and ``protocol`` against ``gwm_gym.data.ProtocolConfig``.
         Configs written before ``delta_context`` and the DiT's ``stack_context`` and ``stack_actions`` existed
-        lack them and mean off (:data:`LEGACY_DEFAULTS`).
+        lack them and mean off; those written before state heads lack ``state`` and ``reward.state_dim`` and mean
+        no state head and a reward head without the observation input (:data:`LEGACY_DEFAULTS`).
 
         Raises:
             ValueError: a field is missing, unknown, of the wrong type or out of range; the message names it
@@ -109,14 +137,16 @@ class WorldModelConfig:
 
 
 class GaussianWorldModel(nn.Module):
-    """Encoder, dynamics, reward head and renderer of one task, with the task's static background.
+    """Encoder, dynamics, reward head, state head (optional) and renderer of one task, with the task's static
+    background.
 
     Args:
         config: the model's configuration.
         camera: the V capture cameras of the task.
         background: ``[V, H, W, 3]`` render of the static backdrop, composited behind every prediction.
         bank_size: K, start contexts held (filled by training, stored in the checkpoint): latents, anchors,
-            past actions, previous reward, and the real policy-camera frame (the dream's appearance memory).
+            past actions, previous reward, and the real policy-camera frame (the dream's appearance memory);
+            with a state head also ``bank_obs [K, 39]``, the real observation of the start frame (goal included).
     """
 
     def __init__(self, config: WorldModelConfig, camera: Camera, background: Tensor, bank_size: int = 0) -> None:
@@ -127,6 +157,7 @@ class GaussianWorldModel(nn.Module):
         self.delta_normalizer = LatentNormalizer(config.vae.latent_dim, config.edm.sigma_data)
         self.denoiser = Denoiser(DiT(config.dit), config.edm.sigma_data)
         self.reward_head = RewardHead(config.reward)
+        self.state_head = StateHead(config.state) if config.state is not None else None
         T, A, D = config.dit.context_frames, config.dit.action_history, config.dit.action_dim
         M, C = config.vae.num_tokens, config.vae.latent_dim
         self.register_buffer("camera_K", camera.K.float().clone())
@@ -137,6 +168,8 @@ class GaussianWorldModel(nn.Module):
         self.register_buffer("bank_anchors", torch.zeros(bank_size, M, 3))
         self.register_buffer("bank_actions", torch.zeros(bank_size, A - 1, D))
         self.register_buffer("bank_rewards", torch.zeros(bank_size))
+        if self.state_head is not None:  # older checkpoints keep their tensor set
+            self.register_buffer("bank_obs", torch.zeros(bank_size, OBS_DIM))
         width, height = camera.width, camera.height
         self.register_buffer("bank_rgb", torch.zeros(bank_size, height, width, 3, dtype=torch.uint8))  # policy view
         self._sha256_cache: tuple[tuple, str] | None = None  # (tensor fingerprint, hash), see weights_sha256
@@ -227,14 +260,52 @@ class GaussianWorldModel(nn.Module):
 
     def reward(
         self, latents: Tensor, actions: Tensor, previous_reward: Tensor, anchors: Tensor,
-        state: tuple[Tensor, Tensor] | None = None,
+        state: tuple[Tensor, Tensor] | None = None, *, observation: Tensor | None = None,
     ) -> RewardOutput:
-        """Reward and success of transitions; see :meth:`gwm_gym.models.reward.RewardHead.forward`."""
-        return self.reward_head(latents, actions, previous_reward, anchors, state)
+        """Reward and success of transitions; see :meth:`gwm_gym.models.reward.RewardHead.forward` (a head with
+        ``state_dim > 0`` needs ``observation``, e.g. from :meth:`observations`)."""
+        return self.reward_head(latents, actions, previous_reward, anchors, state, observation=observation)
+
+    def predict_state(self, latents: Tensor, anchors: Tensor) -> Tensor:
+        """The current state ``[B, 18]`` (MetaWorld units, see :mod:`gwm_gym.models.state`) of frames given by
+        their normalised latents ``[B, M, C]`` and anchors ``[B, M, 3]``.
+
+        Raises:
+            ValueError: the model has no state head, or the shapes do not fit it.
+        """
+        if self.state_head is None:
+            raise ValueError("this model has no state head (checkpoint trained before state heads existed); "
+                             "retrain it with `gwm-gym train`")
+        return self.state_head(latents, anchors)
+
+    def observations(self, latents: Tensor, anchors: Tensor, goal: Tensor, previous: Tensor | None = None) -> Tensor:
+        """The state observations ``[B, L, 39]`` of a sequence of frames as the dream knows them: each frame's
+        predicted current state, the previous frame's prediction as its previous half, and the real goal.
+
+        Args:
+            latents: ``[B, L, M, C]`` consecutive frames (normalised latents).
+            anchors: ``[B, M, 3]``.
+            goal: ``[B, 3]`` the episode's goal, metres.
+            previous: ``[B, 18]`` the state of the frame before the first, or None for an episode's start (where
+                MetaWorld's previous half equals the current one).
+
+        Raises:
+            ValueError: the model has no state head, or the shapes do not fit.
+        """
+        B, L, M, C = latents.shape
+        current = self.predict_state(latents.reshape(B * L, M, C), anchors.repeat_interleave(L, dim=0))
+        current = current.reshape(B, L, -1)
+        first = current[:, :1] if previous is None else previous[:, None]
+        return state_observation(current, torch.cat([first, current[:, :-1]], dim=1), goal[:, None].expand(B, L, -1))
+
+    @property
+    def heads(self) -> list[str]:
+        """The model's heads besides the VAE (:attr:`WorldModelConfig.heads`), recorded by :meth:`save`."""
+        return self.config.heads
 
     def save(self, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
         """Write ``path/model.safetensors`` and ``path/config.json`` atomically, the config recording the
-        weights' :attr:`weights_sha256`.
+        weights' :attr:`weights_sha256` and the model's :attr:`heads`.
 
         Args:
             path: the checkpoint directory (created if needed).
@@ -252,6 +323,7 @@ class GaussianWorldModel(nn.Module):
             "config": self.config.to_dict(),
             "image_size": list(self.image_size),
             "bank_size": int(self.bank_latents.shape[0]),
+            "heads": self.heads,
             **(extra or {}),
             "weights_sha256": sha256,
         }
@@ -293,8 +365,11 @@ class GaussianWorldModel(nn.Module):
             width, height = _check(tuple[int, int], meta.get("image_size"), "image_size")
             bank_size = _check(int, meta.get("bank_size"), "bank_size")
             recorded_sha256 = _check(str | None, meta.get("weights_sha256"), "weights_sha256")
+            heads = _check(tuple[str, ...] | None, meta.get("heads"), "heads")  # None: written before heads were
             if min(width, height) < 1 or bank_size < 0:
                 raise ValueError(f"need image_size >= 1 and bank_size >= 0, got {[width, height]}, {bank_size}")
+            if heads is not None and list(heads) != config.heads:
+                raise ValueError(f"heads {list(heads)} do not match the config's {config.heads}")
         except ValueError as exc:
             raise ValueError(f"{path / CONFIG_FILE} is malformed: {exc}") from exc
         try:

@@ -1,0 +1,186 @@
+"""The state head: a frame's robot and object state (MetaWorld's observation, current half) from its latent tokens.
+
+Dimensions: B batch, M tokens, C latent channels, W width, Q pooling queries, S = 18 state dims.
+
+MetaWorld's 39-dim observation is ``[current 18 | previous frame 18 | goal 3]``; the index constants below
+name its parts. The head predicts the current half of one frame; :func:`state_observation` assembles the
+full observation from the current half, the previous frame's and the goal (which the images do not show).
+
+Tokens are pooled without regard to their order, because anchors differ from episode to episode: a per-token
+MLP over the token and the Fourier embedding of its anchor, then attention pooling with Q learned queries (a
+query can pick the few tokens that cover the hand, where a mean would dilute them). Targets are regressed
+normalised by dataset statistics held as buffers, so the outputs are in MetaWorld's units (metres; the
+quaternions raw, not renormalised).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from gwm_gym.models.vae import fourier_embedding
+
+OBS_DIM = 39
+"""MetaWorld's observation: current state, previous frame's state, goal"""
+STATE_DIM = 18
+"""one frame's state, the current (or previous) half of the observation"""
+HAND = slice(0, 3)
+"""hand (end effector) xyz, metres"""
+GRIPPER = 3
+"""gripper opening (normalised distance between the fingers, 0 closed .. 1 open)"""
+OBJECT1_POS = slice(4, 7)
+"""first object's xyz, metres (zeros where the task has none)"""
+OBJECT1_QUAT = slice(7, 11)
+"""first object's orientation quaternion (wxyz)"""
+OBJECT2_POS = slice(11, 14)
+"""second object's xyz, metres (zeros where the task has none)"""
+OBJECT2_QUAT = slice(14, 18)
+"""second object's orientation quaternion (wxyz)"""
+CURRENT = slice(0, STATE_DIM)
+"""the current frame's state within the observation"""
+PREVIOUS = slice(STATE_DIM, 2 * STATE_DIM)
+"""the previous frame's state within the observation (the current one after a reset)"""
+GOAL = slice(2 * STATE_DIM, OBS_DIM)
+"""the goal xyz within the observation, metres"""
+
+
+def state_observation(current: Tensor, previous: Tensor, goal: Tensor) -> Tensor:
+    """MetaWorld's observation ``[..., 39]`` from ``current [..., 18]``, ``previous [..., 18]`` and ``goal [..., 3]``.
+
+    Raises:
+        ValueError: the last dimensions are not 18, 18 and 3, or the leading ones differ.
+    """
+    if current.shape[-1:] != (STATE_DIM,) or previous.shape != current.shape or goal.shape != (
+        *current.shape[:-1], OBS_DIM - 2 * STATE_DIM
+    ):
+        raise ValueError(
+            f"need current [..., {STATE_DIM}], previous of the same shape and goal [..., 3], got "
+            f"{list(current.shape)}, {list(previous.shape)} and {list(goal.shape)}"
+        )
+    return torch.cat([current, previous, goal], dim=-1)
+
+
+def position_errors(predicted: Tensor, real: Tensor) -> tuple[Tensor, Tensor]:
+    """Hand and first-object position errors, centimetres, ``([...], [...])``, of states ``[..., 18]`` (or full
+    observations, whose current half is read) against the real ones."""
+    hand = (predicted[..., HAND] - real[..., HAND]).norm(dim=-1) * 100
+    return hand, (predicted[..., OBJECT1_POS] - real[..., OBJECT1_POS]).norm(dim=-1) * 100
+
+
+RELATIONS = ((HAND, GOAL), (OBJECT1_POS, GOAL), (HAND, OBJECT1_POS))
+"""the offsets that MetaWorld's rewards are functions of: hand to goal (reach), object to goal (push, place),
+hand to object (grasp, press)"""
+RELATION_DIM = 4 * len(RELATIONS)
+"""dims :func:`relation_features` adds: each offset and its length"""
+
+
+def relation_features(obs: Tensor) -> Tensor:
+    """``obs [..., 39]`` followed by each :data:`RELATIONS` offset (``a - b``, metres) and its length:
+    ``[..., 39 + RELATION_DIM]``. A network would need many samples to learn a distance from raw coordinates."""
+    parts = [obs]
+    for a, b in RELATIONS:
+        offset = obs[..., a] - obs[..., b]
+        parts += [offset, offset.norm(dim=-1, keepdim=True)]
+    return torch.cat(parts, dim=-1)
+
+
+@dataclass(frozen=True)
+class StateHeadConfig:
+    """Size of the state head.
+
+    Attributes:
+        token_dim: C.
+        width: W, per-token MLP and output MLP width.
+        depth: layers of the per-token MLP.
+        fourier_frequencies: of the anchor embedding.
+        queries: Q, learned queries of the attention pooling.
+        state_dim: S, the state dims predicted (MetaWorld's current half, 18).
+    """
+
+    token_dim: int
+    width: int = 128
+    depth: int = 2
+    fourier_frequencies: int = 4
+    queries: int = 4
+    state_dim: int = STATE_DIM
+
+    def __post_init__(self) -> None:
+        if min(self.token_dim, self.width, self.depth, self.queries) < 1 or self.fourier_frequencies < 0:
+            raise ValueError(
+                f"token_dim, width, depth and queries must be >= 1 and fourier_frequencies >= 0: {self}"
+            )
+        if self.state_dim != STATE_DIM:
+            raise ValueError(f"state_dim must be {STATE_DIM} (MetaWorld's current state), got {self.state_dim}")
+
+
+class StateHead(nn.Module):
+    """s_t = head(x_t): one frame's current state from its normalised latents and their anchors.
+
+    Buffers ``mean`` and ``std`` (``[S]``, set by :meth:`fit`) hold the training states' statistics: the
+    network predicts the normalised state, :meth:`forward` returns it in MetaWorld's units.
+    """
+
+    def __init__(self, config: StateHeadConfig) -> None:
+        super().__init__()
+        self.config = config
+        W = config.width
+        position_dim = 3 + 6 * config.fourier_frequencies
+        layers: list[nn.Module] = [nn.Linear(config.token_dim + position_dim, W)]
+        for _ in range(config.depth - 1):
+            layers += [nn.SiLU(), nn.Linear(W, W)]
+        self.token_mlp = nn.Sequential(*layers)
+        self.queries = nn.Parameter(torch.randn(config.queries, W) / W**0.5)
+        self.out = nn.Sequential(nn.Linear(config.queries * W, W), nn.SiLU(), nn.Linear(W, config.state_dim))
+        self.register_buffer("mean", torch.zeros(config.state_dim))
+        self.register_buffer("std", torch.ones(config.state_dim))
+
+    @torch.no_grad()
+    def fit(self, states: Tensor, min_std: float = 1e-3) -> StateHead:
+        """Set the statistics from training states ``[..., S]`` (std floored at ``min_std``, for fixed parts such
+        as a task's missing second object); returns self.
+
+        Raises:
+            ValueError: ``states`` is not ``[..., S]`` with at least 2 rows, or is not finite.
+        """
+        S = self.config.state_dim
+        if states.shape[-1] != S or states[..., 0].numel() < 2 or not torch.isfinite(states).all():
+            raise ValueError(f"states must be finite [..., {S}] with >= 2 rows, got {list(states.shape)}")
+        flat = states.reshape(-1, S).to(self.mean)
+        self.mean.copy_(flat.mean(dim=0))
+        self.std.copy_(flat.std(dim=0).clamp_min(min_std))
+        return self
+
+    def normalized(self, latents: Tensor, anchors: Tensor) -> Tensor:
+        """The network's prediction ``[B, S]`` in normalised units (what :meth:`loss` compares)."""
+        B, M, C = latents.shape
+        if anchors.shape != (B, M, 3) or C != self.config.token_dim:
+            raise ValueError(
+                f"need latents [B, M, {self.config.token_dim}] and anchors [B, M, 3], got {list(latents.shape)} "
+                f"and {list(anchors.shape)}"
+            )
+        position = fourier_embedding(anchors, self.config.fourier_frequencies)  # [B, M, P]
+        h = self.token_mlp(torch.cat([latents, position], dim=-1))  # [B, M, W]
+        weights = torch.einsum("qw,bmw->bqm", self.queries, h) / h.shape[-1] ** 0.5
+        pooled = torch.einsum("bqm,bmw->bqw", weights.softmax(dim=-1), h)  # [B, Q, W]
+        return self.out(pooled.flatten(1))
+
+    def forward(self, latents: Tensor, anchors: Tensor) -> Tensor:
+        """Predict the current state.
+
+        Args:
+            latents: ``[B, M, C]`` one frame's normalised latents.
+            anchors: ``[B, M, 3]`` token anchors, metres.
+
+        Returns:
+            ``[B, S]`` the state in MetaWorld's units (see the index constants of this module).
+
+        Raises:
+            ValueError: the shapes do not fit the config.
+        """
+        return self.mean + self.std * self.normalized(latents, anchors)
+
+    def loss(self, latents: Tensor, anchors: Tensor, target: Tensor) -> Tensor:
+        """Mean squared error in normalised units against ``target [B, S]`` (MetaWorld's units)."""
+        return (self.normalized(latents, anchors) - (target - self.mean) / self.std).square().mean()
