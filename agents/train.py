@@ -30,13 +30,15 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
-from gwm_gym.agents.extractors import policy_kwargs_for
+from gwm_gym.agents.extractors import policy_for, policy_kwargs_for
 from gwm_gym.agents.vec_env import DreamVecEnv
 from gwm_gym.atomic import write_atomic, write_json_atomic
+from gwm_gym.config_json import setting_differences
 from gwm_gym.envs import DREAM_ID, REAL_ID
 from gwm_gym.envs.compare import write_video
+from gwm_gym.envs.dream import check_start
 from gwm_gym.envs.models import resolve_model
-from gwm_gym.envs.observations import OBS_MODES
+from gwm_gym.envs.observations import check_obs_mode
 
 ALGOS = {"sac": SAC, "ppo": PPO}
 REPORT_FILE = "report.json"
@@ -58,8 +60,11 @@ class AgentConfig:
     """world-model checkpoint path or shipped name; default the task's shipped model"""
     algo: str = "sac"
     """SB3 algorithm: "sac" or "ppo\""""
-    obs_mode: str = "latent"
-    """observation: "rgb" (NatureCNN), "splat" or "latent" (pooled set extractors)"""
+    obs_mode: str | tuple[str, ...] = "latent"
+    """observation: "rgb" (NatureCNN), "splat" or "latent" (pooled set extractors), "state" (MetaWorld's 39 dims,
+    a model with a state head), or several (e.g. --obs-mode rgb state: a Dict, SB3's MultiInputPolicy)"""
+    start: str = "real"
+    """where dream episodes start: "real" (a fresh real layout per reset) or "bank" (the checkpoint's starts)"""
     num_envs: int = 16
     """dream envs stepped as one batch"""
     total_timesteps: int = 50_000
@@ -98,8 +103,8 @@ class AgentConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {tuple(ALGOS)}, got {self.algo!r}")
-        if self.obs_mode not in OBS_MODES:
-            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
+        self.obs_mode = check_obs_mode(self.obs_mode)
+        check_start(self.start)
         counts = {
             "num_envs": self.num_envs, "total_timesteps": self.total_timesteps, "threads": self.threads,
             "eval_episodes": self.eval_episodes, "batch_size": self.batch_size, "n_steps": self.n_steps,
@@ -126,7 +131,8 @@ class AgentConfig:
         """
         if self.out is not None:
             return Path(self.out)
-        return Path("runs/agents") / f"{self.task}-{self.algo}-{self.obs_mode}"
+        modes = self.obs_mode if isinstance(self.obs_mode, str) else "+".join(self.obs_mode)
+        return Path("runs/agents") / f"{self.task}-{self.algo}-{modes}"
 
 
 @dataclass
@@ -169,7 +175,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
 
     # Train in the dream: B dreams, one batched world-model call per step.
     dream = VecMonitor(DreamVecEnv(gym.make_vec(DREAM_ID, num_envs=config.num_envs, task=config.task,
-                                                obs_mode=config.obs_mode, model=world_model)))
+                                                obs_mode=config.obs_mode, model=world_model, start=config.start)))
     try:
         agent = _load_agent(config, out, dream, verbose) if resume else _new_agent(config, dream, verbose)
         resumed_from = agent.num_timesteps
@@ -262,7 +268,7 @@ def save_checkpoint(agent: BaseAlgorithm, out: Path) -> None:
 
 
 def _new_agent(config: AgentConfig, dream: VecEnv, verbose: int) -> BaseAlgorithm:
-    policy = "CnnPolicy" if config.obs_mode == "rgb" else "MlpPolicy"
+    policy = policy_for(config.obs_mode)
     common = dict(learning_rate=config.learning_rate, batch_size=config.batch_size, gamma=config.gamma,
                   policy_kwargs=policy_kwargs_for(config.obs_mode, config.features_dim), seed=config.seed,
                   device=config.device, verbose=verbose)
@@ -293,10 +299,10 @@ def _resumable(config: AgentConfig, out: Path) -> bool:
             raise ValueError(f"{out} holds {AGENT_FILE} but no {RUN_FILE} with its settings; use another out")
         return False
     saved, given = json.loads((out / RUN_FILE).read_text()), _settings(config)
-    differ = {k: (saved.get(k), v) for k, v in given.items() if k not in RESUME_FREE and saved.get(k) != v}
+    differ = setting_differences(saved, given, ignore=RESUME_FREE)
     if differ:
-        raise ValueError(f"{out} holds a run with other settings, (saved, given): {differ}; rerun with the saved "
-                         "settings to resume it, or use another out")
+        raise ValueError(f"{out} holds a run with other settings (saved vs given): {'; '.join(differ)}; rerun with "
+                         "the saved settings to resume it, or use another out")
     if not (out / AGENT_FILE).is_file():
         return False  # interrupted before its first checkpoint
     if config.algo == "sac" and not (out / REPLAY_FILE).is_file():

@@ -7,16 +7,13 @@ A action history, D action dimension, V cameras, H x W pixels.
 Stages run in order and each is resumable: every ``checkpoint_every`` steps the stage's weights, optimiser
 and generator state go to ``<out>/train_state.pt`` (written atomically, loaded with ``weights_only=True``),
 and a restarted run continues from there, ending with exactly the weights of an uninterrupted run. The state
-records the run's settings (:func:`run_record`) and its training and validation episodes; a resume whose
-settings differ is refused with the list of differences, except for the settings that shape no weights
-(:data:`RESUME_FREE`) and the stage settings of a stage the state has not started yet (nothing trained so far
-depends on them), and so is a resume on other episodes (a dataset that gained agent episodes, say). The
+records the run's settings and episodes (:mod:`gwm_gym.train_state`); a resume whose settings differ is refused
+with the list of differences, and so is a resume on other episodes (a dataset that gained agent episodes, say). The
 finished model is ``<out>`` as a checkpoint directory.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable
@@ -28,7 +25,6 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from gwm_gym.atomic import write_atomic
 from gwm_gym.data import CollectConfig, ProtocolConfig, collect, episode_split, open_dataset
 from gwm_gym.data.scenes import EpisodeScenes, SceneConfig, TaskScenes, build_task_scenes
 from gwm_gym.metrics import psnr
@@ -40,12 +36,10 @@ from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
 from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig
 from gwm_gym.render import RenderOutput
 from gwm_gym.splats import Gaussians
+from gwm_gym.train_state import STATE_FILE, Checkpoint, check_resume, load_state, run_record, start_over
 
-STATE_FILE = "train_state.pt"
 STAGES = ("vae", "state", "dynamics", "reward")
 """the stages in training order; stage ``name`` is configured by ``TrainConfig.<name>_stage``"""
-RESUME_FREE = ("out", "progress", "threads", "workers")
-"""TrainConfig fields a resume may change: where the run lives and how fast it goes, not what it learns"""
 
 
 @dataclass
@@ -130,9 +124,9 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / STATE_FILE
-    state = _load_state(path)  # checked before the collection, which may take long
+    state = load_state(path)  # checked before the collection, which may take long
     if state is not None:
-        _check_resume(state, config, path)
+        check_resume(state, config, path, STAGES)
     timings: dict[str, float] = {}
     start = time.perf_counter()
     protocol = ProtocolConfig(max_episode_steps=config.max_episode_steps)
@@ -152,7 +146,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     episodes = {"train": [e.index for e in split.train], "val": [e.index for e in split.val]}
     if state is not None and state.get("episodes") != episodes:
         raise ValueError(f"{path} was trained on other episodes of {config.data} (stored vs requested): "
-                         f"{state.get('episodes')} vs {episodes}; {_start_over(out)}")
+                         f"{state.get('episodes')} vs {episodes}; {start_over(out)}")
     checkpoint = Checkpoint(path, run_record(config), episodes, state)
     timings["scenes_s"] = time.perf_counter() - start
 
@@ -172,7 +166,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         try:
             model.load_state_dict(state["model"])
         except RuntimeError as exc:  # same settings, other code: the weights no longer fit the model
-            raise ValueError(f"{path} does not fit this model ({exc}); {_start_over(out)}") from exc
+            raise ValueError(f"{path} does not fit this model ({exc}); {start_over(out)}") from exc
     anchors = {e.index: model.episode_anchors(e.foreground) for e in split.train + split.val}
 
     history: dict[str, Any] = state["history"] if state else {}
@@ -203,43 +197,6 @@ def train(config: TrainConfig) -> GaussianWorldModel:
 
 
 # ------------------------------------------------------------------------------------------- helpers
-
-
-@dataclass
-class Checkpoint:
-    """The resumable state of one run, ``<out>/train_state.pt``.
-
-    Attributes:
-        path: the state file.
-        record: the run's settings (:func:`run_record`).
-        episodes: indices of the training and validation episodes, ``{"train": [...], "val": [...]}``.
-        loaded: the state the run started from (already checked against ``record`` and ``episodes``), or None.
-    """
-
-    path: Path
-    record: dict[str, Any]
-    episodes: dict[str, list[int]]
-    loaded: dict | None
-
-    def resume(self, stage: str) -> dict | None:
-        """The loaded state if it stopped in the middle of ``stage`` (its optimiser, generator and step), else None."""
-        state = self.loaded
-        return state if state is not None and state["stage"] == stage and state["optimizer"] is not None else None
-
-    def save(self, model: GaussianWorldModel, optimizer: torch.optim.Optimizer | None, stage: str, step: int,
-             generator: torch.Generator | None, history: dict) -> None:
-        """Write the state after ``step`` steps of ``stage`` (optimiser and generator None: the stage is done)."""
-        state = {
-            "config": self.record,
-            "episodes": self.episodes,
-            "model": model.state_dict(),
-            "optimizer": None if optimizer is None else optimizer.state_dict(),
-            "stage": stage,
-            "step": step,
-            "generator": None if generator is None else generator.get_state(),
-            "history": json.loads(json.dumps(history)),
-        }
-        write_atomic(self.path, lambda f: torch.save(state, f))
 
 
 def _schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:
@@ -473,58 +430,3 @@ def _fill_bank(model: GaussianWorldModel, episodes: list[EpisodeScenes], anchors
         model.bank_rgb[k] = episode.rgb[0, 0]
         if model.state_head is not None:
             model.bank_obs[k] = episode.obs[0]
-
-
-def run_record(config: TrainConfig) -> dict[str, Any]:
-    """The settings of a run that shape its weights, as stored in ``train_state.pt`` (JSON types only).
-
-    Every TrainConfig field but :data:`RESUME_FREE`, nested configs included; the dataset root is absolute,
-    so a resume from another working directory reads the same record.
-    """
-    record = {k: v for k, v in asdict(config).items() if k not in RESUME_FREE}
-    record["data"] = Path(config.data).resolve()
-    return json.loads(json.dumps(record, default=str))
-
-
-def _start_over(out: Path) -> str:
-    return f"to train from scratch delete {out / STATE_FILE} or choose another --out"
-
-
-def _check_resume(state: dict, config: TrainConfig, path: Path) -> None:
-    """Refuse to resume ``state`` under ``config`` where a setting that shaped its weights differs.
-
-    Raises:
-        ValueError: the state records no settings, or some differ; the message lists each as
-            ``setting: stored vs requested`` and says how to start over.
-    """
-    if "config" not in state:
-        raise ValueError(f"{path} records no run settings (an older gwm-gym wrote it); {_start_over(path.parent)}")
-    started = {*state["history"].get("done", []), state["stage"]}
-    unshaped = {f"{name}_stage" for name in STAGES if name not in started}  # nothing trained depends on them
-    stored, requested = dict(_flatten(state["config"])), dict(_flatten(run_record(config)))
-    differ = [f"  {key}: {stored.get(key, '<absent>')!r} vs {requested.get(key, '<absent>')!r}"
-              for key in sorted(stored.keys() | requested.keys())
-              if stored.get(key) != requested.get(key) and key.split(".")[0] not in unshaped]
-    if differ:
-        raise ValueError(f"{path} is the state of another run; these settings differ (stored vs requested):\n"
-                         + "\n".join(differ) + f"\nResume with the stored settings, or {_start_over(path.parent)}.")
-
-
-def _flatten(record: dict, prefix: str = "") -> list[tuple[str, Any]]:
-    """Nested settings as ``("vae_stage.steps", 4)`` pairs."""
-    pairs = []
-    for key, value in record.items():
-        if isinstance(value, dict):
-            pairs += _flatten(value, f"{prefix}{key}.")
-        else:
-            pairs.append((f"{prefix}{key}", value))
-    return pairs
-
-
-def _load_state(path: Path) -> dict | None:
-    if not path.is_file():
-        return None
-    try:
-        return torch.load(path, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unreadable state is reported the same way
-        raise ValueError(f"{path} is corrupt ({exc!r}); delete it to train from scratch") from exc

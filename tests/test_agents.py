@@ -29,7 +29,7 @@ from gwm_gym.agents import (
     policy_kwargs_for,
     run_real_episodes,
 )
-from gwm_gym.agents.extractors import OPACITY
+from gwm_gym.agents.extractors import OPACITY, policy_for
 from gwm_gym.agents.train import AGENT_FILE, REPLAY_FILE, REPORT_FILE, RUN_FILE, VIDEO_FILE, run, train_in_dream
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.envs import DREAM_ID, REAL_ID
@@ -46,13 +46,13 @@ def model_path(tiny_model_path: Path) -> str:
 
 
 def dream_vec(model_path: str, num_envs: int = 3, obs_mode: str = "latent") -> DreamVecEnv:
-    return DreamVecEnv(gym.make_vec(DREAM_ID, num_envs=num_envs, obs_mode=obs_mode, model=model_path))
+    return DreamVecEnv(gym.make_vec(DREAM_ID, num_envs=num_envs, obs_mode=obs_mode, model=model_path, start="bank"))
 
 
-@pytest.mark.parametrize("obs_mode", ["rgb", "splat", "latent"])
-def test_sb3_check_env_dream_and_real(model_path: str, obs_mode: str) -> None:
-    """SB3's check_env passes on the dream env and its real twin, which share their spaces."""
-    dream = gym.make(DREAM_ID, obs_mode=obs_mode, model=model_path)
+@pytest.mark.parametrize("obs_mode", ["rgb", "splat", "latent", "state", ("rgb", "state"), ("latent", "state")])
+def test_sb3_check_env_dream_and_real(model_path: str, obs_mode) -> None:
+    """SB3's check_env passes on the dream env and its real twin, which share their spaces (Dict ones too)."""
+    dream = gym.make(DREAM_ID, obs_mode=obs_mode, model=model_path, start="bank")
     real = gym.make(REAL_ID, obs_mode=obs_mode, model=model_path)
     assert dream.observation_space == real.observation_space and dream.action_space == real.action_space
     for env in (dream, real):
@@ -235,7 +235,10 @@ def test_splat_extractor_ignores_transparent_padding() -> None:
 @pytest.mark.parametrize(
     "make, message",
     [
-        (lambda: policy_kwargs_for("state"), "obs_mode must be one of"),
+        (lambda: policy_kwargs_for("depth"), "obs_mode must be one of"),
+        (lambda: policy_kwargs_for(("rgb", "depth")), "obs_mode must be one of"),
+        (lambda: AgentConfig(obs_mode=("rgb", "rgb")), "repeats a mode"),
+        (lambda: AgentConfig(start="layout"), "start must be one of"),
         (lambda: SplatExtractor(gym.spaces.Box(0, 1, (8, 3))), "14 features"),
         (lambda: AgentConfig(algo="dqn"), "algo must be one of"),
         (lambda: AgentConfig(obs_mode="pixels"), "obs_mode must be one of"),
@@ -256,13 +259,17 @@ def test_cli_args_fill_the_config_and_its_default_out() -> None:
     args = tyro.cli(AgentArgs, args=["--algo", "ppo", "--obs-mode", "rgb", "--num-envs", "4", "--verbose", "0"])
     assert args.config.algo == "ppo" and args.config.num_envs == 4 and args.verbose == 0
     assert args.config.run_dir == Path("runs/agents/reach-v3-ppo-rgb")
+    args = tyro.cli(AgentArgs, args=["--obs-mode", "rgb", "state", "--start", "bank"])
+    assert args.config.obs_mode == ("rgb", "state") and args.config.start == "bank"
+    assert args.config.run_dir == Path("runs/agents/reach-v3-sac-rgb+state")
     assert AgentConfig(out=Path("elsewhere")).run_dir == Path("elsewhere")
 
 
 def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Path, capsys) -> None:
     """A tiny PPO run reports exactly its budget, seeds and dream episodes, and real per-episode results that the
     saved agent and the random policy reproduce when rerun on the same seeds."""
-    config = AgentConfig(model=model_path, algo="ppo", obs_mode="latent", num_envs=4, total_timesteps=128, seed=3,
+    config = AgentConfig(model=model_path, algo="ppo", obs_mode="latent", start="bank", num_envs=4,
+                         total_timesteps=128, seed=3,
                          eval_episodes=2, n_steps=16, batch_size=32, checkpoint_every=64, out=tmp_path, progress=False)
     report = run(AgentArgs(config=config, verbose=0))
     assert json.loads((tmp_path / REPORT_FILE).read_text()) == json.loads(json.dumps(report, default=str))
@@ -303,7 +310,7 @@ class Interrupt(BaseCallback):
 def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, tmp_path: Path, capsys) -> None:
     """An interrupted SAC run leaves its last checkpoint (loadable agent and buffer) and closed envs; a rerun
     continues from it and says so, and a rerun with other settings is refused."""
-    config = AgentConfig(model=model_path, algo="sac", num_envs=2, total_timesteps=16, checkpoint_every=4,
+    config = AgentConfig(model=model_path, algo="sac", start="bank", num_envs=2, total_timesteps=16, checkpoint_every=4,
                          learning_starts=4, batch_size=8, buffer_size=64, features_dim=16, eval_episodes=1,
                          out=tmp_path, progress=False)
     interrupt = Interrupt(after=10)
@@ -315,7 +322,7 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
     assert agent.num_timesteps == 8 and agent.replay_buffer.size() == 8 // 2  # checkpoints at 4 and 8 of 2 envs
     assert not list(tmp_path.glob(f"*{TEMP_SUFFIX}")) and not (tmp_path / REPORT_FILE).exists()
 
-    with pytest.raises(ValueError, match=r"other settings.*'learning_rate': \(0.0003, 0.001\)"):
+    with pytest.raises(ValueError, match=r"other settings.*learning_rate: 0.0003 vs 0.001"):
         train_in_dream(replace(config, learning_rate=1e-3))
     report = train_in_dream(replace(config, checkpoint_every=100), verbose=1)  # may change: it learns the same
     assert f"resuming {tmp_path / AGENT_FILE} at 8 of 16 dream steps" in capsys.readouterr().out
@@ -330,3 +337,30 @@ def test_agent_without_its_run_settings_is_not_resumed(tmp_path: Path) -> None:
     (tmp_path / AGENT_FILE).write_bytes(b"an agent of unknown settings")
     with pytest.raises(ValueError, match=f"holds {AGENT_FILE} but no {RUN_FILE}"):
         train_in_dream(AgentConfig(out=tmp_path))
+
+
+def test_modes_extractor_concatenates_each_modes_features() -> None:
+    """A Dict of modes gets each mode's extractor (state flattened) and their features side by side."""
+    space = gym.spaces.Dict({"latent": SPACES["latent"], "state": gym.spaces.Box(-np.inf, np.inf, (39,), np.float64)})
+    assert policy_for(("latent", "state")) == "MultiInputPolicy" and policy_for("state") == "MlpPolicy"
+    assert policy_kwargs_for("state") == {}
+    kwargs = policy_kwargs_for(("latent", "state"), features_dim=32)
+    extractor = kwargs["features_extractor_class"](space, **kwargs["features_extractor_kwargs"])
+    obs = {"latent": torch.rand(5, 16, 4), "state": torch.rand(5, 39)}
+    features = extractor(obs)
+    assert features.shape == (5, 32 + 39) and extractor.features_dim == 32 + 39
+    torch.testing.assert_close(features[:, 32:], obs["state"])
+
+
+@pytest.mark.parametrize("obs_mode", [("rgb", "state"), ("latent", "state"), "state"])
+def test_sac_learns_a_few_steps_on_dict_and_state_dreams(model_path: str, obs_mode) -> None:
+    """SB3 SAC (MultiInputPolicy on a Dict dream, MlpPolicy on state) trains through the adapter and acts."""
+    venv = dream_vec(model_path, num_envs=2, obs_mode=obs_mode)
+    agent = SAC(policy_for(obs_mode), venv, policy_kwargs=policy_kwargs_for(obs_mode, features_dim=16),
+                learning_starts=4, batch_size=8, buffer_size=64, seed=0, device="cpu")
+    agent.learn(HORIZON + 4)  # through an autoreset, whose terminal observations are dicts
+    assert agent.num_timesteps == HORIZON + 4 and agent.replay_buffer.size() > 0
+    obs = venv.reset()
+    actions, _ = agent.predict(obs, deterministic=True)
+    assert actions.shape == (2, 4) and np.all(np.abs(actions) <= 1)
+    venv.close()

@@ -234,7 +234,7 @@ def test_agent_episodes_take_their_own_indices(tmp_path: Path) -> None:
         (AGENT_INDEX_START + k, "agent", f"episodes/reach-v3/agent/{AGENT_INDEX_START + k}.npz") for k in range(2)
     ]
     assert load_episode(tmp_path / manifest.episodes[1].file).index == AGENT_INDEX_START + 1
-    with pytest.raises(ValueError, match="protocol differs.*width: dataset has 8, requested 16"):
+    with pytest.raises(ValueError, match=r"protocol differs.*\(dataset vs requested\): width: 8 vs 16"):
         append_synthetic_agent_episodes(str(tmp_path), {"width": 16}, {}, writer=1, count=1)
     with pytest.raises(ValueError, match="index 3 is outside the range of kind 'agent'"):
         synthetic_episode("reach-v3", 3, 2, kind="agent")

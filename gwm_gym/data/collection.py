@@ -22,6 +22,7 @@ from tqdm.auto import tqdm
 
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.capture import CaptureConfig, MetaWorldTask, list_tasks
+from gwm_gym.config_json import setting_differences
 from gwm_gym.data.episode import (
     AGENT_INDEX_START,
     MANIFEST_NAME,
@@ -33,7 +34,6 @@ from gwm_gym.data.episode import (
     read_arrays,
     read_meta,
     save_episode,
-    settings_differences,
 )
 from gwm_gym.data.exploration import ExplorationConfig, choose_action, plan_behaviour
 
@@ -259,10 +259,11 @@ def _prepare(root: Path, config: CollectConfig) -> tuple[Manifest, list[tuple[st
             ("protocol", manifest.protocol, config.protocol()),
             ("exploration", manifest.exploration, config.exploration_settings()),
         ):
-            differences = settings_differences(stored, wanted)
+            differences = setting_differences(stored, wanted)
             if differences:
                 raise ValueError(
-                    f"cannot add to {root}: its {section} differs from this collection's: " + "; ".join(differences)
+                    f"cannot add to {root}: its {section} differs from this collection's (dataset vs requested): "
+                    + "; ".join(differences)
                 )
         if manifest.versions != package_versions():
             warnings.warn(

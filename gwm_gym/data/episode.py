@@ -70,6 +70,7 @@ import numpy as np
 
 from gwm_gym.atomic import write_atomic, write_json_atomic
 from gwm_gym.camera import Camera
+from gwm_gym.config_json import setting_differences
 
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
@@ -334,16 +335,6 @@ class Manifest:
             raise ValueError(f"{path} is corrupt: {exc!r}") from exc
 
 
-def settings_differences(stored: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
-    """Human-readable differences between two settings dicts, compared in their JSON form."""
-    stored, wanted = json.loads(json.dumps(stored)), json.loads(json.dumps(wanted))
-    return [
-        f"{key}: dataset has {stored.get(key, '<unset>')!r}, requested {wanted.get(key, '<unset>')!r}"
-        for key in sorted(set(stored) | set(wanted))
-        if stored.get(key) != wanted.get(key)
-    ]
-
-
 @contextmanager
 def dataset_lock(root: str | Path, shared: bool = False) -> Iterator[None]:
     """Hold the ``flock`` of ``root/.lock``: exclusive for a manifest update or temporary-file cleanup, shared
@@ -457,11 +448,11 @@ def append_agent_episode(
     with dataset_lock(root):
         if (root / MANIFEST_NAME).exists():
             manifest = Manifest.read(root)
-            differences = settings_differences(manifest.protocol, protocol)
+            differences = setting_differences(manifest.protocol, protocol)
             if differences:
                 raise ValueError(
-                    f"cannot add agent episodes to {root}: its protocol differs from the recording's: "
-                    + "; ".join(differences)
+                    f"cannot add agent episodes to {root}: its protocol differs from the recording's "
+                    "(dataset vs requested): " + "; ".join(differences)
                 )
         else:
             manifest = Manifest(protocol, {}, versions)

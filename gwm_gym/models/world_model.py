@@ -16,13 +16,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
-import typing
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
-from types import NoneType, UnionType
 from typing import Any
 
 import torch
@@ -34,6 +31,7 @@ from torch import Tensor, nn
 from gwm_gym import __version__
 from gwm_gym.atomic import write_bytes_atomic, write_text_atomic
 from gwm_gym.camera import Camera
+from gwm_gym.config_json import check_json, from_json
 from gwm_gym.data.scenes import SceneConfig
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
@@ -132,8 +130,8 @@ class WorldModelConfig:
         # The capture stack this imports (about a second, once) is loaded by the envs that read the protocol anyway.
         from gwm_gym.data.collection import ProtocolConfig
 
-        config = _from_json(cls, d, "config")
-        return replace(config, protocol=asdict(_from_json(ProtocolConfig, config.protocol, "config.protocol")))
+        config = from_json(cls, d, "config", LEGACY_DEFAULTS)
+        return replace(config, protocol=asdict(from_json(ProtocolConfig, config.protocol, "config.protocol")))
 
 
 class GaussianWorldModel(nn.Module):
@@ -362,10 +360,10 @@ class GaussianWorldModel(nn.Module):
             )
         try:
             config = WorldModelConfig.from_dict(meta.get("config"))
-            width, height = _check(tuple[int, int], meta.get("image_size"), "image_size")
-            bank_size = _check(int, meta.get("bank_size"), "bank_size")
-            recorded_sha256 = _check(str | None, meta.get("weights_sha256"), "weights_sha256")
-            heads = _check(tuple[str, ...] | None, meta.get("heads"), "heads")  # None: written before heads were
+            width, height = check_json(tuple[int, int], meta.get("image_size"), "image_size")
+            bank_size = check_json(int, meta.get("bank_size"), "bank_size")
+            recorded_sha256 = check_json(str | None, meta.get("weights_sha256"), "weights_sha256")
+            heads = check_json(tuple[str, ...] | None, meta.get("heads"), "heads")  # None: written before heads were
             if min(width, height) < 1 or bank_size < 0:
                 raise ValueError(f"need image_size >= 1 and bank_size >= 0, got {[width, height]}, {bank_size}")
             if heads is not None and list(heads) != config.heads:
@@ -420,77 +418,6 @@ def state_dict_sha256(tensors: Mapping[str, Tensor]) -> str:
             digest.update(len(part).to_bytes(8, "little"))
             digest.update(part)
     return digest.hexdigest()
-
-
-def _from_json(cls: type, value: Any, where: str) -> Any:
-    """The config dataclass ``cls`` from its JSON form, each field type-checked by :func:`_check`.
-
-    A field absent from ``value`` takes its :data:`LEGACY_DEFAULTS` entry; without one it is an error.
-
-    Raises:
-        ValueError: ``value`` is not an object, lacks or adds keys, or a field is malformed; the message names
-            the keys or the field by its path under ``where``.
-    """
-    if not isinstance(value, dict):
-        raise ValueError(f"{where} must be a JSON object, got {value!r}")
-    names = [f.name for f in fields(cls) if f.init]
-    missing = [n for n in names if n not in value and f"{where}.{n}" not in LEGACY_DEFAULTS]
-    unknown = sorted(set(value) - set(names))
-    if missing or unknown:
-        raise ValueError(f"{where} has missing keys {missing} and unknown keys {unknown} (keys: {names})")
-    hints = typing.get_type_hints(cls)
-    kwargs = {n: _check(hints[n], value[n], f"{where}.{n}") if n in value else LEGACY_DEFAULTS[f"{where}.{n}"]
-              for n in names}
-    try:
-        return cls(**kwargs)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: {exc}") from exc
-
-
-_JSON_TYPES: dict[type, tuple[type, ...]] = {bool: (bool,), int: (int,), float: (int, float), str: (str,)}
-
-
-def _check(hint: Any, value: Any, where: str) -> Any:
-    """``value`` read from JSON (or :meth:`WorldModelConfig.to_dict`) as the annotated type ``hint``: lists
-    become tuples, ints become floats.
-
-    Raises:
-        ValueError: ``value`` is not of that type (a bool is no number, and floats must be finite); the
-            message names ``where``.
-    """
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if is_dataclass(hint):
-        return _from_json(hint, value, where)
-    if origin is UnionType or origin is typing.Union:  # X | None, the only unions of the configs
-        if value is None and NoneType in args:
-            return None
-        (inner,) = (a for a in args if a is not NoneType)
-        return _check(inner, value, where)
-    if origin is typing.Literal:
-        if isinstance(value, str) and value in args:
-            return value
-        raise ValueError(f"{where} must be one of {list(args)}, got {value!r}")
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{where} must be a list, got {value!r}")
-        items = args[:1] * len(value) if args[-1:] == (Ellipsis,) else args
-        if len(value) != len(items):
-            raise ValueError(f"{where} must be a list of {len(items)} items, got {value!r}")
-        return tuple(_check(item, v, f"{where}[{i}]") for i, (item, v) in enumerate(zip(items, value)))
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ValueError(f"{where} must be a JSON object, got {value!r}")
-        return value
-    types = _JSON_TYPES.get(hint)
-    if types is None:
-        raise TypeError(f"{where} is annotated {hint}, which has no JSON form here")
-    if not isinstance(value, types) or (isinstance(value, bool) and hint is not bool):
-        raise ValueError(f"{where} must be {hint.__name__}, got {value!r}")
-    if hint is float:
-        if not math.isfinite(value):
-            raise ValueError(f"{where} must be a finite number, got {value!r}")
-        return float(value)
-    return value
 
 
 def _jsonable(value: Any) -> Any:

@@ -1,0 +1,112 @@
+"""The resumable state of a ``gwm-gym train`` run, ``<out>/train_state.pt``: what it records and when it may resume.
+
+The state holds the weights, the current stage's optimiser, generator and step, the history, the run's settings
+(:func:`run_record`) and its training and validation episodes. A resume whose settings differ is refused with
+the list of differences, except for the settings that shape no weights (:data:`RESUME_FREE`) and the stage
+settings of a stage the state has not started yet (nothing trained so far depends on them).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from gwm_gym.atomic import write_atomic
+from gwm_gym.config_json import setting_differences
+
+if TYPE_CHECKING:
+    from gwm_gym.models.world_model import GaussianWorldModel
+    from gwm_gym.train import TrainConfig
+
+STATE_FILE = "train_state.pt"
+RESUME_FREE = ("out", "progress", "threads", "workers")
+"""TrainConfig fields a resume may change: where the run lives and how fast it goes, not what it learns"""
+
+
+@dataclass
+class Checkpoint:
+    """The resumable state of one run, ``<out>/train_state.pt``.
+
+    Attributes:
+        path: the state file.
+        record: the run's settings (:func:`run_record`).
+        episodes: indices of the training and validation episodes, ``{"train": [...], "val": [...]}``.
+        loaded: the state the run started from (already checked against ``record`` and ``episodes``), or None.
+    """
+
+    path: Path
+    record: dict[str, Any]
+    episodes: dict[str, list[int]]
+    loaded: dict | None
+
+    def resume(self, stage: str) -> dict | None:
+        """The loaded state if it stopped in the middle of ``stage`` (its optimiser, generator and step), else None."""
+        state = self.loaded
+        return state if state is not None and state["stage"] == stage and state["optimizer"] is not None else None
+
+    def save(self, model: GaussianWorldModel, optimizer: torch.optim.Optimizer | None, stage: str, step: int,
+             generator: torch.Generator | None, history: dict) -> None:
+        """Write the state after ``step`` steps of ``stage`` (optimiser and generator None: the stage is done)."""
+        state = {
+            "config": self.record,
+            "episodes": self.episodes,
+            "model": model.state_dict(),
+            "optimizer": None if optimizer is None else optimizer.state_dict(),
+            "stage": stage,
+            "step": step,
+            "generator": None if generator is None else generator.get_state(),
+            "history": json.loads(json.dumps(history)),
+        }
+        write_atomic(self.path, lambda f: torch.save(state, f))
+
+
+def run_record(config: TrainConfig) -> dict[str, Any]:
+    """The settings of a run that shape its weights, as stored in ``train_state.pt`` (JSON types only).
+
+    Every TrainConfig field but :data:`RESUME_FREE`, nested configs included; the dataset root is absolute,
+    so a resume from another working directory reads the same record.
+    """
+    record = {k: v for k, v in asdict(config).items() if k not in RESUME_FREE}
+    record["data"] = Path(config.data).resolve()
+    return json.loads(json.dumps(record, default=str))
+
+
+def start_over(out: Path) -> str:
+    """How to leave a state behind, for error messages."""
+    return f"to train from scratch delete {out / STATE_FILE} or choose another --out"
+
+
+def check_resume(state: dict, config: TrainConfig, path: Path, stages: tuple[str, ...]) -> None:
+    """Refuse to resume ``state`` under ``config`` where a setting that shaped its weights differs; the stage
+    settings (``<stage>_stage``) of ``stages`` the state has not started yet may differ.
+
+    Raises:
+        ValueError: the state records no settings, or some differ; the message lists each as
+            ``setting: stored vs requested`` and says how to start over.
+    """
+    if "config" not in state:
+        raise ValueError(f"{path} records no run settings (an older gwm-gym wrote it); {start_over(path.parent)}")
+    started = {*state["history"].get("done", []), state["stage"]}
+    unshaped = [f"{name}_stage" for name in stages if name not in started]  # nothing trained depends on them
+    differ = setting_differences(state["config"], run_record(config), ignore=unshaped)
+    if differ:
+        raise ValueError(f"{path} is the state of another run; these settings differ (stored vs requested):\n  "
+                         + "\n  ".join(differ) + f"\nResume with the stored settings, or {start_over(path.parent)}.")
+
+
+def load_state(path: Path) -> dict | None:
+    """The state at ``path`` (None where there is none), loaded without pickle.
+
+    Raises:
+        ValueError: the file is unreadable or not a training state.
+    """
+    if not path.is_file():
+        return None
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable state is reported the same way
+        raise ValueError(f"{path} is corrupt ({exc!r}); delete it to train from scratch") from exc
