@@ -42,11 +42,11 @@ class Args:
 def default_model() -> GaussianWorldModel:
     defaults = TrainConfig()
     cfg = WorldModelConfig(task="reach-v3", protocol={"max_episode_steps": 100, "action_repeat": 2},
-                           scenes=defaults.scenes, vae=defaults.vae)  # fmt: skip
+                           scenes=defaults.scenes, vae=defaults.vae)
     cfg = replace(cfg, dit=replace(cfg.dit, width=defaults.dit_width, depth=defaults.dit_depth,
-                                   positions=defaults.positions))  # fmt: skip
+                                   positions=defaults.positions))
     camera = Camera.cat([Camera.look_at([-1.1, -0.4, 0.6], [0, 0.6, 0.1], 45, 64, 64),
-                         Camera.look_at([1.3, -0.2, 1.1], [0, 0.6, 0.1], 45, 64, 64)])  # fmt: skip
+                         Camera.look_at([1.3, -0.2, 1.1], [0, 0.6, 0.1], 45, 64, 64)])
     return GaussianWorldModel(cfg, camera, torch.rand(2, 64, 64, 3), bank_size=1)
 
 
@@ -55,7 +55,7 @@ def scene(batch: int, n: int) -> Gaussians:
     means = torch.rand(batch, n, 3, generator=gen) * torch.tensor([1.0, 0.8, 0.6]) + torch.tensor([-0.5, 0.2, 0.0])
     return Gaussians(means,
                      torch.full((batch, n, 3), 0.006), torch.tensor([1.0, 0, 0, 0]).expand(batch, n, 4),
-                     torch.full((batch, n), 0.9), torch.rand(batch, n, 3, generator=gen))  # fmt: skip
+                     torch.full((batch, n), 0.9), torch.rand(batch, n, 3, generator=gen))
 
 
 def main(args: Args) -> None:
@@ -64,7 +64,7 @@ def main(args: Args) -> None:
     cfg, defaults = model.config, TrainConfig()
     M, C, T, A = cfg.vae.num_tokens, cfg.vae.latent_dim, cfg.dit.context_frames, cfg.dit.action_history
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, M={M}, C={C}, "
-          f"{cfg.vae.num_tokens * cfg.vae.gaussians_per_token} decoded splats\n")  # fmt: skip
+          f"{cfg.vae.num_tokens * cfg.vae.gaussians_per_token} decoded splats\n")
 
     gen = torch.Generator().manual_seed(0)
     vae_opt = torch.optim.AdamW(model.vae.parameters())
@@ -75,7 +75,7 @@ def main(args: Args) -> None:
 
     def vae_step() -> None:
         loss = vae_loss(model.vae, g, model.camera, gen, VAELossConfig(render=cfg.scenes.render), background=bg,
-                        target=target).total  # fmt: skip
+                        target=target).total
         vae_opt.zero_grad()
         loss.backward()
         vae_opt.step()

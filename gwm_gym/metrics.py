@@ -48,5 +48,5 @@ def ssim(pred: Tensor, target: Tensor, max_value: float = 1.0) -> Tensor:
     if pred.shape != target.shape:
         raise ValueError(f"pred and target shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
     lead = pred.shape[:-3]
-    to_nchw = lambda x: x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2).double()  # noqa: E731
-    return _ssim(to_nchw(pred), to_nchw(target), data_range=max_value, size_average=False).reshape(lead)
+    pred, target = (x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2).double() for x in (pred, target))  # NCHW
+    return _ssim(pred, target, data_range=max_value, size_average=False).reshape(lead)

@@ -294,7 +294,7 @@ def test_sequence_dataset_errors_and_cache(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="none has 9 frames"):
         SequenceDataset(tmp_path, 2, 7, val_fraction=0.0)
     with pytest.raises(ValueError, match="split"):
-        SequenceDataset(tmp_path, split="test")  # type: ignore[arg-type]
+        SequenceDataset(tmp_path, split="test")
     data = SequenceDataset(tmp_path, 1, 2, val_fraction=0.0, max_cached_episodes=1)
     first = data[0]["rgb"].clone()
     for item in data:

@@ -145,7 +145,7 @@ def test_xyz_dit_is_translation_invariant_and_token_permutation_equivariant() ->
 
     perm = torch.tensor([3, 0, 5, 1, 4, 2])
     permuted = dict(inputs, x=inputs["x"][:, perm], context=inputs["context"][:, :, perm],
-                    positions=inputs["positions"][:, perm])  # fmt: skip
+                    positions=inputs["positions"][:, perm])
     torch.testing.assert_close(net(**permuted), out[:, perm])
 
 
@@ -268,7 +268,7 @@ def test_rollout_rejects_mismatched_actions() -> None:
     """Future and past actions of different sizes raise a ValueError naming both shapes."""
     with pytest.raises(ValueError, match="past_actions"):
         autoregressive_rollout(lambda window, history: window[:, -1], torch.zeros(2, 2, M, C), torch.zeros(2, 3, D),
-                               torch.zeros(2, 1, D + 1))  # fmt: skip
+                               torch.zeros(2, 1, D + 1))
 
 
 @pytest.mark.parametrize("stacked", [True, False], ids=["stacked", "cross-attention-only"])
@@ -279,7 +279,7 @@ def test_tiny_dit_learns_toy_latent_dynamics(stacked: bool) -> None:
     alone."""
     torch.manual_seed(0)
     cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, width=32, depth=2, heads=2, stack_context=stacked,
-                    stack_actions=stacked)  # fmt: skip
+                    stack_actions=stacked)
     denoiser = Denoiser(DiT(cfg))
     edm = EDMConfig()
     opt = torch.optim.Adam(denoiser.parameters(), lr=3e-3)
@@ -294,7 +294,7 @@ def test_tiny_dit_learns_toy_latent_dynamics(stacked: bool) -> None:
 
     context, history, target = toy_batch(512, torch.Generator().manual_seed(123))
     pred = sample(denoiser, tuple(target.shape), edm, torch.Generator().manual_seed(5), context=context,
-                  actions=history)  # fmt: skip
+                  actions=history)
     mse, copy_mse = (pred - target).square().mean().item(), (context[:, -1] - target).square().mean().item()
     assert copy_mse > 0.2  # the baseline: the dynamics move the tokens (target variance is about 0.73)
     assert mse < 0.25 * copy_mse
@@ -302,7 +302,7 @@ def test_tiny_dit_learns_toy_latent_dynamics(stacked: bool) -> None:
     actions = torch.rand(512, 3, D, generator=torch.Generator().manual_seed(9)) * 2 - 1
     truth = true_episode(context, history[:, 1:], actions)
     rollout = autoregressive_rollout(sampler(denoiser, edm, torch.Generator().manual_seed(6)), context, actions,
-                                     history[:, 1:])  # fmt: skip
+                                     history[:, 1:])
     rollout_mse = (rollout - truth).square().mean(dim=(0, 2, 3))  # [H]
     copy_rollout_mse = (context[:, -1:] - truth).square().mean(dim=(0, 2, 3))
     # Errors compound through the momentum term (it doubles a deviation of the last frame), so later horizons

@@ -136,7 +136,7 @@ def test_edm_loss_draws_log_sigma_from_the_training_distribution() -> None:
     """The noise levels seen by the network follow log sigma ~ N(P_mean, P_std^2)."""
     spy = ZeroNet()
     edm_loss(Denoiser(spy, SIGMA_DATA), torch.zeros(100_000, 1, dtype=torch.float64), torch.Generator().manual_seed(0),
-             EDMConfig())  # fmt: skip
+             EDMConfig())
     (log_sigma,) = spy.log_sigmas
     assert log_sigma.mean().item() == pytest.approx(-0.4, abs=0.02)
     assert log_sigma.std().item() == pytest.approx(1.2, rel=0.02)
@@ -184,7 +184,7 @@ def test_default_schedule_matches_the_exact_discrete_solution(sampler: str) -> N
     mu, s = 0.7, 0.5
     cfg = EDMConfig(sampler=sampler)
     x = sample(gaussian_denoiser(torch.tensor([mu]), torch.tensor([s])), (200_000, 1), cfg,
-               torch.Generator().manual_seed(1), dtype=torch.float64)  # fmt: skip
+               torch.Generator().manual_seed(1), dtype=torch.float64)
 
     def factor(sigma: float, sigma_next: float) -> float:
         """(x_next - mu) / (x - mu) for one Euler step."""

@@ -437,7 +437,7 @@ def test_cat_on_scenes_and_splats() -> None:
     ("index", "scenes"),
     [(0, [0]), (2, [2]), (-1, [2]), (-3, [0]), (slice(1, None), [1, 2]), ([2, 0], [2, 0]),
      (torch.tensor([True, False, True]), [0, 2])],
-)  # fmt: skip
+)
 def test_getitem_selects_scenes(index: int | slice | list[int] | Tensor, scenes: list[int]) -> None:
     """Indexing picks scenes along B and an int keeps the batch dimension."""
     g = random_gaussians(3, 4, seed=17)

@@ -23,7 +23,7 @@ from gwm_gym.render import RenderConfig, rasterize
 from gwm_gym.splats import Gaussians
 
 TINY = GaussianVAEConfig(num_tokens=8, gaussians_per_token=32, latent_dim=8, width=64, heads=4, encoder_layers=1,
-                         decoder_layers=2, scale_min=0.005, scale_max=0.08)  # fmt: skip
+                         decoder_layers=2, scale_min=0.005, scale_max=0.08)
 TORCH_RENDER = RenderConfig(backend="torch")
 
 
@@ -52,7 +52,7 @@ def toy_scenes(num_scenes: int, n: int = 256, seed: int = 0) -> Gaussians:
 def capture_cameras(size: int = 16) -> Camera:
     """Two views of the toy scenes, as the capture pipeline has (a front and a side camera)."""
     views = [Camera.look_at([0.0, -0.9, 0.7], [0, 0, 0.05], 60, size, size),
-             Camera.look_at([0.8, 0.3, 0.6], [0, 0, 0.05], 60, size, size)]  # fmt: skip
+             Camera.look_at([0.8, 0.3, 0.6], [0, 0, 0.05], 60, size, size)]
     return Camera(torch.cat([v.K for v in views]), torch.cat([v.world_to_cam for v in views]), size, size).to(
         dtype=torch.float32
     )
@@ -144,7 +144,7 @@ def test_encoder_output_does_not_depend_on_the_order_of_the_gaussians() -> None:
     perm = torch.randperm(scenes.num_splats, generator=torch.Generator().manual_seed(3))
     shuffled = scenes.select(perm.expand(2, -1))
     torch.testing.assert_close(vae.encode(shuffled, anchors=anchors).mean, vae.encode(scenes, anchors=anchors).mean,
-                               atol=1e-5, rtol=1e-5)  # fmt: skip
+                               atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("explicit_mask", [False, True])

@@ -183,7 +183,7 @@ def test_configs_without_the_context_options_load_as_the_older_architecture(tmp_
     context, anchors = torch.randn(2, 2, M, C), torch.rand(2, M, 3)
     args = (context, torch.zeros(2, 2, 4), anchors)
     torch.testing.assert_close(loaded.predict(*args, torch.Generator().manual_seed(1)),
-                               model.eval().predict(*args, torch.Generator().manual_seed(1)))  # fmt: skip
+                               model.eval().predict(*args, torch.Generator().manual_seed(1)))
 
 
 def copy_checkpoint(source: Path, tmp_path: Path) -> tuple[Path, dict[str, Any]]:

@@ -41,7 +41,7 @@ def expert_policy(task: str) -> Callable[[dict], np.ndarray]:
 
 
 def compare_rollout(real: gym.Env, dream: gym.Env, policy: Callable[[dict], np.ndarray], steps: int,
-                    seed: int = 0) -> Comparison:  # fmt: skip
+                    seed: int = 0) -> Comparison:
     """Reset ``real`` with ``seed``, branch ``dream`` from it, then step both with ``policy(real info)``.
 
     Both envs must have ``render_mode="rgb_array"``; the dream runs open loop (it never sees real frames again).

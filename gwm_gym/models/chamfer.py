@@ -55,7 +55,7 @@ def chamfer_distance(
     """
     if pred.ndim != 3 or target.ndim != 3 or pred.shape[-1] != 3 or target.shape[-1] != 3:
         raise ValueError(f"pred and target must be [B, P, 3] and [B, Q, 3], got {list(pred.shape)} and "
-                         f"{list(target.shape)}")  # fmt: skip
+                         f"{list(target.shape)}")
     if pred.shape[0] != target.shape[0]:
         raise ValueError(f"pred has {pred.shape[0]} scenes but target has {target.shape[0]}")
     for name, mask, points in (("pred_mask", pred_mask, pred), ("target_mask", target_mask, target)):
@@ -63,7 +63,7 @@ def chamfer_distance(
             continue
         if mask.dtype != torch.bool or mask.shape != points.shape[:2]:
             raise ValueError(f"{name} must be a bool {list(points.shape[:2])} tensor, got {mask.dtype} "
-                             f"{list(mask.shape)}")  # fmt: skip
+                             f"{list(mask.shape)}")
         if not mask.any(dim=1).all():
             raise ValueError(f"{name} keeps no point in some scene")
 

@@ -71,7 +71,7 @@ class DiTConfig:
         if self.action_history is None:
             object.__setattr__(self, "action_history", self.context_frames)
         for name in ("token_dim", "num_tokens", "context_frames", "action_dim", "action_history", "width",
-                     "depth", "heads"):  # fmt: skip
+                     "depth", "heads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.width % self.heads:
@@ -241,7 +241,7 @@ class DiT(nn.Module):
         B = x.shape[0]
         M, C, T, A, D = cfg.num_tokens, cfg.token_dim, cfg.context_frames, cfg.action_history, cfg.action_dim
         expected = {"x": (x, (B, M, C)), "c_noise": (c_noise, (B,)), "context": (context, (B, T, M, C)),
-                    "actions": (actions, (B, A, D))}  # fmt: skip
+                    "actions": (actions, (B, A, D))}
         if cfg.positions == "xyz":
             if positions is None:
                 raise ValueError("positions [B, M, 3] are required when config.positions is 'xyz'")
@@ -251,7 +251,7 @@ class DiT(nn.Module):
         for name, (value, shape) in expected.items():
             if tuple(value.shape) != shape:
                 raise ValueError(f"{name} must be {list(shape)} (B, M, C, T, A, D = {B}, {M}, {C}, {T}, {A}, {D}), "
-                                 f"got {list(value.shape)}")  # fmt: skip
+                                 f"got {list(value.shape)}")
 
     def forward(
         self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None = None

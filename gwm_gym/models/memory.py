@@ -16,7 +16,7 @@ from torch import Tensor
 
 
 def memory_composite(predicted: Tensor, predicted_start: Tensor, real_start: Tensor, threshold: float = 0.06,
-                     dilate: int = 1) -> Tensor:  # fmt: skip
+                     dilate: int = 1) -> Tensor:
     """Blend a predicted render with the real start frame outside the predicted change.
 
     Args:

@@ -63,7 +63,7 @@ class GaussianVAEConfig:
 
     def __post_init__(self) -> None:
         for name in ("num_tokens", "gaussians_per_token", "latent_dim", "width", "heads", "encoder_layers",
-                     "decoder_layers"):  # fmt: skip
+                     "decoder_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.width % self.heads:
@@ -254,7 +254,7 @@ class GaussianVAE(nn.Module):
         scale = (gaussians.scales.log() - log_lo) / (log_hi - log_lo)  # 0..1 across the decoder's range
         quats = gaussians.quats * torch.where(gaussians.quats[..., :1] < 0, -1.0, 1.0)  # q and -q: one rotation
         return torch.cat([fourier_embedding(gaussians.means, cfg.fourier_frequencies), scale, quats,
-                          gaussians.opacities[..., None], gaussians.colors], dim=-1)  # fmt: skip
+                          gaussians.opacities[..., None], gaussians.colors], dim=-1)
 
     def anchors(self, gaussians: Gaussians, mask: Tensor | None = None) -> Tensor:
         """Farthest point sample of the valid centres, from the first valid one: ``[B, M, 3]`` metres.
@@ -339,7 +339,7 @@ class GaussianVAE(nn.Module):
         # Offset by the identity rotation so a zero output is a valid quaternion, not a 0/0.
         quats = F.normalize(raw_quat + raw_quat.new_tensor([1.0, 0.0, 0.0, 0.0]), dim=-1, eps=1e-6)
         return Gaussians(means=means, scales=scales, quats=quats, opacities=torch.sigmoid(raw_opacity[..., 0]),
-                         colors=torch.sigmoid(raw_color))  # fmt: skip
+                         colors=torch.sigmoid(raw_color))
 
 
 def vae_loss(
@@ -390,5 +390,5 @@ def vae_loss(
         depth = ((prediction.depth - target.depth).abs() * opaque).sum() / opaque.sum().clamp_min(1)
     kl = encoding.kl().mean()
     total = (config.chamfer_weight * chamfer + config.render_weight * render + config.depth_weight * depth
-             + config.kl_weight * kl)  # fmt: skip
+             + config.kl_weight * kl)
     return VAELoss(total=total, chamfer=chamfer, render=render, depth=depth, kl=kl, prediction=prediction)
