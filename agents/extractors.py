@@ -6,7 +6,8 @@ Both set modes are pooled, not flattened: the splats of a frame come in no meani
 tokens are anchored per episode, so token i sits at a different place in another episode. Each element goes
 through a shared MLP; the max and the mean over the set make a permutation-invariant summary that a linear
 head maps to the features. ``rgb`` uses SB3's ``NatureCNN`` (a 64x64 image leaves a 4x4 map after its
-three convolutions).
+three convolutions). ``state`` (MetaWorld's 39-dim vector) is flattened, and a ``Dict`` of modes gets each
+key's own extractor, their features concatenated (:class:`ModesExtractor`).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Any
 
 import gymnasium as gym
 import torch
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN
 from torch import Tensor, nn
 
 from gwm_gym.splats import PACKED_DIM, PACKED_LAYOUT
@@ -106,24 +107,73 @@ EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {
     "splat": SplatExtractor,
     "latent": LatentExtractor,
 }
+MODES = (*EXTRACTORS, "state")
+"""the observation modes with an extractor (``state`` is flattened)"""
 
 
-def policy_kwargs_for(obs_mode: str, features_dim: int = 128) -> dict[str, Any]:
+class ModesExtractor(BaseFeaturesExtractor):
+    """A ``Dict`` observation of several modes (keys of :data:`MODES`): each key through its mode's extractor
+    (``state`` flattened), the features concatenated in key order.
+
+    Args:
+        observation_space: ``Dict`` whose keys are mode names.
+        features_dim: output width of each image or set extractor.
+
+    Raises:
+        ValueError: a key that is not a mode.
+    """
+
+    def __init__(self, observation_space: gym.spaces.Dict, features_dim: int = 128) -> None:
+        unknown = sorted(set(observation_space.spaces) - set(MODES))
+        if unknown:
+            raise ValueError(f"ModesExtractor takes the keys {MODES}, got {unknown}")
+        extractors = {key: FlattenExtractor(space) if key == "state" else EXTRACTORS[key](space, features_dim)
+                      for key, space in observation_space.spaces.items()}
+        super().__init__(observation_space, sum(e.features_dim for e in extractors.values()))
+        self.extractors = nn.ModuleDict(extractors)
+
+    def forward(self, observations: dict[str, Tensor]) -> Tensor:
+        """``{mode: [B, ...]}`` -> ``[B, features_dim]``."""
+        return torch.cat([extractor(observations[key]) for key, extractor in self.extractors.items()], dim=1)
+
+
+def _check_modes(obs_mode: str | tuple[str, ...]) -> None:
+    for mode in (obs_mode,) if isinstance(obs_mode, str) else obs_mode:
+        if mode not in MODES:
+            raise ValueError(f"obs_mode must be one of {MODES} or a tuple of them, got {obs_mode!r}")
+
+
+def policy_for(obs_mode: str | tuple[str, ...]) -> str:
+    """The SB3 policy name for ``obs_mode``: ``MultiInputPolicy`` for a tuple (a ``Dict`` space),
+    ``CnnPolicy`` for ``rgb``, else ``MlpPolicy``.
+
+    Raises:
+        ValueError: an unknown mode; the message lists the modes.
+    """
+    _check_modes(obs_mode)
+    if not isinstance(obs_mode, str):
+        return "MultiInputPolicy"
+    return "CnnPolicy" if obs_mode == "rgb" else "MlpPolicy"
+
+
+def policy_kwargs_for(obs_mode: str | tuple[str, ...], features_dim: int = 128) -> dict[str, Any]:
     """SB3 ``policy_kwargs`` that give a policy the extractor of ``obs_mode``.
 
     Args:
-        obs_mode: ``"rgb"``, ``"splat"`` or ``"latent"``.
-        features_dim: width of the extracted features.
+        obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"state"`` (SB3's own flattening: no kwargs) or a
+            tuple of them (:class:`ModesExtractor`).
+        features_dim: width of the extracted features (of each mode's, for a tuple).
 
     Raises:
-        ValueError: an unknown ``obs_mode``; the message lists the modes.
+        ValueError: an unknown mode; the message lists the modes.
 
     Example:
         >>> PPO("MlpPolicy", venv, policy_kwargs=policy_kwargs_for("latent"))   # doctest: +SKIP
     """
-    if obs_mode not in EXTRACTORS:
-        raise ValueError(f"obs_mode must be one of {tuple(EXTRACTORS)}, got {obs_mode!r}")
+    _check_modes(obs_mode)
+    if obs_mode == "state":
+        return {}
     return {
-        "features_extractor_class": EXTRACTORS[obs_mode],
+        "features_extractor_class": ModesExtractor if not isinstance(obs_mode, str) else EXTRACTORS[obs_mode],
         "features_extractor_kwargs": {"features_dim": features_dim},
     }

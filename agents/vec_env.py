@@ -6,7 +6,9 @@ Stable-Baselines3 speaks its own vector API: ``reset()`` returns observations on
 ``_seeds`` / ``_options`` for the next reset, ``step`` returns ``dones`` and a list of B info dicts, and a
 finished episode's last observation sits in ``info["terminal_observation"]``. Gymnasium's ``SAME_STEP``
 autoreset already restarts finished envs inside ``step`` and keeps their last observation in
-``info["final_obs"]``, so the adapter only re-labels; it never steps an env twice.
+``info["final_obs"]``, so the adapter only re-labels; it never steps an env twice. ``Dict`` observations
+(a tuple of obs modes) pass through as SB3 expects them: dicts of ``[B, ...]`` arrays, and a dict per finished
+env in ``terminal_observation``.
 """
 
 from __future__ import annotations

@@ -26,6 +26,9 @@ class Args:
     """checkpoint path or shipped name; default the task's shipped model"""
     obs_mode: str = "rgb"
     """observation mode of both envs"""
+    start: str = "bank"
+    """dream starts: "bank" (the checkpoint's, as the README's figures) or "real" (the env default: each
+    autoreset also resets a hidden real twin)"""
     num_envs: tuple[int, ...] = (1, 8, 32, 64)
     """dream batch sizes"""
     steps: int = 20
@@ -62,7 +65,7 @@ def main(args: Args) -> None:
     print(f"{args.task}, obs_mode={args.obs_mode}, torch threads {torch.get_num_threads()}\n")
     print(f"| env | envs | steps/s | ratio to real |\n|---|---|---|---|\n| real twin | 1 | {real_rate:.1f} | 1.00 |")
     for n in args.num_envs:
-        envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=n, **kw)
+        envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=n, start=args.start, **kw)
         rate = steps_per_second(envs, n, args.steps, args.repeats)
         print(f"| dream (batched) | {n} | {rate:.1f} | {rate / real_rate:.2f} |")
         envs.close()

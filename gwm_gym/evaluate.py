@@ -34,6 +34,7 @@ from gwm_gym.metrics import psnr, ssim
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import context_window
+from gwm_gym.models.state import CURRENT, GOAL
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
 
@@ -150,15 +151,25 @@ def evaluate(config: EvaluateConfig) -> dict:
 
         warm = max(0, t0 - 1)  # the context transition warms the LSTM up; then the model's own predictions
         prev_true = torch.cat([episode.reward.new_zeros(1), episode.reward])
+        # A state-conditioned reward head sees the observations the dream knows: the state head's predictions
+        # of these frames (the real ones up to t0, then the rollout's) and the episode's real goal.
+        obs_real = obs_dream = None
+        if model.config.reward.state_dim:
+            goal = episode.obs[:1, GOAL].to(latents)
+            obs_real = model.observations(latents[None], anchors[None], goal)[0]  # [F, 39]
+            obs_dream = torch.cat([obs_real[t0 : t0 + 1], model.observations(
+                predicted[None], anchors[None], goal, obs_real[t0 : t0 + 1, CURRENT])[0]])[None]
         state = None
         if t0 > 0:
             state = model.reward(latents[warm : t0 + 1][None], episode.action[warm:t0][None],
-                                 prev_true[warm:t0][None], anchors[None]).state  # fmt: skip
+                                 prev_true[warm:t0][None], anchors[None],
+                                 observation=None if obs_real is None else obs_real[None, warm : t0 + 1]).state
         frames = torch.cat([latents[t0 : t0 + 1], predicted])[None]
         previous = prev_true[t0 : t0 + 1].clone()
         rewards, logits = [], []
         for h in range(H):
-            out = model.reward(frames[:, h : h + 2], actions[:, h : h + 1], previous[None], anchors[None], state)
+            out = model.reward(frames[:, h : h + 2], actions[:, h : h + 1], previous[None], anchors[None], state,
+                               observation=None if obs_dream is None else obs_dream[:, h : h + 2])
             state, previous = out.state, out.reward[0]
             rewards.append(out.reward[0, 0])
             logits.append(out.success_logit[0, 0])

@@ -66,7 +66,7 @@ def test_sb3_check_env_dream_and_real(model_path: str, obs_mode) -> None:
 
 def test_adapter_matches_native_vector_env(model_path: str) -> None:
     """Through the adapter the dream gives the native env's obs and rewards, SB3 dones, and its final obs."""
-    native = gym.make_vec(DREAM_ID, num_envs=3, obs_mode="latent", model=model_path)
+    native = gym.make_vec(DREAM_ID, num_envs=3, obs_mode="latent", model=model_path, start="bank")
     adapted = dream_vec(model_path)
     adapted.seed(7)
     obs = adapted.reset()

@@ -18,8 +18,9 @@ from gymnasium.utils.env_checker import check_env
 
 import gwm_gym
 from gwm_gym.capture import CaptureConfig, MetaWorldTask
-from gwm_gym.envs.dream import DreamBatch, DreamVectorEnv, side_by_side
+from gwm_gym.envs.dream import STARTS, DreamBatch, DreamVectorEnv, side_by_side
 from gwm_gym.models.rollout import context_window
+from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS
 
 MODES = ["rgb", "splat", "latent"]
 DREAM, REAL = "GWMDream-MetaWorld-v0", "GWMReal-MetaWorld-v0"
@@ -42,7 +43,7 @@ def assert_no_autograd(batch: DreamBatch) -> None:
 def test_dream_and_real_share_spaces_and_pass_the_checker(tiny_model_path: Path, obs_mode: str) -> None:
     """Dream and real twin have identical spaces and both pass Gymnasium's env checker in every mode."""
     kw = {"task": "reach-v3", "obs_mode": obs_mode, "model": str(tiny_model_path)}
-    dream = gym.make("GWMDream-MetaWorld-v0", **kw).unwrapped
+    dream = gym.make("GWMDream-MetaWorld-v0", start="bank", **kw).unwrapped  # the start does not matter here
     real = gym.make("GWMReal-MetaWorld-v0", **kw).unwrapped
     assert dream.observation_space == real.observation_space and dream.action_space == real.action_space
     check_env(dream, skip_render_check=True)
@@ -111,7 +112,8 @@ def test_out_of_bounds_actions_are_clipped(tiny_model_path: Path) -> None:
 
 def test_vector_env_is_native_batched_with_same_step_autoreset(tiny_model_path: Path) -> None:
     """make_vec gives the native batched env; truncation autoresets within the step; bad actions raise."""
-    envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=3, obs_mode="latent", model=str(tiny_model_path))
+    envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=3, obs_mode="latent", model=str(tiny_model_path),
+                        start="bank")
     assert isinstance(envs.unwrapped, DreamVectorEnv) and envs.observation_space.shape[0] == 3
     obs, _ = envs.reset(seed=0)
     horizon = envs.unwrapped.model.config.protocol["max_episode_steps"]
@@ -237,7 +239,7 @@ def test_repeated_branching_keeps_no_autograd_state_and_bounded_memory(tiny_mode
 def test_long_dream_run_with_autoresets_keeps_bounded_memory(tiny_model_path: Path) -> None:
     """64 batched steps of 4 dreams (8 autoresets of each) record no autograd history and keep memory bounded
     (10,000 steps would take minutes on CPU; the leak grew by tens of MB in these 64)."""
-    envs = DreamVectorEnv(4, obs_mode="latent", model=str(tiny_model_path))
+    envs = DreamVectorEnv(4, obs_mode="latent", model=str(tiny_model_path), start="bank")
     envs.reset(seed=0)
     actions = np.full((4, 4), 0.3, np.float32)
     for _ in range(16):
@@ -348,7 +350,7 @@ def test_vector_env_branches_from_one_real_twin_or_one_per_env(tiny_model_path: 
     np.testing.assert_allclose(obs, np.stack([latest[1]] * 2), atol=1e-5)
     obs, _ = envs.reset(seed=0, options={"from_real": reals})
     np.testing.assert_allclose(obs, np.stack(latest), atol=1e-5)
-    with pytest.raises(ValueError, match="from_real holds 1 envs; pass one, or num_envs=2"):
+    with pytest.raises(ValueError, match=r"from_real holds 1 envs; pass one, or one per reset env \(2\)"):
         envs.reset(seed=0, options={"from_real": reals[:1]})
     for real in reals:
         real.close()
@@ -356,7 +358,9 @@ def test_vector_env_branches_from_one_real_twin_or_one_per_env(tiny_model_path: 
 
 def test_dream_steps_are_the_models_rollout_and_reward(tiny_model_path: Path) -> None:
     """A dream branched from the real twin predicts what model.rollout and model.reward give by hand for the
-    real episode's context window (context_window at its last frame) under the same generator state."""
+    real episode's context window (context_window at its last frame) under the same generator state; its state
+    observation starts at the twin's real one and follows the state head (goal carried), and the reward head
+    sees it."""
     real = gym.make(REAL, obs_mode="latent", model=str(tiny_model_path))
     dream = gym.make(DREAM, obs_mode="latent", model=str(tiny_model_path))
     rng = np.random.default_rng(1)
@@ -381,8 +385,150 @@ def test_dream_steps_are_the_models_rollout_and_reward(tiny_model_path: Path) ->
         predicted = model.rollout(context[None], future, past[None], anchors, generator)
         dream_rewards = torch.tensor([s[1] for s in steps], dtype=torch.float32)
         previous = torch.cat([torch.tensor([real_reward], dtype=torch.float32), dream_rewards[:-1]])[None]
-        out = model.reward(torch.cat([context[None, -1:], predicted], dim=1), future, previous, anchors)
+        start = torch.from_numpy(real.unwrapped.last_state).float()[None]  # [1, 39]
+        states = model.observations(predicted, anchors, start[:, GOAL], start[:, CURRENT])  # [1, 4, 39]
+        out = model.reward(torch.cat([context[None, -1:], predicted], dim=1), future, previous, anchors,
+                           observation=torch.cat([start[:, None], states], dim=1))
+    np.testing.assert_allclose(np.stack([s[4]["state"] for s in steps]), states[0].numpy(), atol=1e-5)
+    assert all((s[4]["state"][GOAL] == real.unwrapped.last_state[GOAL]).all() for s in steps)
     np.testing.assert_allclose(np.stack([s[0] for s in steps]), predicted[0].numpy(), atol=1e-5)
     np.testing.assert_allclose(dream_rewards.numpy(), out.reward[0].numpy(), rtol=1e-5, atol=1e-5)
     assert [s[4]["success"] for s in steps] == (out.success_logit[0] > 0).tolist()
+    real.close()
+
+
+@pytest.mark.parametrize("obs_mode", ["state", ("rgb", "state"), ["latent", "state"]])
+def test_state_and_dict_observations_share_spaces_and_pass_the_checker(tiny_model_path: Path, obs_mode) -> None:
+    """``state`` is Box(39,) float64 in dream and real twin alike, a tuple of modes a Dict with one key per mode;
+    both envs pass Gymnasium's checker, and the state observation is the twin's MetaWorld one at a branch."""
+    kw = {"task": "reach-v3", "obs_mode": obs_mode, "model": str(tiny_model_path)}
+    dream = gym.make(DREAM, start="bank", **kw).unwrapped
+    real = gym.make(REAL, **kw).unwrapped
+    state_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float64)
+    if obs_mode == "state":
+        assert dream.observation_space == state_space
+    else:
+        assert isinstance(dream.observation_space, gym.spaces.Dict)
+        assert sorted(dream.observation_space.spaces) == sorted(obs_mode)
+        assert dream.observation_space["state"] == state_space
+    assert dream.observation_space == real.observation_space
+    check_env(dream, skip_render_check=True)
+    check_env(real, skip_render_check=True)
+    real_obs, info = real.reset(seed=3)
+    obs, dream_info = dream.reset(seed=0, options={"from_real": real})
+    state = obs if obs_mode == "state" else obs["state"]
+    np.testing.assert_array_equal(state, info["state"])
+    np.testing.assert_array_equal(dream_info["state"], info["state"])
+    np.testing.assert_array_equal(real_obs if obs_mode == "state" else real_obs["state"], info["state"])
+    real.close()
+
+
+def test_vector_dict_observations_batch_and_final_obs_holds_dicts(tiny_model_path: Path) -> None:
+    """The vector env's Dict observations are dicts of batched arrays in batch_space of the single space;
+    ``info["state"]`` holds every env's state and ``info["final_obs"]`` per-env dicts at an autoreset."""
+    envs = DreamVectorEnv(2, obs_mode=("latent", "state"), model=str(tiny_model_path), start="bank")
+    assert envs.observation_space == gym.vector.utils.batch_space(envs.single_observation_space, 2)
+    obs, info = envs.reset(seed=0)
+    assert obs in envs.observation_space and obs["state"].shape == (2, OBS_DIM)
+    np.testing.assert_array_equal(info["state"], obs["state"])
+    for _ in range(envs._batch.horizon):
+        last = {k: v.copy() for k, v in obs.items()}
+        obs, _, _, truncated, info = envs.step(np.zeros((2, 4), np.float32))
+        np.testing.assert_array_equal(info["state"][:, PREVIOUS], last["state"][:, CURRENT])
+    assert truncated.all() and isinstance(info["final_obs"][0], dict)
+    assert info["final_obs"][1] in envs.single_observation_space
+    np.testing.assert_array_equal(info["final_obs"][1]["state"], info["state"][1])  # the last step's state
+    assert obs in envs.observation_space
+
+
+def test_dream_state_carries_the_goal_and_shifts_the_previous_half(tiny_model_path: Path) -> None:
+    """Each dream step's state: previous half = the last step's current half, goal unchanged from the start."""
+    env = gym.make(DREAM, obs_mode="state", model=str(tiny_model_path), start="bank")
+    obs, _ = env.reset(seed=1)
+    start = obs.copy()
+    for _ in range(3):
+        nxt, *_ = env.step(np.full(4, 0.5, np.float32))
+        np.testing.assert_array_equal(nxt[PREVIOUS], obs[CURRENT])
+        np.testing.assert_array_equal(nxt[GOAL], start[GOAL])
+        obs = nxt
+    assert not np.array_equal(obs[CURRENT], start[CURRENT])
+
+
+def test_start_real_draws_layouts_from_the_seed(tiny_model_path: Path) -> None:
+    """start="real" (the default) branches each reset from a fresh real layout: the same seed gives the same
+    goal, other seeds other goals, and the dream's state (goal included) is the hidden twin's real one."""
+    env = gym.make(DREAM, obs_mode="state", model=str(tiny_model_path))
+    assert env.unwrapped.start == "real"
+    goals = []
+    for seed in (0, 0, 1, 2):
+        obs, info = env.reset(seed=seed)
+        twin = env.unwrapped._starts.env
+        np.testing.assert_array_equal(obs, twin.last_state)
+        np.testing.assert_array_equal(info["state"], twin.last_state)
+        goals.append(obs[GOAL])
+    np.testing.assert_array_equal(goals[0], goals[1])
+    assert not np.allclose(goals[0], goals[2]) and not np.allclose(goals[2], goals[3])
+    bank = gym.make(DREAM, obs_mode="state", model=str(tiny_model_path), start="bank")
+    assert any(np.array_equal(bank.reset(seed=0)[0], o) for o in bank.unwrapped.model.bank_obs.double().numpy())
+    env.close()
+    assert env.unwrapped._starts.env is None  # close() closes the hidden twin
+    with pytest.raises(ValueError, match=r"start must be one of \('real', 'bank'\), got 'bnak'"):
+        gym.make(DREAM, model=str(tiny_model_path), start="bnak")
+
+
+def test_vector_start_real_matches_single_envs(tiny_model_path: Path) -> None:
+    """With start="real" env i of a vector env reset with seed s_i starts on the layout a single env reset with
+    s_i starts on (one hidden twin serving the envs in turn)."""
+    envs = gym.make_vec(DREAM, num_envs=2, obs_mode="state", model=str(tiny_model_path))
+    obs, _ = envs.reset(seed=[5, 6])
+    for i, seed in enumerate((5, 6)):
+        np.testing.assert_array_equal(obs[i], gym.make(DREAM, obs_mode="state", model=str(tiny_model_path))
+                                      .reset(seed=seed)[0])
+    assert not np.allclose(obs[0][GOAL], obs[1][GOAL])
+    envs.close()
+
+
+def test_vector_env_resets_chosen_envs_only(tiny_model_path: Path) -> None:
+    """``options={"envs": [...]}`` resets only those envs (from real twins or as ``start`` says); the others go on
+    with their dreams; bad indices and a subset before the first reset raise."""
+    model = str(tiny_model_path)
+    envs = DreamVectorEnv(3, obs_mode=("latent", "state"), model=model, start="bank")
+    with pytest.raises(ValueError, match="the first reset starts every env"):
+        envs.reset(seed=0, options={"envs": [1]})
+    envs.reset(seed=0)
+    action = np.full((3, 4), 0.3, np.float32)
+    before, *_ = envs.step(action)
+    real = gym.make(REAL, obs_mode=("latent", "state"), model=model)
+    real_obs, _ = real.reset(seed=4)
+    obs, info = envs.reset(options={"envs": [1], "from_real": real})
+    np.testing.assert_allclose(obs["latent"][1], real_obs["latent"], atol=1e-5)
+    np.testing.assert_array_equal(obs["state"][1], real_obs["state"])
+    for key in obs:
+        np.testing.assert_array_equal(obs[key][[0, 2]], before[key][[0, 2]])
+    assert envs._batch.steps.tolist() == [1, 0, 1]
+    kept = obs
+    obs, _ = envs.reset(seed=[None, None, 7], options={"envs": [2]})  # from the bank; only env 2's seed is used
+    for key in obs:
+        np.testing.assert_array_equal(obs[key][:2], kept[key][:2])
+    assert any(np.array_equal(obs["state"][2], o) for o in envs.model.bank_obs.double().numpy())
+    for bad in ([3], [0, 0], [], "1"):
+        with pytest.raises(ValueError, match=r"envs must be distinct env indices in \[0, 3\)"):
+            envs.reset(options={"envs": bad})
+    with pytest.raises(ValueError, match=r"from_real holds 2 envs; pass one, or one per reset env \(1\)"):
+        envs.reset(options={"envs": [0], "from_real": [real, real]})
+    real.close()
+
+
+def test_state_is_refused_for_a_model_without_state_head() -> None:
+    """An older checkpoint (the shipped reach-v3 model has no state head) refuses ``state`` naming its model,
+    and still runs its other modes from both starts (the real twin gives MetaWorld's own state)."""
+    with pytest.raises(ValueError, match="the model shipped for reach-v3 has no state head.*gwm-gym train"):
+        gym.make(DREAM, task="reach-v3", obs_mode=("latent", "state"))
+    for start in STARTS:
+        env = gym.make(DREAM, task="reach-v3", obs_mode="latent", start=start)
+        obs, info = env.reset(seed=0)
+        assert "state" not in info and obs.shape == env.observation_space.shape
+        env.close()
+    real = gym.make(REAL, task="reach-v3", obs_mode="state")
+    assert real.reset(seed=0)[0].shape == (OBS_DIM,)
     real.close()

@@ -10,6 +10,7 @@ import torch
 
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import FramePipeline, current_frame
+from gwm_gym.models.state import CURRENT, GOAL
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.wrappers.observations import task_of
 
@@ -17,7 +18,9 @@ from gwm_gym.wrappers.observations import task_of
 class RewardHead(gym.Wrapper):
     """Reward and ``info["success"]`` from the learned head over the env's own captures, as in the dream.
 
-    The env's own values stay in ``info["env_reward"]`` and ``info["env_success"]``.
+    The env's own values stay in ``info["env_reward"]`` and ``info["env_success"]``. A reward head that takes
+    the state observation sees it as in the dream and in training: the state head's predictions of the captured
+    frames with the episode's real goal (from the env's ``info["state"]`` at reset).
 
     Args:
         env: an env that captures RGB-D (``GWMReal-MetaWorld-v0`` or a MetaWorld task).
@@ -30,13 +33,26 @@ class RewardHead(gym.Wrapper):
         self.pipeline = FramePipeline(self.model)
         self._latents = self._anchors = self._state = None
         self._previous = torch.zeros(1, 1)
+        self._goal = self._observation = None  # [1, 3] and [1, 39]: only for a state-conditioned head
 
+    @torch.no_grad()
     def reset(self, **kwargs: Any) -> tuple[Any, dict]:
+        """Reset the env and the head's memory.
+
+        Raises:
+            ValueError: the head takes the state observation and the env's reset info has no ``state``.
+        """
         obs, info = self.env.reset(**kwargs)
         foreground = self.pipeline.foreground(current_frame(self.env))
         self._anchors = self.pipeline.anchors(foreground)
         self._latents = self.pipeline.latents([foreground], self._anchors)
         self._state, self._previous = None, torch.zeros(1, 1)
+        if self.model.config.reward.state_dim:
+            if "state" not in info:
+                raise ValueError("this reward head needs the goal, from the env's info['state'] (39 dims), "
+                                 "which its reset info lacks")
+            self._goal = torch.as_tensor(np.asarray(info["state"])[GOAL], dtype=torch.float32)[None]
+            self._observation = self.model.observations(self._latents[None], self._anchors, self._goal)[:, 0]
         return obs, info
 
     @torch.no_grad()
@@ -45,7 +61,11 @@ class RewardHead(gym.Wrapper):
         nxt = self.pipeline.latents([self.pipeline.foreground(current_frame(self.env))], self._anchors)
         act = torch.as_tensor(np.clip(np.asarray(action, np.float32), -1, 1))[None, None]
         pair = torch.stack([self._latents[0], nxt[0]])[None]  # [1, 2, M, C]: this transition's two frames
-        out = self.model.reward(pair, act, self._previous, self._anchors, self._state)
+        observation = None
+        if self._goal is not None:
+            new = self.model.observations(nxt[None], self._anchors, self._goal, self._observation[:, CURRENT])[:, 0]
+            observation, self._observation = torch.stack([self._observation, new], dim=1), new
+        out = self.model.reward(pair, act, self._previous, self._anchors, self._state, observation=observation)
         self._latents, self._state, self._previous = nxt, out.state, out.reward
         info = {**info, "env_reward": reward, "env_success": info.get("success"),
                 "success": bool(out.success_logit[0, 0] > 0)}

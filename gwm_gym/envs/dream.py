@@ -4,15 +4,21 @@ Dimensions: B envs, T context frames, A action history, D action dims, M tokens,
 
 One batched model call advances every env: the DiT samples the next latents of all B envs at once, the
 reward head scores the B transitions, and (in ``rgb`` mode) one rasterizer call renders the B scenes.
-Each env owns its randomness: its ``np_random`` draws its bank start and seeds its own torch generator, which
-draws that env's sampling noise alone. So the same seed and the same actions give the same dream, and env i of
-a batch reset with seed s dreams what a single env reset with seed s dreams (up to float rounding of the
-batched maths).
+Each env owns its randomness: its ``np_random`` draws its start (the seed of a real layout, or a bank entry)
+and seeds its own torch generator, which draws that env's sampling noise alone. So the same seed and the same
+actions give the same dream, and env i of a batch reset with seed s dreams what a single env reset with seed s
+dreams (up to float rounding of the batched maths).
+
+For a model with a state head the dream also tracks MetaWorld's 39-dim observation: the real one at the start
+(goal included), then per step the state head's prediction of the new frame as the current half, the last
+current half as the previous one, and the goal carried unchanged. It is the ``state`` observation, is in
+``info["state"]``, and is what a state-conditioned reward head sees.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -27,18 +33,28 @@ from gwm_gym.capture import validate_action
 from gwm_gym.envs import REAL_ID
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import (
+    ObsMode,
     check_obs_mode,
     check_render_mode,
     check_reset_options,
+    check_state_head,
+    combine,
+    obs_at,
+    obs_modes,
     observation_space,
     observe,
+    set_obs_at,
 )
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import rollout_step
+from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS
 from gwm_gym.models.world_model import GaussianWorldModel
 
 RESET_OPTIONS = ("from_real",)
+VECTOR_RESET_OPTIONS = ("from_real", "envs")
+STARTS = ("real", "bank")
+"""where a reset without ``from_real`` starts: a fresh real layout (a hidden real twin), or the checkpoint's bank"""
 
 
 class DreamBatch:
@@ -48,7 +64,9 @@ class DreamBatch:
     picked up a graph would keep every earlier reset's and step's graph alive.
     """
 
-    def __init__(self, model: GaussianWorldModel, num_envs: int, obs_mode: str, appearance_memory: bool = True) -> None:
+    def __init__(
+        self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True
+    ) -> None:
         if model.bank_latents.shape[0] == 0:
             raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
         self.model, self.num_envs, self.obs_mode = model, num_envs, obs_mode
@@ -58,6 +76,8 @@ class DreamBatch:
         self.anchors = torch.zeros(num_envs, M, 3)
         self.past_actions = torch.zeros(num_envs, A - 1, D)
         self.previous_reward = torch.zeros(num_envs)
+        # [B, 39] float64 (MetaWorld's dtype, so a real start's goal is kept exactly); None without a state head
+        self.obs = None if model.state_head is None else torch.zeros(num_envs, OBS_DIM, dtype=torch.float64)
         width = model.config.reward.width
         self.lstm = (torch.zeros(1, num_envs, width), torch.zeros(1, num_envs, width))
         self.steps = np.zeros(num_envs, dtype=np.int64)
@@ -83,7 +103,7 @@ class DreamBatch:
     ) -> None:
         """Start the dreams ``envs`` (indices): dream ``envs[k]`` seeds its generator from ``rngs[k]``, then
         starts from a bank context drawn from ``rngs[k]``, or from the real twin ``from_real[k]``'s current
-        context (its frames and past actions; see :meth:`RealEnv.context_latents`)."""
+        context (its frames and past actions; see :meth:`RealEnv.context_latents`) and observation."""
         branches: dict[int, tuple[Tensor, Tensor]] = {}  # id(twin) -> its context and past actions, encoded once
         for k, i in enumerate(envs):
             self.generators[i].manual_seed(int(rngs[k].integers(2**63 - 1)))
@@ -94,6 +114,8 @@ class DreamBatch:
                 self.past_actions[i] = self.model.bank_actions[j]
                 self.previous_reward[i] = self.model.bank_rewards[j]
                 self.memory[i] = self.model.bank_rgb[j].float() / 255
+                if self.obs is not None:
+                    self.obs[i] = self.model.bank_obs[j].double()
             else:
                 real = from_real[k]
                 if id(real) not in branches:
@@ -102,6 +124,8 @@ class DreamBatch:
                 self.anchors[i] = real.anchors[0]
                 self.previous_reward[i] = real.last_reward
                 self.memory[i] = torch.from_numpy(real.last_frame.rgb[0]).float() / 255
+                if self.obs is not None:
+                    self.obs[i] = torch.from_numpy(real.last_state)
             self.lstm[0][:, i] = 0
             self.lstm[1][:, i] = 0
             self.steps[i] = 0
@@ -118,7 +142,16 @@ class DreamBatch:
         last = self.context[:, -1]
         nxt, self.context, self.past_actions = rollout_step(predict, self.context, self.past_actions, actions)
         frames = torch.stack([last, nxt], dim=1)
-        out = self.model.reward(frames, actions[:, None], self.previous_reward[:, None], self.anchors, self.lstm)
+        observation = None
+        if self.obs is not None:
+            new = self.model.observations(nxt[:, None], self.anchors, self.obs[:, GOAL].float(),
+                                          self.obs[:, CURRENT].float())[:, 0].double()
+            new[:, PREVIOUS], new[:, GOAL] = self.obs[:, CURRENT], self.obs[:, GOAL]  # exactly, not via float32
+            if self.model.config.reward.state_dim:
+                observation = torch.stack([self.obs, new], dim=1).float()  # the transition's two frames
+            self.obs = new
+        out = self.model.reward(frames, actions[:, None], self.previous_reward[:, None], self.anchors, self.lstm,
+                                observation=observation)
         self.lstm = out.state
         reward = out.reward[:, 0]
         self.previous_reward = reward
@@ -126,13 +159,32 @@ class DreamBatch:
         return reward.numpy().astype(np.float64), (out.success_logit[:, 0] > 0).numpy()
 
     @torch.no_grad()
-    def observe(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
-        """Observations of the current frames of ``envs``."""
+    def observe(self, envs: np.ndarray | slice = slice(None)) -> Any:
+        """Observations of the current frames of ``envs``: ``[b, ...]`` arrays, or a dict of them per mode."""
         latents = self.context[envs, -1]
-        if self.obs_mode == "rgb":
-            return self.frames(envs)
-        foreground = self.model.decode(latents) if self.obs_mode == "splat" else None
-        return observe(self.obs_mode, foreground, latents)
+        parts: dict[str, np.ndarray] = {}
+        for mode in obs_modes(self.obs_mode):
+            if mode == "rgb":
+                parts[mode] = self.frames(envs)
+            elif mode == "state":
+                parts[mode] = self.state(envs)
+            else:
+                parts[mode] = observe(mode, self.model.decode(latents) if mode == "splat" else None, latents)
+        return combine(self.obs_mode, parts)
+
+    def state(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """``[b, 39]`` float64 state observations of ``envs`` (a copy).
+
+        Raises:
+            ValueError: the model has no state head.
+        """
+        if self.obs is None:
+            raise ValueError("this dream tracks no state: its model has no state head; retrain it with `gwm-gym train`")
+        return self.obs[envs].numpy().copy()
+
+    def infos(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
+        """``{"state": [b, 39]}`` where the dream tracks its state, else ``{}``."""
+        return {} if self.obs is None else {"state": self.state(envs)}
 
     @torch.no_grad()
     def frames(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
@@ -170,20 +222,75 @@ def real_twin(env: Any, model: GaussianWorldModel) -> RealEnv:
     return inner
 
 
-class DreamEnv(gym.Env[np.ndarray, np.ndarray]):
+class RealStarts:
+    """The hidden real twin behind ``start="real"``: made on first use, it resets with a seed drawn from a
+    dream env's RNG, and the dream branches from it (goal included).
+
+    Args:
+        task: the MetaWorld task.
+        model: the dream's model (the twin encodes its frames with the same VAE).
+    """
+
+    def __init__(self, task: str, model: GaussianWorldModel) -> None:
+        self.task, self.model = task, model
+        self.env: RealEnv | None = None
+
+    def draw(self, rng: np.random.Generator) -> RealEnv:
+        """The twin reset on a fresh layout seeded from ``rng``."""
+        if self.env is None:
+            self.env = RealEnv(self.task, obs_mode="rgb", model=self.model)  # rgb: the cheapest observation
+        self.env.reset(seed=int(rng.integers(2**31)))
+        return self.env
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+
+
+def check_start(start: str) -> str:
+    """``start`` itself, or a ValueError that lists :data:`STARTS`."""
+    if start not in STARTS:
+        raise ValueError(f"start must be one of {STARTS}, got {start!r}")
+    return start
+
+
+def check_dream_obs_mode(model: GaussianWorldModel, obs_mode: ObsMode, task: str, name: Any) -> ObsMode:
+    """``obs_mode`` checked for a dream of ``model`` (given as ``name``; None for the task's shipped model).
+
+    Raises:
+        ValueError: an unknown mode, or ``state`` for a model without a state head.
+    """
+    obs_mode = check_obs_mode(obs_mode)
+    shown = f"shipped for {task}" if name is None else f"{name!r}" if isinstance(name, (str, Path)) else f"for {task}"
+    check_state_head(model, obs_mode, shown)
+    return obs_mode
+
+
+class DreamEnv(gym.Env[Any, np.ndarray]):
     """One dream of a task.
 
     Args:
         task: MetaWorld task with a model; default ``"reach-v3"``.
-        obs_mode: ``"rgb"`` (the splat render of the policy camera), ``"splat"`` or ``"latent"``.
+        obs_mode: ``"rgb"`` (the splat render of the policy camera), ``"splat"``, ``"latent"``, ``"state"``
+            (MetaWorld's 39-dim observation as the dream predicts it; models with a state head), or a tuple of
+            them (a ``Dict`` observation, one key per mode).
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
         appearance_memory: show the real start frame wherever the model predicts no change (rgb frames and
             observations; see :mod:`gwm_gym.models.memory`); False shows the bare splat render.
+        start: ``"real"`` (default): every reset draws a fresh real layout from its seed (a hidden real twin,
+            made on the first reset, resets and the dream branches from it), so the dream sees the real task's
+            layouts and goals; ``"bank"``: the checkpoint's recorded starts, no simulator.
 
     ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env of the same model
-    (its current frames and past actions); no other option is taken.
-    ``info["success"]`` is the predicted success and the reward the predicted reward.
+    (its current frames, past actions and observation), whatever ``start`` says; no other option is taken.
+    ``info["success"]`` is the predicted success and the reward the predicted reward; with a state head
+    ``info["state"]`` is the dream's 39-dim observation.
+
+    Raises:
+        ValueError: an unknown ``obs_mode``, ``render_mode`` or ``start``, or ``state`` asked of a model without
+            a state head.
 
     Example:
         >>> env = gym.make("GWMDream-MetaWorld-v0", task="reach-v3")   # doctest: +SKIP
@@ -195,36 +302,43 @@ class DreamEnv(gym.Env[np.ndarray, np.ndarray]):
     def __init__(
         self,
         task: str = "reach-v3",
-        obs_mode: str = "rgb",
+        obs_mode: ObsMode = "rgb",
         render_mode: str | None = None,
         model: str | GaussianWorldModel | None = None,
         appearance_memory: bool = True,
+        start: str = "real",
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
+        self.start = check_start(start)
+        name = model
         self.model = resolve_model(task, model)
-        self.task, self.obs_mode = task, check_obs_mode(obs_mode)
-        self.observation_space = observation_space(self.model, obs_mode)
+        self.task, self.obs_mode = task, check_dream_obs_mode(self.model, obs_mode, task, name)
+        self.observation_space = observation_space(self.model, self.obs_mode)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.model.config.dit.action_dim,), dtype=np.float32)
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
-        self._batch = DreamBatch(self.model, 1, obs_mode, appearance_memory)
+        self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory)
+        self._starts = RealStarts(task, self.model)
         self._needs_reset = True
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         real = check_reset_options(options, RESET_OPTIONS).get("from_real")
         twins = None if real is None else [real_twin(real, self.model)]
         super().reset(seed=seed)
+        if twins is None and self.start == "real":
+            twins = [self._starts.draw(self.np_random)]
         self._batch.reset(np.array([0]), [self.np_random], twins)
         self._needs_reset = False
-        return self._batch.observe()[0], {"success": False}
+        return obs_at(self._batch.observe(), 0), {"success": False, **_first(self._batch.infos())}
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         if self._needs_reset:
             raise RuntimeError("the episode is over or has not started; call reset() first")
         action = validate_action(action, self.action_space)
         reward, success = self._batch.step(torch.from_numpy(action)[None])
         truncated = bool(self._batch.steps[0] >= self._batch.horizon)
         self._needs_reset = truncated
-        return self._batch.observe()[0], float(reward[0]), False, truncated, {"success": bool(success[0])}
+        info = {"success": bool(success[0]), **_first(self._batch.infos())}
+        return obs_at(self._batch.observe(), 0), float(reward[0]), False, truncated, info
 
     def render(self) -> np.ndarray | None:
         """The splat render of the dream's current frame from the policy camera, ``[H, W, 3]`` uint8."""
@@ -233,6 +347,9 @@ class DreamEnv(gym.Env[np.ndarray, np.ndarray]):
     def render_comparison(self, real: gym.Env) -> np.ndarray:
         """``[H, 3 W, 3]`` uint8: the real env's frame | this dream's frame | their absolute difference."""
         return side_by_side(real.unwrapped.last_frame.rgb[0], self._batch.frames()[0])
+
+    def close(self) -> None:
+        self._starts.close()
 
 
 class DreamVectorEnv(VectorEnv):
@@ -243,9 +360,23 @@ class DreamVectorEnv(VectorEnv):
     RNG going (a fresh random one the first time). Env i then dreams what a :class:`DreamEnv` reset with its
     seed dreams, its autoresets included (a single env's ``reset()`` without a seed).
 
-    ``reset(options={"from_real": real})`` branches every env from one real twin, or env i from
-    ``real[i]`` of a list of B twins. Truncated dreams restart from the bank within the same ``step``; their
-    last observation is in ``info["final_obs"]`` (an object array, with the ``info["_final_obs"]`` mask).
+    Starts are those of :class:`DreamEnv` (``start="real"`` or ``"bank"``). With ``start="real"`` one hidden
+    real twin serves every reset and autoreset, one env after the other (each env's layout seeded from its own
+    RNG), so a reset of B envs costs B real resets and captures. Truncated dreams restart within the same
+    ``step``; their last observation is in ``info["final_obs"]`` (an object array of observations, dicts for a
+    ``Dict`` space, with the ``info["_final_obs"]`` mask).
+
+    Reset options (both optional, in one call):
+
+    - ``"envs"``: indices of the envs to reset; the others keep their dreams as they are (the model-based loop
+      branches some dreams from new real moments while others go on). ``seed`` still holds one seed per env
+      (or an int spread over all), of which only the chosen envs' are used. The first reset resets all envs.
+    - ``"from_real"``: branch the reset envs from a ``GWMReal-MetaWorld-v0`` twin of the same model (its current
+      frames, past actions and observation), one twin for all of them or a list with one per reset env (in the
+      order of ``"envs"``). Without it the envs start as ``start`` says.
+
+    E.g. ``reset(options={"from_real": [twin_a, twin_b], "envs": [2, 5]})`` branches env 2 from ``twin_a`` and env
+    5 from ``twin_b``. Branching from a recorded real moment of a dataset (no live twin) is not offered yet.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 40, "autoreset_mode": AutoresetMode.SAME_STEP}
@@ -254,70 +385,115 @@ class DreamVectorEnv(VectorEnv):
         self,
         num_envs: int = 1,
         task: str = "reach-v3",
-        obs_mode: str = "rgb",
+        obs_mode: ObsMode = "rgb",
         render_mode: str | None = None,
         model: str | GaussianWorldModel | None = None,
         appearance_memory: bool = True,
+        start: str = "real",
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.render_mode = check_render_mode(render_mode)
+        self.start = check_start(start)
+        name = model
         self.model = resolve_model(task, model)
-        self.num_envs, self.task, self.obs_mode = num_envs, task, check_obs_mode(obs_mode)
-        self.single_observation_space = observation_space(self.model, obs_mode)
+        self.num_envs, self.task = num_envs, task
+        self.obs_mode = check_dream_obs_mode(self.model, obs_mode, task, name)
+        self.single_observation_space = observation_space(self.model, self.obs_mode)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, (self.model.config.dit.action_dim,), dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
-        self._batch = DreamBatch(self.model, num_envs, obs_mode, appearance_memory)
+        self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory)
+        self._starts = RealStarts(task, self.model)
         self._rngs: list[np.random.Generator] | None = None  # env i's np_random
         self._needs_reset = True
 
     def reset(
         self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset every env (see the class docstring for seeds and ``from_real``).
+    ) -> tuple[Any, dict[str, Any]]:
+        """Reset every env, or the chosen ones (see the class docstring for seeds and options); returns the
+        observations of all envs.
 
         Raises:
-            ValueError: a seed list of another length than ``num_envs``, an unknown option, or a ``from_real``
-                that is not a real twin of this model or a list of ``num_envs`` of them.
+            ValueError: a seed list of another length than ``num_envs``, an unknown option, ``envs`` that are
+                not distinct indices in ``[0, num_envs)`` (or a subset before the first reset), or a
+                ``from_real`` that is not a real twin of this model or a list of one per reset env.
         """
-        real = check_reset_options(options, RESET_OPTIONS).get("from_real")
+        options = check_reset_options(options, VECTOR_RESET_OPTIONS)
+        envs = self._chosen(options.get("envs"))
+        real = options.get("from_real")
         twins = None
         if isinstance(real, (list, tuple)):
-            if len(real) != self.num_envs:
-                raise ValueError(f"from_real holds {len(real)} envs; pass one, or num_envs={self.num_envs}")
+            if len(real) != len(envs):
+                raise ValueError(f"from_real holds {len(real)} envs; pass one, or one per reset env ({len(envs)})")
             twins = [real_twin(r, self.model) for r in real]
         elif real is not None:
-            twins = [real_twin(real, self.model)] * self.num_envs
+            twins = [real_twin(real, self.model)] * len(envs)
         seeds = self._seeds(seed)
-        self._rngs = [
-            np_random(s)[0] if s is not None or self._rngs is None else self._rngs[i] for i, s in enumerate(seeds)
-        ]
-        self._batch.reset(np.arange(self.num_envs), self._rngs, twins)
+        rngs = list(self._rngs) if self._rngs is not None else [None] * self.num_envs
+        for i in envs:
+            rngs[i] = np_random(seeds[i])[0] if seeds[i] is not None or rngs[i] is None else rngs[i]
+        self._rngs = rngs
+        self._start(envs, twins)
         self._needs_reset = False
-        return self._batch.observe(), {}
+        return self._batch.observe(), self._vector_info()
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    def step(self, actions: np.ndarray) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if self._needs_reset:
             raise RuntimeError("the episode is over or has not started; call reset() first")
         actions = validate_action(actions, self.action_space)
         reward, success = self._batch.step(torch.from_numpy(actions))
         truncated = self._batch.steps >= self._batch.horizon
         obs = self._batch.observe()
-        info: dict[str, Any] = {"success": success, "_success": np.ones(self.num_envs, bool)}
+        info: dict[str, Any] = {"success": success, "_success": np.ones(self.num_envs, bool), **self._vector_info()}
         if truncated.any():
             done = np.flatnonzero(truncated)
             final = np.full(self.num_envs, None, dtype=object)
             for i in done:
-                final[i] = obs[i].copy()  # obs[i] is overwritten by the reset below
+                final[i] = obs_at(obs, i)  # obs[i] is overwritten by the reset below
             info["final_obs"], info["_final_obs"] = final, truncated.copy()
-            self._batch.reset(done, [self._rngs[i] for i in done])
-            obs[done] = self._batch.observe(done)
+            self._start(done, None)
+            set_obs_at(obs, done, self._batch.observe(done))
         return obs, reward, np.zeros(self.num_envs, bool), truncated, info
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         return None if self.render_mode is None else tuple(self._batch.frames())
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self._starts.close()
+
+    def _start(self, envs: np.ndarray, twins: list[RealEnv] | None) -> None:
+        """Start the dreams ``envs`` from ``twins``, else as ``start`` says (the hidden twin serves one env
+        after the other: each reset replaces the layout the last one branched from)."""
+        if twins is None and self.start == "real":
+            for i in envs:
+                self._batch.reset(np.array([i]), [self._rngs[i]], [self._starts.draw(self._rngs[i])])
+            return
+        self._batch.reset(envs, [self._rngs[i] for i in envs], twins)
+
+    def _chosen(self, envs: Any) -> np.ndarray:
+        """The ``envs`` reset option as indices (all envs for None).
+
+        Raises:
+            ValueError: not a non-empty sequence of distinct ints in ``[0, num_envs)``, or a subset before the
+                first reset.
+        """
+        if envs is None:
+            return np.arange(self.num_envs)
+        items = list(envs) if isinstance(envs, (list, tuple, np.ndarray)) else None
+        if not items or not all(isinstance(i, (int, np.integer)) and 0 <= i < self.num_envs for i in items) or len(
+            set(int(i) for i in items)
+        ) != len(items):
+            raise ValueError(f"envs must be distinct env indices in [0, {self.num_envs}), got {envs!r}")
+        if self._rngs is None and len(items) < self.num_envs:
+            raise ValueError(f"the first reset starts every env; reset all {self.num_envs} before choosing envs")
+        return np.array([int(i) for i in items])
+
+    def _vector_info(self) -> dict[str, Any]:
+        """``state`` (and its ``_state`` mask) of every env where the dream tracks its state."""
+        info = self._batch.infos()
+        return {**info, **{f"_{k}": np.ones(self.num_envs, bool) for k in info}}
 
     def _seeds(self, seed: int | Sequence[int | None] | None) -> list[int | None]:
         """One seed (or None) per env, as Gymnasium's vector envs spread ``seed``."""
@@ -338,6 +514,11 @@ def side_by_side(real: np.ndarray, dream: np.ndarray) -> np.ndarray:
     """``[H, 3 W, 3]`` uint8: real | dream | |real - dream| (scaled 2x)."""
     error = np.clip(np.abs(real.astype(np.int16) - dream.astype(np.int16)) * 2, 0, 255).astype(np.uint8)
     return np.concatenate([real, dream, error], axis=1)
+
+
+def _first(info: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Env 0's entries of a batch's per-env info."""
+    return {k: v[0] for k, v in info.items()}
 
 
 def _render_fps(model: GaussianWorldModel) -> int:

@@ -7,12 +7,14 @@ Both envs hold their scene as foreground Gaussians and produce every mode from t
 ``rgb`` is the policy camera's frame (the real twin's capture; the dream's render over the task's static
 background), ``splat`` packs the Gaussians, and ``latent`` encodes them with the episode's anchors. The real
 twin's Gaussians come from its own capture (reconstruction resampled to N), the dream's from the VAE decoder, so
-a policy moves between them as is.
+a policy moves between them as is. ``state`` is MetaWorld's 39-dim observation (goal included): the real twin's
+own, the dream's from its state head (see :mod:`gwm_gym.models.state`). A tuple of modes gives a ``Dict``
+observation with one key per mode.
 """
 
 from __future__ import annotations
 
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -21,19 +23,73 @@ import torch
 from torch import Tensor
 
 from gwm_gym.capture import Frame
+from gwm_gym.models.state import OBS_DIM
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
 from gwm_gym.splats import PACKED_DIM, Gaussians
 
-OBS_MODES = ("rgb", "splat", "latent")
+OBS_MODES = ("rgb", "splat", "latent", "state")
 RENDER_MODES = (None, "rgb_array")
 
+ObsMode = str | tuple[str, ...]
+"""one mode (a ``Box`` observation) or several (a ``Dict`` observation, one key per mode)"""
 
-def check_obs_mode(obs_mode: str) -> str:
-    """``obs_mode`` itself, or a ValueError that lists the modes."""
-    if obs_mode not in OBS_MODES:
-        raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r} (no state head is trained)")
-    return obs_mode
+
+def check_obs_mode(obs_mode: str | Sequence[str]) -> ObsMode:
+    """``obs_mode`` as a mode or a tuple of modes (from a tuple or list), or a ValueError that names the problem.
+
+    Raises:
+        ValueError: an unknown mode (the message lists the modes), an empty sequence or a repeated mode.
+    """
+    if isinstance(obs_mode, str):
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES} or a tuple of them, got {obs_mode!r}")
+        return obs_mode
+    if not isinstance(obs_mode, (tuple, list)) or not obs_mode:
+        raise ValueError(f"obs_mode must be one of {OBS_MODES} or a non-empty tuple of them, got {obs_mode!r}")
+    modes = tuple(check_obs_mode(m) if isinstance(m, str) else _not_a_mode(m) for m in obs_mode)
+    if len(set(modes)) != len(modes):
+        raise ValueError(f"obs_mode {modes} repeats a mode")
+    return modes
+
+
+def _not_a_mode(mode: Any) -> str:
+    raise ValueError(f"obs_mode entries must be mode names from {OBS_MODES}, got {mode!r}")
+
+
+def obs_modes(obs_mode: ObsMode) -> tuple[str, ...]:
+    """The modes an observation holds: ``obs_mode`` itself as a 1-tuple, or the tuple."""
+    return (obs_mode,) if isinstance(obs_mode, str) else obs_mode
+
+
+def check_state_head(model: GaussianWorldModel, obs_mode: ObsMode, name: str) -> None:
+    """Refuse ``state`` observations of a dream whose model has no state head.
+
+    Raises:
+        ValueError: ``obs_mode`` holds ``"state"`` and ``model`` (called ``name``) has no state head.
+    """
+    if "state" in obs_modes(obs_mode) and model.state_head is None:
+        raise ValueError(f"obs_mode 'state' needs a state head, and the model {name} has no state head "
+                         "(trained before state heads existed); retrain it with `gwm-gym train`")
+
+
+def combine(obs_mode: ObsMode, parts: dict[str, Any]) -> Any:
+    """The observation of ``obs_mode`` from one array per mode: the array, or the dict of them."""
+    return parts[obs_mode] if isinstance(obs_mode, str) else {m: parts[m] for m in obs_mode}
+
+
+def obs_at(obs: Any, i: int) -> Any:
+    """A copy of env ``i``'s observation in batched observations (arrays or a dict of arrays)."""
+    return {k: v[i].copy() for k, v in obs.items()} if isinstance(obs, dict) else obs[i].copy()
+
+
+def set_obs_at(obs: Any, index: np.ndarray, new: Any) -> None:
+    """Write the batched observations ``new`` of envs ``index`` into ``obs`` (arrays or dicts of arrays)."""
+    if isinstance(obs, dict):
+        for k in obs:
+            obs[k][index] = new[k]
+    else:
+        obs[index] = new
 
 
 def check_render_mode(render_mode: str | None) -> str | None:
@@ -54,10 +110,15 @@ def check_reset_options(options: dict[str, Any] | None, known: Collection[str]) 
     return options
 
 
-def observation_space(model: GaussianWorldModel, obs_mode: str) -> gym.spaces.Box:
-    """The single-env observation space of ``obs_mode`` for ``model``."""
-    check_obs_mode(obs_mode)
+def observation_space(model: GaussianWorldModel, obs_mode: ObsMode) -> gym.spaces.Box | gym.spaces.Dict:
+    """The single-env observation space of ``obs_mode`` for ``model``: a ``Box``, or a ``Dict`` of them for a
+    tuple of modes. ``state`` is ``Box(-inf, inf, (39,), float64)``, the dtype of MetaWorld's observation."""
+    obs_mode = check_obs_mode(obs_mode)
+    if not isinstance(obs_mode, str):
+        return gym.spaces.Dict({m: observation_space(model, m) for m in obs_mode})
     width, height = model.image_size
+    if obs_mode == "state":
+        return gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), dtype=np.float64)
     if obs_mode == "rgb":
         return gym.spaces.Box(0, 255, (height, width, 3), dtype=np.uint8)
     if obs_mode == "splat":

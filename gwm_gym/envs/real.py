@@ -17,9 +17,12 @@ from gwm_gym.capture import CaptureConfig, Frame, MetaWorldTask
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import (
     FramePipeline,
+    ObsMode,
     check_obs_mode,
     check_render_mode,
     check_reset_options,
+    combine,
+    obs_modes,
     observation_space,
 )
 from gwm_gym.models.rollout import context_window
@@ -27,16 +30,18 @@ from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
 
 
-class RealEnv(gym.Env[np.ndarray, np.ndarray]):
+class RealEnv(gym.Env[Any, np.ndarray]):
     """The real task with the dream's observations; it keeps its last frames so a dream can branch from it.
 
     Args:
         task: MetaWorld task name; it must have a model (see :func:`gwm_gym.available_models`).
-        obs_mode: ``"rgb"``, ``"splat"`` or ``"latent"``.
+        obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"state"`` (MetaWorld's own 39-dim observation, goal
+            included; any model) or a tuple of them (a ``Dict`` observation, one key per mode).
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
 
-    ``info["state"]`` is the task's 39-dim observation with the goal, ``info["success"]`` MetaWorld's flag.
+    ``info["state"]`` is the task's 39-dim observation with the goal (also in :attr:`last_state`),
+    ``info["success"]`` MetaWorld's flag.
     ``reset`` takes no options.
     """
 
@@ -45,7 +50,7 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
     def __init__(
         self,
         task: str = "reach-v3",
-        obs_mode: str = "rgb",
+        obs_mode: ObsMode = "rgb",
         render_mode: str | None = None,
         model: str | GaussianWorldModel | None = None,
     ) -> None:
@@ -62,13 +67,14 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
         self._foregrounds: deque[Gaussians] = deque(maxlen=self.model.config.dit.context_frames)  # the last T
         self._actions: list[np.ndarray] = []  # a_0..a_{t-1} of the episode
         self.last_reward = 0.0
+        self.last_state: np.ndarray | None = None  # [39] float64, MetaWorld's observation of the current state
         self.anchors: Tensor | None = None
         self._frame: Frame | None = None
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         check_reset_options(options, ())
         super().reset(seed=seed)
-        _, info = self.real.reset(seed=int(self.np_random.integers(2**31)))
+        self.last_state, info = self.real.reset(seed=int(self.np_random.integers(2**31)))
         foreground = self._capture()
         self.anchors = self.pipeline.anchors(foreground)  # [1, M, 3], fixed for the episode
         self._foregrounds.clear()
@@ -77,8 +83,8 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
         self.last_reward = 0.0
         return self._observation(), info
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
-        _, reward, terminated, truncated, info = self.real.step(action)
+    def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        self.last_state, reward, terminated, truncated, info = self.real.step(action)
         self._foregrounds.append(self._capture())
         self._actions.append(np.clip(np.asarray(action, np.float32), -1, 1))
         self.last_reward = float(reward)
@@ -121,9 +127,14 @@ class RealEnv(gym.Env[np.ndarray, np.ndarray]):
         self._frame = self.real.capture()
         return self.pipeline.foreground(self._frame)
 
-    def _observation(self) -> np.ndarray:
-        if self.obs_mode == "rgb":
+    def _observation(self) -> Any:
+        return combine(self.obs_mode, {m: self._mode_observation(m) for m in obs_modes(self.obs_mode)})
+
+    def _mode_observation(self, mode: str) -> np.ndarray:
+        if mode == "state":
+            return self.last_state.copy()
+        if mode == "rgb":
             return self._frame.rgb[0].copy()
-        if self.obs_mode == "splat":
+        if mode == "splat":
             return self.pipeline.splats(self._frame)
         return self.pipeline.latents([self._foregrounds[-1]], self.anchors)[0].numpy()
