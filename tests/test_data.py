@@ -31,13 +31,8 @@ from gwm_gym.data import (
     save_episode,
 )
 from gwm_gym.data.collection import package_versions
-from gwm_gym.data.episode import (
-    AGENT_INDEX_START,
-    MANIFEST_NAME,
-    append_agent_episode,
-    episode_path,
-    write_arrays,
-)
+from gwm_gym.data.dataset import MANIFEST_NAME, append_agent_episode
+from gwm_gym.data.episode import AGENT_INDEX_START, episode_path, write_arrays
 
 
 def synthetic_episode(task: str, index: int, steps: int, seed: int = 0, kind: str = "expert") -> Episode:

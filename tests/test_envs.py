@@ -18,7 +18,8 @@ from gymnasium.utils.env_checker import check_env
 
 import gwm_gym
 from gwm_gym.capture import CaptureConfig, MetaWorldTask
-from gwm_gym.envs.dream import STARTS, DreamBatch, DreamVectorEnv, side_by_side
+from gwm_gym.envs.dream import STARTS, DreamVectorEnv, side_by_side
+from gwm_gym.envs.dream_batch import DreamBatch
 from gwm_gym.models.rollout import context_window
 from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS
 

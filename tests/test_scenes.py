@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from gwm_gym.data import Behaviour, CollectConfig, ProtocolConfig, collect, load_episode, open_dataset
-from gwm_gym.data.episode import AGENT_INDEX_START, append_agent_episode
+from gwm_gym.data.dataset import append_agent_episode
+from gwm_gym.data.episode import AGENT_INDEX_START
 from gwm_gym.data.scenes import SceneConfig, build_task_scenes, merge_backdrops
 from gwm_gym.metrics import psnr
 from gwm_gym.render import rasterize

@@ -6,17 +6,14 @@ MuJoCo capture stack on first use.
 
 from typing import Any
 
+from gwm_gym.data.dataset import Dataset, Manifest, append_agent_episode, open_dataset
 from gwm_gym.data.episode import (
     AGENT_INDEX_START,
     FORMAT_VERSION,
     Behaviour,
-    Dataset,
     Episode,
     EpisodeRecord,
-    Manifest,
-    append_agent_episode,
     load_episode,
-    open_dataset,
     save_episode,
 )
 from gwm_gym.data.exploration import ExplorationConfig, plan_behaviour

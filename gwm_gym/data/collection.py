@@ -23,13 +23,11 @@ from tqdm.auto import tqdm
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.capture import CaptureConfig, MetaWorldTask, list_tasks
 from gwm_gym.config_json import setting_differences
+from gwm_gym.data.dataset import MANIFEST_NAME, Manifest, dataset_lock
 from gwm_gym.data.episode import (
     AGENT_INDEX_START,
-    MANIFEST_NAME,
     Episode,
     EpisodeRecord,
-    Manifest,
-    dataset_lock,
     episode_path,
     read_arrays,
     read_meta,
@@ -299,7 +297,7 @@ def collect(root: str | Path, config: CollectConfig, progress: bool = True, stal
     already holds a dataset must have the same protocol and exploration settings (a dataset of agent
     episodes alone has no exploration yet and takes this collection's). Agent episodes are kept and never
     counted. Other collectors and recorders may write the same root meanwhile (see
-    :func:`gwm_gym.data.episode.dataset_lock`).
+    :func:`gwm_gym.data.dataset.dataset_lock`).
 
     Args:
         root: dataset directory (created if needed).

@@ -1,24 +1,10 @@
-"""Episode files and the dataset manifest: the on-disk format, its writers and its readers.
+"""Episode files: the on-disk format of one episode, its writer and its readers.
 
 Dimensions: T agent steps, F = T + 1 frames (frame 0 follows the reset, frame t + 1 follows action t),
 C cameras, H x W pixels, A action dims, D layout dims.
 
-A dataset root holds ``manifest.json``, the lock file ``.lock`` and one ``.npz`` (zip, deflate) per
-episode. Each task has one index space with two disjoint ranges:
-
-- collected episodes (kind ``"expert"`` or ``"random"``, written by :func:`gwm_gym.data.collect`) take
-  indices ``0 .. AGENT_INDEX_START - 1`` and live at ``episodes/<task>/<index:06d>.npz``; ``collect`` counts,
-  resumes and extends only these;
-- agent episodes (kind ``"agent"``, real episodes recorded while an agent trains, see
-  :func:`append_agent_episode` and ``gwm_gym.wrappers.RealDreamSwitch``) take indices from
-  ``AGENT_INDEX_START`` up, in recording order, and live at ``episodes/<task>/agent/<index>.npz``;
-  collection never counts nor overwrites them.
-
-So ``(task, index)`` names one episode of either kind, and everything keyed by it (the train/val split of
-:func:`gwm_gym.data.episode_split`, a model's list of training and held-out episodes) covers both. Training
-(:func:`gwm_gym.data.scenes.build_task_scenes`, ``gwm-gym train``) uses the task's collected episodes
-``0 .. episodes - 1`` plus all its agent episodes; each goes to train or val by its own (task, index), so the
-split is deterministic and recording more agent episodes moves no episode between splits.
+An episode lives at ``episodes/<task>/<index:06d>.npz`` of its dataset (agent episodes in
+``episodes/<task>/agent/``; see :mod:`gwm_gym.data.dataset` for the dataset's layout, manifest and locking).
 
 Arrays in an episode file, format version 1:
 
@@ -39,44 +25,29 @@ meta           []                 str       JSON: format_version, task, index, s
 
 Depth stays float32: float16 spacing is 0.98 mm between 1 and 2 m, where the table sits from the
 cameras, so rounding would reach 0.5 mm, not well under 1 mm. Zip entries carry a fixed timestamp, so an
-episode collected twice gives byte-identical files. ``manifest.json`` holds ``format_version``, the
-capture ``protocol``, the ``exploration`` settings (empty while the dataset holds only agent episodes: the
-first collection fills them in), package ``versions`` and the ``episodes`` list of :class:`EpisodeRecord`,
-whose ``file`` must be the path above (never a path outside the dataset).
-
-Every file is written through :func:`gwm_gym.atomic.write_atomic` (a unique temporary name, then
-``os.replace``). Several processes may write one dataset at once (collectors, recorders): each manifest
-update re-reads the manifest and merges its records while holding the exclusive ``flock`` of ``.lock``
-(:func:`dataset_lock`), and every temporary file in the dataset is created while its writer holds that lock,
-shared or exclusive. So a holder of the exclusive lock knows that every temporary file it sees was left by a
-writer that died, and only it removes them.
+episode collected twice gives byte-identical files.
 """
 
 from __future__ import annotations
 
 import enum
-import fcntl
 import io
 import json
 import zipfile
 import zlib
-from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gwm_gym.atomic import write_atomic, write_json_atomic
+from gwm_gym.atomic import write_atomic
 from gwm_gym.camera import Camera
-from gwm_gym.config_json import setting_differences
 
 FORMAT_VERSION = 1
-MANIFEST_NAME = "manifest.json"
 EPISODES_DIR = "episodes"
 AGENT_DIR = "agent"
-LOCK_NAME = ".lock"
 EPISODE_KINDS = ("expert", "random", "agent")
 AGENT_INDEX_START = 1_000_000
 """First index of a task's agent episodes; collected episodes stay below it (see the module docstring)."""
@@ -259,98 +230,6 @@ class EpisodeRecord:
         )
 
 
-@dataclass
-class Manifest:
-    """Contents of ``manifest.json``.
-
-    Attributes:
-        protocol: capture settings shared by every episode (image size, cameras, action repeat, ...).
-        exploration: seed and behaviour settings of the collection; empty while no collection has run (a
-            dataset begun by an agent recorder), and then taken from the first collection.
-        versions: package name -> version of the collection that created the dataset.
-        episodes: records sorted by (task, index).
-        format_version: the episode file format.
-    """
-
-    protocol: dict[str, Any]
-    exploration: dict[str, Any]
-    versions: dict[str, str]
-    episodes: list[EpisodeRecord] = field(default_factory=list)
-    format_version: int = FORMAT_VERSION
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "format_version": self.format_version,
-            "protocol": self.protocol,
-            "exploration": self.exploration,
-            "versions": self.versions,
-            "episodes": [asdict(r) for r in sorted(self.episodes, key=lambda r: (r.task, r.index))],
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Manifest:
-        return cls(
-            protocol=d["protocol"],
-            exploration=d["exploration"],
-            versions=d["versions"],
-            episodes=[EpisodeRecord(**r) for r in d["episodes"]],
-            format_version=int(d["format_version"]),
-        )
-
-    def add(self, records: Iterable[EpisodeRecord]) -> None:
-        """Merge ``records`` into the episode list (a record replaces one of the same task and index)."""
-        merged = {(r.task, r.index): r for r in self.episodes}
-        merged.update({(r.task, r.index): r for r in records})
-        self.episodes = sorted(merged.values(), key=lambda r: (r.task, r.index))
-
-    def write(self, root: str | Path) -> None:
-        """Write ``root/manifest.json`` atomically; the caller holds :func:`dataset_lock` where other writers
-        may run, and has re-read the manifest under that lock."""
-        write_json_atomic(Path(root) / MANIFEST_NAME, self.to_dict(), indent=1, sort_keys=True)
-
-    @classmethod
-    def read(cls, root: str | Path) -> Manifest:
-        """Read ``root/manifest.json``.
-
-        Raises:
-            FileNotFoundError: the root or its manifest does not exist.
-            ValueError: the manifest is not valid JSON of this layout, or has another format version.
-        """
-        root = Path(root)
-        if not root.is_dir():
-            raise FileNotFoundError(f"no dataset at {root}: the directory does not exist")
-        path = root / MANIFEST_NAME
-        if not path.is_file():
-            raise FileNotFoundError(f"{path} is missing: {root} is not a dataset (or its collection never started)")
-        try:
-            raw = json.loads(path.read_text())
-            version = raw["format_version"]
-        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
-            raise ValueError(f"{path} is corrupt: {exc!r}") from exc
-        if version != FORMAT_VERSION:
-            raise ValueError(f"{path} has format version {version}; this gwm_gym reads version {FORMAT_VERSION}")
-        try:
-            return cls.from_dict(raw)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{path} is corrupt: {exc!r}") from exc
-
-
-@contextmanager
-def dataset_lock(root: str | Path, shared: bool = False) -> Iterator[None]:
-    """Hold the ``flock`` of ``root/.lock``: exclusive for a manifest update or temporary-file cleanup, shared
-    to write episode files beside other writers. Not reentrant: a process takes it once at a time.
-
-    Args:
-        root: the dataset directory (created if needed).
-        shared: take the shared lock instead of the exclusive one.
-    """
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    with open(root / LOCK_NAME, "ab") as lock:  # the file only carries the lock; it stays empty
-        fcntl.flock(lock, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
-        yield
-
-
 def write_arrays(path: str | Path, arrays: dict[str, np.ndarray], compresslevel: int = 6) -> None:
     """Write arrays as an ``np.load``-readable ``.npz`` atomically, with fixed zip timestamps.
 
@@ -421,53 +300,6 @@ def save_episode(root: str | Path, episode: Episode) -> EpisodeRecord:
     return record
 
 
-def append_agent_episode(
-    root: str | Path, task: str, build: Callable[[int], Episode], protocol: dict[str, Any], versions: dict[str, str]
-) -> EpisodeRecord:
-    """Add an agent episode of ``task`` to the dataset at ``root`` under the next free agent index.
-
-    Safe beside other writers of the dataset: the index is chosen, the file written and the manifest
-    updated under the exclusive :func:`dataset_lock`. A root without a manifest becomes a dataset with this
-    protocol and no exploration settings yet (a later :func:`gwm_gym.data.collect` adopts its own).
-
-    Args:
-        root: the dataset directory (created if needed).
-        task: the episode's task.
-        build: makes the episode (kind ``"agent"``, of ``task``) given its index.
-        protocol: the capture protocol the episode was recorded with (``ProtocolConfig`` as a dict).
-        versions: package versions, recorded when the dataset is new.
-
-    Returns:
-        The episode's manifest record.
-
-    Raises:
-        ValueError: the dataset has another protocol (names the settings), or the manifest is corrupt, or
-            ``build`` returned an episode of another task or index.
-    """
-    root = Path(root)
-    with dataset_lock(root):
-        if (root / MANIFEST_NAME).exists():
-            manifest = Manifest.read(root)
-            differences = setting_differences(manifest.protocol, protocol)
-            if differences:
-                raise ValueError(
-                    f"cannot add agent episodes to {root}: its protocol differs from the recording's "
-                    "(dataset vs requested): " + "; ".join(differences)
-                )
-        else:
-            manifest = Manifest(protocol, {}, versions)
-        index = 1 + max(
-            (r.index for r in manifest.episodes if r.task == task and r.kind == "agent"), default=AGENT_INDEX_START - 1
-        )
-        episode = build(index)
-        if (episode.task, episode.index) != (task, index):
-            raise ValueError(f"build({index}) made episode {episode.index} of {episode.task}, not {index} of {task}")
-        record = save_episode(root, episode)
-        manifest.add([record])
-        manifest.write(root)
-    return record
-
-
 def load_episode(path: str | Path) -> Episode:
     """Read a whole episode file.
 
@@ -490,53 +322,3 @@ def load_episode(path: str | Path) -> Episode:
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"episode file {path} is corrupt or incomplete: {exc!r}") from exc
-
-
-@dataclass
-class Dataset:
-    """An opened dataset: its manifest and lazy access to its episodes.
-
-    Attributes:
-        root: the dataset directory.
-        manifest: its parsed ``manifest.json``.
-    """
-
-    root: Path
-    manifest: Manifest
-
-    def __len__(self) -> int:
-        return len(self.manifest.episodes)
-
-    def __getitem__(self, i: int) -> Episode:
-        return load_episode(self.path(i))
-
-    @property
-    def records(self) -> list[EpisodeRecord]:
-        return self.manifest.episodes
-
-    @property
-    def tasks(self) -> list[str]:
-        """Distinct task names, sorted."""
-        return sorted({r.task for r in self.records})
-
-    def path(self, i: int) -> Path:
-        """Absolute path of episode ``i``'s file."""
-        return self.root / self.records[i].file
-
-
-def open_dataset(root: str | Path) -> Dataset:
-    """Open a dataset written by :func:`gwm_gym.data.collect`.
-
-    Raises:
-        FileNotFoundError: the root, its manifest, or an episode file the manifest lists is missing.
-        ValueError: the manifest is corrupt or of another format version.
-    """
-    root = Path(root)
-    manifest = Manifest.read(root)
-    missing = [r.file for r in manifest.episodes if not (root / r.file).is_file()]
-    if missing:
-        raise FileNotFoundError(
-            f"dataset {root}: {len(missing)} episode file(s) listed in {MANIFEST_NAME} are missing, e.g. "
-            f"{missing[:3]}; run collect() again on this root to redo them"
-        )
-    return Dataset(root, manifest)

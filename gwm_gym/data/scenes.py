@@ -19,7 +19,8 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from gwm_gym.camera import Camera
-from gwm_gym.data.episode import Dataset, Episode
+from gwm_gym.data.dataset import Dataset
+from gwm_gym.data.episode import Episode
 from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
 from gwm_gym.render import RenderConfig, rasterize
 from gwm_gym.splats import Gaussians

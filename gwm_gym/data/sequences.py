@@ -14,7 +14,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gwm_gym.data.episode import EpisodeRecord, open_dataset, read_arrays
+from gwm_gym.data.dataset import open_dataset
+from gwm_gym.data.episode import EpisodeRecord, read_arrays
 
 Split = Literal["train", "val"]
 _WINDOW_KEYS = ("rgb", "depth", "action", "reward", "success", "obs")

@@ -27,10 +27,9 @@ import torch
 from gymnasium.utils.seeding import np_random
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
-from torch import Tensor
 
 from gwm_gym.capture import validate_action
-from gwm_gym.envs import REAL_ID
+from gwm_gym.envs.dream_batch import DreamBatch, RealStarts, real_twin
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import (
     ObsMode,
@@ -38,214 +37,17 @@ from gwm_gym.envs.observations import (
     check_render_mode,
     check_reset_options,
     check_state_head,
-    combine,
     obs_at,
-    obs_modes,
     observation_space,
-    observe,
     set_obs_at,
 )
 from gwm_gym.envs.real import RealEnv
-from gwm_gym.models.memory import memory_composite
-from gwm_gym.models.rollout import rollout_step
-from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS
 from gwm_gym.models.world_model import GaussianWorldModel
 
 RESET_OPTIONS = ("from_real",)
 VECTOR_RESET_OPTIONS = ("from_real", "envs")
 STARTS = ("real", "bank")
 """where a reset without ``from_real`` starts: a fresh real layout (a hidden real twin), or the checkpoint's bank"""
-
-
-class DreamBatch:
-    """The state of B dreams and the batched step that advances them (no Gymnasium API of its own).
-
-    Every state write runs without autograd: the model's parameters require grad, and a state tensor that
-    picked up a graph would keep every earlier reset's and step's graph alive.
-    """
-
-    def __init__(
-        self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True
-    ) -> None:
-        if model.bank_latents.shape[0] == 0:
-            raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
-        self.model, self.num_envs, self.obs_mode = model, num_envs, obs_mode
-        cfg = model.config.dit
-        T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
-        self.context = torch.zeros(num_envs, T, M, C)
-        self.anchors = torch.zeros(num_envs, M, 3)
-        self.past_actions = torch.zeros(num_envs, A - 1, D)
-        self.previous_reward = torch.zeros(num_envs)
-        # [B, 39] float64 (MetaWorld's dtype, so a real start's goal is kept exactly); None without a state head
-        self.obs = None if model.state_head is None else torch.zeros(num_envs, OBS_DIM, dtype=torch.float64)
-        width = model.config.reward.width
-        self.lstm = (torch.zeros(1, num_envs, width), torch.zeros(1, num_envs, width))
-        self.steps = np.zeros(num_envs, dtype=np.int64)
-        width, height = model.image_size
-        self.memory = torch.zeros(num_envs, height, width, 3)  # real policy-camera frame at the dream's start
-        self.memory_render = torch.zeros(num_envs, height, width, 3)  # the model's render of that start
-        self.appearance_memory = appearance_memory
-        self.horizon = int(model.config.protocol["max_episode_steps"])
-        self.generators = [torch.Generator() for _ in range(num_envs)]  # env i's sampling noise
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "generators": [g.get_state() for g in self.generators]}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        generators = [torch.Generator() for _ in state["generators"]]
-        for generator, saved in zip(generators, state.pop("generators")):
-            generator.set_state(saved)
-        self.__dict__.update(state, generators=generators)
-
-    @torch.no_grad()
-    def reset(
-        self, envs: np.ndarray, rngs: Sequence[np.random.Generator], from_real: Sequence[RealEnv] | None = None
-    ) -> None:
-        """Start the dreams ``envs`` (indices): dream ``envs[k]`` seeds its generator from ``rngs[k]``, then
-        starts from a bank context drawn from ``rngs[k]``, or from the real twin ``from_real[k]``'s current
-        context (its frames and past actions; see :meth:`RealEnv.context_latents`) and observation."""
-        branches: dict[int, tuple[Tensor, Tensor]] = {}  # id(twin) -> its context and past actions, encoded once
-        for k, i in enumerate(envs):
-            self.generators[i].manual_seed(int(rngs[k].integers(2**63 - 1)))
-            if from_real is None:
-                j = int(rngs[k].integers(self.model.bank_latents.shape[0]))
-                self.context[i] = self.model.bank_latents[j]
-                self.anchors[i] = self.model.bank_anchors[j]
-                self.past_actions[i] = self.model.bank_actions[j]
-                self.previous_reward[i] = self.model.bank_rewards[j]
-                self.memory[i] = self.model.bank_rgb[j].float() / 255
-                if self.obs is not None:
-                    self.obs[i] = self.model.bank_obs[j].double()
-            else:
-                real = from_real[k]
-                if id(real) not in branches:
-                    branches[id(real)] = real.context_latents()[0], real.past_actions()[0]
-                self.context[i], self.past_actions[i] = branches[id(real)]
-                self.anchors[i] = real.anchors[0]
-                self.previous_reward[i] = real.last_reward
-                self.memory[i] = torch.from_numpy(real.last_frame.rgb[0]).float() / 255
-                if self.obs is not None:
-                    self.obs[i] = torch.from_numpy(real.last_state)
-            self.lstm[0][:, i] = 0
-            self.lstm[1][:, i] = 0
-            self.steps[i] = 0
-        if self.appearance_memory:
-            self.memory_render[envs] = self._render(self.context[envs, -1])
-
-    @torch.no_grad()
-    def step(self, actions: Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """Advance every dream by ``actions [B, D]``; returns ``(reward [B], success [B])``."""
-
-        def predict(window: Tensor, history: Tensor) -> Tensor:
-            return self.model.predict(window, history, self.anchors, self.generators)
-
-        last = self.context[:, -1]
-        nxt, self.context, self.past_actions = rollout_step(predict, self.context, self.past_actions, actions)
-        frames = torch.stack([last, nxt], dim=1)
-        observation = None
-        if self.obs is not None:
-            new = self.model.observations(nxt[:, None], self.anchors, self.obs[:, GOAL].float(),
-                                          self.obs[:, CURRENT].float())[:, 0].double()
-            new[:, PREVIOUS], new[:, GOAL] = self.obs[:, CURRENT], self.obs[:, GOAL]  # exactly, not via float32
-            if self.model.config.reward.state_dim:
-                observation = torch.stack([self.obs, new], dim=1).float()  # the transition's two frames
-            self.obs = new
-        out = self.model.reward(frames, actions[:, None], self.previous_reward[:, None], self.anchors, self.lstm,
-                                observation=observation)
-        self.lstm = out.state
-        reward = out.reward[:, 0]
-        self.previous_reward = reward
-        self.steps += 1
-        return reward.numpy().astype(np.float64), (out.success_logit[:, 0] > 0).numpy()
-
-    @torch.no_grad()
-    def observe(self, envs: np.ndarray | slice = slice(None)) -> Any:
-        """Observations of the current frames of ``envs``: ``[b, ...]`` arrays, or a dict of them per mode."""
-        latents = self.context[envs, -1]
-        parts: dict[str, np.ndarray] = {}
-        for mode in obs_modes(self.obs_mode):
-            if mode == "rgb":
-                parts[mode] = self.frames(envs)
-            elif mode == "state":
-                parts[mode] = self.state(envs)
-            else:
-                parts[mode] = observe(mode, self.model.decode(latents) if mode == "splat" else None, latents)
-        return combine(self.obs_mode, parts)
-
-    def state(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
-        """``[b, 39]`` float64 state observations of ``envs`` (a copy).
-
-        Raises:
-            ValueError: the model has no state head.
-        """
-        if self.obs is None:
-            raise ValueError("this dream tracks no state: its model has no state head; retrain it with `gwm-gym train`")
-        return self.obs[envs].numpy().copy()
-
-    def infos(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
-        """``{"state": [b, 39]}`` where the dream tracks its state, else ``{}``."""
-        return {} if self.obs is None else {"state": self.state(envs)}
-
-    @torch.no_grad()
-    def frames(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
-        """``[B, H, W, 3]`` uint8 dream frames of the policy camera: the splat render, shown through the
-        appearance memory (the real start frame wherever the model predicts no change) when it is on."""
-        rgb = self._render(self.context[envs, -1])
-        if self.appearance_memory:
-            rgb = memory_composite(rgb, self.memory_render[envs], self.memory[envs])
-        return (rgb * 255).round().to(torch.uint8).numpy()
-
-    def _render(self, latents: Tensor) -> Tensor:
-        """``[B, H, W, 3]`` float renders of the policy camera of decoded latents."""
-        return self.model.render(self.model.decode(latents)).rgb[:, 0].clamp(0, 1)
-
-
-def real_twin(env: Any, model: GaussianWorldModel) -> RealEnv:
-    """``env`` (a ``GWMReal-MetaWorld-v0`` env, wrapped or not) as a start for dreams of ``model``.
-
-    Raises:
-        ValueError: ``env`` is not a real twin, has not been reset, or runs another task or checkpoint than
-            ``model`` (its latents would come from another VAE); the message says which.
-    """
-    inner = env.unwrapped if isinstance(env, gym.Env) else env
-    if not isinstance(inner, RealEnv):
-        raise ValueError(f"from_real must be a {REAL_ID} env, got {type(env).__name__}")
-    if inner.anchors is None:
-        raise ValueError("from_real has not been reset; call its reset() first")
-    if inner.model.config.task != model.config.task:
-        raise ValueError(f"from_real runs {inner.model.config.task}, the dream {model.config.task}")
-    if inner.model is not model and inner.model.weights_sha256 != model.weights_sha256:
-        raise ValueError(
-            f"from_real runs another {model.config.task} checkpoint than the dream (weights differ), so its frames "
-            "are encoded by another VAE; make both envs with the same model="
-        )
-    return inner
-
-
-class RealStarts:
-    """The hidden real twin behind ``start="real"``: made on first use, it resets with a seed drawn from a
-    dream env's RNG, and the dream branches from it (goal included).
-
-    Args:
-        task: the MetaWorld task.
-        model: the dream's model (the twin encodes its frames with the same VAE).
-    """
-
-    def __init__(self, task: str, model: GaussianWorldModel) -> None:
-        self.task, self.model = task, model
-        self.env: RealEnv | None = None
-
-    def draw(self, rng: np.random.Generator) -> RealEnv:
-        """The twin reset on a fresh layout seeded from ``rng``."""
-        if self.env is None:
-            self.env = RealEnv(self.task, obs_mode="rgb", model=self.model)  # rgb: the cheapest observation
-        self.env.reset(seed=int(rng.integers(2**31)))
-        return self.env
-
-    def close(self) -> None:
-        if self.env is not None:
-            self.env.close()
-            self.env = None
 
 
 def check_start(start: str) -> str:
