@@ -11,6 +11,12 @@ frame t0 wherever the model predicts no change, see :mod:`gwm_gym.models.memory`
 Depth error is the median absolute error (metres, depths clipped at the far limit) over pixels that are
 foreground in the real frame and covered by the prediction or the VAE reconstruction.
 
+Whole-frame PSNR hides a dream that stays still, because most pixels never change: the moved-region PSNR scores
+only the pixels that the real task changed since the start frame (:func:`gwm_gym.metrics.moved_mask`), pooling
+the squared errors of every rollout's moved pixels at each horizon. A model with a state head also reports the
+hand and object position errors (cm) of its predicted state against the real one, beside the real start state
+held constant. Both are split by the held-out episode's kind (scripted expert or random actions).
+
 Everything it writes (``metrics.json``, ``metrics.png``, ``rollout.gif``, ``MODEL_CARD.md``) goes to the output
 directory, never into the model it reads: a shipped model's card is a copy of that file placed by hand.
 """
@@ -30,18 +36,22 @@ from gwm_gym.data import open_dataset
 from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import side_by_side
-from gwm_gym.metrics import psnr, ssim
+from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr, psnr, ssim
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import context_window
-from gwm_gym.models.state import CURRENT, GOAL
+from gwm_gym.models.state import CURRENT, GOAL, position_errors
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
 
 METHODS = ("gwm", "gwm_memory", "copy_last", "vae")
 CARD_METRICS = ("rollouts", "sampling_steps", "report_horizons", "per_horizon", "chamfer_m", "reward_mae",
-                "reward_corr", "success_acc")
+                "reward_corr", "success_acc", "moved_horizons", "moved_psnr", "state_horizons", "by_kind")
 """the evaluation results a model card reports"""
+MOVED_METHODS = ("gwm", "gwm_memory", "copy_last")
+"""the methods scored on the moved region"""
+KINDS = ("expert", "random")
+"""the held-out episodes' behaviour kinds every moved-region and state metric is split by"""
 
 
 @dataclass
@@ -55,12 +65,14 @@ class EvaluateConfig:
     out: Path | None = None
     """output directory of metrics, plot, video and model card; default runs/eval/<model directory name>;
     never the model directory, inside it, or inside the package's shipped checkpoints"""
-    horizon: int = 20
+    horizon: int = 50
     """open-loop steps per rollout"""
-    starts: tuple[int, ...] = (0, 20, 40, 60)
+    starts: tuple[int, ...] = (0, 25, 50)
     """start frames t0 of the rollouts in every held-out episode"""
     report_horizons: tuple[int, ...] = (1, 5, 10, 20)
-    """horizons listed in the table"""
+    """horizons listed in the table (the moved-region PSNR also at 25 when within the horizon)"""
+    state_horizons: tuple[int, ...] = (1, 5, 10, 25, 50)
+    """horizons of the state errors; those beyond ``horizon`` are not reported"""
     seed: int = 0
     """sampler seed"""
     sampling_steps: int | None = None
@@ -76,6 +88,8 @@ class EvaluateConfig:
         _check_out(Path(self.model), Path(self.out))
         if any(h < 1 or h > self.horizon for h in self.report_horizons):
             raise ValueError(f"report_horizons {self.report_horizons} must lie in [1, horizon={self.horizon}]")
+        if any(h < 1 for h in self.state_horizons):
+            raise ValueError(f"state_horizons {self.state_horizons} must be >= 1")
 
 
 @torch.no_grad()
@@ -106,6 +120,10 @@ def evaluate(config: EvaluateConfig) -> dict:
     H = config.horizon
     per_step = {m: {k: [] for k in ("psnr", "ssim", "depth_error")} for m in METHODS}
     chamfer, reward_pred, reward_true, success_hit = [], [], [], []
+    # per rollout: (sse, pixels) [H] of every moved-region method, and (hand, object) errors [H] in cm
+    moved: list[dict[str, tuple[torch.Tensor, torch.Tensor]]] = []
+    state_errors: list[dict[str, tuple[torch.Tensor, torch.Tensor]]] = []
+    kind_of = {r.index: r.kind for r in dataset.records if r.task == task}
     gif_frames = None
     jobs = [(e, t0) for e in held_out for t0 in config.starts if t0 + H <= e.action.shape[0]]
     if not jobs:
@@ -133,19 +151,26 @@ def evaluate(config: EvaluateConfig) -> dict:
         start_render = model.render(model.decode(latents[t0 : t0 + 1])).rgb[:, 0].clamp(0, 1)
         memory = memory_composite(render.rgb[:, 0].clamp(0, 1), start_render, real[:1])
         images = {"gwm": render.rgb[:, 0], "gwm_memory": memory, "vae": vae_render.rgb[:, 0],
-                  "copy_last": real[:1].expand(H, -1, -1, -1)}  # fmt: skip
+                  "copy_last": real[:1].expand(H, -1, -1, -1)}
         depths = {"gwm": render.depth[:, 0], "gwm_memory": render.depth[:, 0], "vae": vae_render.depth[:, 0],
-                  "copy_last": real_depth[:1].expand(H, -1, -1)}  # fmt: skip
+                  "copy_last": real_depth[:1].expand(H, -1, -1)}
         max_depth = model.config.scenes.reconstruct.max_depth
         foreground = (real_depth[1:] < max_depth) & (
-            (render.alpha[:, 0] > 0.5) | (vae_render.alpha[:, 0] > 0.5))  # fmt: skip
+            (render.alpha[:, 0] > 0.5) | (vae_render.alpha[:, 0] > 0.5))
         for m in METHODS:
             image = images[m].clamp(0, 1)
             per_step[m]["psnr"].append(psnr(image, real[1:]))
             per_step[m]["ssim"].append(ssim(image, real[1:]))
             error = (depths[m].clamp(max=max_depth) - real_depth[1:]).abs()
             per_step[m]["depth_error"].append(torch.stack([e[f].median() if f.any() else e.new_tensor(0.0)
-                                                           for e, f in zip(error, foreground)]))  # fmt: skip
+                                                           for e, f in zip(error, foreground)]))
+        mask = moved_mask(real[1:], real[0])
+        moved.append({m: masked_squared_error(images[m].clamp(0, 1), real[1:], mask) for m in MOVED_METHODS})
+        if model.state_head is not None:
+            real_state = episode.obs[t0 + 1 : t0 + H + 1]
+            dream_state = model.predict_state(predicted, anchors[None].expand(H, -1, -1))
+            state_errors.append({"gwm": position_errors(dream_state, real_state),
+                                 "constant": position_errors(episode.obs[t0].expand(H, -1), real_state)})
         target = Gaussians.unpack(episode.foreground[t0 + 1 : t0 + H + 1])
         chamfer.append(chamfer_distance(decoded.means, target.means, target_mask=target.opacities > 0))
 
@@ -180,6 +205,9 @@ def evaluate(config: EvaluateConfig) -> dict:
             gif_frames = (real[1:], render.rgb[:, 0].clamp(0, 1))
 
     result = _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config, len(jobs))
+    kinds = [kind_of[e.index] for e, _ in jobs]
+    result.update(_summarise_moved_and_state(moved, state_errors if model.state_head is not None else None,
+                                             kinds, config))
     result["sampling_steps"] = model.config.edm.num_steps
     card = model_card(model.meta, result)  # whole, or an error before anything is written
     out = Path(config.out)
@@ -282,14 +310,92 @@ def _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config,
     }
 
 
+def _summarise_moved_and_state(moved: list[dict], state_errors: list[dict] | None, kinds: list[str],
+                               config: EvaluateConfig) -> dict:
+    """The moved-region PSNR and the state errors over all rollouts and over each kind's.
+
+    Args:
+        moved: per rollout, ``{method: (sse [H], pixels [H])}``.
+        state_errors: per rollout, ``{"gwm" | "constant": (hand [H], object [H])}`` in cm; None: no state head.
+        kinds: per rollout, its episode's kind.
+        config: the run's settings (horizon, report and state horizons).
+    """
+    H = config.horizon
+    moved_hs = sorted({*config.report_horizons, *([25] if 25 <= H else [])})
+    state_hs = sorted({h for h in config.state_horizons if h <= H})
+
+    def summary(rows: list[int]) -> dict:
+        pooled: dict[str, list] = {}
+        for m in MOVED_METHODS:
+            sse = torch.stack([moved[i][m][0] for i in rows]).sum(0)
+            pixels = torch.stack([moved[i][m][1] for i in rows]).sum(0)
+            pooled[m] = [_finite_or_none(pooled_psnr(sse, pixels)[h - 1]) for h in moved_hs]
+        pooled["pixels"] = [int(pixels[h - 1]) for h in moved_hs]  # the same mask for every method
+        states = None
+        if state_errors is not None:
+            states = {}
+            for who in ("gwm", "constant"):
+                hand, obj = (torch.stack([state_errors[i][who][j] for i in rows]).mean(0) for j in (0, 1))
+                states[who] = {"hand_cm": [float(hand[h - 1]) for h in state_hs],
+                               "object_cm": [float(obj[h - 1]) for h in state_hs]}
+        return {"rollouts": len(rows), "moved_psnr": pooled, "state_errors": states}
+
+    everything = summary(list(range(len(moved))))
+    by_kind = {}
+    for kind in dict.fromkeys([*KINDS, *sorted(set(kinds))]):
+        rows = [i for i, k in enumerate(kinds) if k == kind]
+        by_kind[kind] = summary(rows) if rows else None  # None: no held-out episode of this kind
+    return {"moved_horizons": moved_hs, "moved_psnr": everything["moved_psnr"], "state_horizons": state_hs,
+            "state_errors": everything["state_errors"], "by_kind": by_kind}
+
+
+def _finite_or_none(value: torch.Tensor) -> float | None:
+    """A PSNR as a JSON number: None where no pixel moved (NaN), +inf stays a float."""
+    return None if value.isnan() else float(value)
+
+
+def _moved_and_state_tables(part: dict, moved_hs: list[int], state_hs: list[int]) -> list[str]:
+    """Markdown rows of one part (all rollouts or one kind's): moved-region PSNR, then the state errors."""
+    lines = ["| method | moved-region PSNR (dB) | " + " | ".join(f"h={h}" for h in moved_hs) + " |",
+             "|---|---|" + "---|" * len(moved_hs)]
+    for m in MOVED_METHODS:
+        lines.append(f"| {m} | psnr | " + " | ".join("-" if v is None else f"{v:.4g}" for v in part["moved_psnr"][m])
+                     + " |")
+    lines.append("| (moved pixels) | count | " + " | ".join(str(n) for n in part["moved_psnr"]["pixels"]) + " |")
+    lines.append("")
+    if part["state_errors"] is None:
+        lines.append("No state errors: the model has no state head.")
+    elif not state_hs:
+        lines.append("No state errors: no state horizon lies within the rollout horizon.")
+    else:
+        lines += ["| state | error (cm) | " + " | ".join(f"h={h}" for h in state_hs) + " |",
+                  "|---|---|" + "---|" * len(state_hs)]
+        for who, label in (("gwm", "gwm (predicted state)"), ("constant", "constant (start state held)")):
+            for k, name in (("hand_cm", "hand"), ("object_cm", "object")):
+                lines.append(f"| {label} | {name} | " + " | ".join(f"{v:.3g}" for v in part["state_errors"][who][k])
+                             + " |")
+    return lines
+
+
 def format_table(result: dict) -> str:
-    """Markdown table of PSNR / SSIM / depth error at the report horizons for every method."""
+    """Markdown tables: PSNR / SSIM / depth error at the report horizons for every method, then the moved-region
+    PSNR and the state errors (or why there are none) of all rollouts and of each episode kind's."""
     hs = result["report_horizons"]
     lines = ["| method | metric | " + " | ".join(f"h={h}" for h in hs) + " |", "|---|---|" + "---|" * len(hs)]
     for m, metrics in result["per_horizon"].items():
         for k, values in metrics.items():
             lines.append(f"| {m} | {k} | " + " | ".join(f"{values[h - 1]:.4g}" for h in hs) + " |")
     lines.append("| gwm | chamfer (m) | " + " | ".join(f"{result['chamfer_m'][h - 1]:.4g}" for h in hs) + " |")
+    moved_hs, state_hs = result["moved_horizons"], result["state_horizons"]
+    lines += ["", f"All {result['rollouts']} rollouts, pixels the real task changed since the start frame "
+              "(errors pooled over rollouts):", ""]
+    lines += _moved_and_state_tables(result, moved_hs, state_hs)
+    for kind, part in result["by_kind"].items():
+        if part is None:
+            lines += ["", f"Held-out episodes of kind {kind}: none."]
+        else:
+            lines += ["", f"Held-out episodes of kind {kind}: {part['rollouts']} rollouts.", ""]
+            lines += _moved_and_state_tables(part, moved_hs, state_hs)
     return "\n".join(lines)
 
 

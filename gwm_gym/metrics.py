@@ -50,3 +50,61 @@ def ssim(pred: Tensor, target: Tensor, max_value: float = 1.0) -> Tensor:
     lead = pred.shape[:-3]
     pred, target = (x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2).double() for x in (pred, target))  # NCHW
     return _ssim(pred, target, data_range=max_value, size_average=False).reshape(lead)
+
+
+MOVED_THRESHOLD = 0.1
+"""a pixel moved when some channel changed by more than this (colours in [0, 1])"""
+
+
+def moved_mask(frames: Tensor, start: Tensor, threshold: float = MOVED_THRESHOLD) -> Tensor:
+    """The pixels that changed since the start frame: ``|frames - start|`` max over channels > ``threshold``.
+
+    Args:
+        frames: ``[..., H, W, 3]`` float in [0, 1].
+        start: ``[H, W, 3]`` (or broadcastable to ``frames``) the start frame.
+        threshold: the change a pixel needs, in [0, 1).
+
+    Returns:
+        ``[..., H, W]`` bool.
+
+    Raises:
+        ValueError: ``threshold`` is outside [0, 1), or ``start`` does not broadcast to ``frames``.
+    """
+    if not 0 <= threshold < 1:
+        raise ValueError(f"threshold must lie in [0, 1), got {threshold}")
+    try:
+        shape = torch.broadcast_shapes(frames.shape, start.shape)
+    except RuntimeError:
+        shape = None
+    if shape != frames.shape:
+        raise ValueError(f"start {tuple(start.shape)} does not broadcast to frames {tuple(frames.shape)}")
+    return (frames - start).abs().amax(dim=-1) > threshold
+
+
+def masked_squared_error(pred: Tensor, target: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Summed squared error and pixel count over the masked pixels of each image, to pool over many images
+    with :func:`pooled_psnr` (where one image's few moved pixels would make its own PSNR noisy).
+
+    Args:
+        pred: ``[..., H, W, 3]``.
+        target: same shape.
+        mask: ``[..., H, W]`` bool.
+
+    Returns:
+        ``([...] float64 sum over masked pixels and channels, [...] int64 masked pixels)``.
+
+    Raises:
+        ValueError: the shapes do not fit.
+    """
+    if pred.shape != target.shape or mask.shape != pred.shape[:-1]:
+        raise ValueError(f"need pred and target of one shape and mask of it without channels, got "
+                         f"{tuple(pred.shape)}, {tuple(target.shape)} and {tuple(mask.shape)}")
+    sq = ((pred.double() - target.double()) ** 2).sum(dim=-1)
+    return (sq * mask).sum(dim=(-2, -1)), mask.sum(dim=(-2, -1))
+
+
+def pooled_psnr(sse: Tensor, pixels: Tensor, channels: int = 3, max_value: float = 1.0) -> Tensor:
+    """PSNR in dB of pooled errors: ``sse`` summed over ``pixels`` pixels of ``channels`` channels (NaN where
+    no pixel was pooled, +inf where the error is zero)."""
+    mse = sse.double() / (pixels.double() * channels)
+    return torch.where(pixels > 0, 10 * torch.log10(max_value**2 / mse), torch.nan)

@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import json
+import math
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
+from conftest import tiny_config
 
 import gwm_gym
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.cli import main
-from gwm_gym.evaluate import EvaluateConfig, format_table, model_card
+from gwm_gym.data import open_dataset
+from gwm_gym.evaluate import EvaluateConfig, evaluate, format_table, model_card
+from gwm_gym.train import StageConfig, train
 
 
 def tree(root: Path) -> dict[str, bytes | None]:
@@ -53,6 +59,12 @@ def test_evaluate_refuses_out_in_a_model(tiny_model_path: Path, where: str) -> N
         EvaluateConfig(model=tiny_model_path, out=out)
 
 
+def test_evaluate_refuses_state_horizons_below_one(tiny_model_path: Path) -> None:
+    """A state horizon below 1 is refused naming the option."""
+    with pytest.raises(ValueError, match=r"state_horizons \(0, 5\) must be >= 1"):
+        EvaluateConfig(model=tiny_model_path, out=tiny_model_path.parent / "eval", state_horizons=(0, 5))
+
+
 def test_evaluate_default_out_is_outside_the_model(tiny_model_path: Path, capsys) -> None:
     """The default output directory is runs/eval/<model directory name>, for a shipped model too; the command
     stops with the refusal when --out is the model."""
@@ -62,3 +74,54 @@ def test_evaluate_default_out_is_outside_the_model(tiny_model_path: Path, capsys
         main(["evaluate", "--model", str(tiny_model_path), "--out", str(tiny_model_path), "--no-progress"])
     assert exit_info.value.code == 2
     assert "evaluation never writes into a model" in " ".join(capsys.readouterr().err.replace("│", " ").split())
+
+
+def test_evaluate_reports_moved_region_psnr_and_state_errors(tmp_path: Path, tiny_model_path: Path) -> None:
+    """The moved-region PSNR of copy_last pools the squared errors of every rollout's moved pixels as a hand
+    computation does, and the state errors (cm) come at each requested horizon within the rollout beside the
+    constant-state baseline, split by episode kind (a kind without held-out episodes reported as none)."""
+    out = tmp_path / "eval"
+    H, starts = 4, (0, 2, 4)
+    main(["evaluate", "--model", str(tiny_model_path), "--data", str(tiny_model_path.parent / "data"),
+          "--out", str(out), "--horizon", str(H), "--starts", *map(str, starts), "--report-horizons", "1", "4",
+          "--state-horizons", "1", "2", "4", "9", "--no-progress"])
+    result = json.loads((out / "metrics.json").read_text())
+    val = json.loads((tiny_model_path / "config.json").read_text())["training"]["val_episodes"]
+    dataset = open_dataset(tiny_model_path.parent / "data")
+    episodes = [dataset[i] for i, r in enumerate(dataset.records) if r.task == "reach-v3" and r.index in val]
+    sse, pixels, constant_hand = np.zeros(H), np.zeros(H), np.zeros(H)
+    for episode in episodes:
+        for t0 in starts:
+            real = episode.rgb[t0 : t0 + H + 1, 0].astype(np.float64) / 255
+            change = real[1:] - real[0]
+            mask = np.abs(change).max(axis=-1) > 0.1
+            sse += ((change**2).sum(axis=-1) * mask).sum(axis=(1, 2))
+            pixels += mask.sum(axis=(1, 2))
+            hand = episode.obs[t0 : t0 + H + 1, :3]
+            constant_hand += np.linalg.norm(hand[1:] - hand[0], axis=-1) * 100
+    assert result["moved_horizons"] == [1, 4] and result["moved_psnr"]["pixels"] == [pixels[0], pixels[3]]
+    expected = [10 * math.log10(3 * pixels[h - 1] / sse[h - 1]) for h in (1, 4)]
+    assert result["moved_psnr"]["copy_last"] == pytest.approx(expected)
+    assert all(math.isfinite(v) for m in ("gwm", "gwm_memory") for v in result["moved_psnr"][m])
+
+    assert result["state_horizons"] == [1, 2, 4]
+    errors = result["state_errors"]
+    n = len(episodes) * len(starts)
+    assert errors["constant"]["hand_cm"] == pytest.approx([constant_hand[h - 1] / n for h in (1, 2, 4)], rel=1e-4)
+    for who in ("gwm", "constant"):
+        for key in ("hand_cm", "object_cm"):
+            assert len(errors[who][key]) == 3 and all(0 <= v < 100 and math.isfinite(v) for v in errors[who][key])
+    assert result["by_kind"]["expert"]["state_errors"] == errors and result["by_kind"]["random"] is None
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "| constant (start state held) | hand |" in card and "Held-out episodes of kind random: none." in card
+
+
+def test_evaluate_of_a_model_without_state_head_reports_no_state_errors(tmp_path: Path, tiny_model_path: Path) -> None:
+    """A model without a state head reports no state errors, and its card says why; the image metrics remain."""
+    config = replace(tiny_config(tiny_model_path.parent), out=tmp_path / "model", state_stage=StageConfig(0, 4, 1e-3))
+    train(config)
+    result = evaluate(EvaluateConfig(model=tmp_path / "model", data=config.data, out=tmp_path / "eval", horizon=2,
+                                     starts=(0,), report_horizons=(1, 2), progress=False, threads=1))
+    assert result["state_errors"] is None and result["by_kind"]["expert"]["state_errors"] is None
+    assert len(result["moved_psnr"]["copy_last"]) == 2
+    assert "No state errors: the model has no state head." in (tmp_path / "eval" / "MODEL_CARD.md").read_text()

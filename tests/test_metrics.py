@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from gwm_gym.metrics import psnr
+from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr, psnr
 
 
 @pytest.mark.parametrize("err", [0.1, 0.01])
@@ -45,3 +45,37 @@ def test_ssim_identity_noise_and_structure() -> None:
     heavy = (image + 0.3 * torch.randn(image.shape, generator=gen)).clamp(0, 1)
     assert (ssim(heavy, image) < ssim(light, image)).all() and (ssim(light, image) < 1).all()
     assert ssim(image[None], image[None]).shape == (1, 2)
+
+
+def test_moved_mask_marks_pixels_changed_beyond_threshold() -> None:
+    """A pixel moved when its largest channel change since the start frame exceeds the threshold, per frame."""
+    start = torch.zeros(2, 2, 3)
+    frames = torch.zeros(2, 2, 2, 3)
+    frames[0, 0, 0] = torch.tensor([0.0, 0.3, 0.0])  # one channel changed a lot
+    frames[0, 1, 1] = torch.tensor([0.05, 0.05, 0.05])  # below the threshold in every channel
+    frames[1, 0, 1, 2] = -0.2  # a darker pixel moved as well
+    mask = moved_mask(frames, start, threshold=0.1)
+    assert mask.tolist() == [[[True, False], [False, False]], [[False, True], [False, False]]]
+    assert moved_mask(frames, start, threshold=0.0).sum() == 3
+    with pytest.raises(ValueError, match=r"threshold must lie in \[0, 1\)"):
+        moved_mask(frames, start, threshold=1.0)
+    with pytest.raises(ValueError, match="does not broadcast to frames"):
+        moved_mask(frames, torch.zeros(3, 2, 3))
+
+
+def test_pooled_psnr_pools_masked_errors_over_images() -> None:
+    """Masked squared errors summed over images give one PSNR of all their moved pixels; no pixel gives NaN."""
+    target = torch.zeros(2, 2, 2, 3)
+    pred = target.clone()
+    pred[0, 0, 0] = 0.1  # the one masked pixel of image 0
+    pred[1, 1, 1] = 0.3  # one of the two masked pixels of image 1; the other is exact
+    pred[1, 0, 0] = 1.0  # unmasked: must not count
+    mask = torch.zeros(2, 2, 2, dtype=torch.bool)
+    mask[0, 0, 0] = mask[1, 1, 1] = mask[1, 1, 0] = True
+    sse, pixels = masked_squared_error(pred, target, mask)
+    assert torch.allclose(sse, torch.tensor([0.03, 0.27], dtype=torch.float64)) and pixels.tolist() == [1, 2]
+    pooled = pooled_psnr(sse.sum(), pixels.sum())
+    assert pooled.item() == pytest.approx(10 * math.log10(3 * 3 / 0.30))
+    assert pooled_psnr(torch.zeros(1), torch.zeros(1, dtype=torch.long)).isnan().all()
+    with pytest.raises(ValueError, match="mask of it without channels"):
+        masked_squared_error(pred, target, mask[0])
