@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -14,13 +15,13 @@ TINY_VAE = GaussianVAEConfig(num_tokens=16, gaussians_per_token=8, latent_dim=4,
 
 
 def tiny_config(root: Path, **kw) -> TrainConfig:
-    """A training run of a few seconds: 3 episodes of 8 steps, a few optimiser steps per stage."""
+    """A training run of a few seconds: 3 episodes of 8 steps, a few optimiser steps per stage, one torch thread."""
     return TrainConfig(
         task="reach-v3", data=root / "data", out=root / "model", episodes=3, max_episode_steps=8,
         val_fraction=0.34, seed=1, vae=TINY_VAE, dit_width=24, dit_depth=1, bank_size=4,
         vae_stage=StageConfig(4, 2, 1e-3), state_stage=StageConfig(4, 4, 1e-3),
         dynamics_stage=StageConfig(6, 4, 1e-3), reward_stage=StageConfig(4, 2, 1e-3), reward_window=4,
-        checkpoint_every=2, progress=False, **kw,
+        checkpoint_every=2, progress=False, **{"threads": 1, **kw},
     )
 
 
@@ -35,6 +36,15 @@ def tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def pytest_configure(config: pytest.Config) -> None:
     """One torch thread per test process: the suite runs one process per core (``-n 2``), and more threads
     than cores slow the small models here by an order of magnitude."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    """Back to one torch thread after every test: training, evaluation and agents set their own thread count."""
+    yield
     import torch
 
     torch.set_num_threads(1)

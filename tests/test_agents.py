@@ -40,8 +40,7 @@ HORIZON = 8  # agent steps per episode of the tiny model's protocol (tests/conft
 
 @pytest.fixture(scope="module")
 def model_path(tiny_model_path: Path) -> str:
-    """The shared tiny reach-v3 checkpoint (64x64, corner + corner2), with torch back on one thread."""
-    torch.set_num_threads(1)  # training the shared model may have raised it
+    """The shared tiny reach-v3 checkpoint (64x64, corner + corner2)."""
     return str(tiny_model_path)
 
 

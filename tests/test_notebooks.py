@@ -14,8 +14,9 @@ NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_executes(path: Path, tmp_path: Path) -> None:
+def test_notebook_executes(path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Every cell runs without error (outputs land in a temporary working directory)."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the kernel shares the cores with the other test process (-n 2)
     if "reach-v3" not in gwm_gym.available_models():
         pytest.fail("the quickstart needs the shipped reach-v3 model in gwm_gym/checkpoints")
     notebook = nbformat.read(path, as_version=4)
