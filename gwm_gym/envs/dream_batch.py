@@ -29,7 +29,7 @@ from gwm_gym.envs.observations import (
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import rollout_step
-from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS
+from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, state_observation
 from gwm_gym.models.world_model import GaussianWorldModel
 
 
@@ -120,9 +120,8 @@ class DreamBatch:
         frames = torch.stack([last, nxt], dim=1)
         observation = None
         if self.obs is not None:
-            new = self.model.observations(nxt[:, None], self.anchors, self.obs[:, GOAL].float(),
-                                          self.obs[:, CURRENT].float())[:, 0].double()
-            new[:, PREVIOUS], new[:, GOAL] = self.obs[:, CURRENT], self.obs[:, GOAL]  # exactly, not via float32
+            current = self.model.predict_state(nxt, self.anchors).double()
+            new = state_observation(current, self.obs[:, CURRENT], self.obs[:, GOAL])  # previous, goal: exact
             if self.model.config.reward.state_dim:
                 observation = torch.stack([self.obs, new], dim=1).float()  # the transition's two frames
             self.obs = new
