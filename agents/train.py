@@ -9,6 +9,9 @@ MetaWorld task through the same observation pipeline, and a uniform random polic
 seeds) as the floor. ``<out>`` receives ``run.json`` (the settings), ``report.json``, the agent (``agent.zip``,
 loadable with ``SAC.load`` / ``PPO.load``), SAC's ``replay_buffer.pkl`` and a GIF of the agent's first real
 episode. A rerun with the same ``out`` and settings continues from the saved agent (and buffer).
+
+``world="real"`` trains the same agent in B real twins instead (in one process; a state observation runs the bare
+simulator): the reference that a dream-trained agent's real score is read against, for the same number of steps.
 """
 
 from __future__ import annotations
@@ -38,9 +41,10 @@ from gwm_gym.envs import DREAM_ID, REAL_ID
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import check_start
 from gwm_gym.envs.models import resolve_model
-from gwm_gym.envs.observations import check_obs_mode
+from gwm_gym.envs.observations import check_obs_mode, obs_modes
 
 ALGOS = {"sac": SAC, "ppo": PPO}
+WORLDS = ("dream", "real")
 REPORT_FILE = "report.json"
 RUN_FILE = "run.json"
 AGENT_FILE = "agent.zip"
@@ -64,7 +68,11 @@ class AgentConfig:
     """observation: "rgb" (NatureCNN), "splat" or "latent" (pooled set extractors), "state" (MetaWorld's 39 dims,
     a model with a state head), or several (e.g. --obs-mode rgb state: a Dict, SB3's MultiInputPolicy)"""
     start: str = "real"
-    """where dream episodes start: "real" (a fresh real layout per reset) or "bank" (the checkpoint's starts)"""
+    """where dream episodes start (world "dream"): "real" (a fresh real layout per reset) or "bank" (the checkpoint's
+    starts)"""
+    world: str = "dream"
+    """where the agent trains: "dream", or "real" (the real twin itself, the reference a dream-trained agent is
+    measured against; with obs_mode "state" it runs the bare simulator, see ``capture`` of the real env)"""
     num_envs: int = 16
     """dream envs stepped as one batch"""
     total_timesteps: int = 50_000
@@ -105,6 +113,8 @@ class AgentConfig:
             raise ValueError(f"algo must be one of {tuple(ALGOS)}, got {self.algo!r}")
         self.obs_mode = check_obs_mode(self.obs_mode)
         check_start(self.start)
+        if self.world not in WORLDS:
+            raise ValueError(f"world must be one of {WORLDS}, got {self.world!r}")
         counts = {
             "num_envs": self.num_envs, "total_timesteps": self.total_timesteps, "threads": self.threads,
             "eval_episodes": self.eval_episodes, "batch_size": self.batch_size, "n_steps": self.n_steps,
@@ -132,7 +142,7 @@ class AgentConfig:
         if self.out is not None:
             return Path(self.out)
         modes = self.obs_mode if isinstance(self.obs_mode, str) else "+".join(self.obs_mode)
-        return Path("runs/agents") / f"{self.task}-{self.algo}-{modes}"
+        return Path("runs/agents") / f"{self.task}-{self.algo}-{modes}{'-real' if self.world == 'real' else ''}"
 
 
 @dataclass
@@ -148,7 +158,7 @@ class AgentArgs:
 def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback | None = None) -> dict[str, Any]:
     """Train in the dream (resuming a run in ``out``), evaluate in the real twin, write ``<out>/report.json``.
 
-    The agent (and SAC's buffer) is saved every ``checkpoint_every`` dream steps and at the end; an interrupted
+    The agent (and SAC's buffer) is saved every ``checkpoint_every`` training steps and at the end; an interrupted
     run keeps its last checkpoint, and the dream and real envs are closed whatever happens.
 
     Args:
@@ -158,9 +168,10 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
 
     Returns:
         The report: ``train`` (``timesteps`` in all, ``resumed_from`` (0 for a fresh run), seconds,
-        ``steps_per_s`` (None when nothing was left to train) and the mean return and count of the dream episodes
-        finished in this call), ``agent`` and ``random`` (real-twin ``success_rate``, ``mean_return``, per-episode
-        ``returns`` and ``successes``), ``eval_seeds``, ``out``, the written ``files`` and the config.
+        ``steps_per_s`` (None when nothing was left to train) and ``mean_return`` and ``episodes``, of the training
+        episodes (in the dream, or the real twin with ``world="real"``) finished in this call), ``agent`` and
+        ``random`` (real-twin ``success_rate``, ``mean_return``, per-episode ``returns`` and ``successes``),
+        ``world``, ``eval_seeds``, ``out``, the written ``files`` and the config.
 
     Raises:
         ValueError: ``out`` holds a run with other settings (those outside :data:`RESUME_FREE`; the message names
@@ -173,9 +184,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     world_model = resolve_model(config.task, config.model)
     write_json_atomic(out / RUN_FILE, _settings(config), indent=1)
 
-    # Train in the dream: B dreams, one batched world-model call per step.
-    dream = VecMonitor(DreamVecEnv(gym.make_vec(DREAM_ID, num_envs=config.num_envs, task=config.task,
-                                                obs_mode=config.obs_mode, model=world_model, start=config.start)))
+    dream = VecMonitor(DreamVecEnv(_training_envs(config, world_model)))
     try:
         agent = _load_agent(config, out, dream, verbose) if resume else _new_agent(config, dream, verbose)
         resumed_from = agent.num_timesteps
@@ -209,13 +218,14 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         "task": config.task,
         "algo": config.algo,
         "obs_mode": config.obs_mode,
+        "world": config.world,
         "train": {
             "timesteps": int(agent.num_timesteps),
             "resumed_from": int(resumed_from),
             "seconds": round(train_s, 2),
             "steps_per_s": round(trained / train_s, 1) if trained else None,
-            "dream_mean_return": float(np.mean(progress.returns)) if progress.returns else None,
-            "dream_episodes": len(progress.returns),
+            "mean_return": float(np.mean(progress.returns)) if progress.returns else None,
+            "episodes": len(progress.returns),
         },
         "agent": agent_result,
         "random": random_result,
@@ -287,6 +297,16 @@ def _load_agent(config: AgentConfig, out: Path, dream: VecEnv, verbose: int) -> 
     return agent
 
 
+def _training_envs(config: AgentConfig, world_model: Any) -> gym.vector.VectorEnv:
+    """B dreams stepped by one batched world-model call, or (``world="real"``) B real twins in one process."""
+    if config.world == "dream":
+        return gym.make_vec(DREAM_ID, num_envs=config.num_envs, task=config.task, obs_mode=config.obs_mode,
+                            model=world_model, start=config.start)
+    return gym.make_vec(REAL_ID, num_envs=config.num_envs, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}, task=config.task,
+                        obs_mode=config.obs_mode, model=world_model, capture=obs_modes(config.obs_mode) != ("state",))
+
+
 def _settings(config: AgentConfig) -> dict[str, Any]:
     """The config as JSON values (paths as strings)."""
     return json.loads(json.dumps(asdict(config), default=str))
@@ -350,7 +370,7 @@ def run(args: AgentArgs) -> dict[str, Any]:
     report = train_in_dream(args.config, verbose=args.verbose)
     train, agent, rand = report["train"], report["agent"], report["random"]
     resumed = f", resumed from step {train['resumed_from']}" if train["resumed_from"] else ""
-    print(f"trained {train['timesteps']} dream steps{resumed}; this run {train['seconds']} s "
+    print(f"trained {train['timesteps']} {report['world']} steps{resumed}; this run {train['seconds']} s "
           f"({train['steps_per_s']} steps/s)")
     print(f"real twin, {len(report['eval_seeds'])} episodes: agent success {agent['success_rate']:.2f}, "
           f"return {agent['mean_return']:.1f}; random success {rand['success_rate']:.2f}, "

@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 
 from gwm_gym import CHECKPOINTS
 from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
-from gwm_gym.data import open_dataset
+from gwm_gym.data import AGENT_INDEX_START, open_dataset
 from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import side_by_side
@@ -40,9 +40,10 @@ from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr, psnr,
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import context_window
-from gwm_gym.models.state import CURRENT, GOAL, position_errors
+from gwm_gym.models.state import GOAL, position_errors
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
+from gwm_gym.train import STAGES
 
 METHODS = ("gwm", "gwm_memory", "copy_last", "vae")
 CARD_METRICS = ("rollouts", "sampling_steps", "report_horizons", "per_horizon", "chamfer_m", "reward_mae",
@@ -50,6 +51,11 @@ CARD_METRICS = ("rollouts", "sampling_steps", "report_horizons", "per_horizon", 
 """the evaluation results a model card reports"""
 MOVED_METHODS = ("gwm", "gwm_memory", "copy_last")
 """the methods scored on the moved region"""
+STATE_ROWS = {"gwm": "gwm (the dream's state)", "shown": "shown (state head on the dream's frames)",
+              "constant": "constant (start state held)"}
+"""the state errors reported: the dream's own state (its state transition's, or the state head's reading of its
+frames for models without one), the state head's reading of the dream's frames (where the arm is drawn), and the
+start state held constant"""
 KINDS = ("expert", "random")
 """the held-out episodes' behaviour kinds every moved-region and state metric is split by"""
 
@@ -61,7 +67,12 @@ class EvaluateConfig:
     model: Path = Path("runs/models/reach-v3")
     """checkpoint directory"""
     data: Path = Path("runs/data")
-    """the dataset it was trained on (its held-out episodes are listed in the checkpoint)"""
+    """the dataset it was trained on (its held-out episodes are listed in the checkpoint), or, with ``--episodes
+    all``, a dataset collected apart from it"""
+    episodes: str = "val"
+    """which episodes of ``data`` to roll out: "val" (the model's held-out episodes) or "all" (every collected
+    episode of the task: for a dataset collected with another seed than the training data, e.g. one with
+    Ornstein-Uhlenbeck random episodes, ``gwm-gym collect --random-process ou``)"""
     out: Path | None = None
     """output directory of metrics, plot, video and model card; default runs/eval/<model directory name>;
     never the model directory, inside it, or inside the package's shipped checkpoints"""
@@ -90,6 +101,8 @@ class EvaluateConfig:
             raise ValueError(f"report_horizons {self.report_horizons} must lie in [1, horizon={self.horizon}]")
         if any(h < 1 for h in self.state_horizons):
             raise ValueError(f"state_horizons {self.state_horizons} must be >= 1")
+        if self.episodes not in ("val", "all"):
+            raise ValueError(f"episodes must be 'val' or 'all', got {self.episodes!r}")
 
 
 @torch.no_grad()
@@ -113,7 +126,15 @@ def evaluate(config: EvaluateConfig) -> dict:
     dataset = open_dataset(config.data)
     task = model.config.task
     scenes = build_task_scenes(dataset, task, model.config.scenes, progress=config.progress)
-    held_out = [e for e in scenes.episodes if e.index in set(training["val_episodes"])]
+    if config.episodes == "all":
+        seed = training.get("config", {}).get("seed")
+        if dataset.manifest.exploration.get("seed") == seed:
+            raise ValueError(f"{config.data} was collected with seed {seed}, as {config.model}'s training data, so "
+                             "its episodes are the training layouts; --episodes all needs a dataset collected with "
+                             "another --seed")
+        held_out = [e for e in scenes.episodes if e.index < AGENT_INDEX_START]
+    else:
+        held_out = [e for e in scenes.episodes if e.index in set(training["val_episodes"])]
     if not held_out:
         raise ValueError(f"none of the held-out episodes {training['val_episodes']} of {task} is in {config.data}")
     generator = torch.Generator().manual_seed(config.seed)
@@ -142,7 +163,9 @@ def evaluate(config: EvaluateConfig) -> dict:
                                        model.config.dit.action_history)
         context, past = context[None], past[None]
         actions = episode.action[t0 : t0 + H][None]
-        predicted = model.rollout(context, actions, past, anchors[None], generator)[0]
+        start_obs = episode.obs[t0 : t0 + 1].float() if model.state_head is not None else None
+        predicted, dream_obs = model.rollout(context, actions, past, anchors[None], generator, obs=start_obs)
+        predicted = predicted[0]
 
         decoded = model.decode(predicted)  # H scenes
         render = model.render(decoded)
@@ -167,23 +190,25 @@ def evaluate(config: EvaluateConfig) -> dict:
         mask = moved_mask(real[1:], real[0])
         moved.append({m: masked_squared_error(images[m].clamp(0, 1), real[1:], mask) for m in MOVED_METHODS})
         if model.state_head is not None:
-            real_state = episode.obs[t0 + 1 : t0 + H + 1]
-            dream_state = model.predict_state(predicted, anchors[None].expand(H, -1, -1))
-            state_errors.append({"gwm": position_errors(dream_state, real_state),
-                                 "constant": position_errors(episode.obs[t0].expand(H, -1), real_state)})
+            real_state = episode.obs[t0 + 1 : t0 + H + 1].float()
+            shown = model.predict_state(predicted, anchors[None].expand(H, -1, -1))
+            state_errors.append({"gwm": position_errors(dream_obs[0], real_state),
+                                 "shown": position_errors(shown, real_state),
+                                 "constant": position_errors(episode.obs[t0].float().expand(H, -1), real_state)})
         target = Gaussians.unpack(episode.foreground[t0 + 1 : t0 + H + 1])
         chamfer.append(chamfer_distance(decoded.means, target.means, target_mask=target.opacities > 0))
 
         warm = max(0, t0 - 1)  # the context transition warms the LSTM up; then the model's own predictions
         prev_true = torch.cat([episode.reward.new_zeros(1), episode.reward])
-        # A state-conditioned reward head sees the observations the dream knows: the state head's predictions
-        # of these frames (the real ones up to t0, then the rollout's) and the episode's real goal.
+        # A state-conditioned reward head sees the observations the dream knows: up to t0 the real ones (with a
+        # state transition) or the state head's predictions of the real frames, then the rollout's.
         obs_real = obs_dream = None
         if model.config.reward.state_dim:
-            goal = episode.obs[:1, GOAL].to(latents)
-            obs_real = model.observations(latents[None], anchors[None], goal)[0]  # [F, 39]
-            obs_dream = torch.cat([obs_real[t0 : t0 + 1], model.observations(
-                predicted[None], anchors[None], goal, obs_real[t0 : t0 + 1, CURRENT])[0]])[None]
+            if model.transition is not None:
+                obs_real = episode.obs.float()
+            else:
+                obs_real = model.observations(latents[None], anchors[None], episode.obs[:1, GOAL].to(latents))[0]
+            obs_dream = torch.cat([obs_real[t0 : t0 + 1], dream_obs[0]])[None]
         state = None
         if t0 > 0:
             state = model.reward(latents[warm : t0 + 1][None], episode.action[warm:t0][None],
@@ -254,7 +279,11 @@ def model_card(meta: dict, result: dict) -> str:
     history, tc = training["history"], training["config"]
     minutes = {k: v / 60 for k, v in history.get("seconds", {}).items()}
     vae, dit = cfg["vae"], cfg["dit"]
-    final = {stage: history[stage][-1] for stage in ("vae", "dynamics", "reward") if history.get(stage)}
+    final = {stage: history[stage][-1] for stage in STAGES if history.get(stage)}
+    steps = ", ".join(f"{stage} {tc[f'{stage}_stage']['steps']}" for stage in STAGES if f"{stage}_stage" in tc)
+    init = history.get("init")
+    if init:
+        steps += f" (the VAE taken from {init['path']}, weights {init['weights_sha256'][:12]}, not retrained)"
     lines = [
         f"# gwm-gym world model: {cfg['task']}",
         "",
@@ -270,11 +299,13 @@ def model_card(meta: dict, result: dict) -> str:
         "## Model",
         f"- VAE: {vae['num_tokens']} tokens x {vae['latent_dim']} channels, {vae['gaussians_per_token']} Gaussians "
         f"per token, width {vae['width']}; DiT width {dit['width']}, depth {dit['depth']}, RoPE over "
-        f"{dit['positions']}; EDM sampler {cfg['edm']['sampler']}, {cfg['edm']['num_steps']} steps.",
+        f"{dit['positions']}; EDM sampler {cfg['edm']['sampler']}, {cfg['edm']['num_steps']} steps; heads "
+        f"{', '.join(meta.get('heads', ['dynamics', 'reward']))}"
+        + (f" (the DiT conditioned on {dit['state_dim']} robot-state values: hand, gripper and object of the last "
+           "and the next frame, the next one from the state transition)" if dit.get("state_dim") else "") + ".",
         "",
         "## Training",
-        f"- Steps: VAE {tc['vae_stage']['steps']}, dynamics {tc['dynamics_stage']['steps']}, reward head "
-        f"{tc['reward_stage']['steps']}; wall-clock minutes per stage on the training machine: "
+        f"- Steps: {steps}; wall-clock minutes per stage on the training machine: "
         + ", ".join(f"{k} {v:.1f}" for k, v in minutes.items()) + ".",
         "- Last validation: " + "; ".join(f"{k}: " + ", ".join(f"{m} {v:.4g}" for m, v in vals.items() if m != "step")
                                          for k, vals in final.items()) + ".",
@@ -316,7 +347,8 @@ def _summarise_moved_and_state(moved: list[dict], state_errors: list[dict] | Non
 
     Args:
         moved: per rollout, ``{method: (sse [H], pixels [H])}``.
-        state_errors: per rollout, ``{"gwm" | "constant": (hand [H], object [H])}`` in cm; None: no state head.
+        state_errors: per rollout, ``{"gwm" | "shown" | "constant": (hand [H], object [H])}`` in cm (see
+            :data:`STATE_ROWS`); None: no state head.
         kinds: per rollout, its episode's kind.
         config: the run's settings (horizon, report and state horizons).
     """
@@ -334,7 +366,7 @@ def _summarise_moved_and_state(moved: list[dict], state_errors: list[dict] | Non
         states = None
         if state_errors is not None:
             states = {}
-            for who in ("gwm", "constant"):
+            for who in STATE_ROWS:
                 hand, obj = (torch.stack([state_errors[i][who][j] for i in rows]).mean(0) for j in (0, 1))
                 states[who] = {"hand_cm": [float(hand[h - 1]) for h in state_hs],
                                "object_cm": [float(obj[h - 1]) for h in state_hs]}
@@ -370,7 +402,7 @@ def _moved_and_state_tables(part: dict, moved_hs: list[int], state_hs: list[int]
     else:
         lines += ["| state | error (cm) | " + " | ".join(f"h={h}" for h in state_hs) + " |",
                   "|---|---|" + "---|" * len(state_hs)]
-        for who, label in (("gwm", "gwm (predicted state)"), ("constant", "constant (start state held)")):
+        for who, label in STATE_ROWS.items():
             for k, name in (("hand_cm", "hand"), ("object_cm", "object")):
                 lines.append(f"| {label} | {name} | " + " | ".join(f"{v:.3g}" for v in part["state_errors"][who][k])
                              + " |")

@@ -1,5 +1,5 @@
-"""``gwm-gym train``: collect (or reuse) a dataset, then train the VAE, the state head, the latent dynamics and the
-reward head.
+"""``gwm-gym train``: collect (or reuse) a dataset, then train the VAE, the state head, the state transition, the
+latent dynamics and the reward head.
 
 Dimensions: E episodes, F frames per episode, N Gaussians, M tokens, C latent channels, T context frames,
 A action history, D action dimension, V cameras, H x W pixels.
@@ -30,15 +30,16 @@ from gwm_gym.data.scenes import EpisodeScenes, SceneConfig, TaskScenes, build_ta
 from gwm_gym.metrics import psnr
 from gwm_gym.models.dit import DiTConfig
 from gwm_gym.models.edm import EDMConfig, edm_loss
-from gwm_gym.models.rollout import dynamics_windows
+from gwm_gym.models.rollout import context_window, dynamics_windows
 from gwm_gym.models.state import CURRENT, GOAL, StateHeadConfig, position_errors
+from gwm_gym.models.transition import TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
-from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig
+from gwm_gym.models.world_model import CONDITION_DIM, GaussianWorldModel, WorldModelConfig
 from gwm_gym.render import RenderOutput
 from gwm_gym.splats import Gaussians
 from gwm_gym.train_state import STATE_FILE, Checkpoint, check_resume, load_state, run_record, start_over
 
-STAGES = ("vae", "state", "dynamics", "reward")
+STAGES = ("vae", "state", "transition", "dynamics", "reward")
 """the stages in training order; stage ``name`` is configured by ``TrainConfig.<name>_stage``"""
 
 
@@ -92,8 +93,16 @@ class TrainConfig:
     state_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=600, batch=32, lr=1e-3))
     """the state head (frames' latents -> robot and object state); 0 steps: a model without a state head, whose
     reward head takes no state observation"""
+    transition_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, batch=64, lr=1e-3))
+    """the state transition (observation and actions -> next observation), trained through its own predictions;
+    0 steps: none, and the DiT takes no robot state (needs the state head)"""
+    transition_horizon: int = 8
+    """steps of each open-loop rollout the state transition is trained on"""
     dynamics_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=2500, batch=32, lr=5e-4))
     reward_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=600, batch=16, lr=1e-3))
+    state_noise: float = 0.005
+    """std of the Gaussian noise added to the robot states the DiT is conditioned on in training (metres, or
+    gripper units), so that it tolerates the transition's errors in the dream"""
     reward_window: int = 32
     """transitions per reward-head training sequence"""
     bank_size: int = 64
@@ -102,12 +111,21 @@ class TrainConfig:
     """steps between resumable saves (and validations)"""
     progress: bool = True
     """show progress bars"""
+    init: Path | None = None
+    """a checkpoint of the same task, VAE and scenes whose VAE this run starts from; the VAE stage is then skipped
+    (e.g. to retrain the heads and dynamics of a shipped model: its directory, see ``gwm_gym.CHECKPOINTS``)"""
 
     def __post_init__(self) -> None:
         if self.out is None:
             self.out = Path("runs/models") / self.task
         if self.episodes < 2:
             raise ValueError(f"episodes must be >= 2 (one for validation), got {self.episodes}")
+        if self.transition_stage.steps > 0 and self.state_stage.steps == 0:
+            raise ValueError("the state transition needs the state head: transition_stage.steps > 0 with "
+                             "state_stage.steps 0")
+        if self.transition_horizon < 1 or self.state_noise < 0:
+            raise ValueError(f"transition_horizon must be >= 1 and state_noise >= 0, got {self.transition_horizon} "
+                             f"and {self.state_noise}")
 
 
 @dataclass
@@ -150,15 +168,19 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     checkpoint = Checkpoint(path, run_record(config), episodes, state)
     timings["scenes_s"] = time.perf_counter() - start
 
+    with_transition = config.transition_stage.steps > 0
+    dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
+                    depth=config.dit_depth, positions=config.positions,
+                    state_dim=CONDITION_DIM if with_transition else 0)
     model_config = WorldModelConfig(
         task=config.task,
         protocol=asdict(protocol),
         scenes=config.scenes,
         vae=config.vae,
-        dit=DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
-                      depth=config.dit_depth, positions=config.positions),
+        dit=dit,
         edm=config.edm,
         state=StateHeadConfig(token_dim=config.vae.latent_dim) if config.state_stage.steps > 0 else None,
+        transition=TransitionConfig(dit.action_dim, dit.action_history) if with_transition else None,
     )
     torch.manual_seed(config.seed)
     model = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=0)
@@ -170,9 +192,13 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     anchors = {e.index: model.episode_anchors(e.foreground) for e in split.train + split.val}
 
     history: dict[str, Any] = state["history"] if state else {}
+    if config.init is not None and state is None:
+        history["init"] = {"path": str(config.init), "weights_sha256": _init_vae(model, config.init)}
+        history["done"] = ["vae"]
     stages: dict[str, Callable[[], None]] = {
         "vae": lambda: _vae_stage(model, scenes, split, anchors, config, history, checkpoint),
         "state": lambda: _state_stage(model, split, anchors, config, history, checkpoint),
+        "transition": lambda: _transition_stage(model, split, config, history, checkpoint),
         "dynamics": lambda: _dynamics_stage(model, split, anchors, config, history, checkpoint),
         "reward": lambda: _reward_stage(model, split, anchors, config, history, checkpoint),
     }
@@ -197,6 +223,21 @@ def train(config: TrainConfig) -> GaussianWorldModel:
 
 
 # ------------------------------------------------------------------------------------------- helpers
+
+
+def _init_vae(model: GaussianWorldModel, path: Path) -> str:
+    """Copy the VAE of checkpoint ``path`` into ``model``; returns the checkpoint's weights hash.
+
+    Raises:
+        ValueError: the checkpoint is of another task, VAE or scene configuration (its latents would not fit).
+    """
+    source = GaussianWorldModel.load(path)
+    for name in ("task", "vae", "scenes"):
+        if getattr(source.config, name) != getattr(model.config, name):
+            raise ValueError(f"--init {path} has another {name} than this run: {getattr(source.config, name)} vs "
+                             f"{getattr(model.config, name)}")
+    model.vae.load_state_dict(source.vae.state_dict())
+    return source.weights_sha256
 
 
 def _schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:
@@ -298,30 +339,43 @@ def padded_windows(model: GaussianWorldModel, episode: EpisodeScenes) -> tuple[T
 
 def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
                     history: dict, checkpoint: Checkpoint) -> None:
+    """Train the DiT on every (padded) window of the training episodes; with a state transition it is conditioned on
+    the real states of the last context frame and the target frame (window t: observations t and t + 1), with
+    ``state_noise`` added, and validated on the real ones."""
+    with_states = model.transition is not None
+
     def windows(episodes: list[EpisodeScenes]) -> tuple[Tensor, ...]:
-        parts = [(*padded_windows(model, e), anchors[e.index]) for e in episodes]
+        parts = [(*padded_windows(model, e), anchors[e.index], e.obs.float()) for e in episodes]
         ctx, act, target = (torch.cat([p[i] for p in parts]) for i in range(3))
         pos = torch.cat([p[3].expand(len(p[0]), -1, -1) for p in parts])
-        return ctx, act, target, pos
+        states = torch.cat([torch.stack([p[4][:-1], p[4][1:]], dim=1) for p in parts])  # [N, 2, 39]
+        return ctx, act, target, pos, states
+
+    def condition(states: Tensor, noise: float, generator: torch.Generator | None) -> dict[str, Tensor]:
+        if not with_states:
+            return {}
+        if noise:
+            states = states + noise * torch.randn(states.shape, generator=generator)
+        return {"states": model.dynamics_states(states[:, 0], states[:, 1])}
 
     with torch.no_grad():
         train_w, val_w = windows(split.train), windows(split.val)
         model.delta_normalizer.fit(train_w[2] - train_w[0][:, -1])
-        train_w = (*train_w[:2], model.diffusion_target(train_w[2], train_w[0][:, -1]), train_w[3])
+        train_w = (*train_w[:2], model.diffusion_target(train_w[2], train_w[0][:, -1]), *train_w[3:])
     positions = model.config.dit.positions == "xyz"
 
     def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
         pick = torch.randint(len(train_w[0]), (config.dynamics_stage.batch,), generator=generator)
-        ctx, act, target, pos = (w[pick] for w in train_w)
+        ctx, act, target, pos, states = (w[pick] for w in train_w)
         cond = {"positions": pos} if positions else {}
         loss = edm_loss(model.denoiser, target, generator, model.config.edm, context=model.dynamics_context(ctx),
-                        actions=act, **cond)
+                        actions=act, **cond, **condition(states, config.state_noise, generator))
         return loss, {"edm": loss.item()}
 
     @torch.no_grad()
     def validate() -> dict[str, float]:
-        ctx, act, target, pos = (w[::7][:256] for w in val_w)
-        pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0))
+        ctx, act, target, pos, states = (w[::7][:256] for w in val_w)
+        pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), **condition(states, 0.0, None))
         return {"val_mse": (pred - target).square().mean().item(),
                 "copy_last_mse": (ctx[:, -1] - target).square().mean().item()}
 
@@ -362,17 +416,74 @@ def _state_stage(model: GaussianWorldModel, split: Split, anchors: dict, config:
                checkpoint)
 
 
+def action_histories(episode: EpisodeScenes, action_history: int) -> Tensor:
+    """``[L - 1, A, D]``: the actions a_{t-A+1..t} each transition t of an episode is conditioned on, zero actions
+    before its start (the alignment of :func:`~gwm_gym.models.rollout.context_window`)."""
+    t = torch.arange(episode.action.shape[0])
+    _, past = context_window(episode.obs, episode.action, t, 1, action_history)
+    return torch.cat([past, episode.action[:, None]], dim=1)
+
+
+def _transition_stage(model: GaussianWorldModel, split: Split, config: TrainConfig, history: dict,
+                      checkpoint: Checkpoint) -> None:
+    """Train the state transition on real episodes through its own predictions over ``transition_horizon`` steps;
+    validated by the hand and object position errors (cm) of open-loop rollouts of held-out episodes from their
+    first frame, at 1, 10 and 25 steps, beside those of the start state held constant."""
+    transition = model.transition
+    if transition is None:  # transition_stage.steps == 0
+        return
+    A, K = model.config.dit.action_history, config.transition_horizon
+    data = {e.index: (e.obs.float(), action_histories(e, A)) for e in split.train + split.val}
+    transition.fit(torch.cat([data[e.index][0][:-1] for e in split.train]),
+                   torch.cat([data[e.index][0][1:] for e in split.train]))
+    windows = [(e.index, t) for e in split.train for t in range(max(1, e.action.shape[0] - K + 1))]
+
+    def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
+        pick = torch.randint(len(windows), (config.transition_stage.batch,), generator=generator).tolist()
+        obs, histories, targets = [], [], []
+        for i in pick:
+            index, t = windows[i]
+            o, h = data[index]
+            obs.append(o[t])
+            histories.append(h[t : t + K])
+            targets.append(o[t + 1 : t + K + 1])
+        loss = transition.rollout_loss(torch.stack(obs), torch.stack(histories), torch.stack(targets))
+        return loss, {"rollout_mse": loss.item()}
+
+    @torch.no_grad()
+    def validate() -> dict[str, float]:
+        horizon = min(e.action.shape[0] for e in split.val)
+        obs = torch.stack([data[e.index][0][0] for e in split.val])
+        predicted = transition.rollout(obs, torch.stack([data[e.index][1][:horizon] for e in split.val]))
+        real = torch.stack([data[e.index][0][1 : horizon + 1] for e in split.val])
+        hand, obj = position_errors(predicted, real)
+        const_hand, const_obj = position_errors(obs[:, None].expand_as(real), real)
+        out = {}
+        for h in (1, 10, 25):
+            if h <= horizon:
+                out.update({f"val_hand_cm_h{h}": hand[:, h - 1].mean().item(),
+                            f"const_hand_cm_h{h}": const_hand[:, h - 1].mean().item(),
+                            f"val_object_cm_h{h}": obj[:, h - 1].mean().item(),
+                            f"const_object_cm_h{h}": const_obj[:, h - 1].mean().item()})
+        return out
+
+    _run_stage("transition", model, list(transition.parameters()), config.transition_stage, config, history,
+               loss_fn, validate, checkpoint)
+
+
 def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
                   history: dict, checkpoint: Checkpoint) -> None:
     """Train the reward head on windows of real transitions; a head that takes the state observation gets it as
-    the dream gives it: the state head's predictions from the true latents and the episode's real goal."""
+    the dream gives it: with a state transition the real observations (which the transition predicts), without
+    one the state head's predictions from the true latents and the episode's real goal."""
     L = config.reward_window
     observed: dict[int, Tensor] = {}
     if model.config.reward.state_dim:
         with torch.no_grad():
             for e in split.train + split.val:
                 x = model.normalizer.normalize(e.latents)
-                observed[e.index] = model.observations(x[None], anchors[e.index][None], e.obs[:1, GOAL])[0]
+                observed[e.index] = e.obs.float() if model.transition is not None else model.observations(
+                    x[None], anchors[e.index][None], e.obs[:1, GOAL])[0]
 
     def sequence(episode: EpisodeScenes, start: int, length: int) -> tuple[Tensor, ...]:
         x = model.normalizer.normalize(episode.latents[start : start + length + 1])

@@ -33,6 +33,7 @@ from gwm_gym.agents.extractors import OPACITY, policy_for
 from gwm_gym.agents.train import AGENT_FILE, REPLAY_FILE, REPORT_FILE, RUN_FILE, VIDEO_FILE, run, train_in_dream
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.envs import DREAM_ID, REAL_ID
+from gwm_gym.envs.real import RealEnv
 from gwm_gym.splats import PACKED_DIM
 
 HORIZON = 8  # agent steps per episode of the tiny model's protocol (tests/conftest.py)
@@ -245,6 +246,7 @@ def test_splat_extractor_ignores_transparent_padding() -> None:
         (lambda: AgentConfig(gradient_steps=0), "gradient_steps"),
         (lambda: AgentConfig(gamma=1.5), "gamma"),
         (lambda: AgentConfig(checkpoint_every=0), "checkpoint_every"),
+        (lambda: AgentConfig(world="moon"), r"world must be one of \('dream', 'real'\), got 'moon'"),
     ],
 )
 def test_invalid_settings_are_named(make, message: str) -> None:
@@ -262,6 +264,8 @@ def test_cli_args_fill_the_config_and_its_default_out() -> None:
     assert args.config.obs_mode == ("rgb", "state") and args.config.start == "bank"
     assert args.config.run_dir == Path("runs/agents/reach-v3-sac-rgb+state")
     assert AgentConfig(out=Path("elsewhere")).run_dir == Path("elsewhere")
+    args = tyro.cli(AgentArgs, args=["--obs-mode", "state", "--world", "real"])
+    assert args.config.world == "real" and args.config.run_dir == Path("runs/agents/reach-v3-sac-state-real")
 
 
 def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Path, capsys) -> None:
@@ -274,7 +278,7 @@ def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Pat
     assert json.loads((tmp_path / REPORT_FILE).read_text()) == json.loads(json.dumps(report, default=str))
     train = report["train"]
     assert (train["timesteps"], train["resumed_from"]) == (128, 0)  # two rollouts of 16 steps x 4 envs
-    assert train["dream_episodes"] == 128 // HORIZON and np.isfinite(train["dream_mean_return"])
+    assert train["episodes"] == 128 // HORIZON and np.isfinite(train["mean_return"])
     assert report["eval_seeds"] == [3, 4] and report["config"] == asdict(config) and report["out"] == str(tmp_path)
     assert report["files"] == {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE}
     assert json.loads((tmp_path / RUN_FILE).read_text()) == json.loads(json.dumps(asdict(config), default=str))
@@ -363,3 +367,21 @@ def test_sac_learns_a_few_steps_on_dict_and_state_dreams(model_path: str, obs_mo
     actions, _ = agent.predict(obs, deterministic=True)
     assert actions.shape == (2, 4) and np.all(np.abs(actions) <= 1)
     venv.close()
+
+
+def test_agent_trains_in_the_real_twin_itself(model_path: str, tmp_path: Path) -> None:
+    """``world="real"`` trains on real twins (the bare simulator behind a state observation) instead of dreams:
+    the training envs are capture-free real envs, every real episode ends at the horizon, and the report says
+    "real"."""
+    config = AgentConfig(model=model_path, algo="ppo", obs_mode="state", world="real", num_envs=4,
+                         total_timesteps=256, n_steps=32, batch_size=64, eval_episodes=1, checkpoint_every=128,
+                         out=tmp_path, progress=False)
+    seen = Interrupt(after=10**9)  # never interrupts; keeps the vector env it trained on
+    report = train_in_dream(config, callback=seen)
+    envs = [env.unwrapped for env in seen.vector_env.envs]
+    assert len(envs) == 4 and all(isinstance(env, RealEnv) and not env.capture for env in envs)
+    assert seen.vector_env.closed
+    assert report["world"] == "real" and json.loads((tmp_path / REPORT_FILE).read_text())["world"] == "real"
+    assert report["train"]["timesteps"] == 256 and report["train"]["episodes"] == 256 // HORIZON
+    assert np.isfinite(report["train"]["mean_return"]) and len(report["agent"]["returns"]) == 1
+    assert PPO.load(tmp_path / AGENT_FILE, device="cpu").num_timesteps == 256

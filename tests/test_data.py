@@ -444,3 +444,128 @@ def test_collect_gives_up_on_stalled_workers(tmp_path: Path) -> None:
     assert not mp.active_children()
     with pytest.raises(ValueError, match="stall_timeout_s must be > 0"):
         collect(tmp_path, config, progress=False, stall_timeout_s=0)
+
+
+# ---------------------------------------------------------------- Ornstein-Uhlenbeck random actions
+
+OU_SEGMENTS = dict(random_episode_share=0.0, segment_share=0.6, segment_steps=5, segment_random_share=0.5)
+
+
+def random_runs(behaviour: np.ndarray) -> list[tuple[int, int]]:
+    """``(start, stop)`` of every maximal run of consecutive random steps."""
+    padded = np.concatenate([[False], behaviour == Behaviour.RANDOM, [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(padded))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+
+
+@pytest.mark.parametrize("settings", [dict(random_episode_share=1.0), OU_SEGMENTS])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ou_plan_follows_the_recursion_from_zero_in_every_random_run(settings: dict, seed: int) -> None:
+    """An ``"ou"`` plan draws the same behaviour and perturbed offsets as a ``"uniform"`` plan of the same seed,
+    then fills each run of random steps with ``x <- x - OU_THETA x + OU_SIGMA z`` from x = 0, z drawn in order."""
+    from gwm_gym.data.exploration import OU_SIGMA, OU_THETA
+
+    steps, A = 60, 4
+    uniform = plan_behaviour(ExplorationConfig(**settings), 0, steps, A, np.random.default_rng(seed))
+    ou = plan_behaviour(ExplorationConfig(**settings, random_process="ou"), 0, steps, A, np.random.default_rng(seed))
+    np.testing.assert_array_equal(ou.behaviour, uniform.behaviour)
+    random = ou.behaviour == Behaviour.RANDOM
+    np.testing.assert_array_equal(ou.offset[~random], uniform.offset[~random])
+    assert (uniform.offset[random] == 0).all()
+
+    rng = np.random.default_rng(seed)  # replay the uniform plan's draws, then the path's
+    plan_behaviour(ExplorationConfig(**settings), 0, steps, A, rng)
+    runs = random_runs(ou.behaviour)
+    assert runs and (len(runs) >= 2 or settings["random_episode_share"] == 1.0)
+    for start, stop in runs:
+        x = np.zeros(A)
+        for t in range(start, stop):
+            x = x - OU_THETA * x + OU_SIGMA * rng.normal(size=A)
+            np.testing.assert_allclose(ou.offset[t], x, rtol=0, atol=1e-12, err_msg=f"step {t}")
+    assert np.count_nonzero(ou.offset[random]) == random.sum() * A
+
+
+def test_ou_first_steps_of_random_runs_start_from_zero() -> None:
+    """The first step of every random run has the spread of one noise step (OU_SIGMA), not of the stationary
+    path (about 0.57): the path restarts at 0 at each random segment instead of carrying on."""
+    from gwm_gym.data.exploration import OU_SIGMA
+
+    config = ExplorationConfig(**OU_SEGMENTS, random_process="ou")
+    rng = np.random.default_rng(3)
+    first, later = [], []
+    for index in range(300):
+        plan = plan_behaviour(config, index, 60, 4, rng)
+        for start, stop in random_runs(plan.behaviour):
+            first.append(plan.offset[start])
+            later.append(plan.offset[stop - 1])
+    first_std, later_std = np.std(first), np.std(later)
+    assert len(first) > 500
+    assert abs(first_std - OU_SIGMA) < 0.03 and later_std > first_std + 0.1
+
+
+def lag1_autocorrelation(actions: np.ndarray) -> float:
+    """Mean over action dims of the correlation of ``actions[t]`` with ``actions[t + 1]``."""
+    return float(np.mean([np.corrcoef(a[:-1], a[1:])[0, 1] for a in actions.T]))
+
+
+def test_choose_action_plays_the_ou_path_clipped_and_keeps_expert_and_perturbed_actions() -> None:
+    """``choose_action`` returns the clipped OU path on random steps (long random episodes are strongly
+    autocorrelated where uniform ones are not); expert and perturbed steps act as with ``"uniform"`` given the
+    same plan and generator; every action is float32 in [-1, 1]."""
+    from gwm_gym.data.exploration import choose_action
+
+    steps, A = 2000, 4
+    expert = np.array([0.9, -0.4, 0.0, 0.95])
+    actions = {}
+    for process in ("uniform", "ou"):
+        config = ExplorationConfig(random_episode_share=1.0, random_process=process)
+        plan = plan_behaviour(config, 0, steps, A, np.random.default_rng(5))
+        rng = np.random.default_rng(6)
+        actions[process] = np.stack([choose_action(plan, t, expert, config, rng) for t in range(steps)])
+        assert actions[process].dtype == np.float32 and np.abs(actions[process]).max() <= 1.0
+    assert (np.abs(plan.offset) > 1).any(), "the OU path should leave [-1, 1] somewhere, so clipping is exercised"
+    np.testing.assert_array_equal(actions["ou"], np.clip(plan.offset, -1, 1).astype(np.float32))
+    assert lag1_autocorrelation(actions["ou"]) > 0.7
+    assert abs(lag1_autocorrelation(actions["uniform"])) < 0.2
+
+    plans, mixed = {}, {}
+    for process in ("uniform", "ou"):
+        config = ExplorationConfig(**OU_SEGMENTS, expert_noise_std=0.3, perturb_std=1.0, random_process=process)
+        plans[process] = plan = plan_behaviour(config, 0, 200, A, np.random.default_rng(7))
+        rng = np.random.default_rng(8)
+        mixed[process] = np.stack([choose_action(plan, t, expert, config, rng) for t in range(200)])
+        assert mixed[process].dtype == np.float32 and np.abs(mixed[process]).max() <= 1.0
+    behaviour = plans["ou"].behaviour
+    assert {int(b) for b in behaviour} == {Behaviour.EXPERT, Behaviour.PERTURBED, Behaviour.RANDOM}
+    random = behaviour == Behaviour.RANDOM
+    np.testing.assert_array_equal(mixed["ou"][~random], mixed["uniform"][~random])
+    np.testing.assert_array_equal(mixed["ou"][random], np.clip(plans["ou"].offset[random], -1, 1).astype(np.float32))
+    assert not np.array_equal(mixed["ou"][random], mixed["uniform"][random])
+
+
+def test_unknown_random_process_is_refused() -> None:
+    """A random process other than "uniform" and "ou" raises ValueError naming the setting and the choices."""
+    with pytest.raises(ValueError, match=r"random_process must be one of \('uniform', 'ou'\), got 'brownian'"):
+        ExplorationConfig(random_process="brownian")  # type: ignore[arg-type]
+
+
+def test_dataset_without_random_process_extends_as_uniform_only(tmp_path: Path) -> None:
+    """A dataset recorded before ``random_process`` existed (its manifest's exploration lacks the key) is
+    extended by a default collection, keeping its episode; extending it with ``"ou"`` is refused by name."""
+    protocol = ProtocolConfig(max_episode_steps=1)
+    collect(tmp_path, CollectConfig(tasks=("reach-v3",), episodes=1, capture=protocol), progress=False)
+    path = tmp_path / MANIFEST_NAME
+    stored = json.loads(path.read_text())
+    assert stored["exploration"].pop("random_process") == "uniform"
+    path.write_text(json.dumps(stored))
+    digests = file_digests(tmp_path)
+
+    extended = collect(tmp_path, CollectConfig(tasks=("reach-v3",), episodes=2, capture=protocol), progress=False)
+    assert [r.index for r in extended.episodes] == [0, 1]
+    assert {k: v for k, v in file_digests(tmp_path).items() if k in digests} == digests
+
+    ou = CollectConfig(tasks=("reach-v3",), episodes=3, capture=protocol,
+                       exploration=ExplorationConfig(random_process="ou"))
+    with pytest.raises(ValueError, match="exploration differs.*random_process: 'uniform' vs 'ou'"):
+        collect(tmp_path, ou, progress=False)
+    assert [r.index for r in open_dataset(tmp_path).records] == [0, 1]

@@ -309,3 +309,61 @@ def test_tiny_dit_learns_toy_latent_dynamics(stacked: bool) -> None:
     # get a looser bound; a model that ignored the actions or the context would not beat copying at all.
     assert rollout_mse[0] < 0.25 * copy_rollout_mse[0]
     assert (rollout_mse < 0.6 * copy_rollout_mse).all()
+
+
+S = 14  # robot-state conditioning dims of the tests below
+
+
+def state_inputs(cfg: DiTConfig, B: int = 3, seed: int = 0) -> dict[str, Tensor]:
+    """:func:`dit_inputs` plus a random ``states [B, S]``."""
+    states = torch.randn(B, cfg.state_dim, generator=torch.Generator().manual_seed(seed + 1))
+    return {**dit_inputs(cfg, B, seed), "states": states}
+
+
+def test_state_conditioned_dit_requires_states_of_its_size() -> None:
+    """With ``state_dim`` the states are required and must be ``[B, S]``; the errors name them."""
+    cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, width=24, heads=2, state_dim=S)
+    net = DiT(cfg)
+    with pytest.raises(ValueError, match=rf"states \[B, {S}\] are required when config.state_dim is {S}"):
+        net(**dit_inputs(cfg))
+    inputs = state_inputs(cfg)
+    with pytest.raises(ValueError, match=rf"states must be \[3, {S}\] .*got \[3, {S - 1}\]"):
+        net(**dict(inputs, states=inputs["states"][:, 1:]))
+    with pytest.raises(ValueError, match=rf"states must be \[3, {S}\] .*got \[2, {S}\]"):
+        net(**dict(inputs, states=inputs["states"][:2]))
+    out = net(**inputs)
+    assert out.shape == (3, M, C) and (out == 0).all()  # adaLN-Zero still makes F exactly 0 at init
+
+
+def test_dit_without_state_conditioning_refuses_states() -> None:
+    """A DiT with ``state_dim`` 0 refuses states instead of ignoring them."""
+    cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, width=24, heads=2)
+    with pytest.raises(ValueError, match="states must be None when config.state_dim is 0"):
+        DiT(cfg)(**dit_inputs(cfg), states=torch.zeros(3, S))
+
+
+def test_config_rejects_a_negative_state_dim() -> None:
+    """A negative state size is refused."""
+    with pytest.raises(ValueError, match="state_dim must be >= 0"):
+        DiTConfig(token_dim=C, num_tokens=M, state_dim=-1)
+
+
+@pytest.mark.parametrize("stack_actions", [True, False])
+def test_states_reach_the_tokens_stacked_and_through_the_action_attention(stack_actions: bool) -> None:
+    """The output depends on the states through the action cross-attention (the state token) and, when stacked,
+    directly on the tokens: with that attention cut it depends on them exactly when they are stacked."""
+    cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, width=24, depth=2, heads=2, stack_actions=stack_actions,
+                    state_dim=S)
+    net = randomized(DiT(cfg))
+    inputs = state_inputs(cfg)
+    moved = dict(inputs, states=inputs["states"] + 1)
+    assert (net(**moved) - net(**inputs)).abs().max().item() > 1e-3
+    # each sample is conditioned on its own states: moving the others' leaves the first sample's output
+    per_sample = (net(**dict(inputs, states=torch.cat([inputs["states"][:1], moved["states"][1:]]))) - net(**inputs))
+    assert per_sample[0].abs().max().item() < 1e-6 and per_sample[1:].abs().max().item() > 1e-3
+    with torch.no_grad():
+        for block in net.blocks:
+            block.action_attn.proj.weight.zero_()
+            block.action_attn.proj.bias.zero_()
+    change = (net(**moved) - net(**inputs)).abs().max().item()
+    assert (change > 1e-3) if stack_actions else (change == 0)

@@ -20,8 +20,9 @@ import gwm_gym
 from gwm_gym.capture import CaptureConfig, MetaWorldTask
 from gwm_gym.envs.dream import STARTS, DreamVectorEnv, side_by_side
 from gwm_gym.envs.dream_batch import DreamBatch
+from gwm_gym.envs.real import RealEnv
 from gwm_gym.models.rollout import context_window
-from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS
+from gwm_gym.models.state import GOAL, HAND, OBS_DIM
 
 MODES = ["rgb", "splat", "latent"]
 DREAM, REAL = "GWMDream-MetaWorld-v0", "GWMReal-MetaWorld-v0"
@@ -360,8 +361,8 @@ def test_vector_env_branches_from_one_real_twin_or_one_per_env(tiny_model_path: 
 def test_dream_steps_are_the_models_rollout_and_reward(tiny_model_path: Path) -> None:
     """A dream branched from the real twin predicts what model.rollout and model.reward give by hand for the
     real episode's context window (context_window at its last frame) under the same generator state; its state
-    observation starts at the twin's real one and follows the state head (goal carried), and the reward head
-    sees it."""
+    observation starts at the twin's real one and follows the state transition under the action history (real
+    actions before the branch, goal carried), and the reward head sees it."""
     real = gym.make(REAL, obs_mode="latent", model=str(tiny_model_path))
     dream = gym.make(DREAM, obs_mode="latent", model=str(tiny_model_path))
     rng = np.random.default_rng(1)
@@ -382,12 +383,15 @@ def test_dream_steps_are_the_models_rollout_and_reward(tiny_model_path: Path) ->
         torch.from_numpy(np.stack(latents)), torch.from_numpy(past_actions), 3, cfg.context_frames, cfg.action_history
     )
     anchors, future = real.unwrapped.anchors, torch.from_numpy(actions)[None]
+    A = cfg.action_history
+    taken = torch.from_numpy(np.concatenate([past_actions, actions]))  # a_0 .. a_6; the dream starts at frame 3
+    histories = torch.stack([taken[3 + k - A + 1 : 3 + k + 1] for k in range(len(actions))])[None]  # [1, 4, A, D]
     with torch.no_grad():
-        predicted = model.rollout(context[None], future, past[None], anchors, generator)
+        start = torch.from_numpy(real.unwrapped.last_state).float()[None]  # [1, 39]
+        predicted, states = model.rollout(context[None], future, past[None], anchors, generator, obs=start)
+        np.testing.assert_allclose(states.numpy(), model.transition.rollout(start, histories).numpy(), atol=1e-6)
         dream_rewards = torch.tensor([s[1] for s in steps], dtype=torch.float32)
         previous = torch.cat([torch.tensor([real_reward], dtype=torch.float32), dream_rewards[:-1]])[None]
-        start = torch.from_numpy(real.unwrapped.last_state).float()[None]  # [1, 39]
-        states = model.observations(predicted, anchors, start[:, GOAL], start[:, CURRENT])  # [1, 4, 39]
         out = model.reward(torch.cat([context[None, -1:], predicted], dim=1), future, previous, anchors,
                            observation=torch.cat([start[:, None], states], dim=1))
     np.testing.assert_allclose(np.stack([s[4]["state"] for s in steps]), states[0].numpy(), atol=1e-5)
@@ -432,27 +436,42 @@ def test_vector_dict_observations_batch_and_final_obs_holds_dicts(tiny_model_pat
     obs, info = envs.reset(seed=0)
     assert obs in envs.observation_space and obs["state"].shape == (2, OBS_DIM)
     np.testing.assert_array_equal(info["state"], obs["state"])
+    goal = obs["state"][:, GOAL].copy()
     for _ in range(envs._batch.horizon):
-        last = {k: v.copy() for k, v in obs.items()}
         obs, _, _, truncated, info = envs.step(np.zeros((2, 4), np.float32))
-        np.testing.assert_array_equal(info["state"][:, PREVIOUS], last["state"][:, CURRENT])
+        np.testing.assert_array_equal(info["state"][:, GOAL], goal)  # the last step's state at the autoreset too
+        if not truncated.any():
+            np.testing.assert_array_equal(info["state"], obs["state"])
     assert truncated.all() and isinstance(info["final_obs"][0], dict)
     assert info["final_obs"][1] in envs.single_observation_space
     np.testing.assert_array_equal(info["final_obs"][1]["state"], info["state"][1])  # the last step's state
     assert obs in envs.observation_space
 
 
-def test_dream_state_carries_the_goal_and_shifts_the_previous_half(tiny_model_path: Path) -> None:
-    """Each dream step's state: previous half = the last step's current half, goal unchanged from the start."""
-    env = gym.make(DREAM, obs_mode="state", model=str(tiny_model_path), start="bank")
-    obs, _ = env.reset(seed=1)
-    start = obs.copy()
-    for _ in range(3):
-        nxt, *_ = env.step(np.full(4, 0.5, np.float32))
-        np.testing.assert_array_equal(nxt[PREVIOUS], obs[CURRENT])
-        np.testing.assert_array_equal(nxt[GOAL], start[GOAL])
+def test_dream_state_follows_the_transition_and_keeps_the_real_goal(tiny_model_path: Path) -> None:
+    """In a state dream of a model with a state transition, each step's state (observation and ``info["state"]``)
+    is the transition of the last one under the action history (zero actions before the start); the goal stays
+    exactly the real layout's, and the hand moves."""
+    env = gym.make(DREAM, obs_mode="state", model=str(tiny_model_path))
+    obs, info = env.reset(seed=1)
+    real_goal = env.unwrapped._starts.env.last_state[GOAL].copy()
+    np.testing.assert_array_equal(obs[GOAL], real_goal)
+    model, cfg = env.unwrapped.model, env.unwrapped.model.config.dit
+    assert model.transition is not None
+    taken = [np.zeros(cfg.action_dim, np.float32)] * (cfg.action_history - 1)
+    start, rng = obs.copy(), np.random.default_rng(0)
+    for _ in range(4):
+        taken.append(rng.uniform(-1, 1, cfg.action_dim).astype(np.float32))
+        nxt, _, _, _, info = env.step(taken[-1])
+        history = torch.from_numpy(np.stack(taken[-cfg.action_history :]))[None]
+        with torch.no_grad():
+            expected = model.transition(torch.from_numpy(obs)[None], history)[0].numpy()
+        np.testing.assert_allclose(nxt, expected, atol=1e-6)
+        np.testing.assert_array_equal(info["state"], nxt)
+        np.testing.assert_array_equal(nxt[GOAL], real_goal)
         obs = nxt
-    assert not np.array_equal(obs[CURRENT], start[CURRENT])
+    assert np.linalg.norm(obs[HAND] - start[HAND]) > 1e-3  # metres
+    env.close()
 
 
 def test_start_real_draws_layouts_from_the_seed(tiny_model_path: Path) -> None:
@@ -533,3 +552,60 @@ def test_state_is_refused_for_a_model_without_state_head() -> None:
     real = gym.make(REAL, task="reach-v3", obs_mode="state")
     assert real.reset(seed=0)[0].shape == (OBS_DIM,)
     real.close()
+
+
+def test_real_env_without_capture_steps_exactly_as_a_capturing_one(tiny_model_path: Path) -> None:
+    """``capture=False`` gives the very observations, rewards, flags and infos of a capturing real twin for the same
+    seeds and actions, through the end of an episode and the next reset, without rendering a frame."""
+    bare = gym.make(REAL, obs_mode="state", capture=False, model=str(tiny_model_path))
+    full = gym.make(REAL, obs_mode="state", model=str(tiny_model_path))
+    horizon = full.unwrapped.model.config.protocol["max_episode_steps"]
+    actions = np.random.default_rng(3).uniform(-1, 1, (horizon + 3, 4)).astype(np.float32)
+    results = []
+    for env in (bare, full):
+        rollout = [env.reset(seed=5)]
+        for t, action in enumerate(actions):
+            if t == horizon:  # the episode has ended
+                rollout.append(env.reset(seed=6))
+            rollout.append(env.step(action))
+        results.append(rollout)
+    assert results[0][horizon][3] and not results[0][horizon - 1][3]  # truncated at the horizon
+    for got, want in zip(*results):
+        assert len(got) == len(want)
+        for a, b in zip(got, want):
+            if isinstance(b, dict):
+                assert a.keys() == b.keys()
+                for key in b:
+                    np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+            else:
+                np.testing.assert_array_equal(a, b)
+    assert bare.unwrapped.last_frame is None and bare.unwrapped.anchors is None
+    assert full.unwrapped.last_frame is not None
+    bare.close()
+    full.close()
+
+
+@pytest.mark.parametrize(
+    "kw", [{"obs_mode": "rgb"}, {"obs_mode": ("latent", "state")}, {"obs_mode": "state", "render_mode": "rgb_array"}]
+)
+def test_real_env_without_capture_refuses_frame_observations_and_rendering(tiny_model_path: Path, kw: dict) -> None:
+    """``capture=False`` with an observation or render mode that needs the frames raises a ValueError."""
+    with pytest.raises(ValueError, match="capture=False needs obs_mode 'state' and no render_mode"):
+        RealEnv(model=str(tiny_model_path), capture=False, **kw)
+
+
+def test_real_env_without_capture_cannot_be_branched_from(tiny_model_path: Path) -> None:
+    """A real twin without capture holds no frames: its context raises a RuntimeError and a dream (single or
+    vector) refuses it as ``from_real`` with a ValueError."""
+    bare = gym.make(REAL, obs_mode="state", capture=False, model=str(tiny_model_path))
+    bare.reset(seed=0)
+    bare.step(np.full(4, 0.5, np.float32))
+    for method in (bare.unwrapped.context_latents, bare.unwrapped.past_actions):
+        with pytest.raises(RuntimeError, match="capture=False: it holds no frames to branch from"):
+            method()
+    dream = gym.make(DREAM, obs_mode="state", model=str(tiny_model_path))
+    envs = DreamVectorEnv(2, obs_mode="state", model=str(tiny_model_path))
+    for env in (dream, envs):
+        with pytest.raises(ValueError, match="from_real was made with capture=False"):
+            env.reset(seed=0, options={"from_real": bare})
+    bare.close()

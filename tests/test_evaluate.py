@@ -9,13 +9,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from conftest import tiny_config
 
 import gwm_gym
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.cli import main
 from gwm_gym.data import open_dataset
-from gwm_gym.evaluate import EvaluateConfig, evaluate, format_table, model_card
+from gwm_gym.evaluate import STATE_ROWS, EvaluateConfig, evaluate, format_table, model_card
+from gwm_gym.models.state import HAND, OBJECT1_POS
 from gwm_gym.train import StageConfig, train
 
 
@@ -108,7 +110,7 @@ def test_evaluate_reports_moved_region_psnr_and_state_errors(tmp_path: Path, tin
     errors = result["state_errors"]
     n = len(episodes) * len(starts)
     assert errors["constant"]["hand_cm"] == pytest.approx([constant_hand[h - 1] / n for h in (1, 2, 4)], rel=1e-4)
-    for who in ("gwm", "constant"):
+    for who in STATE_ROWS:
         for key in ("hand_cm", "object_cm"):
             assert len(errors[who][key]) == 3 and all(0 <= v < 100 and math.isfinite(v) for v in errors[who][key])
     assert result["by_kind"]["expert"]["state_errors"] == errors and result["by_kind"]["random"] is None
@@ -118,10 +120,51 @@ def test_evaluate_reports_moved_region_psnr_and_state_errors(tmp_path: Path, tin
 
 def test_evaluate_of_a_model_without_state_head_reports_no_state_errors(tmp_path: Path, tiny_model_path: Path) -> None:
     """A model without a state head reports no state errors, and its card says why; the image metrics remain."""
-    config = replace(tiny_config(tiny_model_path.parent), out=tmp_path / "model", state_stage=StageConfig(0, 4, 1e-3))
+    config = replace(tiny_config(tiny_model_path.parent), out=tmp_path / "model", state_stage=StageConfig(0, 4, 1e-3),
+                     transition_stage=StageConfig(0, 4, 1e-3))
     train(config)
     result = evaluate(EvaluateConfig(model=tmp_path / "model", data=config.data, out=tmp_path / "eval", horizon=2,
                                      starts=(0,), report_horizons=(1, 2), progress=False, threads=1))
     assert result["state_errors"] is None and result["by_kind"]["expert"]["state_errors"] is None
     assert len(result["moved_psnr"]["copy_last"]) == 2
     assert "No state errors: the model has no state head." in (tmp_path / "eval" / "MODEL_CARD.md").read_text()
+
+
+def test_evaluate_of_a_transition_model_reports_the_dreams_own_and_the_shown_state(
+    tmp_path: Path, tiny_model_path: Path
+) -> None:
+    """For a model with a state transition the "gwm" state row is the state the dream carries, the transition's
+    open loop from the real start under the episode's actions (recomputed here), beside the state head's reading of
+    the dream's frames ("shown") and the start held constant; the card has each row and lists every stage's steps."""
+    H, starts = 3, (0, 4)
+    result = evaluate(EvaluateConfig(model=tiny_model_path, data=tiny_model_path.parent / "data", out=tmp_path / "eval",
+                                     horizon=H, starts=starts, report_horizons=(1, H), state_horizons=(1, H),
+                                     progress=False, threads=1))
+    errors = result["state_errors"]
+    assert set(errors) == set(STATE_ROWS) == {"gwm", "shown", "constant"}
+
+    model = gwm_gym.load(tiny_model_path)
+    A, D = model.config.dit.action_history, model.config.dit.action_dim
+    val = model.meta["training"]["val_episodes"]
+    dataset = open_dataset(tiny_model_path.parent / "data")
+    episodes = [dataset[i] for i, r in enumerate(dataset.records) if r.task == "reach-v3" and r.index in val]
+    hand, obj = np.zeros(H), np.zeros(H)
+    for episode in episodes:
+        obs = torch.from_numpy(episode.obs).float()
+        taken = torch.cat([torch.zeros(A - 1, D), torch.from_numpy(episode.action).float()])  # zeros before a_0
+        for t0 in starts:
+            histories = torch.stack([taken[t0 + k : t0 + k + A] for k in range(H)])[None]  # a_{t-A+1..t}, t = t0 + k
+            with torch.no_grad():
+                predicted = model.transition.rollout(obs[t0 : t0 + 1], histories)[0]
+            real = obs[t0 + 1 : t0 + H + 1]
+            hand += ((predicted[:, HAND] - real[:, HAND]).norm(dim=-1) * 100).numpy()
+            obj += ((predicted[:, OBJECT1_POS] - real[:, OBJECT1_POS]).norm(dim=-1) * 100).numpy()
+    n = len(episodes) * len(starts)
+    assert errors["gwm"]["hand_cm"] == pytest.approx([hand[0] / n, hand[H - 1] / n], rel=1e-4)
+    assert errors["gwm"]["object_cm"] == pytest.approx([obj[0] / n, obj[H - 1] / n], rel=1e-4, abs=1e-6)
+    assert errors["shown"]["hand_cm"] != pytest.approx(errors["gwm"]["hand_cm"])  # read off the frames instead
+
+    card = (tmp_path / "eval" / "MODEL_CARD.md").read_text()
+    for label in STATE_ROWS.values():
+        assert f"| {label} | hand |" in card and f"| {label} | object |" in card
+    assert "- Steps: vae 4, state 4, transition 4, dynamics 6, reward 4; " in card

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 import shutil
 from dataclasses import replace
@@ -10,12 +11,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import tiny_config
+from conftest import TINY_VAE, tiny_config
 
 import gwm_gym
 import gwm_gym.train as train_module
 from gwm_gym.data import open_dataset
-from gwm_gym.models.state import OBS_DIM
+from gwm_gym.models.state import HAND, OBS_DIM
+from gwm_gym.models.world_model import CONDITION_DIM
 from gwm_gym.train import STAGES, STATE_FILE, StageConfig, TrainConfig, train
 
 SCHEDULE = train_module._schedule
@@ -52,11 +54,11 @@ def test_train_writes_checkpoint_with_history(tiny_model_path: Path) -> None:
     """Training writes a loadable checkpoint with its history and split; it keeps the run's diffusion settings."""
     meta = json.loads((tiny_model_path / "config.json").read_text())
     history = meta["training"]["history"]
-    assert history["done"] == ["vae", "state", "dynamics", "reward"]
+    assert history["done"] == ["vae", "state", "transition", "dynamics", "reward"]
     assert [h["step"] for h in history["vae"]] == [2, 4] and "val_psnr" in history["vae"][-1]
     assert [h["step"] for h in history["state"]] == [2, 4]
     assert {"val_hand_cm", "val_object_cm", "const_hand_cm", "const_object_cm"} <= history["state"][-1].keys()
-    assert meta["heads"] == ["dynamics", "reward", "state"]
+    assert meta["heads"] == ["dynamics", "reward", "state", "transition"]
     assert [h["step"] for h in history["dynamics"]] == [2, 4, 6]
     assert meta["training"]["val_episodes"] and meta["training"]["train_episodes"]
     loaded = gwm_gym.load(tiny_model_path)
@@ -84,7 +86,7 @@ def test_resume_mid_stage_continues_at_saved_step_and_matches_uninterrupted(
     steps = spy_steps(monkeypatch, config, stop=("dynamics", 3))
     with pytest.raises(KeyboardInterrupt):
         train(config)
-    assert steps == [(stage, s) for stage in ("vae", "state", "dynamics") for s in range(4)]
+    assert steps == [(stage, s) for stage in ("vae", "state", "transition", "dynamics") for s in range(4)]
     state = torch.load(tmp_path / "model" / STATE_FILE, weights_only=True)
     assert (state["stage"], state["step"]) == ("dynamics", 2)  # saved every 2 steps: step 3 is lost
 
@@ -150,9 +152,87 @@ def test_bank_holds_the_real_start_observations(tiny_model_path: Path) -> None:
 
 
 def test_zero_state_steps_train_a_model_without_a_state_head(tmp_path: Path, tiny_model_path: Path) -> None:
-    """A run with ``state_stage.steps`` 0 trains no state head, and its reward head takes no observation."""
-    model = train(fixture_config(tiny_model_path, tmp_path / "model", state_stage=StageConfig(0, 4, 1e-3)))
+    """A run with ``state_stage.steps`` 0 (and so no transition steps) trains no state head and no state
+    transition; its reward head takes no observation and its DiT no robot state."""
+    model = train(fixture_config(tiny_model_path, tmp_path / "model", state_stage=StageConfig(0, 4, 1e-3),
+                                 transition_stage=StageConfig(0, 4, 1e-3)))
     assert model.state_head is None and model.config.reward.state_dim == 0
+    assert model.transition is None and model.config.transition is None and model.config.dit.state_dim == 0
     loaded = gwm_gym.load(tmp_path / "model")
     assert loaded.heads == ["dynamics", "reward"] and "bank_obs" not in loaded.state_dict()
     assert loaded.meta["training"]["history"]["done"] == list(STAGES)
+
+
+def test_transition_stage_records_its_validation_and_conditions_the_dit(tiny_model_path: Path) -> None:
+    """The transition stage logs its rollout loss and the 1-step hand and object errors of held-out episodes beside
+    the constant-state baseline (no 10-step error in episodes of 8 steps); its last validation is the saved
+    transition's own error from each held-out first frame; the model lists the head and its DiT takes the state."""
+    meta = json.loads((tiny_model_path / "config.json").read_text())
+    log = meta["training"]["history"]["transition"]
+    assert [h["step"] for h in log] == [2, 4]
+    keys = {"step", "rollout_mse", "val_hand_cm_h1", "const_hand_cm_h1", "val_object_cm_h1", "const_object_cm_h1"}
+    assert log[-1].keys() == keys and all(math.isfinite(v) and v >= 0 for v in log[-1].values())
+    assert "transition" in meta["heads"]
+
+    model = gwm_gym.load(tiny_model_path)
+    assert model.transition is not None and model.config.dit.state_dim == CONDITION_DIM > 0
+    A, D = model.config.dit.action_history, model.config.dit.action_dim
+    dataset = open_dataset(tiny_model_path.parent / "data")
+    val = set(meta["training"]["val_episodes"])
+    hand, const = [], []
+    for episode in (dataset[i] for i, r in enumerate(dataset.records) if r.task == "reach-v3" and r.index in val):
+        obs = torch.from_numpy(episode.obs).float()
+        history = torch.cat([torch.zeros(A - 1, D), torch.from_numpy(episode.action[:1]).float()])[None]
+        with torch.no_grad():
+            predicted = model.transition(obs[:1], history)[0]
+        hand.append((predicted[HAND] - obs[1, HAND]).norm().item() * 100)
+        const.append((obs[0, HAND] - obs[1, HAND]).norm().item() * 100)
+    assert log[-1]["val_hand_cm_h1"] == pytest.approx(sum(hand) / len(hand), rel=1e-4)
+    assert log[-1]["const_hand_cm_h1"] == pytest.approx(sum(const) / len(const), rel=1e-4)
+    assert model.transition.net[-1].weight.abs().sum() > 0  # trained off its zero initialisation
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"state_stage": StageConfig(0, 4, 1e-3)}, "the state transition needs the state head"),
+        ({"transition_horizon": 0}, "transition_horizon must be >= 1"),
+        ({"state_noise": -0.1}, "state_noise >= 0"),
+    ],
+    ids=["without state head", "horizon 0", "negative noise"],
+)
+def test_transition_settings_are_checked(tmp_path: Path, changes: dict, message: str) -> None:
+    """Transition steps without state-head steps, a horizon below 1 and negative state noise are refused."""
+    config = tiny_config(tmp_path)
+    with pytest.raises(ValueError, match=message):
+        replace(config, **changes)
+
+
+def test_init_takes_the_vae_of_a_checkpoint_and_skips_its_stage(
+    tmp_path: Path, tiny_model_path: Path, monkeypatch
+) -> None:
+    """``init`` copies the checkpoint's VAE exactly (and so its latent normaliser), takes no VAE step, trains every
+    other stage in full and records the checkpoint's path and weights hash."""
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path)
+    steps = spy_steps(monkeypatch, config)
+    model = train(config)
+    counts = {"state": 4, "transition": 4, "dynamics": 6, "reward": 4}
+    assert steps == [(stage, s) for stage, n in counts.items() for s in range(n)]
+    init = gwm_gym.load(tiny_model_path)
+    loaded = gwm_gym.load(tmp_path / "model")
+    for trained in (model, loaded):
+        assert_same_weights(trained.vae, init.vae)
+        assert torch.equal(trained.normalizer.mean, init.normalizer.mean)
+        assert torch.equal(trained.normalizer.std, init.normalizer.std)
+    history = loaded.meta["training"]["history"]
+    assert history["init"] == {"path": str(tiny_model_path), "weights_sha256": init.weights_sha256}
+    assert history["done"] == list(STAGES) and "vae" not in history
+
+
+def test_init_of_another_vae_is_refused(tmp_path: Path, tiny_model_path: Path) -> None:
+    """A checkpoint whose VAE differs from the run's is refused naming the vae, before anything is trained."""
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path,
+                            vae=replace(TINY_VAE, width=48))
+    with pytest.raises(ValueError, match=rf"--init {re.escape(str(tiny_model_path))} has another vae than this run"):
+        train(config)
+    assert not (tmp_path / "model" / STATE_FILE).exists()

@@ -20,9 +20,11 @@ from gwm_gym.data.collection import ProtocolConfig
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser
 from gwm_gym.models.reward import RewardHeadConfig
-from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS, StateHeadConfig
+from gwm_gym.models.state import CONDITION, CURRENT, GOAL, OBS_DIM, PREVIOUS, StateHeadConfig
+from gwm_gym.models.transition import TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig
 from gwm_gym.models.world_model import (
+    CONDITION_DIM,
     CONFIG_FILE,
     WEIGHTS_FILE,
     GaussianWorldModel,
@@ -34,16 +36,19 @@ from gwm_gym.splats import Gaussians
 M, C, N = 8, 4, 64
 
 
-def tiny_model(bank: int = 3, state: bool = True) -> GaussianWorldModel:
-    """A random tiny model; ``state=False`` builds one as trained before state heads existed."""
+def tiny_model(bank: int = 3, state: bool = True, transition: bool = False) -> GaussianWorldModel:
+    """A random tiny model; ``state=False`` builds one as trained before state heads existed, ``transition=True``
+    one with a (small, untrained) state transition and a state-conditioned DiT (see :func:`tiny_transition_model`)."""
     torch.manual_seed(0)
     config = WorldModelConfig(
         task="reach-v3",
         protocol=asdict(ProtocolConfig(width=16, height=12)),
         vae=GaussianVAEConfig(num_tokens=M, gaussians_per_token=4, latent_dim=C, width=32, heads=2,
                               encoder_layers=1, decoder_layers=1),
-        dit=DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz"),
+        dit=DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz",
+                      state_dim=CONDITION_DIM if transition else 0),
         **({} if state else {"state": None}),
+        **({"transition": TransitionConfig(width=16, depth=1)} if transition else {}),
     )
     camera = Camera.cat([Camera.look_at([1.0, -1.0, 1.0], [0.0, 0.0, 0.0], 45.0, 16, 12),
                          Camera.look_at([-1.0, -1.0, 1.0], [0.0, 0.0, 0.0], 45.0, 16, 12)])
@@ -158,8 +163,8 @@ def test_rollout_steps_predict_and_shifts_the_window() -> None:
     latents, anchors = model.encode(scene())
     context = torch.stack([latents, latents + 0.1], dim=1)
     past, actions = torch.rand(2, 1, 4), torch.rand(2, 3, 4)
-    frames = model.rollout(context, actions, past, anchors, torch.Generator().manual_seed(3))
-    assert frames.shape == (2, 3, M, C)
+    frames, observed = model.rollout(context, actions, past, anchors, torch.Generator().manual_seed(3))
+    assert frames.shape == (2, 3, M, C) and observed is None  # no observation given: no state tracked
     gen, window, history = torch.Generator().manual_seed(3), context, torch.cat([past, actions], dim=1)
     for h in range(3):
         nxt = model.predict(window, history[:, h : h + 2], anchors, gen)
@@ -414,3 +419,197 @@ def test_shipped_models_load_as_models_without_a_state_head(name: str) -> None:
     assert model.heads == ["dynamics", "reward"] and "bank_obs" not in model.state_dict()
     with pytest.raises(ValueError, match="this model has no state head"):
         model.predict_state(model.bank_latents[:1, -1], model.bank_anchors[:1])
+
+
+def random_obs(batch: int, seed: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """``[batch, 39]`` observations with hand, gripper, object and goal spread like MetaWorld's (metres)."""
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.zeros(batch, OBS_DIM, dtype=dtype)
+    obs[:, :7] = torch.tensor([0.0, 0.6, 0.2, 0.5, 0.0, 0.7, 0.02], dtype=dtype) + 0.1 * torch.randn(
+        batch, 7, generator=gen, dtype=dtype)
+    obs[:, PREVIOUS] = obs[:, CURRENT] + 0.01 * torch.randn(batch, 18, generator=gen, dtype=dtype)
+    obs[:, GOAL] = torch.rand(batch, 3, generator=gen, dtype=dtype)
+    return obs
+
+
+def tiny_transition_model(bank: int = 3) -> GaussianWorldModel:
+    """:func:`tiny_model` with a state transition, its statistics fitted to random observations and its output
+    layer and the whole DiT perturbed, so that both the state and the states' effect on the frames are nontrivial."""
+    model = tiny_model(bank, transition=True)
+    obs = random_obs(64, seed=11)
+    model.transition.fit(obs, obs + 0.02 * torch.randn(64, OBS_DIM, generator=torch.Generator().manual_seed(12),
+                                                       dtype=obs.dtype))
+    gen = torch.Generator().manual_seed(13)
+    with torch.no_grad():
+        for p in [*model.transition.net[-1].parameters(), *model.denoiser.parameters()]:
+            p.add_(0.1 * torch.randn(p.shape, generator=gen))
+    return model
+
+
+def transition_inputs(model: GaussianWorldModel) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A two-frame context ``[2, 2, M, C]``, action history ``[2, 2, 4]``, anchors and a float64 observation."""
+    latents, anchors = model.encode(scene())
+    context = torch.stack([latents, latents + 0.1], dim=1).detach()
+    history = torch.rand(2, 2, 4, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    return context, history, anchors.detach(), random_obs(2, seed=3)
+
+
+def test_config_has_a_transition_by_default_with_a_state_head() -> None:
+    """The default config has a state transition seeing the DiT's actions and a DiT conditioned on the robot
+    state; an explicit DiT without state input, or no state head, means no transition."""
+    vae = GaussianVAEConfig(num_tokens=M, latent_dim=C)
+    default = WorldModelConfig(task="reach-v3", protocol={}, vae=vae)
+    assert default.heads == ["dynamics", "reward", "state", "transition"]
+    assert CONDITION_DIM == 2 * 7 and default.dit.state_dim == CONDITION_DIM
+    assert default.transition == TransitionConfig(action_dim=default.dit.action_dim,
+                                                  action_history=default.dit.action_history)
+    plain = WorldModelConfig(task="reach-v3", protocol={}, vae=vae, dit=DiTConfig(token_dim=C, num_tokens=M))
+    assert plain.transition is None and plain.heads == ["dynamics", "reward", "state"]
+    stateless = WorldModelConfig(task="reach-v3", protocol={}, vae=vae, state=None)
+    assert stateless.transition is None and stateless.dit.state_dim == 0 and stateless.heads == ["dynamics", "reward"]
+    history3 = WorldModelConfig(task="reach-v3", protocol={}, vae=vae,
+                                dit=DiTConfig(token_dim=C, num_tokens=M, action_history=3, state_dim=CONDITION_DIM))
+    assert history3.transition == TransitionConfig(action_dim=4, action_history=3)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"transition": TransitionConfig(), "dit": DiTConfig(token_dim=C, num_tokens=M)},
+         r"dit.state_dim must be 14 with a transition and 0 without, got 0"),
+        ({"transition": None, "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=CONDITION_DIM)},
+         r"dit.state_dim must be 14 with a transition and 0 without, got 14 \(transition None\)"),
+        ({"transition": TransitionConfig(), "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=7)},
+         r"dit.state_dim must be 14 .*got 7"),
+        ({"state": None, "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=CONDITION_DIM)},
+         r"dit.state_dim must be 14 with a transition and 0 without, got 14"),
+        ({"state": None, "transition": TransitionConfig()}, r"a state transition needs a state head"),
+        ({"transition": TransitionConfig(action_history=3)}, r"transition must see the DiT's actions \(A=2, D=4\)"),
+        ({"transition": TransitionConfig(action_dim=3)}, r"transition must see the DiT's actions \(A=2, D=4\)"),
+    ],
+    ids=["transition-without-dit-states", "dit-states-without-transition", "wrong-state-dim",
+         "dit-states-without-state-head", "transition-without-state-head", "other-history", "other-action-size"],
+)
+def test_transition_and_dit_state_input_must_fit_together(kwargs: dict[str, Any], message: str) -> None:
+    """A transition needs a state head, the DiT's actions and a DiT conditioned on CONDITION_DIM states; a DiT
+    conditioned on states needs a transition."""
+    with pytest.raises(ValueError, match=message):
+        WorldModelConfig(task="reach-v3", protocol={}, vae=GaussianVAEConfig(num_tokens=M, latent_dim=C), **kwargs)
+
+
+def test_dynamics_states_are_the_normalised_condition_of_both_observations() -> None:
+    """The DiT's state input is hand, gripper and object of the last and the next observation, normalised by the
+    transition's statistics, as float32; a model without a transition has none."""
+    model = tiny_transition_model()
+    obs, nxt = random_obs(3, seed=4), random_obs(3, seed=5)
+    states = model.dynamics_states(obs, nxt)
+    assert states.shape == (3, CONDITION_DIM) and states.dtype == torch.float32
+    mean, std = model.transition.mean[CONDITION].double(), model.transition.std[CONDITION].double()
+    expected = torch.cat([(obs[:, CONDITION] - mean) / std, (nxt[:, CONDITION] - mean) / std], dim=1)
+    torch.testing.assert_close(states, expected.float())
+    assert states.abs().max() < 10  # the fitted statistics make them unit-scale
+    with pytest.raises(ValueError, match="this model has no state transition; its dynamics take no states"):
+        tiny_model().dynamics_states(obs, nxt)
+
+
+def test_dream_step_advances_the_state_then_draws_the_frame_conditioned_on_it() -> None:
+    """With a transition, ``dream_step`` advances a float64 observation by the transition (goal kept bit for bit)
+    and draws the frame that ``predict`` draws, under the same seed, given the states of both observations."""
+    model = tiny_transition_model().eval()
+    context, history, anchors, obs = transition_inputs(model)
+    with torch.no_grad():
+        frame, nxt = model.dream_step(context, history, anchors, torch.Generator().manual_seed(4), obs)
+        assert nxt.shape == (2, OBS_DIM) and nxt.dtype == torch.float64 and frame.shape == (2, M, C)
+        assert torch.equal(nxt, model.transition(obs, history))
+        assert torch.equal(nxt[:, GOAL], obs[:, GOAL]) and not torch.allclose(nxt[:, CURRENT], obs[:, CURRENT])
+        states = model.dynamics_states(obs, nxt)
+        expected = model.predict(context, history, anchors, torch.Generator().manual_seed(4), states=states)
+        torch.testing.assert_close(frame, expected, rtol=0, atol=0)
+        # the states matter: conditioning on the state staying put draws another frame from the same noise
+        still = model.predict(context, history, anchors, torch.Generator().manual_seed(4),
+                              states=model.dynamics_states(obs, obs))
+        assert not torch.allclose(frame, still, atol=1e-4)
+
+
+def test_dream_step_without_a_transition_reads_the_state_off_the_frame() -> None:
+    """Without a transition (older checkpoints) the next frame is drawn unconditioned and its current state read
+    by the state head, the previous half being the last observation's current one; no observation, no state."""
+    model = tiny_model().eval()
+    context, history, anchors, obs = transition_inputs(model)
+    with torch.no_grad():
+        frame, nxt = model.dream_step(context, history, anchors, torch.Generator().manual_seed(4), obs)
+        torch.testing.assert_close(frame, model.predict(context, history, anchors, torch.Generator().manual_seed(4)),
+                                   rtol=0, atol=0)
+        assert nxt.dtype == torch.float64
+        torch.testing.assert_close(nxt[:, CURRENT], model.predict_state(frame, anchors).double())
+        assert torch.equal(nxt[:, PREVIOUS], obs[:, CURRENT]) and torch.equal(nxt[:, GOAL], obs[:, GOAL])
+        assert model.dream_step(context, history, anchors, torch.Generator(), None)[1] is None
+
+
+def test_rollout_with_a_transition_steps_dream_step_and_returns_the_observations() -> None:
+    """``rollout(..., obs=)`` returns the frames and the observations ``[B, H, 39]`` of ``dream_step`` stepped by
+    hand under the same seed, each step's observation fed into the next; without obs it is refused."""
+    model = tiny_transition_model().eval()
+    context, _, anchors, obs = transition_inputs(model)
+    gen = torch.Generator().manual_seed(6)
+    past, actions = torch.rand(2, 1, 4, generator=gen), torch.rand(2, 3, 4, generator=gen)
+    with torch.no_grad():
+        frames, observed = model.rollout(context, actions, past, anchors, torch.Generator().manual_seed(3), obs=obs)
+        assert frames.shape == (2, 3, M, C) and observed.shape == (2, 3, OBS_DIM)
+        assert observed.dtype == torch.float64
+        gen, window, history, current = torch.Generator().manual_seed(3), context, torch.cat([past, actions], 1), obs
+        for h in range(3):
+            frame, current = model.dream_step(window, history[:, h : h + 2], anchors, gen, current)
+            torch.testing.assert_close(frames[:, h], frame, rtol=0, atol=0)
+            torch.testing.assert_close(observed[:, h], current, rtol=0, atol=0)
+            window = torch.stack([window[:, 1], frame], dim=1)
+        assert torch.equal(observed[..., GOAL], obs[:, None, GOAL].expand(2, 3, 3))
+        assert not torch.allclose(observed[:, 0, CURRENT], observed[:, -1, CURRENT])
+    with pytest.raises(ValueError, match="conditioned on the robot state: pass obs"):
+        model.rollout(context, actions, past, anchors, torch.Generator().manual_seed(3))
+
+
+def test_checkpoint_round_trip_with_a_transition(tmp_path: Path) -> None:
+    """A model with a transition survives to_dict/from_dict and save/load: config.json lists the transition head,
+    every tensor (the transition's statistics included) is kept, and the dream steps exactly as before."""
+    model = tiny_transition_model().eval()
+    assert WorldModelConfig.from_dict(json.loads(json.dumps(model.config.to_dict()))) == model.config
+    model.save(tmp_path)
+    assert json.loads((tmp_path / CONFIG_FILE).read_text())["heads"] == ["dynamics", "reward", "state", "transition"]
+    loaded = GaussianWorldModel.load(tmp_path)
+    assert loaded.config == model.config and loaded.transition is not None
+    assert {"transition.mean", "transition.std", "transition.delta_mean", "transition.delta_std"} <= set(
+        loaded.state_dict())
+    for key, value in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    context, history, anchors, obs = transition_inputs(model)
+    with torch.no_grad():
+        ours = model.dream_step(context, history, anchors, torch.Generator().manual_seed(8), obs)
+        theirs = loaded.dream_step(context, history, anchors, torch.Generator().manual_seed(8), obs)
+    for a, b in zip(ours, theirs):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_checkpoint_from_before_the_transition_loads_without_one(tmp_path: Path) -> None:
+    """A config.json without ``transition`` and ``dit.state_dim`` (written before the state transition existed)
+    loads with no transition and an unconditioned DiT, and predicts as before; the same edit to a checkpoint
+    whose DiT is state-conditioned is refused, since its DiT would need a transition."""
+    model = tiny_model().eval()
+    model.save(tmp_path / "old")
+    meta = json.loads((tmp_path / "old" / CONFIG_FILE).read_text())
+    del meta["config"]["transition"], meta["config"]["dit"]["state_dim"]
+    (tmp_path / "old" / CONFIG_FILE).write_text(json.dumps(meta))
+    loaded = GaussianWorldModel.load(tmp_path / "old")
+    assert loaded.transition is None and loaded.config.transition is None and loaded.config.dit.state_dim == 0
+    assert loaded.config == model.config and loaded.heads == ["dynamics", "reward", "state"]
+    context, history, anchors, _ = transition_inputs(model)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.predict(context, history, anchors, torch.Generator().manual_seed(1)),
+                                   model.predict(context, history, anchors, torch.Generator().manual_seed(1)))
+
+    tiny_transition_model().save(tmp_path / "new")
+    meta = json.loads((tmp_path / "new" / CONFIG_FILE).read_text())
+    del meta["config"]["transition"], meta["heads"]
+    (tmp_path / "new" / CONFIG_FILE).write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"config.json is malformed: .*dit.state_dim must be 14 with a transition"):
+        GaussianWorldModel.load(tmp_path / "new")

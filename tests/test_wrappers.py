@@ -12,7 +12,6 @@ import torch
 import gwm_gym  # noqa: F401 - registers the IDs
 from gwm_gym.capture import CaptureConfig, MetaWorldTask
 from gwm_gym.data import open_dataset
-from gwm_gym.models.state import GOAL
 from gwm_gym.wrappers import LatentObservation, RealDreamSwitch, RewardHead, SplatObservation
 
 
@@ -38,27 +37,27 @@ def test_observation_wrappers_match_the_real_twin(tiny_model_path: Path) -> None
 def test_reward_head_is_the_heads_prediction_and_keeps_the_env_values(tiny_model_path: Path) -> None:
     """Step by step the wrapper returns the head's reward and success on the twin's latents, clipped actions and its
     own previous reward, with the LSTM state carried (one call over the whole episode gives the same), and the
-    state observations the dream would see (state head's predictions, the episode's real goal), and keeps the
-    env's own reward and success in info."""
+    state observations it was trained on (the tiny model has a state transition: the env's own 39-dim states),
+    and keeps the env's own reward and success in info."""
     path = str(tiny_model_path)
     env = RewardHead(gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=path), model=path)
     actions = np.random.default_rng(0).uniform(-1.5, 1.5, (6, 4)).astype(np.float32)  # partly beyond [-1, 1]
     obs, reset_info = env.reset(seed=0)
-    latents, rewards, successes, env_values = [obs], [], [], []
+    latents, rewards, successes, env_values, states = [obs], [], [], [], [reset_info["state"]]
     for action in actions:
         obs, reward, _, _, info = env.step(action)
+        states.append(info["state"])
         assert isinstance(reward, float) and isinstance(info["success"], bool)
         latents.append(obs)
         rewards.append(reward)
         successes.append(info["success"])
         env_values.append((info["env_reward"], info["env_success"]))
     clipped = torch.from_numpy(np.clip(actions, -1, 1))[None]
-    assert env.model.config.reward.state_dim == 39  # the tiny model's head takes the state observation
+    assert env.model.config.reward.state_dim == 39 and env.model.transition is not None
     with torch.no_grad():
         frames, anchors = torch.from_numpy(np.stack(latents))[None], env.unwrapped.anchors
-        goal = torch.from_numpy(reset_info["state"][GOAL]).float()[None]
         head = env.model.reward(frames, clipped, torch.tensor([[0.0, *rewards[:-1]]]), anchors,
-                                observation=env.model.observations(frames, anchors, goal))
+                                observation=torch.from_numpy(np.stack(states)).float()[None])
     np.testing.assert_allclose(rewards, head.reward[0].numpy(), rtol=1e-4, atol=1e-5)
     assert successes == (head.success_logit[0] > 0).tolist()
     plain = gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=path)

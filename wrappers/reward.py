@@ -19,8 +19,9 @@ class RewardHead(gym.Wrapper):
     """Reward and ``info["success"]`` from the learned head over the env's own captures, as in the dream.
 
     The env's own values stay in ``info["env_reward"]`` and ``info["env_success"]``. A reward head that takes
-    the state observation sees it as in the dream and in training: the state head's predictions of the captured
-    frames with the episode's real goal (from the env's ``info["state"]`` at reset).
+    the state observation sees it as in training: for a model with a state transition, the env's own observation
+    (``info["state"]``, which the dream's transition predicts); for an older one, the state head's predictions of
+    the captured frames with the episode's real goal (from ``info["state"]`` at reset).
 
     Args:
         env: an env that captures RGB-D (``GWMReal-MetaWorld-v0`` or a MetaWorld task).
@@ -52,7 +53,7 @@ class RewardHead(gym.Wrapper):
                 raise ValueError("this reward head needs the goal, from the env's info['state'] (39 dims), "
                                  "which its reset info lacks")
             self._goal = torch.as_tensor(np.asarray(info["state"])[GOAL], dtype=torch.float32)[None]
-            self._observation = self.model.observations(self._latents[None], self._anchors, self._goal)[:, 0]
+            self._observation = self._observation_of(self._latents, info)
         return obs, info
 
     @torch.no_grad()
@@ -63,10 +64,18 @@ class RewardHead(gym.Wrapper):
         pair = torch.stack([self._latents[0], nxt[0]])[None]  # [1, 2, M, C]: this transition's two frames
         observation = None
         if self._goal is not None:
-            new = self.model.observations(nxt[None], self._anchors, self._goal, self._observation[:, CURRENT])[:, 0]
+            new = self._observation_of(nxt, info, self._observation[:, CURRENT])
             observation, self._observation = torch.stack([self._observation, new], dim=1), new
         out = self.model.reward(pair, act, self._previous, self._anchors, self._state, observation=observation)
         self._latents, self._state, self._previous = nxt, out.state, out.reward
         info = {**info, "env_reward": reward, "env_success": info.get("success"),
                 "success": bool(out.success_logit[0, 0] > 0)}
         return obs, float(out.reward[0, 0]), terminated, truncated, info
+
+    def _observation_of(self, latents: torch.Tensor, info: dict, previous: torch.Tensor | None = None) -> torch.Tensor:
+        """``[1, 39]`` the head's state input for the frame of ``latents [1, M, C]`` and its step's ``info``."""
+        if self.model.transition is None:
+            return self.model.observations(latents[None], self._anchors, self._goal, previous)[:, 0]
+        if "state" not in info:
+            raise ValueError("this reward head reads the env's info['state'] (39 dims) every step, which is missing")
+        return torch.as_tensor(np.asarray(info["state"]), dtype=torch.float32)[None]

@@ -33,7 +33,7 @@ from gwm_gym.data.episode import (
     read_meta,
     save_episode,
 )
-from gwm_gym.data.exploration import ExplorationConfig, choose_action, plan_behaviour
+from gwm_gym.data.exploration import LEGACY_EXPLORATION, ExplorationConfig, choose_action, plan_behaviour
 
 _VERSIONED_PACKAGES = ("gwm-gym", "mujoco", "metaworld", "numpy", "torch")
 
@@ -255,7 +255,7 @@ def _prepare(root: Path, config: CollectConfig) -> tuple[Manifest, list[tuple[st
             manifest.exploration = config.exploration_settings()
         for section, stored, wanted in (
             ("protocol", manifest.protocol, config.protocol()),
-            ("exploration", manifest.exploration, config.exploration_settings()),
+            ("exploration", {**LEGACY_EXPLORATION, **manifest.exploration}, config.exploration_settings()),
         ):
             differences = setting_differences(stored, wanted)
             if differences:

@@ -7,10 +7,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
 from gwm_gym.data.episode import Behaviour
+
+RANDOM_PROCESSES = ("uniform", "ou")
+OU_THETA = 0.15
+"""mean reversion per step of the Ornstein-Uhlenbeck random actions"""
+OU_SIGMA = 0.3
+"""noise per step of the Ornstein-Uhlenbeck random actions (stationary std about 0.57 before clipping)"""
+LEGACY_EXPLORATION = {"random_process": "uniform"}
+"""what a dataset recorded before a setting existed used, by the setting's name"""
 
 
 @dataclass
@@ -28,6 +37,12 @@ class ExplorationConfig:
     expert's path for a while. All remaining steps take the expert action plus fresh N(0, expert_noise_std^2)
     noise per step. Every action is clipped to [-1, 1] and recorded with its :class:`Behaviour`.
 
+    With ``random_process="ou"`` every run of consecutive random steps (a random episode, a random segment, or
+    two adjacent random segments) follows an
+    Ornstein-Uhlenbeck process instead, started at 0: ``x <- x - OU_THETA x + OU_SIGMA N(0, 1)`` per step and
+    action dim. Its actions stay correlated for about 1 / OU_THETA steps, so the arm travels where uniform
+    actions only jitter it in place.
+
     Attributes:
         expert_noise_std: std of the Gaussian noise on expert actions, >= 0 (actions span [-1, 1]).
         random_episode_share: share of a task's episodes that act uniformly at random throughout, in [0, 1].
@@ -35,6 +50,7 @@ class ExplorationConfig:
         segment_steps: length of one off-expert segment in agent steps, >= 1.
         segment_random_share: share of segments with uniform random actions (the rest are perturbed), in [0, 1].
         perturb_std: std of the per-segment offset added to expert actions in perturbed segments, >= 0.
+        random_process: ``"uniform"`` (independent per step) or ``"ou"`` (Ornstein-Uhlenbeck) random actions.
     """
 
     expert_noise_std: float = 0.1
@@ -43,8 +59,12 @@ class ExplorationConfig:
     segment_steps: int = 10
     segment_random_share: float = 0.5
     perturb_std: float = 0.5
+    random_process: Literal["uniform", "ou"] = "uniform"
 
     def __post_init__(self) -> None:
+        if self.random_process not in RANDOM_PROCESSES:
+            raise ValueError(f"ExplorationConfig.random_process must be one of {RANDOM_PROCESSES}, got "
+                             f"{self.random_process!r}")
         for name in ("random_episode_share", "segment_share", "segment_random_share"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
@@ -73,7 +93,8 @@ class BehaviourPlan:
 
     Attributes:
         behaviour: ``[T]`` int8 :class:`Behaviour` per step.
-        offset: ``[T, A]`` float64 offset added to the expert action (nonzero only on perturbed steps).
+        offset: ``[T, A]`` float64 offset added to the expert action on perturbed steps; on random steps of an
+            ``"ou"`` plan, the Ornstein-Uhlenbeck action itself; zero elsewhere.
     """
 
     behaviour: np.ndarray
@@ -99,7 +120,7 @@ def plan_behaviour(
     offset = np.zeros((steps, action_dim))
     if config.is_random_episode(index):
         behaviour[:] = Behaviour.RANDOM
-        return BehaviourPlan(behaviour, offset)
+        return _with_ou(BehaviourPlan(behaviour, offset), config, rng)
     k, length = config.num_segments(steps), config.segment_steps
     # k sorted distinct slots among the free steps, each widened into a segment, never overlapping
     slots = np.sort(rng.choice(steps - k * length + k, size=k, replace=False))
@@ -114,7 +135,21 @@ def plan_behaviour(
         else:
             behaviour[span] = Behaviour.PERTURBED
             offset[span] = rng.normal(0.0, config.perturb_std, size=action_dim)
-    return BehaviourPlan(behaviour, offset)
+    return _with_ou(BehaviourPlan(behaviour, offset), config, rng)
+
+
+def _with_ou(plan: BehaviourPlan, config: ExplorationConfig, rng: np.random.Generator) -> BehaviourPlan:
+    """Fill every run of random steps of ``plan`` with an Ornstein-Uhlenbeck path from 0 (``"ou"`` only)."""
+    if config.random_process != "ou":
+        return plan
+    x = np.zeros(plan.offset.shape[1])
+    for t, kind in enumerate(plan.behaviour):
+        if kind != Behaviour.RANDOM:
+            x[:] = 0.0
+            continue
+        x = x - OU_THETA * x + OU_SIGMA * rng.normal(size=x.shape)
+        plan.offset[t] = x
+    return plan
 
 
 def choose_action(
@@ -137,7 +172,7 @@ def choose_action(
     uniform = rng.uniform(-1.0, 1.0, size=expert_action.shape)
     kind = plan.behaviour[step]
     if kind == Behaviour.RANDOM:
-        action = uniform
+        action = plan.offset[step] if config.random_process == "ou" else uniform
     elif kind == Behaviour.PERTURBED:
         action = expert_action + plan.offset[step]
     else:

@@ -29,7 +29,7 @@ from gwm_gym.envs.observations import (
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import rollout_step
-from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, state_observation
+from gwm_gym.models.state import OBS_DIM
 from gwm_gym.models.world_model import GaussianWorldModel
 
 
@@ -111,20 +111,21 @@ class DreamBatch:
     @torch.no_grad()
     def step(self, actions: Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Advance every dream by ``actions [B, D]``; returns ``(reward [B], success [B])``."""
+        observed: list[Tensor] = []  # the next observation, from the model's dream step
 
         def predict(window: Tensor, history: Tensor) -> Tensor:
-            return self.model.predict(window, history, self.anchors, self.generators)
+            frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs)
+            observed.extend([] if next_obs is None else [next_obs])
+            return frame
 
         last = self.context[:, -1]
         nxt, self.context, self.past_actions = rollout_step(predict, self.context, self.past_actions, actions)
         frames = torch.stack([last, nxt], dim=1)
         observation = None
         if self.obs is not None:
-            current = self.model.predict_state(nxt, self.anchors).double()
-            new = state_observation(current, self.obs[:, CURRENT], self.obs[:, GOAL])  # previous, goal: exact
             if self.model.config.reward.state_dim:
-                observation = torch.stack([self.obs, new], dim=1).float()  # the transition's two frames
-            self.obs = new
+                observation = torch.stack([self.obs, observed[0]], dim=1).float()  # the transition's two frames
+            self.obs = observed[0]
         out = self.model.reward(frames, actions[:, None], self.previous_reward[:, None], self.anchors, self.lstm,
                                 observation=observation)
         self.lstm = out.state
@@ -185,6 +186,8 @@ def real_twin(env: Any, model: GaussianWorldModel) -> RealEnv:
     inner = env.unwrapped if isinstance(env, gym.Env) else env
     if not isinstance(inner, RealEnv):
         raise ValueError(f"from_real must be a {REAL_ID} env, got {type(env).__name__}")
+    if not inner.capture:
+        raise ValueError("from_real was made with capture=False: it holds no frames to branch from")
     if inner.anchors is None:
         raise ValueError("from_real has not been reset; call its reset() first")
     if inner.model.config.task != model.config.task:

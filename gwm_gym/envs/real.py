@@ -39,6 +39,9 @@ class RealEnv(gym.Env[Any, np.ndarray]):
             included; any model) or a tuple of them (a ``Dict`` observation, one key per mode).
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
+        capture: render and encode every frame (needed by image, splat and latent observations, by rendering and
+            by dreams that branch from this env); ``False`` runs the bare simulator behind a ``"state"`` observation,
+            about as fast as MetaWorld itself (e.g. to train a state-based reference agent in the real task).
 
     ``info["state"]`` is the task's 39-dim observation with the goal (also in :attr:`last_state`),
     ``info["success"]`` MetaWorld's flag.
@@ -53,10 +56,15 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         obs_mode: ObsMode = "rgb",
         render_mode: str | None = None,
         model: str | GaussianWorldModel | None = None,
+        capture: bool = True,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self.model = resolve_model(task, model)
         self.obs_mode = check_obs_mode(obs_mode)
+        if not capture and (obs_modes(self.obs_mode) != ("state",) or self.render_mode is not None):
+            raise ValueError(f"capture=False needs obs_mode 'state' and no render_mode (obs_mode {self.obs_mode!r}, "
+                             f"render_mode {self.render_mode!r} need the frames)")
+        self.capture = capture
         self.task = task
         protocol = {k: v for k, v in self.model.config.protocol.items()}
         self.real = MetaWorldTask(CaptureConfig(task=task, **protocol), render_mode=render_mode)
@@ -75,17 +83,19 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         check_reset_options(options, ())
         super().reset(seed=seed)
         self.last_state, info = self.real.reset(seed=int(self.np_random.integers(2**31)))
-        foreground = self._capture()
-        self.anchors = self.pipeline.anchors(foreground)  # [1, M, 3], fixed for the episode
         self._foregrounds.clear()
-        self._foregrounds.append(foreground)
         self._actions.clear()
+        if self.capture:
+            foreground = self._capture()
+            self.anchors = self.pipeline.anchors(foreground)  # [1, M, 3], fixed for the episode
+            self._foregrounds.append(foreground)
         self.last_reward = 0.0
         return self._observation(), info
 
     def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         self.last_state, reward, terminated, truncated, info = self.real.step(action)
-        self._foregrounds.append(self._capture())
+        if self.capture:
+            self._foregrounds.append(self._capture())
         self._actions.append(np.clip(np.asarray(action, np.float32), -1, 1))
         self.last_reward = float(reward)
         return self._observation(), reward, terminated, truncated, info
@@ -114,6 +124,8 @@ class RealEnv(gym.Env[Any, np.ndarray]):
 
     def _context(self) -> tuple[Tensor, Tensor]:
         """Episode indices ``[T]`` of the context frames and the past actions ``[A - 1, D]`` at the current frame."""
+        if not self.capture:
+            raise RuntimeError("this real env was made with capture=False: it holds no frames to branch from")
         if self.anchors is None:
             raise RuntimeError("the real env has not been reset; call reset() first")
         cfg, t = self.model.config.dit, len(self._actions)

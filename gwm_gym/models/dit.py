@@ -1,11 +1,12 @@
 """The latent Diffusion Transformer F(x_in, c_noise, context, actions) that denoises the next frame's tokens.
 
 Dimensions: B batch, M latent tokens per frame, C latent channels, T context frames, A actions in the history,
-D action dimension, W model width, h heads, d = W / h head width.
+D action dimension, S state conditioning dims, W model width, h heads, d = W / h head width.
 
 Each block refines the M noisy target tokens with RoPE self-attention, cross-attention to the T x M context
 tokens (RoPE on both sides, so target token i finds context token i by relative position), cross-attention to
-the A action tokens and an MLP. The noise level enters through adaLN-Zero on every sublayer.
+the A action tokens (and, with ``state_dim``, one robot-state token) and an MLP. The noise level enters through
+adaLN-Zero on every sublayer.
 """
 
 from __future__ import annotations
@@ -50,6 +51,11 @@ class DiTConfig:
         stack_actions: also concatenate every noisy target token with the flattened action history before the
             input projection, so each token's MLPs can mix its own content with the actions (the action tokens
             stay in the cross-attention); the motion of a token is mostly its own response to the actions.
+            With ``state_dim`` the state vector is stacked the same way.
+        state_dim: S, size of the robot-state vector the prediction is conditioned on (0: none), e.g. the hand,
+            gripper and object of the last context frame and of the target frame (see
+            :meth:`gwm_gym.models.world_model.GaussianWorldModel.dynamics_states`); it also joins the action
+            cross-attention as one more token.
     """
 
     token_dim: int
@@ -66,6 +72,7 @@ class DiTConfig:
     xyz_max_frequency: float = 100.0
     stack_context: bool = True
     stack_actions: bool = True
+    state_dim: int = 0
 
     def __post_init__(self) -> None:
         if self.action_history is None:
@@ -85,6 +92,8 @@ class DiTConfig:
             raise ValueError(f"mlp_ratio must be > 0, got {self.mlp_ratio}")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"dropout must lie in [0, 1), got {self.dropout}")
+        if self.state_dim < 0:
+            raise ValueError(f"state_dim must be >= 0, got {self.state_dim}")
         if self.xyz_max_frequency < 1:
             raise ValueError(f"xyz_max_frequency must be >= 1, got {self.xyz_max_frequency}")
 
@@ -201,13 +210,16 @@ class DiT(nn.Module):
         self.config = config
         W = config.width
         stacked = config.token_dim * (1 + config.context_frames * config.stack_context)
-        self.token_in = nn.Linear(stacked + config.action_history * config.action_dim * config.stack_actions, W)
+        conditions = config.action_history * config.action_dim + config.state_dim
+        self.token_in = nn.Linear(stacked + conditions * config.stack_actions, W)
         self.context_in = nn.Linear(config.token_dim, W)
         self.frame_embedding = nn.Parameter(torch.empty(config.context_frames, W))
         self.context_norm = nn.RMSNorm(W)
         self.action_in = nn.Linear(config.action_dim, W)
         self.action_time_embedding = nn.Parameter(torch.empty(config.action_history, W))
         self.action_norm = nn.RMSNorm(W)
+        if config.state_dim:
+            self.state_in = nn.Sequential(nn.Linear(config.state_dim, W), nn.RMSNorm(W))
         noise_freqs = _NOISE_MAX_FREQUENCY ** (torch.arange(W // 2, dtype=torch.float64) / max(W // 2 - 1, 1))
         self.register_buffer("noise_freqs", noise_freqs.float(), persistent=False)
         self.register_buffer("rope_freqs", rope_frequencies(config), persistent=False)
@@ -235,7 +247,8 @@ class DiT(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def _check_inputs(
-        self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None
+        self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None,
+        states: Tensor | None,
     ) -> None:
         cfg = self.config
         B = x.shape[0]
@@ -248,13 +261,20 @@ class DiT(nn.Module):
             expected["positions"] = (positions, (B, M, 3))
         elif positions is not None:
             raise ValueError("positions must be None when config.positions is 'index' (RoPE uses the token index)")
+        if cfg.state_dim:
+            if states is None:
+                raise ValueError(f"states [B, {cfg.state_dim}] are required when config.state_dim is {cfg.state_dim}")
+            expected["states"] = (states, (B, cfg.state_dim))
+        elif states is not None:
+            raise ValueError("states must be None when config.state_dim is 0")
         for name, (value, shape) in expected.items():
             if tuple(value.shape) != shape:
                 raise ValueError(f"{name} must be {list(shape)} (B, M, C, T, A, D = {B}, {M}, {C}, {T}, {A}, {D}), "
                                  f"got {list(value.shape)}")
 
     def forward(
-        self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None = None
+        self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None = None,
+        states: Tensor | None = None,
     ) -> Tensor:
         """Network output F for the noisy next frame.
 
@@ -264,6 +284,7 @@ class DiT(nn.Module):
             context: ``[B, T, M, C]`` clean past frames, oldest first, the last one at time t.
             actions: ``[B, A, D]`` actions a_{t-A+1..t}, oldest first (see ``gwm_gym.models.rollout``).
             positions: ``[B, M, 3]`` anchor positions of the tokens (metres) for ``"xyz"``, else None.
+            states: ``[B, S]`` the normalised robot-state vector when ``state_dim`` > 0, else None.
 
         Returns:
             ``[B, M, C]``.
@@ -271,7 +292,7 @@ class DiT(nn.Module):
         Raises:
             ValueError: on a shape that does not match the config, naming the input.
         """
-        self._check_inputs(x, c_noise, context, actions, positions)
+        self._check_inputs(x, c_noise, context, actions, positions, states)
         B, M, _ = x.shape
         T = self.config.context_frames
         if positions is None:
@@ -284,10 +305,14 @@ class DiT(nn.Module):
         ctx = self.context_in(context) + self.frame_embedding[:, None]  # [B, T, M, W]
         ctx = self.context_norm(ctx.flatten(1, 2))  # [B, T M, W]
         act = self.action_norm(self.action_in(actions) + self.action_time_embedding)  # [B, A, W]
+        if states is not None:
+            act = torch.cat([act, self.state_in(states)[:, None]], dim=1)  # [B, A + 1, W]
 
         stacked = [x, *context.unbind(1)] if self.config.stack_context else [x]
         if self.config.stack_actions:
             stacked.append(actions.flatten(1)[:, None].expand(B, M, -1))
+            if states is not None:
+                stacked.append(states[:, None].expand(B, M, -1))
         h = self.token_in(torch.cat(stacked, dim=-1))  # [B, M, W]
         for block in self.blocks:
             h = block(h, noise, ctx, act, rope_x, rope_c)

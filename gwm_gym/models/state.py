@@ -44,6 +44,8 @@ PREVIOUS = slice(STATE_DIM, 2 * STATE_DIM)
 """the previous frame's state within the observation (the current one after a reset)"""
 GOAL = slice(2 * STATE_DIM, OBS_DIM)
 """the goal xyz within the observation, metres"""
+CONDITION = slice(0, 7)
+"""hand xyz, gripper opening and first object's xyz: the state the latent dynamics is conditioned on"""
 
 
 def state_observation(current: Tensor, previous: Tensor, goal: Tensor) -> Tensor:

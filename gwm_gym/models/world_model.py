@@ -8,8 +8,9 @@ normalised ones the dynamics works in.
 
 A checkpoint's ``config.json`` records ``weights_sha256``, the hash of its weights in a canonical form (see
 :func:`state_dict_sha256`); loading refuses weights that do not match it, NaN or inf weights, and malformed configs.
-It also records ``heads``, the model's heads besides the VAE (``["dynamics", "reward", "state"]``; checkpoints
-trained before state heads existed have no state head and no ``heads`` entry).
+It also records ``heads``, the model's heads besides the VAE (``["dynamics", "reward", "state", "transition"]``;
+checkpoints trained before state heads existed have neither of the last two and no ``heads`` entry, those trained
+before the state transition existed have no ``"transition"``).
 """
 
 from __future__ import annotations
@@ -37,7 +38,16 @@ from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import autoregressive_rollout
-from gwm_gym.models.state import OBS_DIM, StateHead, StateHeadConfig, state_observation
+from gwm_gym.models.state import (
+    CONDITION,
+    CURRENT,
+    GOAL,
+    OBS_DIM,
+    StateHead,
+    StateHeadConfig,
+    state_observation,
+)
+from gwm_gym.models.transition import StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig
 from gwm_gym.render import RenderOutput, rasterize
 from gwm_gym.splats import Gaussians
@@ -47,11 +57,16 @@ WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.stack_context": False,
                                    "config.dit.stack_actions": False, "config.state": None,
-                                   "config.reward.state_dim": 0}
+                                   "config.reward.state_dim": 0, "config.transition": None,
+                                   "config.dit.state_dim": 0}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
+CONDITION_DIM = 2 * (CONDITION.stop - CONDITION.start)
+"""``dit.state_dim`` of a model with a state transition: the :data:`~gwm_gym.models.state.CONDITION` part of the
+last context frame's state and of the target frame's (see :meth:`GaussianWorldModel.dynamics_states`)"""
 _DEFAULT_HEAD: Any = object()
-"""Default of ``WorldModelConfig.state``, replaced by a state head sized from the other configs (None means none)."""
+"""Default of ``WorldModelConfig.state`` and ``.transition``, replaced by a head sized from the other configs (None
+means none)."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +88,10 @@ class WorldModelConfig:
         delta_context: the DiT sees its T context frames as the T - 1 normalised changes between consecutive
             frames followed by the last frame (see :meth:`GaussianWorldModel.dynamics_context`): the motion is
             then on the same unit scale as the target instead of a few percent of each token.
+        transition: the state transition (next observation from the current one and the actions); by default
+            one with the DiT's action history when the model has a state head, and none otherwise. With it the
+            DiT is conditioned on the robot state (``dit.state_dim`` :data:`CONDITION_DIM`), and the dream
+            advances its state with it instead of reading the state off the predicted latents.
     """
 
     task: str
@@ -85,11 +104,18 @@ class WorldModelConfig:
     residual: bool = True
     delta_context: bool = True
     state: StateHeadConfig | None = _DEFAULT_HEAD
+    transition: TransitionConfig | None = _DEFAULT_HEAD
 
     def __post_init__(self) -> None:
         C, M = self.vae.latent_dim, self.vae.num_tokens
+        if self.transition is _DEFAULT_HEAD:  # with a state head, unless a DiT without state input is given
+            dit = self.dit or DiTConfig(token_dim=C, num_tokens=M, state_dim=CONDITION_DIM)
+            wanted = self.state is not None and dit.state_dim > 0
+            object.__setattr__(self, "transition", TransitionConfig(dit.action_dim, dit.action_history)
+                               if wanted else None)
         if self.dit is None:
-            object.__setattr__(self, "dit", DiTConfig(token_dim=C, num_tokens=M))
+            object.__setattr__(self, "dit", DiTConfig(token_dim=C, num_tokens=M,
+                                                      state_dim=CONDITION_DIM if self.transition else 0))
         if self.state is _DEFAULT_HEAD:
             width, frequencies = (self.reward.width, self.reward.fourier_frequencies) if self.reward else (128, 4)
             object.__setattr__(self, "state", StateHeadConfig(token_dim=C, width=width,
@@ -106,11 +132,22 @@ class WorldModelConfig:
         if self.reward.state_dim and self.state is None:
             raise ValueError(f"reward.state_dim {self.reward.state_dim} needs a state head (the dream feeds the "
                              "reward head the state head's predictions); pass state= or reward.state_dim=0")
+        if self.transition is not None:
+            if self.state is None:
+                raise ValueError("a state transition needs a state head (the dream starts from real states)")
+            A, D = self.dit.action_history, self.dit.action_dim
+            if (self.transition.action_history, self.transition.action_dim) != (A, D):
+                raise ValueError(f"transition must see the DiT's actions (A={A}, D={D}): {self.transition}")
+        if self.dit.state_dim not in (0, CONDITION_DIM) or bool(self.dit.state_dim) != (self.transition is not None):
+            raise ValueError(f"dit.state_dim must be {CONDITION_DIM} with a transition and 0 without, got "
+                             f"{self.dit.state_dim} (transition {self.transition})")
 
     @property
     def heads(self) -> list[str]:
-        """The model's heads besides the VAE: ``"dynamics"``, ``"reward"`` and, with a state head, ``"state"``."""
-        return ["dynamics", "reward"] + (["state"] if self.state is not None else [])
+        """The model's heads besides the VAE: ``"dynamics"``, ``"reward"`` and, where present, ``"state"`` and
+        ``"transition"``."""
+        return ["dynamics", "reward"] + (["state"] if self.state is not None else []) + (
+            ["transition"] if self.transition is not None else [])
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -121,7 +158,8 @@ class WorldModelConfig:
         annotated type and its config's own validation, and ``protocol`` against ``gwm_gym.data.ProtocolConfig``.
         Configs written before ``delta_context`` and the DiT's ``stack_context`` and ``stack_actions`` existed
         lack them and mean off; those written before state heads lack ``state`` and ``reward.state_dim`` and mean
-        no state head and a reward head without the observation input (:data:`LEGACY_DEFAULTS`).
+        no state head and a reward head without the observation input; those written before the state transition
+        lack ``transition`` and ``dit.state_dim`` and mean none (:data:`LEGACY_DEFAULTS`).
 
         Raises:
             ValueError: a field is missing, unknown, of the wrong type or out of range; the message names it
@@ -156,6 +194,7 @@ class GaussianWorldModel(nn.Module):
         self.denoiser = Denoiser(DiT(config.dit), config.edm.sigma_data)
         self.reward_head = RewardHead(config.reward)
         self.state_head = StateHead(config.state) if config.state is not None else None
+        self.transition = StateTransition(config.transition) if config.transition is not None else None
         T, A, D = config.dit.context_frames, config.dit.action_history, config.dit.action_dim
         M, C = config.vae.num_tokens, config.vae.latent_dim
         self.register_buffer("camera_K", camera.K.float().clone())
@@ -240,21 +279,78 @@ class GaussianWorldModel(nn.Module):
             return window
         return torch.cat([self.delta_normalizer.normalize(window[:, 1:] - window[:, :-1]), window[:, -1:]], dim=1)
 
-    def predict(self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator) -> Tensor:
-        """Sample the next frame's latents ``[B, M, C]`` from ``context [B, T, M, C]`` and ``history [B, A, D]``."""
+    def predict(
+        self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator,
+        states: Tensor | None = None,
+    ) -> Tensor:
+        """Sample the next frame's latents ``[B, M, C]`` from ``context [B, T, M, C]`` and ``history [B, A, D]``;
+        a model with a state transition also needs ``states [B, CONDITION_DIM]`` (:meth:`dynamics_states`)."""
         cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
+        if states is not None:
+            cond["states"] = states.to(context)
         sampled = sample(self.denoiser, tuple(context[:, 0].shape), self.config.edm, generator, device=context.device,
                          dtype=context.dtype, context=self.dynamics_context(context), actions=history, **cond)
         return self.to_frame(sampled, context[:, -1])
 
+    def dynamics_states(self, obs: Tensor, next_obs: Tensor) -> Tensor:
+        """The DiT's state input ``[B, CONDITION_DIM]``: the :data:`~gwm_gym.models.state.CONDITION` part of the
+        observations ``[B, 39]`` of the last context frame and of the target frame, normalised by the transition's
+        statistics (float32)."""
+        if self.transition is None:
+            raise ValueError("this model has no state transition; its dynamics take no states")
+        mean, std = self.transition.mean[CONDITION], self.transition.std[CONDITION]
+        parts = [(o[:, CONDITION].to(mean) - mean) / std for o in (obs, next_obs)]
+        return torch.cat(parts, dim=1)
+
+    def dream_step(
+        self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator, obs: Tensor | None
+    ) -> tuple[Tensor, Tensor | None]:
+        """One dream transition: ``(next latents [B, M, C], next observation [B, 39] or None)``.
+
+        With a state transition the observation ``obs [B, 39]`` is advanced first and the next frame is drawn
+        conditioned on both states; without one (older checkpoints) the next frame is drawn first and its current
+        state read off it by the state head, the previous half being the last frame's; without a state head either
+        (or with ``obs`` None) no state is tracked. The goal is carried unchanged.
+
+        Raises:
+            ValueError: a model with a state transition is given no ``obs`` (its DiT needs the states).
+        """
+        if self.transition is not None:
+            if obs is None:
+                raise ValueError("this model's dynamics are conditioned on the robot state: pass obs, the "
+                                 "observation of the last context frame")
+            next_obs = self.transition(obs, history)
+            return self.predict(context, history, anchors, generator, self.dynamics_states(obs, next_obs)), next_obs
+        frame = self.predict(context, history, anchors, generator)
+        if obs is None or self.state_head is None:
+            return frame, None
+        current = self.predict_state(frame, anchors).to(obs)
+        return frame, state_observation(current, obs[:, CURRENT], obs[:, GOAL])
+
     def rollout(
-        self, context: Tensor, actions: Tensor, past_actions: Tensor, anchors: Tensor, generator: torch.Generator
-    ) -> Tensor:
-        """Open-loop ``[B, H, M, C]`` from ``context [B, T, M, C]``, future ``actions [B, H, D]`` and
-        ``past_actions [B, A - 1, D]``: :meth:`predict` stepped by
-        :func:`~gwm_gym.models.rollout.autoregressive_rollout`."""
-        return autoregressive_rollout(lambda window, history: self.predict(window, history, anchors, generator),
-                                      context, actions, past_actions)
+        self, context: Tensor, actions: Tensor, past_actions: Tensor, anchors: Tensor, generator: torch.Generator,
+        obs: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor | None]:
+        """Open loop from ``context [B, T, M, C]``, future ``actions [B, H, D]``, ``past_actions [B, A - 1, D]``
+        and the observation ``obs [B, 39]`` of the last context frame (needed by a model with a state transition):
+        :meth:`dream_step` stepped by :func:`~gwm_gym.models.rollout.autoregressive_rollout`.
+
+        Returns:
+            ``(latents [B, H, M, C], observations [B, H, 39] or None)`` of the H predicted frames.
+
+        Raises:
+            ValueError: a model with a state transition is given no ``obs``.
+        """
+        observed: list[Tensor] = []
+
+        def step(window: Tensor, history: Tensor) -> Tensor:
+            frame, next_obs = self.dream_step(window, history, anchors, generator, observed[-1] if observed else obs)
+            if next_obs is not None:
+                observed.append(next_obs)
+            return frame
+
+        frames = autoregressive_rollout(step, context, actions, past_actions)
+        return frames, torch.stack(observed, dim=1) if observed else None
 
     def reward(
         self, latents: Tensor, actions: Tensor, previous_reward: Tensor, anchors: Tensor,
