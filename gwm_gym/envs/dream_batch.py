@@ -111,11 +111,11 @@ class DreamBatch:
     @torch.no_grad()
     def step(self, actions: Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Advance every dream by ``actions [B, D]``; returns ``(reward [B], success [B])``."""
-        observed: list[Tensor] = []  # the next observation, from the model's dream step
+        observed: list[Tensor | None] = []  # the next observation from the model's dream step (None: no state)
 
         def predict(window: Tensor, history: Tensor) -> Tensor:
             frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs)
-            observed.extend([] if next_obs is None else [next_obs])
+            observed.append(next_obs)
             return frame
 
         last = self.context[:, -1]
