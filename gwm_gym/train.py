@@ -436,7 +436,9 @@ def _transition_stage(model: GaussianWorldModel, split: Split, config: TrainConf
     data = {e.index: (e.obs.float(), action_histories(e, A)) for e in split.train + split.val}
     transition.fit(torch.cat([data[e.index][0][:-1] for e in split.train]),
                    torch.cat([data[e.index][0][1:] for e in split.train]))
-    windows = [(e.index, t) for e in split.train for t in range(max(1, e.action.shape[0] - K + 1))]
+    windows = [(e.index, t) for e in split.train for t in range(e.action.shape[0] - K + 1)]  # K steps ahead each
+    if not windows:
+        raise ValueError(f"no training episode has transition_horizon={K} steps; lower --transition-horizon")
 
     def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
         pick = torch.randint(len(windows), (config.transition_stage.batch,), generator=generator).tolist()
