@@ -283,7 +283,8 @@ def model_card(meta: dict, result: dict) -> str:
     steps = ", ".join(f"{stage} {tc[f'{stage}_stage']['steps']}" for stage in STAGES if f"{stage}_stage" in tc)
     init = history.get("init")
     if init:
-        steps += f" (the VAE taken from {init['path']}, weights {init['weights_sha256'][:12]}, not retrained)"
+        taken = ", ".join(init.get("stages", ["vae"]))  # runs before init_stages took the VAE only
+        steps += f" (taken from {init['path']}, weights {init['weights_sha256'][:12]}, not retrained: {taken})"
     lines = [
         f"# gwm-gym world model: {cfg['task']}",
         "",
@@ -295,6 +296,9 @@ def model_card(meta: dict, result: dict) -> str:
         f"- {len(training['train_episodes'])} training and {len(training['val_episodes'])} held-out episodes of "
         f"{tc['max_episode_steps']} agent steps (scripted expert with exploration noise and off-expert segments), "
         f"collected with seed {tc['seed']}; protocol {cfg['protocol']}.",
+        *([f"- The state transition also trained on {tc['state_episodes']} capture-free state episodes "
+           f"(exploration {tc['state_exploration']}) from a seed stream of their own."]
+          if tc.get("state_episodes") and cfg.get("transition") else []),
         "",
         "## Model",
         f"- VAE: {vae['num_tokens']} tokens x {vae['latent_dim']} channels, {vae['gaussians_per_token']} Gaussians "
@@ -302,7 +306,9 @@ def model_card(meta: dict, result: dict) -> str:
         f"{dit['positions']}; EDM sampler {cfg['edm']['sampler']}, {cfg['edm']['num_steps']} steps; heads "
         f"{', '.join(meta.get('heads', ['dynamics', 'reward']))}"
         + (f" (the DiT conditioned on {dit['state_dim']} robot-state values: hand, gripper and object of the last "
-           "and the next frame, the next one from the state transition)" if dit.get("state_dim") else "") + ".",
+           "and the next frame, the next one from the state transition)" if dit.get("state_dim") else "")
+        + ("; the reward head reads the state observations alone" if cfg["reward"].get("latent_input") is False
+           else "") + ".",
         "",
         "## Training",
         f"- Steps: {steps}; wall-clock minutes per stage on the training machine: "

@@ -14,6 +14,7 @@ finished model is ``<out>`` as a checkpoint directory.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -25,13 +26,15 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from gwm_gym.data import CollectConfig, ProtocolConfig, collect, episode_split, open_dataset
+from gwm_gym.data import CollectConfig, ExplorationConfig, ProtocolConfig, collect, episode_split, open_dataset
+from gwm_gym.data.collection import state_episodes
 from gwm_gym.data.scenes import EpisodeScenes, SceneConfig, TaskScenes, build_task_scenes
 from gwm_gym.metrics import psnr
 from gwm_gym.models.dit import DiTConfig
 from gwm_gym.models.edm import EDMConfig, edm_loss
+from gwm_gym.models.reward import RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import context_window, dynamics_windows
-from gwm_gym.models.state import CURRENT, GOAL, StateHeadConfig, position_errors
+from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, StateHeadConfig, position_errors
 from gwm_gym.models.transition import TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
 from gwm_gym.models.world_model import CONDITION_DIM, GaussianWorldModel, WorldModelConfig
@@ -98,13 +101,28 @@ class TrainConfig:
     0 steps: none, and the DiT takes no robot state (needs the state head)"""
     transition_horizon: int = 8
     """steps of each open-loop rollout the state transition is trained on"""
+    state_episodes: int = 200
+    """capture-free episodes of the task (the simulator's states and actions, no frames: about a minute for 200 here)
+    that the state transition trains on besides the dataset's; their layouts and actions come from a seed stream
+    of their own (``gwm_gym.data.collection.STATE_STREAM``), so they share none with any dataset"""
+    state_exploration: ExplorationConfig = field(
+        default_factory=lambda: ExplorationConfig(random_episode_share=0.5, random_process="ou"))
+    """the behaviour policy of the state episodes; half of them Ornstein-Uhlenbeck random, so the transition sees
+    the arm go where no expert takes it (to the workspace's bounds, say), as a trained agent may"""
     dynamics_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=2500, batch=32, lr=5e-4))
-    reward_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=600, batch=16, lr=1e-3))
+    reward_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, batch=32, lr=1e-3))
+    """the reward head (3000 steps of batch 32 took 2 minutes here with a head over the state alone; 600 of batch 16
+    took 2-2.5 minutes with one that reads the latents too)"""
     state_noise: float = 0.005
     """std of the Gaussian noise added to the robot states the DiT is conditioned on in training (metres, or
     gripper units), so that it tolerates the transition's errors in the dream"""
     reward_window: int = 32
     """transitions per reward-head training sequence"""
+    reward_latents: bool = False
+    """the reward head also reads the frames' latents and the previous reward (the paper's head over latent
+    transitions; always so without a state transition); by default a model with one predicts rewards from the
+    state observations alone, trained on the state episodes as well, so an agent in the dream cannot earn reward
+    from what the frames look like"""
     bank_size: int = 64
     """start contexts stored in the checkpoint"""
     checkpoint_every: int = 250
@@ -112,8 +130,11 @@ class TrainConfig:
     progress: bool = True
     """show progress bars"""
     init: Path | None = None
-    """a checkpoint of the same task, VAE and scenes whose VAE this run starts from; the VAE stage is then skipped
+    """a checkpoint of the same task, VAE and scenes whose ``init_stages`` this run takes instead of training them
     (e.g. to retrain the heads and dynamics of a shipped model: its directory, see ``gwm_gym.CHECKPOINTS``)"""
+    init_stages: tuple[str, ...] = ("vae",)
+    """the stages whose weights come from ``init`` (the VAE always: every other stage reads its latents); each needs
+    the same settings in ``init`` as in this run (e.g. ``vae state dynamics reward`` retrains only the transition)"""
 
     def __post_init__(self) -> None:
         if self.out is None:
@@ -126,6 +147,13 @@ class TrainConfig:
         if self.transition_horizon < 1 or self.state_noise < 0:
             raise ValueError(f"transition_horizon must be >= 1 and state_noise >= 0, got {self.transition_horizon} "
                              f"and {self.state_noise}")
+        if self.state_episodes < 0:
+            raise ValueError(f"state_episodes must be >= 0, got {self.state_episodes}")
+        self.init_stages = tuple(self.init_stages)
+        unknown = [s for s in self.init_stages if s not in STAGES]
+        if unknown or "vae" not in self.init_stages or len(set(self.init_stages)) < len(self.init_stages):
+            raise ValueError(f"init_stages must be distinct stages of {STAGES}, the VAE among them, got "
+                             f"{self.init_stages}")
 
 
 @dataclass
@@ -168,7 +196,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     checkpoint = Checkpoint(path, run_record(config), episodes, state)
     timings["scenes_s"] = time.perf_counter() - start
 
-    with_transition = config.transition_stage.steps > 0
+    with_state, with_transition = config.state_stage.steps > 0, config.transition_stage.steps > 0
     dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
                     depth=config.dit_depth, positions=config.positions,
                     state_dim=CONDITION_DIM if with_transition else 0)
@@ -179,8 +207,11 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         vae=config.vae,
         dit=dit,
         edm=config.edm,
-        state=StateHeadConfig(token_dim=config.vae.latent_dim) if config.state_stage.steps > 0 else None,
+        state=StateHeadConfig(token_dim=config.vae.latent_dim) if with_state else None,
         transition=TransitionConfig(dit.action_dim, dit.action_history) if with_transition else None,
+        reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
+                                state_dim=OBS_DIM if with_state else 0,
+                                latent_input=config.reward_latents or not with_transition),
     )
     torch.manual_seed(config.seed)
     model = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=0)
@@ -193,19 +224,21 @@ def train(config: TrainConfig) -> GaussianWorldModel:
 
     history: dict[str, Any] = state["history"] if state else {}
     if config.init is not None and state is None:
-        history["init"] = {"path": str(config.init), "weights_sha256": _init_vae(model, config.init)}
-        history["done"] = ["vae"]
+        history["init"] = {"path": str(config.init), "weights_sha256": _init_stages(model, config),
+                           "stages": list(config.init_stages)}
+        history["done"] = list(config.init_stages)
+    runs = functools.cache(lambda: _state_runs(config, protocol))  # made once, by the first stage that needs them
     stages: dict[str, Callable[[], None]] = {
         "vae": lambda: _vae_stage(model, scenes, split, anchors, config, history, checkpoint),
         "state": lambda: _state_stage(model, split, anchors, config, history, checkpoint),
-        "transition": lambda: _transition_stage(model, split, config, history, checkpoint),
+        "transition": lambda: _transition_stage(model, split, runs(), config, history, checkpoint),
         "dynamics": lambda: _dynamics_stage(model, split, anchors, config, history, checkpoint),
-        "reward": lambda: _reward_stage(model, split, anchors, config, history, checkpoint),
+        "reward": lambda: _reward_stage(model, split, anchors, runs(), config, history, checkpoint),
     }
     for name in STAGES:
         if name in history.get("done", []):
-            if name == "vae":
-                _encode_all(model, split, anchors)
+            if name == "vae":  # the normaliser came with the weights (a resumed or an init run)
+                _encode_all(model, split, anchors, fit=False)
             continue
         stages[name]()
         history.setdefault("done", []).append(name)
@@ -225,19 +258,55 @@ def train(config: TrainConfig) -> GaussianWorldModel:
 # ------------------------------------------------------------------------------------------- helpers
 
 
-def _init_vae(model: GaussianWorldModel, path: Path) -> str:
-    """Copy the VAE of checkpoint ``path`` into ``model``; returns the checkpoint's weights hash.
+STAGE_PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "vae": (("vae", "normalizer"), ("task", "vae", "scenes")),
+    "state": (("state_head",), ("state",)),
+    "transition": (("transition",), ("transition",)),
+    "dynamics": (("denoiser", "delta_normalizer"), ("dit", "edm", "residual", "delta_context")),
+    "reward": (("reward_head",), ("reward",)),
+}
+"""per stage: the model's modules it trains, and the ``WorldModelConfig`` fields that shape them"""
+
+
+def _init_stages(model: GaussianWorldModel, config: TrainConfig) -> str:
+    """Copy the modules of ``config.init_stages`` from checkpoint ``config.init`` into ``model``; returns the
+    checkpoint's weights hash.
 
     Raises:
-        ValueError: the checkpoint is of another task, VAE or scene configuration (its latents would not fit).
+        ValueError: the checkpoint's settings of a copied stage differ from this run's (its weights would not fit
+            or would mean something else); the message names the field.
     """
-    source = GaussianWorldModel.load(path)
-    for name in ("task", "vae", "scenes"):
-        if getattr(source.config, name) != getattr(model.config, name):
-            raise ValueError(f"--init {path} has another {name} than this run: {getattr(source.config, name)} vs "
-                             f"{getattr(model.config, name)}")
-    model.vae.load_state_dict(source.vae.state_dict())
+    source = GaussianWorldModel.load(config.init)
+    for stage in config.init_stages:
+        modules, settings = STAGE_PARTS[stage]
+        for name in settings:
+            if getattr(source.config, name) != getattr(model.config, name):
+                raise ValueError(f"--init {config.init} has another {name} than this run, so its {stage} stage "
+                                 f"cannot be taken: {getattr(source.config, name)} vs {getattr(model.config, name)}")
+        for name in modules:
+            if getattr(model, name) is not None:
+                getattr(model, name).load_state_dict(getattr(source, name).state_dict())
     return source.weights_sha256
+
+
+@dataclass
+class StateRun:
+    """One capture-free state episode as tensors: ``obs [T + 1, 39]``, ``action [T, D]``, ``reward [T]``,
+    ``success [T]`` bool."""
+
+    obs: Tensor
+    action: Tensor
+    reward: Tensor
+    success: Tensor
+
+
+def _state_runs(config: TrainConfig, protocol: ProtocolConfig) -> list[StateRun]:
+    """The run's capture-free state episodes (``config.state_episodes``)."""
+    collect_config = CollectConfig(tasks=(config.task,), episodes=config.state_episodes, seed=config.seed,
+                                   capture=protocol, exploration=config.state_exploration)
+    runs = state_episodes(config.task, collect_config, config.progress) if config.state_episodes else []
+    return [StateRun(*(torch.from_numpy(a) for a in (r.obs.astype("float32"), r.action, r.reward, r.success)))
+            for r in runs]
 
 
 def _schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:
@@ -320,12 +389,14 @@ def _vae_stage(model: GaussianWorldModel, scenes: TaskScenes, split: Split, anch
 
 
 @torch.no_grad()
-def _encode_all(model: GaussianWorldModel, split: Split, anchors: dict) -> None:
-    """Posterior means of every frame (``episode.latents``, raw) and the normaliser fitted on training ones."""
+def _encode_all(model: GaussianWorldModel, split: Split, anchors: dict, fit: bool = True) -> None:
+    """Posterior means of every frame (``episode.latents``, raw), and the normaliser fitted on training ones
+    (``fit``)."""
     model.eval()
     for episode in split.train + split.val:
         episode.latents = model.encode_frames(episode.foreground, anchors[episode.index])
-    model.normalizer.fit(torch.cat([e.latents for e in split.train]))
+    if fit:
+        model.normalizer.fit(torch.cat([e.latents for e in split.train]))
     model.train()
 
 
@@ -416,27 +487,30 @@ def _state_stage(model: GaussianWorldModel, split: Split, anchors: dict, config:
                checkpoint)
 
 
-def action_histories(episode: EpisodeScenes, action_history: int) -> Tensor:
-    """``[L - 1, A, D]``: the actions a_{t-A+1..t} each transition t of an episode is conditioned on, zero actions
-    before its start (the alignment of :func:`~gwm_gym.models.rollout.context_window`)."""
-    t = torch.arange(episode.action.shape[0])
-    _, past = context_window(episode.obs, episode.action, t, 1, action_history)
-    return torch.cat([past, episode.action[:, None]], dim=1)
+def action_histories(action: Tensor, action_history: int) -> Tensor:
+    """``[L, A, D]``: the actions a_{t-A+1..t} each transition t of an episode's ``action [L, D]`` is conditioned
+    on, zero actions before its start (the alignment of :func:`~gwm_gym.models.rollout.context_window`)."""
+    t = torch.arange(action.shape[0])
+    _, past = context_window(torch.arange(action.shape[0] + 1), action, t, 1, action_history)
+    return torch.cat([past, action[:, None]], dim=1)
 
 
-def _transition_stage(model: GaussianWorldModel, split: Split, config: TrainConfig, history: dict,
-                      checkpoint: Checkpoint) -> None:
-    """Train the state transition on real episodes through its own predictions over ``transition_horizon`` steps;
-    validated by the hand and object position errors (cm) of open-loop rollouts of held-out episodes from their
-    first frame, at 1, 10 and 25 steps, beside those of the start state held constant."""
+def _transition_stage(model: GaussianWorldModel, split: Split, runs: list[StateRun], config: TrainConfig,
+                      history: dict, checkpoint: Checkpoint) -> None:
+    """Train the state transition on the real training episodes and the capture-free state episodes ``runs``
+    through its own predictions over ``transition_horizon`` steps; validated by the
+    hand and object position errors (cm) of open-loop rollouts of held-out episodes from their first frame, at 1,
+    10 and 25 steps, beside those of the start state held constant."""
     transition = model.transition
     if transition is None:  # transition_stage.steps == 0
         return
     A, K = model.config.dit.action_history, config.transition_horizon
-    data = {e.index: (e.obs.float(), action_histories(e, A)) for e in split.train + split.val}
-    transition.fit(torch.cat([data[e.index][0][:-1] for e in split.train]),
-                   torch.cat([data[e.index][0][1:] for e in split.train]))
-    windows = [(e.index, t) for e in split.train for t in range(e.action.shape[0] - K + 1)]  # K steps ahead each
+    data: dict[Any, tuple[Tensor, Tensor]] = {
+        e.index: (e.obs.float(), action_histories(e.action, A)) for e in split.train + split.val}
+    data.update({("state", i): (r.obs, action_histories(r.action, A)) for i, r in enumerate(runs)})
+    training = [e.index for e in split.train] + [("state", i) for i in range(len(runs))]
+    transition.fit(torch.cat([data[k][0][:-1] for k in training]), torch.cat([data[k][0][1:] for k in training]))
+    windows = [(k, t) for k in training for t in range(data[k][1].shape[0] - K + 1)]  # K steps ahead each
     if not windows:
         raise ValueError(f"no training episode has transition_horizon={K} steps; lower --transition-horizon")
 
@@ -473,12 +547,13 @@ def _transition_stage(model: GaussianWorldModel, split: Split, config: TrainConf
                loss_fn, validate, checkpoint)
 
 
-def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
+def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, runs: list[StateRun], config: TrainConfig,
                   history: dict, checkpoint: Checkpoint) -> None:
     """Train the reward head on windows of real transitions; a head that takes the state observation gets it as
     the dream gives it: with a state transition the real observations (which the transition predicts), without
-    one the state head's predictions from the true latents and the episode's real goal."""
-    L = config.reward_window
+    one the state head's predictions from the true latents and the episode's real goal. A head that reads the
+    observations alone (no ``latent_input``) trains on the state episodes ``runs`` as well."""
+    L, latent_input = config.reward_window, model.config.reward.latent_input
     observed: dict[int, Tensor] = {}
     if model.config.reward.state_dim:
         with torch.no_grad():
@@ -487,38 +562,47 @@ def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, config
                 observed[e.index] = e.obs.float() if model.transition is not None else model.observations(
                     x[None], anchors[e.index][None], e.obs[:1, GOAL])[0]
 
-    def sequence(episode: EpisodeScenes, start: int, length: int) -> tuple[Tensor, ...]:
-        x = model.normalizer.normalize(episode.latents[start : start + length + 1])
-        reward = episode.reward[start : start + length]
-        previous = torch.cat([episode.reward.new_zeros(1), episode.reward[:-1]])[start : start + length]
-        return x, episode.action[start : start + length], previous, reward, episode.success[start : start + length]
+    def source(e: EpisodeScenes) -> tuple:
+        """``(latents, anchors, observations, actions, rewards, successes)`` of an episode, None where unread."""
+        x = model.normalizer.normalize(e.latents) if latent_input else None
+        return x, anchors[e.index] if latent_input else None, observed.get(e.index), e.action, e.reward, e.success
 
-    def observation(episode: EpisodeScenes, start: int, length: int) -> Tensor | None:
-        return observed[episode.index][start : start + length + 1] if observed else None
+    train_sources = [source(e) for e in split.train]
+    if not latent_input:
+        train_sources += [(None, None, r.obs, r.action, r.reward, r.success) for r in runs]
+
+    def predict(sources: list[tuple], starts: list[int], length: int) -> tuple[RewardOutput, Tensor, Tensor]:
+        """The head over ``length`` transitions of each source from its start; with the true rewards and
+        successes."""
+        columns: list[list] = [[] for _ in range(7)]
+        for (x, pos, obs, action, reward, success), t in zip(sources, starts):
+            frames, steps = slice(t, t + length + 1), slice(t, t + length)
+            previous = torch.cat([reward.new_zeros(1), reward[:-1]])[steps]
+            row = (None if x is None else x[frames], pos, None if obs is None else obs[frames], action[steps],
+                   previous, reward[steps], success[steps])
+            for column, value in zip(columns, row):
+                column.append(value)
+        x, pos, obs, action, previous, reward, success = (None if c[0] is None else torch.stack(c) for c in columns)
+        return model.reward_head(x, action, previous, pos, observation=obs), reward, success
 
     def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
-        items, obs = [], []
+        sources, starts = [], []
         for _ in range(config.reward_stage.batch):
-            e = split.train[int(torch.randint(len(split.train), (1,), generator=generator))]
-            start = int(torch.randint(max(1, e.action.shape[0] - L + 1), (1,), generator=generator))
-            items.append((*sequence(e, start, L), anchors[e.index]))
-            obs.append(observation(e, start, L))
-        x, a, prev, r, s, pos = (torch.stack([it[i] for it in items]) for i in range(6))
-        out = model.reward_head(x, a, prev, pos, observation=torch.stack(obs) if observed else None)
-        total, mse, bce = model.reward_head.loss(out, r, s)
+            src = train_sources[int(torch.randint(len(train_sources), (1,), generator=generator))]
+            starts.append(int(torch.randint(max(1, src[3].shape[0] - L + 1), (1,), generator=generator)))
+            sources.append(src)
+        out, reward, success = predict(sources, starts, L)
+        total, mse, bce = model.reward_head.loss(out, reward, success)
         return total, {"symlog_mse": mse.item(), "bce": bce.item()}
 
     @torch.no_grad()
     def validate() -> dict[str, float]:
         errors, hits, count = [], 0, 0
         for e in split.val:
-            x, a, prev, r, s = sequence(e, 0, e.action.shape[0])
-            o = observation(e, 0, e.action.shape[0])
-            out = model.reward_head(x[None], a[None], prev[None], anchors[e.index][None],
-                                    observation=None if o is None else o[None])
-            errors.append((out.reward[0] - r).abs())
-            hits += int(((out.success_logit[0] > 0) == s).sum())
-            count += s.numel()
+            out, reward, success = predict([source(e)], [0], e.action.shape[0])
+            errors.append((out.reward[0] - reward[0]).abs())
+            hits += int(((out.success_logit[0] > 0) == success[0]).sum())
+            count += success.numel()
         return {"val_reward_mae": torch.cat(errors).mean().item(), "val_success_acc": hits / count}
 
     _run_stage("reward", model, list(model.reward_head.parameters()), config.reward_stage, config, history,

@@ -20,7 +20,7 @@ def tiny_config(root: Path, **kw) -> TrainConfig:
         task="reach-v3", data=root / "data", out=root / "model", episodes=3, max_episode_steps=8,
         val_fraction=0.34, seed=1, vae=TINY_VAE, dit_width=24, dit_depth=1, bank_size=4,
         vae_stage=StageConfig(4, 2, 1e-3), state_stage=StageConfig(4, 4, 1e-3),
-        transition_stage=StageConfig(4, 4, 1e-3), transition_horizon=2,
+        transition_stage=StageConfig(4, 4, 1e-3), transition_horizon=2, state_episodes=2,
         dynamics_stage=StageConfig(6, 4, 1e-3), reward_stage=StageConfig(4, 2, 1e-3), reward_window=4,
         checkpoint_every=2, progress=False, **{"threads": 1, **kw},
     )

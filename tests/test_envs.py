@@ -402,6 +402,31 @@ def test_dream_steps_are_the_models_rollout_and_reward(tiny_model_path: Path) ->
     real.close()
 
 
+def test_state_dream_that_nobody_renders_draws_no_frames_and_steps_the_same(tiny_model_path: Path) -> None:
+    """A state dream of a model whose transition and reward head read no frame skips drawing frames unless it
+    renders: its observations, rewards, successes and truncations are exactly those of the same dream drawing them;
+    its frames are refused, naming how to get them; a latent dream draws them."""
+    plain = gym.make(DREAM, obs_mode="state", model=str(tiny_model_path))
+    shown = gym.make(DREAM, obs_mode="state", model=str(tiny_model_path), render_mode="rgb_array")
+    assert not plain.unwrapped._batch.draw_frames and shown.unwrapped._batch.draw_frames
+    np.testing.assert_array_equal(plain.reset(seed=3)[0], shown.reset(seed=3)[0])
+    rng = np.random.default_rng(0)
+    for _ in range(9):  # past the 8-step episode: the truncation too
+        action = rng.uniform(-1, 1, 4).astype(np.float32)
+        (a, ra, ta, ua, ia), (b, rb, tb, ub, ib) = plain.step(action), shown.step(action)
+        np.testing.assert_array_equal(a, b)
+        assert (ra, ta, ua, ia["success"]) == (rb, tb, ub, ib["success"])
+        if ua:
+            break
+    assert ua, "the episode did not end"
+    with pytest.raises(RuntimeError, match="draw no frames .* render_mode='rgb_array'"):
+        plain.unwrapped._batch.frames()
+    latent = gym.make(DREAM, obs_mode="latent", model=str(tiny_model_path))
+    assert latent.unwrapped._batch.draw_frames
+    for env in (plain, shown, latent):
+        env.close()
+
+
 @pytest.mark.parametrize("obs_mode", ["state", ("rgb", "state"), ["latent", "state"]])
 def test_state_and_dict_observations_share_spaces_and_pass_the_checker(tiny_model_path: Path, obs_mode) -> None:
     """``state`` is Box(39,) float64 in dream and real twin alike, a tuple of modes a Dict with one key per mode;

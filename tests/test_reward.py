@@ -100,3 +100,25 @@ def test_learns_hand_to_goal_reward_from_the_observation() -> None:
         out = head(x, a, prev, torch.zeros(256, 6, 3), observation=obs)
     mae, baseline = (out.reward - r).abs().mean(), (r - r.mean()).abs().mean()
     assert mae < 0.4 * baseline, f"MAE {mae:.3f} vs constant {baseline:.3f}"
+
+
+def test_state_only_head_ignores_latents_and_previous_reward() -> None:
+    """A head without ``latent_input`` gives the same prediction whatever the latents, anchors and previous rewards
+    (and without them), changes with the observation, has no token MLP, and needs a state observation."""
+    torch.manual_seed(0)
+    head = RewardHead(RewardHeadConfig(token_dim=4, width=16, state_dim=OBS_DIM, latent_input=False))
+    assert head.token_mlp is None
+    x, a, prev, anchors = torch.randn(2, 4, 5, 4), torch.randn(2, 3, 4), torch.rand(2, 3), torch.rand(2, 5, 3)
+    obs = torch.rand(2, 4, OBS_DIM)
+    alone = head(None, a, None, None, observation=obs).reward
+    assert torch.equal(head(x, a, prev, anchors, observation=obs).reward, alone)
+    assert torch.equal(head(-x, a, prev + 5, anchors + 1, observation=obs).reward, alone)
+    moved = obs.clone()
+    moved[..., HAND] += 0.2
+    assert not torch.allclose(head(None, a, None, None, observation=moved).reward, alone)
+    with pytest.raises(ValueError, match="needs observation"):
+        head(None, a, None, None)
+    with pytest.raises(ValueError, match="reads the latents, the previous reward and the anchors; got None"):
+        RewardHead(RewardHeadConfig(token_dim=4, width=16, state_dim=OBS_DIM))(None, a, None, None, observation=obs)
+    with pytest.raises(ValueError, match="without latent_input reads the state observation: state_dim must be 39"):
+        RewardHeadConfig(token_dim=4, latent_input=False)

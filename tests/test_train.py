@@ -17,6 +17,7 @@ import gwm_gym
 import gwm_gym.train as train_module
 from gwm_gym.data import open_dataset
 from gwm_gym.models.state import HAND, OBS_DIM
+from gwm_gym.models.transition import STATE_HALVES
 from gwm_gym.models.world_model import CONDITION_DIM
 from gwm_gym.train import STAGES, STATE_FILE, StageConfig, TrainConfig, train
 
@@ -225,8 +226,69 @@ def test_init_takes_the_vae_of_a_checkpoint_and_skips_its_stage(
         assert torch.equal(trained.normalizer.mean, init.normalizer.mean)
         assert torch.equal(trained.normalizer.std, init.normalizer.std)
     history = loaded.meta["training"]["history"]
-    assert history["init"] == {"path": str(tiny_model_path), "weights_sha256": init.weights_sha256}
+    assert history["init"] == {"path": str(tiny_model_path), "weights_sha256": init.weights_sha256,
+                               "stages": ["vae"]}
     assert history["done"] == list(STAGES) and "vae" not in history
+
+
+def test_init_stages_take_those_stages_and_train_only_the_rest(
+    tmp_path: Path, tiny_model_path: Path, monkeypatch
+) -> None:
+    """``init_stages`` copies every module those stages train (the dynamics' change normaliser included) and takes
+    no step of them: here only the transition is trained, and it differs from the checkpoint's."""
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path,
+                            init_stages=("vae", "state", "dynamics", "reward"), state_episodes=3)
+    steps = spy_steps(monkeypatch, config)
+    train(config)
+    assert steps == [("transition", s) for s in range(4)]
+    init, loaded = gwm_gym.load(tiny_model_path), gwm_gym.load(tmp_path / "model")
+    for name in ("vae", "normalizer", "state_head", "denoiser", "delta_normalizer", "reward_head"):
+        assert_same_weights(getattr(loaded, name), getattr(init, name))
+    assert not torch.equal(loaded.transition.net[-1].weight, init.transition.net[-1].weight)
+    assert loaded.meta["training"]["history"]["init"]["stages"] == ["vae", "state", "dynamics", "reward"]
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"init_stages": ("state",)}, "the VAE among them"),
+        ({"init_stages": ("vae", "policy")}, "init_stages must be distinct stages"),
+        ({"init_stages": ("vae", "vae")}, "init_stages must be distinct stages"),
+        ({"state_episodes": -1}, "state_episodes must be >= 0, got -1"),
+    ],
+    ids=["without vae", "unknown stage", "duplicate", "negative state episodes"],
+)
+def test_init_stage_and_state_episode_settings_are_checked(tmp_path: Path, changes: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        replace(tiny_config(tmp_path), **changes)
+
+
+def test_init_stage_with_other_settings_is_refused(tmp_path: Path, tiny_model_path: Path) -> None:
+    """Taking the dynamics of a checkpoint whose DiT differs from the run's is refused naming the dit."""
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, dit_width=32,
+                            init_stages=("vae", "dynamics"))
+    with pytest.raises(ValueError, match="has another dit than this run, so its dynamics stage cannot be taken"):
+        train(config)
+
+
+def test_transition_trains_on_the_state_episodes_too(tmp_path: Path, tiny_model_path: Path, monkeypatch) -> None:
+    """The capture-free state episodes join the transition's training data: its fitted range covers their
+    observations, and they come from a seed stream of their own (none starts where a dataset episode does)."""
+    from gwm_gym.data import CollectConfig, ProtocolConfig, state_episodes
+
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, state_episodes=3,
+                            init_stages=("vae", "state", "dynamics", "reward"))
+    protocol = ProtocolConfig(max_episode_steps=config.max_episode_steps)
+    runs = state_episodes("reach-v3", CollectConfig(episodes=3, seed=config.seed, capture=protocol,
+                                                    exploration=config.state_exploration), progress=False)
+    assert [r.obs.shape for r in runs] == [(9, OBS_DIM)] * 3 and [r.action.shape for r in runs] == [(8, 4)] * 3
+    model = train(config)
+    observed = torch.cat([torch.from_numpy(r.obs).float() for r in runs])[:, STATE_HALVES]
+    assert (model.transition.low <= observed.min(0).values).all()
+    assert (model.transition.high >= observed.max(0).values).all()
+    dataset = open_dataset(tiny_model_path.parent / "data")
+    starts = {tuple(dataset[i].obs[0].round(6)) for i in range(len(dataset.records))}
+    assert not starts & {tuple(r.obs[0].round(6)) for r in runs}
 
 
 def test_init_of_another_vae_is_refused(tmp_path: Path, tiny_model_path: Path) -> None:
@@ -236,3 +298,27 @@ def test_init_of_another_vae_is_refused(tmp_path: Path, tiny_model_path: Path) -
     with pytest.raises(ValueError, match=rf"--init {re.escape(str(tiny_model_path))} has another vae than this run"):
         train(config)
     assert not (tmp_path / "model" / STATE_FILE).exists()
+
+
+def test_reward_head_of_a_transition_model_reads_the_state_and_trains_on_the_state_episodes(
+    tmp_path: Path, tiny_model_path: Path
+) -> None:
+    """By default a model with a transition gets a reward head over the state alone, fitted on the dataset's and
+    the state episodes' real rewards (its last validation is its error on the held-out episodes' real
+    observations); ``reward_latents`` gives the head over latents and the previous reward instead."""
+    model = gwm_gym.load(tiny_model_path)
+    assert not model.config.reward.latent_input and model.reward_head.token_mlp is None
+    meta = json.loads((tiny_model_path / "config.json").read_text())
+    dataset = open_dataset(tiny_model_path.parent / "data")
+    val = set(meta["training"]["val_episodes"])
+    errors = []
+    for episode in (dataset[i] for i, r in enumerate(dataset.records) if r.task == "reach-v3" and r.index in val):
+        obs, action = torch.from_numpy(episode.obs).float()[None], torch.from_numpy(episode.action).float()[None]
+        with torch.no_grad():
+            out = model.reward(None, action, None, None, observation=obs)
+        errors.append((out.reward[0] - torch.from_numpy(episode.reward)).abs())
+    assert meta["training"]["history"]["reward"][-1]["val_reward_mae"] == pytest.approx(
+        torch.cat(errors).mean().item(), rel=1e-4)
+    latent = train(fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, reward_latents=True,
+                                  init_stages=("vae", "state", "transition", "dynamics")))
+    assert latent.config.reward.latent_input and latent.reward_head.token_mlp is not None

@@ -467,6 +467,8 @@ def test_config_has_a_transition_by_default_with_a_state_head() -> None:
     assert plain.transition is None and plain.heads == ["dynamics", "reward", "state"]
     stateless = WorldModelConfig(task="reach-v3", protocol={}, vae=vae, state=None)
     assert stateless.transition is None and stateless.dit.state_dim == 0 and stateless.heads == ["dynamics", "reward"]
+    # with a transition the reward is a function of the state alone; without one the head reads the latents too
+    assert not default.reward.latent_input and plain.reward.latent_input and stateless.reward.latent_input
     history3 = WorldModelConfig(task="reach-v3", protocol={}, vae=vae,
                                 dit=DiTConfig(token_dim=C, num_tokens=M, action_history=3, state_dim=CONDITION_DIM))
     assert history3.transition == TransitionConfig(action_dim=4, action_history=3)
@@ -591,16 +593,18 @@ def test_checkpoint_round_trip_with_a_transition(tmp_path: Path) -> None:
 
 
 def test_checkpoint_from_before_the_transition_loads_without_one(tmp_path: Path) -> None:
-    """A config.json without ``transition`` and ``dit.state_dim`` (written before the state transition existed)
-    loads with no transition and an unconditioned DiT, and predicts as before; the same edit to a checkpoint
+    """A config.json without ``transition``, ``dit.state_dim`` and ``reward.latent_input`` (written before the state
+    transition existed) loads with no transition, an unconditioned DiT and a reward head over latents, and predicts
+    as before; the same edit to a checkpoint
     whose DiT is state-conditioned is refused, since its DiT would need a transition."""
     model = tiny_model().eval()
     model.save(tmp_path / "old")
     meta = json.loads((tmp_path / "old" / CONFIG_FILE).read_text())
-    del meta["config"]["transition"], meta["config"]["dit"]["state_dim"]
+    del meta["config"]["transition"], meta["config"]["dit"]["state_dim"], meta["config"]["reward"]["latent_input"]
     (tmp_path / "old" / CONFIG_FILE).write_text(json.dumps(meta))
     loaded = GaussianWorldModel.load(tmp_path / "old")
     assert loaded.transition is None and loaded.config.transition is None and loaded.config.dit.state_dim == 0
+    assert loaded.config.reward.latent_input
     assert loaded.config == model.config and loaded.heads == ["dynamics", "reward", "state"]
     context, history, anchors, _ = transition_inputs(model)
     with torch.no_grad():

@@ -19,7 +19,8 @@ from gwm_gym.data.episode import (
 from gwm_gym.data.exploration import ExplorationConfig, plan_behaviour
 from gwm_gym.data.sequences import SequenceDataset, episode_split
 
-_COLLECTION_NAMES = ("CollectConfig", "ProtocolConfig", "collect", "episode_seeds", "record_episode")
+_COLLECTION_NAMES = ("BehaviourRun", "CollectConfig", "ProtocolConfig", "collect", "episode_seeds", "record_episode",
+                     "run_behaviour", "state_episodes")
 
 __all__ = [
     "AGENT_INDEX_START",

@@ -125,10 +125,78 @@ class CollectConfig:
         return {"seed": self.seed, **asdict(self.exploration)}
 
 
-def episode_seeds(seed: int, task: str, index: int) -> tuple[int, np.random.Generator]:
-    """The task's reset seed and the behaviour generator of one episode, from ``(seed, task, index)``."""
-    env_seq, action_seq = np.random.SeedSequence([seed, zlib.crc32(task.encode()), index]).spawn(2)
+STATE_STREAM = 1
+"""the seed stream of capture-free state episodes (:func:`state_episodes`); datasets use stream 0"""
+
+
+def episode_seeds(seed: int, task: str, index: int, stream: int = 0) -> tuple[int, np.random.Generator]:
+    """The task's reset seed and the behaviour generator of one episode, from ``(seed, task, index)``; another
+    ``stream`` gives layouts and actions disjoint from the dataset's for the same seed."""
+    entropy = [seed, zlib.crc32(task.encode()), index] + ([stream] if stream else [])
+    env_seq, action_seq = np.random.SeedSequence(entropy).spawn(2)
     return int(env_seq.generate_state(1)[0]), np.random.default_rng(action_seq)
+
+
+@dataclass
+class BehaviourRun:
+    """One episode of the behaviour policy as the simulator's states only (T agent steps, A action dims).
+
+    Attributes:
+        seed: the task's reset seed. layout: the layout vector after the reset.
+        obs: ``[T + 1, 39]`` float64 observations. action: ``[T, A]`` float32.
+        reward: ``[T]`` float32. success: ``[T]`` bool. behaviour: ``[T]`` int8 who acted.
+    """
+
+    seed: int
+    layout: np.ndarray
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    success: np.ndarray
+    behaviour: np.ndarray
+
+
+def run_behaviour(
+    env: MetaWorldTask, config: CollectConfig, task: str, index: int, on_state: Callable[[], None] = lambda: None,
+    stream: int = 0,
+) -> BehaviourRun:
+    """Run episode ``index`` of ``task`` with the behaviour policy of ``config`` (seeded by
+    :func:`episode_seeds`), calling ``on_state`` after the reset and after every step (T + 1 times)."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    seed, rng = episode_seeds(config.seed, task, index, stream)
+    expert = ENV_POLICY_MAP[task]()
+    _, info = env.reset(seed=seed)
+    layout = np.asarray(env.layout, dtype=np.float64)
+    steps = config.capture.max_episode_steps
+    plan = plan_behaviour(config.exploration, index, steps, env.action_space.shape[0], rng)
+    obs = [np.asarray(info["state"])]
+    on_state()
+    actions, rewards, successes = [], [], []
+    for t in range(steps):
+        action = choose_action(plan, t, np.asarray(expert.get_action(obs[-1])), config.exploration, rng)
+        _, reward, terminated, truncated, info = env.step(action)
+        actions.append(action)
+        rewards.append(reward)
+        successes.append(bool(info["success"]))
+        obs.append(np.asarray(info["state"]))
+        on_state()
+        if terminated or truncated:
+            break
+    return BehaviourRun(seed, layout, np.stack(obs).astype(np.float64), np.stack(actions),
+                        np.asarray(rewards, dtype=np.float32), np.asarray(successes, dtype=bool),
+                        plan.behaviour[: len(actions)])
+
+
+def state_episodes(task: str, config: CollectConfig, progress: bool = True) -> list[BehaviourRun]:
+    """``config.episodes`` capture-free episodes of ``task`` (no frames: about as fast as MetaWorld itself) from
+    the :data:`STATE_STREAM` seeds, so none shares a layout or actions with a dataset of the same seed."""
+    env = MetaWorldTask(config.capture.for_task(task))
+    try:
+        return [run_behaviour(env, config, task, index, stream=STATE_STREAM)
+                for index in tqdm(range(config.episodes), desc=f"state episodes {task}", disable=not progress)]
+    finally:
+        env.close()
 
 
 def record_episode(
@@ -146,44 +214,28 @@ def record_episode(
     Returns:
         The recorded :class:`Episode`.
     """
-    from metaworld.policies import ENV_POLICY_MAP
+    frames, states = [], []
 
-    seed, rng = episode_seeds(config.seed, task, index)
-    expert = ENV_POLICY_MAP[task]()
-    _, info = env.reset(seed=seed)
-    layout = np.asarray(env.layout, dtype=np.float64)
-    steps = config.capture.max_episode_steps
-    plan = plan_behaviour(config.exploration, index, steps, env.action_space.shape[0], rng)
-    frames, states, obs = [env.capture()], [env.get_state().to_arrays()], [np.asarray(info["state"])]
-    on_frame()
-    actions, rewards, successes = [], [], []
-    for t in range(steps):
-        action = choose_action(plan, t, np.asarray(expert.get_action(obs[-1])), config.exploration, rng)
-        _, reward, terminated, truncated, info = env.step(action)
-        actions.append(action)
-        rewards.append(reward)
-        successes.append(bool(info["success"]))
+    def on_state() -> None:
         frames.append(env.capture())
         states.append(env.get_state().to_arrays())
-        obs.append(np.asarray(info["state"]))
         on_frame()
-        if terminated or truncated:
-            break
-    T = len(actions)
+
+    run = run_behaviour(env, config, task, index, on_state)
     return Episode(
         task=task,
         index=index,
-        seed=seed,
+        seed=run.seed,
         kind="random" if config.exploration.is_random_episode(index) else "expert",
-        layout=layout,
+        layout=run.layout,
         camera=frames[0].camera,
         rgb=np.stack([f.rgb for f in frames]),
         depth=np.stack([f.depth for f in frames]).astype(np.float32),
-        action=np.stack(actions),
-        reward=np.asarray(rewards, dtype=np.float32),
-        success=np.asarray(successes, dtype=bool),
-        obs=np.stack(obs).astype(np.float64),
-        behaviour=plan.behaviour[:T],
+        action=run.action,
+        reward=run.reward,
+        success=run.success,
+        obs=run.obs,
+        behaviour=run.behaviour,
         state={k: np.stack([s[k] for s in states]) for k in states[0]},
     )
 

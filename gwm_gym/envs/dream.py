@@ -118,7 +118,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         self.observation_space = observation_space(self.model, self.obs_mode)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.model.config.dit.action_dim,), dtype=np.float32)
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
-        self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory)
+        self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory,
+                                 render=self.render_mode is not None)
         self._starts = RealStarts(task, self.model)
         self._needs_reset = True
 
@@ -206,7 +207,8 @@ class DreamVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
-        self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory)
+        self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory,
+                                 render=self.render_mode is not None)
         self._starts = RealStarts(task, self.model)
         self._rngs: list[np.random.Generator] | None = None  # env i's np_random
         self._needs_reset = True

@@ -33,15 +33,27 @@ from gwm_gym.models.state import OBS_DIM
 from gwm_gym.models.world_model import GaussianWorldModel
 
 
+def frames_optional(model: GaussianWorldModel, obs_mode: ObsMode) -> bool:
+    """Whether dreams of ``model`` in ``obs_mode`` may skip drawing frames: the observation is the state alone, the
+    model advances it with its transition and its reward head reads nothing else."""
+    return (obs_modes(obs_mode) == ("state",) and model.transition is not None
+            and not model.config.reward.latent_input)
+
+
 class DreamBatch:
     """The state of B dreams and the batched step that advances them (no Gymnasium API of its own).
 
     Every state write runs without autograd: the model's parameters require grad, and a state tensor that
     picked up a graph would keep every earlier reset's and step's graph alive.
+
+    Dreams that nobody renders (``render`` False) and that :func:`frames_optional` allows advance the state alone
+    (``draw_frames`` False): the transition and a reward head over the state need no frame, and the context
+    latents stay those of the start.
     """
 
     def __init__(
-        self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True
+        self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True,
+        render: bool = True,
     ) -> None:
         if model.bank_latents.shape[0] == 0:
             raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
@@ -61,6 +73,7 @@ class DreamBatch:
         self.memory = torch.zeros(num_envs, height, width, 3)  # real policy-camera frame at the dream's start
         self.memory_render = torch.zeros(num_envs, height, width, 3)  # the model's render of that start
         self.appearance_memory = appearance_memory
+        self.draw_frames = render or not frames_optional(model, obs_mode)
         self.horizon = int(model.config.protocol["max_episode_steps"])
         self.generators = [torch.Generator() for _ in range(num_envs)]  # env i's sampling noise
 
@@ -105,7 +118,7 @@ class DreamBatch:
             self.lstm[0][:, i] = 0
             self.lstm[1][:, i] = 0
             self.steps[i] = 0
-        if self.appearance_memory:
+        if self.appearance_memory and self.draw_frames:
             self.memory_render[envs] = self._render(self.context[envs, -1])
 
     @torch.no_grad()
@@ -114,6 +127,9 @@ class DreamBatch:
         observed: list[Tensor | None] = []  # the next observation from the model's dream step (None: no state)
 
         def predict(window: Tensor, history: Tensor) -> Tensor:
+            if not self.draw_frames:  # the state alone; the context keeps the start frame
+                observed.append(self.model.transition(self.obs, history))
+                return window[:, -1]
             frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs)
             observed.append(next_obs)
             return frame
@@ -165,7 +181,14 @@ class DreamBatch:
     @torch.no_grad()
     def frames(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
         """``[B, H, W, 3]`` uint8 dream frames of the policy camera: the splat render, shown through the
-        appearance memory (the real start frame wherever the model predicts no change) when it is on."""
+        appearance memory (the real start frame wherever the model predicts no change) when it is on.
+
+        Raises:
+            RuntimeError: the dreams draw no frames (``draw_frames`` False).
+        """
+        if not self.draw_frames:
+            raise RuntimeError("these dreams draw no frames (state observations and no render_mode); make the env "
+                               "with render_mode='rgb_array' to see them")
         rgb = self._render(self.context[envs, -1])
         if self.appearance_memory:
             rgb = memory_composite(rgb, self.memory_render[envs], self.memory[envs])

@@ -10,7 +10,10 @@ observation (MetaWorld's 39 dims, goal included: in the dream the state head's p
 real goal), through a per-frame MLP over it and the hand, object and goal offsets of
 :func:`~gwm_gym.models.state.relation_features`, so rewards that are functions of the hand-to-goal distance
 (reach-v3's) become predictable; ``state_dim`` 0 is the head of checkpoints trained before state heads
-existed. Rewards are regressed in symlog space (DreamerV3).
+existed. A head with ``latent_input`` False reads the state observations alone (and no previous reward: the goal
+is in the observation): MetaWorld's rewards are functions of the simulator state, and a head that also reads the
+latents pays for whatever a frame looks like, which an agent trained in the dream finds and exploits (measured on
+reach-v3, see the README). Rewards are regressed in symlog space (DreamerV3).
 """
 
 from __future__ import annotations
@@ -47,6 +50,8 @@ class RewardHeadConfig:
         state_dim: S, dims of the per-frame observation input: 0 (none) or MetaWorld's 39
             (:data:`~gwm_gym.models.state.OBS_DIM`), which the head extends by the hand, object and goal offsets
             of :func:`~gwm_gym.models.state.relation_features`.
+        latent_input: read the frames' latents and the previous reward; False (``state_dim`` S needed): the state
+            observations and the action alone.
     """
 
     token_dim: int
@@ -55,12 +60,16 @@ class RewardHeadConfig:
     fourier_frequencies: int = 4
     success_weight: float = 1.0
     state_dim: int = 0
+    latent_input: bool = True
 
     def __post_init__(self) -> None:
         if min(self.token_dim, self.action_dim, self.width) < 1 or self.fourier_frequencies < 0:
             raise ValueError(f"token_dim, action_dim and width must be >= 1 and fourier_frequencies >= 0: {self}")
         if self.state_dim not in (0, OBS_DIM):
             raise ValueError(f"state_dim must be 0 or {OBS_DIM} (MetaWorld's observation), got {self.state_dim}")
+        if not self.latent_input and not self.state_dim:
+            raise ValueError("a reward head without latent_input reads the state observation: state_dim must be "
+                             f"{OBS_DIM}, got 0")
         if self.success_weight < 0:
             raise ValueError(f"success_weight must be >= 0, got {self.success_weight}")
 
@@ -82,11 +91,13 @@ class RewardHead(nn.Module):
         self.config = config
         W = config.width
         position_dim = 3 + 6 * config.fourier_frequencies
-        self.token_mlp = nn.Sequential(nn.Linear(config.token_dim + position_dim, W), nn.SiLU(), nn.Linear(W, W))
+        self.token_mlp = nn.Sequential(nn.Linear(config.token_dim + position_dim, W), nn.SiLU(),
+                                       nn.Linear(W, W)) if config.latent_input else None
         S = config.state_dim
         self.observation_mlp = nn.Sequential(nn.Linear(S + RELATION_DIM, W), nn.SiLU(), nn.Linear(W, W)) if S else None
         observed = 2 * W if S else 0  # the embeddings of frames t and t+1
-        self.step_in = nn.Sequential(nn.Linear(4 * W + observed + config.action_dim + 1, W), nn.SiLU())
+        latent = 4 * W + 1 if config.latent_input else 0  # pooled frames t and t+1, and the previous reward
+        self.step_in = nn.Sequential(nn.Linear(latent + observed + config.action_dim, W), nn.SiLU())
         self.lstm = nn.LSTM(W, W, batch_first=True)
         self.out = nn.Linear(W, 2)
 
@@ -98,10 +109,10 @@ class RewardHead(nn.Module):
 
     def forward(
         self,
-        latents: Tensor,
+        latents: Tensor | None,
         actions: Tensor,
-        previous_reward: Tensor,
-        anchors: Tensor,
+        previous_reward: Tensor | None,
+        anchors: Tensor | None,
         state: tuple[Tensor, Tensor] | None = None,
         *,
         observation: Tensor | None = None,
@@ -109,7 +120,8 @@ class RewardHead(nn.Module):
         """Predict L transitions.
 
         Args:
-            latents: ``[B, L + 1, M, C]`` frames x_t..x_t+L (normalised latents).
+            latents: ``[B, L + 1, M, C]`` frames x_t..x_t+L (normalised latents); ignored (may be None) by a head
+                without ``latent_input``, as are ``previous_reward`` and ``anchors``.
             actions: ``[B, L, D]`` a_t..a_t+L-1.
             previous_reward: ``[B, L]`` r_t-1..r_t+L-2 in task units (0 before the first step).
             anchors: ``[B, M, 3]`` token anchors, metres.
@@ -118,20 +130,29 @@ class RewardHead(nn.Module):
 
         Raises:
             ValueError: ``observation`` is missing for a head with ``state_dim > 0``, given to one without, or
-                not ``[B, L + 1, S]``.
+                not ``[B, L + 1, S]``; ``latents``, ``previous_reward`` or ``anchors`` is missing for a head that
+                reads them.
         """
-        pooled = self.pool(latents, anchors)  # [B, L + 1, 2 W]
-        parts = [pooled[:, :-1], pooled[:, 1:]]
+        B, L = actions.shape[:2]
+        parts = []
+        if self.token_mlp is not None:
+            if latents is None or previous_reward is None or anchors is None:
+                raise ValueError("this reward head reads the latents, the previous reward and the anchors; got None")
+            pooled = self.pool(latents, anchors)  # [B, L + 1, 2 W]
+            parts += [pooled[:, :-1], pooled[:, 1:]]
         if self.observation_mlp is not None:
-            B, L1, S = *latents.shape[:2], self.config.state_dim
-            if observation is None or observation.shape != (B, L1, S):
+            S = self.config.state_dim
+            if observation is None or observation.shape != (B, L + 1, S):
                 got = None if observation is None else list(observation.shape)
-                raise ValueError(f"this reward head needs observation [B, L + 1, S] = {[B, L1, S]}, got {got}")
-            h = self.observation_mlp(relation_features(observation.to(pooled.dtype)))  # [B, L + 1, W]
+                raise ValueError(f"this reward head needs observation [B, L + 1, S] = {[B, L + 1, S]}, got {got}")
+            h = self.observation_mlp(relation_features(observation.to(actions.dtype)))  # [B, L + 1, W]
             parts += [h[:, :-1], h[:, 1:]]
         elif observation is not None:
             raise ValueError("this reward head takes no observation (its state_dim is 0)")
-        x = torch.cat([*parts, actions, symlog(previous_reward)[..., None]], dim=-1)
+        parts.append(actions)
+        if self.token_mlp is not None:
+            parts.append(symlog(previous_reward)[..., None])
+        x = torch.cat(parts, dim=-1)
         h, state = self.lstm(self.step_in(x), state)
         reward, success = self.out(h).unbind(-1)
         return RewardOutput(symexp(reward), success, state)

@@ -58,7 +58,7 @@ CONFIG_FILE = "config.json"
 LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.stack_context": False,
                                    "config.dit.stack_actions": False, "config.state": None,
                                    "config.reward.state_dim": 0, "config.transition": None,
-                                   "config.dit.state_dim": 0}
+                                   "config.dit.state_dim": 0, "config.reward.latent_input": True}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 CONDITION_DIM = 2 * (CONDITION.stop - CONDITION.start)
@@ -79,7 +79,8 @@ class WorldModelConfig:
         scenes: how frames become scenes (reconstruction, N, rendering).
         vae: the Gaussian VAE. dit: the latent DiT. edm: diffusion training and sampling.
         reward: the reward and success head; by default it takes the state observation (``state_dim`` 39)
-            when the model has a state head, and none otherwise.
+            when the model has a state head, and none otherwise, and reads the latents unless the model has a
+            state transition (then its rewards are functions of the state alone).
         state: the state head; by default one sized like the reward head; None: no state head (checkpoints
             trained before state heads existed).
         residual: the diffusion models the change x_t+1 - x_t (normalised by its own dataset statistics), not
@@ -120,10 +121,11 @@ class WorldModelConfig:
             width, frequencies = (self.reward.width, self.reward.fourier_frequencies) if self.reward else (128, 4)
             object.__setattr__(self, "state", StateHeadConfig(token_dim=C, width=width,
                                                               fourier_frequencies=frequencies))
-        if self.reward is None:
+        if self.reward is None:  # with a state transition the state alone, else the latents too
             state_dim = 0 if self.state is None else OBS_DIM
             object.__setattr__(self, "reward", RewardHeadConfig(token_dim=C, action_dim=self.dit.action_dim,
-                                                                state_dim=state_dim))
+                                                                state_dim=state_dim,
+                                                                latent_input=self.transition is None or not state_dim))
         if (self.dit.token_dim, self.dit.num_tokens, self.reward.token_dim) != (C, M, C) or (
             self.state is not None and self.state.token_dim != C
         ):
