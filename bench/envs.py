@@ -2,6 +2,8 @@
 
     python bench/envs.py                                   # shipped reach-v3 model, rgb observations
     python bench/envs.py --obs-mode latent --model runs/models/reach-v3
+    python bench/envs.py --obs-mode state --model runs/models/reach-v3-r --no-real-capture   # frame-free dream
+    python bench/envs.py --obs-mode state --model runs/models/reach-v3-r --no-real-capture --dream-render
 """
 
 from __future__ import annotations
@@ -37,6 +39,11 @@ class Args:
     """timed repeats (median reported)"""
     threads: int = 2
     """torch threads"""
+    real_capture: bool = True
+    """the real twin captures every frame; off (``obs_mode`` "state" only) it runs the bare simulator"""
+    dream_render: bool = False
+    """make the dreams with render_mode "rgb_array", so that they draw every frame even where the observation and
+    the reward need none (a state dream of a model with a transition and a reward head over the state)"""
 
 
 def steps_per_second(env: gym.Env | gym.vector.VectorEnv, n: int, steps: int, repeats: int) -> float:
@@ -59,13 +66,15 @@ def steps_per_second(env: gym.Env | gym.vector.VectorEnv, n: int, steps: int, re
 def main(args: Args) -> None:
     torch.set_num_threads(args.threads)
     kw = {"task": args.task, "obs_mode": args.obs_mode, "model": args.model}
-    real = gym.make("GWMReal-MetaWorld-v0", **kw)
+    real = gym.make("GWMReal-MetaWorld-v0", capture=args.real_capture, **kw)
     real_rate = steps_per_second(real, 1, args.steps, args.repeats)
     real.close()
-    print(f"{args.task}, obs_mode={args.obs_mode}, torch threads {torch.get_num_threads()}\n")
+    print(f"{args.task}, obs_mode={args.obs_mode}, real capture {args.real_capture}, dream render "
+          f"{args.dream_render}, torch threads {torch.get_num_threads()}\n")
     print(f"| env | envs | steps/s | ratio to real |\n|---|---|---|---|\n| real twin | 1 | {real_rate:.1f} | 1.00 |")
     for n in args.num_envs:
-        envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=n, start=args.start, **kw)
+        envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=n, start=args.start,
+                            render_mode="rgb_array" if args.dream_render else None, **kw)
         rate = steps_per_second(envs, n, args.steps, args.repeats)
         print(f"| dream (batched) | {n} | {rate:.1f} | {rate / real_rate:.2f} |")
         envs.close()
