@@ -567,7 +567,7 @@ def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, runs: 
         x = model.normalizer.normalize(e.latents) if latent_input else None
         return x, anchors[e.index] if latent_input else None, observed.get(e.index), e.action, e.reward, e.success
 
-    train_sources = [source(e) for e in split.train]
+    train_sources, val_sources = [source(e) for e in split.train], [source(e) for e in split.val]
     if not latent_input:
         train_sources += [(None, None, r.obs, r.action, r.reward, r.success) for r in runs]
 
@@ -598,8 +598,8 @@ def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, runs: 
     @torch.no_grad()
     def validate() -> dict[str, float]:
         errors, hits, count = [], 0, 0
-        for e in split.val:
-            out, reward, success = predict([source(e)], [0], e.action.shape[0])
+        for src in val_sources:
+            out, reward, success = predict([src], [0], src[3].shape[0])
             errors.append((out.reward[0] - reward[0]).abs())
             hits += int(((out.success_logit[0] > 0) == success[0]).sum())
             count += success.numel()
