@@ -41,7 +41,8 @@ from gwm_gym.envs import DREAM_ID, REAL_ID
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import check_start
 from gwm_gym.envs.models import resolve_model
-from gwm_gym.envs.observations import check_obs_mode, obs_modes
+from gwm_gym.envs.observations import check_obs_mode
+from gwm_gym.envs.real import capture_needed
 
 ALGOS = {"sac": SAC, "ppo": PPO}
 WORLDS = ("dream", "real")
@@ -50,8 +51,9 @@ RUN_FILE = "run.json"
 AGENT_FILE = "agent.zip"
 REPLAY_FILE = "replay_buffer.pkl"
 VIDEO_FILE = "real_episode.gif"
-RESUME_FREE = ("out", "device", "threads", "progress", "eval_episodes", "checkpoint_every")
-"""Settings a resume may change: they do not change what the agent learns."""
+RESUME_FREE = ("out", "device", "threads", "progress", "eval_episodes", "checkpoint_every", "total_timesteps")
+"""Settings a resume may change: they do not change what the agent learns (a larger ``total_timesteps`` extends
+the run; its learning rate is constant, so SB3's schedules do not depend on it)."""
 
 
 @dataclass
@@ -169,7 +171,8 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     Returns:
         The report: ``train`` (``timesteps`` in all, ``resumed_from`` (0 for a fresh run), seconds,
         ``steps_per_s`` (None when nothing was left to train) and ``mean_return`` and ``episodes``, of the training
-        episodes (in the dream, or the real twin with ``world="real"``) finished in this call), ``agent`` and
+        episodes (in the dream, or the real twin with ``world="real"``) finished in this call, and ``sessions``:
+        ``from``, ``to`` and ``seconds`` of every call that trained this run and wrote a report), ``agent`` and
         ``random`` (real-twin ``success_rate``, ``mean_return``, per-episode ``returns`` and ``successes``),
         ``world``, ``eval_seeds``, ``out``, the written ``files`` and the config.
 
@@ -188,8 +191,11 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     try:
         agent = _load_agent(config, out, dream, verbose) if resume else _new_agent(config, dream, verbose)
         resumed_from = agent.num_timesteps
+        if resumed_from > config.total_timesteps:
+            raise ValueError(f"{out / AGENT_FILE} has trained {resumed_from} steps, more than total_timesteps="
+                             f"{config.total_timesteps}; ask for at least {resumed_from}, or use another out")
         if resume and verbose:
-            print(f"resuming {out / AGENT_FILE} at {resumed_from} of {config.total_timesteps} dream steps")
+            print(f"resuming {out / AGENT_FILE} at {resumed_from} of {config.total_timesteps} {config.world} steps")
         progress = DreamProgress(lambda: save_checkpoint(agent, out), config.checkpoint_every)
         start = time.perf_counter()
         if resumed_from < config.total_timesteps:
@@ -214,6 +220,9 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     write_video(np.stack(frames), out / VIDEO_FILE, fps=fps, scale=1)
 
     trained = agent.num_timesteps - resumed_from
+    sessions = _earlier_sessions(out) if resume else []
+    if trained:
+        sessions.append({"from": int(resumed_from), "to": int(agent.num_timesteps), "seconds": round(train_s, 2)})
     report = {
         "task": config.task,
         "algo": config.algo,
@@ -226,6 +235,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
             "steps_per_s": round(trained / train_s, 1) if trained else None,
             "mean_return": float(np.mean(progress.returns)) if progress.returns else None,
             "episodes": len(progress.returns),
+            "sessions": sessions,
         },
         "agent": agent_result,
         "random": random_result,
@@ -277,6 +287,18 @@ def save_checkpoint(agent: BaseAlgorithm, out: Path) -> None:
     write_atomic(out / AGENT_FILE, agent.save)
 
 
+def _earlier_sessions(out: Path) -> list[dict[str, Any]]:
+    """The training calls recorded by the report in ``out`` (none without one; a report from before sessions were
+    recorded gives its own call)."""
+    if not (out / REPORT_FILE).is_file():
+        return []
+    train = json.loads((out / REPORT_FILE).read_text())["train"]
+    if "sessions" in train:
+        return train["sessions"]
+    trained = train["timesteps"] > train["resumed_from"]
+    return [{"from": train["resumed_from"], "to": train["timesteps"], "seconds": train["seconds"]}] if trained else []
+
+
 def _new_agent(config: AgentConfig, dream: VecEnv, verbose: int) -> BaseAlgorithm:
     policy = policy_for(config.obs_mode)
     common = dict(learning_rate=config.learning_rate, batch_size=config.batch_size, gamma=config.gamma,
@@ -304,7 +326,7 @@ def _training_envs(config: AgentConfig, world_model: Any) -> gym.vector.VectorEn
                             model=world_model, start=config.start)
     return gym.make_vec(REAL_ID, num_envs=config.num_envs, vectorization_mode="sync",
                         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}, task=config.task,
-                        obs_mode=config.obs_mode, model=world_model, capture=obs_modes(config.obs_mode) != ("state",))
+                        obs_mode=config.obs_mode, model=world_model, capture=capture_needed(config.obs_mode))
 
 
 def _settings(config: AgentConfig) -> dict[str, Any]:

@@ -2,9 +2,12 @@
 
     python bench/resets.py                                  # shipped reach-v3 model, latent observations
     python bench/resets.py --obs-mode rgb --model runs/models/reach-v3
+    python bench/resets.py --obs-mode state --model runs/models/reach-v3-r    # a dream that draws no frames
 
 A ``start="real"`` reset resets the hidden real twin (MetaWorld), captures and reconstructs its frame and encodes
-it; a ``"bank"`` reset copies a stored start. Both then render the appearance memory's start frame.
+it; a ``"bank"`` reset copies a stored start. Both then render the appearance memory's start frame. Each start is
+timed without and with ``render_mode="rgb_array"``: a state dream of a model whose transition and reward head read
+the state alone draws no frames without it, so its hidden twin captures nothing and nothing is encoded or rendered.
 """
 
 from __future__ import annotations
@@ -49,11 +52,14 @@ def median_reset_ms(env: gym.Env, resets: int) -> float:
 def main(args: Args) -> None:
     torch.set_num_threads(args.threads)
     print(f"{args.task}, obs_mode={args.obs_mode}, torch threads {torch.get_num_threads()}\n")
-    print("| start | median ms per reset |\n|---|---|")
+    print("| start | render_mode | draws frames | median ms per reset |\n|---|---|---|---|")
     for start in ("real", "bank"):
-        env = gym.make("GWMDream-MetaWorld-v0", task=args.task, obs_mode=args.obs_mode, model=args.model, start=start)
-        print(f"| {start} | {median_reset_ms(env, args.resets):.1f} |")
-        env.close()
+        for render_mode in (None, "rgb_array"):
+            env = gym.make("GWMDream-MetaWorld-v0", task=args.task, obs_mode=args.obs_mode, model=args.model,
+                           start=start, render_mode=render_mode)
+            drawn = env.unwrapped._batch.draw_frames
+            print(f"| {start} | {render_mode} | {drawn} | {median_reset_ms(env, args.resets):.1f} |")
+            env.close()
 
 
 if __name__ == "__main__":

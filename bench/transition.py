@@ -1,10 +1,14 @@
 """Benchmark: hand error (cm) of models' state transitions, open loop from the first frame of a dataset's episodes
-under their recorded actions, by episode kind, beside the start state held constant.
+under their recorded actions, by episode kind, beside the start state held constant; and one step ahead from
+every real state (teacher-forced), where staying put errs by the hand's own motion.
 
     python bench/transition.py --models runs/models/reach-v3-t runs/models/reach-v3-s --data runs/eval_data
+    python bench/transition.py --models runs/models/button-press-topdown-v3-r3 --uniform-episodes 20
 
-Only the transition runs (no frames), so a few seconds score every episode; ``gwm-gym evaluate`` gives the same
-"gwm" state rows inside its full rollouts from several start frames.
+``--uniform-episodes`` adds fresh capture-free episodes whose every action is drawn uniformly and independently
+per step (as SAC explores at first), from a seed no training run uses. Only the transition runs (no frames), so
+a few seconds score every episode; ``gwm-gym evaluate`` gives the same "gwm" state rows inside its full rollouts
+from several start frames.
 """
 
 from __future__ import annotations
@@ -30,6 +34,10 @@ class Args:
     """dataset whose episodes of the models' task are scored"""
     horizons: tuple[int, ...] = (1, 10, 25, 50)
     """steps after the first frame"""
+    uniform_episodes: int = 0
+    """fresh capture-free episodes of independent uniform random actions to score as well"""
+    uniform_seed: int = 2000
+    """seed of those episodes (their own: training runs use other seeds)"""
 
 
 def hand_errors(model: GaussianWorldModel, obs: torch.Tensor, action: torch.Tensor) -> np.ndarray:
@@ -39,28 +47,54 @@ def hand_errors(model: GaussianWorldModel, obs: torch.Tensor, action: torch.Tens
     return (100 * (predicted[0, :, HAND] - obs[1:, HAND]).norm(dim=-1)).numpy()
 
 
+def one_step_errors(model: GaussianWorldModel, obs: torch.Tensor, action: torch.Tensor) -> np.ndarray:
+    """``[F - 1]`` hand error (cm) of the transition's prediction from every real state ``obs[t]``."""
+    with torch.no_grad():
+        predicted = model.transition(obs[:-1], action_histories(action, model.config.dit.action_history))
+    return (100 * (predicted[:, HAND] - obs[1:, HAND]).norm(dim=-1)).numpy()
+
+
+def uniform_runs(task: str, protocol: dict, count: int, seed: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``count`` capture-free episodes of independent uniform random actions: ``(kind, obs, action)``."""
+    from gwm_gym.data import CollectConfig, ExplorationConfig, ProtocolConfig, state_episodes
+
+    config = CollectConfig(tasks=(task,), episodes=count, seed=seed, capture=ProtocolConfig(**protocol),
+                           exploration=ExplorationConfig(random_episode_share=1.0, random_process="uniform"))
+    return [("uniform (fresh)", r.obs, r.action) for r in state_episodes(task, config, progress=False)]
+
+
 def main(args: Args) -> None:
     torch.set_num_threads(1)
     models = {path: GaussianWorldModel.load(path) for path in args.models}
     tasks = {m.config.task for m in models.values()}
     if len(tasks) != 1 or any(m.transition is None for m in models.values()):
         raise SystemExit(f"need models of one task, each with a state transition; got tasks {sorted(tasks)}")
+    task = tasks.pop()
     dataset = open_dataset(args.data)
-    episodes = [dataset[i] for i, r in enumerate(dataset.records) if r.task in tasks]
+    recorded = (dataset[i] for i, r in enumerate(dataset.records) if r.task == task)
+    episodes = [(e.kind, e.obs, e.action) for e in recorded]
+    if args.uniform_episodes:
+        protocol = next(iter(models.values())).config.protocol
+        episodes += uniform_runs(task, protocol, args.uniform_episodes, args.uniform_seed)
     header = " | ".join(f"h={h}" for h in args.horizons)
-    print(f"{tasks.pop()}: hand error (cm), {len(episodes)} episodes of {args.data}\n")
-    print(f"| model | episodes | {header} |\n" + "|---" * (len(args.horizons) + 2) + "|")
-    for kind in sorted({e.kind for e in episodes}):
-        chosen = [e for e in episodes if e.kind == kind]
-        rows: dict[str, list[np.ndarray]] = {}
-        for e in chosen:
-            obs, action = torch.from_numpy(e.obs).float(), torch.from_numpy(e.action).float()
-            rows.setdefault("start state held", []).append((100 * (obs[1:, HAND] - obs[0, HAND]).norm(dim=-1)).numpy())
+    print(f"{task}: hand error (cm), {len(episodes)} episodes ({args.data}"
+          f"{f', {args.uniform_episodes} fresh uniform' if args.uniform_episodes else ''})\n")
+    print(f"| model | episodes | {header} | one step |\n" + "|---" * (len(args.horizons) + 3) + "|")
+    for kind in sorted({k for k, _, _ in episodes}):
+        chosen = [(torch.from_numpy(o).float(), torch.from_numpy(a).float()) for k, o, a in episodes if k == kind]
+        rows: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+        for obs, action in chosen:
+            held = rows.setdefault("start state held", ([], []))
+            held[0].append((100 * (obs[1:, HAND] - obs[0, HAND]).norm(dim=-1)).numpy())
+            held[1].append((100 * (obs[1:, HAND] - obs[:-1, HAND]).norm(dim=-1)).numpy())  # staying put
             for path, model in models.items():
-                rows.setdefault(str(path), []).append(hand_errors(model, obs, action))
-        for name, errors in rows.items():
+                row = rows.setdefault(str(path), ([], []))
+                row[0].append(hand_errors(model, obs, action))
+                row[1].append(one_step_errors(model, obs, action))
+        for name, (errors, steps) in rows.items():
             means = [np.mean([err[h - 1] for err in errors if len(err) >= h]) for h in args.horizons]
-            print(f"| {name} | {len(chosen)} {kind} | " + " | ".join(f"{v:.2f}" for v in means) + " |")
+            print(f"| {name} | {len(chosen)} {kind} | " + " | ".join(f"{v:.2f}" for v in means)
+                  + f" | {np.concatenate(steps).mean():.2f} |")
 
 
 if __name__ == "__main__":

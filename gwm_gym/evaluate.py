@@ -307,6 +307,8 @@ def model_card(meta: dict, result: dict) -> str:
         f"{', '.join(meta.get('heads', ['dynamics', 'reward']))}"
         + (f" (the DiT conditioned on {dit['state_dim']} robot-state values: hand, gripper and object of the last "
            "and the next frame, the next one from the state transition)" if dit.get("state_dim") else "")
+        + ("; the state transition also reads the arm's motion within the last step"
+           if (cfg.get("transition") or {}).get("velocity_input") else "")
         + ("; the reward head reads the state observations alone" if cfg["reward"].get("latent_input") is False
            else "") + ".",
         "",

@@ -17,7 +17,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -106,9 +106,11 @@ class TrainConfig:
     that the state transition trains on besides the dataset's; their layouts and actions come from a seed stream
     of their own (``gwm_gym.data.collection.STATE_STREAM``), so they share none with any dataset"""
     state_exploration: ExplorationConfig = field(
-        default_factory=lambda: ExplorationConfig(random_episode_share=0.5, random_process="ou"))
-    """the behaviour policy of the state episodes; half of them Ornstein-Uhlenbeck random, so the transition sees
-    the arm go where no expert takes it (to the workspace's bounds, say), as a trained agent may"""
+        default_factory=lambda: ExplorationConfig(random_episode_share=0.5, random_process="mixed"))
+    """the behaviour policy of the state episodes; half of them random, each either Ornstein-Uhlenbeck, so the
+    transition sees the arm go where no expert takes it (to the workspace's bounds, say) as a trained agent may,
+    or independent per step, as an agent's early exploration acts (a transition trained on Ornstein-Uhlenbeck
+    random actions alone misled a dream-trained SAC on button-press-topdown-v3 from its first updates)"""
     dynamics_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=2500, batch=32, lr=5e-4))
     reward_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, batch=32, lr=1e-3))
     """the reward head (3000 steps of batch 32 took 2 minutes here with a head over the state alone; 600 of batch 16
@@ -173,9 +175,27 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     state = load_state(path)  # checked before the collection, which may take long
     if state is not None:
         check_resume(state, config, path, STAGES)
+    protocol = ProtocolConfig(max_episode_steps=config.max_episode_steps)
+    with_state, with_transition = config.state_stage.steps > 0, config.transition_stage.steps > 0
+    dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
+                    depth=config.dit_depth, positions=config.positions,
+                    state_dim=CONDITION_DIM if with_transition else 0)
+    model_config = WorldModelConfig(
+        task=config.task,
+        protocol=asdict(protocol),
+        scenes=config.scenes,
+        vae=config.vae,
+        dit=dit,
+        edm=config.edm,
+        state=StateHeadConfig(token_dim=config.vae.latent_dim) if with_state else None,
+        transition=TransitionConfig(dit.action_dim, dit.action_history) if with_transition else None,
+        reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
+                                state_dim=OBS_DIM if with_state else 0,
+                                latent_input=config.reward_latents or not with_transition),
+    )
+    source = _init_source(model_config, config) if config.init is not None and state is None else None
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    protocol = ProtocolConfig(max_episode_steps=config.max_episode_steps)
     collect(config.data, CollectConfig(tasks=(config.task,), episodes=config.episodes, seed=config.seed,
                                        workers=config.workers, capture=protocol), progress=config.progress)
     timings["collect_s"] = time.perf_counter() - start
@@ -196,23 +216,6 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     checkpoint = Checkpoint(path, run_record(config), episodes, state)
     timings["scenes_s"] = time.perf_counter() - start
 
-    with_state, with_transition = config.state_stage.steps > 0, config.transition_stage.steps > 0
-    dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
-                    depth=config.dit_depth, positions=config.positions,
-                    state_dim=CONDITION_DIM if with_transition else 0)
-    model_config = WorldModelConfig(
-        task=config.task,
-        protocol=asdict(protocol),
-        scenes=config.scenes,
-        vae=config.vae,
-        dit=dit,
-        edm=config.edm,
-        state=StateHeadConfig(token_dim=config.vae.latent_dim) if with_state else None,
-        transition=TransitionConfig(dit.action_dim, dit.action_history) if with_transition else None,
-        reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
-                                state_dim=OBS_DIM if with_state else 0,
-                                latent_input=config.reward_latents or not with_transition),
-    )
     torch.manual_seed(config.seed)
     model = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=0)
     if state is not None:
@@ -223,8 +226,9 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     anchors = {e.index: model.episode_anchors(e.foreground) for e in split.train + split.val}
 
     history: dict[str, Any] = state["history"] if state else {}
-    if config.init is not None and state is None:
-        history["init"] = {"path": str(config.init), "weights_sha256": _init_stages(model, config),
+    if source is not None:
+        _init_stages(model, source, config.init_stages)
+        history["init"] = {"path": str(config.init), "weights_sha256": source.weights_sha256,
                            "stages": list(config.init_stages)}
         history["done"] = list(config.init_stages)
     runs = functools.cache(lambda: _state_runs(config, protocol))  # made once, by the first stage that needs them
@@ -268,25 +272,29 @@ STAGE_PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 """per stage: the model's modules it trains, and the ``WorldModelConfig`` fields that shape them"""
 
 
-def _init_stages(model: GaussianWorldModel, config: TrainConfig) -> str:
-    """Copy the modules of ``config.init_stages`` from checkpoint ``config.init`` into ``model``; returns the
-    checkpoint's weights hash.
+def _init_source(model_config: WorldModelConfig, config: TrainConfig) -> GaussianWorldModel:
+    """Checkpoint ``config.init``, checked (before any collection or scene building) to hold the stages
+    ``config.init_stages`` with the settings of this run's ``model_config``.
 
     Raises:
-        ValueError: the checkpoint's settings of a copied stage differ from this run's (its weights would not fit
+        ValueError: the checkpoint's settings of a stage to take differ from this run's (its weights would not fit
             or would mean something else); the message names the field.
     """
     source = GaussianWorldModel.load(config.init)
     for stage in config.init_stages:
-        modules, settings = STAGE_PARTS[stage]
-        for name in settings:
-            if getattr(source.config, name) != getattr(model.config, name):
+        for name in STAGE_PARTS[stage][1]:
+            if getattr(source.config, name) != getattr(model_config, name):
                 raise ValueError(f"--init {config.init} has another {name} than this run, so its {stage} stage "
-                                 f"cannot be taken: {getattr(source.config, name)} vs {getattr(model.config, name)}")
-        for name in modules:
+                                 f"cannot be taken: {getattr(source.config, name)} vs {getattr(model_config, name)}")
+    return source
+
+
+def _init_stages(model: GaussianWorldModel, source: GaussianWorldModel, stages: Sequence[str]) -> None:
+    """Copy the modules of ``stages`` from ``source`` into ``model`` (see :func:`_init_source`)."""
+    for stage in stages:
+        for name in STAGE_PARTS[stage][0]:
             if getattr(model, name) is not None:
                 getattr(model, name).load_state_dict(getattr(source, name).state_dict())
-    return source.weights_sha256
 
 
 @dataclass

@@ -334,6 +334,17 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
     resumed.load_replay_buffer(tmp_path / REPLAY_FILE)
     assert resumed.num_timesteps == 16 and resumed.replay_buffer.size() == 16 // 2  # the saved buffer, continued
 
+    extended = train_in_dream(replace(config, total_timesteps=24))  # a larger budget continues the finished run
+    assert (extended["train"]["resumed_from"], extended["train"]["timesteps"]) == (16, 24)
+    assert [(c["from"], c["to"]) for c in extended["train"]["sessions"]] == [(8, 16), (16, 24)]
+    assert extended["train"]["sessions"][1]["seconds"] == extended["train"]["seconds"]
+    evaluated = train_in_dream(replace(config, total_timesteps=24, eval_episodes=2))  # nothing left to train
+    assert evaluated["train"]["sessions"] == extended["train"]["sessions"] and len(evaluated["agent"]["returns"]) == 2
+    assert json.loads((tmp_path / RUN_FILE).read_text())["total_timesteps"] == 24
+    with pytest.raises(ValueError, match=r"has trained 24 steps, more than total_timesteps=16"):
+        train_in_dream(config)
+    assert SAC.load(tmp_path / AGENT_FILE, device="cpu").num_timesteps == 24  # the refused rerun lost nothing
+
 
 def test_agent_without_its_run_settings_is_not_resumed(tmp_path: Path) -> None:
     """An out holding an agent.zip but no run.json is refused rather than overwritten or resumed unchecked."""

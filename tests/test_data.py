@@ -485,6 +485,44 @@ def test_ou_plan_follows_the_recursion_from_zero_in_every_random_run(settings: d
     assert np.count_nonzero(ou.offset[random]) == random.sum() * A
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_mixed_plan_draws_a_coin_per_random_run(seed: int) -> None:
+    """A ``"mixed"`` plan keeps the uniform plan's behaviour; each run of random steps is wholly an
+    Ornstein-Uhlenbeck path (a coin drawn at its first step, then the recursion from 0) or wholly uniform, both
+    kinds occur, and ``choose_action`` takes the path on OU steps and a fresh uniform draw on the others."""
+    from gwm_gym.data.exploration import OU_SIGMA, OU_THETA, choose_action
+
+    steps, A = 60, 4
+    config = ExplorationConfig(**OU_SEGMENTS, random_process="mixed")
+    kinds = []
+    for index in range(6):
+        uniform = plan_behaviour(ExplorationConfig(**OU_SEGMENTS), index, steps, A, np.random.default_rng(seed))
+        rng = np.random.default_rng(seed)
+        mixed = plan_behaviour(config, index, steps, A, rng)
+        np.testing.assert_array_equal(mixed.behaviour, uniform.behaviour)
+        replay = np.random.default_rng(seed)
+        plan_behaviour(ExplorationConfig(**OU_SEGMENTS), index, steps, A, replay)
+        for start, stop in random_runs(mixed.behaviour):
+            follows = replay.random() < 0.5
+            assert (mixed.ou[start:stop] == follows).all()
+            kinds.append(follows)
+            x = np.zeros(A)
+            for t in range(start, stop):
+                if follows:
+                    x = x - OU_THETA * x + OU_SIGMA * replay.normal(size=A)
+                np.testing.assert_allclose(mixed.offset[t], x if follows else 0, rtol=0, atol=1e-12)
+        assert not mixed.ou[mixed.behaviour != Behaviour.RANDOM].any()
+        expert = np.full(A, 0.25, np.float32)
+        for t in np.flatnonzero(mixed.behaviour == Behaviour.RANDOM):
+            draw = np.random.default_rng(t)
+            action = choose_action(mixed, int(t), expert, config, draw)
+            replay_draw = np.random.default_rng(t)
+            replay_draw.normal(0.0, config.expert_noise_std, size=A)
+            expected = mixed.offset[t] if mixed.ou[t] else replay_draw.uniform(-1.0, 1.0, size=A)
+            np.testing.assert_allclose(action, np.clip(expected, -1, 1).astype(np.float32))
+    assert any(kinds) and not all(kinds)
+
+
 def test_ou_first_steps_of_random_runs_start_from_zero() -> None:
     """The first step of every random run has the spread of one noise step (OU_SIGMA), not of the stationary
     path (about 0.57): the path restarts at 0 at each random segment instead of carrying on."""
@@ -545,7 +583,7 @@ def test_choose_action_plays_the_ou_path_clipped_and_keeps_expert_and_perturbed_
 
 def test_unknown_random_process_is_refused() -> None:
     """A random process other than "uniform" and "ou" raises ValueError naming the setting and the choices."""
-    with pytest.raises(ValueError, match=r"random_process must be one of \('uniform', 'ou'\), got 'brownian'"):
+    with pytest.raises(ValueError, match=r"random_process must be one of \('uniform', 'ou', 'mixed'\), got 'brownian'"):
         ExplorationConfig(random_process="brownian")  # type: ignore[arg-type]
 
 

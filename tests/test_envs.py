@@ -20,6 +20,7 @@ import gwm_gym
 from gwm_gym.capture import CaptureConfig, MetaWorldTask
 from gwm_gym.envs.dream import STARTS, DreamVectorEnv, side_by_side
 from gwm_gym.envs.dream_batch import DreamBatch
+from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.models.rollout import context_window
 from gwm_gym.models.state import GOAL, HAND, OBS_DIM
@@ -619,18 +620,116 @@ def test_real_env_without_capture_refuses_frame_observations_and_rendering(tiny_
         RealEnv(model=str(tiny_model_path), capture=False, **kw)
 
 
-def test_real_env_without_capture_cannot_be_branched_from(tiny_model_path: Path) -> None:
-    """A real twin without capture holds no frames: its context raises a RuntimeError and a dream (single or
-    vector) refuses it as ``from_real`` with a ValueError."""
-    bare = gym.make(REAL, obs_mode="state", capture=False, model=str(tiny_model_path))
-    bare.reset(seed=0)
-    bare.step(np.full(4, 0.5, np.float32))
-    for method in (bare.unwrapped.context_latents, bare.unwrapped.past_actions):
-        with pytest.raises(RuntimeError, match="capture=False: it holds no frames to branch from"):
-            method()
-    dream = gym.make(DREAM, obs_mode="state", model=str(tiny_model_path))
-    envs = DreamVectorEnv(2, obs_mode="state", model=str(tiny_model_path))
-    for env in (dream, envs):
+def test_real_env_without_capture_branches_only_dreams_that_draw_no_frames(tiny_model_path: Path) -> None:
+    """A real twin without capture holds no frames: its context latents raise a RuntimeError and dreams that draw
+    frames (single or vector) refuse it as ``from_real`` with a ValueError. A state dream that draws none branches
+    from it exactly as from a capturing twin of the same layout and actions, and its hidden twin captures nothing."""
+    path = str(tiny_model_path)
+    bare = gym.make(REAL, obs_mode="state", capture=False, model=path)
+    full = gym.make(REAL, obs_mode="state", model=path)
+    for twin in (bare, full):
+        twin.reset(seed=0)
+        for action in (np.full(4, 0.5, np.float32), np.full(4, -0.3, np.float32)):
+            twin.step(action)
+    with pytest.raises(RuntimeError, match="capture=False: it holds no frames to branch from"):
+        bare.unwrapped.context_latents()
+    torch.testing.assert_close(bare.unwrapped.past_actions(), full.unwrapped.past_actions())
+    drawing = [gym.make(DREAM, obs_mode="state", model=path, render_mode="rgb_array"),
+               DreamVectorEnv(2, obs_mode="latent", model=path)]
+    for env in drawing:
         with pytest.raises(ValueError, match="from_real was made with capture=False"):
             env.reset(seed=0, options={"from_real": bare})
-    bare.close()
+    dreams = [gym.make(DREAM, obs_mode="state", model=path) for _ in range(2)]
+    starts = [dream.reset(seed=1, options={"from_real": twin}) for dream, twin in zip(dreams, (bare, full))]
+    np.testing.assert_array_equal(starts[0][0], starts[1][0])
+    np.testing.assert_array_equal(starts[0][0], bare.unwrapped.last_state)
+    action = np.array([0.2, -0.1, 0.4, 0.0], np.float32)
+    (a, ra, *_), (b, rb, *_) = (dream.step(action) for dream in dreams)
+    np.testing.assert_array_equal(a, b)
+    assert ra == rb
+    vector = DreamVectorEnv(2, obs_mode="state", model=path)
+    vector.reset(seed=0)
+    hidden = vector._starts.env
+    assert not hidden.capture and hidden.last_frame is None  # the fresh layouts came from the bare simulator
+    vector.reset(seed=0, options={"from_real": bare, "envs": [1]})
+    np.testing.assert_array_equal(vector._batch.state(np.array([1]))[0], bare.unwrapped.last_state)
+    for env in (bare, full, *drawing, *dreams, vector):
+        env.close()
+
+
+def test_vector_env_branches_from_recorded_moments(tiny_model_path: Path) -> None:
+    """``from_moments`` starts the chosen envs from recorded real moments: a twin's moment recorded earlier gives
+    what ``from_real`` gave (latents and state, a drawing dream), and a state dream that draws no frames starts
+    from bare states, past actions and rewards (as an agent's replay buffer holds them), then steps exactly as
+    the same dream branched from the live twin at that moment."""
+    path = str(tiny_model_path)
+    real = gym.make(REAL, obs_mode=("latent", "state"), model=path)
+    real.reset(seed=4)
+    real.step(np.full(4, 0.4, np.float32))
+    recorded = Moments.of_twins([real.unwrapped])
+    drawing = [DreamVectorEnv(2, obs_mode=("latent", "state"), model=path, start="bank") for _ in range(2)]
+    for env in drawing:
+        env.reset(seed=0)
+    (a, _), (b, _) = drawing[0].reset(options={"envs": [1], "from_real": real}), drawing[1].reset(
+        options={"envs": [1], "from_moments": recorded})
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])
+
+    bare = gym.make(REAL, obs_mode="state", capture=False, model=path)
+    obs, _ = bare.reset(seed=9)
+    rng = np.random.default_rng(1)
+    states, actions, rewards = [obs], [], []
+    for _ in range(3):
+        actions.append(rng.uniform(-1, 1, 4).astype(np.float32))
+        obs, reward, *_ = bare.step(actions[-1])
+        states.append(obs)
+        rewards.append(reward)
+    A = bare.unwrapped.model.config.dit.action_history
+    moments = Moments(past_actions=np.stack(actions[-(A - 1):])[None], previous_reward=np.array(rewards[-1:]),
+                      obs=states[-1][None])
+    live, replayed = (DreamVectorEnv(2, obs_mode="state", model=path, start="bank") for _ in range(2))
+    for env in (live, replayed):
+        env.reset(seed=3)
+    kept = replayed.step(np.zeros((2, 4), np.float32))[0]
+    live.reset(seed=[None, 5], options={"envs": [1], "from_real": bare})
+    start, _ = replayed.reset(seed=[None, 5], options={"envs": [1], "from_moments": moments})
+    np.testing.assert_array_equal(start[1], states[-1])
+    np.testing.assert_array_equal(start[0], kept[0])  # env 0 dreams on
+    action = rng.uniform(-1, 1, (2, 4)).astype(np.float32)
+    (o1, r1, *_), (o2, r2, *_) = live.step(action), replayed.step(action)
+    np.testing.assert_array_equal(o1[1], o2[1])
+    assert r1[1] == r2[1]
+    for env in (real, bare, *drawing, live, replayed):
+        env.close()
+
+
+def test_moments_that_do_not_fit_are_refused(tiny_model_path: Path) -> None:
+    """Moments that miss a field the dreams read, hold another count or shape, NaN, a non-uint8 frame, or come
+    beside ``from_real`` or as another type raise a ValueError naming the problem."""
+    path = str(tiny_model_path)
+    state = DreamVectorEnv(2, obs_mode="state", model=path, start="bank")
+    drawing = DreamVectorEnv(2, obs_mode="latent", model=path, start="bank")
+    for env in (state, drawing):
+        env.reset(seed=0)
+    good = dict(past_actions=np.zeros((2, 1, 4), np.float32), previous_reward=np.zeros(2), obs=np.zeros((2, OBS_DIM)))
+    cases = [
+        (state, {k: v for k, v in good.items() if k != "obs"}, r"moments need obs \[2, 39\]: the model has a state"),
+        (state, {**good, "past_actions": np.zeros((1, 1, 4))}, r"past_actions has shape \[1, 1, 4\]; need \[2, 1, 4\]"),
+        (state, {**good, "obs": np.full((2, OBS_DIM), np.nan)}, "obs holds NaN or inf"),
+        (drawing, good, r"moments need context \[2, .*\]: these dreams draw frames"),
+    ]
+    for env, fields, message in cases:
+        with pytest.raises(ValueError, match=message):
+            env.reset(options={"from_moments": Moments(**fields)})
+    real = gym.make(REAL, obs_mode="latent", model=path)
+    real.reset(seed=0)
+    frames = Moments.of_twins([real.unwrapped] * 2)
+    with pytest.raises(ValueError, match="rgb must be uint8"):
+        drawing.reset(options={"from_moments": Moments(**{**frames.__dict__, "rgb": frames.rgb.float()})})
+    with pytest.raises(ValueError, match="from_real or from_moments, not both"):
+        drawing.reset(options={"from_moments": frames, "from_real": real})
+    with pytest.raises(ValueError, match="from_moments must be a gwm_gym.envs.moments.Moments, got dict"):
+        state.reset(options={"from_moments": good})
+    drawing.reset(options={"from_moments": frames})  # the same moments, whole, are taken
+    for env in (state, drawing, real):
+        env.close()

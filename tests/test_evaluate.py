@@ -168,5 +168,6 @@ def test_evaluate_of_a_transition_model_reports_the_dreams_own_and_the_shown_sta
     for label in STATE_ROWS.values():
         assert f"| {label} | hand |" in card and f"| {label} | object |" in card
     assert "- Steps: vae 4, state 4, transition 4, dynamics 6, reward 4; " in card
-    assert "; the reward head reads the state observations alone." in card
+    assert ("; the state transition also reads the arm's motion within the last step; the reward head reads the "
+            "state observations alone.") in card
     assert "- The state transition also trained on 2 capture-free state episodes (exploration" in card

@@ -264,11 +264,13 @@ def test_init_stage_and_state_episode_settings_are_checked(tmp_path: Path, chang
 
 
 def test_init_stage_with_other_settings_is_refused(tmp_path: Path, tiny_model_path: Path) -> None:
-    """Taking the dynamics of a checkpoint whose DiT differs from the run's is refused naming the dit."""
+    """Taking the dynamics of a checkpoint whose DiT differs from the run's is refused naming the dit, before
+    anything is collected (the run's fresh dataset directory gets no episode)."""
     config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, dit_width=32,
-                            init_stages=("vae", "dynamics"))
+                            init_stages=("vae", "dynamics"), data=tmp_path / "fresh")
     with pytest.raises(ValueError, match="has another dit than this run, so its dynamics stage cannot be taken"):
         train(config)
+    assert not (tmp_path / "fresh").exists()
 
 
 def test_transition_trains_on_the_state_episodes_too(tmp_path: Path, tiny_model_path: Path, monkeypatch) -> None:

@@ -242,3 +242,63 @@ def test_predictions_stay_within_the_range_of_the_training_observations() -> Non
     halves = current[:, STATE_HALVES].float()
     assert ((halves >= model.low) & (halves <= model.high)).all()
     assert torch.isinf(small().low).all() and torch.isinf(small().high).all()
+
+
+def lagged_step(obs: Tensor, history: Tensor) -> Tensor:
+    """A system with momentum: the hand moves by its motion within the last step (current minus previous half)
+    times 1.6, plus HAND_SCALE times the last action; the previous half is the midpoint; all else stays."""
+    current = obs[:, CURRENT].clone()
+    motion = 1.6 * (obs[:, HAND] - obs[:, STATE_HALVES][:, 18:21]) + HAND_SCALE * history[:, -1, :3]
+    current[:, HAND] += motion
+    previous = obs[:, CURRENT].clone()
+    previous[:, HAND] += 0.5 * motion
+    return torch.cat([current, previous, obs[:, GOAL]], dim=1)
+
+
+def lagged_transitions(n: int, gen: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
+    """``n`` one-step transitions of :func:`lagged_step` from states already in motion."""
+    obs = random_obs(n, gen)
+    obs[:, 18:21] = obs[:, HAND] - 0.005 * torch.randn(n, 3, generator=gen)  # the previous half's hand
+    history = torch.rand(n, A, D, generator=gen) * 2 - 1
+    return obs, history, lagged_step(obs, history)
+
+
+@pytest.mark.parametrize("velocity_input", [True, False])
+def test_velocity_input_is_the_motion_within_the_step(velocity_input: bool) -> None:
+    """The first layer sees the normalised halves, with ``velocity_input`` also the current minus the previous
+    half divided by the previous half's change spread, then the actions."""
+    model = fitted(small())
+    model.config = TransitionConfig(action_dim=D, action_history=A, width=64, depth=2, velocity_input=velocity_input)
+    model.net[0] = nn.Linear(36 + (18 if velocity_input else 0) + A * D, 64)
+    seen = []
+    model.net[0].register_forward_hook(lambda module, inputs, output: seen.append(inputs[0]))
+    obs, history, _ = lagged_transitions(5, torch.Generator().manual_seed(2))
+    model(obs, history)
+    parts = [(obs[:, STATE_HALVES] - model.mean) / model.std]
+    if velocity_input:
+        parts.append((obs[:, CURRENT] - obs[:, PREVIOUS]) / model.delta_std[18:].clamp_min(1e-3))
+    torch.testing.assert_close(seen[0], torch.cat([*parts, history.flatten(1)], dim=1))
+
+
+def test_velocity_input_learns_momentum_that_the_halves_alone_do_not() -> None:
+    """On a system whose next move carries the motion within the last step, the same budget of training leaves
+    the transition with the velocity input at under a fifth of the one-step hand error of one fed the halves alone."""
+    errors = {}
+    for velocity_input in (True, False):
+        torch.manual_seed(0)
+        model = StateTransition(TransitionConfig(action_dim=D, action_history=A, width=64, depth=2,
+                                                 velocity_input=velocity_input))
+        obs, _, truth = lagged_transitions(512, torch.Generator().manual_seed(1))
+        model.fit(obs, truth)
+        opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+        gen = torch.Generator().manual_seed(10)
+        for _ in range(300):
+            obs, history, truth = lagged_transitions(64, gen)
+            loss = model.rollout_loss(obs, history[:, None], truth[:, None])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        obs, history, truth = lagged_transitions(512, torch.Generator().manual_seed(99))
+        with torch.no_grad():
+            errors[velocity_input] = (model(obs, history)[:, HAND] - truth[:, HAND]).norm(dim=1).mean().item()
+    assert errors[True] < 0.2 * errors[False], errors

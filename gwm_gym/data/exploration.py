@@ -13,7 +13,7 @@ import numpy as np
 
 from gwm_gym.data.episode import Behaviour
 
-RANDOM_PROCESSES = ("uniform", "ou")
+RANDOM_PROCESSES = ("uniform", "ou", "mixed")
 OU_THETA = 0.15
 """mean reversion per step of the Ornstein-Uhlenbeck random actions"""
 OU_SIGMA = 0.3
@@ -41,7 +41,8 @@ class ExplorationConfig:
     two adjacent random segments) follows an
     Ornstein-Uhlenbeck process instead, started at 0: ``x <- x - OU_THETA x + OU_SIGMA N(0, 1)`` per step and
     action dim. Its actions stay correlated for about 1 / OU_THETA steps, so the arm travels where uniform
-    actions only jitter it in place.
+    actions only jitter it in place. With ``"mixed"`` each run is Ornstein-Uhlenbeck or uniform by a fair coin:
+    a model must follow both, since an agent's early exploration (SAC's, say) draws independent actions per step.
 
     Attributes:
         expert_noise_std: std of the Gaussian noise on expert actions, >= 0 (actions span [-1, 1]).
@@ -50,7 +51,8 @@ class ExplorationConfig:
         segment_steps: length of one off-expert segment in agent steps, >= 1.
         segment_random_share: share of segments with uniform random actions (the rest are perturbed), in [0, 1].
         perturb_std: std of the per-segment offset added to expert actions in perturbed segments, >= 0.
-        random_process: ``"uniform"`` (independent per step) or ``"ou"`` (Ornstein-Uhlenbeck) random actions.
+        random_process: ``"uniform"`` (independent per step), ``"ou"`` (Ornstein-Uhlenbeck) or ``"mixed"`` (each
+            run of random steps one of the two) random actions.
     """
 
     expert_noise_std: float = 0.1
@@ -59,7 +61,7 @@ class ExplorationConfig:
     segment_steps: int = 10
     segment_random_share: float = 0.5
     perturb_std: float = 0.5
-    random_process: Literal["uniform", "ou"] = "uniform"
+    random_process: Literal["uniform", "ou", "mixed"] = "uniform"
 
     def __post_init__(self) -> None:
         if self.random_process not in RANDOM_PROCESSES:
@@ -93,12 +95,15 @@ class BehaviourPlan:
 
     Attributes:
         behaviour: ``[T]`` int8 :class:`Behaviour` per step.
-        offset: ``[T, A]`` float64 offset added to the expert action on perturbed steps; on random steps of an
-            ``"ou"`` plan, the Ornstein-Uhlenbeck action itself; zero elsewhere.
+        offset: ``[T, A]`` float64 offset added to the expert action on perturbed steps; on Ornstein-Uhlenbeck
+            random steps, the action itself; zero elsewhere.
+        ou: ``[T]`` bool, the random steps that take their Ornstein-Uhlenbeck ``offset`` (the other random steps act
+            uniformly).
     """
 
     behaviour: np.ndarray
     offset: np.ndarray
+    ou: np.ndarray
 
 
 def plan_behaviour(
@@ -120,7 +125,7 @@ def plan_behaviour(
     offset = np.zeros((steps, action_dim))
     if config.is_random_episode(index):
         behaviour[:] = Behaviour.RANDOM
-        return _with_ou(BehaviourPlan(behaviour, offset), config, rng)
+        return _with_ou(BehaviourPlan(behaviour, offset, np.zeros(steps, dtype=bool)), config, rng)
     k, length = config.num_segments(steps), config.segment_steps
     # k sorted distinct slots among the free steps, each widened into a segment, never overlapping
     slots = np.sort(rng.choice(steps - k * length + k, size=k, replace=False))
@@ -135,20 +140,25 @@ def plan_behaviour(
         else:
             behaviour[span] = Behaviour.PERTURBED
             offset[span] = rng.normal(0.0, config.perturb_std, size=action_dim)
-    return _with_ou(BehaviourPlan(behaviour, offset), config, rng)
+    return _with_ou(BehaviourPlan(behaviour, offset, np.zeros(steps, dtype=bool)), config, rng)
 
 
 def _with_ou(plan: BehaviourPlan, config: ExplorationConfig, rng: np.random.Generator) -> BehaviourPlan:
-    """Fill every run of random steps of ``plan`` with an Ornstein-Uhlenbeck path from 0 (``"ou"`` only)."""
-    if config.random_process != "ou":
+    """Fill every run of random steps of ``plan`` with an Ornstein-Uhlenbeck path from 0: all of them for
+    ``"ou"``, each by a coin drawn at its first step for ``"mixed"``, none for ``"uniform"``."""
+    if config.random_process == "uniform":
         return plan
     x = np.zeros(plan.offset.shape[1])
+    follow = True
     for t, kind in enumerate(plan.behaviour):
         if kind != Behaviour.RANDOM:
             x[:] = 0.0
             continue
-        x = x - OU_THETA * x + OU_SIGMA * rng.normal(size=x.shape)
-        plan.offset[t] = x
+        if config.random_process == "mixed" and (t == 0 or plan.behaviour[t - 1] != Behaviour.RANDOM):
+            follow = bool(rng.random() < 0.5)
+        if follow:
+            x = x - OU_THETA * x + OU_SIGMA * rng.normal(size=x.shape)
+            plan.offset[t], plan.ou[t] = x, True
     return plan
 
 
@@ -172,7 +182,7 @@ def choose_action(
     uniform = rng.uniform(-1.0, 1.0, size=expert_action.shape)
     kind = plan.behaviour[step]
     if kind == Behaviour.RANDOM:
-        action = plan.offset[step] if config.random_process == "ou" else uniform
+        action = plan.offset[step] if plan.ou[step] else uniform
     elif kind == Behaviour.PERTURBED:
         action = expert_action + plan.offset[step]
     else:

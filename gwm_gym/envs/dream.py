@@ -31,6 +31,7 @@ from gymnasium.vector.utils import batch_space
 from gwm_gym.capture import validate_action
 from gwm_gym.envs.dream_batch import DreamBatch, RealStarts, real_twin
 from gwm_gym.envs.models import resolve_model
+from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.observations import (
     ObsMode,
     check_obs_mode,
@@ -41,13 +42,43 @@ from gwm_gym.envs.observations import (
     observation_space,
     set_obs_at,
 )
-from gwm_gym.envs.real import RealEnv
 from gwm_gym.models.world_model import GaussianWorldModel
 
-RESET_OPTIONS = ("from_real",)
-VECTOR_RESET_OPTIONS = ("from_real", "envs")
+RESET_OPTIONS = ("from_real", "from_moments")
+VECTOR_RESET_OPTIONS = ("from_real", "from_moments", "envs")
 STARTS = ("real", "bank")
-"""where a reset without ``from_real`` starts: a fresh real layout (a hidden real twin), or the checkpoint's bank"""
+"""where a reset without ``from_real`` or ``from_moments`` starts: a fresh real layout (a hidden real twin), or the
+checkpoint's bank"""
+
+
+def branch_moments(options: dict[str, Any], count: int | None, model: GaussianWorldModel,
+                   frames: bool) -> Moments | None:
+    """The moments the ``from_real`` or ``from_moments`` reset option gives ``count`` reset envs of a vector env
+    (None: a single env, whose ``from_real`` is one twin), checked against ``model`` (dreams drawing ``frames``
+    or not); None without either option.
+
+    Raises:
+        ValueError: both options, a ``from_real`` list of another length than ``count``, a twin that cannot be
+            branched from (see :func:`~gwm_gym.envs.dream_batch.real_twin`), or moments that do not fit.
+    """
+    real, moments = options.get("from_real"), options.get("from_moments")
+    many, count = count is not None, 1 if count is None else count
+    if real is not None and moments is not None:
+        raise ValueError("pass from_real or from_moments, not both")
+    if moments is not None:
+        if not isinstance(moments, Moments):
+            raise ValueError(f"from_moments must be a gwm_gym.envs.moments.Moments, got {type(moments).__name__}")
+        moments.check(model, frames, count)
+        return moments
+    if real is None:
+        return None
+    if many and isinstance(real, (list, tuple)):
+        if len(real) != count:
+            raise ValueError(f"from_real holds {len(real)} envs; pass one, or one per reset env ({count})")
+        twins = [real_twin(r, model, frames) for r in real]
+    else:
+        twins = [real_twin(real, model, frames)] * count
+    return Moments.of_twins(twins, frames)
 
 
 def check_start(start: str) -> str:
@@ -86,7 +117,13 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
             layouts and goals; ``"bank"``: the checkpoint's recorded starts, no simulator.
 
     ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env of the same model
-    (its current frames, past actions and observation), whatever ``start`` says; no other option is taken.
+    (its current frames, past actions and observation), and ``reset(options={"from_moments": moments})`` from a
+    recorded real moment (a :class:`~gwm_gym.envs.moments.Moments` of one), whatever ``start`` says; no other
+    option is taken.
+    A state dream that draws no frames (see :func:`~gwm_gym.envs.dream_batch.frames_optional`: no
+    ``render_mode``, and a model whose transition and reward head read the state alone) takes only the past
+    actions and observation, so it also branches from a twin made with ``capture=False``, and its hidden twin
+    captures nothing.
     ``info["success"]`` is the predicted success and the reward the predicted reward; with a state head
     ``info["state"]`` is the dream's 39-dim observation.
 
@@ -120,16 +157,16 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None)
-        self._starts = RealStarts(task, self.model)
+        self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._needs_reset = True
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
-        real = check_reset_options(options, RESET_OPTIONS).get("from_real")
-        twins = None if real is None else [real_twin(real, self.model)]
+        moments = branch_moments(check_reset_options(options, RESET_OPTIONS), None, self.model,
+                                 self._batch.draw_frames)
         super().reset(seed=seed)
-        if twins is None and self.start == "real":
-            twins = [self._starts.draw(self.np_random)]
-        self._batch.reset(np.array([0]), [self.np_random], twins)
+        if moments is None and self.start == "real":
+            moments = Moments.of_twins([self._starts.draw(self.np_random)], self._batch.draw_frames)
+        self._batch.reset(np.array([0]), [self.np_random], moments)
         self._needs_reset = False
         return obs_at(self._batch.observe(), 0), {"success": False, **_first(self._batch.infos())}
 
@@ -165,21 +202,25 @@ class DreamVectorEnv(VectorEnv):
 
     Starts are those of :class:`DreamEnv` (``start="real"`` or ``"bank"``). With ``start="real"`` one hidden
     real twin serves every reset and autoreset, one env after the other (each env's layout seeded from its own
-    RNG), so a reset of B envs costs B real resets and captures. Truncated dreams restart within the same
-    ``step``; their last observation is in ``info["final_obs"]`` (an object array of observations, dicts for a
-    ``Dict`` space, with the ``info["_final_obs"]`` mask).
+    RNG), so a reset of B envs costs B real resets and captures (no capture for dreams that draw no frames).
+    Truncated dreams restart within the same ``step``; their last observation is in ``info["final_obs"]`` (an
+    object array of observations, dicts for a ``Dict`` space, with the ``info["_final_obs"]`` mask).
 
-    Reset options (both optional, in one call):
+    Reset options (all optional, in one call; ``from_real`` and ``from_moments`` exclude each other):
 
     - ``"envs"``: indices of the envs to reset; the others keep their dreams as they are (the model-based loop
       branches some dreams from new real moments while others go on). ``seed`` still holds one seed per env
       (or an int spread over all), of which only the chosen envs' are used. The first reset resets all envs.
     - ``"from_real"``: branch the reset envs from a ``GWMReal-MetaWorld-v0`` twin of the same model (its current
       frames, past actions and observation), one twin for all of them or a list with one per reset env (in the
-      order of ``"envs"``). Without it the envs start as ``start`` says.
+      order of ``"envs"``).
+    - ``"from_moments"``: branch the reset envs from recorded real moments, a
+      :class:`~gwm_gym.envs.moments.Moments` with one per reset env (in the order of ``"envs"``): e.g. the
+      states, previous actions and rewards of an agent's replay buffer, which is all a state dream that draws no
+      frames reads; dreams that draw frames also need the context latents, anchors and start frame.
 
-    E.g. ``reset(options={"from_real": [twin_a, twin_b], "envs": [2, 5]})`` branches env 2 from ``twin_a`` and env
-    5 from ``twin_b``. Branching from a recorded real moment of a dataset (no live twin) is not offered yet.
+    Without either the envs start as ``start`` says. E.g. ``reset(options={"from_real": [twin_a, twin_b],
+    "envs": [2, 5]})`` branches env 2 from ``twin_a`` and env 5 from ``twin_b``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 40, "autoreset_mode": AutoresetMode.SAME_STEP}
@@ -209,7 +250,7 @@ class DreamVectorEnv(VectorEnv):
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None)
-        self._starts = RealStarts(task, self.model)
+        self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._rngs: list[np.random.Generator] | None = None  # env i's np_random
         self._needs_reset = True
 
@@ -226,20 +267,13 @@ class DreamVectorEnv(VectorEnv):
         """
         options = check_reset_options(options, VECTOR_RESET_OPTIONS)
         envs = self._chosen(options.get("envs"))
-        real = options.get("from_real")
-        twins = None
-        if isinstance(real, (list, tuple)):
-            if len(real) != len(envs):
-                raise ValueError(f"from_real holds {len(real)} envs; pass one, or one per reset env ({len(envs)})")
-            twins = [real_twin(r, self.model) for r in real]
-        elif real is not None:
-            twins = [real_twin(real, self.model)] * len(envs)
+        moments = branch_moments(options, len(envs), self.model, self._batch.draw_frames)
         seeds = self._seeds(seed)
         rngs = list(self._rngs) if self._rngs is not None else [None] * self.num_envs
         for i in envs:
             rngs[i] = np_random(seeds[i])[0] if seeds[i] is not None or rngs[i] is None else rngs[i]
         self._rngs = rngs
-        self._start(envs, twins)
+        self._start(envs, moments)
         self._needs_reset = False
         return self._batch.observe(), self._vector_info()
 
@@ -267,14 +301,15 @@ class DreamVectorEnv(VectorEnv):
     def close_extras(self, **kwargs: Any) -> None:
         self._starts.close()
 
-    def _start(self, envs: np.ndarray, twins: list[RealEnv] | None) -> None:
-        """Start the dreams ``envs`` from ``twins``, else as ``start`` says (the hidden twin serves one env
+    def _start(self, envs: np.ndarray, moments: Moments | None) -> None:
+        """Start the dreams ``envs`` from ``moments``, else as ``start`` says (the hidden twin serves one env
         after the other: each reset replaces the layout the last one branched from)."""
-        if twins is None and self.start == "real":
+        if moments is None and self.start == "real":
             for i in envs:
-                self._batch.reset(np.array([i]), [self._rngs[i]], [self._starts.draw(self._rngs[i])])
+                twin = self._starts.draw(self._rngs[i])
+                self._batch.reset(np.array([i]), [self._rngs[i]], Moments.of_twins([twin], self._batch.draw_frames))
             return
-        self._batch.reset(envs, [self._rngs[i] for i in envs], twins)
+        self._batch.reset(envs, [self._rngs[i] for i in envs], moments)
 
     def _chosen(self, envs: Any) -> np.ndarray:
         """The ``envs`` reset option as indices (all envs for None).

@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from gwm_gym.envs import REAL_ID
+from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.observations import (
     ObsMode,
     combine,
@@ -87,39 +88,34 @@ class DreamBatch:
         self.__dict__.update(state, generators=generators)
 
     @torch.no_grad()
-    def reset(
-        self, envs: np.ndarray, rngs: Sequence[np.random.Generator], from_real: Sequence[RealEnv] | None = None
-    ) -> None:
+    def reset(self, envs: np.ndarray, rngs: Sequence[np.random.Generator], moments: Moments | None = None) -> None:
         """Start the dreams ``envs`` (indices): dream ``envs[k]`` seeds its generator from ``rngs[k]``, then
-        starts from a bank context drawn from ``rngs[k]``, or from the real twin ``from_real[k]``'s current
-        context (its frames and past actions; see :meth:`RealEnv.context_latents`) and observation."""
-        branches: dict[int, tuple[Tensor, Tensor]] = {}  # id(twin) -> its context and past actions, encoded once
+        starts from moment ``k`` of ``moments``, or from a bank start drawn from ``rngs[k]``.
+
+        Raises:
+            ValueError: ``moments`` are not one per env or lack what these dreams read (see :meth:`Moments.check`).
+        """
+        drawn = []
         for k, i in enumerate(envs):
             self.generators[i].manual_seed(int(rngs[k].integers(2**63 - 1)))
-            if from_real is None:
-                j = int(rngs[k].integers(self.model.bank_latents.shape[0]))
-                self.context[i] = self.model.bank_latents[j]
-                self.anchors[i] = self.model.bank_anchors[j]
-                self.past_actions[i] = self.model.bank_actions[j]
-                self.previous_reward[i] = self.model.bank_rewards[j]
-                self.memory[i] = self.model.bank_rgb[j].float() / 255
-                if self.obs is not None:
-                    self.obs[i] = self.model.bank_obs[j].double()
-            else:
-                real = from_real[k]
-                if id(real) not in branches:
-                    branches[id(real)] = real.context_latents()[0], real.past_actions()[0]
-                self.context[i], self.past_actions[i] = branches[id(real)]
-                self.anchors[i] = real.anchors[0]
-                self.previous_reward[i] = real.last_reward
-                self.memory[i] = torch.from_numpy(real.last_frame.rgb[0]).float() / 255
-                if self.obs is not None:
-                    self.obs[i] = torch.from_numpy(real.last_state)
-            self.lstm[0][:, i] = 0
-            self.lstm[1][:, i] = 0
-            self.steps[i] = 0
-        if self.appearance_memory and self.draw_frames:
-            self.memory_render[envs] = self._render(self.context[envs, -1])
+            if moments is None:
+                drawn.append(int(rngs[k].integers(self.model.bank_latents.shape[0])))
+        if moments is None:
+            moments = Moments.of_bank(self.model, drawn)
+        moments.check(self.model, self.draw_frames, len(envs))
+        self.past_actions[envs] = moments.past_actions.to(self.past_actions)
+        self.previous_reward[envs] = moments.previous_reward.to(self.previous_reward)
+        if self.obs is not None:
+            self.obs[envs] = moments.obs.to(self.obs)
+        if self.draw_frames:
+            self.context[envs] = moments.context.to(self.context)
+            self.anchors[envs] = moments.anchors.to(self.anchors)
+            self.memory[envs] = moments.rgb.float() / 255
+            if self.appearance_memory:
+                self.memory_render[envs] = self._render(self.context[envs, -1])
+        self.lstm[0][:, envs] = 0
+        self.lstm[1][:, envs] = 0
+        self.steps[envs] = 0
 
     @torch.no_grad()
     def step(self, actions: Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -199,19 +195,22 @@ class DreamBatch:
         return self.model.render(self.model.decode(latents)).rgb[:, 0].clamp(0, 1)
 
 
-def real_twin(env: Any, model: GaussianWorldModel) -> RealEnv:
-    """``env`` (a ``GWMReal-MetaWorld-v0`` env, wrapped or not) as a start for dreams of ``model``.
+def real_twin(env: Any, model: GaussianWorldModel, frames: bool = True) -> RealEnv:
+    """``env`` (a ``GWMReal-MetaWorld-v0`` env, wrapped or not) as a start for dreams of ``model`` that draw
+    ``frames`` (dreams that draw none also branch from a twin made with ``capture=False``).
 
     Raises:
-        ValueError: ``env`` is not a real twin, has not been reset, or runs another task or checkpoint than
-            ``model`` (its latents would come from another VAE); the message says which.
+        ValueError: ``env`` is not a real twin, holds no frames where they are needed, has not been reset, or
+            runs another task or checkpoint than ``model`` (its latents would come from another VAE); the
+            message says which.
     """
     inner = env.unwrapped if isinstance(env, gym.Env) else env
     if not isinstance(inner, RealEnv):
         raise ValueError(f"from_real must be a {REAL_ID} env, got {type(env).__name__}")
-    if not inner.capture:
-        raise ValueError("from_real was made with capture=False: it holds no frames to branch from")
-    if inner.anchors is None:
+    if frames and not inner.capture:
+        raise ValueError("from_real was made with capture=False: it holds no frames to branch from, and these "
+                         "dreams draw frames")
+    if inner.last_state is None:
         raise ValueError("from_real has not been reset; call its reset() first")
     if inner.model.config.task != model.config.task:
         raise ValueError(f"from_real runs {inner.model.config.task}, the dream {model.config.task}")
@@ -230,16 +229,18 @@ class RealStarts:
     Args:
         task: the MetaWorld task.
         model: the dream's model (the twin encodes its frames with the same VAE).
+        capture: capture the start frame; ``False`` (for dreams that draw no frames) runs the bare simulator.
     """
 
-    def __init__(self, task: str, model: GaussianWorldModel) -> None:
-        self.task, self.model = task, model
+    def __init__(self, task: str, model: GaussianWorldModel, capture: bool = True) -> None:
+        self.task, self.model, self.capture = task, model, capture
         self.env: RealEnv | None = None
 
     def draw(self, rng: np.random.Generator) -> RealEnv:
         """The twin reset on a fresh layout seeded from ``rng``."""
-        if self.env is None:
-            self.env = RealEnv(self.task, obs_mode="rgb", model=self.model)  # rgb: the cheapest observation
+        if self.env is None:  # rgb: the cheapest observation of a capturing twin
+            self.env = RealEnv(self.task, obs_mode="rgb" if self.capture else "state", model=self.model,
+                               capture=self.capture)
         self.env.reset(seed=int(rng.integers(2**31)))
         return self.env
 

@@ -30,6 +30,11 @@ from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
 
 
+def capture_needed(obs_mode: ObsMode, render_mode: str | None = None) -> bool:
+    """Whether a real env with ``obs_mode`` and ``render_mode`` needs its frames (all but a bare ``state`` one)."""
+    return obs_modes(obs_mode) != ("state",) or render_mode is not None
+
+
 class RealEnv(gym.Env[Any, np.ndarray]):
     """The real task with the dream's observations; it keeps its last frames so a dream can branch from it.
 
@@ -61,7 +66,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self.render_mode = check_render_mode(render_mode)
         self.model = resolve_model(task, model)
         self.obs_mode = check_obs_mode(obs_mode)
-        if not capture and (obs_modes(self.obs_mode) != ("state",) or self.render_mode is not None):
+        if not capture and capture_needed(self.obs_mode, self.render_mode):
             raise ValueError(f"capture=False needs obs_mode 'state' and no render_mode (obs_mode {self.obs_mode!r}, "
                              f"render_mode {self.render_mode!r} need the frames)")
         self.capture = capture
@@ -119,14 +124,15 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         return self.pipeline.latents([self._foregrounds[i - first] for i in frame_index.tolist()], self.anchors)[None]
 
     def past_actions(self) -> Tensor:
-        """``[1, A - 1, D]`` float32 actions before the current frame, oldest first (zeros before the start)."""
-        return self._context()[1][None]
+        """``[1, A - 1, D]`` float32 actions before the current frame, oldest first (zeros before the start); also
+        without capture."""
+        return self._context(frames=False)[1][None]
 
-    def _context(self) -> tuple[Tensor, Tensor]:
+    def _context(self, frames: bool = True) -> tuple[Tensor, Tensor]:
         """Episode indices ``[T]`` of the context frames and the past actions ``[A - 1, D]`` at the current frame."""
-        if not self.capture:
+        if frames and not self.capture:
             raise RuntimeError("this real env was made with capture=False: it holds no frames to branch from")
-        if self.anchors is None:
+        if self.last_state is None:
             raise RuntimeError("the real env has not been reset; call reset() first")
         cfg, t = self.model.config.dit, len(self._actions)
         actions = torch.from_numpy(np.stack(self._actions)) if self._actions else torch.zeros(0, cfg.action_dim)

@@ -5,10 +5,13 @@ previous halves of the observation).
 
 The dream advances its robot and object state with this model first, then draws the next frame's latents
 conditioned on it (see :meth:`gwm_gym.models.world_model.GaussianWorldModel.dream_step`), so the arm in the
-picture goes where the state says. A deterministic MLP over the normalised current and previous halves and the
-action history predicts both halves of the next observation as normalised offsets from the current state (the
-previous half is MetaWorld's state one simulator step before the frame, so with ``action_repeat`` > 1 it is
-not the last frame's current half); the goal is carried unchanged. Trained through its own predictions over
+picture goes where the state says. A deterministic MLP over the normalised current and previous halves, their
+difference and the action history predicts both halves of the next observation as normalised offsets from the
+current state (the previous half is MetaWorld's state one simulator step before the frame, so with
+``action_repeat`` > 1 it is not the last frame's current half); the goal is carried unchanged. The difference is
+the arm's motion within the last step, which says how far its mocap target leads it: fed only the two halves, the
+MLP did not learn to subtract them finely enough, and under independent random actions (an agent's early
+exploration) its one-step hand error exceeded the hand's own motion. Trained through its own predictions over
 several steps (:meth:`StateTransition.rollout_loss`), so that its errors do not compound over a dream episode.
 
 Predictions are clamped to the range the training observations span: the real hand stops at MetaWorld's mocap
@@ -24,10 +27,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, STATE_DIM
+from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS, STATE_DIM
 
 STATE_HALVES = slice(0, 2 * STATE_DIM)
 """the current and previous halves of the observation, which the transition predicts"""
+VELOCITY_SCALE_MIN = 1e-3
+"""floor of the per-dim scale of the velocity input (metres, or gripper units per half step)"""
 LOSS_SCALE_MIN = 0.01
 """floor of the per-dim scale the rollout loss divides errors by (metres, or gripper units): a dim that barely
 varies in the data (a task's missing second object) must not dominate the loss"""
@@ -42,12 +47,16 @@ class TransitionConfig:
         action_history: A, the actions seen (the last one is taken at the current frame), as the DiT's.
         width: hidden width of the MLP.
         depth: hidden layers.
+        velocity_input: also feed the current half minus the previous half, in units of its change's spread (the
+            arm's motion within the last step, which tells where its mocap target leads it); False in checkpoints
+            written before the field.
     """
 
     action_dim: int = 4
     action_history: int = 2
     width: int = 256
     depth: int = 3
+    velocity_input: bool = True
 
     def __post_init__(self) -> None:
         if min(self.action_dim, self.action_history, self.width, self.depth) < 1:
@@ -66,7 +75,8 @@ class StateTransition(nn.Module):
         super().__init__()
         self.config = config
         S2, W = 2 * STATE_DIM, config.width
-        layers: list[nn.Module] = [nn.Linear(S2 + config.action_history * config.action_dim, W), nn.SiLU()]
+        inputs = S2 + (STATE_DIM if config.velocity_input else 0) + config.action_history * config.action_dim
+        layers: list[nn.Module] = [nn.Linear(inputs, W), nn.SiLU()]
         for _ in range(config.depth - 1):
             layers += [nn.Linear(W, W), nn.SiLU()]
         layers.append(nn.Linear(W, S2))
@@ -126,7 +136,10 @@ class StateTransition(nn.Module):
             raise ValueError(f"need obs [B, {OBS_DIM}] and history [B, A={A}, D={D}], got {list(obs.shape)} and "
                              f"{list(history.shape)}")
         x = obs.to(self.mean)
-        features = torch.cat([(x[:, STATE_HALVES] - self.mean) / self.std, history.to(x).flatten(1)], dim=1)
+        parts = [(x[:, STATE_HALVES] - self.mean) / self.std]
+        if self.config.velocity_input:  # the previous half's change is the motion within a step
+            parts.append((x[:, CURRENT] - x[:, PREVIOUS]) / self.delta_std[PREVIOUS].clamp_min(VELOCITY_SCALE_MIN))
+        features = torch.cat([*parts, history.to(x).flatten(1)], dim=1)
         change = self.delta_mean + self.delta_std * self.net(features)
         halves = torch.minimum(torch.maximum(x[:, CURRENT].repeat(1, 2) + change, self.low), self.high).to(obs.dtype)
         return torch.cat([halves, obs[:, GOAL]], dim=1)

@@ -58,7 +58,8 @@ CONFIG_FILE = "config.json"
 LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.stack_context": False,
                                    "config.dit.stack_actions": False, "config.state": None,
                                    "config.reward.state_dim": 0, "config.transition": None,
-                                   "config.dit.state_dim": 0, "config.reward.latent_input": True}
+                                   "config.dit.state_dim": 0, "config.reward.latent_input": True,
+                                   "config.transition.velocity_input": False}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 CONDITION_DIM = 2 * (CONDITION.stop - CONDITION.start)
