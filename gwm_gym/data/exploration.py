@@ -125,7 +125,7 @@ def plan_behaviour(
     offset = np.zeros((steps, action_dim))
     if config.is_random_episode(index):
         behaviour[:] = Behaviour.RANDOM
-        return _with_ou(BehaviourPlan(behaviour, offset, np.zeros(steps, dtype=bool)), config, rng)
+        return _with_ou(behaviour, offset, config, rng)
     k, length = config.num_segments(steps), config.segment_steps
     # k sorted distinct slots among the free steps, each widened into a segment, never overlapping
     slots = np.sort(rng.choice(steps - k * length + k, size=k, replace=False))
@@ -140,12 +140,15 @@ def plan_behaviour(
         else:
             behaviour[span] = Behaviour.PERTURBED
             offset[span] = rng.normal(0.0, config.perturb_std, size=action_dim)
-    return _with_ou(BehaviourPlan(behaviour, offset, np.zeros(steps, dtype=bool)), config, rng)
+    return _with_ou(behaviour, offset, config, rng)
 
 
-def _with_ou(plan: BehaviourPlan, config: ExplorationConfig, rng: np.random.Generator) -> BehaviourPlan:
-    """Fill every run of random steps of ``plan`` with an Ornstein-Uhlenbeck path from 0: all of them for
-    ``"ou"``, each by a coin drawn at its first step for ``"mixed"``, none for ``"uniform"``."""
+def _with_ou(behaviour: np.ndarray, offset: np.ndarray, config: ExplorationConfig,
+             rng: np.random.Generator) -> BehaviourPlan:
+    """The plan of ``behaviour`` and ``offset``, every run of its random steps filled with an Ornstein-Uhlenbeck
+    path from 0: all of them for ``"ou"``, each by a coin drawn at its first step for ``"mixed"``, none for
+    ``"uniform"``."""
+    plan = BehaviourPlan(behaviour, offset, np.zeros(len(behaviour), dtype=bool))
     if config.random_process == "uniform":
         return plan
     x = np.zeros(plan.offset.shape[1])
