@@ -9,10 +9,13 @@ from pathlib import Path
 
 import tyro
 
+from gwm_gym.agents.curves import CurvesArgs
+from gwm_gym.agents.mbpo import MBPOArgs
 from gwm_gym.agents.train import AgentArgs
 from gwm_gym.data import CollectConfig
 from gwm_gym.demo import DemoArgs
 from gwm_gym.evaluate import EvaluateConfig
+from gwm_gym.finetune import FinetuneArgs
 from gwm_gym.train import TrainConfig
 
 
@@ -73,10 +76,38 @@ def agent(args: AgentArgs) -> None:
     run(args)
 
 
+def mbpo(args: MBPOArgs) -> None:
+    """Model-based SAC with the world model in the loop (MBPO), or the same SAC model-free; resumable."""
+    from gwm_gym.agents.mbpo import run_mbpo
+
+    report = run_mbpo(args.config, verbose=args.verbose)
+    last, rand = report["agent"], report["random"]
+    print(f"{report['method']}: {last['real_steps']} real steps, success {last['success_rate']:.2f}, return "
+          f"{last['mean_return']:.1f} on {args.config.eval_episodes} held-out layouts (random: "
+          f"{rand['success_rate']:.2f}, {rand['mean_return']:.1f}); wrote {report['out']}")
+
+
+def curves(args: CurvesArgs) -> None:
+    """Success against real steps of mbpo runs, one line per method with its spread over seeds, and their table."""
+    from gwm_gym.agents.curves import run
+
+    run(args)
+
+
+def finetune(args: FinetuneArgs) -> None:
+    """Fine-tune a model's state transition and state reward head on a dataset's real episodes (resumable)."""
+    from gwm_gym.finetune import finetune as run_finetune
+
+    result = run_finetune(args.config)
+    print(json.dumps({"before": result["before"], "after": result["after"]}, indent=1))
+    print(f"wrote the model to {result['out']}")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``gwm-gym`` console script."""
     jobs = {"collect": (CollectArgs, collect), "demo": (DemoArgs, demo), "train": (TrainConfig, train),
-            "evaluate": (EvaluateConfig, evaluate), "agent": (AgentArgs, agent)}
+            "evaluate": (EvaluateConfig, evaluate), "agent": (AgentArgs, agent), "mbpo": (MBPOArgs, mbpo),
+            "curves": (CurvesArgs, curves), "finetune": (FinetuneArgs, finetune)}
     args = tyro.extras.subcommand_cli_from_dict(
         {name: kind for name, (kind, _) in jobs.items()},
         prog="gwm-gym",

@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 
 from gwm_gym.data import CollectConfig, ExplorationConfig, ProtocolConfig, collect, episode_split, open_dataset
 from gwm_gym.data.collection import state_episodes
+from gwm_gym.data.runs import BehaviourRun
 from gwm_gym.data.scenes import EpisodeScenes, SceneConfig, TaskScenes, build_task_scenes
 from gwm_gym.metrics import psnr
 from gwm_gym.models.dit import DiTConfig
@@ -35,7 +36,7 @@ from gwm_gym.models.edm import EDMConfig, edm_loss
 from gwm_gym.models.reward import RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import context_window, dynamics_windows
 from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, StateHeadConfig, position_errors
-from gwm_gym.models.transition import TransitionConfig
+from gwm_gym.models.transition import StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
 from gwm_gym.models.world_model import CONDITION_DIM, GaussianWorldModel, WorldModelConfig
 from gwm_gym.render import RenderOutput
@@ -299,7 +300,7 @@ def _init_stages(model: GaussianWorldModel, source: GaussianWorldModel, stages: 
 
 @dataclass
 class StateRun:
-    """One capture-free state episode as tensors: ``obs [T + 1, 39]``, ``action [T, D]``, ``reward [T]``,
+    """One capture-free state episode as tensors: ``obs [T + 1, 39]`` float32, ``action [T, D]``, ``reward [T]``,
     ``success [T]`` bool."""
 
     obs: Tensor
@@ -307,14 +308,135 @@ class StateRun:
     reward: Tensor
     success: Tensor
 
+    @classmethod
+    def of(cls, run: BehaviourRun) -> StateRun:
+        """``run``'s arrays as tensors."""
+        return cls(*(torch.from_numpy(a) for a in (run.obs.astype("float32"), run.action, run.reward, run.success)))
+
+
+class TransitionBatches:
+    """Batches of ``horizon``-step open-loop windows of state episodes for the transition's rollout loss.
+
+    Args:
+        runs: the episodes.
+        action_history: A, the actions each transition is conditioned on.
+        horizon: K.
+    """
+
+    def __init__(self, runs: Sequence[StateRun], action_history: int, horizon: int) -> None:
+        self.action_history, self.horizon = action_history, horizon
+        self.runs: list[StateRun] = []
+        self.histories: list[Tensor] = []
+        self.windows: list[tuple[int, int]] = []
+        for run in runs:
+            self.add(run)
+
+    def add(self, run: StateRun) -> None:
+        """Draw windows from ``run`` as well."""
+        self.windows += [(len(self.runs), t) for t in range(run.action.shape[0] - self.horizon + 1)]
+        self.runs.append(run)
+        self.histories.append(action_histories(run.action, self.action_history))
+
+    def loss(self, transition: StateTransition, batch: int, generator: torch.Generator) -> Tensor:
+        """:meth:`~gwm_gym.models.transition.StateTransition.rollout_loss` of ``batch`` windows drawn with
+        ``generator``.
+
+        Raises:
+            ValueError: no episode has ``horizon`` steps.
+        """
+        K = self.horizon
+        if not self.windows:
+            raise ValueError(f"no training episode has transition_horizon={K} steps; lower --transition-horizon")
+        pick = torch.randint(len(self.windows), (batch,), generator=generator).tolist()
+        obs, histories, targets = [], [], []
+        for i in pick:
+            index, t = self.windows[i]
+            o = self.runs[index].obs
+            obs.append(o[t])
+            histories.append(self.histories[index][t : t + K])
+            targets.append(o[t + 1 : t + K + 1])
+        return transition.rollout_loss(torch.stack(obs), torch.stack(histories), torch.stack(targets))
+
+
+RewardSource = tuple[Tensor | None, Tensor | None, Tensor | None, Tensor, Tensor, Tensor]
+"""``(latents, anchors, observations, actions, rewards, successes)`` of one episode, None where the head reads
+nothing"""
+
+
+def state_source(run: StateRun) -> RewardSource:
+    """A state episode as the source of a reward head over the state alone."""
+    return None, None, run.obs, run.action, run.reward, run.success
+
+
+def reward_windows(model: GaussianWorldModel, sources: Sequence[RewardSource], starts: Sequence[int],
+                   length: int) -> tuple[RewardOutput, Tensor, Tensor]:
+    """The reward head over ``length`` transitions of each source from its start (the LSTM starting afresh), with
+    the true rewards and successes ``[B, length]``."""
+    columns: list[list] = [[] for _ in range(7)]
+    for (x, pos, obs, action, reward, success), t in zip(sources, starts):
+        frames, steps = slice(t, t + length + 1), slice(t, t + length)
+        previous = torch.cat([reward.new_zeros(1), reward[:-1]])[steps]
+        row = (None if x is None else x[frames], pos, None if obs is None else obs[frames], action[steps],
+               previous, reward[steps], success[steps])
+        for column, value in zip(columns, row):
+            column.append(value)
+    x, pos, obs, action, previous, reward, success = (None if c[0] is None else torch.stack(c) for c in columns)
+    return model.reward_head(x, action, previous, pos, observation=obs), reward, success
+
+
+def reward_batch_loss(model: GaussianWorldModel, sources: Sequence[RewardSource], window: int, batch: int,
+                      generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
+    """The reward head's ``(total, symlog MSE, success BCE)`` on ``batch`` windows of ``window`` transitions (or
+    whole shorter episodes) drawn from ``sources`` with ``generator``."""
+    picked, starts = [], []
+    for _ in range(batch):
+        src = sources[int(torch.randint(len(sources), (1,), generator=generator))]
+        starts.append(int(torch.randint(max(1, src[3].shape[0] - window + 1), (1,), generator=generator)))
+        picked.append(src)
+    out, reward, success = reward_windows(model, picked, starts, window)
+    return model.reward_head.loss(out, reward, success)
+
+
+@torch.no_grad()
+def transition_validation(transition: StateTransition, runs: Sequence[StateRun],
+                          action_history: int) -> dict[str, float]:
+    """Hand and object position errors (cm) of open-loop rollouts of ``runs`` from their first frame at 1, 10 and 25
+    steps (those within the shortest run), beside those of the start state held constant."""
+    horizon = min(r.action.shape[0] for r in runs)
+    obs = torch.stack([r.obs[0] for r in runs])
+    histories = torch.stack([action_histories(r.action, action_history)[:horizon] for r in runs])
+    predicted = transition.rollout(obs, histories)
+    real = torch.stack([r.obs[1 : horizon + 1] for r in runs])
+    hand, obj = position_errors(predicted, real)
+    const_hand, const_obj = position_errors(obs[:, None].expand_as(real), real)
+    out = {}
+    for h in (1, 10, 25):
+        if h <= horizon:
+            out.update({f"val_hand_cm_h{h}": hand[:, h - 1].mean().item(),
+                        f"const_hand_cm_h{h}": const_hand[:, h - 1].mean().item(),
+                        f"val_object_cm_h{h}": obj[:, h - 1].mean().item(),
+                        f"const_object_cm_h{h}": const_obj[:, h - 1].mean().item()})
+    return out
+
+
+@torch.no_grad()
+def reward_validation(model: GaussianWorldModel, sources: Sequence[RewardSource]) -> dict[str, float]:
+    """The reward head's mean absolute reward error and success accuracy over whole episodes ``sources``."""
+    errors, hits, count = [], 0, 0
+    for src in sources:
+        out, reward, success = reward_windows(model, [src], [0], src[3].shape[0])
+        errors.append((out.reward[0] - reward[0]).abs())
+        hits += int(((out.success_logit[0] > 0) == success[0]).sum())
+        count += success.numel()
+    return {"val_reward_mae": torch.cat(errors).mean().item(), "val_success_acc": hits / count}
+
 
 def _state_runs(config: TrainConfig, protocol: ProtocolConfig) -> list[StateRun]:
     """The run's capture-free state episodes (``config.state_episodes``)."""
     collect_config = CollectConfig(tasks=(config.task,), episodes=config.state_episodes, seed=config.seed,
                                    capture=protocol, exploration=config.state_exploration)
     runs = state_episodes(config.task, collect_config, config.progress) if config.state_episodes else []
-    return [StateRun(*(torch.from_numpy(a) for a in (r.obs.astype("float32"), r.action, r.reward, r.success)))
-            for r in runs]
+    return [StateRun.of(r) for r in runs]
 
 
 def _schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:
@@ -513,43 +635,18 @@ def _transition_stage(model: GaussianWorldModel, split: Split, runs: list[StateR
     if transition is None:  # transition_stage.steps == 0
         return
     A, K = model.config.dit.action_history, config.transition_horizon
-    data: dict[Any, tuple[Tensor, Tensor]] = {
-        e.index: (e.obs.float(), action_histories(e.action, A)) for e in split.train + split.val}
-    data.update({("state", i): (r.obs, action_histories(r.action, A)) for i, r in enumerate(runs)})
-    training = [e.index for e in split.train] + [("state", i) for i in range(len(runs))]
-    transition.fit(torch.cat([data[k][0][:-1] for k in training]), torch.cat([data[k][0][1:] for k in training]))
-    windows = [(k, t) for k in training for t in range(data[k][1].shape[0] - K + 1)]  # K steps ahead each
-    if not windows:
-        raise ValueError(f"no training episode has transition_horizon={K} steps; lower --transition-horizon")
+    training = [StateRun(e.obs.float(), e.action, e.reward, e.success) for e in split.train] + list(runs)
+    transition.fit(torch.cat([r.obs[:-1] for r in training]), torch.cat([r.obs[1:] for r in training]))
+    batches = TransitionBatches(training, A, K)
 
     def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
-        pick = torch.randint(len(windows), (config.transition_stage.batch,), generator=generator).tolist()
-        obs, histories, targets = [], [], []
-        for i in pick:
-            index, t = windows[i]
-            o, h = data[index]
-            obs.append(o[t])
-            histories.append(h[t : t + K])
-            targets.append(o[t + 1 : t + K + 1])
-        loss = transition.rollout_loss(torch.stack(obs), torch.stack(histories), torch.stack(targets))
+        loss = batches.loss(transition, config.transition_stage.batch, generator)
         return loss, {"rollout_mse": loss.item()}
 
-    @torch.no_grad()
+    val = [StateRun(e.obs.float(), e.action, e.reward, e.success) for e in split.val]
+
     def validate() -> dict[str, float]:
-        horizon = min(e.action.shape[0] for e in split.val)
-        obs = torch.stack([data[e.index][0][0] for e in split.val])
-        predicted = transition.rollout(obs, torch.stack([data[e.index][1][:horizon] for e in split.val]))
-        real = torch.stack([data[e.index][0][1 : horizon + 1] for e in split.val])
-        hand, obj = position_errors(predicted, real)
-        const_hand, const_obj = position_errors(obs[:, None].expand_as(real), real)
-        out = {}
-        for h in (1, 10, 25):
-            if h <= horizon:
-                out.update({f"val_hand_cm_h{h}": hand[:, h - 1].mean().item(),
-                            f"const_hand_cm_h{h}": const_hand[:, h - 1].mean().item(),
-                            f"val_object_cm_h{h}": obj[:, h - 1].mean().item(),
-                            f"const_object_cm_h{h}": const_obj[:, h - 1].mean().item()})
-        return out
+        return transition_validation(transition, val, A)
 
     _run_stage("transition", model, list(transition.parameters()), config.transition_stage, config, history,
                loss_fn, validate, checkpoint)
@@ -577,41 +674,14 @@ def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, runs: 
 
     train_sources, val_sources = [source(e) for e in split.train], [source(e) for e in split.val]
     if not latent_input:
-        train_sources += [(None, None, r.obs, r.action, r.reward, r.success) for r in runs]
-
-    def predict(sources: list[tuple], starts: list[int], length: int) -> tuple[RewardOutput, Tensor, Tensor]:
-        """The head over ``length`` transitions of each source from its start; with the true rewards and
-        successes."""
-        columns: list[list] = [[] for _ in range(7)]
-        for (x, pos, obs, action, reward, success), t in zip(sources, starts):
-            frames, steps = slice(t, t + length + 1), slice(t, t + length)
-            previous = torch.cat([reward.new_zeros(1), reward[:-1]])[steps]
-            row = (None if x is None else x[frames], pos, None if obs is None else obs[frames], action[steps],
-                   previous, reward[steps], success[steps])
-            for column, value in zip(columns, row):
-                column.append(value)
-        x, pos, obs, action, previous, reward, success = (None if c[0] is None else torch.stack(c) for c in columns)
-        return model.reward_head(x, action, previous, pos, observation=obs), reward, success
+        train_sources += [state_source(r) for r in runs]
 
     def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
-        sources, starts = [], []
-        for _ in range(config.reward_stage.batch):
-            src = train_sources[int(torch.randint(len(train_sources), (1,), generator=generator))]
-            starts.append(int(torch.randint(max(1, src[3].shape[0] - L + 1), (1,), generator=generator)))
-            sources.append(src)
-        out, reward, success = predict(sources, starts, L)
-        total, mse, bce = model.reward_head.loss(out, reward, success)
+        total, mse, bce = reward_batch_loss(model, train_sources, L, config.reward_stage.batch, generator)
         return total, {"symlog_mse": mse.item(), "bce": bce.item()}
 
-    @torch.no_grad()
     def validate() -> dict[str, float]:
-        errors, hits, count = [], 0, 0
-        for src in val_sources:
-            out, reward, success = predict([src], [0], src[3].shape[0])
-            errors.append((out.reward[0] - reward[0]).abs())
-            hits += int(((out.success_logit[0] > 0) == success[0]).sum())
-            count += success.numel()
-        return {"val_reward_mae": torch.cat(errors).mean().item(), "val_success_acc": hits / count}
+        return reward_validation(model, val_sources)
 
     _run_stage("reward", model, list(model.reward_head.parameters()), config.reward_stage, config, history,
                loss_fn, validate, checkpoint)

@@ -17,13 +17,15 @@ from gwm_gym.data.episode import (
     save_episode,
 )
 from gwm_gym.data.exploration import ExplorationConfig, plan_behaviour
+from gwm_gym.data.runs import BehaviourRun, load_run, load_runs, save_run
 from gwm_gym.data.sequences import SequenceDataset, episode_split
 
-_COLLECTION_NAMES = ("BehaviourRun", "CollectConfig", "ProtocolConfig", "collect", "episode_seeds", "record_episode",
+_COLLECTION_NAMES = ("CollectConfig", "ProtocolConfig", "collect", "episode_seeds", "record_episode",
                      "run_behaviour", "state_episodes")
 
 __all__ = [
     "AGENT_INDEX_START",
+    "BehaviourRun",
     "FORMAT_VERSION",
     "Behaviour",
     "Dataset",
@@ -35,9 +37,12 @@ __all__ = [
     "append_agent_episode",
     "episode_split",
     "load_episode",
+    "load_run",
+    "load_runs",
     "open_dataset",
     "plan_behaviour",
     "save_episode",
+    "save_run",
     *_COLLECTION_NAMES,
 ]
 

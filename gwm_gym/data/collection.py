@@ -34,6 +34,7 @@ from gwm_gym.data.episode import (
     save_episode,
 )
 from gwm_gym.data.exploration import LEGACY_EXPLORATION, ExplorationConfig, choose_action, plan_behaviour
+from gwm_gym.data.runs import BehaviourRun
 
 _VERSIONED_PACKAGES = ("gwm-gym", "mujoco", "metaworld", "numpy", "torch")
 
@@ -135,25 +136,6 @@ def episode_seeds(seed: int, task: str, index: int, stream: int = 0) -> tuple[in
     entropy = [seed, zlib.crc32(task.encode()), index] + ([stream] if stream else [])
     env_seq, action_seq = np.random.SeedSequence(entropy).spawn(2)
     return int(env_seq.generate_state(1)[0]), np.random.default_rng(action_seq)
-
-
-@dataclass
-class BehaviourRun:
-    """One episode of the behaviour policy as the simulator's states only (T agent steps, A action dims).
-
-    Attributes:
-        seed: the task's reset seed. layout: the layout vector after the reset.
-        obs: ``[T + 1, 39]`` float64 observations. action: ``[T, A]`` float32.
-        reward: ``[T]`` float32. success: ``[T]`` bool. behaviour: ``[T]`` int8 who acted.
-    """
-
-    seed: int
-    layout: np.ndarray
-    obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    success: np.ndarray
-    behaviour: np.ndarray
 
 
 def run_behaviour(

@@ -117,6 +117,14 @@ class StateTransition(nn.Module):
         self.delta_std.copy_(change.std(0).clamp_min(min_std))
         return self
 
+    @torch.no_grad()
+    def cover(self, obs: Tensor) -> None:
+        """Widen the clamp range to hold observations ``obs [N, 39]`` too (real states seen after :meth:`fit`, e.g.
+        an agent's; the normalising statistics stay, as the network's inputs must keep their meaning)."""
+        halves = obs[:, STATE_HALVES].to(self.low)
+        self.low.copy_(torch.minimum(self.low, halves.amin(0)))
+        self.high.copy_(torch.maximum(self.high, halves.amax(0)))
+
     def forward(self, obs: Tensor, history: Tensor) -> Tensor:
         """The next observation.
 

@@ -1,0 +1,133 @@
+"""Success curves of model-based and model-free runs: the ``progress.csv`` of many ``gwm-gym mbpo`` runs grouped
+by method, drawn with their spread over seeds, and the real steps each run needs to reach a success rate.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gwm_gym.agents.mbpo import PROGRESS_FILE, RUN_FILE, MBPOConfig
+from gwm_gym.atomic import write_atomic
+
+LEVELS = (0.5, 0.8)
+"""the success rates whose first real step the summary reports"""
+
+
+@dataclass
+class Curve:
+    """One run's evaluations: ``steps`` and ``success`` (rate over its evaluation episodes) per row."""
+
+    method: str
+    seed: int
+    task: str
+    steps: np.ndarray
+    success: np.ndarray
+    rows: list[dict[str, Any]] = field(default_factory=list)
+
+
+def load_curve(run: str | Path) -> Curve:
+    """The curve of the run in directory ``run``.
+
+    Raises:
+        FileNotFoundError: ``run`` has no ``run.json`` or no ``progress.csv``.
+    """
+    run = Path(run)
+    for name in (RUN_FILE, PROGRESS_FILE):
+        if not (run / name).is_file():
+            raise FileNotFoundError(f"{run} is not an mbpo run: {name} is missing")
+    config = MBPOConfig(**{k: v for k, v in json.loads((run / RUN_FILE).read_text()).items()
+                           if k in ("task", "init", "imagination", "seed")})
+    rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(io.StringIO((run / PROGRESS_FILE)
+                                                                                        .read_text()))]
+    return Curve(config.method, config.seed, config.task, np.array([r["real_steps"] for r in rows], np.int64),
+                 np.array([r["success_rate"] for r in rows]), rows)
+
+
+def steps_to(curve: Curve, level: float) -> int | None:
+    """The first evaluated real step at which ``curve``'s success rate reaches ``level`` (None: never)."""
+    hit = np.flatnonzero(curve.success >= level)
+    return int(curve.steps[hit[0]]) if hit.size else None
+
+
+def summary(curves: Sequence[Curve]) -> dict[str, dict[str, Any]]:
+    """Per method: its seeds, the last evaluated step, the mean final success, and per level the real steps each
+    seed needed (None where it never got there)."""
+    out: dict[str, dict[str, Any]] = {}
+    for method in dict.fromkeys(c.method for c in curves):
+        group = [c for c in curves if c.method == method]
+        out[method] = {"seeds": [c.seed for c in group], "last_step": [int(c.steps[-1]) for c in group],
+                       "final_success": float(np.mean([c.success[-1] for c in group])),
+                       **{f"steps_to_{round(level * 100)}": [steps_to(c, level) for c in group] for level in LEVELS}}
+    return out
+
+
+def format_summary(table: dict[str, dict[str, Any]]) -> str:
+    """The summary as a Markdown table."""
+    levels = [f"steps_to_{round(level * 100)}" for level in LEVELS]
+    lines = ["| method | seeds | real steps | final success | " + " | ".join(
+        f"real steps to {round(level * 100)} %" for level in LEVELS) + " |", "|" + "---|" * (4 + len(LEVELS))]
+    for method, row in table.items():
+        reached = [", ".join("never" if s is None else str(s) for s in row[k]) for k in levels]
+        lines.append(f"| {method} | {len(row['seeds'])} | {max(row['last_step'])} | {row['final_success']:.2f} | "
+                     + " | ".join(reached) + " |")
+    return "\n".join(lines)
+
+
+def plot_curves(curves: Sequence[Curve], path: str | Path, title: str | None = None) -> Path:
+    """Success against real steps, one line per method (the mean over its seeds, on the steps all of them
+    reached) with the band between its lowest and highest seed; written atomically to ``path`` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6, 4))
+    for method in dict.fromkeys(c.method for c in curves):
+        group = [c for c in curves if c.method == method]
+        length = min(len(c.steps) for c in group)
+        steps, success = group[0].steps[:length], np.stack([c.success[:length] for c in group])
+        line, = axis.plot(steps, success.mean(0), label=f"{method} ({len(group)} seed{'s' * (len(group) > 1)})")
+        if len(group) > 1:
+            axis.fill_between(steps, success.min(0), success.max(0), color=line.get_color(), alpha=0.2)
+    axis.set_xlabel("real environment steps")
+    axis.set_ylabel("success rate (held-out layouts)")
+    axis.set_ylim(-0.02, 1.02)
+    axis.grid(alpha=0.3)
+    axis.legend(loc="upper left")
+    axis.set_title(title or ", ".join(dict.fromkeys(c.task for c in curves)))
+    figure.tight_layout()
+    write_atomic(path, lambda f: figure.savefig(f, format="png", dpi=120))
+    plt.close(figure)
+    return Path(path)
+
+
+@dataclass
+class CurvesArgs:
+    """Draw the success curves of mbpo runs (one line per method, spread over seeds) and print their table."""
+
+    runs: tuple[Path, ...] = ()
+    """mbpo run directories"""
+    out: Path = Path("runs/mbpo/curves.png")
+    """the picture"""
+    title: str | None = None
+    """the picture's title; default the tasks"""
+
+
+def run(args: CurvesArgs) -> dict[str, dict[str, Any]]:
+    """The ``curves`` subcommand: plot, print the table; returns the summary."""
+    if not args.runs:
+        raise ValueError("give the run directories: --runs runs/mbpo/<run> ...")
+    curves = [load_curve(r) for r in args.runs]
+    plot_curves(curves, args.out, args.title)
+    table = summary(curves)
+    print(format_summary(table))
+    print(f"wrote {args.out}")
+    return table

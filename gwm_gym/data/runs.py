@@ -1,0 +1,104 @@
+"""Capture-free episodes: the simulator's states, actions, rewards and successes of one episode, no frames, and
+their files.
+
+Dimensions: T agent steps, A action dims, D layout dims.
+
+They are what a state dream learns from: ``gwm-gym train``'s state episodes (drawn afresh by each run) and the
+real episodes of a model-based run (``gwm-gym mbpo``), which it writes one by one for ``gwm-gym finetune`` to read,
+as ``<root>/<task>/<index:06d>.npz`` (written atomically; arrays ``obs`` [T + 1, 39] float64, ``action`` [T, A]
+float32, ``reward`` [T] float32, ``success`` [T] bool, ``behaviour`` [T] int8, ``layout`` [D] float64, and ``meta``,
+JSON of ``format_version``, ``task``, ``index``, ``seed`` and ``steps``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gwm_gym.data.episode import read_arrays, write_arrays
+
+RUN_FORMAT_VERSION = 1
+RUN_KEYS = ("obs", "action", "reward", "success", "behaviour", "layout")
+
+
+@dataclass
+class BehaviourRun:
+    """One episode as the simulator's states only (T agent steps, A action dims).
+
+    Attributes:
+        seed: the task's reset seed. layout: the layout vector after the reset.
+        obs: ``[T + 1, 39]`` float64 observations. action: ``[T, A]`` float32.
+        reward: ``[T]`` float32. success: ``[T]`` bool. behaviour: ``[T]`` int8 who acted
+            (:class:`~gwm_gym.data.episode.Behaviour`).
+
+    Raises:
+        ValueError: the arrays do not fit each other (the message names the first that does not).
+    """
+
+    seed: int
+    layout: np.ndarray
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    success: np.ndarray
+    behaviour: np.ndarray
+
+    def __post_init__(self) -> None:
+        T = self.action.shape[0]
+        expected = {"obs": (T + 1, 39), "reward": (T,), "success": (T,), "behaviour": (T,)}
+        for name, shape in expected.items():
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"BehaviourRun.{name} must have shape {shape} for {T} actions, got "
+                                 f"{getattr(self, name).shape}")
+        if T < 1 or self.action.ndim != 2:
+            raise ValueError(f"BehaviourRun.action must be [T >= 1, A], got {self.action.shape}")
+
+
+def run_path(root: str | Path, task: str, index: int) -> Path:
+    """The file of run ``index`` of ``task`` under ``root``."""
+    return Path(root) / task / f"{index:06d}.npz"
+
+
+def save_run(root: str | Path, task: str, index: int, run: BehaviourRun) -> Path:
+    """Write ``run`` as run ``index`` of ``task`` under ``root`` (atomically; an existing file is replaced)."""
+    path = run_path(root, task, index)
+    meta = {"format_version": RUN_FORMAT_VERSION, "task": task, "index": index, "seed": int(run.seed),
+            "steps": int(run.action.shape[0])}
+    arrays = {"obs": run.obs.astype(np.float64), "action": run.action.astype(np.float32),
+              "reward": run.reward.astype(np.float32), "success": run.success.astype(bool),
+              "behaviour": run.behaviour.astype(np.int8), "layout": np.asarray(run.layout, np.float64)}
+    write_arrays(path, {**arrays, "meta": np.array(json.dumps(meta, sort_keys=True))})
+    return path
+
+
+def load_run(path: str | Path) -> BehaviourRun:
+    """Read one run file.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file is corrupt, of another format version, or its arrays do not fit (names the file).
+    """
+    arrays = read_arrays(path, (*RUN_KEYS, "meta"))
+    try:
+        meta = json.loads(str(arrays.pop("meta")))
+        if meta.get("format_version") != RUN_FORMAT_VERSION:
+            raise ValueError(f"format version {meta.get('format_version')}; this gwm_gym reads {RUN_FORMAT_VERSION}")
+        return BehaviourRun(seed=int(meta["seed"]), **arrays)
+    except (json.JSONDecodeError, AttributeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"run file {path} is corrupt or unreadable: {exc}") from exc
+
+
+def load_runs(root: str | Path, task: str) -> list[tuple[int, BehaviourRun]]:
+    """``(index, run)`` of every run of ``task`` under ``root``, in index order.
+
+    Raises:
+        FileNotFoundError: ``root`` holds no runs of ``task``.
+        ValueError: a file is corrupt (see :func:`load_run`).
+    """
+    paths = sorted(p for p in (Path(root) / task).glob("*.npz") if p.stem.isdigit())
+    if not paths:
+        raise FileNotFoundError(f"{root} holds no runs of {task} (no {Path(root) / task}/*.npz)")
+    return [(int(p.stem), load_run(p)) for p in paths]

@@ -1,0 +1,268 @@
+"""Tests for the model-based loop (gwm_gym.agents.mbpo), its curves, model fine-tuning and the run files."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import gymnasium as gym
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+
+import gwm_gym
+from gwm_gym.agents.curves import CurvesArgs, load_curve, steps_to
+from gwm_gym.agents.curves import run as run_curves
+from gwm_gym.agents.mbpo import (
+    AGENT_FILE,
+    EPISODES_DIR,
+    LATEST_FILE,
+    PROGRESS_FILE,
+    REPLAY_FILE,
+    Loop,
+    MBPOConfig,
+    MixedReplayBuffer,
+    TimedSAC,
+    run_mbpo,
+)
+from gwm_gym.cli import main
+from gwm_gym.data import BehaviourRun, load_run, load_runs, save_run
+from gwm_gym.data.runs import run_path
+from gwm_gym.envs import DREAM_ID
+from gwm_gym.envs.real import RealEnv
+from gwm_gym.finetune import FinetuneConfig, ModelUpdater, UpdateConfig, finetune, validation
+from gwm_gym.train import StateRun
+
+HORIZON = 8  # steps per episode of the tiny model (tests/conftest.py)
+
+
+def tiny_run(model: Path, out: Path, **kw) -> MBPOConfig:
+    """A loop of a few seconds: 8-step episodes, 4 rollouts of 3 steps, evaluations every 2 episodes."""
+    settings = dict(task="reach-v3", model=str(model), total_steps=32, seed_steps=8, rollouts=4, rollout_horizon=3,
+                    batch_size=16, eval_every=16, eval_episodes=2, out=out, progress=False, seed_model_steps=4,
+                    model_update=UpdateConfig(batch=4, horizon=2, window=4), cut_margin=1e3)
+    return MBPOConfig(**{**settings, **kw})
+
+
+def real_runs(model: Path, episodes: int, seed: int = 0) -> list[BehaviourRun]:
+    """Random real state episodes of the tiny model's task."""
+    env = RealEnv("reach-v3", obs_mode="state", model=str(model), capture=False)
+    env.action_space.seed(seed)
+    runs = []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        states, actions, rewards, successes = [obs], [], [], []
+        done = False
+        while not done:
+            action = env.action_space.sample()
+            obs, reward, terminated, truncated, info = env.step(action)
+            states.append(obs), actions.append(action), rewards.append(reward), successes.append(info["success"])
+            done = terminated or truncated
+        runs.append(BehaviourRun(seed + k, np.zeros(3), np.stack(states), np.stack(actions).astype(np.float32),
+                                 np.asarray(rewards, np.float32), np.asarray(successes), np.zeros(len(actions),
+                                                                                                    np.int8)))
+    env.close()
+    return runs
+
+
+def test_mixed_buffer_batches_hold_the_real_share() -> None:
+    space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float64)
+    actions = gym.spaces.Box(-1, 1, (2,), np.float32)
+    buffer = MixedReplayBuffer(100, space, actions, device="cpu", real_ratio=0.25, imagined_size=50)
+    for _ in range(20):
+        buffer.add(np.ones((1, 3)), np.ones((1, 3)), np.zeros((1, 2)), np.ones(1), np.zeros(1), [{}])
+    assert (buffer.sample(40).observations == 1).all()  # nothing imagined yet: all real
+    for _ in range(20):
+        buffer.imagined.add(-np.ones((1, 3)), -np.ones((1, 3)), np.zeros((1, 2)), -np.ones(1), np.zeros(1), [{}])
+    batch = buffer.sample(40)
+    assert batch.observations.shape == (40, 3) and batch.rewards.shape == (40, 1)
+    assert int((batch.observations[:, 0] == 1).sum()) == 10 and int((batch.rewards == -1).sum()) == 30
+    buffer.real_ratio = 1.0
+    assert (buffer.sample(16).rewards == 1).all()
+    buffer.real_ratio = 0.0
+    assert (buffer.sample(16).rewards == -1).all()
+
+
+def test_run_files_round_trip_and_name_what_is_wrong(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    run = BehaviourRun(7, rng.normal(size=6), rng.normal(size=(5, 39)), rng.uniform(-1, 1, (4, 4)).astype(np.float32),
+                       rng.normal(size=4).astype(np.float32), np.array([0, 0, 1, 1], bool), np.full(4, 3, np.int8))
+    save_run(tmp_path, "reach-v3", 3, run)
+    save_run(tmp_path, "reach-v3", 1, replace(run, seed=8))
+    loaded = load_runs(tmp_path, "reach-v3")
+    assert [i for i, _ in loaded] == [1, 3] and loaded[1][1].seed == 7
+    for name in ("obs", "action", "reward", "success", "behaviour", "layout"):
+        np.testing.assert_array_equal(getattr(loaded[1][1], name), getattr(run, name))
+    with pytest.raises(ValueError, match="obs must have shape"):
+        replace(run, obs=run.obs[:-1])
+    with pytest.raises(FileNotFoundError, match="no runs of push-v3"):
+        load_runs(tmp_path, "push-v3")
+    path = run_path(tmp_path, "reach-v3", 3)
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match="000003.npz"):
+        load_run(path)
+
+
+def test_model_updates_lower_the_loss_on_new_real_data(tiny_model_path: Path) -> None:
+    model = gwm_gym.load(tiny_model_path)
+    runs = [StateRun.of(r) for r in real_runs(tiny_model_path, 6, seed=100)]
+    before = validation(model, runs)
+    updater = ModelUpdater(model, UpdateConfig(lr=3e-3, batch=16, horizon=2, window=4), seed=0)
+    updater.add(runs)
+    losses = [updater.step() for _ in range(60)]
+    after = validation(model, runs)
+    assert after["val_hand_cm_h1"] < 0.8 * before["val_hand_cm_h1"]
+    assert after["val_reward_mae"] < 0.8 * before["val_reward_mae"]
+    assert np.mean([d["transition"] for d in losses[-10:]]) < np.mean([d["transition"] for d in losses[:10]])
+    # the clamp range now holds every real state
+    halves = torch.cat([r.obs[:, :36] for r in runs])
+    assert (model.transition.low <= halves.amin(0)).all() and (model.transition.high >= halves.amax(0)).all()
+    with pytest.raises(ValueError, match="no episodes"):
+        ModelUpdater(model, UpdateConfig()).step()
+
+
+def test_imagined_transitions_carry_the_dreams_predictions(tiny_model_path: Path, tmp_path: Path) -> None:
+    config = tiny_run(tiny_model_path, tmp_path / "run")
+    model = gwm_gym.load(tiny_model_path)
+    loop = Loop(config, model, None)
+    for run in real_runs(tiny_model_path, 3):
+        loop.add_episode(run)
+    assert sorted(p.name for p in (tmp_path / "run" / EPISODES_DIR / "reach-v3").iterdir()) == [
+        "000000.npz", "000001.npz", "000002.npz"]
+    real = RealEnv("reach-v3", obs_mode="state", model=model, capture=False)
+    loop.model = TimedSAC("MlpPolicy", real, replay_buffer_class=MixedReplayBuffer, device="cpu", seed=0)
+    loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task="reach-v3", obs_mode="state", model=model,
+                              start="bank")
+    rng_state = loop.rng.bit_generator.state
+    loop.imagine()
+    buffer = loop.model.replay_buffer.imagined
+    R, H = config.rollouts, config.rollout_horizon
+    assert buffer.size() == R * H == loop.imagined and loop.cuts == 0
+    # replay: the same moments and the buffer's actions through a fresh dream give the buffer's rewards and states
+    loop.rng.bit_generator.state = rng_state
+    seeds = [int(s) for s in loop.rng.integers(2**31, size=R)]
+    moments = loop.moments(R)
+    assert moments.obs.shape == (R, 39) and moments.past_actions.shape == (R, 1, 4)
+    dream = gym.make_vec(DREAM_ID, num_envs=R, task="reach-v3", obs_mode="state", model=model, start="bank")
+    obs, _ = dream.reset(seed=seeds, options={"from_moments": moments})
+    for h in range(H):
+        rows = slice(h * R, (h + 1) * R)  # step h of every rollout, in env order
+        np.testing.assert_allclose(buffer.observations[rows, 0], obs, atol=1e-6)
+        obs, reward, _, _, info = dream.step(buffer.actions[rows, 0])
+        np.testing.assert_allclose(buffer.next_observations[rows, 0], obs, atol=1e-6)
+        np.testing.assert_allclose(buffer.rewards[rows, 0], reward + config.success_bonus * info["success"],
+                                   rtol=1e-5, atol=1e-5)
+        assert not buffer.dones[rows].any()
+    for env in (dream, loop.dream, real):
+        env.close()
+
+
+def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_run(
+        tiny_model_path: Path, tmp_path: Path) -> None:
+    whole = run_mbpo(tiny_run(tiny_model_path, tmp_path / "whole"))
+    assert [r["real_steps"] for r in whole["rows"]] == [0, 16, 32]
+    assert whole["rows"][-1]["imagined"] == 3 * 4 * 3  # 3 episodes ended after the seed steps, 4 x 3 each
+
+    class Interrupt(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.model.num_timesteps == 20:
+                raise KeyboardInterrupt
+            return True
+
+    config = tiny_run(tiny_model_path, tmp_path / "cut")
+    with pytest.raises(KeyboardInterrupt):
+        run_mbpo(config, callback=Interrupt())
+    assert json.loads((tmp_path / "cut" / LATEST_FILE).read_text())["real_steps"] == 16
+    resumed = run_mbpo(config)
+    timing = ("wall_s", "real_s", "agent_s", "imagination_s", "model_s", "eval_s")
+    rows = [{k: v for k, v in r.items() if k not in timing} for r in resumed["rows"]]
+    np.testing.assert_equal(rows[:2], [{k: v for k, v in r.items() if k not in timing} for r in whole["rows"][:2]])
+    assert [r["real_steps"] for r in rows] == [0, 16, 32] and rows[-1]["imagined"] == 36
+    checkpoint = tmp_path / "cut" / json.loads((tmp_path / "cut" / LATEST_FILE).read_text())["checkpoint"]
+    agent = TimedSAC.load(checkpoint / AGENT_FILE, device="cpu")
+    agent.load_replay_buffer(checkpoint / REPLAY_FILE)
+    buffer = agent.replay_buffer
+    assert isinstance(buffer, MixedReplayBuffer) and buffer.size() == 32 and buffer.imagined.size() == 36
+    assert buffer.observations.shape[1:] == (1, 39) and buffer.imagined.observations.shape[1:] == (1, 39)
+    assert len(load_runs(tmp_path / "cut" / EPISODES_DIR, "reach-v3")) == 4
+    assert len(list((tmp_path / "cut").glob("checkpoint-*"))) == 1
+    # the model was updated and saved with the checkpoint
+    saved = gwm_gym.load(checkpoint / "model")
+    assert saved.weights_sha256 != gwm_gym.load(tiny_model_path).weights_sha256
+    # a run with other settings in the same out is refused, by name
+    with pytest.raises(ValueError, match="rollouts"):
+        run_mbpo(replace(config, rollouts=5))
+    # extending: a larger total continues from the last checkpoint
+    longer = run_mbpo(replace(config, total_steps=48))
+    assert [r["real_steps"] for r in longer["rows"]] == [0, 16, 32, 48]
+    # the curves of both runs, one method
+    table = run_curves(CurvesArgs(runs=(tmp_path / "whole", tmp_path / "cut"), out=tmp_path / "curves.png"))
+    assert table["mbpo-pretrained"]["seeds"] == [0, 0] and table["mbpo-pretrained"]["last_step"] == [32, 48]
+    assert iio.imread(tmp_path / "curves.png").ndim == 3
+    curve = load_curve(tmp_path / "cut")
+    curve.success = np.array([0.0, 0.5, 0.9, 1.0])
+    assert steps_to(curve, 0.5) == 16 and steps_to(curve, 0.8) == 32
+    assert (tmp_path / "cut" / PROGRESS_FILE).read_text().count("\n") == 5
+
+
+def test_model_free_baseline_and_seed_data_start(tiny_model_path: Path, tmp_path: Path) -> None:
+    sac = run_mbpo(tiny_run(tiny_model_path, tmp_path / "sac", imagination=False))
+    assert sac["method"] == "sac" and all(r["imagined"] == 0 for r in sac["rows"])
+    assert np.isnan(sac["rows"][-1]["transition_loss"]) and sac["rows"][-1]["model_s"] == 0
+    scratch = run_mbpo(tiny_run(tiny_model_path, tmp_path / "seed", init="seed-data"))
+    assert scratch["method"] == "mbpo-seed-data" and scratch["rows"][-1]["imagined"] == 36
+    checkpoint = json.loads((tmp_path / "seed" / LATEST_FILE).read_text())["checkpoint"]
+    trained, pretrained = gwm_gym.load(tmp_path / "seed" / checkpoint / "model"), gwm_gym.load(tiny_model_path)
+    # trained afresh: the transition's statistics are those of the run's own seed episodes
+    seed_obs = np.concatenate([r.obs for _, r in load_runs(tmp_path / "seed" / EPISODES_DIR, "reach-v3")[:1]])
+    assert not torch.equal(trained.transition.mean, pretrained.transition.mean)
+    np.testing.assert_allclose(trained.transition.mean[:3].numpy(), seed_obs[:-1, :3].mean(0), atol=1e-4)
+
+
+@pytest.mark.parametrize("settings, message", [
+    ({"obs_mode": "latent"}, "runs state dreams only"),
+    ({"total_steps": 30}, "multiple of eval_every"),
+    ({"init": "scratch"}, "init must be one of"),
+    ({"real_ratio": 1.5}, "real_ratio"),
+    ({"rollouts": 0}, "rollouts"),
+])
+def test_invalid_settings_are_named(settings: dict, message: str, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=message):
+        tiny_run(tmp_path, tmp_path / "x", **settings)
+
+
+def test_runs_that_cannot_work_are_refused(tiny_model_path: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="exceeds the model's episode"):
+        run_mbpo(tiny_run(tiny_model_path, tmp_path / "a", rollout_horizon=HORIZON + 1))
+    with pytest.raises(ValueError, match="multiple of the episode length"):
+        run_mbpo(tiny_run(tiny_model_path, tmp_path / "b", eval_every=12, total_steps=24))
+    with pytest.raises(ValueError, match="no state transition"):  # the shipped model has none
+        run_mbpo(tiny_run("reach-v3", tmp_path / "c"))
+
+
+def test_finetune_resumes_to_the_weights_of_an_uninterrupted_run(tiny_model_path: Path, tmp_path: Path,
+                                                                  capsys) -> None:
+    for k, run in enumerate(real_runs(tiny_model_path, 6, seed=200)):
+        save_run(tmp_path / "data", "reach-v3", k, run)
+    settings = dict(model=str(tiny_model_path), data=tmp_path / "data", steps=6, checkpoint_every=3,
+                    val_fraction=0.34, progress=False, update=UpdateConfig(batch=4, horizon=2, window=4))
+    whole = finetune(FinetuneConfig(**settings, out=tmp_path / "whole"))
+    assert whole["split"]["train"] and whole["split"]["val"]
+    assert [h["step"] for h in whole["history"]] == [3, 6]
+    half = finetune(FinetuneConfig(**{**settings, "steps": 3}, out=tmp_path / "half"))
+    assert [h["step"] for h in half["history"]] == [3]
+    rest = finetune(FinetuneConfig(**settings, out=tmp_path / "half"))  # resumes at step 3
+    assert [h["step"] for h in rest["history"]] == [3, 6] and rest["before"] == whole["before"]
+    a, b = gwm_gym.load(tmp_path / "whole"), gwm_gym.load(tmp_path / "half")
+    assert a.weights_sha256 == b.weights_sha256 != gwm_gym.load(tiny_model_path).weights_sha256
+    with pytest.raises(ValueError, match="update"):
+        finetune(FinetuneConfig(**{**settings, "update": UpdateConfig(lr=1e-3)}, out=tmp_path / "half"))
+    # the command line, on the collection-format dataset the tiny model was trained on
+    main(["finetune", "--model", str(tiny_model_path), "--data", str(tiny_model_path.parent / "data"), "--steps", "2",
+          "--val-fraction", "0.34", "--seed", "1", "--batch", "2", "--horizon", "2", "--window", "4", "--out",
+          str(tmp_path / "cli"), "--no-progress"])
+    assert "wrote the model to" in capsys.readouterr().out
+    assert gwm_gym.load(tmp_path / "cli").config == gwm_gym.load(tiny_model_path).config
