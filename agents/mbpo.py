@@ -43,7 +43,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-import tyro
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -77,7 +76,7 @@ PARTS = ("real", "agent", "imagination", "model", "eval")
 """where the wall time goes, per part (``<part>_s`` columns of the CSV)"""
 COLUMNS = ("real_steps", "success_rate", "mean_return", "transition_loss", "reward_loss", "imagined", "cut_rollouts",
            "wall_s", *(f"{p}_s" for p in PARTS))
-RESUME_FREE = ("out", "threads", "progress", "total_steps")
+RESUME_FREE = ("out", "threads", "progress", "verbose", "total_steps")
 """settings a resume may change (a larger ``total_steps`` extends the run)"""
 
 
@@ -147,6 +146,8 @@ class MBPOConfig:
     """torch CPU threads"""
     progress: bool = True
     """show SB3's progress bar (needs rich and tqdm)"""
+    verbose: int = 0
+    """SB3 log level (1: training statistics); from 1 on, a resume is announced"""
 
     def __post_init__(self) -> None:
         if self.init not in INITS:
@@ -467,7 +468,7 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     write_text_atomic(path, text.getvalue())
 
 
-def run_mbpo(config: MBPOConfig, verbose: int = 0, callback: BaseCallback | None = None) -> dict[str, Any]:
+def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[str, Any]:
     """Run (or resume, or extend) the loop to ``total_steps`` real steps; returns the report written to
     ``<out>/report.json``: the ``rows`` of ``progress.csv``, the final ``agent``'s and a random policy's scores on the
     evaluation layouts, the ``method`` and the config.
@@ -483,7 +484,7 @@ def run_mbpo(config: MBPOConfig, verbose: int = 0, callback: BaseCallback | None
     if config.imagination:
         check_updatable(model, repr(config.model or config.task))
     horizon = int(model.config.protocol["max_episode_steps"])
-    if config.rollout_horizon > horizon:
+    if config.imagination and config.rollout_horizon > horizon:
         raise ValueError(f"rollout_horizon {config.rollout_horizon} exceeds the model's episode of {horizon} steps")
     if config.eval_every % horizon:
         raise ValueError(f"eval_every ({config.eval_every}) must be a multiple of the episode length ({horizon}), so "
@@ -506,12 +507,12 @@ def run_mbpo(config: MBPOConfig, verbose: int = 0, callback: BaseCallback | None
     loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task=config.task, obs_mode="state", model=model,
                               start="bank") if config.imagination else None
     try:
-        agent = _agent(config, real, checkpoint, verbose)
+        agent = _agent(config, real, checkpoint, config.verbose)
         done = agent.num_timesteps
         if done > config.total_steps:
             raise ValueError(f"{checkpoint} has trained {done} real steps, more than total_steps={config.total_steps}; "
                              f"ask for at least {done}, or use another out")
-        if verbose and done:
+        if config.verbose and done:
             print(f"resuming {checkpoint} at {done} of {config.total_steps} real steps")
         loop.imagined_at = real.episodes
         if not loop.rows:
@@ -580,12 +581,3 @@ def _resumable(config: MBPOConfig, out: Path) -> dict[str, Any] | None:
     if not (out / latest["checkpoint"] / LOOP_FILE).is_file():
         raise FileNotFoundError(f"{out / LATEST_FILE} points to {latest['checkpoint']}, which is incomplete")
     return latest
-
-
-@dataclass
-class MBPOArgs:
-    """Model-based RL with the world model in the loop, or its model-free baseline."""
-
-    config: tyro.conf.OmitArgPrefixes[MBPOConfig] = field(default_factory=MBPOConfig)
-    verbose: int = 0
-    """SB3 log level"""

@@ -10,12 +10,12 @@ from pathlib import Path
 import tyro
 
 from gwm_gym.agents.curves import CurvesArgs
-from gwm_gym.agents.mbpo import MBPOArgs
+from gwm_gym.agents.mbpo import MBPOConfig
 from gwm_gym.agents.train import AgentArgs
 from gwm_gym.data import CollectConfig
 from gwm_gym.demo import DemoArgs
 from gwm_gym.evaluate import EvaluateConfig
-from gwm_gym.finetune import FinetuneArgs
+from gwm_gym.finetune import FinetuneConfig
 from gwm_gym.train import TrainConfig
 
 
@@ -76,14 +76,14 @@ def agent(args: AgentArgs) -> None:
     run(args)
 
 
-def mbpo(args: MBPOArgs) -> None:
+def mbpo(args: MBPOConfig) -> None:
     """Model-based SAC with the world model in the loop (MBPO), or the same SAC model-free; resumable."""
     from gwm_gym.agents.mbpo import run_mbpo
 
-    report = run_mbpo(args.config, verbose=args.verbose)
+    report = run_mbpo(args)
     last, rand = report["agent"], report["random"]
     print(f"{report['method']}: {last['real_steps']} real steps, success {last['success_rate']:.2f}, return "
-          f"{last['mean_return']:.1f} on {args.config.eval_episodes} held-out layouts (random: "
+          f"{last['mean_return']:.1f} on {args.eval_episodes} held-out layouts (random: "
           f"{rand['success_rate']:.2f}, {rand['mean_return']:.1f}); wrote {report['out']}")
 
 
@@ -94,11 +94,11 @@ def curves(args: CurvesArgs) -> None:
     run(args)
 
 
-def finetune(args: FinetuneArgs) -> None:
+def finetune(args: FinetuneConfig) -> None:
     """Fine-tune a model's state transition and state reward head on a dataset's real episodes (resumable)."""
     from gwm_gym.finetune import finetune as run_finetune
 
-    result = run_finetune(args.config)
+    result = run_finetune(args)
     print(json.dumps({"before": result["before"], "after": result["after"]}, indent=1))
     print(f"wrote the model to {result['out']}")
 
@@ -106,8 +106,8 @@ def finetune(args: FinetuneArgs) -> None:
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``gwm-gym`` console script."""
     jobs = {"collect": (CollectArgs, collect), "demo": (DemoArgs, demo), "train": (TrainConfig, train),
-            "evaluate": (EvaluateConfig, evaluate), "agent": (AgentArgs, agent), "mbpo": (MBPOArgs, mbpo),
-            "curves": (CurvesArgs, curves), "finetune": (FinetuneArgs, finetune)}
+            "evaluate": (EvaluateConfig, evaluate), "agent": (AgentArgs, agent), "mbpo": (MBPOConfig, mbpo),
+            "curves": (CurvesArgs, curves), "finetune": (FinetuneConfig, finetune)}
     args = tyro.extras.subcommand_cli_from_dict(
         {name: kind for name, (kind, _) in jobs.items()},
         prog="gwm-gym",

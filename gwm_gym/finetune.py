@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import tyro
 from tqdm.auto import tqdm
 
 import gwm_gym
@@ -212,6 +211,7 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
         raise ValueError(f"{len(split['train'])} training and {len(split['val'])} held-out episodes of {task} in "
                          f"{config.data}; need at least one of each")
     val = [r for _, r in split["val"]]
+    source_sha = model.weights_sha256
     before = validation(model, val)
     updater = ModelUpdater(model, config.update, config.seed)
     updater.add([r for _, r in split["train"]])
@@ -240,13 +240,8 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
     split_indices = {k: [i for i, _ in v] for k, v in split.items()}
     result = {"before": before, "after": history[-1] if history else validation(model, val), "history": history,
               "split": split_indices, "out": str(out)}
-    model.save(out, extra={"finetune": {"config": record, "from_weights_sha256": _source_sha(config), **result}})
+    model.save(out, extra={"finetune": {"config": record, "from_weights_sha256": source_sha, **result}})
     return result
-
-
-def _source_sha(config: FinetuneConfig) -> str:
-    path = Path(config.model)
-    return json.loads((path / "config.json").read_text()).get("weights_sha256", "") if path.is_dir() else config.model
 
 
 def _load_state(path: Path, record: dict[str, Any]) -> dict[str, Any] | None:
@@ -266,10 +261,3 @@ def _load_state(path: Path, record: dict[str, Any]) -> dict[str, Any] | None:
         raise ValueError(f"{path} holds a finetune run with other settings (saved vs given): {'; '.join(differ)}; "
                          "rerun with the saved settings, or use another out")
     return state
-
-
-@dataclass
-class FinetuneArgs:
-    """Fine-tune a world model's state dream on real episodes."""
-
-    config: tyro.conf.OmitArgPrefixes[FinetuneConfig] = field(default_factory=FinetuneConfig)

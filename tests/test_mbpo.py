@@ -208,8 +208,13 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
     assert (tmp_path / "cut" / PROGRESS_FILE).read_text().count("\n") == 5
 
 
-def test_model_free_baseline_and_seed_data_start(tiny_model_path: Path, tmp_path: Path) -> None:
-    sac = run_mbpo(tiny_run(tiny_model_path, tmp_path / "sac", imagination=False))
+def test_model_free_baseline_and_seed_data_start(tiny_model_path: Path, tmp_path: Path, capsys) -> None:
+    # the baseline through the command line, with the settings of tiny_run
+    main(["mbpo", "--task", "reach-v3", "--model", str(tiny_model_path), "--no-imagination", "--total-steps", "32",
+          "--seed-steps", "8", "--batch-size", "16", "--eval-every", "16", "--eval-episodes", "2", "--out",
+          str(tmp_path / "sac"), "--no-progress"])
+    assert capsys.readouterr().out.startswith("sac: 32 real steps, success")
+    sac = json.loads((tmp_path / "sac" / "report.json").read_text())
     assert sac["method"] == "sac" and all(r["imagined"] == 0 for r in sac["rows"])
     assert np.isnan(sac["rows"][-1]["transition_loss"]) and sac["rows"][-1]["model_s"] == 0
     scratch = run_mbpo(tiny_run(tiny_model_path, tmp_path / "seed", init="seed-data"))
@@ -262,7 +267,8 @@ def test_finetune_resumes_to_the_weights_of_an_uninterrupted_run(tiny_model_path
         finetune(FinetuneConfig(**{**settings, "update": UpdateConfig(lr=1e-3)}, out=tmp_path / "half"))
     # the command line, on the collection-format dataset the tiny model was trained on
     main(["finetune", "--model", str(tiny_model_path), "--data", str(tiny_model_path.parent / "data"), "--steps", "2",
-          "--val-fraction", "0.34", "--seed", "1", "--batch", "2", "--horizon", "2", "--window", "4", "--out",
+          "--val-fraction", "0.34", "--seed", "1", "--update.batch", "2", "--update.horizon", "2", "--update.window",
+          "4", "--out",
           str(tmp_path / "cli"), "--no-progress"])
     assert "wrote the model to" in capsys.readouterr().out
     assert gwm_gym.load(tmp_path / "cli").config == gwm_gym.load(tiny_model_path).config
