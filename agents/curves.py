@@ -19,6 +19,8 @@ from gwm_gym.atomic import write_atomic
 
 LEVELS = (0.5, 0.8)
 """the success rates whose first real step the summary reports"""
+RECENT = 5
+"""evaluations the summary's recent success is averaged over (one evaluation of 20 episodes is noisy)"""
 
 
 @dataclass
@@ -58,13 +60,15 @@ def steps_to(curve: Curve, level: float) -> int | None:
 
 
 def summary(curves: Sequence[Curve]) -> dict[str, dict[str, Any]]:
-    """Per method: its seeds, the last evaluated step, the mean final success, and per level the real steps each
-    seed needed (None where it never got there)."""
+    """Per method: its seeds, the last evaluated step, the final success and the recent success (of the last
+    :data:`RECENT` evaluations), each averaged over the seeds, and per level the real steps each seed needed (None
+    where it never got there)."""
     out: dict[str, dict[str, Any]] = {}
     for method in dict.fromkeys(c.method for c in curves):
         group = [c for c in curves if c.method == method]
         out[method] = {"seeds": [c.seed for c in group], "last_step": [int(c.steps[-1]) for c in group],
                        "final_success": float(np.mean([c.success[-1] for c in group])),
+                       "recent_success": float(np.mean([c.success[-RECENT:].mean() for c in group])),
                        **{f"steps_to_{round(level * 100)}": [steps_to(c, level) for c in group] for level in LEVELS}}
     return out
 
@@ -72,12 +76,12 @@ def summary(curves: Sequence[Curve]) -> dict[str, dict[str, Any]]:
 def format_summary(table: dict[str, dict[str, Any]]) -> str:
     """The summary as a Markdown table."""
     levels = [f"steps_to_{round(level * 100)}" for level in LEVELS]
-    lines = ["| method | seeds | real steps | final success | " + " | ".join(
-        f"real steps to {round(level * 100)} %" for level in LEVELS) + " |", "|" + "---|" * (4 + len(LEVELS))]
+    lines = [f"| method | seeds | real steps | final success | mean of the last {RECENT} | " + " | ".join(
+        f"real steps to {round(level * 100)} %" for level in LEVELS) + " |", "|" + "---|" * (5 + len(LEVELS))]
     for method, row in table.items():
         reached = [", ".join("never" if s is None else str(s) for s in row[k]) for k in levels]
         lines.append(f"| {method} | {len(row['seeds'])} | {max(row['last_step'])} | {row['final_success']:.2f} | "
-                     + " | ".join(reached) + " |")
+                     f"{row['recent_success']:.2f} | " + " | ".join(reached) + " |")
     return "\n".join(lines)
 
 

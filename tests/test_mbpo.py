@@ -14,7 +14,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 import gwm_gym
-from gwm_gym.agents.curves import CurvesArgs, load_curve, steps_to
+from gwm_gym.agents.curves import CurvesArgs, format_summary, load_curve, steps_to, summary
 from gwm_gym.agents.curves import run as run_curves
 from gwm_gym.agents.mbpo import (
     AGENT_FILE,
@@ -205,6 +205,9 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
     curve = load_curve(tmp_path / "cut")
     curve.success = np.array([0.0, 0.5, 0.9, 1.0])
     assert steps_to(curve, 0.5) == 16 and steps_to(curve, 0.8) == 32
+    assert summary([curve])["mbpo-pretrained"]["recent_success"] == pytest.approx(0.6)  # the last 5 (all 4) rows
+    curve.success = np.array([0.0, 0.5, 0.6, 0.7])
+    assert steps_to(curve, 0.8) is None and format_summary(summary([curve])).endswith("| 0.70 | 0.45 | 16 | never |")
     assert (tmp_path / "cut" / PROGRESS_FILE).read_text().count("\n") == 5
 
 
