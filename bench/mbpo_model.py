@@ -1,0 +1,67 @@
+"""Benchmark: how well the world models of an ``gwm-gym mbpo`` run predict the agent's own latest real episodes: the
+model of the run's last checkpoint (fine-tuned in the loop) beside the models given (e.g. the one it started from).
+
+    python bench/mbpo_model.py --run runs/mbpo/button-press-topdown-v3-mbpo-pretrained-s0 \
+        --models runs/models/button-press-topdown-v3-v
+
+Per model: the transition's open-loop hand and object errors (cm) at 1 and 10 steps from each episode's start, the
+reward head's mean absolute error per step, and its success predictions against the real successes (false
+positives are what an agent can exploit: imagined success bonuses where the real task gives none).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import tyro
+
+import gwm_gym
+from gwm_gym.agents.mbpo import EPISODES_DIR, LATEST_FILE, MODEL_DIR
+from gwm_gym.data import load_runs
+from gwm_gym.finetune import validation
+from gwm_gym.train import StateRun, reward_windows, state_source
+
+
+@dataclass
+class Args:
+    run: Path
+    """an mbpo run directory"""
+    models: tuple[Path, ...] = ()
+    """further models to score beside the run's last checkpoint"""
+    episodes: int = 30
+    """the run's latest real episodes to score on"""
+
+
+def score(model_path: Path, runs: list[StateRun]) -> dict[str, float]:
+    model = gwm_gym.load(model_path)
+    v = validation(model, runs)
+    counts = {"true_success": 0, "false_success": 0, "missed_success": 0}
+    with torch.no_grad():
+        for r in runs:
+            out, _, success = reward_windows(model, [state_source(r)], [0], r.action.shape[0])
+            predicted = out.success_logit[0] > 0
+            counts["true_success"] += int((predicted & success[0]).sum())
+            counts["false_success"] += int((predicted & ~success[0]).sum())
+            counts["missed_success"] += int((~predicted & success[0]).sum())
+    keys = ("val_hand_cm_h1", "val_hand_cm_h10", "val_object_cm_h10", "val_reward_mae")
+    return {**{k: round(v[k], 3) for k in keys if k in v}, **counts}
+
+
+def main(args: Args) -> None:
+    torch.set_num_threads(1)
+    task = json.loads((args.run / "run.json").read_text())["task"]
+    runs = [StateRun.of(r) for _, r in load_runs(args.run / EPISODES_DIR, task)][-args.episodes :]
+    latest = json.loads((args.run / LATEST_FILE).read_text())
+    print(f"{len(runs)} latest real episodes of {args.run} ({sum(bool(r.success.any()) for r in runs)} successful, "
+          f"{sum(r.action.shape[0] for r in runs)} steps)")
+    named = {f"checkpoint at {latest['real_steps']} steps": args.run / latest["checkpoint"] / MODEL_DIR,
+             **{str(p): p for p in args.models}}
+    for name, path in named.items():
+        print(f"{name}: {score(path, runs)}")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
