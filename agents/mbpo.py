@@ -50,7 +50,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from gwm_gym.agents.train import _progress_bar_available, run_real_episodes
 from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
-from gwm_gym.config_json import setting_differences
+from gwm_gym.config_json import check_same_run, json_record
 from gwm_gym.data.episode import Behaviour
 from gwm_gym.data.runs import BehaviourRun, load_run, run_path, save_run
 from gwm_gym.envs import DREAM_ID
@@ -480,7 +480,9 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
     """
     torch.set_num_threads(config.threads)
     out = config.run_dir
-    model = resolve_model(config.task, config.model)
+    latest = _resumable(config, out)
+    checkpoint = out / latest["checkpoint"] if latest else None
+    model = resolve_model(config.task, str(checkpoint / MODEL_DIR) if checkpoint else config.model)
     if config.imagination:
         check_updatable(model, repr(config.model or config.task))
     horizon = int(model.config.protocol["max_episode_steps"])
@@ -489,12 +491,8 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
     if config.eval_every % horizon:
         raise ValueError(f"eval_every ({config.eval_every}) must be a multiple of the episode length ({horizon}), so "
                          "checkpoints fall between episodes")
-    latest = _resumable(config, out)
-    write_json_atomic(out / RUN_FILE, _settings(config), indent=1)
-    checkpoint = out / latest["checkpoint"] if latest else None
+    write_json_atomic(out / RUN_FILE, json_record(config), indent=1)
     state = torch.load(checkpoint / LOOP_FILE, weights_only=True) if checkpoint else None
-    if checkpoint is not None:
-        model = resolve_model(config.task, str(checkpoint / MODEL_DIR))
     loop = Loop(config, model, state)
     if state is not None:
         for index in range(state["episodes"]):  # the ones written after the checkpoint are played again
@@ -529,7 +527,7 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
             loop.dream.close()
     random = _random_scores(config, model)
     report = {"task": config.task, "method": config.method, "rows": loop.rows, "agent": loop.rows[-1],
-              "random": random, "out": str(out), "config": _settings(config)}
+              "random": random, "out": str(out), "config": json_record(config)}
     write_json_atomic(out / "report.json", report, indent=1)
     return report
 
@@ -560,10 +558,6 @@ def _random_scores(config: MBPOConfig, model: GaussianWorldModel) -> dict[str, A
     return {"success_rate": result["success_rate"], "mean_return": result["mean_return"]}
 
 
-def _settings(config: MBPOConfig) -> dict[str, Any]:
-    return json.loads(json.dumps(asdict(config), default=str))
-
-
 def _resumable(config: MBPOConfig, out: Path) -> dict[str, Any] | None:
     """``latest.json`` of the run in ``out`` to resume (None for a fresh run); raises where ``out`` holds another
     run."""
@@ -571,10 +565,7 @@ def _resumable(config: MBPOConfig, out: Path) -> dict[str, Any] | None:
         if (out / LATEST_FILE).exists():
             raise ValueError(f"{out} holds {LATEST_FILE} but no {RUN_FILE} with its settings; use another out")
         return None
-    differ = setting_differences(json.loads((out / RUN_FILE).read_text()), _settings(config), ignore=RESUME_FREE)
-    if differ:
-        raise ValueError(f"{out} holds a run with other settings (saved vs given): {'; '.join(differ)}; rerun with "
-                         "the saved settings to resume it, or use another out")
+    check_same_run(json.loads((out / RUN_FILE).read_text()), json_record(config), RESUME_FREE, out)
     if not (out / LATEST_FILE).is_file():
         return None  # interrupted before its first checkpoint
     latest = json.loads((out / LATEST_FILE).read_text())

@@ -36,7 +36,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from gwm_gym.agents.extractors import policy_for, policy_kwargs_for
 from gwm_gym.agents.vec_env import DreamVecEnv
 from gwm_gym.atomic import write_atomic, write_json_atomic
-from gwm_gym.config_json import setting_differences
+from gwm_gym.config_json import check_same_run, json_record
 from gwm_gym.envs import DREAM_ID, REAL_ID
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import check_start
@@ -185,7 +185,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     out = config.run_dir
     resume = _resumable(config, out)
     world_model = resolve_model(config.task, config.model)
-    write_json_atomic(out / RUN_FILE, _settings(config), indent=1)
+    write_json_atomic(out / RUN_FILE, json_record(config), indent=1)
 
     dream = VecMonitor(DreamVecEnv(_training_envs(config, world_model)))
     try:
@@ -329,22 +329,13 @@ def _training_envs(config: AgentConfig, world_model: Any) -> gym.vector.VectorEn
                         obs_mode=config.obs_mode, model=world_model, capture=capture_needed(config.obs_mode))
 
 
-def _settings(config: AgentConfig) -> dict[str, Any]:
-    """The config as JSON values (paths as strings)."""
-    return json.loads(json.dumps(asdict(config), default=str))
-
-
 def _resumable(config: AgentConfig, out: Path) -> bool:
     """Whether ``out`` holds an agent of this run to continue; raises where it holds another run."""
     if not (out / RUN_FILE).is_file():
         if (out / AGENT_FILE).exists():
             raise ValueError(f"{out} holds {AGENT_FILE} but no {RUN_FILE} with its settings; use another out")
         return False
-    saved, given = json.loads((out / RUN_FILE).read_text()), _settings(config)
-    differ = setting_differences(saved, given, ignore=RESUME_FREE)
-    if differ:
-        raise ValueError(f"{out} holds a run with other settings (saved vs given): {'; '.join(differ)}; rerun with "
-                         "the saved settings to resume it, or use another out")
+    check_same_run(json.loads((out / RUN_FILE).read_text()), json_record(config), RESUME_FREE, out)
     if not (out / AGENT_FILE).is_file():
         return False  # interrupted before its first checkpoint
     if config.algo == "sac" and not (out / REPLAY_FILE).is_file():

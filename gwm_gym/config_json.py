@@ -12,7 +12,7 @@ import json
 import math
 import typing
 from collections.abc import Iterable, Mapping
-from dataclasses import fields, is_dataclass
+from dataclasses import asdict, fields, is_dataclass
 from types import NoneType, UnionType
 from typing import Any
 
@@ -110,6 +110,24 @@ def setting_differences(
     return [f"{key}: {old.get(key, '<unset>')!r} vs {new.get(key, '<unset>')!r}"
             for key in sorted(old.keys() | new.keys())
             if old.get(key) != new.get(key) and key.split(".")[0] not in ignored]
+
+
+def json_record(config: Any) -> dict[str, Any]:
+    """The config dataclass ``config`` as its JSON-ready record (paths and other values JSON lacks as strings)."""
+    return json.loads(json.dumps(asdict(config), default=str))
+
+
+def check_same_run(stored: Mapping[str, Any], requested: Mapping[str, Any], ignore: Iterable[str], where: Any) -> None:
+    """Refuse to continue the run stored at ``where`` with other settings than its own.
+
+    Raises:
+        ValueError: the records differ outside ``ignore``; the message lists the differences (see
+            :func:`setting_differences`).
+    """
+    differ = setting_differences(stored, requested, ignore=ignore)
+    if differ:
+        raise ValueError(f"{where} holds a run with other settings (saved vs given): {'; '.join(differ)}; rerun with "
+                         "the saved settings to resume it, or use another out")
 
 
 def _flatten(record: dict, prefix: str = "") -> list[tuple[str, Any]]:

@@ -17,9 +17,8 @@ fine-tuned model in the checkpoint format to ``<out>``.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +27,7 @@ from tqdm.auto import tqdm
 
 import gwm_gym
 from gwm_gym.atomic import write_atomic
-from gwm_gym.config_json import setting_differences
+from gwm_gym.config_json import check_same_run, json_record
 from gwm_gym.data import episode_split, load_runs, open_dataset
 from gwm_gym.data.dataset import MANIFEST_NAME
 from gwm_gym.data.episode import read_arrays
@@ -36,11 +35,13 @@ from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import (
     StateRun,
     TransitionBatches,
+    optimizer_step,
     reward_batch_loss,
     reward_validation,
     state_source,
     transition_validation,
 )
+from gwm_gym.train_state import load_state
 
 STATE_FILE = "finetune_state.pt"
 RESUME_FREE = ("out", "threads", "progress", "checkpoint_every", "steps")
@@ -113,11 +114,7 @@ class ModelUpdater:
                   "reward": reward_batch_loss(self.model, self.sources, self.config.window, self.config.batch,
                                               self.generator)[0]}
         for name, loss in losses.items():
-            optimizer = self.optimizers[name]
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.modules[name].parameters(), 1.0)
-            optimizer.step()
+            optimizer_step(self.optimizers[name], loss, list(self.modules[name].parameters()))
         return {name: loss.item() for name, loss in losses.items()}
 
     def state_dict(self) -> dict[str, Any]:
@@ -202,7 +199,7 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
     check_updatable(model, repr(config.model))
     task = model.config.task
     out = Path(config.out) if config.out is not None else Path("runs/models") / f"{task}-finetuned"
-    record = json.loads(json.dumps(asdict(config), default=str))
+    record = json_record(config)
     runs = task_runs(Path(config.data), task)
     split = {"train": [], "val": []}
     for index, run in runs:
@@ -216,7 +213,9 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
     updater = ModelUpdater(model, config.update, config.seed)
     updater.add([r for _, r in split["train"]])
     step, history = 0, []
-    state = _load_state(out / STATE_FILE, record)
+    state = load_state(out / STATE_FILE)
+    if state is not None:
+        check_same_run(state["config"], record, RESUME_FREE, out / STATE_FILE)
     if state is not None:
         model.load_state_dict(state["model"])
         updater.load_state_dict(state["updater"])
@@ -242,22 +241,3 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
               "split": split_indices, "out": str(out)}
     model.save(out, extra={"finetune": {"config": record, "from_weights_sha256": source_sha, **result}})
     return result
-
-
-def _load_state(path: Path, record: dict[str, Any]) -> dict[str, Any] | None:
-    """The resumable state at ``path`` (None when there is none).
-
-    Raises:
-        ValueError: it records other settings (named), or it is corrupt.
-    """
-    if not path.is_file():
-        return None
-    try:
-        state = torch.load(path, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - torch raises many kinds on a damaged file
-        raise ValueError(f"{path} is corrupt ({exc!r}); delete it to start over") from exc
-    differ = setting_differences(state["config"], record, ignore=RESUME_FREE)
-    if differ:
-        raise ValueError(f"{path} holds a finetune run with other settings (saved vs given): {'; '.join(differ)}; "
-                         "rerun with the saved settings, or use another out")
-    return state

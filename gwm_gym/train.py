@@ -449,6 +449,14 @@ def _schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -
         group["lr"] = stage.lr * factor
 
 
+def optimizer_step(optimizer: torch.optim.Optimizer, loss: Tensor, params: Sequence[torch.nn.Parameter]) -> None:
+    """One step of ``optimizer`` on ``loss``, its gradients clipped to norm 1 over ``params``."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, 1.0)
+    optimizer.step()
+
+
 def _run_stage(
     name: str, model: GaussianWorldModel, params: list[torch.nn.Parameter], stage: StageConfig,
     config: TrainConfig, history: dict, loss_fn: Callable[[torch.Generator], tuple[Tensor, dict]],
@@ -470,10 +478,7 @@ def _run_stage(
     while step < stage.steps:
         _schedule(optimizer, stage, step)
         loss, terms = loss_fn(generator)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        optimizer.step()
+        optimizer_step(optimizer, loss, params)
         step += 1
         bar.update(1)
         bar.set_postfix({k: f"{v:.4g}" for k, v in terms.items()})
