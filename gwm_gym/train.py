@@ -74,8 +74,8 @@ class TrainConfig:
     """episodes of the task in the dataset"""
     workers: int = 2
     """collection worker processes"""
-    max_episode_steps: int = 100
-    """agent steps per episode of the collected data"""
+    max_episode_steps: int | None = None
+    """agent steps per episode of the collected data; None: the task family's (MetaWorld 100, Fetch 50)"""
     val_fraction: float = 0.1
     """share of episodes held out for validation and evaluation"""
     seed: int = 0
@@ -176,7 +176,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     state = load_state(path)  # checked before the collection, which may take long
     if state is not None:
         check_resume(state, config, path, STAGES)
-    protocol = ProtocolConfig(max_episode_steps=config.max_episode_steps)
+    protocol = ProtocolConfig(max_episode_steps=config.max_episode_steps).resolved(config.task)
     with_state, with_transition = config.state_stage.steps > 0, config.transition_stage.steps > 0
     dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
                     depth=config.dit_depth, positions=config.positions,

@@ -42,7 +42,7 @@ def tiny_model(bank: int = 3, state: bool = True, transition: bool = False) -> G
     torch.manual_seed(0)
     config = WorldModelConfig(
         task="reach-v3",
-        protocol=asdict(ProtocolConfig(width=16, height=12)),
+        protocol=asdict(ProtocolConfig(width=16, height=12).resolved("reach-v3")),
         vae=GaussianVAEConfig(num_tokens=M, gaussians_per_token=4, latent_dim=C, width=32, heads=2,
                               encoder_layers=1, decoder_layers=1),
         dit=DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz",

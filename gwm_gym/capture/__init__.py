@@ -1,13 +1,19 @@
-"""Real tasks with cameras: MetaWorld under the gwm-gym protocol, one-pass RGB-D, state save and restore."""
+"""Real tasks with cameras: the task-family seam and its families (MetaWorld, Fetch), one-pass RGB-D, state save
+and restore."""
 
-from gwm_gym.capture.metaworld import (
-    ACTION_DIM,
-    OBS_DIM,
+from gwm_gym.capture.metaworld import ACTION_DIM, OBS_DIM, MetaWorldTask, SimState, list_tasks
+from gwm_gym.capture.protocol import (
     CaptureConfig,
+    CapturedTask,
     Frame,
-    MetaWorldTask,
-    SimState,
-    list_tasks,
+    StateLayout,
+    TaskFamily,
+    all_tasks,
+    families,
+    family_of,
+    get_family,
+    one_family,
+    register_family,
     validate_action,
 )
 from gwm_gym.capture.rgbd import RGBDRenderer, upright_cameras
@@ -16,11 +22,20 @@ __all__ = [
     "ACTION_DIM",
     "OBS_DIM",
     "CaptureConfig",
+    "CapturedTask",
     "Frame",
     "MetaWorldTask",
     "RGBDRenderer",
     "SimState",
+    "StateLayout",
+    "TaskFamily",
+    "all_tasks",
+    "families",
+    "family_of",
+    "get_family",
     "list_tasks",
+    "one_family",
+    "register_family",
     "upright_cameras",
     "validate_action",
 ]

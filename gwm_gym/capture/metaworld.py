@@ -6,6 +6,7 @@ gripper opening, two padded objects, the previous frame's 18 values, goal xyz).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from functools import cache
 from importlib.metadata import version
@@ -15,12 +16,11 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from gwm_gym.camera import Camera
-from gwm_gym.capture.rgbd import RGBDRenderer, camera_id, upright_cameras
+from gwm_gym.capture.protocol import CaptureConfig, Frame, StateLayout, validate_action
+from gwm_gym.capture.rgbd import HIDDEN_SITE_GROUP, RGBDRenderer, camera_id, upright_cameras
 
 OBS_DIM = 39
 ACTION_DIM = 4
-_HIDDEN_SITE_GROUP = 5  # goal markers are moved to this site group, which no image draws
 METAWORLD_TESTED = ">=3.1,<3.2"
 """The MetaWorld releases whose private env attributes (:data:`METAWORLD_PRIVATE`) this module was tested with."""
 METAWORLD_PRIVATE = ("_set_task_called", "_freeze_rand_vec", "_last_rand_vec", "_partially_observable", "_prev_obs",
@@ -35,66 +35,6 @@ def list_tasks() -> tuple[str, ...]:
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
     return tuple(sorted(ALL_V3_ENVIRONMENTS))
-
-
-@dataclass(frozen=True)
-class CaptureConfig:
-    """One real task under the capture protocol (DESIGN §2).
-
-    Attributes:
-        task: MetaWorld task name, one of :func:`list_tasks`.
-        width: image width W in pixels.
-        height: image height H in pixels.
-        cameras: MetaWorld camera names; the first is the policy camera, the rest feed reconstruction.
-        action_repeat: simulator steps per agent step (each of 5 MuJoCo substeps of 2.5 ms).
-        max_episode_steps: agent steps before the episode is truncated.
-        supersample: odd s; anti-aliasing by s x s samples per pixel (colour averaged, depth at the centre).
-        hide_goal: leave the task's goal marker sites (names containing "goal") out of every image; the state
-            observation keeps the goal.
-    """
-
-    task: str = "reach-v3"
-    width: int = 64
-    height: int = 64
-    cameras: tuple[str, ...] = ("corner", "corner2")
-    action_repeat: int = 2
-    max_episode_steps: int = 100
-    supersample: int = 3
-    hide_goal: bool = True
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "cameras", tuple(self.cameras))
-        if self.task not in list_tasks():
-            raise ValueError(f"unknown task {self.task!r}; available: {', '.join(list_tasks())}")
-        if self.width < 1 or self.height < 1:
-            raise ValueError(f"width and height must be >= 1, got {self.width}x{self.height}")
-        if not self.cameras:
-            raise ValueError("cameras is empty; name at least the policy camera, e.g. ('corner',)")
-        if len(set(self.cameras)) != len(self.cameras):
-            raise ValueError(f"cameras has duplicates: {self.cameras}")
-        if self.supersample < 1 or self.supersample % 2 == 0:
-            raise ValueError(f"supersample must be odd and >= 1, got {self.supersample}")
-        if self.action_repeat < 1 or self.max_episode_steps < 1:
-            raise ValueError(
-                f"action_repeat and max_episode_steps must be >= 1, got {self.action_repeat}, {self.max_episode_steps}"
-            )
-
-
-@dataclass
-class Frame:
-    """One capture of every camera.
-
-    Attributes:
-        rgb: ``[C, H, W, 3]`` uint8, upright.
-        depth: ``[C, H, W]`` float32 metric depth along each camera's view axis (background at the far plane).
-        camera: the C cameras (OpenCV axes, float64).
-        segmentation: ``[C, H, W]`` int32 MuJoCo geom id, -1 where no geom, if requested.
-    """
-
-    rgb: np.ndarray
-    depth: np.ndarray
-    camera: Camera
-    segmentation: np.ndarray | None = None
 
 
 @dataclass
@@ -157,9 +97,12 @@ class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 40}
 
-    def __init__(self, config: CaptureConfig = CaptureConfig(), render_mode: str | None = None):
+    def __init__(self, config: CaptureConfig | None = None, render_mode: str | None = None):
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
+        config = CaptureConfig() if config is None else config
+        if config.task not in list_tasks():
+            raise ValueError(f"{config.task!r} is not a MetaWorld task; available: {', '.join(list_tasks())}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.config = config
@@ -185,8 +128,8 @@ class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
         if config.hide_goal:
             for i in range(raw.model.nsite):
                 if "goal" in raw.model.site(i).name:  # goal, goal_open, mug_goal, ...: markers, not objects
-                    raw.model.site_group[i] = _HIDDEN_SITE_GROUP
-        self._renderer = RGBDRenderer(raw.model, config.width, config.height, config.supersample, _HIDDEN_SITE_GROUP)
+                    raw.model.site_group[i] = HIDDEN_SITE_GROUP
+        self._renderer = RGBDRenderer(raw.model, config.width, config.height, config.supersample, HIDDEN_SITE_GROUP)
         self._steps = 0
         self._needs_reset = True
 
@@ -334,17 +277,38 @@ def check_metaworld_env(raw: Any) -> None:
         )
 
 
-def validate_action(action: Any, space: gym.spaces.Box) -> np.ndarray:
-    """``action`` as a float32 array clipped to ``space``.
 
-    Raises:
-        ValueError: non-numeric dtype, wrong shape, NaN or inf; the message names which.
-    """
-    array = np.asarray(action)
-    if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
-        raise ValueError(f"action must be numeric, got dtype {array.dtype}")
-    if array.shape != space.shape:
-        raise ValueError(f"action must have shape {space.shape}, got {array.shape}")
-    if not np.isfinite(array).all():
-        raise ValueError(f"action contains NaN or inf: {array}")
-    return np.clip(array.astype(np.float32), space.low, space.high)
+@dataclass(frozen=True)
+class MetaWorldFamily:
+    """The MetaWorld family (:class:`~gwm_gym.capture.protocol.TaskFamily`): the 50 MT1 v3 tasks under
+    iVideoGPT's protocol (the ``corner`` view first, action repeat 2, 100-step episodes) with MetaWorld's scripted
+    experts. Its flat state is the 39-dim observation, goal included."""
+
+    name: str = "MetaWorld"
+    default_task: str = "reach-v3"
+    cameras: tuple[str, ...] = ("corner", "corner2")
+    action_repeat: int = 2
+    max_episode_steps: int = 100
+
+    def tasks(self) -> tuple[str, ...]:
+        return list_tasks()
+
+    def state_layout(self, task: str) -> StateLayout:
+        return StateLayout(dim=OBS_DIM, hand=slice(0, 3), goal=slice(OBS_DIM - 3, OBS_DIM))
+
+    def make(self, config: CaptureConfig, render_mode: str | None = None) -> MetaWorldTask:
+        return MetaWorldTask(config, render_mode)
+
+    def expert(self, task: str) -> Callable[[np.ndarray], np.ndarray]:
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if task not in ENV_POLICY_MAP:
+            raise ValueError(f"MetaWorld has no scripted expert for {task!r}")
+        policy = ENV_POLICY_MAP[task]()
+        return lambda state: np.asarray(policy.get_action(state))
+
+    def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> SimState:
+        return SimState.from_arrays(arrays)
+
+
+FAMILY = MetaWorldFamily()

@@ -22,6 +22,8 @@ import torch
 from gwm_gym.camera import Camera
 
 _MAX_SCENE_GEOMS = 10_000
+HIDDEN_SITE_GROUP = 5
+"""the site group that goal markers are moved to, which no image draws"""
 # A camera is turned 180 degrees when its image up axis points below the horizon by more than this (the
 # cosine with world up); top-down views (cosine near 0) keep MuJoCo's orientation.
 _UPSIDE_DOWN_COS = -0.1
@@ -117,6 +119,7 @@ class RGBDRenderer:
         self._scene: mujoco.MjvScene | None = None
         self._option = mujoco.MjvOption()
         self._option.sitegroup[hidden_site_group] = 0
+        self._option.flags[mujoco.mjtVisFlag.mjVIS_RANGEFINDER] = 0  # sensor rays (Fetch's laser), not bodies
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._perturb = mujoco.MjvPerturb()

@@ -21,7 +21,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from gwm_gym.atomic import TEMP_SUFFIX
-from gwm_gym.capture import CaptureConfig, MetaWorldTask, list_tasks
+from gwm_gym.capture import CaptureConfig, CapturedTask, all_tasks, family_of, one_family
 from gwm_gym.config_json import setting_differences
 from gwm_gym.data.dataset import MANIFEST_NAME, Manifest, dataset_lock
 from gwm_gym.data.episode import (
@@ -52,28 +52,33 @@ class ProtocolConfig:
     Attributes:
         width: image width in pixels.
         height: image height in pixels.
-        cameras: MetaWorld camera names, the policy camera first.
-        action_repeat: simulator steps per agent step.
-        max_episode_steps: agent steps per episode (T).
+        cameras: camera names, the policy camera first; None: the tasks' family's.
+        action_repeat: simulator steps per agent step; None: the family's.
+        max_episode_steps: agent steps per episode (T); None: the family's.
         supersample: anti-aliasing samples per pixel edge (odd).
         hide_goal: hide the goal site in images.
     """
 
     width: int = field(default_factory=_capture_default("width"))
     height: int = field(default_factory=_capture_default("height"))
-    cameras: tuple[str, ...] = field(default_factory=_capture_default("cameras"))
-    action_repeat: int = field(default_factory=_capture_default("action_repeat"))
-    max_episode_steps: int = field(default_factory=_capture_default("max_episode_steps"))
+    cameras: tuple[str, ...] | None = field(default_factory=_capture_default("cameras"))
+    action_repeat: int | None = field(default_factory=_capture_default("action_repeat"))
+    max_episode_steps: int | None = field(default_factory=_capture_default("max_episode_steps"))
     supersample: int = field(default_factory=_capture_default("supersample"))
     hide_goal: bool = field(default_factory=_capture_default("hide_goal"))
 
     def __post_init__(self) -> None:
-        self.cameras = tuple(self.cameras)
-        self.for_task(list_tasks()[0])  # CaptureConfig validates every setting
+        self.cameras = None if self.cameras is None else tuple(self.cameras)
+        self.for_task(all_tasks()[0])  # CaptureConfig validates every setting
 
     def for_task(self, task: str) -> CaptureConfig:
         """The capture config of one task under this protocol."""
         return CaptureConfig(task=task, **asdict(self))
+
+    def resolved(self, task: str) -> ProtocolConfig:
+        """This protocol with every setting left to the family (None) set to ``task``'s family's."""
+        config = self.for_task(task)
+        return ProtocolConfig(**{f.name: getattr(config, f.name) for f in fields(self)})
 
 
 @dataclass
@@ -84,12 +89,12 @@ class CollectConfig:
     depend on the number of workers or on how often the collection was interrupted.
 
     Attributes:
-        tasks: task names (see :func:`gwm_gym.capture.list_tasks`).
+        tasks: task names of one family (see :func:`gwm_gym.capture.all_tasks`).
         episodes: episodes per task; the dataset then holds indices 0 .. episodes - 1 of each task (at most
             ``AGENT_INDEX_START``: higher indices belong to agent episodes).
         seed: collection seed.
         workers: worker processes, >= 1 (each renders with its own GL context).
-        capture: the capture protocol.
+        capture: the capture protocol (its settings left to the family are set to the tasks' family's).
         exploration: the behaviour policy around the scripted expert.
     """
 
@@ -104,12 +109,13 @@ class CollectConfig:
         self.tasks = tuple(self.tasks)
         if not self.tasks:
             raise ValueError("CollectConfig.tasks is empty; name at least one task")
-        available = list_tasks()
+        available = all_tasks()
         unknown = [t for t in self.tasks if t not in available]
         if unknown:
             raise ValueError(f"unknown task(s) {unknown}; available: {', '.join(available)}")
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"CollectConfig.tasks has duplicates: {self.tasks}")
+        self.capture = self.capture.resolved(one_family(self.tasks).default_task)
         if not 0 <= self.episodes <= AGENT_INDEX_START:
             raise ValueError(f"CollectConfig.episodes must be in [0, {AGENT_INDEX_START}], got {self.episodes}")
         if self.workers < 1:
@@ -139,15 +145,13 @@ def episode_seeds(seed: int, task: str, index: int, stream: int = 0) -> tuple[in
 
 
 def run_behaviour(
-    env: MetaWorldTask, config: CollectConfig, task: str, index: int, on_state: Callable[[], None] = lambda: None,
+    env: CapturedTask, config: CollectConfig, task: str, index: int, on_state: Callable[[], None] = lambda: None,
     stream: int = 0,
 ) -> BehaviourRun:
     """Run episode ``index`` of ``task`` with the behaviour policy of ``config`` (seeded by
     :func:`episode_seeds`), calling ``on_state`` after the reset and after every step (T + 1 times)."""
-    from metaworld.policies import ENV_POLICY_MAP
-
     seed, rng = episode_seeds(config.seed, task, index, stream)
-    expert = ENV_POLICY_MAP[task]()
+    expert = family_of(task).expert(task)
     _, info = env.reset(seed=seed)
     layout = np.asarray(env.layout, dtype=np.float64)
     steps = config.capture.max_episode_steps
@@ -156,7 +160,7 @@ def run_behaviour(
     on_state()
     actions, rewards, successes = [], [], []
     for t in range(steps):
-        action = choose_action(plan, t, np.asarray(expert.get_action(obs[-1])), config.exploration, rng)
+        action = choose_action(plan, t, expert(obs[-1]), config.exploration, rng)
         _, reward, terminated, truncated, info = env.step(action)
         actions.append(action)
         rewards.append(reward)
@@ -173,7 +177,7 @@ def run_behaviour(
 def state_episodes(task: str, config: CollectConfig, progress: bool = True) -> list[BehaviourRun]:
     """``config.episodes`` capture-free episodes of ``task`` (no frames: about as fast as MetaWorld itself) from
     the :data:`STATE_STREAM` seeds, so none shares a layout or actions with a dataset of the same seed."""
-    env = MetaWorldTask(config.capture.for_task(task))
+    env = family_of(task).make(config.capture.for_task(task))
     try:
         return [run_behaviour(env, config, task, index, stream=STATE_STREAM)
                 for index in tqdm(range(config.episodes), desc=f"state episodes {task}", disable=not progress)]
@@ -182,7 +186,7 @@ def state_episodes(task: str, config: CollectConfig, progress: bool = True) -> l
 
 
 def record_episode(
-    env: MetaWorldTask, config: CollectConfig, task: str, index: int, on_frame: Callable[[], None] = lambda: None
+    env: CapturedTask, config: CollectConfig, task: str, index: int, on_frame: Callable[[], None] = lambda: None
 ) -> Episode:
     """Run one episode of ``task`` with the behaviour policy and record everything.
 
@@ -227,12 +231,12 @@ def _worker(root: str, config: CollectConfig, jobs: mp.Queue, results: mp.Queue)
     import torch
 
     torch.set_num_threads(1)
-    envs: dict[str, MetaWorldTask] = {}
+    envs: dict[str, CapturedTask] = {}
     try:
         while (job := jobs.get()) is not None:
             task, index = job
             if task not in envs:
-                envs[task] = MetaWorldTask(config.capture.for_task(task))
+                envs[task] = family_of(task).make(config.capture.for_task(task))
             episode = record_episode(envs[task], config, task, index, lambda: results.put(("frame", None)))
             with dataset_lock(root, shared=True):
                 record = save_episode(root, episode)

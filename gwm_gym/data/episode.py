@@ -16,7 +16,7 @@ depth          [F, C, H, W]       float32   metric z-depth in metres (background
 action         [T, A]             float32   the action applied at step t, already clipped to [-1, 1]
 reward         [T]                float32   task reward of step t
 success        [T]                bool      ``info["success"]`` after step t
-obs            [F, 39]            float64   the task's state observation with the goal
+obs            [F, S]             float64   the task's flat state with the goal (MetaWorld: 39 dims)
 behaviour      [T]                int8      who chose action t (:class:`Behaviour`)
 state.<name>   [F, ...]           as given  one array of ``SimState.to_arrays()`` stacked over frames
 meta           []                 str       JSON: format_version, task, index, seed, kind, steps,
@@ -103,7 +103,7 @@ class Episode:
         action: ``[T, A]`` float32 in [-1, 1].
         reward: ``[T]`` float32.
         success: ``[T]`` bool.
-        obs: ``[F, 39]`` float64.
+        obs: ``[F, S]`` float64, the task's flat state (MetaWorld: S = 39).
         behaviour: ``[T]`` int8 :class:`Behaviour` values.
         state: name -> ``[F, ...]`` simulator state arrays.
     """

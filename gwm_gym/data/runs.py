@@ -1,11 +1,11 @@
 """Capture-free episodes: the simulator's states, actions, rewards and successes of one episode, no frames, and
 their files.
 
-Dimensions: T agent steps, A action dims, D layout dims.
+Dimensions: T agent steps, A action dims, S state dims, D layout dims.
 
 They are what a state dream learns from: ``gwm-gym train``'s state episodes (drawn afresh by each run) and the
 real episodes of a model-based run (``gwm-gym mbpo``), which it writes one by one for ``gwm-gym finetune`` to read,
-as ``<root>/<task>/<index:06d>.npz`` (written atomically; arrays ``obs`` [T + 1, 39] float64, ``action`` [T, A]
+as ``<root>/<task>/<index:06d>.npz`` (written atomically; arrays ``obs`` [T + 1, S] float64, ``action`` [T, A]
 float32, ``reward`` [T] float32, ``success`` [T] bool, ``behaviour`` [T] int8, ``layout`` [D] float64, and ``meta``,
 JSON of ``format_version``, ``task``, ``index``, ``seed`` and ``steps``).
 """
@@ -30,7 +30,7 @@ class BehaviourRun:
 
     Attributes:
         seed: the task's reset seed. layout: the layout vector after the reset.
-        obs: ``[T + 1, 39]`` float64 observations. action: ``[T, A]`` float32.
+        obs: ``[T + 1, S]`` float64 flat states (MetaWorld's 39-dim observation). action: ``[T, A]`` float32.
         reward: ``[T]`` float32. success: ``[T]`` bool. behaviour: ``[T]`` int8 who acted
             (:class:`~gwm_gym.data.episode.Behaviour`).
 
@@ -48,7 +48,8 @@ class BehaviourRun:
 
     def __post_init__(self) -> None:
         T = self.action.shape[0]
-        expected = {"obs": (T + 1, 39), "reward": (T,), "success": (T,), "behaviour": (T,)}
+        S = self.obs.shape[-1] if self.obs.ndim == 2 else 0
+        expected = {"obs": (T + 1, max(S, 1)), "reward": (T,), "success": (T,), "behaviour": (T,)}
         for name, shape in expected.items():
             if getattr(self, name).shape != shape:
                 raise ValueError(f"BehaviourRun.{name} must have shape {shape} for {T} actions, got "

@@ -10,6 +10,7 @@ from gymnasium.envs.registration import register, registry
 
 DREAM_ID = "GWMDream-MetaWorld-v0"
 REAL_ID = "GWMReal-MetaWorld-v0"
+FETCH_REAL_ID = "GWMReal-Fetch-v0"
 
 
 def register_envs() -> None:
@@ -21,8 +22,9 @@ def register_envs() -> None:
             vector_entry_point="gwm_gym.envs.dream:DreamVectorEnv",
             kwargs={"task": "reach-v3"},
         )
-    if REAL_ID not in registry:
-        register(id=REAL_ID, entry_point="gwm_gym.envs.real:RealEnv", kwargs={"task": "reach-v3"})
+    for env_id, task, family in ((REAL_ID, "reach-v3", "MetaWorld"), (FETCH_REAL_ID, "FetchReach-v4", "Fetch")):
+        if env_id not in registry:
+            register(id=env_id, entry_point="gwm_gym.envs.real:RealEnv", kwargs={"task": task, "family": family})
 
 
 def _single_torch_thread_after_fork() -> None:
@@ -41,4 +43,4 @@ register_envs()
 if hasattr(os, "register_at_fork"):  # POSIX; spawned workers start fresh and need nothing
     os.register_at_fork(after_in_child=_single_torch_thread_after_fork)
 
-__all__ = ["DREAM_ID", "REAL_ID", "register_envs"]
+__all__ = ["DREAM_ID", "FETCH_REAL_ID", "REAL_ID", "register_envs"]

@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from gwm_gym.capture import family_of
 from gwm_gym.envs.dream import side_by_side
 from gwm_gym.metrics import psnr
 
@@ -33,11 +34,9 @@ class Comparison:
 
 
 def expert_policy(task: str) -> Callable[[dict], np.ndarray]:
-    """MetaWorld's scripted expert for ``task``, reading the real twin's ``info["state"]``."""
-    from metaworld.policies import ENV_POLICY_MAP
-
-    expert = ENV_POLICY_MAP[task]()
-    return lambda info: np.clip(expert.get_action(info["state"]), -1, 1).astype(np.float32)
+    """The scripted expert of ``task``'s family, reading the real twin's ``info["state"]``."""
+    expert = family_of(task).expert(task)
+    return lambda info: np.clip(expert(info["state"]), -1, 1).astype(np.float32)
 
 
 def compare_rollout(real: gym.Env, dream: gym.Env, policy: Callable[[dict], np.ndarray], steps: int,

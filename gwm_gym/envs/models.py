@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import gwm_gym
-from gwm_gym.capture import list_tasks
+from gwm_gym.capture import family_of
 from gwm_gym.models.world_model import GaussianWorldModel
 
 
@@ -16,8 +16,7 @@ def resolve_model(task: str, model: str | Path | GaussianWorldModel | None) -> G
         ValueError: an unknown task, no model for the task (the message lists the tasks that have one), or a
             model trained on another task.
     """
-    if task not in list_tasks():
-        raise ValueError(f"unknown task {task!r}; MetaWorld tasks: {', '.join(list_tasks())}")
+    family_of(task)  # an unknown task is refused with the list of tasks
     if model is None:
         if task not in gwm_gym.available_models():
             raise ValueError(

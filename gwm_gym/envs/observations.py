@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gwm_gym.capture import Frame
+from gwm_gym.capture import Frame, StateLayout
 from gwm_gym.models.state import OBS_DIM
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
@@ -110,21 +110,43 @@ def check_reset_options(options: dict[str, Any] | None, known: Collection[str]) 
     return options
 
 
-def observation_space(model: GaussianWorldModel, obs_mode: ObsMode) -> gym.spaces.Box | gym.spaces.Dict:
+def observation_space(
+    model: GaussianWorldModel | None, obs_mode: ObsMode, state_dim: int = OBS_DIM,
+    image_size: tuple[int, int] | None = None,
+) -> gym.spaces.Box | gym.spaces.Dict:
     """The single-env observation space of ``obs_mode`` for ``model``: a ``Box``, or a ``Dict`` of them for a
-    tuple of modes. ``state`` is ``Box(-inf, inf, (39,), float64)``, the dtype of MetaWorld's observation."""
+    tuple of modes. ``state`` is ``Box(-inf, inf, (state_dim,), float64)``, the dtype of the tasks' own states
+    (MetaWorld's 39 by default); ``rgb`` frames are ``image_size`` (W, H; default the model's). ``splat`` and
+    ``latent`` need the model."""
     obs_mode = check_obs_mode(obs_mode)
     if not isinstance(obs_mode, str):
-        return gym.spaces.Dict({m: observation_space(model, m) for m in obs_mode})
-    width, height = model.image_size
+        return gym.spaces.Dict({m: observation_space(model, m, state_dim, image_size) for m in obs_mode})
     if obs_mode == "state":
-        return gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), dtype=np.float64)
+        return gym.spaces.Box(-np.inf, np.inf, (state_dim,), dtype=np.float64)
+    width, height = model.image_size if image_size is None else image_size
     if obs_mode == "rgb":
         return gym.spaces.Box(0, 255, (height, width, 3), dtype=np.uint8)
     if obs_mode == "splat":
         n = model.config.vae.num_tokens * model.config.vae.gaussians_per_token
         return gym.spaces.Box(-np.inf, np.inf, (n, PACKED_DIM), dtype=np.float32)
     return gym.spaces.Box(-np.inf, np.inf, (model.config.vae.num_tokens, model.config.vae.latent_dim), np.float32)
+
+
+def goal_space(layout: StateLayout, obs_mode: ObsMode, inner: gym.Space) -> gym.spaces.Dict:
+    """The goal-conditioned ``Dict`` space around ``inner``, the space of ``obs_mode`` (its ``state`` the flat state
+    without the goal): ``observation`` (one mode) or one key per mode, then ``achieved_goal`` and
+    ``desired_goal`` (float64 xyz), as gymnasium-robotics' goal envs and SB3's HER expect."""
+    goal = gym.spaces.Box(-np.inf, np.inf, (layout.goal.stop - layout.goal.start,), dtype=np.float64)
+    parts = {"observation": inner} if isinstance(obs_mode, str) else dict(inner.spaces)
+    return gym.spaces.Dict({**parts, "achieved_goal": goal, "desired_goal": goal})
+
+
+def goal_observation(layout: StateLayout, obs_mode: ObsMode, observation: Any, state: np.ndarray) -> dict:
+    """The goal-conditioned observation (see :func:`goal_space`) of ``observation`` in ``obs_mode`` and the flat
+    ``state [..., S]`` it was made at."""
+    parts = {"observation": observation} if isinstance(obs_mode, str) else dict(observation)
+    goals = {"achieved_goal": state[..., layout.achieved].copy(), "desired_goal": state[..., layout.goal].copy()}
+    return {**parts, **goals}
 
 
 @torch.no_grad()
@@ -187,4 +209,4 @@ def current_frame(env: gym.Env) -> Frame:
         return inner.last_frame
     if hasattr(inner, "capture"):
         return inner.capture()
-    raise TypeError(f"{type(inner).__name__} cannot capture RGB-D; use GWMReal-MetaWorld-v0 or a MetaWorldTask")
+    raise TypeError(f"{type(inner).__name__} cannot capture RGB-D; use a GWMReal env or a task of gwm_gym.capture")

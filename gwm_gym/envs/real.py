@@ -1,4 +1,5 @@
-"""``GWMReal-MetaWorld-v0``: the real MetaWorld task behind the dream env's observation pipeline and spaces.
+"""``GWMReal-MetaWorld-v0`` and ``GWMReal-Fetch-v0``: the real task behind the dream env's observation pipeline and
+spaces.
 
 Dimensions: T context frames, A action history, D action dims, N splats, M tokens, C latent channels.
 """
@@ -13,7 +14,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gwm_gym.capture import CaptureConfig, Frame, MetaWorldTask
+import gwm_gym
+from gwm_gym.capture import CaptureConfig, Frame, family_of
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import (
     FramePipeline,
@@ -22,6 +24,8 @@ from gwm_gym.envs.observations import (
     check_render_mode,
     check_reset_options,
     combine,
+    goal_observation,
+    goal_space,
     obs_modes,
     observation_space,
 )
@@ -39,17 +43,22 @@ class RealEnv(gym.Env[Any, np.ndarray]):
     """The real task with the dream's observations; it keeps its last frames so a dream can branch from it.
 
     Args:
-        task: MetaWorld task name; it must have a model (see :func:`gwm_gym.available_models`).
-        obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"state"`` (MetaWorld's own 39-dim observation, goal
-            included; any model) or a tuple of them (a ``Dict`` observation, one key per mode).
+        task: task name of any family (see :func:`gwm_gym.capture.all_tasks`).
+        obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"state"`` (the task's own flat state: MetaWorld's
+            39-dim observation, goal included; any model, or none) or a tuple of them (a ``Dict`` observation,
+            one key per mode).
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
         capture: render and encode every frame (needed by image, splat and latent observations, by rendering and
             by dreams that branch from this env); ``False`` runs the bare simulator behind a ``"state"`` observation,
-            about as fast as MetaWorld itself (e.g. to train a state-based reference agent in the real task).
+            about as fast as the simulator itself (e.g. to train a state-based reference agent in the real task).
+            None (the default): capture when the observation or rendering needs it or the task has a model.
+        family: the task family the env ID names (e.g. ``"Fetch"``); None accepts any.
 
-    ``info["state"]`` is the task's 39-dim observation with the goal (also in :attr:`last_state`),
-    ``info["success"]`` MetaWorld's flag.
+    ``info["state"]`` is the task's flat state (also in :attr:`last_state`), ``info["success"]`` the task's flag.
+    The tasks of a goal-conditioned family (Fetch) give gymnasium-robotics' ``Dict`` observation: ``observation``
+    (the mode's; its ``state`` is the flat state without the goal) or one key per mode, ``achieved_goal`` and
+    ``desired_goal``, with the task's own vectorised :meth:`compute_reward` and ``info["is_success"]``.
     ``reset`` takes no options.
     """
 
@@ -61,46 +70,70 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         obs_mode: ObsMode = "rgb",
         render_mode: str | None = None,
         model: str | GaussianWorldModel | None = None,
-        capture: bool = True,
+        capture: bool | None = None,
+        family: str | None = None,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
-        self.model = resolve_model(task, model)
         self.obs_mode = check_obs_mode(obs_mode)
+        self.family = family_of(task)
+        if family is not None and self.family.name != family:
+            raise ValueError(f"{task!r} is a {self.family.name} task, not a {family} one; use GWMReal-"
+                             f"{self.family.name}-v0")
+        needs_model = bool({"splat", "latent"} & set(obs_modes(self.obs_mode)))
+        if model is not None or needs_model or task in gwm_gym.available_models():
+            self.model = resolve_model(task, model)
+        else:
+            self.model = None  # rgb and state observations need none; dreams cannot branch from this twin
+        if capture is None:
+            capture = capture_needed(self.obs_mode, self.render_mode) or self.model is not None
         if not capture and capture_needed(self.obs_mode, self.render_mode):
             raise ValueError(f"capture=False needs obs_mode 'state' and no render_mode (obs_mode {self.obs_mode!r}, "
                              f"render_mode {self.render_mode!r} need the frames)")
         self.capture = capture
         self.task = task
-        protocol = {k: v for k, v in self.model.config.protocol.items()}
-        self.real = MetaWorldTask(CaptureConfig(task=task, **protocol), render_mode=render_mode)
+        protocol = {} if self.model is None else self.model.config.protocol
+        self.real = self.family.make(CaptureConfig(task=task, **protocol), render_mode=render_mode)
         self.metadata = {**self.metadata, "render_fps": self.real.metadata["render_fps"]}
-        self.observation_space = observation_space(self.model, obs_mode)
+        self.layout = self.family.state_layout(task)
+        self.goal_conditioned = self.layout.achieved is not None
+        self._state_dim = self.layout.goal.start if self.goal_conditioned else self.layout.dim  # the state mode's
+        self.observation_space = observation_space(self.model, obs_mode, self._state_dim,
+                                                   (self.real.config.width, self.real.config.height))
+        if self.goal_conditioned:
+            self.observation_space = goal_space(self.layout, self.obs_mode, self.observation_space)
         self.action_space = self.real.action_space
-        self.pipeline = FramePipeline(self.model)
-        self._foregrounds: deque[Gaussians] = deque(maxlen=self.model.config.dit.context_frames)  # the last T
+        self.pipeline = None if self.model is None else FramePipeline(self.model)
+        context = 1 if self.model is None else self.model.config.dit.context_frames
+        self._foregrounds: deque[Gaussians] = deque(maxlen=context)  # the last T
         self._actions: list[np.ndarray] = []  # a_0..a_{t-1} of the episode
         self.last_reward = 0.0
-        self.last_state: np.ndarray | None = None  # [39] float64, MetaWorld's observation of the current state
+        self.last_state: np.ndarray | None = None  # [S] float64, the task's flat state now
         self.anchors: Tensor | None = None
         self._frame: Frame | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         check_reset_options(options, ())
         super().reset(seed=seed)
-        self.last_state, info = self.real.reset(seed=int(self.np_random.integers(2**31)))
+        _, info = self.real.reset(seed=int(self.np_random.integers(2**31)))
+        self.last_state = info["state"]
         self._foregrounds.clear()
         self._actions.clear()
         if self.capture:
-            foreground = self._capture()
-            self.anchors = self.pipeline.anchors(foreground)  # [1, M, 3], fixed for the episode
-            self._foregrounds.append(foreground)
+            self._frame = self.real.capture()
+            if self.pipeline is not None:
+                foreground = self.pipeline.foreground(self._frame)
+                self.anchors = self.pipeline.anchors(foreground)  # [1, M, 3], fixed for the episode
+                self._foregrounds.append(foreground)
         self.last_reward = 0.0
         return self._observation(), info
 
     def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        self.last_state, reward, terminated, truncated, info = self.real.step(action)
+        _, reward, terminated, truncated, info = self.real.step(action)
+        self.last_state = info["state"]
         if self.capture:
-            self._foregrounds.append(self._capture())
+            self._frame = self.real.capture()
+            if self.pipeline is not None:
+                self._foregrounds.append(self.pipeline.foreground(self._frame))
         self._actions.append(np.clip(np.asarray(action, np.float32), -1, 1))
         self.last_reward = float(reward)
         return self._observation(), reward, terminated, truncated, info
@@ -130,6 +163,9 @@ class RealEnv(gym.Env[Any, np.ndarray]):
 
     def _context(self, frames: bool = True) -> tuple[Tensor, Tensor]:
         """Episode indices ``[T]`` of the context frames and the past actions ``[A - 1, D]`` at the current frame."""
+        if self.model is None:
+            raise RuntimeError(f"this real env has no world model (no {self.task} model was given or shipped): a "
+                               "dream cannot branch from it")
         if frames and not self.capture:
             raise RuntimeError("this real env was made with capture=False: it holds no frames to branch from")
         if self.last_state is None:
@@ -141,16 +177,25 @@ class RealEnv(gym.Env[Any, np.ndarray]):
     def close(self) -> None:
         self.real.close()
 
-    def _capture(self) -> Gaussians:
-        self._frame = self.real.capture()
-        return self.pipeline.foreground(self._frame)
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
+        """The goal-conditioned task's own reward of goals ``[..., 3]``, vectorised (``[...]``).
+
+        Raises:
+            TypeError: the task is not goal-conditioned.
+        """
+        if not self.goal_conditioned:
+            raise TypeError(f"{self.task} is not goal-conditioned: it has no compute_reward")
+        return self.real.compute_reward(achieved_goal, desired_goal, info)
 
     def _observation(self) -> Any:
-        return combine(self.obs_mode, {m: self._mode_observation(m) for m in obs_modes(self.obs_mode)})
+        observation = combine(self.obs_mode, {m: self._mode_observation(m) for m in obs_modes(self.obs_mode)})
+        if not self.goal_conditioned:
+            return observation
+        return goal_observation(self.layout, self.obs_mode, observation, self.last_state)
 
     def _mode_observation(self, mode: str) -> np.ndarray:
         if mode == "state":
-            return self.last_state.copy()
+            return self.last_state[: self._state_dim].copy()
         if mode == "rgb":
             return self._frame.rgb[0].copy()
         if mode == "splat":

@@ -1,0 +1,359 @@
+"""gymnasium-robotics Fetch tasks under the gwm-gym protocol: fixed views, hidden goal marker, RGB-D capture, exact
+state restore, goal-conditioned rewards and scripted experts.
+
+Dimensions: C cameras, H x W pixels, O the task's ``observation`` dims (10 for Reach, 25 for the others),
+S = O + 3 flat state dims, B batch.
+
+The flat state (``info["state"]``) is Fetch's ``observation`` followed by the desired goal, ``[O | 3]``; the
+achieved goal is part of the observation (the gripper's xyz for Reach, the object's for the others), so the Dict
+observation of a goal-conditioned env is rebuilt from the flat state alone (see :meth:`FetchFamily.goal_parts`).
+
+Views: ``external_camera_0`` (the XML's own, facing the robot across the table) and ``side``, a fixed camera
+looking at the table from the robot's left, installed in the model slot of the unused ``lidar`` camera. The XML's
+other cameras do not serve: ``head_camera_rgb`` sees the robot's own shoulder, and ``gripper_camera_rgb`` moves
+with the gripper.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from importlib import import_module
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from gwm_gym.capture.protocol import CaptureConfig, Frame, StateLayout, validate_action
+from gwm_gym.capture.rgbd import HIDDEN_SITE_GROUP, RGBDRenderer, camera_id, upright_cameras
+
+TASKS = {
+    "FetchReach-v4": "gymnasium_robotics.envs.fetch.reach:MujocoFetchReachEnv",
+    "FetchPush-v4": "gymnasium_robotics.envs.fetch.push:MujocoFetchPushEnv",
+    "FetchPickAndPlace-v4": "gymnasium_robotics.envs.fetch.pick_and_place:MujocoFetchPickAndPlaceEnv",
+    "FetchSlide-v4": "gymnasium_robotics.envs.fetch.slide:MujocoFetchSlideEnv",
+}
+"""task name -> ``module:class`` of its gymnasium-robotics env (the v4 models; v3 misplaces the robot)"""
+ACTION_DIM = 4
+GOAL_DIM = 3
+OBJECT_POS = slice(3, 6)
+"""the object's xyz within the observation of the tasks with an object"""
+
+
+@dataclass(frozen=True)
+class View:
+    """A fixed camera added to the model: its world position, the point it looks at (metres) and its vertical
+    field of view (degrees)."""
+
+    position: tuple[float, float, float]
+    target: tuple[float, float, float]
+    fovy: float
+
+    def quaternion(self) -> np.ndarray:
+        """``[4]`` wxyz orientation of a MuJoCo camera (looking along its -z, y up) at ``position`` aimed at
+        ``target``, its x axis level."""
+        forward = np.subtract(self.target, self.position)
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, forward)
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.stack([right, up, -forward], axis=1).ravel())
+        return quat
+
+
+VIEWS = {"side": View(position=(1.3, 1.45, 0.95), target=(1.3, 0.75, 0.45), fovy=50.0)}
+"""the views this module adds, by name"""
+_VIEW_SLOT = "lidar"
+"""the model camera whose slot holds the added view (the task never renders it)"""
+
+
+@dataclass
+class FetchState:
+    """Everything a Fetch task needs to continue exactly where it was.
+
+    Attributes:
+        qpos, qvel: joint positions and velocities. mocap_pos, mocap_quat: the gripper's mocap target
+        (``[1, 3]``, ``[1, 4]``). ctrl: actuator controls (the fingers). warmstart: the solver's warm start
+        (``qacc_warmstart``), so a restored step reproduces the recorded one. goal: the desired goal ``[3]``.
+        layout: what the reset drew (see :attr:`FetchTask.layout`). step: agent steps taken in the episode.
+    """
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+    ctrl: np.ndarray
+    warmstart: np.ndarray
+    goal: np.ndarray
+    layout: np.ndarray
+    step: int
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Arrays by field name (``step`` as an int64 scalar), for storage."""
+        return {f.name: np.array(getattr(self, f.name), dtype=np.int64 if f.name == "step" else np.float64)
+                for f in fields(self)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> FetchState:
+        """Inverse of :meth:`to_arrays`.
+
+        Raises:
+            ValueError: a field is missing.
+        """
+        missing = [f.name for f in fields(cls) if f.name not in arrays]
+        if missing:
+            raise ValueError(f"Fetch sim state lacks {missing}")
+        values = {f.name: np.array(arrays[f.name], dtype=np.float64) for f in fields(cls) if f.name != "step"}
+        return cls(step=int(arrays["step"]), **values)
+
+
+class FetchTask(gym.Env[dict, np.ndarray]):
+    """A Fetch task with the gwm-gym protocol and cameras.
+
+    The observation is Fetch's own ``Dict`` (``observation``, ``achieved_goal``, ``desired_goal``);
+    ``info["state"]`` is the flat state ``[O | 3]`` and ``info["success"]`` (as ``info["is_success"]``) is the goal
+    test at the end of the agent step. With ``action_repeat`` > 1 the reward is that of the last simulator step,
+    so it stays ``compute_reward`` of the returned goals. Each seeded reset draws the goal (and object) from a
+    generator seeded by the reset seed.
+
+    Args:
+        config: task and capture protocol.
+        render_mode: ``"rgb_array"`` (the policy camera) or None.
+
+    Example:
+        >>> env = FetchTask(CaptureConfig(task="FetchReach-v4"))
+        >>> obs, info = env.reset(seed=0)
+        >>> env.capture().rgb.shape
+        (2, 64, 64, 3)
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+
+    def __init__(self, config: CaptureConfig | None = None, render_mode: str | None = None):
+        config = CaptureConfig(task=FAMILY.default_task) if config is None else config
+        if config.task not in TASKS:
+            raise ValueError(f"{config.task!r} is not a Fetch task; available: {', '.join(TASKS)}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.config = config
+        self.render_mode = render_mode
+        module, name = TASKS[config.task].split(":")
+        raw = getattr(import_module(module), name)(reward_type="sparse")
+        self._raw = raw
+        self._install_views()
+        if config.hide_goal:
+            for i in range(raw.model.nsite):  # target0 is the goal marker; the other sites mark points, not bodies
+                raw.model.site_group[i] = HIDDEN_SITE_GROUP
+        self._cam_ids = [self._camera_id(c) for c in config.cameras]
+        self.metadata = {**self.metadata, "render_fps": round(1 / self.dt)}
+        self.observation_space = raw.observation_space
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
+        self._renderer = RGBDRenderer(raw.model, config.width, config.height, config.supersample, HIDDEN_SITE_GROUP)
+        self._layout = np.zeros(0)
+        self._steps = 0
+        self._needs_reset = True
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The MuJoCo model."""
+        return self._raw.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """The MuJoCo data."""
+        return self._raw.data
+
+    @property
+    def goal(self) -> np.ndarray:
+        """The desired goal xyz ``[3]`` of the episode."""
+        return np.array(self._raw.goal, dtype=np.float64)
+
+    @property
+    def layout(self) -> np.ndarray:
+        """What the last reset drew: the goal xyz, then the object's start xy for the tasks with an object."""
+        return self._layout.copy()
+
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per agent step."""
+        return float(self._raw.dt * self.config.action_repeat)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
+        """Start an episode on a goal (and object) layout drawn from ``seed`` (or from the env's generator)."""
+        super().reset(seed=seed)
+        obs, _ = self._raw.reset(seed=int(self.np_random.integers(2**31)))
+        start = [self.goal] + ([obs["observation"][OBJECT_POS][:2]] if self._raw.has_object else [])
+        self._layout = np.concatenate(start).astype(np.float64)
+        self._steps = 0
+        self._needs_reset = False
+        return obs, self._info(obs, False)
+
+    def step(self, action: np.ndarray) -> tuple[dict, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Apply ``action`` (clipped to [-1, 1]) for ``action_repeat`` simulator steps of Fetch's own.
+
+        Raises:
+            ValueError: the action is not numeric, has the wrong shape, or holds NaN or inf.
+            RuntimeError: the episode has ended (or never started); call :meth:`reset`.
+        """
+        if self._needs_reset:
+            raise RuntimeError("the episode is over or has not started; call reset() first")
+        action = validate_action(action, self.action_space)
+        for _ in range(self.config.action_repeat):
+            obs, reward, _, _, info = self._raw.step(action)
+        self._steps += 1
+        truncated = self._steps >= self.config.max_episode_steps
+        self._needs_reset = truncated
+        return obs, float(reward), False, truncated, self._info(obs, bool(info["is_success"]))
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
+        """Fetch's own vectorised sparse reward, ``-(distance > 0.05)``, over goals ``[..., 3]``."""
+        return self._raw.compute_reward(achieved_goal, desired_goal, info)
+
+    def capture(self, cameras: tuple[str, ...] | None = None, segmentation: bool = False) -> Frame:
+        """RGB-D of ``cameras`` (default: the config's) at the current state, in one pass per camera."""
+        ids = self._cam_ids if cameras is None else [self._camera_id(c) for c in cameras]
+        if not self.config.hide_goal:
+            self._raw._render_callback()  # the goal marker moves to the goal only here
+        rgb, depth, seg = self._renderer.render(self.data, ids, segmentation)
+        views = upright_cameras(self.model, self.data, ids, self.config.width, self.config.height)
+        return Frame(rgb, depth, views, seg)
+
+    def render(self) -> np.ndarray | None:
+        """The policy camera's upright ``[H, W, 3]`` uint8 frame when ``render_mode="rgb_array"``."""
+        if self.render_mode is None:
+            return None
+        return self.capture(self.config.cameras[:1]).rgb[0]
+
+    def get_state(self) -> FetchState:
+        """A copy of the full simulation state."""
+        data = self.data
+        return FetchState(qpos=data.qpos.copy(), qvel=data.qvel.copy(), mocap_pos=data.mocap_pos.copy(),
+                          mocap_quat=data.mocap_quat.copy(), ctrl=data.ctrl.copy(),
+                          warmstart=data.qacc_warmstart.copy(), goal=self.goal, layout=self.layout, step=self._steps)
+
+    def set_state(self, state: FetchState) -> None:
+        """Continue from ``state``: every dynamic quantity, the goal and the layout restored."""
+        data = self.data
+        if state.qpos.shape != data.qpos.shape or state.qvel.shape != data.qvel.shape:
+            raise ValueError(
+                f"state is of another task: qpos {state.qpos.shape} and qvel {state.qvel.shape}, "
+                f"{self.config.task} has {data.qpos.shape} and {data.qvel.shape}"
+            )
+        if not 0 <= state.step <= self.config.max_episode_steps:
+            raise ValueError(f"state step {state.step} is outside [0, {self.config.max_episode_steps}]")
+        data.qpos[:], data.qvel[:] = state.qpos, state.qvel
+        data.mocap_pos[:], data.mocap_quat[:] = state.mocap_pos, state.mocap_quat
+        data.ctrl[:] = state.ctrl
+        mujoco.mj_forward(self.model, data)
+        data.qacc_warmstart[:] = state.warmstart
+        self._raw.goal = np.array(state.goal)
+        self._layout = np.array(state.layout)
+        self._steps = state.step
+        self._needs_reset = state.step >= self.config.max_episode_steps
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Config, generator and simulation state; GL and MuJoCo objects are rebuilt on unpickling."""
+        state = None if self._needs_reset else self.get_state()
+        return {"config": self.config, "render_mode": self.render_mode, "np_random": self._np_random, "sim": state}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["config"], state["render_mode"])
+        self._np_random = state["np_random"]
+        if state["sim"] is not None:
+            self.set_state(state["sim"])
+
+    def close(self) -> None:
+        """Free the renderer and the MuJoCo env."""
+        self._renderer.close()
+        self._raw.close()
+
+    def _install_views(self) -> None:
+        """Put :data:`VIEWS` (one for now) into the model as fixed world cameras."""
+        model = self.model
+        for view, slot in zip(VIEWS.values(), [camera_id(model, _VIEW_SLOT)], strict=True):
+            model.cam_bodyid[slot] = 0  # the world body: fixed, whatever the robot does
+            model.cam_mode[slot] = mujoco.mjtCamLight.mjCAMLIGHT_FIXED
+            model.cam_pos[slot] = view.position
+            model.cam_quat[slot] = view.quaternion()
+            model.cam_fovy[slot] = view.fovy
+        mujoco.mj_kinematics(model, self.data)
+
+    def _camera_id(self, name: str) -> int:
+        if name in VIEWS:
+            return camera_id(self.model, _VIEW_SLOT)
+        if name == _VIEW_SLOT:
+            raise ValueError(f"camera {_VIEW_SLOT!r} holds the added view 'side'; name it 'side'")
+        return camera_id(self.model, name)
+
+    @staticmethod
+    def _info(obs: dict, success: bool) -> dict[str, Any]:
+        state = np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float64)
+        return {"is_success": float(success), "success": success, "state": state}
+
+
+def reach_expert(state: np.ndarray) -> np.ndarray:
+    """FetchReach: the gripper straight at the goal (an action of 1 moves the mocap target 5 cm)."""
+    return np.append(np.clip(10 * (state[-GOAL_DIM:] - state[:3]), -1, 1), 0.0).astype(np.float32)
+
+
+def push_expert(state: np.ndarray) -> np.ndarray:
+    """FetchPush: the closed gripper goes above a point behind the object (seen from the goal), down to the
+    object's height, then pushes it by the offset still left to the goal, and holds still within 2 cm of it."""
+    grip, obj, goal = state[:3], state[OBJECT_POS], state[-GOAL_DIM:]
+    direction = goal[:2] - obj[:2]
+    distance = np.linalg.norm(direction)
+    direction = direction / max(distance, 1e-6)
+    behind = obj[:2] - 0.06 * direction
+    offset = grip[:2] - obj[:2]
+    along = float(offset @ direction)
+    across = abs(float(offset[0] * direction[1] - offset[1] * direction[0]))
+    if distance < 0.02:  # there: hold still, as the object slides on
+        target = grip
+    elif along < -0.02 and across < 0.02 and grip[2] < obj[2] + 0.02:  # low behind it, in line: push it the rest
+        target = np.append(grip[:2] + goal[:2] - obj[:2], obj[2])
+    elif np.linalg.norm(grip[:2] - behind) < 0.015:  # above the start of the push: go down
+        target = np.append(behind, obj[2])
+    else:  # travel above the object's height
+        target = np.append(behind, obj[2] + 0.07)
+    return np.append(np.clip(10 * (target - grip), -1, 1), -1.0).astype(np.float32)
+
+
+EXPERTS: dict[str, Callable[[np.ndarray], np.ndarray]] = {"FetchReach-v4": reach_expert, "FetchPush-v4": push_expert}
+
+
+@dataclass(frozen=True)
+class FetchFamily:
+    """The Fetch family (:class:`~gwm_gym.capture.protocol.TaskFamily`): gymnasium-robotics' four v4 tasks with
+    their own episode (50 steps, no action repeat), the views ``external_camera_0`` and ``side``, and scripted
+    experts for Reach and Push."""
+
+    name: str = "Fetch"
+    default_task: str = "FetchReach-v4"
+    cameras: tuple[str, ...] = ("external_camera_0", "side")
+    action_repeat: int = 1
+    max_episode_steps: int = 50
+
+    def tasks(self) -> tuple[str, ...]:
+        return tuple(sorted(TASKS))
+
+    def state_layout(self, task: str) -> StateLayout:
+        observation = 10 if task == "FetchReach-v4" else 25
+        achieved = slice(0, 3) if task == "FetchReach-v4" else OBJECT_POS
+        return StateLayout(dim=observation + GOAL_DIM, hand=slice(0, 3),
+                           goal=slice(observation, observation + GOAL_DIM), achieved=achieved)
+
+    def make(self, config: CaptureConfig, render_mode: str | None = None) -> FetchTask:
+        return FetchTask(config, render_mode)
+
+    def expert(self, task: str) -> Callable[[np.ndarray], np.ndarray]:
+        if task not in EXPERTS:
+            raise ValueError(f"no scripted Fetch expert for {task!r}; experts: {sorted(EXPERTS)}")
+        return EXPERTS[task]
+
+    def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> FetchState:
+        return FetchState.from_arrays(arrays)
+
+
+FAMILY = FetchFamily()

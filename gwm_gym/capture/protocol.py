@@ -1,0 +1,245 @@
+"""The task-family seam: what a family of real tasks provides, its capture config, and the registry that finds it.
+
+Dimensions: C cameras, H x W pixels, S state dims, D action dims.
+
+A family (MetaWorld, Fetch, ...) is one object satisfying :class:`TaskFamily`, registered under its name with
+:func:`register_family`. Everything downstream asks :func:`family_of` for a task's family and never names a
+family itself: the task list, the capture defaults (cameras, action repeat, episode length), the real env
+factory with RGB-D capture and state save/restore, the flat state vector's layout and the scripted experts.
+The built-in families are registered on first use, so importing this module loads neither MetaWorld nor
+gymnasium-robotics.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib import import_module
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from gwm_gym.camera import Camera
+
+BUILTIN_FAMILIES = {"MetaWorld": "gwm_gym.capture.metaworld:FAMILY", "Fetch": "gwm_gym.capture.fetch:FAMILY"}
+"""family name -> ``module:attribute`` of its :class:`TaskFamily`, imported on first use"""
+_FAMILIES: dict[str, TaskFamily] = {}
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Where things sit in a family's flat state vector (``info["state"]`` of its real tasks).
+
+    Attributes:
+        dim: S, the vector's length.
+        hand: the end effector's xyz, metres.
+        goal: the goal xyz, metres (carried unchanged through an episode).
+        achieved: what a goal-conditioned task compares with the goal (hand or object xyz), or None for a task
+            that is not goal-conditioned.
+    """
+
+    dim: int
+    hand: slice
+    goal: slice
+    achieved: slice | None = None
+
+
+class CapturedTask(Protocol):
+    """A real task under the capture protocol: a Gymnasium env whose ``info["state"]`` is the family's flat
+    state and ``info["success"]`` the task's success, plus capture and exact state save/restore."""
+
+    config: CaptureConfig
+    observation_space: gym.Space
+    action_space: gym.spaces.Box
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]: ...
+    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]: ...
+    def capture(self, cameras: tuple[str, ...] | None = None, segmentation: bool = False) -> Frame: ...
+    def get_state(self) -> Any: ...
+    def set_state(self, state: Any) -> None: ...
+    def close(self) -> None: ...
+
+    @property
+    def layout(self) -> np.ndarray: ...
+
+    @property
+    def dt(self) -> float: ...
+
+
+class TaskFamily(Protocol):
+    """What a task family provides (one implementation per family, found through :func:`family_of`).
+
+    Attributes:
+        name: the family's registry name (e.g. ``"MetaWorld"``).
+        default_task: the task used when none is named.
+        cameras: the default capture cameras, the policy camera first.
+        action_repeat: the default simulator steps per agent step.
+        max_episode_steps: the default agent steps per episode.
+    """
+
+    name: str
+    default_task: str
+    cameras: tuple[str, ...]
+    action_repeat: int
+    max_episode_steps: int
+
+    def tasks(self) -> tuple[str, ...]:
+        """Every task name of the family, sorted."""
+
+    def state_layout(self, task: str) -> StateLayout:
+        """The layout of ``task``'s flat state vector."""
+
+    def make(self, config: CaptureConfig, render_mode: str | None = None) -> CapturedTask:
+        """The real task of ``config`` with its cameras."""
+
+    def expert(self, task: str) -> Callable[[np.ndarray], np.ndarray]:
+        """The scripted expert of ``task``: flat state ``[S]`` -> action ``[D]`` (the task clips it to [-1, 1]).
+
+        Raises:
+            ValueError: the family has no expert for ``task``.
+        """
+
+    def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> Any:
+        """The simulation state that ``get_state().to_arrays()`` stored."""
+
+
+def register_family(family: TaskFamily) -> None:
+    """Add ``family`` to the registry (replacing one of the same name).
+
+    Raises:
+        ValueError: one of its tasks already belongs to another registered family.
+    """
+    for other in families():
+        if other.name != family.name and set(other.tasks()) & set(family.tasks()):
+            raise ValueError(f"family {family.name!r} shares tasks with {other.name!r}: "
+                             f"{sorted(set(other.tasks()) & set(family.tasks()))}")
+    _FAMILIES[family.name] = family
+
+
+def families() -> tuple[TaskFamily, ...]:
+    """Every registered family (the built-in ones first)."""
+    for name, target in BUILTIN_FAMILIES.items():
+        if name not in _FAMILIES:
+            module, attribute = target.split(":")
+            _FAMILIES[name] = getattr(import_module(module), attribute)
+    return tuple(_FAMILIES.values())
+
+
+def get_family(name: str) -> TaskFamily:
+    """The family registered as ``name``.
+
+    Raises:
+        ValueError: no such family; the message lists the registered ones.
+    """
+    found = {f.name: f for f in families()}
+    if name not in found:
+        raise ValueError(f"unknown task family {name!r}; registered: {sorted(found)}")
+    return found[name]
+
+
+def family_of(task: str) -> TaskFamily:
+    """The family that ``task`` belongs to.
+
+    Raises:
+        ValueError: no registered family has the task; the message lists each family's tasks.
+    """
+    for family in families():
+        if task in family.tasks():
+            return family
+    raise ValueError(f"unknown task {task!r}; available: {', '.join(all_tasks())} (families: "
+                     f"{', '.join(f.name for f in families())})")
+
+
+def all_tasks() -> tuple[str, ...]:
+    """Every task of every registered family."""
+    return tuple(t for family in families() for t in family.tasks())
+
+
+def one_family(tasks: tuple[str, ...]) -> TaskFamily:
+    """The family that all of ``tasks`` belong to.
+
+    Raises:
+        ValueError: a task is unknown, or the tasks span several families (a dataset holds one family).
+    """
+    found = {task: family_of(task).name for task in tasks}
+    if len(set(found.values())) > 1:
+        raise ValueError(f"the tasks belong to several families ({found}); a dataset holds tasks of one family")
+    return family_of(tasks[0])
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """One real task under the capture protocol (DESIGN §2).
+
+    Attributes:
+        task: task name of a registered family (see :func:`all_tasks`).
+        width: image width W in pixels.
+        height: image height H in pixels.
+        cameras: camera names, the policy camera first, the rest feed reconstruction; None: the family's.
+        action_repeat: simulator steps per agent step; None: the family's.
+        max_episode_steps: agent steps before the episode is truncated; None: the family's.
+        supersample: odd s; anti-aliasing by s x s samples per pixel (colour averaged, depth at the centre).
+        hide_goal: leave the task's goal markers out of every image; the state keeps the goal.
+    """
+
+    task: str = "reach-v3"
+    width: int = 64
+    height: int = 64
+    cameras: tuple[str, ...] | None = None
+    action_repeat: int | None = None
+    max_episode_steps: int | None = None
+    supersample: int = 3
+    hide_goal: bool = True
+
+    def __post_init__(self) -> None:
+        family = family_of(self.task)
+        for name in ("cameras", "action_repeat", "max_episode_steps"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, getattr(family, name))
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"width and height must be >= 1, got {self.width}x{self.height}")
+        if not self.cameras:
+            raise ValueError(f"cameras is empty; name at least the policy camera, e.g. {family.cameras[:1]}")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras has duplicates: {self.cameras}")
+        if self.supersample < 1 or self.supersample % 2 == 0:
+            raise ValueError(f"supersample must be odd and >= 1, got {self.supersample}")
+        if self.action_repeat < 1 or self.max_episode_steps < 1:
+            raise ValueError(
+                f"action_repeat and max_episode_steps must be >= 1, got {self.action_repeat}, {self.max_episode_steps}"
+            )
+
+
+@dataclass
+class Frame:
+    """One capture of every camera.
+
+    Attributes:
+        rgb: ``[C, H, W, 3]`` uint8, upright.
+        depth: ``[C, H, W]`` float32 metric depth along each camera's view axis (background at the far plane).
+        camera: the C cameras (OpenCV axes, float64).
+        segmentation: ``[C, H, W]`` int32 MuJoCo geom id, -1 where no geom, if requested.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    camera: Camera
+    segmentation: np.ndarray | None = None
+
+
+def validate_action(action: Any, space: gym.spaces.Box) -> np.ndarray:
+    """``action`` as a float32 array clipped to ``space``.
+
+    Raises:
+        ValueError: non-numeric dtype, wrong shape, NaN or inf; the message names which.
+    """
+    array = np.asarray(action)
+    if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
+        raise ValueError(f"action must be numeric, got dtype {array.dtype}")
+    if array.shape != space.shape:
+        raise ValueError(f"action must have shape {space.shape}, got {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"action contains NaN or inf: {array}")
+    return np.clip(array.astype(np.float32), space.low, space.high)
