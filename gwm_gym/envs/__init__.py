@@ -22,9 +22,10 @@ def register_envs() -> None:
             vector_entry_point="gwm_gym.envs.dream:DreamVectorEnv",
             kwargs={"task": "reach-v3"},
         )
-    for env_id, task, family in ((REAL_ID, "reach-v3", "MetaWorld"), (FETCH_REAL_ID, "FetchReach-v4", "Fetch")):
+    for env_id, entry, task, family in ((REAL_ID, "RealEnv", "reach-v3", "MetaWorld"),
+                                        (FETCH_REAL_ID, "GoalRealEnv", "FetchReach-v4", "Fetch")):
         if env_id not in registry:
-            register(id=env_id, entry_point="gwm_gym.envs.real:RealEnv", kwargs={"task": task, "family": family})
+            register(id=env_id, entry_point=f"gwm_gym.envs.real:{entry}", kwargs={"task": task, "family": family})
 
 
 def _single_torch_thread_after_fork() -> None:

@@ -56,10 +56,11 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         family: the task family the env ID names (e.g. ``"Fetch"``); None accepts any.
 
     ``info["state"]`` is the task's flat state (also in :attr:`last_state`), ``info["success"]`` the task's flag.
-    The tasks of a goal-conditioned family (Fetch) give gymnasium-robotics' ``Dict`` observation: ``observation``
-    (the mode's; its ``state`` is the flat state without the goal) or one key per mode, ``achieved_goal`` and
-    ``desired_goal``, with the task's own vectorised :meth:`compute_reward` and ``info["is_success"]``.
-    ``reset`` takes no options.
+    The tasks of a goal-conditioned family (Fetch) are :class:`GoalRealEnv`'s. ``reset`` takes no options.
+
+    Raises:
+        ValueError: an unknown task, a task of another family than ``family``, a goal-conditioned task (use
+            :class:`GoalRealEnv`), or options that do not fit together.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 40}
@@ -96,6 +97,9 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self.metadata = {**self.metadata, "render_fps": self.real.metadata["render_fps"]}
         self.layout = self.family.state_layout(task)
         self.goal_conditioned = self.layout.achieved is not None
+        if self.goal_conditioned != isinstance(self, GoalRealEnv):
+            raise ValueError(f"{task!r} is {'' if self.goal_conditioned else 'not '}goal-conditioned: use "
+                             f"{'GoalRealEnv' if self.goal_conditioned else 'RealEnv'} (GWMReal-{self.family.name}-v0)")
         self._state_dim = self.layout.goal.start if self.goal_conditioned else self.layout.dim  # the state mode's
         self.observation_space = observation_space(self.model, obs_mode, self._state_dim,
                                                    (self.real.config.width, self.real.config.height))
@@ -177,16 +181,6 @@ class RealEnv(gym.Env[Any, np.ndarray]):
     def close(self) -> None:
         self.real.close()
 
-    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
-        """The goal-conditioned task's own reward of goals ``[..., 3]``, vectorised (``[...]``).
-
-        Raises:
-            TypeError: the task is not goal-conditioned.
-        """
-        if not self.goal_conditioned:
-            raise TypeError(f"{self.task} is not goal-conditioned: it has no compute_reward")
-        return self.real.compute_reward(achieved_goal, desired_goal, info)
-
     def _observation(self) -> Any:
         observation = combine(self.obs_mode, {m: self._mode_observation(m) for m in obs_modes(self.obs_mode)})
         if not self.goal_conditioned:
@@ -201,3 +195,17 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         if mode == "splat":
             return self.pipeline.splats(self._frame)
         return self.pipeline.latents([self._foregrounds[-1]], self.anchors)[0].numpy()
+
+
+class GoalRealEnv(RealEnv):
+    """``GWMReal-Fetch-v0``: the real twin of a goal-conditioned task (Fetch), as gymnasium-robotics' goal envs are.
+
+    The observation is a ``Dict`` of ``observation`` (the mode's; its ``state`` is the flat state without the goal)
+    or one key per mode for a tuple of modes, then ``achieved_goal`` and ``desired_goal``; the reward is the task's
+    own vectorised :meth:`compute_reward` of them, and ``info["is_success"]`` its goal test, so SB3's HER relabels
+    its transitions. Arguments as :class:`RealEnv`'s.
+    """
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
+        """The task's own reward of goals ``[..., 3]``, vectorised (``[...]``)."""
+        return self.real.compute_reward(achieved_goal, desired_goal, info)
