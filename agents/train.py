@@ -3,10 +3,11 @@
 Dimensions: B dream envs.
 
 The story: load the world model once; B dreams advance in one batched model call per step behind
-:class:`~gwm_gym.agents.vec_env.DreamVecEnv`; SAC or PPO learns from the dream's predicted rewards, saving a
-checkpoint every ``checkpoint_every`` dream steps; the agent then plays ``eval_episodes`` episodes of the real
-MetaWorld task through the same observation pipeline, and a uniform random policy plays the same layouts (same
-seeds) as the floor. ``<out>`` receives ``run.json`` (the settings), ``report.json``, the agent (``agent.zip``,
+:class:`~gwm_gym.agents.vec_env.DreamVecEnv`; SAC or PPO learns from the dream's predicted rewards (SAC with
+hindsight experience replay on the goal-conditioned Fetch dreams, ``her``), saving a checkpoint every
+``checkpoint_every`` dream steps; the agent then plays ``eval_episodes`` episodes of the real task through the
+same observation pipeline, and a uniform random policy plays the same layouts (same seeds) as the floor.
+``<out>`` receives ``run.json`` (the settings), ``report.json``, the agent (``agent.zip``,
 loadable with ``SAC.load`` / ``PPO.load``), SAC's ``replay_buffer.pkl`` and a GIF of the agent's first real
 episode. A rerun with the same ``out`` and settings continues from the saved agent (and buffer).
 
@@ -28,7 +29,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 import tyro
-from stable_baselines3 import PPO, SAC
+from stable_baselines3 import PPO, SAC, HerReplayBuffer
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
@@ -36,8 +37,9 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from gwm_gym.agents.extractors import policy_for, policy_kwargs_for
 from gwm_gym.agents.vec_env import DreamVecEnv
 from gwm_gym.atomic import write_atomic, write_json_atomic
+from gwm_gym.capture import family_of
 from gwm_gym.config_json import check_same_run, json_record
-from gwm_gym.envs import DREAM_ID, REAL_ID
+from gwm_gym.envs import env_ids
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import check_start
 from gwm_gym.envs.models import resolve_model
@@ -61,7 +63,7 @@ class AgentConfig:
     """An agent trained in a task's dream and evaluated in its real twin."""
 
     task: str = "reach-v3"
-    """MetaWorld task"""
+    """task of any family (e.g. reach-v3, FetchReach-v4)"""
     model: str | None = None
     """world-model checkpoint path or shipped name; default the task's shipped model"""
     algo: str = "sac"
@@ -109,10 +111,16 @@ class AgentConfig:
     """dream transitions between saves of the agent (and SAC's replay buffer) to out; a rerun resumes there"""
     progress: bool = True
     """show SB3's progress bar (needs rich and tqdm; off when rich is missing)"""
+    her: bool = False
+    """SAC: hindsight experience replay (SB3's HerReplayBuffer, 4 future goals per transition); goal-conditioned
+    tasks (Fetch) only"""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {tuple(ALGOS)}, got {self.algo!r}")
+        if self.her and (self.algo != "sac" or not goal_conditioned(self.task)):
+            raise ValueError(f"her needs algo 'sac' and a goal-conditioned task (Fetch), got {self.algo!r} and "
+                             f"{self.task!r}")
         self.obs_mode = check_obs_mode(self.obs_mode)
         check_start(self.start)
         if self.world not in WORLDS:
@@ -207,7 +215,8 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         dream.close()
 
     # Evaluate in the real twin: the agent, then a random policy on the same layouts.
-    real = gym.make(REAL_ID, task=config.task, obs_mode=config.obs_mode, model=world_model, render_mode="rgb_array")
+    real = gym.make(env_ids(config.task)[1], task=config.task, obs_mode=config.obs_mode, model=world_model,
+                    render_mode="rgb_array")
     seeds = [config.seed + k for k in range(config.eval_episodes)]
     frames: list[np.ndarray] = []
     try:
@@ -299,14 +308,23 @@ def _earlier_sessions(out: Path) -> list[dict[str, Any]]:
     return [{"from": train["resumed_from"], "to": train["timesteps"], "seconds": train["seconds"]}] if trained else []
 
 
+def goal_conditioned(task: str) -> bool:
+    """Whether ``task``'s envs are goal envs (a ``Dict`` of observation and goals, ``compute_reward``)."""
+    return family_of(task).state_layout(task).achieved is not None
+
+
 def _new_agent(config: AgentConfig, dream: VecEnv, verbose: int) -> BaseAlgorithm:
-    policy = policy_for(config.obs_mode)
+    if goal_conditioned(config.task):  # a Dict of the mode's observation and the goals: SB3's combined extractor
+        policy, policy_kwargs = "MultiInputPolicy", {}
+    else:
+        policy, policy_kwargs = policy_for(config.obs_mode), policy_kwargs_for(config.obs_mode, config.features_dim)
     common = dict(learning_rate=config.learning_rate, batch_size=config.batch_size, gamma=config.gamma,
-                  policy_kwargs=policy_kwargs_for(config.obs_mode, config.features_dim), seed=config.seed,
-                  device=config.device, verbose=verbose)
+                  policy_kwargs=policy_kwargs, seed=config.seed, device=config.device, verbose=verbose)
     if config.algo == "sac":
+        her = {"replay_buffer_class": HerReplayBuffer,
+               "replay_buffer_kwargs": {"n_sampled_goal": 4, "goal_selection_strategy": "future"}} if config.her else {}
         return SAC(policy, dream, buffer_size=config.buffer_size, learning_starts=config.learning_starts,
-                   gradient_steps=config.gradient_steps, **common)
+                   gradient_steps=config.gradient_steps, **her, **common)
     return PPO(policy, dream, n_steps=config.n_steps, **common)
 
 
@@ -321,10 +339,11 @@ def _load_agent(config: AgentConfig, out: Path, dream: VecEnv, verbose: int) -> 
 
 def _training_envs(config: AgentConfig, world_model: Any) -> gym.vector.VectorEnv:
     """B dreams stepped by one batched world-model call, or (``world="real"``) B real twins in one process."""
+    dream_id, real_id = env_ids(config.task)
     if config.world == "dream":
-        return gym.make_vec(DREAM_ID, num_envs=config.num_envs, task=config.task, obs_mode=config.obs_mode,
+        return gym.make_vec(dream_id, num_envs=config.num_envs, task=config.task, obs_mode=config.obs_mode,
                             model=world_model, start=config.start)
-    return gym.make_vec(REAL_ID, num_envs=config.num_envs, vectorization_mode="sync",
+    return gym.make_vec(real_id, num_envs=config.num_envs, vectorization_mode="sync",
                         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}, task=config.task,
                         obs_mode=config.obs_mode, model=world_model, capture=capture_needed(config.obs_mode))
 
@@ -355,9 +374,11 @@ def run_real_episodes(
         frames: if given, receives ``env.render()`` of the first episode, from the reset on.
 
     Returns:
-        ``success_rate`` (share of episodes with ``info["success"]`` at any step, as MetaWorld counts),
+        ``success_rate`` (share of episodes with ``info["success"]`` at any step, as MetaWorld counts; at the last
+        step for a goal env, ``info["is_success"]``, as the HER literature counts Fetch),
         ``mean_return`` (undiscounted real reward), and the per-episode ``returns`` and ``successes``.
     """
+    at_end = hasattr(env.unwrapped, "compute_reward")
     returns, successes = [], []
     for k, seed in enumerate(seeds):
         obs, _ = env.reset(seed=seed)
@@ -368,7 +389,7 @@ def run_real_episodes(
         while not done:
             obs, reward, terminated, truncated, info = env.step(act(obs))
             total += float(reward)
-            success = success or bool(info["success"])
+            success = bool(info["success"]) if at_end else success or bool(info["success"])
             done = terminated or truncated
             if record:
                 frames.append(env.render())

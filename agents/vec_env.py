@@ -143,8 +143,14 @@ class DreamVecEnv(VecEnv):
         setattr(self.venv, attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
-        """Call a method of every env (or the batched env's own method, its result repeated per env)."""
+        """Call a method of every env (or the batched env's own method, its result repeated per env). A goal env's
+        ``compute_reward`` is a function of its arguments alone, so it also serves any subset (SB3's HER asks env 0)."""
         indices = list(self._get_indices(indices))
+        if method_name == "compute_reward":
+            if not self._per_env:
+                return [self.venv.compute_reward(*method_args, **method_kwargs)] * len(indices)
+            results = self.venv.call(method_name, *method_args, **method_kwargs)
+            return [results[i] for i in indices]
         self._require_all(indices, "env_method")
         if self._per_env:
             return list(self.venv.call(method_name, *method_args, **method_kwargs))

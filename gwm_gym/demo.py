@@ -65,7 +65,7 @@ def run(args: DemoArgs) -> dict[str, float]:
     env.close()
 
     scene = PixelAlignedReconstructor()(episode.rgb[t], episode.depth[t], episode.camera)
-    views = [*args.collect.capture.cameras, NOVEL_VIEW]
+    views = [*args.collect.capture.for_task(record.task).cameras, NOVEL_VIEW]
     camera = Camera.cat([episode.camera, novel.camera]).to(dtype=torch.float32)
     out = rasterize(scene.scene(), camera, scene.background, RenderConfig(eps2d=0.0))
     real = torch.from_numpy(np.concatenate([episode.rgb[t], novel.rgb])).float() / 255

@@ -40,7 +40,7 @@ from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr, psnr,
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import context_window
-from gwm_gym.models.state import GOAL, position_errors
+from gwm_gym.models.state import position_errors
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
 from gwm_gym.train import STAGES
@@ -192,9 +192,10 @@ def evaluate(config: EvaluateConfig) -> dict:
         if model.state_head is not None:
             real_state = episode.obs[t0 + 1 : t0 + H + 1].float()
             shown = model.predict_state(predicted, anchors[None].expand(H, -1, -1))
-            state_errors.append({"gwm": position_errors(dream_obs[0], real_state),
-                                 "shown": position_errors(shown, real_state),
-                                 "constant": position_errors(episode.obs[t0].float().expand(H, -1), real_state)})
+            layout, held = model.layout, episode.obs[t0].float().expand(H, -1)
+            state_errors.append({"gwm": position_errors(dream_obs[0], real_state, layout),
+                                 "shown": position_errors(shown, real_state, layout),
+                                 "constant": position_errors(held, real_state, layout)})
         target = Gaussians.unpack(episode.foreground[t0 + 1 : t0 + H + 1])
         chamfer.append(chamfer_distance(decoded.means, target.means, target_mask=target.opacities > 0))
 
@@ -207,7 +208,8 @@ def evaluate(config: EvaluateConfig) -> dict:
             if model.transition is not None:
                 obs_real = episode.obs.float()
             else:
-                obs_real = model.observations(latents[None], anchors[None], episode.obs[:1, GOAL].to(latents))[0]
+                goal = episode.obs[:1, model.layout.goal].to(latents)
+                obs_real = model.observations(latents[None], anchors[None], goal)[0]
             obs_dream = torch.cat([obs_real[t0 : t0 + 1], dream_obs[0]])[None]
         state = None
         if t0 > 0:

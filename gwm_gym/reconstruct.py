@@ -20,6 +20,8 @@ import torch
 from torch import Tensor
 
 from gwm_gym.camera import Camera
+from gwm_gym.capture.metaworld import FAMILY as METAWORLD
+from gwm_gym.capture.protocol import family_of
 from gwm_gym.splats import Gaussians
 from gwm_gym.splats.fps import farthest_point_sample
 
@@ -28,16 +30,23 @@ from gwm_gym.splats.fps import farthest_point_sample
 class Workspace:
     """An axis-aligned box in world coordinates (metres) holding everything that can move.
 
-    The default spans MetaWorld's table top above its surface (z = 0) between the side walls, and reaches back
-    over the robot's base so that the whole arm is inside; the table surface, walls and floor fall outside.
+    The default is MetaWorld's (:attr:`~gwm_gym.capture.metaworld.MetaWorldFamily.workspace`): its table top above
+    the surface (z = 0) between the side walls, reaching back over the robot's base so that the whole arm is inside;
+    the table surface, walls and floor fall outside. :meth:`of_task` gives any task family's.
     """
 
-    low: tuple[float, float, float] = (-0.68, -0.35, 0.004)
-    high: tuple[float, float, float] = (0.68, 0.98, 1.2)
+    low: tuple[float, float, float] = METAWORLD.workspace[0]
+    high: tuple[float, float, float] = METAWORLD.workspace[1]
 
     def __post_init__(self) -> None:
         if len(self.low) != 3 or len(self.high) != 3 or any(lo >= hi for lo, hi in zip(self.low, self.high)):
             raise ValueError(f"Workspace needs 3-D low < high, got low={self.low}, high={self.high}")
+
+    @classmethod
+    def of_task(cls, task: str) -> Workspace:
+        """The workspace of ``task``'s family."""
+        low, high = family_of(task).workspace
+        return cls(tuple(low), tuple(high))
 
     def contains(self, points: Tensor) -> Tensor:
         """``[..., 3]`` points -> ``[...]`` bool, True inside the box."""

@@ -18,7 +18,7 @@ import functools
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from gwm_gym.capture import family_of
 from gwm_gym.data import CollectConfig, ExplorationConfig, ProtocolConfig, collect, episode_split, open_dataset
 from gwm_gym.data.collection import state_episodes
 from gwm_gym.data.runs import BehaviourRun
@@ -35,10 +36,11 @@ from gwm_gym.models.dit import DiTConfig
 from gwm_gym.models.edm import EDMConfig, edm_loss
 from gwm_gym.models.reward import RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import context_window, dynamics_windows
-from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, StateHeadConfig, position_errors
+from gwm_gym.models.state import StateHeadConfig, position_errors
 from gwm_gym.models.transition import StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
-from gwm_gym.models.world_model import CONDITION_DIM, GaussianWorldModel, WorldModelConfig
+from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig, condition_dim
+from gwm_gym.reconstruct import Workspace
 from gwm_gym.render import RenderOutput
 from gwm_gym.splats import Gaussians
 from gwm_gym.train_state import STATE_FILE, Checkpoint, check_resume, load_state, run_record, start_over
@@ -83,6 +85,7 @@ class TrainConfig:
     threads: int = 2
     """torch CPU threads"""
     scenes: SceneConfig = field(default_factory=SceneConfig)
+    """how frames become scenes; a workspace left at its default (MetaWorld's) becomes the task family's"""
     vae: GaussianVAEConfig = field(default_factory=lambda: GaussianVAEConfig(latent_dim=16))
     dit_width: int = 128
     """latent DiT width"""
@@ -142,6 +145,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.out is None:
             self.out = Path("runs/models") / self.task
+        if self.scenes.reconstruct.workspace == Workspace():
+            reconstruct = replace(self.scenes.reconstruct, workspace=Workspace.of_task(self.task))
+            self.scenes = replace(self.scenes, reconstruct=reconstruct)
         if self.episodes < 2:
             raise ValueError(f"episodes must be >= 2 (one for validation), got {self.episodes}")
         if self.transition_stage.steps > 0 and self.state_stage.steps == 0:
@@ -178,9 +184,10 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         check_resume(state, config, path, STAGES)
     protocol = ProtocolConfig(max_episode_steps=config.max_episode_steps).resolved(config.task)
     with_state, with_transition = config.state_stage.steps > 0, config.transition_stage.steps > 0
+    layout = family_of(config.task).state_layout(config.task)
     dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
                     depth=config.dit_depth, positions=config.positions,
-                    state_dim=CONDITION_DIM if with_transition else 0)
+                    state_dim=condition_dim(layout) if with_transition else 0)
     model_config = WorldModelConfig(
         task=config.task,
         protocol=asdict(protocol),
@@ -188,10 +195,11 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         vae=config.vae,
         dit=dit,
         edm=config.edm,
-        state=StateHeadConfig(token_dim=config.vae.latent_dim) if with_state else None,
-        transition=TransitionConfig(dit.action_dim, dit.action_history) if with_transition else None,
+        state=StateHeadConfig(token_dim=config.vae.latent_dim, state_dim=layout.current_dim) if with_state else None,
+        transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None)
+        if with_transition else None,
         reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
-                                state_dim=OBS_DIM if with_state else 0,
+                                state_dim=layout.dim if with_state else 0,
                                 latent_input=config.reward_latents or not with_transition),
     )
     source = _init_source(model_config, config) if config.init is not None and state is None else None
@@ -407,8 +415,8 @@ def transition_validation(transition: StateTransition, runs: Sequence[StateRun],
     histories = torch.stack([action_histories(r.action, action_history)[:horizon] for r in runs])
     predicted = transition.rollout(obs, histories)
     real = torch.stack([r.obs[1 : horizon + 1] for r in runs])
-    hand, obj = position_errors(predicted, real)
-    const_hand, const_obj = position_errors(obs[:, None].expand_as(real), real)
+    hand, obj = position_errors(predicted, real, transition.layout)
+    const_hand, const_obj = position_errors(obs[:, None].expand_as(real), real, transition.layout)
     out = {}
     for h in (1, 10, 25):
         if h <= horizon:
@@ -600,7 +608,7 @@ def _state_stage(model: GaussianWorldModel, split: Split, anchors: dict, config:
     def frames(episodes: list[EpisodeScenes]) -> tuple[Tensor, Tensor, Tensor]:
         x = torch.cat([model.normalizer.normalize(e.latents) for e in episodes])
         pos = torch.cat([anchors[e.index].expand(len(e.latents), -1, -1) for e in episodes])
-        return x, pos, torch.cat([e.obs[:, CURRENT] for e in episodes])
+        return x, pos, torch.cat([e.obs[:, model.layout.current] for e in episodes])
 
     train_f, val_f = frames(split.train), frames(split.val)
     head.fit(train_f[2])
@@ -613,8 +621,8 @@ def _state_stage(model: GaussianWorldModel, split: Split, anchors: dict, config:
     @torch.no_grad()
     def validate() -> dict[str, float]:
         x, pos, real = val_f
-        hand, obj = position_errors(head(x, pos), real)
-        const_hand, const_obj = position_errors(head.mean.expand_as(real), real)
+        hand, obj = position_errors(head(x, pos), real, model.layout)
+        const_hand, const_obj = position_errors(head.mean.expand_as(real), real, model.layout)
         return {"val_hand_cm": hand.mean().item(), "val_object_cm": obj.mean().item(),
                 "const_hand_cm": const_hand.mean().item(), "const_object_cm": const_obj.mean().item()}
 
@@ -670,7 +678,7 @@ def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, runs: 
             for e in split.train + split.val:
                 x = model.normalizer.normalize(e.latents)
                 observed[e.index] = e.obs.float() if model.transition is not None else model.observations(
-                    x[None], anchors[e.index][None], e.obs[:1, GOAL])[0]
+                    x[None], anchors[e.index][None], e.obs[:1, model.layout.goal])[0]
 
     def source(e: EpisodeScenes) -> tuple:
         """``(latents, anchors, observations, actions, rewards, successes)`` of an episode, None where unread."""

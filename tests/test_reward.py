@@ -120,5 +120,5 @@ def test_state_only_head_ignores_latents_and_previous_reward() -> None:
         head(None, a, None, None)
     with pytest.raises(ValueError, match="reads the latents, the previous reward and the anchors; got None"):
         RewardHead(RewardHeadConfig(token_dim=4, width=16, state_dim=OBS_DIM))(None, a, None, None, observation=obs)
-    with pytest.raises(ValueError, match="without latent_input reads the state observation: state_dim must be 39"):
+    with pytest.raises(ValueError, match="without latent_input reads the state observation: state_dim must be"):
         RewardHeadConfig(token_dim=4, latent_input=False)

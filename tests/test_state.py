@@ -39,17 +39,18 @@ def test_state_observation_follows_metaworld_layout() -> None:
     assert obs.shape == (2, 5, OBS_DIM)
     assert torch.equal(obs[..., CURRENT], current) and torch.equal(obs[..., PREVIOUS], previous)
     assert torch.equal(obs[..., GOAL], goal)
-    with pytest.raises(ValueError, match=r"need current \[\.\.\., 18\].*got \[2, 5, 18\], \[2, 5, 18\] and \[2, 3\]"):
+    message = r"need current \[\.\.\., 18\].*39 dims, got \[\[2, 5, 18\], \[2, 5, 18\], \[2, 3\]\]"
+    with pytest.raises(ValueError, match=message):
         state_observation(current, previous, goal[:, 0])
 
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [({"width": 0}, "width, depth and queries must be >= 1"), ({"queries": 0}, "queries must be >= 1"),
-     ({"fourier_frequencies": -1}, "fourier_frequencies >= 0"), ({"state_dim": 39}, "state_dim must be 18")],
+     ({"fourier_frequencies": -1}, "fourier_frequencies >= 0"), ({"state_dim": 0}, "state_dim must be >= 1")],
 )
 def test_state_head_config_is_validated(kwargs: dict, message: str) -> None:
-    """A state head config with a non-positive size or another state size than MetaWorld's is refused."""
+    """A state head config with a non-positive size is refused (a world model checks it against its task's)."""
     with pytest.raises(ValueError, match=message):
         StateHeadConfig(token_dim=4, **kwargs)
 

@@ -15,10 +15,11 @@ from conftest import TINY_VAE, tiny_config
 
 import gwm_gym
 import gwm_gym.train as train_module
+from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.data import open_dataset
 from gwm_gym.models.state import HAND, OBS_DIM
 from gwm_gym.models.transition import STATE_HALVES
-from gwm_gym.models.world_model import CONDITION_DIM
+from gwm_gym.models.world_model import condition_dim
 from gwm_gym.train import STAGES, STATE_FILE, StageConfig, TrainConfig, train
 
 SCHEDULE = train_module._schedule
@@ -176,7 +177,7 @@ def test_transition_stage_records_its_validation_and_conditions_the_dit(tiny_mod
     assert "transition" in meta["heads"]
 
     model = gwm_gym.load(tiny_model_path)
-    assert model.transition is not None and model.config.dit.state_dim == CONDITION_DIM > 0
+    assert model.transition is not None and model.config.dit.state_dim == condition_dim(METAWORLD_STATE) > 0
     A, D = model.config.dit.action_history, model.config.dit.action_dim
     dataset = open_dataset(tiny_model_path.parent / "data")
     val = set(meta["training"]["val_episodes"])

@@ -16,19 +16,20 @@ from safetensors.torch import load_file, save_file
 import gwm_gym
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.camera import Camera
+from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.data.collection import ProtocolConfig
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser
 from gwm_gym.models.reward import RewardHeadConfig
-from gwm_gym.models.state import CONDITION, CURRENT, GOAL, OBS_DIM, PREVIOUS, StateHeadConfig
+from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS, StateHeadConfig
 from gwm_gym.models.transition import TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig
 from gwm_gym.models.world_model import (
-    CONDITION_DIM,
     CONFIG_FILE,
     WEIGHTS_FILE,
     GaussianWorldModel,
     WorldModelConfig,
+    condition_dim,
     state_dict_sha256,
 )
 from gwm_gym.splats import Gaussians
@@ -46,7 +47,7 @@ def tiny_model(bank: int = 3, state: bool = True, transition: bool = False) -> G
         vae=GaussianVAEConfig(num_tokens=M, gaussians_per_token=4, latent_dim=C, width=32, heads=2,
                               encoder_layers=1, decoder_layers=1),
         dit=DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz",
-                      state_dim=CONDITION_DIM if transition else 0),
+                      state_dim=condition_dim(METAWORLD_STATE) if transition else 0),
         **({} if state else {"state": None}),
         **({"transition": TransitionConfig(width=16, depth=1)} if transition else {}),
     )
@@ -270,7 +271,8 @@ def set_path(meta: dict[str, Any], dotted: str, value: Any) -> None:
         ("bank_size", -1, r"need image_size >= 1 and bank_size >= 0"),
         ("weights_sha256", 7, r"weights_sha256 must be str, got 7"),
         ("config.state.queries", 0, r"config.state: token_dim, width, depth and queries must be >= 1"),
-        ("config.reward.state_dim", 7, r"config.reward: state_dim must be 0 or 39"),
+        ("config.reward.state_dim", 7, r"config: reward.state_dim must be 0 or 39, the state of reach-v3"),
+        ("config.state.state_dim", 39, r"config: state.state_dim must be 18, the current state of reach-v3"),
         ("heads", "state", r"heads must be a list, got 'state'"),
     ],
 )
@@ -388,14 +390,17 @@ def test_observations_shift_the_predicted_state_and_carry_the_goal() -> None:
 
 
 def test_state_and_reward_configs_must_fit_together() -> None:
-    """A reward head taking the observation needs a state head, its observation must be MetaWorld's 39 dims,
-    and the state head must read the VAE's tokens."""
+    """A reward head taking the observation needs a state head, the observation and the state head's output must
+    be the task's (MetaWorld's 39 and 18 dims, FetchReach's 13 and 10), and the state head must read the VAE's
+    tokens."""
     vae = GaussianVAEConfig(num_tokens=8, latent_dim=4)
     with pytest.raises(ValueError, match="reward.state_dim 39 needs a state head"):
         WorldModelConfig(task="reach-v3", protocol={}, vae=vae, state=None,
                          reward=RewardHeadConfig(token_dim=4, state_dim=OBS_DIM))
-    with pytest.raises(ValueError, match="state_dim must be 0 or 39"):
-        RewardHeadConfig(token_dim=4, state_dim=7)
+    with pytest.raises(ValueError, match="reward.state_dim must be 0 or 39, the state of reach-v3, got 7"):
+        WorldModelConfig(task="reach-v3", protocol={}, vae=vae, reward=RewardHeadConfig(token_dim=4, state_dim=7))
+    with pytest.raises(ValueError, match="state.state_dim must be 10, the current state of FetchReach-v4, got 18"):
+        WorldModelConfig(task="FetchReach-v4", protocol={}, vae=vae, state=StateHeadConfig(token_dim=4))
     with pytest.raises(ValueError, match="must use the VAE's tokens"):
         WorldModelConfig(task="reach-v3", protocol={}, vae=vae, state=StateHeadConfig(token_dim=16))
 
@@ -460,7 +465,7 @@ def test_config_has_a_transition_by_default_with_a_state_head() -> None:
     vae = GaussianVAEConfig(num_tokens=M, latent_dim=C)
     default = WorldModelConfig(task="reach-v3", protocol={}, vae=vae)
     assert default.heads == ["dynamics", "reward", "state", "transition"]
-    assert CONDITION_DIM == 2 * 7 and default.dit.state_dim == CONDITION_DIM
+    assert condition_dim(METAWORLD_STATE) == 2 * 7 and default.dit.state_dim == condition_dim(METAWORLD_STATE)
     assert default.transition == TransitionConfig(action_dim=default.dit.action_dim,
                                                   action_history=default.dit.action_history)
     plain = WorldModelConfig(task="reach-v3", protocol={}, vae=vae, dit=DiTConfig(token_dim=C, num_tokens=M))
@@ -469,8 +474,8 @@ def test_config_has_a_transition_by_default_with_a_state_head() -> None:
     assert stateless.transition is None and stateless.dit.state_dim == 0 and stateless.heads == ["dynamics", "reward"]
     # with a transition the reward is a function of the state alone; without one the head reads the latents too
     assert not default.reward.latent_input and plain.reward.latent_input and stateless.reward.latent_input
-    history3 = WorldModelConfig(task="reach-v3", protocol={}, vae=vae,
-                                dit=DiTConfig(token_dim=C, num_tokens=M, action_history=3, state_dim=CONDITION_DIM))
+    dit = DiTConfig(token_dim=C, num_tokens=M, action_history=3, state_dim=condition_dim(METAWORLD_STATE))
+    history3 = WorldModelConfig(task="reach-v3", protocol={}, vae=vae, dit=dit)
     assert history3.transition == TransitionConfig(action_dim=4, action_history=3)
 
 
@@ -479,11 +484,11 @@ def test_config_has_a_transition_by_default_with_a_state_head() -> None:
     [
         ({"transition": TransitionConfig(), "dit": DiTConfig(token_dim=C, num_tokens=M)},
          r"dit.state_dim must be 14 with a transition and 0 without, got 0"),
-        ({"transition": None, "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=CONDITION_DIM)},
+        ({"transition": None, "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=condition_dim(METAWORLD_STATE))},
          r"dit.state_dim must be 14 with a transition and 0 without, got 14 \(transition None\)"),
         ({"transition": TransitionConfig(), "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=7)},
          r"dit.state_dim must be 14 .*got 7"),
-        ({"state": None, "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=CONDITION_DIM)},
+        ({"state": None, "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=condition_dim(METAWORLD_STATE))},
          r"dit.state_dim must be 14 with a transition and 0 without, got 14"),
         ({"state": None, "transition": TransitionConfig()}, r"a state transition needs a state head"),
         ({"transition": TransitionConfig(action_history=3)}, r"transition must see the DiT's actions \(A=2, D=4\)"),
@@ -493,8 +498,8 @@ def test_config_has_a_transition_by_default_with_a_state_head() -> None:
          "dit-states-without-state-head", "transition-without-state-head", "other-history", "other-action-size"],
 )
 def test_transition_and_dit_state_input_must_fit_together(kwargs: dict[str, Any], message: str) -> None:
-    """A transition needs a state head, the DiT's actions and a DiT conditioned on CONDITION_DIM states; a DiT
-    conditioned on states needs a transition."""
+    """A transition needs a state head, the DiT's actions and a DiT conditioned on MetaWorld's condition states; a
+    DiT conditioned on states needs a transition."""
     with pytest.raises(ValueError, match=message):
         WorldModelConfig(task="reach-v3", protocol={}, vae=GaussianVAEConfig(num_tokens=M, latent_dim=C), **kwargs)
 
@@ -505,7 +510,8 @@ def test_dynamics_states_are_the_normalised_condition_of_both_observations() -> 
     model = tiny_transition_model()
     obs, nxt = random_obs(3, seed=4), random_obs(3, seed=5)
     states = model.dynamics_states(obs, nxt)
-    assert states.shape == (3, CONDITION_DIM) and states.dtype == torch.float32
+    assert states.shape == (3, condition_dim(METAWORLD_STATE)) and states.dtype == torch.float32
+    CONDITION = list(METAWORLD_STATE.condition)
     mean, std = model.transition.mean[CONDITION].double(), model.transition.std[CONDITION].double()
     expected = torch.cat([(obs[:, CONDITION] - mean) / std, (nxt[:, CONDITION] - mean) / std], dim=1)
     torch.testing.assert_close(states, expected.float())

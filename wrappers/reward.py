@@ -10,7 +10,6 @@ import torch
 
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import FramePipeline, current_frame
-from gwm_gym.models.state import CURRENT, GOAL
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.wrappers.observations import task_of
 
@@ -50,9 +49,9 @@ class RewardHead(gym.Wrapper):
         self._state, self._previous = None, torch.zeros(1, 1)
         if self.model.config.reward.state_dim:
             if "state" not in info:
-                raise ValueError("this reward head needs the goal, from the env's info['state'] (39 dims), "
+                raise ValueError("this reward head needs the goal, from the env's info['state'] (the flat state), "
                                  "which its reset info lacks")
-            self._goal = torch.as_tensor(np.asarray(info["state"])[GOAL], dtype=torch.float32)[None]
+            self._goal = torch.as_tensor(np.asarray(info["state"])[self.model.layout.goal], dtype=torch.float32)[None]
             self._observation = self._observation_of(self._latents, info)
         return obs, info
 
@@ -64,7 +63,7 @@ class RewardHead(gym.Wrapper):
         pair = torch.stack([self._latents[0], nxt[0]])[None]  # [1, 2, M, C]: this transition's two frames
         observation = None
         if self._goal is not None:
-            new = self._observation_of(nxt, info, self._observation[:, CURRENT])
+            new = self._observation_of(nxt, info, self._observation[:, self.model.layout.current])
             observation, self._observation = torch.stack([self._observation, new], dim=1), new
         out = self.model.reward(pair, act, self._previous, self._anchors, self._state, observation=observation)
         self._latents, self._state, self._previous = nxt, out.state, out.reward

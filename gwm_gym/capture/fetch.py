@@ -37,6 +37,8 @@ TASKS = {
 """task name -> ``module:class`` of its gymnasium-robotics env (the v4 models; v3 misplaces the robot)"""
 ACTION_DIM = 4
 GOAL_DIM = 3
+DISTANCE_THRESHOLD = 0.05
+"""metres: a goal is reached within this distance (every v4 task's default)"""
 OBJECT_POS = slice(3, 6)
 """the object's xyz within the observation of the tasks with an object"""
 
@@ -334,15 +336,19 @@ class FetchFamily:
     cameras: tuple[str, ...] = ("external_camera_0", "side")
     action_repeat: int = 1
     max_episode_steps: int = 50
+    workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = ((0.6, 0.3, 0.405), (1.6, 1.2, 1.2))
+    """above the table's top (z = 0.4) and around it, reaching back over the arm to the robot's torso"""
 
     def tasks(self) -> tuple[str, ...]:
         return tuple(sorted(TASKS))
 
     def state_layout(self, task: str) -> StateLayout:
-        observation = 10 if task == "FetchReach-v4" else 25
-        achieved = slice(0, 3) if task == "FetchReach-v4" else OBJECT_POS
-        return StateLayout(dim=observation + GOAL_DIM, hand=slice(0, 3),
-                           goal=slice(observation, observation + GOAL_DIM), achieved=achieved)
+        if task == "FetchReach-v4":  # grip xyz, finger positions, grip velocity, finger velocities
+            return StateLayout(dim=13, current=slice(0, 10), goal=slice(10, 13), hand=slice(0, 3),
+                               gripper=slice(3, 5), object=None, achieved=slice(0, 3), condition=(0, 1, 2, 3, 4))
+        # grip xyz, object xyz, object - grip, finger positions, object rotation, object and grip velocities
+        return StateLayout(dim=28, current=slice(0, 25), goal=slice(25, 28), hand=slice(0, 3), gripper=slice(9, 11),
+                           object=OBJECT_POS, achieved=OBJECT_POS, condition=(0, 1, 2, 3, 4, 5, 9, 10))
 
     def make(self, config: CaptureConfig, render_mode: str | None = None) -> FetchTask:
         return FetchTask(config, render_mode)
@@ -354,6 +360,17 @@ class FetchFamily:
 
     def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> FetchState:
         return FetchState.from_arrays(arrays)
+
+    def is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        """``[...]`` bool: goals ``[..., 3]`` within :data:`DISTANCE_THRESHOLD` of each other."""
+        from gymnasium_robotics.envs.fetch.fetch_env import goal_distance
+
+        return goal_distance(np.asarray(achieved_goal), np.asarray(desired_goal)) < DISTANCE_THRESHOLD
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
+        """The tasks' sparse reward ``-(distance > threshold)`` of goals ``[..., 3]``, float32 ``[...]``, as
+        gymnasium-robotics computes it (its ``goal_distance``)."""
+        return -(~self.is_success(achieved_goal, desired_goal)).astype(np.float32)
 
 
 FAMILY = FetchFamily()

@@ -278,6 +278,12 @@ def check_metaworld_env(raw: Any) -> None:
 
 
 
+METAWORLD_STATE = StateLayout(dim=OBS_DIM, current=slice(0, 18), previous=slice(18, 36), goal=slice(36, 39),
+                              hand=slice(0, 3), gripper=slice(3, 4), object=slice(4, 7), condition=tuple(range(7)))
+"""MetaWorld's observation: ``[current 18 | previous frame 18 | goal 3]``, each 18 the hand xyz, the gripper
+opening, then two objects' xyz and wxyz quaternion (zeros where the task has fewer); every task has the same."""
+
+
 @dataclass(frozen=True)
 class MetaWorldFamily:
     """The MetaWorld family (:class:`~gwm_gym.capture.protocol.TaskFamily`): the 50 MT1 v3 tasks under
@@ -289,12 +295,16 @@ class MetaWorldFamily:
     cameras: tuple[str, ...] = ("corner", "corner2")
     action_repeat: int = 2
     max_episode_steps: int = 100
+    workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = (
+        (-0.68, -0.35, 0.004), (0.68, 0.98, 1.2))
+    """the table top above its surface (z = 0) between the side walls, reaching back over the robot's base so that
+    the whole arm is inside"""
 
     def tasks(self) -> tuple[str, ...]:
         return list_tasks()
 
     def state_layout(self, task: str) -> StateLayout:
-        return StateLayout(dim=OBS_DIM, hand=slice(0, 3), goal=slice(OBS_DIM - 3, OBS_DIM))
+        return METAWORLD_STATE
 
     def make(self, config: CaptureConfig, render_mode: str | None = None) -> MetaWorldTask:
         return MetaWorldTask(config, render_mode)

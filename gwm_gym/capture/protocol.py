@@ -29,20 +29,71 @@ _FAMILIES: dict[str, TaskFamily] = {}
 
 @dataclass(frozen=True)
 class StateLayout:
-    """Where things sit in a family's flat state vector (``info["state"]`` of its real tasks).
+    """Where things sit in a family's flat state vector ``[S]`` (``info["state"]`` of its real tasks).
 
     Attributes:
         dim: S, the vector's length.
-        hand: the end effector's xyz, metres.
+        current: the state of the frame itself (what a state head reads off a frame, and what a state transition
+            predicts, with ``previous``).
         goal: the goal xyz, metres (carried unchanged through an episode).
+        hand: the end effector's xyz, metres.
+        gripper: the gripper's opening.
+        object: the first object's xyz, metres, or None for a task without objects.
+        previous: the state one simulator step before the frame, laid out as ``current`` (MetaWorld's frame
+            stacking), or None.
         achieved: what a goal-conditioned task compares with the goal (hand or object xyz), or None for a task
             that is not goal-conditioned.
+        condition: the dims the latent dynamics is conditioned on (robot and first object pose).
     """
 
     dim: int
-    hand: slice
+    current: slice
     goal: slice
+    hand: slice
+    gripper: slice
+    object: slice | None
+    previous: slice | None = None
     achieved: slice | None = None
+    condition: tuple[int, ...] = ()
+
+    @property
+    def current_dim(self) -> int:
+        """The dims of ``current`` (and of ``previous``)."""
+        return self.current.stop - self.current.start
+
+    @property
+    def advanced(self) -> list[int]:
+        """The dims a state transition predicts: ``current`` then ``previous``, each as an offset from the
+        current state (:attr:`base`)."""
+        parts = [self.current] + ([self.previous] if self.previous is not None else [])
+        return [i for part in parts for i in range(part.start, part.stop)]
+
+    @property
+    def base(self) -> list[int]:
+        """For each of :attr:`advanced`, the current-state dim it is an offset from."""
+        return list(range(self.current.start, self.current.stop)) * (2 if self.previous is not None else 1)
+
+    def relations(self) -> tuple[tuple[slice, slice], ...]:
+        """The offsets that manipulation rewards are functions of: hand to goal (reach), and where there is an
+        object, object to goal (push, place) and hand to object (grasp, press)."""
+        if self.object is None:
+            return ((self.hand, self.goal),)
+        return (self.hand, self.goal), (self.object, self.goal), (self.hand, self.object)
+
+    def assemble(self, current: Any, previous: Any, goal: Any) -> Any:
+        """The flat state ``[..., S]`` of tensors ``current [..., s]``, ``previous`` (ignored without a previous
+        part) and ``goal [..., 3]`` (in the layout's order: current, previous, goal).
+
+        Raises:
+            ValueError: the parts do not fit the layout.
+        """
+        import torch
+
+        parts = [current] + ([previous] if self.previous is not None else []) + [goal]
+        if sum(p.shape[-1] for p in parts) != self.dim or len({p.shape[:-1] for p in parts}) != 1:
+            raise ValueError(f"need current [..., {self.current_dim}], previous of its shape and goal [..., 3] "
+                             f"making {self.dim} dims, got {[list(p.shape) for p in parts]}")
+        return torch.cat(parts, dim=-1)
 
 
 class CapturedTask(Protocol):
@@ -76,6 +127,8 @@ class TaskFamily(Protocol):
         cameras: the default capture cameras, the policy camera first.
         action_repeat: the default simulator steps per agent step.
         max_episode_steps: the default agent steps per episode.
+        workspace: ``(low xyz, high xyz)`` metres, the box that holds everything that moves (the reconstruction's
+            foreground), above the table's surface.
     """
 
     name: str
@@ -83,6 +136,7 @@ class TaskFamily(Protocol):
     cameras: tuple[str, ...]
     action_repeat: int
     max_episode_steps: int
+    workspace: tuple[tuple[float, float, float], tuple[float, float, float]]
 
     def tasks(self) -> tuple[str, ...]:
         """Every task name of the family, sorted."""
@@ -102,6 +156,17 @@ class TaskFamily(Protocol):
 
     def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> Any:
         """The simulation state that ``get_state().to_arrays()`` stored."""
+
+
+class GoalFamily(TaskFamily, Protocol):
+    """A family of goal-conditioned tasks (its layouts set ``achieved``): their reward and success are functions
+    of the achieved and desired goals, so a dream computes them exactly from its predicted state."""
+
+    def is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        """``[...]`` bool of goals ``[..., 3]``."""
+
+    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
+        """``[...]`` the tasks' reward of goals ``[..., 3]``, vectorised (gymnasium-robotics' signature)."""
 
 
 def register_family(family: TaskFamily) -> None:

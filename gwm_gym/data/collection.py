@@ -94,7 +94,7 @@ class CollectConfig:
             ``AGENT_INDEX_START``: higher indices belong to agent episodes).
         seed: collection seed.
         workers: worker processes, >= 1 (each renders with its own GL context).
-        capture: the capture protocol (its settings left to the family are set to the tasks' family's).
+        capture: the capture protocol (settings left to the family, None, are the tasks' family's).
         exploration: the behaviour policy around the scripted expert.
     """
 
@@ -115,7 +115,7 @@ class CollectConfig:
             raise ValueError(f"unknown task(s) {unknown}; available: {', '.join(available)}")
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"CollectConfig.tasks has duplicates: {self.tasks}")
-        self.capture = self.capture.resolved(one_family(self.tasks).default_task)
+        one_family(self.tasks)
         if not 0 <= self.episodes <= AGENT_INDEX_START:
             raise ValueError(f"CollectConfig.episodes must be in [0, {AGENT_INDEX_START}], got {self.episodes}")
         if self.workers < 1:
@@ -124,8 +124,9 @@ class CollectConfig:
             raise ValueError(f"CollectConfig.seed must be >= 0, got {self.seed}")
 
     def protocol(self) -> dict[str, Any]:
-        """What the manifest records as ``protocol``; appending requires it to match."""
-        return asdict(self.capture)
+        """What the manifest records as ``protocol`` (every setting left to the family resolved); appending
+        requires it to match."""
+        return asdict(self.capture.resolved(self.tasks[0]))
 
     def exploration_settings(self) -> dict[str, Any]:
         """What the manifest records as ``exploration``; appending requires it to match."""
@@ -154,7 +155,7 @@ def run_behaviour(
     expert = family_of(task).expert(task)
     _, info = env.reset(seed=seed)
     layout = np.asarray(env.layout, dtype=np.float64)
-    steps = config.capture.max_episode_steps
+    steps = config.capture.for_task(task).max_episode_steps
     plan = plan_behaviour(config.exploration, index, steps, env.action_space.shape[0], rng)
     obs = [np.asarray(info["state"])]
     on_state()
@@ -359,7 +360,7 @@ def collect(root: str | Path, config: CollectConfig, progress: bool = True, stal
         manifest.write(root)
     if not todo:
         return manifest
-    frames_per_episode = config.capture.max_episode_steps + 1
+    frames_per_episode = config.capture.for_task(config.tasks[0]).max_episode_steps + 1
     context = mp.get_context("spawn")
     jobs, results = context.Queue(), context.Queue()
     num_workers = min(config.workers, len(todo))

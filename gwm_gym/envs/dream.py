@@ -28,7 +28,7 @@ from gymnasium.utils.seeding import np_random
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from gwm_gym.capture import validate_action
+from gwm_gym.capture import family_of, validate_action
 from gwm_gym.envs.dream_batch import DreamBatch, RealStarts, real_twin
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.moments import Moments
@@ -88,6 +88,19 @@ def check_start(start: str) -> str:
     return start
 
 
+def check_goal_conditioned(model: GaussianWorldModel, task: str, goal_env: bool) -> None:
+    """Refuse a goal-conditioned task's model in a plain dream, and the reverse.
+
+    Raises:
+        ValueError: the task is goal-conditioned (Fetch) and ``goal_env`` is False, or the other way round.
+    """
+    if (model.layout.achieved is not None) != goal_env:
+        family = family_of(task).name
+        kind = "not goal-conditioned" if goal_env else "goal-conditioned"
+        use = "DreamEnv" if goal_env else "GoalDreamEnv"
+        raise ValueError(f"{task!r} is a {kind} {family} task: use {use} (GWMDream-{family}-v0)")
+
+
 def check_dream_obs_mode(model: GaussianWorldModel, obs_mode: ObsMode, task: str, name: Any) -> ObsMode:
     """``obs_mode`` checked for a dream of ``model`` (given as ``name``; None for the task's shipped model).
 
@@ -137,6 +150,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 40}
+    goal_env = False
+    """whether this class serves goal-conditioned tasks (:class:`~gwm_gym.envs.goal_dream.GoalDreamEnv`)"""
 
     def __init__(
         self,
@@ -151,6 +166,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         self.start = check_start(start)
         name = model
         self.model = resolve_model(task, model)
+        check_goal_conditioned(self.model, task, self.goal_env)
         self.task, self.obs_mode = task, check_dream_obs_mode(self.model, obs_mode, task, name)
         self.observation_space = observation_space(self.model, self.obs_mode)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.model.config.dit.action_dim,), dtype=np.float32)
@@ -224,6 +240,8 @@ class DreamVectorEnv(VectorEnv):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 40, "autoreset_mode": AutoresetMode.SAME_STEP}
+    goal_env = False
+    """whether this class serves goal-conditioned tasks (:class:`~gwm_gym.envs.goal_dream.GoalDreamVectorEnv`)"""
 
     def __init__(
         self,
@@ -241,6 +259,7 @@ class DreamVectorEnv(VectorEnv):
         self.start = check_start(start)
         name = model
         self.model = resolve_model(task, model)
+        check_goal_conditioned(self.model, task, self.goal_env)
         self.num_envs, self.task = num_envs, task
         self.obs_mode = check_dream_obs_mode(self.model, obs_mode, task, name)
         self.single_observation_space = observation_space(self.model, self.obs_mode)

@@ -27,10 +27,9 @@ from gwm_gym.envs.observations import (
     obs_modes,
     observe,
 )
-from gwm_gym.envs.real import RealEnv
+from gwm_gym.envs.real import GoalRealEnv, RealEnv
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import rollout_step
-from gwm_gym.models.state import OBS_DIM
 from gwm_gym.models.world_model import GaussianWorldModel
 
 
@@ -65,8 +64,8 @@ class DreamBatch:
         self.anchors = torch.zeros(num_envs, M, 3)
         self.past_actions = torch.zeros(num_envs, A - 1, D)
         self.previous_reward = torch.zeros(num_envs)
-        # [B, 39] float64 (MetaWorld's dtype, so a real start's goal is kept exactly); None without a state head
-        self.obs = None if model.state_head is None else torch.zeros(num_envs, OBS_DIM, dtype=torch.float64)
+        # [B, S] float64 (the tasks' dtype, so a real start's goal is kept exactly); None without a state head
+        self.obs = None if model.state_head is None else torch.zeros(num_envs, model.layout.dim, dtype=torch.float64)
         width = model.config.reward.width
         self.lstm = (torch.zeros(1, num_envs, width), torch.zeros(1, num_envs, width))
         self.steps = np.zeros(num_envs, dtype=np.int64)
@@ -161,7 +160,7 @@ class DreamBatch:
         return combine(self.obs_mode, parts)
 
     def state(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
-        """``[b, 39]`` float64 state observations of ``envs`` (a copy).
+        """``[b, S]`` float64 flat states of ``envs`` (a copy).
 
         Raises:
             ValueError: the model has no state head.
@@ -171,7 +170,7 @@ class DreamBatch:
         return self.obs[envs].numpy().copy()
 
     def infos(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
-        """``{"state": [b, 39]}`` where the dream tracks its state, else ``{}``."""
+        """``{"state": [b, S]}`` where the dream tracks its state, else ``{}``."""
         return {} if self.obs is None else {"state": self.state(envs)}
 
     @torch.no_grad()
@@ -227,7 +226,7 @@ class RealStarts:
     dream env's RNG, and the dream branches from it (goal included).
 
     Args:
-        task: the MetaWorld task.
+        task: the task.
         model: the dream's model (the twin encodes its frames with the same VAE).
         capture: capture the start frame; ``False`` (for dreams that draw no frames) runs the bare simulator.
     """
@@ -239,8 +238,9 @@ class RealStarts:
     def draw(self, rng: np.random.Generator) -> RealEnv:
         """The twin reset on a fresh layout seeded from ``rng``."""
         if self.env is None:  # rgb: the cheapest observation of a capturing twin
-            self.env = RealEnv(self.task, obs_mode="rgb" if self.capture else "state", model=self.model,
-                               capture=self.capture)
+            twin = GoalRealEnv if self.model.layout.achieved is not None else RealEnv
+            self.env = twin(self.task, obs_mode="rgb" if self.capture else "state", model=self.model,
+                            capture=self.capture)
         self.env.reset(seed=int(rng.integers(2**31)))
         return self.env
 

@@ -19,7 +19,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gwm_gym.models.state import OBS_DIM
 from gwm_gym.models.world_model import GaussianWorldModel
 
 FRAME_FIELDS = ("context", "anchors", "rgb")
@@ -34,7 +33,7 @@ class Moments:
         past_actions: ``[k, A - 1, D]`` the actions before the moment's frame, oldest first (zeros before an
             episode's start).
         previous_reward: ``[k]`` the real reward of the step into the moment (0 at an episode's start).
-        obs: ``[k, 39]`` MetaWorld's observation at the moment, goal included (needed by a model with a state head).
+        obs: ``[k, S]`` the task's flat state at the moment, goal included (needed by a model with a state head).
         context: ``[k, T, M, C]`` normalised latents of the context frames (start padded, as
             :meth:`~gwm_gym.envs.real.RealEnv.context_latents` gives them).
         anchors: ``[k, M, 3]`` the episode's token anchors.
@@ -88,7 +87,7 @@ class Moments:
         cfg = model.config.dit
         T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
         width, height = model.image_size
-        shapes = {"past_actions": (count, A - 1, D), "previous_reward": (count,), "obs": (count, OBS_DIM),
+        shapes = {"past_actions": (count, A - 1, D), "previous_reward": (count,), "obs": (count, model.layout.dim),
                   "context": (count, T, M, C), "anchors": (count, M, 3), "rgb": (count, height, width, 3)}
         needed = ["past_actions", "previous_reward"] + (["obs"] if model.state_head is not None else [])
         needed += list(FRAME_FIELDS) if frames else []

@@ -23,7 +23,6 @@ import torch
 from torch import Tensor
 
 from gwm_gym.capture import Frame, StateLayout
-from gwm_gym.models.state import OBS_DIM
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
 from gwm_gym.splats import PACKED_DIM, Gaussians
@@ -111,18 +110,19 @@ def check_reset_options(options: dict[str, Any] | None, known: Collection[str]) 
 
 
 def observation_space(
-    model: GaussianWorldModel | None, obs_mode: ObsMode, state_dim: int = OBS_DIM,
+    model: GaussianWorldModel | None, obs_mode: ObsMode, state_dim: int | None = None,
     image_size: tuple[int, int] | None = None,
 ) -> gym.spaces.Box | gym.spaces.Dict:
     """The single-env observation space of ``obs_mode`` for ``model``: a ``Box``, or a ``Dict`` of them for a
     tuple of modes. ``state`` is ``Box(-inf, inf, (state_dim,), float64)``, the dtype of the tasks' own states
-    (MetaWorld's 39 by default); ``rgb`` frames are ``image_size`` (W, H; default the model's). ``splat`` and
-    ``latent`` need the model."""
+    (default the model's flat state, e.g. MetaWorld's 39); ``rgb`` frames are ``image_size`` (W, H; default the
+    model's). ``splat`` and ``latent`` need the model."""
     obs_mode = check_obs_mode(obs_mode)
     if not isinstance(obs_mode, str):
         return gym.spaces.Dict({m: observation_space(model, m, state_dim, image_size) for m in obs_mode})
     if obs_mode == "state":
-        return gym.spaces.Box(-np.inf, np.inf, (state_dim,), dtype=np.float64)
+        dim = model.layout.dim if state_dim is None else state_dim
+        return gym.spaces.Box(-np.inf, np.inf, (dim,), dtype=np.float64)
     width, height = model.image_size if image_size is None else image_size
     if obs_mode == "rgb":
         return gym.spaces.Box(0, 255, (height, width, 3), dtype=np.uint8)

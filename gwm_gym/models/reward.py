@@ -6,8 +6,9 @@ Tokens are pooled without regard to their order (mean and max of a per-token MLP
 Fourier embedding of its anchor), because anchors differ from episode to episode. The previous step's reward
 is an input too: goals are hidden in the images, and the rewards of the context transitions are what tells
 the head how far from the goal the scene is. A head with ``state_dim > 0`` also takes each frame's state
-observation (MetaWorld's 39 dims, goal included: in the dream the state head's predictions and the episode's
-real goal), through a per-frame MLP over it and the hand, object and goal offsets of
+observation (the task's flat state, goal included, e.g. MetaWorld's 39 dims: in the dream the state transition's
+or state head's predictions and the episode's real goal), through a per-frame MLP over it and the hand, object and
+goal offsets of
 :func:`~gwm_gym.models.state.relation_features`, so rewards that are functions of the hand-to-goal distance
 (reach-v3's) become predictable; ``state_dim`` 0 is the head of checkpoints trained before state heads
 existed. A head with ``latent_input`` False reads the state observations alone (and no previous reward: the goal
@@ -24,7 +25,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gwm_gym.models.state import OBS_DIM, RELATION_DIM, relation_features
+from gwm_gym.capture.metaworld import METAWORLD_STATE
+from gwm_gym.capture.protocol import StateLayout
+from gwm_gym.models.state import relation_dim, relation_features
 from gwm_gym.models.vae import fourier_embedding
 
 
@@ -47,9 +50,9 @@ class RewardHeadConfig:
         width: W, per-token MLP and LSTM width.
         fourier_frequencies: of the anchor embedding.
         success_weight: weight of the success cross-entropy against the symlog reward MSE.
-        state_dim: S, dims of the per-frame observation input: 0 (none) or MetaWorld's 39
-            (:data:`~gwm_gym.models.state.OBS_DIM`), which the head extends by the hand, object and goal offsets
-            of :func:`~gwm_gym.models.state.relation_features`.
+        state_dim: S, dims of the per-frame observation input: 0 (none) or the task's flat state (MetaWorld's
+            39), which the head extends by the hand, object and goal offsets of
+            :func:`~gwm_gym.models.state.relation_features`.
         latent_input: read the frames' latents and the previous reward; False (``state_dim`` S needed): the state
             observations and the action alone.
     """
@@ -65,11 +68,11 @@ class RewardHeadConfig:
     def __post_init__(self) -> None:
         if min(self.token_dim, self.action_dim, self.width) < 1 or self.fourier_frequencies < 0:
             raise ValueError(f"token_dim, action_dim and width must be >= 1 and fourier_frequencies >= 0: {self}")
-        if self.state_dim not in (0, OBS_DIM):
-            raise ValueError(f"state_dim must be 0 or {OBS_DIM} (MetaWorld's observation), got {self.state_dim}")
+        if self.state_dim < 0:
+            raise ValueError(f"state_dim must be 0 or the task's state dims, got {self.state_dim}")
         if not self.latent_input and not self.state_dim:
             raise ValueError("a reward head without latent_input reads the state observation: state_dim must be "
-                             f"{OBS_DIM}, got 0")
+                             "the task's state dims, got 0")
         if self.success_weight < 0:
             raise ValueError(f"success_weight must be >= 0, got {self.success_weight}")
 
@@ -84,17 +87,29 @@ class RewardOutput:
 
 
 class RewardHead(nn.Module):
-    """r_t, success_t = head(x_t, a_t, x_t+1, r_t-1; LSTM state)."""
+    """r_t, success_t = head(x_t, a_t, x_t+1, r_t-1; LSTM state).
 
-    def __init__(self, config: RewardHeadConfig) -> None:
+    Args:
+        config: the head's size and inputs.
+        layout: the layout of the state observation it reads (default MetaWorld's).
+
+    Raises:
+        ValueError: ``state_dim`` is neither 0 nor the layout's.
+    """
+
+    def __init__(self, config: RewardHeadConfig, layout: StateLayout = METAWORLD_STATE) -> None:
         super().__init__()
+        if config.state_dim not in (0, layout.dim):
+            raise ValueError(f"state_dim must be 0 or the layout's {layout.dim}, got {config.state_dim}")
         self.config = config
+        self.layout = layout
         W = config.width
         position_dim = 3 + 6 * config.fourier_frequencies
         self.token_mlp = nn.Sequential(nn.Linear(config.token_dim + position_dim, W), nn.SiLU(),
                                        nn.Linear(W, W)) if config.latent_input else None
         S = config.state_dim
-        self.observation_mlp = nn.Sequential(nn.Linear(S + RELATION_DIM, W), nn.SiLU(), nn.Linear(W, W)) if S else None
+        self.observation_mlp = nn.Sequential(nn.Linear(S + relation_dim(layout), W), nn.SiLU(),
+                                             nn.Linear(W, W)) if S else None
         observed = 2 * W if S else 0  # the embeddings of frames t and t+1
         latent = 4 * W + 1 if config.latent_input else 0  # pooled frames t and t+1, and the previous reward
         self.step_in = nn.Sequential(nn.Linear(latent + observed + config.action_dim, W), nn.SiLU())
@@ -145,7 +160,7 @@ class RewardHead(nn.Module):
             if observation is None or observation.shape != (B, L + 1, S):
                 got = None if observation is None else list(observation.shape)
                 raise ValueError(f"this reward head needs observation [B, L + 1, S] = {[B, L + 1, S]}, got {got}")
-            h = self.observation_mlp(relation_features(observation.to(actions.dtype)))  # [B, L + 1, W]
+            h = self.observation_mlp(relation_features(observation.to(actions.dtype), self.layout))  # [B, L + 1, W]
             parts += [h[:, :-1], h[:, 1:]]
         elif observation is not None:
             raise ValueError("this reward head takes no observation (its state_dim is 0)")

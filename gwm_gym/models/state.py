@@ -1,15 +1,16 @@
-"""The state head: a frame's robot and object state (MetaWorld's observation, current half) from its latent tokens.
+"""The state head: a frame's robot and object state (the current part of a task's flat state) from its latent tokens.
 
-Dimensions: B batch, M tokens, C latent channels, W width, Q pooling queries, S = 18 state dims.
+Dimensions: B batch, M tokens, C latent channels, W width, Q pooling queries, S state dims predicted.
 
-MetaWorld's 39-dim observation is ``[current 18 | previous frame 18 | goal 3]``; the index constants below
-name its parts. The head predicts the current half of one frame; :func:`state_observation` assembles the
-full observation from the current half, the previous frame's and the goal (which the images do not show).
+A task's flat state is laid out by its family's :class:`~gwm_gym.capture.StateLayout` (MetaWorld's 39-dim
+observation is ``[current 18 | previous frame 18 | goal 3]``; the index constants below name its parts). The head
+predicts the current part of one frame; :meth:`~gwm_gym.capture.StateLayout.assemble` builds the full state from
+it, the previous frame's and the goal (which the images do not show).
 
 Tokens are pooled without regard to their order, because anchors differ from episode to episode: a per-token
 MLP over the token and the Fourier embedding of its anchor, then attention pooling with Q learned queries (a
 query can pick the few tokens that cover the hand, where a mean would dilute them). Targets are regressed
-normalised by dataset statistics held as buffers, so the outputs are in MetaWorld's units (metres; the
+normalised by dataset statistics held as buffers, so the outputs are in the task's units (metres; MetaWorld's
 quaternions raw, not renormalised).
 """
 
@@ -20,17 +21,19 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from gwm_gym.capture.metaworld import METAWORLD_STATE
+from gwm_gym.capture.protocol import StateLayout
 from gwm_gym.models.vae import fourier_embedding
 
-OBS_DIM = 39
+OBS_DIM = METAWORLD_STATE.dim
 """MetaWorld's observation: current state, previous frame's state, goal"""
-STATE_DIM = 18
-"""one frame's state, the current (or previous) half of the observation"""
-HAND = slice(0, 3)
+STATE_DIM = METAWORLD_STATE.current_dim
+"""one frame's state, the current (or previous) half of MetaWorld's observation"""
+HAND = METAWORLD_STATE.hand
 """hand (end effector) xyz, metres"""
 GRIPPER = 3
 """gripper opening (normalised distance between the fingers, 0 closed .. 1 open)"""
-OBJECT1_POS = slice(4, 7)
+OBJECT1_POS = METAWORLD_STATE.object
 """first object's xyz, metres (zeros where the task has none)"""
 OBJECT1_QUAT = slice(7, 11)
 """first object's orientation quaternion (wxyz)"""
@@ -38,51 +41,44 @@ OBJECT2_POS = slice(11, 14)
 """second object's xyz, metres (zeros where the task has none)"""
 OBJECT2_QUAT = slice(14, 18)
 """second object's orientation quaternion (wxyz)"""
-CURRENT = slice(0, STATE_DIM)
+CURRENT = METAWORLD_STATE.current
 """the current frame's state within the observation"""
-PREVIOUS = slice(STATE_DIM, 2 * STATE_DIM)
+PREVIOUS = METAWORLD_STATE.previous
 """the previous frame's state within the observation (the current one after a reset)"""
-GOAL = slice(2 * STATE_DIM, OBS_DIM)
+GOAL = METAWORLD_STATE.goal
 """the goal xyz within the observation, metres"""
-CONDITION = slice(0, 7)
-"""hand xyz, gripper opening and first object's xyz: the state the latent dynamics is conditioned on"""
 
 
 def state_observation(current: Tensor, previous: Tensor, goal: Tensor) -> Tensor:
-    """MetaWorld's observation ``[..., 39]`` from ``current [..., 18]``, ``previous [..., 18]`` and ``goal [..., 3]``.
+    """MetaWorld's observation ``[..., 39]`` from ``current [..., 18]``, ``previous [..., 18]`` and ``goal [..., 3]``
+    (:meth:`~gwm_gym.capture.StateLayout.assemble` of its layout).
 
     Raises:
         ValueError: the last dimensions are not 18, 18 and 3, or the leading ones differ.
     """
-    if current.shape[-1:] != (STATE_DIM,) or previous.shape != current.shape or goal.shape != (
-        *current.shape[:-1], OBS_DIM - 2 * STATE_DIM
-    ):
-        raise ValueError(
-            f"need current [..., {STATE_DIM}], previous of the same shape and goal [..., 3], got "
-            f"{list(current.shape)}, {list(previous.shape)} and {list(goal.shape)}"
-        )
-    return torch.cat([current, previous, goal], dim=-1)
+    return METAWORLD_STATE.assemble(current, previous, goal)
 
 
-def position_errors(predicted: Tensor, real: Tensor) -> tuple[Tensor, Tensor]:
-    """Hand and first-object position errors, centimetres, ``([...], [...])``, of states ``[..., 18]`` (or full
-    observations, whose current half is read) against the real ones."""
-    hand = (predicted[..., HAND] - real[..., HAND]).norm(dim=-1) * 100
-    return hand, (predicted[..., OBJECT1_POS] - real[..., OBJECT1_POS]).norm(dim=-1) * 100
+def position_errors(predicted: Tensor, real: Tensor, layout: StateLayout = METAWORLD_STATE) -> tuple[Tensor, Tensor]:
+    """Hand and first-object position errors, centimetres, ``([...], [...])``, of states (the current part, or
+    full flat states) against the real ones; the object's is zeros for a task without objects."""
+    hand = (predicted[..., layout.hand] - real[..., layout.hand]).norm(dim=-1) * 100
+    if layout.object is None:
+        return hand, torch.zeros_like(hand)
+    return hand, (predicted[..., layout.object] - real[..., layout.object]).norm(dim=-1) * 100
 
 
-RELATIONS = ((HAND, GOAL), (OBJECT1_POS, GOAL), (HAND, OBJECT1_POS))
-"""the offsets that MetaWorld's rewards are functions of: hand to goal (reach), object to goal (push, place),
-hand to object (grasp, press)"""
-RELATION_DIM = 4 * len(RELATIONS)
-"""dims :func:`relation_features` adds: each offset and its length"""
+def relation_dim(layout: StateLayout) -> int:
+    """Dims :func:`relation_features` adds: each of the layout's relation offsets and its length."""
+    return 4 * len(layout.relations())
 
 
-def relation_features(obs: Tensor) -> Tensor:
-    """``obs [..., 39]`` followed by each :data:`RELATIONS` offset (``a - b``, metres) and its length:
-    ``[..., 39 + RELATION_DIM]``. A network would need many samples to learn a distance from raw coordinates."""
+def relation_features(obs: Tensor, layout: StateLayout = METAWORLD_STATE) -> Tensor:
+    """``obs [..., S]`` followed by each of the layout's relation offsets (``a - b``, metres; see
+    :meth:`~gwm_gym.capture.StateLayout.relations`) and its length: ``[..., S + relation_dim]``. A network would
+    need many samples to learn a distance from raw coordinates."""
     parts = [obs]
-    for a, b in RELATIONS:
+    for a, b in layout.relations():
         offset = obs[..., a] - obs[..., b]
         parts += [offset, offset.norm(dim=-1, keepdim=True)]
     return torch.cat(parts, dim=-1)
@@ -98,7 +94,7 @@ class StateHeadConfig:
         depth: layers of the per-token MLP.
         fourier_frequencies: of the anchor embedding.
         queries: Q, learned queries of the attention pooling.
-        state_dim: S, the state dims predicted (MetaWorld's current half, 18).
+        state_dim: S, the state dims predicted (the task's current state: MetaWorld's current half, 18).
     """
 
     token_dim: int
@@ -113,15 +109,15 @@ class StateHeadConfig:
             raise ValueError(
                 f"token_dim, width, depth and queries must be >= 1 and fourier_frequencies >= 0: {self}"
             )
-        if self.state_dim != STATE_DIM:
-            raise ValueError(f"state_dim must be {STATE_DIM} (MetaWorld's current state), got {self.state_dim}")
+        if self.state_dim < 1:
+            raise ValueError(f"state_dim must be >= 1 (the task's current state), got {self.state_dim}")
 
 
 class StateHead(nn.Module):
     """s_t = head(x_t): one frame's current state from its normalised latents and their anchors.
 
     Buffers ``mean`` and ``std`` (``[S]``, set by :meth:`fit`) hold the training states' statistics: the
-    network predicts the normalised state, :meth:`forward` returns it in MetaWorld's units.
+    network predicts the normalised state, :meth:`forward` returns it in the task's units.
     """
 
     def __init__(self, config: StateHeadConfig) -> None:
@@ -176,7 +172,7 @@ class StateHead(nn.Module):
             anchors: ``[B, M, 3]`` token anchors, metres.
 
         Returns:
-            ``[B, S]`` the state in MetaWorld's units (see the index constants of this module).
+            ``[B, S]`` the state in the task's units (the current part of its layout).
 
         Raises:
             ValueError: the shapes do not fit the config.
@@ -184,5 +180,5 @@ class StateHead(nn.Module):
         return self.mean + self.std * self.normalized(latents, anchors)
 
     def loss(self, latents: Tensor, anchors: Tensor, target: Tensor) -> Tensor:
-        """Mean squared error in normalised units against ``target [B, S]`` (MetaWorld's units)."""
+        """Mean squared error in normalised units against ``target [B, S]`` (the task's units)."""
         return (self.normalized(latents, anchors) - (target - self.mean) / self.std).square().mean()

@@ -32,21 +32,14 @@ from torch import Tensor, nn
 from gwm_gym import __version__
 from gwm_gym.atomic import write_bytes_atomic, write_text_atomic
 from gwm_gym.camera import Camera
+from gwm_gym.capture.protocol import StateLayout, family_of
 from gwm_gym.config_json import check_json, from_json
 from gwm_gym.data.scenes import SceneConfig
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import autoregressive_rollout
-from gwm_gym.models.state import (
-    CONDITION,
-    CURRENT,
-    GOAL,
-    OBS_DIM,
-    StateHead,
-    StateHeadConfig,
-    state_observation,
-)
+from gwm_gym.models.state import StateHead, StateHeadConfig
 from gwm_gym.models.transition import StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig
 from gwm_gym.render import RenderOutput, rasterize
@@ -62,9 +55,14 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.transition.velocity_input": False}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
-CONDITION_DIM = 2 * (CONDITION.stop - CONDITION.start)
-"""``dit.state_dim`` of a model with a state transition: the :data:`~gwm_gym.models.state.CONDITION` part of the
-last context frame's state and of the target frame's (see :meth:`GaussianWorldModel.dynamics_states`)"""
+
+
+def condition_dim(layout: StateLayout) -> int:
+    """``dit.state_dim`` of a model with a state transition: the ``condition`` dims of the layout, of the last
+    context frame's state and of the target frame's (see :meth:`GaussianWorldModel.dynamics_states`)."""
+    return 2 * len(layout.condition)
+
+
 _DEFAULT_HEAD: Any = object()
 """Default of ``WorldModelConfig.state`` and ``.transition``, replaced by a head sized from the other configs (None
 means none)."""
@@ -75,12 +73,12 @@ class WorldModelConfig:
     """Everything needed to rebuild a world model (its weights aside).
 
     Attributes:
-        task: the MetaWorld task the model was trained on.
+        task: the task the model was trained on (its family's state layout sizes the state parts).
         protocol: the capture protocol of its data (``gwm_gym.data.ProtocolConfig`` as a dict).
         scenes: how frames become scenes (reconstruction, N, rendering).
         vae: the Gaussian VAE. dit: the latent DiT. edm: diffusion training and sampling.
-        reward: the reward and success head; by default it takes the state observation (``state_dim`` 39)
-            when the model has a state head, and none otherwise, and reads the latents unless the model has a
+        reward: the reward and success head; by default it takes the task's flat state (``state_dim`` S, 39 for
+            MetaWorld) when the model has a state head, and none otherwise, and reads the latents unless the model has a
             state transition (then its rewards are functions of the state alone).
         state: the state head; by default one sized like the reward head; None: no state head (checkpoints
             trained before state heads existed).
@@ -92,7 +90,7 @@ class WorldModelConfig:
             then on the same unit scale as the target instead of a few percent of each token.
         transition: the state transition (next observation from the current one and the actions); by default
             one with the DiT's action history when the model has a state head, and none otherwise. With it the
-            DiT is conditioned on the robot state (``dit.state_dim`` :data:`CONDITION_DIM`), and the dream
+            DiT is conditioned on the robot state (``dit.state_dim`` :func:`condition_dim`), and the dream
             advances its state with it instead of reading the state off the predicted latents.
     """
 
@@ -110,20 +108,22 @@ class WorldModelConfig:
 
     def __post_init__(self) -> None:
         C, M = self.vae.latent_dim, self.vae.num_tokens
+        layout = self.layout
+        condition = condition_dim(layout)
         if self.transition is _DEFAULT_HEAD:  # with a state head, unless a DiT without state input is given
-            dit = self.dit or DiTConfig(token_dim=C, num_tokens=M, state_dim=CONDITION_DIM)
+            dit = self.dit or DiTConfig(token_dim=C, num_tokens=M, state_dim=condition)
             wanted = self.state is not None and dit.state_dim > 0
-            object.__setattr__(self, "transition", TransitionConfig(dit.action_dim, dit.action_history)
-                               if wanted else None)
+            object.__setattr__(self, "transition", TransitionConfig(
+                dit.action_dim, dit.action_history, velocity_input=layout.previous is not None) if wanted else None)
         if self.dit is None:
             object.__setattr__(self, "dit", DiTConfig(token_dim=C, num_tokens=M,
-                                                      state_dim=CONDITION_DIM if self.transition else 0))
+                                                      state_dim=condition if self.transition else 0))
         if self.state is _DEFAULT_HEAD:
             width, frequencies = (self.reward.width, self.reward.fourier_frequencies) if self.reward else (128, 4)
-            object.__setattr__(self, "state", StateHeadConfig(token_dim=C, width=width,
-                                                              fourier_frequencies=frequencies))
+            object.__setattr__(self, "state", StateHeadConfig(token_dim=C, width=width, fourier_frequencies=frequencies,
+                                                              state_dim=layout.current_dim))
         if self.reward is None:  # with a state transition the state alone, else the latents too
-            state_dim = 0 if self.state is None else OBS_DIM
+            state_dim = 0 if self.state is None else layout.dim
             object.__setattr__(self, "reward", RewardHeadConfig(token_dim=C, action_dim=self.dit.action_dim,
                                                                 state_dim=state_dim,
                                                                 latent_input=self.transition is None or not state_dim))
@@ -141,9 +141,20 @@ class WorldModelConfig:
             A, D = self.dit.action_history, self.dit.action_dim
             if (self.transition.action_history, self.transition.action_dim) != (A, D):
                 raise ValueError(f"transition must see the DiT's actions (A={A}, D={D}): {self.transition}")
-        if self.dit.state_dim not in (0, CONDITION_DIM) or bool(self.dit.state_dim) != (self.transition is not None):
-            raise ValueError(f"dit.state_dim must be {CONDITION_DIM} with a transition and 0 without, got "
+        if self.dit.state_dim not in (0, condition) or bool(self.dit.state_dim) != (self.transition is not None):
+            raise ValueError(f"dit.state_dim must be {condition} with a transition and 0 without, got "
                              f"{self.dit.state_dim} (transition {self.transition})")
+        if self.state is not None and self.state.state_dim != layout.current_dim:
+            raise ValueError(f"state.state_dim must be {layout.current_dim}, the current state of {self.task}, got "
+                             f"{self.state.state_dim}")
+        if self.reward.state_dim not in (0, layout.dim):
+            raise ValueError(f"reward.state_dim must be 0 or {layout.dim}, the state of {self.task}, got "
+                             f"{self.reward.state_dim}")
+
+    @property
+    def layout(self) -> StateLayout:
+        """The layout of the task's flat state (from its family)."""
+        return family_of(self.task).state_layout(self.task)
 
     @property
     def heads(self) -> list[str]:
@@ -185,7 +196,7 @@ class GaussianWorldModel(nn.Module):
         background: ``[V, H, W, 3]`` render of the static backdrop, composited behind every prediction.
         bank_size: K, start contexts held (filled by training, stored in the checkpoint): latents, anchors,
             past actions, previous reward, and the real policy-camera frame (the dream's appearance memory);
-            with a state head also ``bank_obs [K, 39]``, the real observation of the start frame (goal included).
+            with a state head also ``bank_obs [K, S]``, the real flat state of the start frame (goal included).
     """
 
     def __init__(self, config: WorldModelConfig, camera: Camera, background: Tensor, bank_size: int = 0) -> None:
@@ -195,9 +206,10 @@ class GaussianWorldModel(nn.Module):
         self.normalizer = LatentNormalizer(config.vae.latent_dim, config.edm.sigma_data)
         self.delta_normalizer = LatentNormalizer(config.vae.latent_dim, config.edm.sigma_data)
         self.denoiser = Denoiser(DiT(config.dit), config.edm.sigma_data)
-        self.reward_head = RewardHead(config.reward)
+        self.layout = config.layout
+        self.reward_head = RewardHead(config.reward, self.layout)
         self.state_head = StateHead(config.state) if config.state is not None else None
-        self.transition = StateTransition(config.transition) if config.transition is not None else None
+        self.transition = StateTransition(config.transition, self.layout) if config.transition is not None else None
         T, A, D = config.dit.context_frames, config.dit.action_history, config.dit.action_dim
         M, C = config.vae.num_tokens, config.vae.latent_dim
         self.register_buffer("camera_K", camera.K.float().clone())
@@ -209,7 +221,7 @@ class GaussianWorldModel(nn.Module):
         self.register_buffer("bank_actions", torch.zeros(bank_size, A - 1, D))
         self.register_buffer("bank_rewards", torch.zeros(bank_size))
         if self.state_head is not None:  # older checkpoints keep their tensor set
-            self.register_buffer("bank_obs", torch.zeros(bank_size, OBS_DIM))
+            self.register_buffer("bank_obs", torch.zeros(bank_size, self.layout.dim))
         width, height = camera.width, camera.height
         self.register_buffer("bank_rgb", torch.zeros(bank_size, height, width, 3, dtype=torch.uint8))  # policy view
         self._sha256_cache: tuple[tuple, str] | None = None  # (tensor fingerprint, hash), see weights_sha256
@@ -287,7 +299,7 @@ class GaussianWorldModel(nn.Module):
         states: Tensor | None = None,
     ) -> Tensor:
         """Sample the next frame's latents ``[B, M, C]`` from ``context [B, T, M, C]`` and ``history [B, A, D]``;
-        a model with a state transition also needs ``states [B, CONDITION_DIM]`` (:meth:`dynamics_states`)."""
+        a model with a state transition also needs the DiT's ``states`` (:meth:`dynamics_states`)."""
         cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
         if states is not None:
             cond["states"] = states.to(context)
@@ -296,21 +308,23 @@ class GaussianWorldModel(nn.Module):
         return self.to_frame(sampled, context[:, -1])
 
     def dynamics_states(self, obs: Tensor, next_obs: Tensor) -> Tensor:
-        """The DiT's state input ``[B, CONDITION_DIM]``: the :data:`~gwm_gym.models.state.CONDITION` part of the
-        observations ``[B, 39]`` of the last context frame and of the target frame, normalised by the transition's
-        statistics (float32)."""
+        """The DiT's state input ``[B, 2 c]``: the layout's ``condition`` dims (c of them) of the states
+        ``[B, S]`` of the last context frame and of the target frame, normalised by the transition's statistics
+        (float32)."""
         if self.transition is None:
             raise ValueError("this model has no state transition; its dynamics take no states")
-        mean, std = self.transition.mean[CONDITION], self.transition.std[CONDITION]
-        parts = [(o[:, CONDITION].to(mean) - mean) / std for o in (obs, next_obs)]
+        condition = list(self.layout.condition)
+        at = [i - self.layout.current.start for i in condition]  # current dims lead the transition's statistics
+        mean, std = self.transition.mean[at], self.transition.std[at]
+        parts = [(o[:, condition].to(mean) - mean) / std for o in (obs, next_obs)]
         return torch.cat(parts, dim=1)
 
     def dream_step(
         self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator, obs: Tensor | None
     ) -> tuple[Tensor, Tensor | None]:
-        """One dream transition: ``(next latents [B, M, C], next observation [B, 39] or None)``.
+        """One dream transition: ``(next latents [B, M, C], next state [B, S] or None)``.
 
-        With a state transition the observation ``obs [B, 39]`` is advanced first and the next frame is drawn
+        With a state transition the state ``obs [B, S]`` is advanced first and the next frame is drawn
         conditioned on both states; without one (older checkpoints) the next frame is drawn first and its current
         state read off it by the state head, the previous half being the last frame's; without a state head either
         (or with ``obs`` None) no state is tracked. The goal is carried unchanged.
@@ -328,18 +342,19 @@ class GaussianWorldModel(nn.Module):
         if obs is None or self.state_head is None:
             return frame, None
         current = self.predict_state(frame, anchors).to(obs)
-        return frame, state_observation(current, obs[:, CURRENT], obs[:, GOAL])
+        layout = self.layout
+        return frame, layout.assemble(current, obs[:, layout.current], obs[:, layout.goal])
 
     def rollout(
         self, context: Tensor, actions: Tensor, past_actions: Tensor, anchors: Tensor, generator: torch.Generator,
         obs: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """Open loop from ``context [B, T, M, C]``, future ``actions [B, H, D]``, ``past_actions [B, A - 1, D]``
-        and the observation ``obs [B, 39]`` of the last context frame (needed by a model with a state transition):
+        and the state ``obs [B, S]`` of the last context frame (needed by a model with a state transition):
         :meth:`dream_step` stepped by :func:`~gwm_gym.models.rollout.autoregressive_rollout`.
 
         Returns:
-            ``(latents [B, H, M, C], observations [B, H, 39] or None)`` of the H predicted frames.
+            ``(latents [B, H, M, C], states [B, H, S] or None)`` of the H predicted frames.
 
         Raises:
             ValueError: a model with a state transition is given no ``obs``.
@@ -364,7 +379,7 @@ class GaussianWorldModel(nn.Module):
         return self.reward_head(latents, actions, previous_reward, anchors, state, observation=observation)
 
     def predict_state(self, latents: Tensor, anchors: Tensor) -> Tensor:
-        """The current state ``[B, 18]`` (MetaWorld units, see :mod:`gwm_gym.models.state`) of frames given by
+        """The current state ``[B, s]`` (the layout's current part, in the task's units) of frames given by
         their normalised latents ``[B, M, C]`` and anchors ``[B, M, 3]``.
 
         Raises:
@@ -376,14 +391,15 @@ class GaussianWorldModel(nn.Module):
         return self.state_head(latents, anchors)
 
     def observations(self, latents: Tensor, anchors: Tensor, goal: Tensor, previous: Tensor | None = None) -> Tensor:
-        """The state observations ``[B, L, 39]`` of a sequence of frames as the dream knows them: each frame's
-        predicted current state, the previous frame's prediction as its previous half, and the real goal.
+        """The flat states ``[B, L, S]`` of a sequence of frames as the dream knows them: each frame's predicted
+        current state, the previous frame's prediction as its previous part (where the layout has one), and the
+        real goal.
 
         Args:
             latents: ``[B, L, M, C]`` consecutive frames (normalised latents).
             anchors: ``[B, M, 3]``.
             goal: ``[B, 3]`` the episode's goal, metres.
-            previous: ``[B, 18]`` the state of the frame before the first, or None for an episode's start (where
+            previous: ``[B, s]`` the state of the frame before the first, or None for an episode's start (where
                 MetaWorld's previous half equals the current one).
 
         Raises:
@@ -393,7 +409,8 @@ class GaussianWorldModel(nn.Module):
         current = self.predict_state(latents.reshape(B * L, M, C), anchors.repeat_interleave(L, dim=0))
         current = current.reshape(B, L, -1)
         first = current[:, :1] if previous is None else previous[:, None]
-        return state_observation(current, torch.cat([first, current[:, :-1]], dim=1), goal[:, None].expand(B, L, -1))
+        previous = torch.cat([first, current[:, :-1]], dim=1)
+        return self.layout.assemble(current, previous, goal[:, None].expand(B, L, -1))
 
     @property
     def heads(self) -> list[str]:

@@ -1,0 +1,120 @@
+"""Tests for gwm_gym.envs.goal_dream: GWMDream-Fetch-v0 against GWMReal-Fetch-v0, its rewards and HER in the dream."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3 import SAC, HerReplayBuffer
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import gwm_gym  # noqa: F401  (registers the IDs)
+from gwm_gym.agents.vec_env import DreamVecEnv
+from gwm_gym.capture import family_of
+
+
+@pytest.mark.parametrize("obs_mode", ["state", "rgb", ("latent", "state")])
+def test_dream_and_real_share_goal_spaces_and_pass_the_checkers(tiny_fetch_model_path: Path, obs_mode) -> None:
+    """The Fetch dream and its real twin have the same goal Dict space and both pass Gymnasium's and SB3's
+    checkers (SB3 sees goal envs: compute_reward is defined)."""
+    model = str(tiny_fetch_model_path)
+    dream = gym.make("GWMDream-Fetch-v0", obs_mode=obs_mode, model=model)
+    real = gym.make("GWMReal-Fetch-v0", obs_mode=obs_mode, model=model)
+    assert dream.observation_space == real.observation_space and dream.action_space == real.action_space
+    assert {"achieved_goal", "desired_goal"} <= set(dream.observation_space.spaces)
+    for env in (dream, real):
+        check_env(env.unwrapped, skip_render_check=True)
+        sb3_check_env(env.unwrapped)
+        env.close()
+
+
+def test_dream_rewards_are_the_tasks_own_of_its_predicted_goals(tiny_fetch_model_path: Path) -> None:
+    """Branched from a real twin the dream keeps the twin's goal; every step's reward is compute_reward of the
+    observed goals, is_success its test, and achieved_goal the dream state's hand; compute_reward is the real
+    env's on random batches."""
+    model = str(tiny_fetch_model_path)
+    real = gym.make("GWMReal-Fetch-v0", obs_mode="state", model=model)
+    dream = gym.make("GWMDream-Fetch-v0", obs_mode="state", model=model)
+    real_obs, _ = real.reset(seed=4)
+    obs, info = dream.reset(seed=0, options={"from_real": real})
+    np.testing.assert_array_equal(obs["desired_goal"], real_obs["desired_goal"])
+    np.testing.assert_array_equal(obs["achieved_goal"], real_obs["achieved_goal"])
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        obs, reward, _, _, info = dream.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        assert reward == dream.unwrapped.compute_reward(obs["achieved_goal"], obs["desired_goal"], info)
+        assert info["is_success"] == float(reward == 0) == float(info["success"])
+        np.testing.assert_array_equal(obs["achieved_goal"], info["state"][:3])
+        np.testing.assert_array_equal(obs["desired_goal"], real_obs["desired_goal"])
+    achieved, desired = rng.uniform(1.0, 1.6, (50, 3)), rng.uniform(1.0, 1.6, (50, 3))
+    desired[:10] = achieved[:10] + 0.01
+    np.testing.assert_array_equal(dream.unwrapped.compute_reward(achieved, desired, {}),
+                                  real.unwrapped.compute_reward(achieved, desired, {}))
+    np.testing.assert_array_equal(family_of("FetchPush-v4").compute_reward(achieved, desired, {}),
+                                  gym.make("FetchPush-v4").unwrapped.compute_reward(achieved, desired, {}))
+    dream.close()
+    real.close()
+
+
+def test_vector_dream_matches_goal_semantics_through_autoreset(tiny_fetch_model_path: Path) -> None:
+    """The batched Fetch dream gives goal Dicts of B envs, rewards of the states each step reached, and final
+    observations in goal form on truncation (the episode of 8 steps ends at step 8)."""
+    envs = gym.make_vec("GWMDream-Fetch-v0", num_envs=3, obs_mode="state", model=str(tiny_fetch_model_path))
+    obs, info = envs.reset(seed=0)
+    assert obs["observation"].shape == (3, 10) and obs["desired_goal"].shape == (3, 3)
+    for t in range(8):
+        obs, reward, _, truncated, info = envs.step(envs.action_space.sample())
+        if t < 7:
+            np.testing.assert_array_equal(reward, envs.unwrapped.compute_reward(obs["achieved_goal"],
+                                                                                obs["desired_goal"], {}))
+    assert truncated.all() and info["_final_obs"].all()
+    final = info["final_obs"][1]
+    assert set(final) == {"observation", "achieved_goal", "desired_goal"}
+    np.testing.assert_array_equal(reward[1], envs.unwrapped.compute_reward(final["achieved_goal"],
+                                                                           final["desired_goal"], {}))
+    assert obs["observation"].shape == (3, 10)  # the restarted envs' first observations
+    envs.close()
+
+
+@pytest.mark.parametrize("vector", [False, True])
+def test_her_trains_in_the_dream(tiny_fetch_model_path: Path, vector: bool) -> None:
+    """SB3's SAC with HerReplayBuffer trains on the single dream and on the batched one (its compute_reward
+    reached through DreamVecEnv.env_method)."""
+    model = str(tiny_fetch_model_path)
+    if vector:
+        env = DreamVecEnv(gym.make_vec("GWMDream-Fetch-v0", num_envs=2, obs_mode="state", model=model))
+    else:
+        env = gym.make("GWMDream-Fetch-v0", obs_mode="state", model=model)
+    agent = SAC("MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer, learning_starts=40, batch_size=16,
+                policy_kwargs={"net_arch": [32, 32]}, seed=0)
+    agent.learn(80)
+    assert agent.num_timesteps >= 80 and agent.replay_buffer.size() > 0
+    env.close()
+
+
+def test_ids_refuse_the_other_familys_tasks(tiny_fetch_model_path: Path) -> None:
+    """The MetaWorld dream refuses a Fetch model and the Fetch dream a MetaWorld task, naming the right ID."""
+    with pytest.raises(ValueError, match="goal-conditioned Fetch task: use GoalDreamEnv \\(GWMDream-Fetch-v0\\)"):
+        gym.make("GWMDream-MetaWorld-v0", task="FetchReach-v4", model=str(tiny_fetch_model_path))
+    with pytest.raises(ValueError, match="not goal-conditioned MetaWorld task: use DreamEnv"):
+        gym.make("GWMDream-Fetch-v0", task="reach-v3")
+
+
+def test_agent_trains_sac_her_in_the_fetch_dream_and_scores_it_in_the_real_twin(tiny_fetch_model_path: Path,
+                                                                                 tmp_path: Path) -> None:
+    """``gwm-gym agent --her`` trains SAC+HER in the batched Fetch dream and scores it and a random policy on
+    real layouts, success counted at an episode's last step; ``her`` is refused where it does not apply."""
+    from gwm_gym.agents.train import AgentConfig, train_in_dream
+
+    config = AgentConfig(task="FetchReach-v4", model=str(tiny_fetch_model_path), obs_mode="state", her=True,
+                         num_envs=2, total_timesteps=64, learning_starts=32, batch_size=16, eval_episodes=2,
+                         out=tmp_path / "agent", progress=False)
+    report = train_in_dream(config)
+    assert report["train"]["timesteps"] == 64 and report["eval_seeds"] == [0, 1]
+    for policy in ("agent", "random"):
+        assert len(report[policy]["successes"]) == 2 and all(r <= 0 for r in report[policy]["returns"])
+    with pytest.raises(ValueError, match="her needs algo 'sac' and a goal-conditioned task"):
+        AgentConfig(task="reach-v3", her=True)
