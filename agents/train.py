@@ -53,7 +53,8 @@ RUN_FILE = "run.json"
 AGENT_FILE = "agent.zip"
 REPLAY_FILE = "replay_buffer.pkl"
 VIDEO_FILE = "real_episode.gif"
-RESUME_FREE = ("out", "device", "threads", "progress", "eval_episodes", "checkpoint_every", "total_timesteps")
+RESUME_FREE = ("out", "device", "threads", "progress", "eval_episodes", "eval_seed", "checkpoint_every",
+               "total_timesteps")
 """Settings a resume may change: they do not change what the agent learns (a larger ``total_timesteps`` extends
 the run; its learning rate is constant, so SB3's schedules do not depend on it)."""
 
@@ -84,7 +85,9 @@ class AgentConfig:
     eval_episodes: int = 10
     """real-twin episodes for the agent and, on the same seeds, for the random policy"""
     seed: int = 0
-    """seed of the agent, the dreams and the evaluation layouts"""
+    """seed of the agent, the dreams and (without eval_seed) the evaluation layouts"""
+    eval_seed: int | None = None
+    """the evaluation layouts' first seed (default ``seed``); a rerun with another scores the trained agent anew"""
     out: Path | None = None
     """output directory, where a run with the same settings is resumed; default runs/agents/<task>-<algo>-<obs_mode>"""
     device: str = "cpu"
@@ -217,11 +220,12 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     # Evaluate in the real twin: the agent, then a random policy on the same layouts.
     real = gym.make(env_ids(config.task)[1], task=config.task, obs_mode=config.obs_mode, model=world_model,
                     render_mode="rgb_array")
-    seeds = [config.seed + k for k in range(config.eval_episodes)]
+    first = config.seed if config.eval_seed is None else config.eval_seed
+    seeds = [first + k for k in range(config.eval_episodes)]
     frames: list[np.ndarray] = []
     try:
         agent_result = run_real_episodes(real, lambda obs: agent.predict(obs, deterministic=True)[0], seeds, frames)
-        real.action_space.seed(config.seed)
+        real.action_space.seed(first)
         random_result = run_real_episodes(real, lambda obs: real.action_space.sample(), seeds)
         fps = int(real.metadata["render_fps"])
     finally:

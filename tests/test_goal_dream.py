@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -106,7 +107,8 @@ def test_ids_refuse_the_other_familys_tasks(tiny_fetch_model_path: Path) -> None
 def test_agent_trains_sac_her_in_the_fetch_dream_and_scores_it_in_the_real_twin(tiny_fetch_model_path: Path,
                                                                                  tmp_path: Path) -> None:
     """``gwm-gym agent --her`` trains SAC+HER in the batched Fetch dream and scores it and a random policy on
-    real layouts, success counted at an episode's last step; ``her`` is refused where it does not apply."""
+    real layouts, success counted at an episode's last step; a rerun with another eval_seed resumes the agent and
+    its HER buffer and scores it on other layouts; ``her`` is refused where it does not apply."""
     from gwm_gym.agents.train import AgentConfig, train_in_dream
 
     config = AgentConfig(task="FetchReach-v4", model=str(tiny_fetch_model_path), obs_mode="state", her=True,
@@ -116,5 +118,7 @@ def test_agent_trains_sac_her_in_the_fetch_dream_and_scores_it_in_the_real_twin(
     assert report["train"]["timesteps"] == 64 and report["eval_seeds"] == [0, 1]
     for policy in ("agent", "random"):
         assert len(report[policy]["successes"]) == 2 and all(r <= 0 for r in report[policy]["returns"])
+    again = train_in_dream(replace(config, eval_seed=50))  # the trained agent (and HER buffer) scored anew
+    assert again["train"]["resumed_from"] == 64 and again["eval_seeds"] == [50, 51]
     with pytest.raises(ValueError, match="her needs algo 'sac' and a goal-conditioned task"):
         AgentConfig(task="reach-v3", her=True)

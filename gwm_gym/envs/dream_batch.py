@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gwm_gym.envs import REAL_ID
+from gwm_gym.envs import env_ids
 from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.observations import (
     ObsMode,
@@ -195,7 +195,7 @@ class DreamBatch:
 
 
 def real_twin(env: Any, model: GaussianWorldModel, frames: bool = True) -> RealEnv:
-    """``env`` (a ``GWMReal-MetaWorld-v0`` env, wrapped or not) as a start for dreams of ``model`` that draw
+    """``env`` (a ``GWMReal-<family>-v0`` env, wrapped or not) as a start for dreams of ``model`` that draw
     ``frames`` (dreams that draw none also branch from a twin made with ``capture=False``).
 
     Raises:
@@ -205,7 +205,9 @@ def real_twin(env: Any, model: GaussianWorldModel, frames: bool = True) -> RealE
     """
     inner = env.unwrapped if isinstance(env, gym.Env) else env
     if not isinstance(inner, RealEnv):
-        raise ValueError(f"from_real must be a {REAL_ID} env, got {type(env).__name__}")
+        raise ValueError(f"from_real must be a {env_ids(model.config.task)[1]} env, got {type(env).__name__}")
+    if inner.model is None:
+        raise ValueError("from_real runs without a world model: give it the dream's model (model=...)")
     if frames and not inner.capture:
         raise ValueError("from_real was made with capture=False: it holds no frames to branch from, and these "
                          "dreams draw frames")
