@@ -17,7 +17,7 @@ with the gripper.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from importlib import import_module
 from typing import Any, SupportsFloat
 
@@ -25,8 +25,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from gwm_gym.capture.protocol import CaptureConfig, Frame, StateLayout, validate_action
-from gwm_gym.capture.rgbd import HIDDEN_SITE_GROUP, RGBDRenderer, camera_id, upright_cameras
+from gwm_gym.capture.protocol import CaptureConfig, Frame, StateLayout, StoredState, validate_action
+from gwm_gym.capture.rgbd import HIDDEN_SITE_GROUP, RGBDRenderer, camera_id
+from gwm_gym.capture.task import CameraTask
 
 TASKS = {
     "FetchReach-v4": "gymnasium_robotics.envs.fetch.reach:MujocoFetchReachEnv",
@@ -72,7 +73,7 @@ _VIEW_SLOT = "lidar"
 
 
 @dataclass
-class FetchState:
+class FetchState(StoredState):
     """Everything a Fetch task needs to continue exactly where it was.
 
     Attributes:
@@ -92,26 +93,8 @@ class FetchState:
     layout: np.ndarray
     step: int
 
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        """Arrays by field name (``step`` as an int64 scalar), for storage."""
-        return {f.name: np.array(getattr(self, f.name), dtype=np.int64 if f.name == "step" else np.float64)
-                for f in fields(self)}
 
-    @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> FetchState:
-        """Inverse of :meth:`to_arrays`.
-
-        Raises:
-            ValueError: a field is missing.
-        """
-        missing = [f.name for f in fields(cls) if f.name not in arrays]
-        if missing:
-            raise ValueError(f"Fetch sim state lacks {missing}")
-        values = {f.name: np.array(arrays[f.name], dtype=np.float64) for f in fields(cls) if f.name != "step"}
-        return cls(step=int(arrays["step"]), **values)
-
-
-class FetchTask(gym.Env[dict, np.ndarray]):
+class FetchTask(CameraTask):
     """A Fetch task with the gwm-gym protocol and cameras.
 
     The observation is Fetch's own ``Dict`` (``observation``, ``achieved_goal``, ``desired_goal``);
@@ -156,16 +139,6 @@ class FetchTask(gym.Env[dict, np.ndarray]):
         self._layout = np.zeros(0)
         self._steps = 0
         self._needs_reset = True
-
-    @property
-    def model(self) -> mujoco.MjModel:
-        """The MuJoCo model."""
-        return self._raw.model
-
-    @property
-    def data(self) -> mujoco.MjData:
-        """The MuJoCo data."""
-        return self._raw.data
 
     @property
     def goal(self) -> np.ndarray:
@@ -215,18 +188,9 @@ class FetchTask(gym.Env[dict, np.ndarray]):
 
     def capture(self, cameras: tuple[str, ...] | None = None, segmentation: bool = False) -> Frame:
         """RGB-D of ``cameras`` (default: the config's) at the current state, in one pass per camera."""
-        ids = self._cam_ids if cameras is None else [self._camera_id(c) for c in cameras]
         if not self.config.hide_goal:
             self._raw._render_callback()  # the goal marker moves to the goal only here
-        rgb, depth, seg = self._renderer.render(self.data, ids, segmentation)
-        views = upright_cameras(self.model, self.data, ids, self.config.width, self.config.height)
-        return Frame(rgb, depth, views, seg)
-
-    def render(self) -> np.ndarray | None:
-        """The policy camera's upright ``[H, W, 3]`` uint8 frame when ``render_mode="rgb_array"``."""
-        if self.render_mode is None:
-            return None
-        return self.capture(self.config.cameras[:1]).rgb[0]
+        return super().capture(cameras, segmentation)
 
     def get_state(self) -> FetchState:
         """A copy of the full simulation state."""
@@ -254,22 +218,6 @@ class FetchTask(gym.Env[dict, np.ndarray]):
         self._layout = np.array(state.layout)
         self._steps = state.step
         self._needs_reset = state.step >= self.config.max_episode_steps
-
-    def __getstate__(self) -> dict[str, Any]:
-        """Config, generator and simulation state; GL and MuJoCo objects are rebuilt on unpickling."""
-        state = None if self._needs_reset else self.get_state()
-        return {"config": self.config, "render_mode": self.render_mode, "np_random": self._np_random, "sim": state}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(state["config"], state["render_mode"])
-        self._np_random = state["np_random"]
-        if state["sim"] is not None:
-            self.set_state(state["sim"])
-
-    def close(self) -> None:
-        """Free the renderer and the MuJoCo env."""
-        self._renderer.close()
-        self._raw.close()
 
     def _install_views(self) -> None:
         """Put :data:`VIEWS` (one for now) into the model as fixed world cameras."""

@@ -7,7 +7,7 @@ gripper opening, two padded objects, the previous frame's 18 values, goal xyz).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import cache
 from importlib.metadata import version
 from typing import Any, SupportsFloat
@@ -16,8 +16,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from gwm_gym.capture.protocol import CaptureConfig, Frame, StateLayout, validate_action
-from gwm_gym.capture.rgbd import HIDDEN_SITE_GROUP, RGBDRenderer, camera_id, upright_cameras
+from gwm_gym.capture.protocol import CaptureConfig, StateLayout, StoredState, validate_action
+from gwm_gym.capture.rgbd import HIDDEN_SITE_GROUP, RGBDRenderer, camera_id
+from gwm_gym.capture.task import CameraTask
 
 OBS_DIM = 39
 ACTION_DIM = 4
@@ -38,7 +39,7 @@ def list_tasks() -> tuple[str, ...]:
 
 
 @dataclass
-class SimState:
+class SimState(StoredState):
     """Everything a MetaWorld task needs to continue exactly where it was.
 
     Attributes:
@@ -57,26 +58,8 @@ class SimState:
     prev_obs: np.ndarray
     step: int
 
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        """Arrays by field name (``step`` as an int64 scalar), for storage."""
-        return {f.name: np.array(getattr(self, f.name), dtype=np.int64 if f.name == "step" else np.float64)
-                for f in fields(self)}
 
-    @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SimState:
-        """Inverse of :meth:`to_arrays`.
-
-        Raises:
-            ValueError: a field is missing.
-        """
-        missing = [f.name for f in fields(cls) if f.name not in arrays]
-        if missing:
-            raise ValueError(f"sim state lacks {missing}")
-        values = {f.name: np.array(arrays[f.name], dtype=np.float64) for f in fields(cls) if f.name != "step"}
-        return cls(step=int(arrays["step"]), **values)
-
-
-class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
+class MetaWorldTask(CameraTask):
     """A MetaWorld task with the gwm-gym protocol and cameras.
 
     Each seeded reset draws a fresh layout from a generator seeded by the reset seed (not one of MetaWorld's
@@ -134,16 +117,6 @@ class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
         self._needs_reset = True
 
     @property
-    def model(self) -> mujoco.MjModel:
-        """The MuJoCo model."""
-        return self._raw.model
-
-    @property
-    def data(self) -> mujoco.MjData:
-        """The MuJoCo data."""
-        return self._raw.data
-
-    @property
     def layout(self) -> np.ndarray:
         """The task vector MetaWorld drew at the last reset (object and goal placement)."""
         return np.array(self._raw._last_rand_vec, dtype=np.float64)
@@ -184,19 +157,6 @@ class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
         obs = self._clip(obs)
         return obs, total, False, truncated, {**info, "success": success, "state": obs.copy()}
 
-    def capture(self, cameras: tuple[str, ...] | None = None, segmentation: bool = False) -> Frame:
-        """RGB-D of ``cameras`` (default: the config's) at the current state, in one pass per camera."""
-        ids = self._cam_ids if cameras is None else [camera_id(self.model, c) for c in cameras]
-        rgb, depth, seg = self._renderer.render(self.data, ids, segmentation)
-        views = upright_cameras(self.model, self.data, ids, self.config.width, self.config.height)
-        return Frame(rgb, depth, views, seg)
-
-    def render(self) -> np.ndarray | None:
-        """The policy camera's upright ``[H, W, 3]`` uint8 frame when ``render_mode="rgb_array"``."""
-        if self.render_mode is None:
-            return None
-        return self.capture(self.config.cameras[:1]).rgb[0]
-
     def get_state(self) -> SimState:
         """A copy of the full simulation state."""
         raw = self._raw
@@ -233,22 +193,6 @@ class MetaWorldTask(gym.Env[np.ndarray, np.ndarray]):
         raw._did_see_sim_exception = False
         self._steps = state.step
         self._needs_reset = state.step >= self.config.max_episode_steps
-
-    def __getstate__(self) -> dict[str, Any]:
-        """Config, generator and simulation state; GL and MuJoCo objects are rebuilt on unpickling."""
-        state = None if self._needs_reset else self.get_state()
-        return {"config": self.config, "render_mode": self.render_mode, "np_random": self._np_random, "sim": state}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(state["config"], state["render_mode"])
-        self._np_random = state["np_random"]
-        if state["sim"] is not None:
-            self.set_state(state["sim"])
-
-    def close(self) -> None:
-        """Free the renderer and the MuJoCo env."""
-        self._renderer.close()
-        self._raw.close()
 
     def _clip(self, obs: np.ndarray) -> np.ndarray:
         """The observation inside the declared space, as MetaWorld clips it after every step."""

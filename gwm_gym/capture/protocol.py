@@ -13,7 +13,7 @@ gymnasium-robotics.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from importlib import import_module
 from typing import Any, Protocol
 
@@ -275,6 +275,28 @@ class CaptureConfig:
             raise ValueError(
                 f"action_repeat and max_episode_steps must be >= 1, got {self.action_repeat}, {self.max_episode_steps}"
             )
+
+
+class StoredState:
+    """A dataclass of a task's simulation state, float64 arrays and an int ``step``, stored by field name."""
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Arrays by field name (``step`` as an int64 scalar), for storage."""
+        return {f.name: np.array(getattr(self, f.name), dtype=np.int64 if f.name == "step" else np.float64)
+                for f in fields(self)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> Any:
+        """Inverse of :meth:`to_arrays`.
+
+        Raises:
+            ValueError: a field is missing.
+        """
+        missing = [f.name for f in fields(cls) if f.name not in arrays]
+        if missing:
+            raise ValueError(f"sim state lacks {missing}")
+        values = {f.name: np.array(arrays[f.name], dtype=np.float64) for f in fields(cls) if f.name != "step"}
+        return cls(step=int(arrays["step"]), **values)
 
 
 @dataclass

@@ -1,0 +1,73 @@
+"""What every real task with cameras shares: its MuJoCo model and data, RGB-D capture, rendering, pickling and
+closing, over a wrapped simulator env (``_raw``) and a :class:`~gwm_gym.capture.rgbd.RGBDRenderer`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from gwm_gym.capture.protocol import CaptureConfig, Frame
+from gwm_gym.capture.rgbd import RGBDRenderer, camera_id, upright_cameras
+
+
+class CameraTask(gym.Env):
+    """Base of a family's real task: a subclass sets ``config``, ``render_mode``, ``_raw`` (the simulator env, with
+    ``model`` and ``data``), ``_renderer``, ``_cam_ids`` (the config's cameras) and ``_needs_reset``, and defines
+    ``get_state`` and ``set_state``; ``_camera_id`` maps a camera name to the model's camera."""
+
+    config: CaptureConfig
+    _raw: Any
+    _renderer: RGBDRenderer
+    _cam_ids: list[int]
+    _needs_reset: bool
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The MuJoCo model."""
+        return self._raw.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """The MuJoCo data."""
+        return self._raw.data
+
+    def capture(self, cameras: tuple[str, ...] | None = None, segmentation: bool = False) -> Frame:
+        """RGB-D of ``cameras`` (default: the config's) at the current state, in one pass per camera."""
+        ids = self._cam_ids if cameras is None else [self._camera_id(c) for c in cameras]
+        rgb, depth, seg = self._renderer.render(self.data, ids, segmentation)
+        views = upright_cameras(self.model, self.data, ids, self.config.width, self.config.height)
+        return Frame(rgb, depth, views, seg)
+
+    def render(self) -> np.ndarray | None:
+        """The policy camera's upright ``[H, W, 3]`` uint8 frame when ``render_mode="rgb_array"``."""
+        if self.render_mode is None:
+            return None
+        return self.capture(self.config.cameras[:1]).rgb[0]
+
+    def get_state(self) -> Any:
+        raise NotImplementedError
+
+    def set_state(self, state: Any) -> None:
+        raise NotImplementedError
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Config, generator and simulation state; GL and MuJoCo objects are rebuilt on unpickling."""
+        state = None if self._needs_reset else self.get_state()
+        return {"config": self.config, "render_mode": self.render_mode, "np_random": self._np_random, "sim": state}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["config"], state["render_mode"])
+        self._np_random = state["np_random"]
+        if state["sim"] is not None:
+            self.set_state(state["sim"])
+
+    def close(self) -> None:
+        """Free the renderer and the simulator env."""
+        self._renderer.close()
+        self._raw.close()
+
+    def _camera_id(self, name: str) -> int:
+        return camera_id(self.model, name)
