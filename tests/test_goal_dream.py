@@ -122,3 +122,33 @@ def test_agent_trains_sac_her_in_the_fetch_dream_and_scores_it_in_the_real_twin(
     assert again["train"]["resumed_from"] == 64 and again["eval_seeds"] == [50, 51]
     with pytest.raises(ValueError, match="her needs algo 'sac' and a goal-conditioned task"):
         AgentConfig(task="reach-v3", her=True)
+
+
+def test_evaluate_scores_a_fetch_model_with_its_layout(tiny_fetch_model_path: Path, tmp_path: Path) -> None:
+    """gwm-gym evaluate runs on a Fetch model: its "gwm" hand error is the transition's open loop against the real
+    gripper (FetchReach's achieved goal), and the task without an object scores no object error."""
+    import torch
+
+    from gwm_gym.data import open_dataset
+    from gwm_gym.evaluate import EvaluateConfig, evaluate
+
+    H = 3
+    result = evaluate(EvaluateConfig(model=tiny_fetch_model_path, data=tiny_fetch_model_path.parent / "data",
+                                     out=tmp_path / "eval", horizon=H, starts=(0,), report_horizons=(1, H),
+                                     state_horizons=(1, H), progress=False, threads=1))
+    gwm = result["state_errors"]["gwm"]
+    model = gwm_gym.load(tiny_fetch_model_path)
+    dataset = open_dataset(tiny_fetch_model_path.parent / "data")
+    val = model.meta["training"]["val_episodes"]
+    episodes = [dataset[i] for i, r in enumerate(dataset.records) if r.index in val]
+    A, D = model.config.dit.action_history, model.config.dit.action_dim
+    errors = []
+    for episode in episodes:
+        obs = torch.from_numpy(episode.obs).float()
+        taken = torch.cat([torch.zeros(A - 1, D), torch.from_numpy(episode.action).float()])
+        histories = torch.stack([taken[k : k + A] for k in range(H)])[None]
+        with torch.no_grad():
+            predicted = model.transition.rollout(obs[:1], histories)[0]
+        errors.append(((predicted[-1, :3] - obs[H, :3]).norm() * 100).item())
+    assert gwm["hand_cm"][-1] == pytest.approx(np.mean(errors), rel=1e-4)
+    assert gwm["object_cm"] == [0.0, 0.0]
