@@ -37,7 +37,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from gwm_gym.agents.extractors import policy_for, policy_kwargs_for
 from gwm_gym.agents.vec_env import DreamVecEnv
 from gwm_gym.atomic import write_atomic, write_json_atomic
-from gwm_gym.capture import family_of
+from gwm_gym.capture import goal_conditioned
 from gwm_gym.config_json import check_same_run, json_record
 from gwm_gym.envs import env_ids
 from gwm_gym.envs.compare import write_video
@@ -310,11 +310,6 @@ def _earlier_sessions(out: Path) -> list[dict[str, Any]]:
         return train["sessions"]
     trained = train["timesteps"] > train["resumed_from"]
     return [{"from": train["resumed_from"], "to": train["timesteps"], "seconds": train["seconds"]}] if trained else []
-
-
-def goal_conditioned(task: str) -> bool:
-    """Whether ``task``'s envs are goal envs (a ``Dict`` of observation and goals, ``compute_reward``)."""
-    return family_of(task).state_layout(task).achieved is not None
 
 
 def _new_agent(config: AgentConfig, dream: VecEnv, verbose: int) -> BaseAlgorithm:

@@ -25,7 +25,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from gwm_gym.capture.protocol import CaptureConfig, Frame, StateLayout, StoredState, validate_action
+from gwm_gym.capture.protocol import CaptureConfig, Frame, StateLayout, StoredState
 from gwm_gym.capture.rgbd import HIDDEN_SITE_GROUP, RGBDRenderer, camera_id
 from gwm_gym.capture.task import CameraTask
 
@@ -172,19 +172,11 @@ class FetchTask(CameraTask):
             ValueError: the action is not numeric, has the wrong shape, or holds NaN or inf.
             RuntimeError: the episode has ended (or never started); call :meth:`reset`.
         """
-        if self._needs_reset:
-            raise RuntimeError("the episode is over or has not started; call reset() first")
-        action = validate_action(action, self.action_space)
+        action = self._begin_step(action)
         for _ in range(self.config.action_repeat):
             obs, reward, _, _, info = self._raw.step(action)
-        self._steps += 1
-        truncated = self._steps >= self.config.max_episode_steps
-        self._needs_reset = truncated
+        truncated = self._end_step()
         return obs, float(reward), False, truncated, self._info(obs, bool(info["is_success"]))
-
-    def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
-        """Fetch's own vectorised sparse reward, ``-(distance > 0.05)``, over goals ``[..., 3]``."""
-        return self._raw.compute_reward(achieved_goal, desired_goal, info)
 
     def capture(self, cameras: tuple[str, ...] | None = None, segmentation: bool = False) -> Frame:
         """RGB-D of ``cameras`` (default: the config's) at the current state, in one pass per camera."""

@@ -16,7 +16,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from gwm_gym.capture.protocol import CaptureConfig, StateLayout, StoredState, validate_action
+from gwm_gym.capture.protocol import CaptureConfig, StateLayout, StoredState
 from gwm_gym.capture.rgbd import HIDDEN_SITE_GROUP, RGBDRenderer, camera_id
 from gwm_gym.capture.task import CameraTask
 
@@ -143,17 +143,13 @@ class MetaWorldTask(CameraTask):
             ValueError: the action is not numeric, has the wrong shape, or holds NaN or inf.
             RuntimeError: the episode has ended (or never started); call :meth:`reset`.
         """
-        if self._needs_reset:
-            raise RuntimeError("the episode is over or has not started; call reset() first")
-        action = validate_action(action, self.action_space)
+        action = self._begin_step(action)
         total, success = 0.0, False
         for _ in range(self.config.action_repeat):
             obs, reward, _, _, info = self._raw.step(action)
             total += float(reward)
             success = success or bool(info["success"])
-        self._steps += 1
-        truncated = self._steps >= self.config.max_episode_steps
-        self._needs_reset = truncated
+        truncated = self._end_step()
         obs = self._clip(obs)
         return obs, total, False, truncated, {**info, "success": success, "state": obs.copy()}
 

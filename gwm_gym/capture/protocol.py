@@ -57,6 +57,11 @@ class StateLayout:
     condition: tuple[int, ...] = ()
 
     @property
+    def goal_conditioned(self) -> bool:
+        """Whether the task compares an achieved goal with the goal (a goal env: its reward and success follow)."""
+        return self.achieved is not None
+
+    @property
     def current_dim(self) -> int:
         """The dims of ``current`` (and of ``previous``)."""
         return self.current.stop - self.current.start
@@ -219,6 +224,11 @@ def family_of(task: str) -> TaskFamily:
 def all_tasks() -> tuple[str, ...]:
     """Every task of every registered family."""
     return tuple(t for family in families() for t in family.tasks())
+
+
+def goal_conditioned(task: str) -> bool:
+    """Whether ``task``'s envs are goal envs (a ``Dict`` of observation and goals, ``compute_reward``)."""
+    return family_of(task).state_layout(task).goal_conditioned
 
 
 def one_family(tasks: tuple[str, ...]) -> TaskFamily:

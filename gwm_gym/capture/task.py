@@ -9,19 +9,21 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from gwm_gym.capture.protocol import CaptureConfig, Frame
+from gwm_gym.capture.protocol import CaptureConfig, Frame, validate_action
 from gwm_gym.capture.rgbd import RGBDRenderer, camera_id, upright_cameras
 
 
 class CameraTask(gym.Env):
     """Base of a family's real task: a subclass sets ``config``, ``render_mode``, ``_raw`` (the simulator env, with
-    ``model`` and ``data``), ``_renderer``, ``_cam_ids`` (the config's cameras) and ``_needs_reset``, and defines
-    ``get_state`` and ``set_state``; ``_camera_id`` maps a camera name to the model's camera."""
+    ``model`` and ``data``), ``_renderer``, ``_cam_ids`` (the config's cameras), ``_steps`` and ``_needs_reset``,
+    and defines ``get_state`` and ``set_state``; ``_camera_id`` maps a camera name to the model's camera, and a
+    step runs between ``_begin_step`` and ``_end_step``."""
 
     config: CaptureConfig
     _raw: Any
     _renderer: RGBDRenderer
     _cam_ids: list[int]
+    _steps: int
     _needs_reset: bool
 
     @property
@@ -68,6 +70,23 @@ class CameraTask(gym.Env):
         """Free the renderer and the simulator env."""
         self._renderer.close()
         self._raw.close()
+
+    def _begin_step(self, action: Any) -> np.ndarray:
+        """``action`` validated and clipped for a step of the running episode.
+
+        Raises:
+            ValueError: the action is not numeric, has the wrong shape, or holds NaN or inf.
+            RuntimeError: the episode has ended (or never started).
+        """
+        if self._needs_reset:
+            raise RuntimeError("the episode is over or has not started; call reset() first")
+        return validate_action(action, self.action_space)
+
+    def _end_step(self) -> bool:
+        """Count the agent step; whether it truncates the episode (then a reset is needed)."""
+        self._steps += 1
+        self._needs_reset = self._steps >= self.config.max_episode_steps
+        return self._needs_reset
 
     def _camera_id(self, name: str) -> int:
         return camera_id(self.model, name)

@@ -28,12 +28,13 @@ from gymnasium.utils.seeding import np_random
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from gwm_gym.capture import family_of, validate_action
+from gwm_gym.capture import validate_action
 from gwm_gym.envs.dream_batch import DreamBatch, RealStarts, real_twin
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.observations import (
     ObsMode,
+    check_env_task,
     check_obs_mode,
     check_render_mode,
     check_reset_options,
@@ -88,19 +89,6 @@ def check_start(start: str) -> str:
     return start
 
 
-def check_goal_conditioned(model: GaussianWorldModel, task: str, goal_env: bool) -> None:
-    """Refuse a goal-conditioned task's model in a plain dream, and the reverse.
-
-    Raises:
-        ValueError: the task is goal-conditioned (Fetch) and ``goal_env`` is False, or the other way round.
-    """
-    if (model.layout.achieved is not None) != goal_env:
-        family = family_of(task).name
-        kind = "not goal-conditioned" if goal_env else "goal-conditioned"
-        use = "DreamEnv" if goal_env else "GoalDreamEnv"
-        raise ValueError(f"{task!r} is a {kind} {family} task: use {use} (GWMDream-{family}-v0)")
-
-
 def check_dream_obs_mode(model: GaussianWorldModel, obs_mode: ObsMode, task: str, name: Any) -> ObsMode:
     """``obs_mode`` checked for a dream of ``model`` (given as ``name``; None for the task's shipped model).
 
@@ -128,6 +116,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         start: ``"real"`` (default): every reset draws a fresh real layout from its seed (a hidden real twin,
             made on the first reset, resets and the dream branches from it), so the dream sees the real task's
             layouts and goals; ``"bank"``: the checkpoint's recorded starts, no simulator.
+        family: the task family the env ID names; None accepts any (goal-conditioned tasks are
+            :class:`~gwm_gym.envs.goal_dream.GoalDreamEnv`'s).
 
     ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env of the same model
     (its current frames, past actions and observation), and ``reset(options={"from_moments": moments})`` from a
@@ -141,8 +131,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
     ``info["state"]`` is the dream's 39-dim observation.
 
     Raises:
-        ValueError: an unknown ``obs_mode``, ``render_mode`` or ``start``, or ``state`` asked of a model without
-            a state head.
+        ValueError: an unknown ``obs_mode``, ``render_mode`` or ``start``, a task of another family than
+            ``family`` or a goal-conditioned one, or ``state`` asked of a model without a state head.
 
     Example:
         >>> env = gym.make("GWMDream-MetaWorld-v0", task="reach-v3")   # doctest: +SKIP
@@ -161,12 +151,13 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         model: str | GaussianWorldModel | None = None,
         appearance_memory: bool = True,
         start: str = "real",
+        family: str | None = None,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self.start = check_start(start)
+        check_env_task(task, family, self.goal_env, "Dream")
         name = model
         self.model = resolve_model(task, model)
-        check_goal_conditioned(self.model, task, self.goal_env)
         self.task, self.obs_mode = task, check_dream_obs_mode(self.model, obs_mode, task, name)
         self.observation_space = observation_space(self.model, self.obs_mode)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.model.config.dit.action_dim,), dtype=np.float32)
@@ -252,14 +243,15 @@ class DreamVectorEnv(VectorEnv):
         model: str | GaussianWorldModel | None = None,
         appearance_memory: bool = True,
         start: str = "real",
+        family: str | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.render_mode = check_render_mode(render_mode)
         self.start = check_start(start)
+        check_env_task(task, family, self.goal_env, "Dream")
         name = model
         self.model = resolve_model(task, model)
-        check_goal_conditioned(self.model, task, self.goal_env)
         self.num_envs, self.task = num_envs, task
         self.obs_mode = check_dream_obs_mode(self.model, obs_mode, task, name)
         self.single_observation_space = observation_space(self.model, self.obs_mode)

@@ -28,10 +28,8 @@ from gwm_gym.models.world_model import GaussianWorldModel
 class _GoalTerms:
     """The goal interface of one dream: its spaces, observations, rewards and successes from flat states."""
 
-    def __init__(self, task: str, model: GaussianWorldModel, obs_mode: ObsMode, family: str | None) -> None:
+    def __init__(self, task: str, model: GaussianWorldModel, obs_mode: ObsMode) -> None:
         self.family = family_of(task)
-        if family is not None and self.family.name != family:
-            raise ValueError(f"{task!r} is a {self.family.name} task, not a {family} one")
         self.layout = model.layout
         if model.transition is None:
             raise ValueError(f"the model of {task} has no state transition: a goal dream needs the achieved goal "
@@ -57,8 +55,8 @@ class _GoalTerms:
 class GoalDreamEnv(DreamEnv):
     """One dream of a goal-conditioned task (``GWMDream-Fetch-v0``).
 
-    Args (besides :class:`~gwm_gym.envs.dream.DreamEnv`'s; ``task`` default ``"FetchReach-v4"``):
-        family: the task family the env ID names; None accepts any goal-conditioned one.
+    Arguments as :class:`~gwm_gym.envs.dream.DreamEnv`'s (``task`` default ``"FetchReach-v4"``, ``obs_mode``
+    ``"state"``; ``family`` None accepts any goal-conditioned task).
 
     Raises:
         ValueError: a task that is not goal-conditioned or of another family, or a model without a state
@@ -70,9 +68,8 @@ class GoalDreamEnv(DreamEnv):
     def __init__(self, task: str = "FetchReach-v4", obs_mode: ObsMode = "state", render_mode: str | None = None,
                  model: str | GaussianWorldModel | None = None, appearance_memory: bool = True,
                  start: str = "real", family: str | None = None) -> None:
-        family_of(task)  # an unknown task is refused with the list of tasks before a model is looked for
-        super().__init__(task, obs_mode, render_mode, model, appearance_memory, start)
-        self._goal = _GoalTerms(task, self.model, self.obs_mode, family)
+        super().__init__(task, obs_mode, render_mode, model, appearance_memory, start, family)
+        self._goal = _GoalTerms(task, self.model, self.obs_mode)
         self.observation_space = self._goal.space
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
@@ -101,9 +98,8 @@ class GoalDreamVectorEnv(DreamVectorEnv):
     def __init__(self, num_envs: int = 1, task: str = "FetchReach-v4", obs_mode: ObsMode = "state",
                  render_mode: str | None = None, model: str | GaussianWorldModel | None = None,
                  appearance_memory: bool = True, start: str = "real", family: str | None = None) -> None:
-        family_of(task)
-        super().__init__(num_envs, task, obs_mode, render_mode, model, appearance_memory, start)
-        self._goal = _GoalTerms(task, self.model, self.obs_mode, family)
+        super().__init__(num_envs, task, obs_mode, render_mode, model, appearance_memory, start, family)
+        self._goal = _GoalTerms(task, self.model, self.obs_mode)
         self.single_observation_space = self._goal.space
         self.observation_space = batch_space(self._goal.space, num_envs)
 

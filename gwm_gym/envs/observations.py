@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gwm_gym.capture import Frame, StateLayout
+from gwm_gym.capture import Frame, StateLayout, family_of
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
 from gwm_gym.splats import PACKED_DIM, Gaussians
@@ -96,6 +96,24 @@ def check_render_mode(render_mode: str | None) -> str | None:
     if render_mode not in RENDER_MODES:
         raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
     return render_mode
+
+
+def check_env_task(task: str, family: str | None, goal_env: bool, kind: str) -> None:
+    """Refuse a task that the env class (``kind`` ``"Real"`` or ``"Dream"``; ``goal_env`` for the goal-conditioned
+    classes) or the family its ID names does not serve.
+
+    Raises:
+        ValueError: an unknown task (the message lists the tasks), a task of another family than ``family``, or a
+            goal-conditioned task in a plain env or the reverse; the message names the env to use.
+    """
+    found = family_of(task)
+    goal = found.state_layout(task).goal_conditioned
+    problems = [f"a {found.name} task, not a {family} one"] if family is not None and found.name != family else []
+    if goal != goal_env:
+        problems.append(f"a {'goal-conditioned' if goal else 'not goal-conditioned'} {found.name} task")
+    if problems:
+        raise ValueError(f"{task!r} is {', and '.join(problems)}: use {'Goal' if goal else ''}{kind}Env "
+                         f"(GWM{kind}-{found.name}-v0)")
 
 
 def check_reset_options(options: dict[str, Any] | None, known: Collection[str]) -> dict[str, Any]:

@@ -20,6 +20,7 @@ from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import (
     FramePipeline,
     ObsMode,
+    check_env_task,
     check_obs_mode,
     check_render_mode,
     check_reset_options,
@@ -64,6 +65,8 @@ class RealEnv(gym.Env[Any, np.ndarray]):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 40}
+    goal_env = False
+    """whether this class serves goal-conditioned tasks (:class:`GoalRealEnv`)"""
 
     def __init__(
         self,
@@ -76,10 +79,8 @@ class RealEnv(gym.Env[Any, np.ndarray]):
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self.obs_mode = check_obs_mode(obs_mode)
+        check_env_task(task, family, self.goal_env, "Real")
         self.family = family_of(task)
-        if family is not None and self.family.name != family:
-            raise ValueError(f"{task!r} is a {self.family.name} task, not a {family} one; use GWMReal-"
-                             f"{self.family.name}-v0")
         needs_model = bool({"splat", "latent"} & set(obs_modes(self.obs_mode)))
         if model is not None or needs_model or task in gwm_gym.available_models():
             self.model = resolve_model(task, model)
@@ -96,14 +97,10 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self.real = self.family.make(CaptureConfig(task=task, **protocol), render_mode=render_mode)
         self.metadata = {**self.metadata, "render_fps": self.real.metadata["render_fps"]}
         self.layout = self.family.state_layout(task)
-        self.goal_conditioned = self.layout.achieved is not None
-        if self.goal_conditioned != isinstance(self, GoalRealEnv):
-            raise ValueError(f"{task!r} is {'' if self.goal_conditioned else 'not '}goal-conditioned: use "
-                             f"{'GoalRealEnv' if self.goal_conditioned else 'RealEnv'} (GWMReal-{self.family.name}-v0)")
-        self._state_dim = self.layout.goal.start if self.goal_conditioned else self.layout.dim  # the state mode's
+        self._state_dim = self.layout.goal.start if self.goal_env else self.layout.dim  # the state mode's
         self.observation_space = observation_space(self.model, obs_mode, self._state_dim,
                                                    (self.real.config.width, self.real.config.height))
-        if self.goal_conditioned:
+        if self.goal_env:
             self.observation_space = goal_space(self.layout, self.obs_mode, self.observation_space)
         self.action_space = self.real.action_space
         self.pipeline = None if self.model is None else FramePipeline(self.model)
@@ -183,7 +180,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
 
     def _observation(self) -> Any:
         observation = combine(self.obs_mode, {m: self._mode_observation(m) for m in obs_modes(self.obs_mode)})
-        if not self.goal_conditioned:
+        if not self.goal_env:
             return observation
         return goal_observation(self.layout, self.obs_mode, observation, self.last_state)
 
@@ -206,6 +203,8 @@ class GoalRealEnv(RealEnv):
     its transitions. Arguments as :class:`RealEnv`'s.
     """
 
+    goal_env = True
+
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
-        """The task's own reward of goals ``[..., 3]``, vectorised (``[...]``)."""
-        return self.real.compute_reward(achieved_goal, desired_goal, info)
+        """The task's own reward of goals ``[..., 3]``, vectorised (``[...]``), as the dream's."""
+        return self.family.compute_reward(achieved_goal, desired_goal, info)

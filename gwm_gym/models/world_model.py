@@ -207,6 +207,8 @@ class GaussianWorldModel(nn.Module):
         self.delta_normalizer = LatentNormalizer(config.vae.latent_dim, config.edm.sigma_data)
         self.denoiser = Denoiser(DiT(config.dit), config.edm.sigma_data)
         self.layout = config.layout
+        self._condition = list(self.layout.condition)  # the state dims the DiT reads
+        self._condition_at = [i - self.layout.current.start for i in self._condition]  # in the transition's stats
         self.reward_head = RewardHead(config.reward, self.layout)
         self.state_head = StateHead(config.state) if config.state is not None else None
         self.transition = StateTransition(config.transition, self.layout) if config.transition is not None else None
@@ -313,10 +315,8 @@ class GaussianWorldModel(nn.Module):
         (float32)."""
         if self.transition is None:
             raise ValueError("this model has no state transition; its dynamics take no states")
-        condition = list(self.layout.condition)
-        at = [i - self.layout.current.start for i in condition]  # current dims lead the transition's statistics
-        mean, std = self.transition.mean[at], self.transition.std[at]
-        parts = [(o[:, condition].to(mean) - mean) / std for o in (obs, next_obs)]
+        mean, std = self.transition.mean[self._condition_at], self.transition.std[self._condition_at]
+        parts = [(o[:, self._condition].to(mean) - mean) / std for o in (obs, next_obs)]
         return torch.cat(parts, dim=1)
 
     def dream_step(
