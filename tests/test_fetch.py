@@ -176,3 +176,20 @@ def test_collect_a_fetch_dataset(tmp_path: Path) -> None:
         np.testing.assert_array_equal(env.capture().rgb, episode.rgb[4])
     finally:
         env.close()
+
+
+def test_real_fetch_env_runs_in_async_vector_env_with_the_default_start_method() -> None:
+    """Forked AsyncVectorEnv workers (Gymnasium's default) run the Fetch twin, RGB capture included, and give the
+    goal Dict batched, with rewards that are the envs' own compute_reward."""
+    envs = gym.make_vec("GWMReal-Fetch-v0", num_envs=2, vectorization_mode="async", task="FetchReach-v4",
+                        obs_mode="rgb")
+    try:
+        obs, _ = envs.reset(seed=0)
+        assert obs["observation"].shape == (2, 64, 64, 3) and obs["desired_goal"].shape == (2, 3)
+        assert not np.array_equal(obs["desired_goal"][0], obs["desired_goal"][1])
+        for _ in range(3):
+            obs, reward, _, _, _ = envs.step(envs.action_space.sample())
+        expected = family_of("FetchReach-v4").compute_reward(obs["achieved_goal"], obs["desired_goal"], {})
+        np.testing.assert_array_equal(reward, expected)
+    finally:
+        envs.close()
