@@ -76,7 +76,7 @@ PARTS = ("real", "agent", "imagination", "model", "eval")
 """where the wall time goes, per part (``<part>_s`` columns of the CSV)"""
 COLUMNS = ("real_steps", "success_rate", "mean_return", "transition_loss", "reward_loss", "imagined", "cut_rollouts",
            "wall_s", *(f"{p}_s" for p in PARTS))
-RESUME_FREE = ("out", "threads", "progress", "verbose", "total_steps")
+RESUME_FREE = ("out", "threads", "progress", "verbose", "total_steps", "tensorboard_log")
 """settings a resume may change (a larger ``total_steps`` extends the run)"""
 
 
@@ -148,6 +148,9 @@ class MBPOConfig:
     """show SB3's progress bar (needs rich and tqdm)"""
     verbose: int = 0
     """SB3 log level (1: training statistics); from 1 on, a resume is announced"""
+    tensorboard_log: str | None = None
+    """SB3's ``tensorboard_log``: a folder for the agent's TensorBoard scalars (episode return, losses, fps); a
+    resumed run goes on in the same run folder"""
 
     def __post_init__(self) -> None:
         if self.init not in INITS:
@@ -534,7 +537,8 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
 
 def _agent(config: MBPOConfig, env: gym.Env, checkpoint: Path | None, verbose: int) -> TimedSAC:
     if checkpoint is not None:
-        agent = TimedSAC.load(checkpoint / AGENT_FILE, env=env, device="cpu", verbose=verbose)
+        agent = TimedSAC.load(checkpoint / AGENT_FILE, env=env, device="cpu", verbose=verbose,
+                              tensorboard_log=config.tensorboard_log)
         agent.load_replay_buffer(checkpoint / REPLAY_FILE)
         agent.set_random_seed(config.seed + agent.num_timesteps)  # a fresh stream per resume point, reproducibly
         return agent
@@ -543,7 +547,7 @@ def _agent(config: MBPOConfig, env: gym.Env, checkpoint: Path | None, verbose: i
                     train_freq=1, gradient_steps=config.updates_per_step, replay_buffer_class=MixedReplayBuffer,
                     replay_buffer_kwargs={"real_ratio": config.real_ratio if config.imagination else 1.0,
                                           "imagined_size": config.imagined_buffer_size},
-                    seed=config.seed, device="cpu", verbose=verbose)
+                    seed=config.seed, device="cpu", verbose=verbose, tensorboard_log=config.tensorboard_log)
 
 
 def _random_scores(config: MBPOConfig, model: GaussianWorldModel) -> dict[str, Any]:

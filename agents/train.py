@@ -54,7 +54,7 @@ AGENT_FILE = "agent.zip"
 REPLAY_FILE = "replay_buffer.pkl"
 VIDEO_FILE = "real_episode.gif"
 RESUME_FREE = ("out", "device", "threads", "progress", "eval_episodes", "eval_seed", "checkpoint_every",
-               "total_timesteps")
+               "total_timesteps", "tensorboard_log")
 """Settings a resume may change: they do not change what the agent learns (a larger ``total_timesteps`` extends
 the run; its learning rate is constant, so SB3's schedules do not depend on it)."""
 
@@ -114,6 +114,9 @@ class AgentConfig:
     """dream transitions between saves of the agent (and SAC's replay buffer) to out; a rerun resumes there"""
     progress: bool = True
     """show SB3's progress bar (needs rich and tqdm; off when rich is missing)"""
+    tensorboard_log: str | None = None
+    """SB3's ``tensorboard_log``: a folder for the agent's TensorBoard scalars (episode return, losses, fps); a
+    resumed run goes on in the same run folder"""
     her: bool = False
     """SAC: hindsight experience replay (SB3's HerReplayBuffer, 4 future goals per transition); goal-conditioned
     tasks (Fetch) only"""
@@ -318,7 +321,8 @@ def _new_agent(config: AgentConfig, dream: VecEnv, verbose: int) -> BaseAlgorith
     else:
         policy, policy_kwargs = policy_for(config.obs_mode), policy_kwargs_for(config.obs_mode, config.features_dim)
     common = dict(learning_rate=config.learning_rate, batch_size=config.batch_size, gamma=config.gamma,
-                  policy_kwargs=policy_kwargs, seed=config.seed, device=config.device, verbose=verbose)
+                  policy_kwargs=policy_kwargs, seed=config.seed, device=config.device, verbose=verbose,
+                  tensorboard_log=config.tensorboard_log)
     if config.algo == "sac":
         her = {"replay_buffer_class": HerReplayBuffer,
                "replay_buffer_kwargs": {"n_sampled_goal": 4, "goal_selection_strategy": "future"}} if config.her else {}
@@ -328,7 +332,8 @@ def _new_agent(config: AgentConfig, dream: VecEnv, verbose: int) -> BaseAlgorith
 
 
 def _load_agent(config: AgentConfig, out: Path, dream: VecEnv, verbose: int) -> BaseAlgorithm:
-    agent = ALGOS[config.algo].load(out / AGENT_FILE, env=dream, device=config.device, verbose=verbose)
+    agent = ALGOS[config.algo].load(out / AGENT_FILE, env=dream, device=config.device, verbose=verbose,
+                                    tensorboard_log=config.tensorboard_log)
     if isinstance(agent, SAC):
         agent.load_replay_buffer(out / REPLAY_FILE)
     # A fresh seed per resume point: the continued run is reproducible, and not a replay of the first dreams.

@@ -9,7 +9,8 @@ and generator state go to ``<out>/train_state.pt`` (written atomically, loaded w
 and a restarted run continues from there, ending with exactly the weights of an uninterrupted run. The state
 records the run's settings and episodes (:mod:`gwm_gym.train_state`); a resume whose settings differ is refused
 with the list of differences, and so is a resume on other episodes (a dataset that gained agent episodes, say). The
-finished model is ``<out>`` as a checkpoint directory.
+finished model is ``<out>`` as a checkpoint directory. Every stage's losses, learning rate, steps per second and
+validation metrics also go to TensorBoard event files in ``<out>/tensorboard`` (``tensorboard --logdir <out>``).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import Any
 
 import torch
 from torch import Tensor
+from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import tqdm
 
 from gwm_gym.capture import family_of
@@ -46,6 +48,10 @@ from gwm_gym.splats import Gaussians
 from gwm_gym.train_state import STATE_FILE, Checkpoint, check_resume, load_state, run_record, start_over
 
 STAGES = ("vae", "state", "transition", "dynamics", "reward")
+TENSORBOARD_DIR = "tensorboard"
+"""the folder of ``<out>`` that holds the run's TensorBoard event files"""
+LOG_EVERY = 10
+"""training steps between TensorBoard points of the losses, learning rate and steps per second"""
 """the stages in training order; stage ``name`` is configured by ``TrainConfig.<name>_stage``"""
 
 
@@ -67,7 +73,7 @@ class TrainConfig:
     (resumable)."""
 
     task: str = "reach-v3"
-    """MetaWorld task"""
+    """task of any family (e.g. reach-v3, FetchReach-v4)"""
     data: Path = Path("runs/data")
     """dataset root; collected (or extended) to ``episodes`` episodes of the task first"""
     out: Path | None = None
@@ -135,6 +141,9 @@ class TrainConfig:
     """steps between resumable saves (and validations)"""
     progress: bool = True
     """show progress bars"""
+    tensorboard: bool = True
+    """write each stage's losses, learning rate, steps per second and validation metrics as TensorBoard scalars
+    (tags ``<stage>/<name>``) to ``<out>/tensorboard``"""
     init: Path | None = None
     """a checkpoint of the same task, VAE and scenes whose ``init_stages`` this run takes instead of training them
     (e.g. to retrain the heads and dynamics of a shipped model: its directory, see ``gwm_gym.CHECKPOINTS``)"""
@@ -483,6 +492,8 @@ def _run_stage(
     seconds = history.setdefault("seconds", {})
     before, start = seconds.get(name, 0.0), time.perf_counter()  # time of earlier, interrupted runs included
     bar = tqdm(total=stage.steps, initial=step, desc=f"train {name}", disable=not config.progress)
+    writer = SummaryWriter(str(checkpoint.path.parent / TENSORBOARD_DIR)) if config.tensorboard else None
+    since, last = step, time.perf_counter()
     while step < stage.steps:
         _schedule(optimizer, stage, step)
         loss, terms = loss_fn(generator)
@@ -490,12 +501,26 @@ def _run_stage(
         step += 1
         bar.update(1)
         bar.set_postfix({k: f"{v:.4g}" for k, v in terms.items()})
+        if writer is not None and (step % LOG_EVERY == 0 or step == stage.steps):
+            now = time.perf_counter()
+            scalars = {"loss": loss.item(), **terms, "lr": optimizer.param_groups[0]["lr"],
+                       "steps_per_s": (step - since) / (now - last)}
+            for key, value in scalars.items():
+                writer.add_scalar(f"{name}/{key}", value, step)
+            since, last = step, now
         if step % config.checkpoint_every == 0 or step == stage.steps:
             seconds[name] = before + time.perf_counter() - start
-            log.append({"step": step, **terms, **validate()})
+            metrics = validate()
+            log.append({"step": step, **terms, **metrics})
             bar.write(f"{name} step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in log[-1].items() if k != "step"))
+            if writer is not None:
+                for key, value in metrics.items():
+                    writer.add_scalar(f"{name}/{key}", value, step)
+                writer.flush()
             checkpoint.save(model, optimizer, name, step, generator, history)
     bar.close()
+    if writer is not None:
+        writer.close()
 
 
 def _vae_stage(model: GaussianWorldModel, scenes: TaskScenes, split: Split, anchors: dict, config: TrainConfig,

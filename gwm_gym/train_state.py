@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from gwm_gym.train import TrainConfig
 
 STATE_FILE = "train_state.pt"
-RESUME_FREE = ("out", "progress", "threads", "workers")
+RESUME_FREE = ("out", "progress", "threads", "workers", "tensorboard")
 """TrainConfig fields a resume may change: where the run lives and how fast it goes, not what it learns"""
 
 

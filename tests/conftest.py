@@ -6,6 +6,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from gwm_gym.models.vae import GaussianVAEConfig
 from gwm_gym.train import StageConfig, TrainConfig, train
@@ -40,6 +41,13 @@ def tiny_fetch_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("tiny_fetch_model")
     train(tiny_config(root, task="FetchReach-v4"))
     return root / "model"
+
+
+def tensorboard_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar of the TensorBoard event files in ``folder``: tag -> ``[(step, value), ...]``."""
+    events = EventAccumulator(str(folder), size_guidance={"scalars": 0})
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
 
 
 def pytest_configure(config: pytest.Config) -> None:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 import tyro
+from conftest import tensorboard_scalars
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.callbacks import BaseCallback
@@ -273,8 +274,11 @@ def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Pat
     saved agent and the random policy reproduce when rerun on the same seeds."""
     config = AgentConfig(model=model_path, algo="ppo", obs_mode="latent", start="bank", num_envs=4,
                          total_timesteps=128, seed=3,
-                         eval_episodes=2, n_steps=16, batch_size=32, checkpoint_every=64, out=tmp_path, progress=False)
+                         eval_episodes=2, n_steps=16, batch_size=32, checkpoint_every=64, out=tmp_path, progress=False,
+                         tensorboard_log=str(tmp_path / "tensorboard"))
     report = run(AgentArgs(config=config, verbose=0))
+    scalars = tensorboard_scalars(tmp_path / "tensorboard" / "PPO_0")  # SB3's scalars, logged after each rollout
+    assert [step for step, _ in scalars["time/fps"]] == [64, 128] and "train/value_loss" in scalars
     assert json.loads((tmp_path / REPORT_FILE).read_text()) == json.loads(json.dumps(report, default=str))
     train = report["train"]
     assert (train["timesteps"], train["resumed_from"]) == (128, 0)  # two rollouts of 16 steps x 4 envs

@@ -11,6 +11,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
+from conftest import tensorboard_scalars
 from stable_baselines3.common.callbacks import BaseCallback
 
 import gwm_gym
@@ -162,8 +163,10 @@ def test_imagined_transitions_carry_the_dreams_predictions(tiny_model_path: Path
 
 def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_run(
         tiny_model_path: Path, tmp_path: Path) -> None:
-    whole = run_mbpo(tiny_run(tiny_model_path, tmp_path / "whole"))
+    whole = run_mbpo(tiny_run(tiny_model_path, tmp_path / "whole", tensorboard_log=str(tmp_path / "tensorboard")))
     assert [r["real_steps"] for r in whole["rows"]] == [0, 16, 32]
+    scalars = tensorboard_scalars(tmp_path / "tensorboard" / "SAC_0")  # SB3 logs every 4 episodes of 8 steps
+    assert scalars["rollout/ep_len_mean"] == [(32, HORIZON)] and "train/actor_loss" in scalars
     assert whole["rows"][-1]["imagined"] == 3 * 4 * 3  # 3 episodes ended after the seed steps, 4 x 3 each
 
     class Interrupt(BaseCallback):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import TINY_VAE, tiny_config
+from conftest import TINY_VAE, tensorboard_scalars, tiny_config
 
 import gwm_gym
 import gwm_gym.train as train_module
@@ -66,6 +66,27 @@ def test_train_writes_checkpoint_with_history(tiny_model_path: Path) -> None:
     loaded = gwm_gym.load(tiny_model_path)
     assert 1 <= loaded.bank_latents.shape[0] <= 4
     assert loaded.config.task == "reach-v3" and loaded.config.edm == tiny_config(tiny_model_path.parent).edm
+
+
+def test_every_stage_writes_its_tensorboard_scalars(tiny_model_path: Path) -> None:
+    """Each stage's losses, learning rate and speed (every LOG_EVERY steps and at its end) and its validation
+    metrics (at each checkpoint) are TensorBoard scalars, the same values as the run's history."""
+    scalars = tensorboard_scalars(tiny_model_path / train_module.TENSORBOARD_DIR)
+    history = json.loads((tiny_model_path / "config.json").read_text())["training"]["history"]
+    for stage in STAGES:
+        last = history[stage][-1]
+        assert [step for step, _ in scalars[f"{stage}/loss"]] == [last["step"]]  # fewer than LOG_EVERY steps
+        assert scalars[f"{stage}/steps_per_s"][0][1] > 0
+        validation = [k for k in last if k.startswith("val_")]
+        assert validation, stage
+        for key in validation:
+            assert [step for step, _ in scalars[f"{stage}/{key}"]] == [h["step"] for h in history[stage]]
+            assert scalars[f"{stage}/{key}"][-1][1] == pytest.approx(last[key], rel=1e-5, abs=1e-6)
+    stage = tiny_config(tiny_model_path.parent).vae_stage
+    optimizer = torch.optim.AdamW([torch.zeros(1, requires_grad=True)])
+    SCHEDULE(optimizer, stage, stage.steps - 1)  # the learning rate of the last step
+    assert scalars["vae/lr"][0][1] == pytest.approx(optimizer.param_groups[0]["lr"], rel=1e-5)
+    assert scalars["vae/chamfer"][0][1] == pytest.approx(history["vae"][-1]["chamfer"], rel=1e-5)
 
 
 def test_rerun_of_finished_run_trains_nothing(tmp_path: Path, tiny_model_path: Path, monkeypatch) -> None:
