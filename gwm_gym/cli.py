@@ -52,10 +52,16 @@ def demo(args: DemoArgs) -> None:
 
 def train(args: TrainConfig) -> None:
     """Collect a task's dataset if needed, then train the world model's VAE, dynamics and reward head (resumable)."""
+    import torch.distributed as dist
+
+    from gwm_gym.distributed import Processes
     from gwm_gym.train import train as run_train
 
     run_train(args)
-    print(f"wrote the model to {args.out}")
+    if Processes.from_environment().main:
+        print(f"wrote the model to {args.out}")
+    if dist.is_initialized():  # under torchrun
+        dist.destroy_process_group()
 
 
 def evaluate(args: EvaluateConfig) -> None:

@@ -31,6 +31,7 @@ from gwm_gym.config_json import check_same_run, json_record
 from gwm_gym.data import episode_split, load_runs, open_dataset
 from gwm_gym.data.dataset import MANIFEST_NAME
 from gwm_gym.data.episode import read_arrays
+from gwm_gym.distributed import BatchDraw, Processes
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import (
     StateRun,
@@ -110,9 +111,10 @@ class ModelUpdater:
         """
         if not self.sources:
             raise ValueError("no episodes to update the model on; add() some first")
-        losses = {"transition": self.batches.loss(self.model.transition, self.config.batch, self.generator),
+        draw = BatchDraw(self.generator, Processes())
+        losses = {"transition": self.batches.loss(self.model.transition, self.config.batch, draw),
                   "reward": reward_batch_loss(self.model, self.sources, self.config.window, self.config.batch,
-                                              self.generator)[0]}
+                                              draw)[0]}
         for name, loss in losses.items():
             optimizer_step(self.optimizers[name], loss, list(self.modules[name].parameters()))
         return {name: loss.item() for name, loss in losses.items()}

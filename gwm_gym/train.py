@@ -33,13 +33,15 @@ from gwm_gym.data import CollectConfig, ExplorationConfig, ProtocolConfig, colle
 from gwm_gym.data.collection import state_episodes
 from gwm_gym.data.runs import BehaviourRun
 from gwm_gym.data.scenes import EpisodeScenes, SceneConfig, TaskScenes, build_task_scenes
+from gwm_gym.distributed import BatchDraw, Processes
 from gwm_gym.metrics import psnr
 from gwm_gym.models.dit import DiTConfig
 from gwm_gym.models.edm import EDMConfig, edm_loss
+from gwm_gym.models.noise import Generators, normal
 from gwm_gym.models.reward import RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import context_window, dynamics_windows
 from gwm_gym.models.state import StateHeadConfig, position_errors
-from gwm_gym.models.transition import StateTransition, TransitionConfig
+from gwm_gym.models.transition import LOSS_SCALES, StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
 from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig, condition_dim
 from gwm_gym.reconstruct import Workspace
@@ -111,6 +113,11 @@ class TrainConfig:
     0 steps: none, and the DiT takes no robot state (needs the state head)"""
     transition_horizon: int = 8
     """steps of each open-loop rollout the state transition is trained on"""
+    transition_gate: bool = False
+    """the state transition's still gate (``TransitionConfig.still_gate``): what nothing touches stays put"""
+    transition_loss_scale: str = "state"
+    """what the transition's rollout loss divides each dim's error by: "state" (the spread of its values) or
+    "change" (the spread of its change in a step; ``TransitionConfig.loss_scale``)"""
     state_episodes: int = 200
     """capture-free episodes of the task (the simulator's states and actions, no frames: about a minute for 200 here)
     that the state transition trains on besides the dataset's; their layouts and actions come from a seed stream
@@ -165,6 +172,8 @@ class TrainConfig:
         if self.transition_horizon < 1 or self.state_noise < 0:
             raise ValueError(f"transition_horizon must be >= 1 and state_noise >= 0, got {self.transition_horizon} "
                              f"and {self.state_noise}")
+        if self.transition_loss_scale not in LOSS_SCALES:
+            raise ValueError(f"transition_loss_scale must be one of {LOSS_SCALES}, got {self.transition_loss_scale!r}")
         if self.state_episodes < 0:
             raise ValueError(f"state_episodes must be >= 0, got {self.state_episodes}")
         self.init_stages = tuple(self.init_stages)
@@ -183,8 +192,12 @@ class Split:
 
 
 def train(config: TrainConfig) -> GaussianWorldModel:
-    """Run every stage (resuming a previous run in ``config.out``) and save the model there."""
+    """Run every stage (resuming a previous run in ``config.out``) and save the model there; under torchrun, on
+    each of its processes (see :mod:`gwm_gym.distributed`)."""
     torch.set_num_threads(config.threads)
+    processes = Processes.from_environment()
+    if not processes.main:  # the main process alone shows progress
+        config = replace(config, progress=False)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / STATE_FILE
@@ -205,7 +218,8 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         dit=dit,
         edm=config.edm,
         state=StateHeadConfig(token_dim=config.vae.latent_dim, state_dim=layout.current_dim) if with_state else None,
-        transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None)
+        transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None,
+                                    still_gate=config.transition_gate, loss_scale=config.transition_loss_scale)
         if with_transition else None,
         reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
                                 state_dim=layout.dim if with_state else 0,
@@ -214,8 +228,10 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     source = _init_source(model_config, config) if config.init is not None and state is None else None
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    collect(config.data, CollectConfig(tasks=(config.task,), episodes=config.episodes, seed=config.seed,
-                                       workers=config.workers, capture=protocol), progress=config.progress)
+    if processes.main:
+        collect(config.data, CollectConfig(tasks=(config.task,), episodes=config.episodes, seed=config.seed,
+                                           workers=config.workers, capture=protocol), progress=config.progress)
+    processes.barrier()
     timings["collect_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -231,7 +247,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     if state is not None and state.get("episodes") != episodes:
         raise ValueError(f"{path} was trained on other episodes of {config.data} (stored vs requested): "
                          f"{state.get('episodes')} vs {episodes}; {start_over(out)}")
-    checkpoint = Checkpoint(path, run_record(config), episodes, state)
+    checkpoint = Checkpoint(path, run_record(config), episodes, state, processes)
     timings["scenes_s"] = time.perf_counter() - start
 
     torch.manual_seed(config.seed)
@@ -273,7 +289,9 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     _fill_bank(final, split.train, anchors)
     extra = {"training": {"config": asdict(config), "history": history, **timings,
                           "train_episodes": episodes["train"], "val_episodes": episodes["val"]}}
-    final.save(out, extra=extra)
+    if processes.main:
+        final.save(out, extra=extra)
+    processes.barrier()
     return final
 
 
@@ -354,9 +372,9 @@ class TransitionBatches:
         self.runs.append(run)
         self.histories.append(action_histories(run.action, self.action_history))
 
-    def loss(self, transition: StateTransition, batch: int, generator: torch.Generator) -> Tensor:
-        """:meth:`~gwm_gym.models.transition.StateTransition.rollout_loss` of ``batch`` windows drawn with
-        ``generator``.
+    def loss(self, transition: StateTransition, batch: int, draw: BatchDraw) -> Tensor:
+        """:meth:`~gwm_gym.models.transition.StateTransition.rollout_loss` of this process's rows of ``batch``
+        windows drawn by ``draw``.
 
         Raises:
             ValueError: no episode has ``horizon`` steps.
@@ -364,7 +382,7 @@ class TransitionBatches:
         K = self.horizon
         if not self.windows:
             raise ValueError(f"no training episode has transition_horizon={K} steps; lower --transition-horizon")
-        pick = torch.randint(len(self.windows), (batch,), generator=generator).tolist()
+        pick = draw.indices(len(self.windows), batch).tolist()
         obs, histories, targets = [], [], []
         for i in pick:
             index, t = self.windows[i]
@@ -402,15 +420,16 @@ def reward_windows(model: GaussianWorldModel, sources: Sequence[RewardSource], s
 
 
 def reward_batch_loss(model: GaussianWorldModel, sources: Sequence[RewardSource], window: int, batch: int,
-                      generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
-    """The reward head's ``(total, symlog MSE, success BCE)`` on ``batch`` windows of ``window`` transitions (or
-    whole shorter episodes) drawn from ``sources`` with ``generator``."""
+                      draw: BatchDraw) -> tuple[Tensor, Tensor, Tensor]:
+    """The reward head's ``(total, symlog MSE, success BCE)`` on this process's rows of ``batch`` windows of
+    ``window`` transitions (or whole shorter episodes) drawn from ``sources`` by ``draw``."""
     picked, starts = [], []
     for _ in range(batch):
-        src = sources[int(torch.randint(len(sources), (1,), generator=generator))]
-        starts.append(int(torch.randint(max(1, src[3].shape[0] - window + 1), (1,), generator=generator)))
+        src = sources[int(torch.randint(len(sources), (1,), generator=draw.generator))]
+        starts.append(int(torch.randint(max(1, src[3].shape[0] - window + 1), (1,), generator=draw.generator)))
         picked.append(src)
-    out, reward, success = reward_windows(model, picked, starts, window)
+    rows = draw.processes.rows(batch)
+    out, reward, success = reward_windows(model, picked[rows], starts[rows], window)
     return model.reward_head.loss(out, reward, success)
 
 
@@ -474,12 +493,28 @@ def optimizer_step(optimizer: torch.optim.Optimizer, loss: Tensor, params: Seque
     optimizer.step()
 
 
+class _StageLoss(torch.nn.Module):
+    """A stage's loss as the forward of a module holding what it trains, so DistributedDataParallel can wrap it."""
+
+    def __init__(self, trained: torch.nn.Module, loss_fn: Callable[[BatchDraw], tuple[Tensor, dict]]) -> None:
+        super().__init__()
+        self.trained = trained
+        self.loss_fn = loss_fn
+
+    def forward(self, draw: BatchDraw) -> tuple[Tensor, dict]:
+        return self.loss_fn(draw)
+
+
 def _run_stage(
-    name: str, model: GaussianWorldModel, params: list[torch.nn.Parameter], stage: StageConfig,
-    config: TrainConfig, history: dict, loss_fn: Callable[[torch.Generator], tuple[Tensor, dict]],
+    name: str, model: GaussianWorldModel, trained: torch.nn.Module, stage: StageConfig,
+    config: TrainConfig, history: dict, loss_fn: Callable[[BatchDraw], tuple[Tensor, dict]],
     validate: Callable[[], dict[str, float]], checkpoint: Checkpoint,
 ) -> None:
-    """The loop shared by all stages: AdamW, schedule, clipping, progress, validation, resumable saves."""
+    """The loop shared by all stages: AdamW, schedule, clipping, progress, validation, resumable saves; over several
+    processes (:mod:`gwm_gym.distributed`), each step's gradient is averaged over them and the main one alone
+    validates, logs and saves."""
+    processes = checkpoint.processes
+    params = list(trained.parameters())
     optimizer = torch.optim.AdamW(params, lr=stage.lr, weight_decay=1e-4)
     generator = torch.Generator().manual_seed(config.seed * 1000 + len(name))
     step = 0
@@ -488,31 +523,42 @@ def _run_stage(
         optimizer.load_state_dict(resume["optimizer"])
         generator.set_state(resume["generator"])
         step = resume["step"]
+    stage_loss = processes.wrap(_StageLoss(trained, loss_fn))
+    draw = BatchDraw(generator, processes)
     log = history.setdefault(name, [])
     seconds = history.setdefault("seconds", {})
     before, start = seconds.get(name, 0.0), time.perf_counter()  # time of earlier, interrupted runs included
-    bar = tqdm(total=stage.steps, initial=step, desc=f"train {name}", disable=not config.progress)
-    writer = SummaryWriter(str(checkpoint.path.parent / TENSORBOARD_DIR)) if config.tensorboard else None
+    main = processes.main
+    bar = tqdm(total=stage.steps, initial=step, desc=f"train {name}", disable=not (config.progress and main))
+    writer = SummaryWriter(str(checkpoint.path.parent / TENSORBOARD_DIR)) if config.tensorboard and main else None
     since, last = step, time.perf_counter()
     while step < stage.steps:
         _schedule(optimizer, stage, step)
-        loss, terms = loss_fn(generator)
+        loss, terms = stage_loss(draw)
         optimizer_step(optimizer, loss, params)
         step += 1
         bar.update(1)
+        logged = step % LOG_EVERY == 0 or step == stage.steps
+        saved = step % config.checkpoint_every == 0 or step == stage.steps
+        if not (logged or saved):
+            continue
+        terms = processes.mean({"loss": loss.item(), **terms})  # the whole batch's (every process takes this step)
+        loss_value = terms.pop("loss")
         bar.set_postfix({k: f"{v:.4g}" for k, v in terms.items()})
-        if writer is not None and (step % LOG_EVERY == 0 or step == stage.steps):
+        if writer is not None and logged:
             now = time.perf_counter()
-            scalars = {"loss": loss.item(), **terms, "lr": optimizer.param_groups[0]["lr"],
+            scalars = {"loss": loss_value, **terms, "lr": optimizer.param_groups[0]["lr"],
                        "steps_per_s": (step - since) / (now - last)}
             for key, value in scalars.items():
                 writer.add_scalar(f"{name}/{key}", value, step)
             since, last = step, now
-        if step % config.checkpoint_every == 0 or step == stage.steps:
+        if saved:
             seconds[name] = before + time.perf_counter() - start
-            metrics = validate()
+            metrics = validate() if main else {}
             log.append({"step": step, **terms, **metrics})
-            bar.write(f"{name} step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in log[-1].items() if k != "step"))
+            if main:
+                bar.write(f"{name} step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in log[-1].items()
+                                                           if k != "step"))
             if writer is not None:
                 for key, value in metrics.items():
                     writer.add_scalar(f"{name}/{key}", value, step)
@@ -538,10 +584,11 @@ def _vae_stage(model: GaussianWorldModel, scenes: TaskScenes, split: Split, anch
         bg = scenes.background.expand(len(items), *scenes.background.shape)
         return g, a, bg, RenderOutput(rgb=rgb, depth=depth, alpha=torch.ones_like(depth))
 
-    def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
-        pick = torch.randint(len(frames), (config.vae_stage.batch,), generator=generator).tolist()
+    def loss_fn(draw: BatchDraw) -> tuple[Tensor, dict]:
+        pick = draw.indices(len(frames), config.vae_stage.batch).tolist()
+        noise = draw.generators(config.vae_stage.batch)
         g, a, bg, target = batch([frames[i] for i in pick])
-        out = vae_loss(model.vae, g, camera, generator, loss_config, anchors=a, background=bg, target=target)
+        out = vae_loss(model.vae, g, camera, noise, loss_config, anchors=a, background=bg, target=target)
         return out.total, {"chamfer": out.chamfer.item(), "l1": out.render.item(), "kl": out.kl.item()}
 
     @torch.no_grad()
@@ -551,8 +598,7 @@ def _vae_stage(model: GaussianWorldModel, scenes: TaskScenes, split: Split, anch
         val_psnr = psnr(out.prediction.rgb.clamp(0, 1), target.rgb).mean().item()
         return {"val_chamfer": out.chamfer.item(), "val_psnr": val_psnr}
 
-    params = list(model.vae.parameters())
-    _run_stage("vae", model, params, config.vae_stage, config, history, loss_fn, validate, checkpoint)
+    _run_stage("vae", model, model.vae, config.vae_stage, config, history, loss_fn, validate, checkpoint)
     _encode_all(model, split, anchors)
 
 
@@ -590,11 +636,11 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         states = torch.cat([torch.stack([p[4][:-1], p[4][1:]], dim=1) for p in parts])  # [N, 2, 39]
         return ctx, act, target, pos, states
 
-    def condition(states: Tensor, noise: float, generator: torch.Generator | None) -> dict[str, Tensor]:
+    def condition(states: Tensor, noise: float, generator: Generators | None) -> dict[str, Tensor]:
         if not with_states:
             return {}
         if noise:
-            states = states + noise * torch.randn(states.shape, generator=generator)
+            states = states + noise * normal(states.shape, generator)
         return {"states": model.dynamics_states(states[:, 0], states[:, 1])}
 
     with torch.no_grad():
@@ -603,12 +649,13 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         train_w = (*train_w[:2], model.diffusion_target(train_w[2], train_w[0][:, -1]), *train_w[3:])
     positions = model.config.dit.positions == "xyz"
 
-    def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
-        pick = torch.randint(len(train_w[0]), (config.dynamics_stage.batch,), generator=generator)
+    def loss_fn(draw: BatchDraw) -> tuple[Tensor, dict]:
+        pick = draw.indices(len(train_w[0]), config.dynamics_stage.batch)
+        generators = draw.generators(config.dynamics_stage.batch)
         ctx, act, target, pos, states = (w[pick] for w in train_w)
         cond = {"positions": pos} if positions else {}
-        loss = edm_loss(model.denoiser, target, generator, model.config.edm, context=model.dynamics_context(ctx),
-                        actions=act, **cond, **condition(states, config.state_noise, generator))
+        loss = edm_loss(model.denoiser, target, generators, model.config.edm, context=model.dynamics_context(ctx),
+                        actions=act, **cond, **condition(states, config.state_noise, generators))
         return loss, {"edm": loss.item()}
 
     @torch.no_grad()
@@ -618,7 +665,7 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         return {"val_mse": (pred - target).square().mean().item(),
                 "copy_last_mse": (ctx[:, -1] - target).square().mean().item()}
 
-    _run_stage("dynamics", model, list(model.denoiser.parameters()), config.dynamics_stage, config, history,
+    _run_stage("dynamics", model, model.denoiser, config.dynamics_stage, config, history,
                loss_fn, validate, checkpoint)
 
 
@@ -638,8 +685,8 @@ def _state_stage(model: GaussianWorldModel, split: Split, anchors: dict, config:
     train_f, val_f = frames(split.train), frames(split.val)
     head.fit(train_f[2])
 
-    def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
-        pick = torch.randint(len(train_f[0]), (config.state_stage.batch,), generator=generator)
+    def loss_fn(draw: BatchDraw) -> tuple[Tensor, dict]:
+        pick = draw.indices(len(train_f[0]), config.state_stage.batch)
         loss = head.loss(*(f[pick] for f in train_f))
         return loss, {"state_mse": loss.item()}
 
@@ -651,7 +698,7 @@ def _state_stage(model: GaussianWorldModel, split: Split, anchors: dict, config:
         return {"val_hand_cm": hand.mean().item(), "val_object_cm": obj.mean().item(),
                 "const_hand_cm": const_hand.mean().item(), "const_object_cm": const_obj.mean().item()}
 
-    _run_stage("state", model, list(head.parameters()), config.state_stage, config, history, loss_fn, validate,
+    _run_stage("state", model, head, config.state_stage, config, history, loss_fn, validate,
                checkpoint)
 
 
@@ -677,8 +724,8 @@ def _transition_stage(model: GaussianWorldModel, split: Split, runs: list[StateR
     transition.fit(torch.cat([r.obs[:-1] for r in training]), torch.cat([r.obs[1:] for r in training]))
     batches = TransitionBatches(training, A, K)
 
-    def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
-        loss = batches.loss(transition, config.transition_stage.batch, generator)
+    def loss_fn(draw: BatchDraw) -> tuple[Tensor, dict]:
+        loss = batches.loss(transition, config.transition_stage.batch, draw)
         return loss, {"rollout_mse": loss.item()}
 
     val = [StateRun(e.obs.float(), e.action, e.reward, e.success) for e in split.val]
@@ -686,7 +733,7 @@ def _transition_stage(model: GaussianWorldModel, split: Split, runs: list[StateR
     def validate() -> dict[str, float]:
         return transition_validation(transition, val, A)
 
-    _run_stage("transition", model, list(transition.parameters()), config.transition_stage, config, history,
+    _run_stage("transition", model, transition, config.transition_stage, config, history,
                loss_fn, validate, checkpoint)
 
 
@@ -714,14 +761,14 @@ def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, runs: 
     if not latent_input:
         train_sources += [state_source(r) for r in runs]
 
-    def loss_fn(generator: torch.Generator) -> tuple[Tensor, dict]:
-        total, mse, bce = reward_batch_loss(model, train_sources, L, config.reward_stage.batch, generator)
+    def loss_fn(draw: BatchDraw) -> tuple[Tensor, dict]:
+        total, mse, bce = reward_batch_loss(model, train_sources, L, config.reward_stage.batch, draw)
         return total, {"symlog_mse": mse.item(), "bce": bce.item()}
 
     def validate() -> dict[str, float]:
         return reward_validation(model, val_sources)
 
-    _run_stage("reward", model, list(model.reward_head.parameters()), config.reward_stage, config, history,
+    _run_stage("reward", model, model.reward_head, config.reward_stage, config, history,
                loss_fn, validate, checkpoint)
 
 

@@ -17,6 +17,7 @@ import torch
 
 from gwm_gym.atomic import write_atomic
 from gwm_gym.config_json import setting_differences
+from gwm_gym.distributed import Processes
 
 if TYPE_CHECKING:
     from gwm_gym.models.world_model import GaussianWorldModel
@@ -36,12 +37,14 @@ class Checkpoint:
         record: the run's settings (:func:`run_record`).
         episodes: indices of the training and validation episodes, ``{"train": [...], "val": [...]}``.
         loaded: the state the run started from (already checked against ``record`` and ``episodes``), or None.
+        processes: the run's processes, of which the main one alone writes.
     """
 
     path: Path
     record: dict[str, Any]
     episodes: dict[str, list[int]]
     loaded: dict | None
+    processes: Processes = Processes()
 
     def resume(self, stage: str) -> dict | None:
         """The loaded state if it stopped in the middle of ``stage`` (its optimiser, generator and step), else None."""
@@ -50,7 +53,10 @@ class Checkpoint:
 
     def save(self, model: GaussianWorldModel, optimizer: torch.optim.Optimizer | None, stage: str, step: int,
              generator: torch.Generator | None, history: dict) -> None:
-        """Write the state after ``step`` steps of ``stage`` (optimiser and generator None: the stage is done)."""
+        """Write the state after ``step`` steps of ``stage`` (optimiser and generator None: the stage is done); only
+        the main process writes."""
+        if not self.processes.main:
+            return
         state = {
             "config": self.record,
             "episodes": self.episodes,

@@ -6,10 +6,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+import gwm_gym.train as train_module
 from gwm_gym.models.vae import GaussianVAEConfig
-from gwm_gym.train import StageConfig, TrainConfig, train
+from gwm_gym.train import STAGES, StageConfig, TrainConfig, train
 
 TINY_VAE = GaussianVAEConfig(num_tokens=16, gaussians_per_token=8, latent_dim=4, width=32, heads=2,
                              encoder_layers=1, decoder_layers=1)
@@ -43,6 +45,27 @@ def tiny_fetch_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root / "model"
 
 
+SCHEDULE = train_module._schedule
+"""the learning-rate schedule, which :func:`spy_steps` wraps"""
+
+
+def spy_steps(monkeypatch: pytest.MonkeyPatch, config: TrainConfig, stop: tuple[str, int] | None = None) -> list:
+    """Record ``(stage, step)`` of every optimiser step that ``train(config)`` takes from now on; raise
+    KeyboardInterrupt instead of taking step ``stop`` (an interruption after ``stop[1]`` steps of that stage)."""
+    names = {id(getattr(config, f"{name}_stage")): name for name in STAGES}
+    calls: list[tuple[str, int]] = []
+
+    def schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:
+        calls.append((names[id(stage)], step))
+        if calls[-1] == stop:
+            raise KeyboardInterrupt
+        SCHEDULE(optimizer, stage, step)
+
+    monkeypatch.setattr(train_module, "_schedule", schedule)
+    return calls
+
+
+
 def tensorboard_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
     """Every scalar of the TensorBoard event files in ``folder``: tag -> ``[(step, value), ...]``."""
     events = EventAccumulator(str(folder), size_guidance={"scalars": 0})
@@ -53,8 +76,6 @@ def tensorboard_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
 def pytest_configure(config: pytest.Config) -> None:
     """One torch thread per test process: the suite runs one process per core (``-n 2``), and more threads
     than cores slow the small models here by an order of magnitude."""
-    import torch
-
     torch.set_num_threads(1)
 
 
@@ -62,6 +83,4 @@ def pytest_configure(config: pytest.Config) -> None:
 def one_torch_thread() -> Iterator[None]:
     """Back to one torch thread after every test: training, evaluation and agents set their own thread count."""
     yield
-    import torch
-
     torch.set_num_threads(1)

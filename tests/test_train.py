@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import TINY_VAE, tensorboard_scalars, tiny_config
+from conftest import SCHEDULE, TINY_VAE, spy_steps, tensorboard_scalars, tiny_config
 
 import gwm_gym
 import gwm_gym.train as train_module
@@ -21,24 +21,6 @@ from gwm_gym.models.state import HAND, OBS_DIM
 from gwm_gym.models.transition import STATE_HALVES
 from gwm_gym.models.world_model import condition_dim
 from gwm_gym.train import STAGES, STATE_FILE, StageConfig, TrainConfig, train
-
-SCHEDULE = train_module._schedule
-
-
-def spy_steps(monkeypatch: pytest.MonkeyPatch, config: TrainConfig, stop: tuple[str, int] | None = None) -> list:
-    """Record ``(stage, step)`` of every optimiser step that ``train(config)`` takes from now on; raise
-    KeyboardInterrupt instead of taking step ``stop`` (an interruption after ``stop[1]`` steps of that stage)."""
-    names = {id(getattr(config, f"{name}_stage")): name for name in STAGES}
-    calls: list[tuple[str, int]] = []
-
-    def schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:
-        calls.append((names[id(stage)], step))
-        if calls[-1] == stop:
-            raise KeyboardInterrupt
-        SCHEDULE(optimizer, stage, step)
-
-    monkeypatch.setattr(train_module, "_schedule", schedule)
-    return calls
 
 
 def fixture_config(tiny_model_path: Path, out: Path, **changes) -> TrainConfig:

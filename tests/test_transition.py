@@ -302,3 +302,60 @@ def test_velocity_input_learns_momentum_that_the_halves_alone_do_not() -> None:
         with torch.no_grad():
             errors[velocity_input] = (model(obs, history)[:, HAND] - truth[:, HAND]).norm(dim=1).mean().item()
     assert errors[True] < 0.2 * errors[False], errors
+
+
+def pushing_episodes(n: int, K: int, gen: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`episodes` of a system whose object moves with the hand in x and y only in the steps whose action's
+    4th dim exceeds 0.5 (a push, a quarter of the steps), and stays exactly where it is in all others."""
+    obs = random_obs(n, gen)
+    actions = torch.rand(n, K + A - 1, D, generator=gen) * 2 - 1
+    histories = actions.unfold(1, A, 1).transpose(-1, -2)
+    truth, current = [], obs
+    for k in range(K):
+        action = histories[:, k, -1]
+        following = true_step(current, histories[:, k])
+        push = (action[:, 3:] > 0.5) * HAND_SCALE * action[:, :3] * torch.tensor([1.0, 1.0, 0.0])
+        following[:, OBJECT1_POS] = current[:, OBJECT1_POS] + push
+        following[:, PREVIOUS] = 0.5 * (current[:, CURRENT] + following[:, CURRENT])
+        current = following
+        truth.append(current)
+    return obs, histories, torch.stack(truth, dim=1)
+
+
+def test_change_scale_divides_each_error_by_the_spread_of_its_change() -> None:
+    """loss_scale="change": the rollout loss is the error in units of each dim's one-step change spread."""
+    model = StateTransition(TransitionConfig(action_dim=D, action_history=A, width=64, depth=2, loss_scale="change"))
+    model = randomized_last_layer(fitted(model))
+    obs, histories, truth = episodes(8, 3, torch.Generator().manual_seed(4))
+    expected = ((model.rollout(obs, histories)[..., :36] - truth[..., :36]) / model.delta_std).square().mean()
+    torch.testing.assert_close(model.rollout_loss(obs, histories, truth), expected)
+    with pytest.raises(ValueError, match=r"loss_scale must be one of \('state', 'change'\), got 'value'"):
+        TransitionConfig(loss_scale="value")
+
+
+def test_still_gate_keeps_an_untouched_object_still() -> None:
+    """Trained alike on a system whose object moves only when pushed, the transition with a still gate moves the
+    object far less in the steps nothing pushes it than the one without, and follows the pushes as well."""
+    results = {}
+    for gate in (False, True):
+        torch.manual_seed(0)
+        model = StateTransition(TransitionConfig(action_dim=D, action_history=A, width=64, depth=2,
+                                                 still_gate=gate, loss_scale="change"))
+        obs, histories, truth = pushing_episodes(512, 1, torch.Generator().manual_seed(0))
+        model.fit(obs, truth[:, 0])
+        opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+        gen = torch.Generator().manual_seed(10)
+        for _ in range(600):
+            loss = model.rollout_loss(*pushing_episodes(64, 3, gen))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        obs, histories, truth = pushing_episodes(2000, 1, torch.Generator().manual_seed(99))
+        with torch.no_grad():
+            moved = (model(obs, histories[:, 0]) - obs)[:, OBJECT1_POS].norm(dim=1)
+            error = (model(obs, histories[:, 0]) - truth[:, 0])[:, OBJECT1_POS].norm(dim=1)
+        pushed = histories[:, 0, -1, 3] > 0.5
+        results[gate] = (moved[~pushed].mean().item(), error[pushed].mean().item())
+    (drift, push_error), (gated_drift, gated_push_error) = results[False], results[True]
+    assert gated_drift < 0.7 * drift, results  # 0.53 here
+    assert gated_push_error < push_error, results

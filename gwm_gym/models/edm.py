@@ -6,12 +6,14 @@ Noise levels ``sigma`` are standard deviations in the units of the (normalised) 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
 from torch import Tensor, nn
+
+from gwm_gym.models.noise import Generators, normal
 
 SAMPLERS = ("euler", "heun")
 
@@ -110,7 +112,7 @@ class Denoiser(nn.Module):
         return c_skip * x + c_out * self.network(c_in * x, c_noise, **cond)
 
 
-def edm_loss(denoiser: Denoiser, x0: Tensor, generator: torch.Generator, config: EDMConfig, **cond: Any) -> Tensor:
+def edm_loss(denoiser: Denoiser, x0: Tensor, generator: Generators, config: EDMConfig, **cond: Any) -> Tensor:
     """EDM training loss (Karras et al. 2022, eq. 2 and 8) with log sigma ~ N(p_mean, p_std^2).
 
     The weighting lambda(sigma) = (sigma^2 + sigma_data^2) / (sigma sigma_data)^2 = 1 / c_out^2 turns
@@ -120,7 +122,7 @@ def edm_loss(denoiser: Denoiser, x0: Tensor, generator: torch.Generator, config:
     Args:
         denoiser: the preconditioned denoiser whose network is trained.
         x0: ``[B, ...]`` clean data.
-        generator: source of the noise levels and of the noise (on ``x0``'s device).
+        generator: source of the noise levels and of the noise; one per row draws row b's from generator b alone.
         config: noise distribution; its ``sigma_data`` must equal the denoiser's.
         **cond: conditioning passed to the network.
 
@@ -129,9 +131,8 @@ def edm_loss(denoiser: Denoiser, x0: Tensor, generator: torch.Generator, config:
     """
     if config.sigma_data != denoiser.sigma_data:
         raise ValueError(f"config.sigma_data {config.sigma_data} differs from the denoiser's {denoiser.sigma_data}")
-    kw = dict(generator=generator, device=x0.device, dtype=x0.dtype)
-    sigma = (config.p_mean + config.p_std * torch.randn(x0.shape[0], **kw)).exp()
-    noise = torch.randn(x0.shape, **kw)
+    sigma = (config.p_mean + config.p_std * normal((x0.shape[0],), generator, x0.dtype).to(x0.device)).exp()
+    noise = normal(x0.shape, generator, x0.dtype).to(x0.device)
     c_skip, c_out, c_in, c_noise = preconditioning(sigma, config.sigma_data)
     c_skip, c_out, c_in, sigma_b = (_per_sample(c, x0) for c in (c_skip, c_out, c_in, sigma))
     x_noisy = x0 + sigma_b * noise
@@ -200,7 +201,7 @@ def sample(
     denoiser_fn: DenoiserFn,
     shape: tuple[int, ...],
     config: EDMConfig,
-    generator: torch.Generator | Sequence[torch.Generator],
+    generator: Generators,
     *,
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
@@ -227,12 +228,7 @@ def sample(
     Returns:
         ``[*shape]`` sample at sigma = 0.
     """
-    if isinstance(generator, torch.Generator):
-        noise = torch.randn(shape, generator=generator, device=generator.device, dtype=dtype)
-    elif len(generator) == shape[0]:
-        noise = torch.stack([torch.randn(shape[1:], generator=g, device=g.device, dtype=dtype) for g in generator])
-    else:
-        raise ValueError(f"need one generator or one per row ({shape[0]}), got {len(generator)}")
+    noise = normal(shape, generator, dtype)
     device = noise.device if device is None else device
     sigmas = karras_sigmas(config.num_steps, config.sigma_min, config.sigma_max, config.rho).tolist()
     x = noise.to(device) * sigmas[0]

@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gwm_gym.capture.metaworld import METAWORLD_STATE
@@ -38,8 +39,12 @@ STATE_HALVES = slice(0, 2 * STATE_DIM)
 VELOCITY_SCALE_MIN = 1e-3
 """floor of the per-dim scale of the velocity input (metres, or gripper units per half step)"""
 LOSS_SCALE_MIN = 0.01
-"""floor of the per-dim scale the rollout loss divides errors by (metres, or gripper units): a dim that barely
-varies in the data (a task's missing second object) must not dominate the loss"""
+"""floor of the per-dim scale the rollout loss divides errors by under ``loss_scale="state"`` (metres, or gripper
+units): a dim that barely varies in the data (a task's missing second object) must not dominate the loss"""
+STILL_TOLERANCE = 0.05
+"""a dim counts as changed in a step, for the still gate's targets, where its change exceeds this share of the spread
+of its changes (``delta_std``)"""
+LOSS_SCALES = ("state", "change")
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,16 @@ class TransitionConfig:
         velocity_input: also feed the current half minus the previous half, in units of its change's spread (the
             arm's motion within the last step, which tells where its mocap target leads it); only for a layout with
             a previous part; False in checkpoints written before the field.
+        still_gate: a second MLP of the same inputs gives each advanced dim's probability that it changes at all in
+            the step, and the predicted change is scaled by it, so that what nothing touches stays put (Fetch's
+            block: without it, the change the MLP predicted for a block at rest, 4 of every 5 steps of the data,
+            was noise that moved it 2-3 mm a step); trained by :meth:`StateTransition.rollout_loss` on whether the
+            real dim changed (by more than :data:`STILL_TOLERANCE` of its spread); False in checkpoints written
+            before the field.
+        loss_scale: what :meth:`StateTransition.rollout_loss` divides each dim's error by: ``"state"``, the spread
+            of its values (floored at :data:`LOSS_SCALE_MIN`), or ``"change"``, the spread of its change in one step
+            (``delta_std``), so that a few millimetres of a block's drift weigh as much as the hand's error of the
+            same share of its motion; ``"state"`` in checkpoints written before the field.
     """
 
     action_dim: int = 4
@@ -61,10 +76,14 @@ class TransitionConfig:
     width: int = 256
     depth: int = 3
     velocity_input: bool = True
+    still_gate: bool = False
+    loss_scale: str = "state"
 
     def __post_init__(self) -> None:
         if min(self.action_dim, self.action_history, self.width, self.depth) < 1:
             raise ValueError(f"action_dim, action_history, width and depth must be >= 1: {self}")
+        if self.loss_scale not in LOSS_SCALES:
+            raise ValueError(f"loss_scale must be one of {LOSS_SCALES}, got {self.loss_scale!r}")
 
 
 class StateTransition(nn.Module):
@@ -92,13 +111,13 @@ class StateTransition(nn.Module):
         self.register_buffer("base", torch.tensor(layout.base), persistent=False)
         P, W = len(layout.advanced), config.width
         inputs = P + (layout.current_dim if config.velocity_input else 0) + config.action_history * config.action_dim
-        layers: list[nn.Module] = [nn.Linear(inputs, W), nn.SiLU()]
-        for _ in range(config.depth - 1):
-            layers += [nn.Linear(W, W), nn.SiLU()]
-        layers.append(nn.Linear(W, P))
-        self.net = nn.Sequential(*layers)
+        self.net = _mlp(inputs, W, config.depth, P)
         nn.init.zeros_(self.net[-1].weight)  # starts as "the state moves by its mean change"
         nn.init.zeros_(self.net[-1].bias)
+        self.gate = _mlp(inputs, W, config.depth, P) if config.still_gate else None
+        if self.gate is not None:  # starts open: every dim changes
+            nn.init.zeros_(self.gate[-1].weight)
+            nn.init.constant_(self.gate[-1].bias, 3.0)
         for name in ("mean", "delta_mean"):
             self.register_buffer(name, torch.zeros(P))
         for name in ("std", "delta_std"):
@@ -161,6 +180,10 @@ class StateTransition(nn.Module):
         Raises:
             ValueError: the shapes do not fit the config.
         """
+        return self._step(obs, history)[0]
+
+    def _step(self, obs: Tensor, history: Tensor) -> tuple[Tensor, Tensor | None]:
+        """:meth:`forward` and the still gate's logits ``[B, P]`` (None without a gate)."""
         A, D, S = self.config.action_history, self.config.action_dim, self.layout.dim
         B = obs.shape[0]
         if obs.shape != (B, S) or history.shape != (B, A, D):
@@ -174,20 +197,46 @@ class StateTransition(nn.Module):
             parts.append((x[:, current] - x[:, previous]) / scale)
         features = torch.cat([*parts, history.to(x).flatten(1)], dim=1)
         change = self.delta_mean + self.delta_std * self.net(features)
+        logits = None
+        if self.gate is not None:
+            logits = self.gate(features)
+            change = torch.sigmoid(logits) * change
         advanced = torch.minimum(torch.maximum(x[:, self.base] + change, self.low), self.high).to(obs.dtype)
-        return obs.clone().index_copy_(1, self.advanced, advanced)
+        return obs.clone().index_copy_(1, self.advanced, advanced), logits
 
     def rollout(self, obs: Tensor, histories: Tensor) -> Tensor:
         """Open loop ``[B, K, S]`` from ``obs [B, S]`` under ``histories [B, K, A, D]`` (step k's history)."""
-        out = []
+        return self._rollout(obs, histories)[0]
+
+    def _rollout(self, obs: Tensor, histories: Tensor) -> tuple[Tensor, list[Tensor | None]]:
+        out, logits = [], []
         for k in range(histories.shape[1]):
-            obs = self(obs, histories[:, k])
+            obs, step_logits = self._step(obs, histories[:, k])
             out.append(obs)
-        return torch.stack(out, dim=1)
+            logits.append(step_logits)
+        return torch.stack(out, dim=1), logits
 
     def rollout_loss(self, obs: Tensor, histories: Tensor, targets: Tensor) -> Tensor:
         """Mean squared error of :meth:`rollout` against ``targets [B, K, S]``, each advanced dim divided by its
-        data scale (``std``, floored at :data:`LOSS_SCALE_MIN`), averaged over the K steps and the advanced dims."""
-        scale = self.std.clamp_min(LOSS_SCALE_MIN)
-        error = (self.rollout(obs, histories)[..., self.advanced] - targets[..., self.advanced].to(self.mean)) / scale
-        return error.square().mean()
+        scale (``config.loss_scale``), averaged over the K steps and the advanced dims; with a still gate plus the
+        binary cross-entropy of its logits against whether each real dim changed in each step."""
+        if self.config.loss_scale == "change":
+            scale = self.delta_std
+        else:
+            scale = self.std.clamp_min(LOSS_SCALE_MIN)
+        predicted, logits = self._rollout(obs, histories)
+        targets = targets.to(self.mean)
+        loss = ((predicted[..., self.advanced] - targets[..., self.advanced]) / scale).square().mean()
+        if self.gate is not None:
+            before = torch.cat([obs.to(self.mean)[:, None], targets[:, :-1]], dim=1)
+            changed = (targets[..., self.advanced] - before[..., self.base]).abs() > STILL_TOLERANCE * self.delta_std
+            loss = loss + F.binary_cross_entropy_with_logits(torch.stack(logits, dim=1), changed.float())
+        return loss
+
+
+def _mlp(inputs: int, width: int, depth: int, outputs: int) -> nn.Sequential:
+    layers: list[nn.Module] = [nn.Linear(inputs, width), nn.SiLU()]
+    for _ in range(depth - 1):
+        layers += [nn.Linear(width, width), nn.SiLU()]
+    layers.append(nn.Linear(width, outputs))
+    return nn.Sequential(*layers)

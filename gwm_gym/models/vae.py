@@ -21,6 +21,7 @@ from torch import Tensor, nn
 
 from gwm_gym.camera import Camera
 from gwm_gym.models.chamfer import chamfer_distance
+from gwm_gym.models.noise import Generators, normal
 from gwm_gym.render import RenderConfig, RenderOutput, rasterize
 from gwm_gym.splats import PACKED_DIM, Gaussians, farthest_point_sample
 
@@ -276,7 +277,7 @@ class GaussianVAE(nn.Module):
         gaussians: Gaussians,
         mask: Tensor | None = None,
         anchors: Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: Generators | None = None,
     ) -> VAEEncoding:
         """Posterior over the latent tokens.
 
@@ -286,7 +287,8 @@ class GaussianVAE(nn.Module):
             mask: optional ``[B, N]`` bool, True for Gaussians to encode; None ignores those with opacity
                 below 1/255 (reconstruction padding). At least M per scene.
             anchors: optional ``[B, M, 3]`` query positions in metres; None runs :meth:`anchors` on this scene.
-            generator: when given, ``latents`` is a reparameterised sample drawn from it; else the mean.
+            generator: when given, ``latents`` is a reparameterised sample drawn from it (or row b's from generator b
+                of a sequence, see :func:`~gwm_gym.models.noise.normal`); else the mean.
 
         Returns:
             :class:`VAEEncoding` with ``[B, M, C]`` tensors.
@@ -311,7 +313,7 @@ class GaussianVAE(nn.Module):
         logvar = logvar.clamp(*_LOGVAR_RANGE)
         latents = mean
         if generator is not None:
-            noise = torch.randn(mean.shape, generator=generator, device=generator.device, dtype=mean.dtype)
+            noise = normal(mean.shape, generator, mean.dtype)
             latents = mean + (0.5 * logvar).exp() * noise.to(mean.device)
         return VAEEncoding(mean=mean, logvar=logvar, latents=latents, anchors=anchors)
 
@@ -346,7 +348,7 @@ def vae_loss(
     vae: GaussianVAE,
     gaussians: Gaussians,
     camera: Camera,
-    generator: torch.Generator | None,
+    generator: Generators | None,
     config: VAELossConfig = VAELossConfig(),
     *,
     mask: Tensor | None = None,

@@ -1,0 +1,104 @@
+"""Training on several processes with torch.distributed: ``torchrun --nproc-per-node N -m gwm_gym train ...``.
+
+Every process holds the whole dataset. Each training step, all of them draw the same global batch (its indices,
+and one noise seed per row) from one generator in the same state, and each trains on its own share of the rows:
+process r on rows ``r b .. (r + 1) b - 1`` of a batch of ``N b``. DistributedDataParallel averages the gradients
+of the processes' row means, which is the gradient of the whole batch's mean, so N processes take the steps that
+one process takes on the whole batch (to float rounding). Rank 0 alone collects data and writes checkpoints, logs
+and progress; the others wait for it where they read what it wrote.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel
+
+SEED_RANGE = 2**62
+"""noise seeds of the rows are drawn from ``[0, SEED_RANGE)``"""
+
+
+@dataclass(frozen=True)
+class Processes:
+    """This process's place among the training processes.
+
+    Attributes:
+        rank: this process's index, 0 for the one that writes.
+        world_size: N, the number of processes.
+    """
+
+    rank: int = 0
+    world_size: int = 1
+
+    @classmethod
+    def from_environment(cls) -> Processes:
+        """The processes torchrun started (its ``WORLD_SIZE``; the process group is joined here with the gloo
+        backend, the one for CPU tensors), or this process alone."""
+        if int(os.environ.get("WORLD_SIZE", "1")) == 1:
+            return cls()
+        if not dist.is_initialized():
+            dist.init_process_group("gloo")
+        return cls(dist.get_rank(), dist.get_world_size())
+
+    @property
+    def main(self) -> bool:
+        """Whether this process is the one that writes (rank 0)."""
+        return self.rank == 0
+
+    def rows(self, batch: int) -> slice:
+        """This process's rows of a global batch of ``batch``.
+
+        Raises:
+            ValueError: ``batch`` is not a multiple of ``world_size``.
+        """
+        if batch % self.world_size:
+            raise ValueError(f"a batch of {batch} does not split over {self.world_size} processes; use a multiple")
+        share = batch // self.world_size
+        return slice(self.rank * share, (self.rank + 1) * share)
+
+    def barrier(self) -> None:
+        """Wait for all processes (nothing to wait for alone)."""
+        if self.world_size > 1:
+            dist.barrier()
+
+    def wrap(self, module: nn.Module) -> nn.Module:
+        """``module`` whose gradients are averaged over the processes (DistributedDataParallel), or itself alone.
+        The processes hold the same buffers by construction, so they are not broadcast on each call."""
+        if self.world_size == 1:
+            return module
+        return DistributedDataParallel(module, broadcast_buffers=False)
+
+    def mean(self, values: dict[str, float]) -> dict[str, float]:
+        """``values`` averaged over the processes (each process's own alone)."""
+        if self.world_size == 1 or not values:
+            return values
+        total = torch.tensor(list(values.values()), dtype=torch.float64)
+        dist.all_reduce(total)
+        return dict(zip(values, (total / self.world_size).tolist()))
+
+
+@dataclass
+class BatchDraw:
+    """The random draws of one training step: a global batch's, of which this process keeps its rows.
+
+    Attributes:
+        generator: the step's generator, in the same state on every process.
+        processes: this process's place, which picks the rows.
+    """
+
+    generator: torch.Generator
+    processes: Processes
+
+    def indices(self, count: int, batch: int) -> Tensor:
+        """This process's rows of ``batch`` indices drawn uniformly from ``range(count)``."""
+        return torch.randint(count, (batch,), generator=self.generator)[self.processes.rows(batch)]
+
+    def generators(self, batch: int) -> list[torch.Generator]:
+        """One generator for each of this process's rows of a batch of ``batch``, seeded by the global batch's
+        draw, so a row's noise does not depend on how the batch is split."""
+        seeds = torch.randint(SEED_RANGE, (batch,), generator=self.generator)[self.processes.rows(batch)]
+        return [torch.Generator().manual_seed(int(s)) for s in seeds]
