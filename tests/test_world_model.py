@@ -37,7 +37,7 @@ from gwm_gym.splats import Gaussians
 M, C, N = 8, 4, 64
 
 
-def tiny_model(bank: int = 3, state: bool = True, transition: bool = False) -> GaussianWorldModel:
+def tiny_model(bank: int = 3, state: bool = True, transition: bool = False, **transition_options) -> GaussianWorldModel:
     """A random tiny model; ``state=False`` builds one as trained before state heads existed, ``transition=True``
     one with a (small, untrained) state transition and a state-conditioned DiT (see :func:`tiny_transition_model`)."""
     torch.manual_seed(0)
@@ -49,7 +49,7 @@ def tiny_model(bank: int = 3, state: bool = True, transition: bool = False) -> G
         dit=DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz",
                       state_dim=condition_dim(METAWORLD_STATE) if transition else 0),
         **({} if state else {"state": None}),
-        **({"transition": TransitionConfig(width=16, depth=1)} if transition else {}),
+        **({"transition": TransitionConfig(width=16, depth=1, **transition_options)} if transition else {}),
     )
     camera = Camera.cat([Camera.look_at([1.0, -1.0, 1.0], [0.0, 0.0, 0.0], 45.0, 16, 12),
                          Camera.look_at([-1.0, -1.0, 1.0], [0.0, 0.0, 0.0], 45.0, 16, 12)])
@@ -596,6 +596,26 @@ def test_checkpoint_round_trip_with_a_transition(tmp_path: Path) -> None:
         theirs = loaded.dream_step(context, history, anchors, torch.Generator().manual_seed(8), obs)
     for a, b in zip(ours, theirs):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_gated_transition_round_trips_and_older_transitions_load_ungated(tmp_path: Path) -> None:
+    """A transition with a still gate and the change-scaled loss keeps its gate's weights and options through
+    save/load; a config.json written before those options loads as without them."""
+    model = tiny_model(transition=True, still_gate=True, loss_scale="change").eval()
+    obs = random_obs(64, seed=11)
+    model.transition.fit(obs, obs + 0.02)
+    model.save(tmp_path / "gated")
+    loaded = GaussianWorldModel.load(tmp_path / "gated")
+    assert loaded.config.transition.still_gate and loaded.config.transition.loss_scale == "change"
+    gate = {k for k in model.state_dict() if k.startswith("transition.gate.")}
+    assert gate and all(torch.equal(loaded.state_dict()[k], model.state_dict()[k]) for k in gate)
+    tiny_transition_model().save(tmp_path / "old")
+    meta = json.loads((tmp_path / "old" / CONFIG_FILE).read_text())
+    del meta["config"]["transition"]["still_gate"], meta["config"]["transition"]["loss_scale"]
+    (tmp_path / "old" / CONFIG_FILE).write_text(json.dumps(meta))
+    old = GaussianWorldModel.load(tmp_path / "old")
+    assert not old.config.transition.still_gate and old.config.transition.loss_scale == "state"
+    assert old.transition.gate is None
 
 
 def test_checkpoint_from_before_the_transition_loads_without_one(tmp_path: Path) -> None:

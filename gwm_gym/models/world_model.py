@@ -52,7 +52,8 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.dit.stack_actions": False, "config.state": None,
                                    "config.reward.state_dim": 0, "config.transition": None,
                                    "config.dit.state_dim": 0, "config.reward.latent_input": True,
-                                   "config.transition.velocity_input": False}
+                                   "config.transition.velocity_input": False, "config.transition.still_gate": False,
+                                   "config.transition.loss_scale": "state"}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 
