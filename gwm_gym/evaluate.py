@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 
 from gwm_gym import CHECKPOINTS
 from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
+from gwm_gym.capture import family_of
 from gwm_gym.data import AGENT_INDEX_START, open_dataset
 from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.envs.compare import write_video
@@ -287,17 +288,20 @@ def model_card(meta: dict, result: dict) -> str:
     if init:
         taken = ", ".join(init.get("stages", ["vae"]))  # runs before init_stages took the VAE only
         steps += f" (taken from {init['path']}, weights {init['weights_sha256'][:12]}, not retrained: {taken})"
+    layout = family_of(cfg["task"]).state_layout(cfg["task"])
+    conditioned = "hand, gripper and object" if layout.object is not None and set(
+        range(layout.dim)[layout.object]) & set(layout.condition) else "hand and gripper"
     lines = [
         f"# gwm-gym world model: {cfg['task']}",
         "",
-        f"Gaussian World Model for MetaWorld `{cfg['task']}` (package {meta['package_version']}, checkpoint format "
-        f"{meta['format_version']}), trained by `gwm-gym train --task {cfg['task']}` (its options are in the model's "
-        "`config.json`).",
+        f"Gaussian World Model for {family_of(cfg['task']).name} `{cfg['task']}` (package {meta['package_version']}, "
+        f"checkpoint format {meta['format_version']}), trained by `gwm-gym train --task {cfg['task']}` (its options "
+        "are in the model's `config.json`).",
         "",
         "## Data",
         f"- {len(training['train_episodes'])} training and {len(training['val_episodes'])} held-out episodes of "
-        f"{tc['max_episode_steps']} agent steps (scripted expert with exploration noise and off-expert segments), "
-        f"collected with seed {tc['seed']}; protocol {cfg['protocol']}.",
+        f"{cfg['protocol']['max_episode_steps']} agent steps (scripted expert with exploration noise and off-expert "
+        f"segments), collected with seed {tc['seed']}; protocol {cfg['protocol']}.",
         *([f"- The state transition also trained on {tc['state_episodes']} capture-free state episodes "
            f"(exploration {tc['state_exploration']}) from a seed stream of their own."]
           if tc.get("state_episodes") and cfg.get("transition") else []),
@@ -307,7 +311,7 @@ def model_card(meta: dict, result: dict) -> str:
         f"per token, width {vae['width']}; DiT width {dit['width']}, depth {dit['depth']}, RoPE over "
         f"{dit['positions']}; EDM sampler {cfg['edm']['sampler']}, {cfg['edm']['num_steps']} steps; heads "
         f"{', '.join(meta.get('heads', ['dynamics', 'reward']))}"
-        + (f" (the DiT conditioned on {dit['state_dim']} robot-state values: hand, gripper and object of the last "
+        + (f" (the DiT conditioned on {dit['state_dim']} robot-state values: {conditioned} of the last "
            "and the next frame, the next one from the state transition)" if dit.get("state_dim") else "")
         + ("; the state transition also reads the arm's motion within the last step"
            if (cfg.get("transition") or {}).get("velocity_input") else "")

@@ -152,3 +152,7 @@ def test_evaluate_scores_a_fetch_model_with_its_layout(tiny_fetch_model_path: Pa
         errors.append(((predicted[-1, :3] - obs[H, :3]).norm() * 100).item())
     assert gwm["hand_cm"][-1] == pytest.approx(np.mean(errors), rel=1e-4)
     assert gwm["object_cm"] == [0.0, 0.0]
+    card = (tmp_path / "eval" / "MODEL_CARD.md").read_text()
+    assert "Gaussian World Model for Fetch `FetchReach-v4`" in card
+    assert "held-out episodes of 8 agent steps" in card  # the protocol's, resolved, not the run's None
+    assert "robot-state values: hand and gripper of the last and the next frame" in card  # Reach has no object
