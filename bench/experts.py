@@ -1,7 +1,7 @@
 """Benchmark: how often each family's scripted expert (the data collection's behaviour policy, noise-free) solves
 its task in the real env, and how often a uniform random policy does on the same layouts.
 
-    python bench/experts.py                                          # FetchReach-v4 and FetchPush-v4
+    python bench/experts.py                                          # FetchReach, FetchPush, FetchPickAndPlace
     python bench/experts.py --tasks reach-v3 button-press-topdown-v3 --seeds 0 20
 
 Success is counted as each family's agents are scored (:func:`gwm_gym.agents.train.run_real_episodes`): at any
@@ -24,7 +24,7 @@ from gwm_gym.envs import env_ids
 
 @dataclass
 class Args:
-    tasks: tuple[str, ...] = ("FetchReach-v4", "FetchPush-v4")
+    tasks: tuple[str, ...] = ("FetchReach-v4", "FetchPush-v4", "FetchPickAndPlace-v4")
     """tasks of any family with a scripted expert"""
     seeds: tuple[int, int] = (0, 30)
     """the layouts' seeds: first, and how many"""

@@ -105,7 +105,7 @@ def test_compute_reward_matches_the_real_env(name: str) -> None:
     env.close()
 
 
-@pytest.mark.parametrize(("name", "least"), [("FetchReach-v4", 10), ("FetchPush-v4", 8)])
+@pytest.mark.parametrize(("name", "least"), [("FetchReach-v4", 10), ("FetchPush-v4", 8), ("FetchPickAndPlace-v4", 8)])
 def test_scripted_experts_succeed(name: str, least: int) -> None:
     """The family's expert ends at the goal in most of 10 fresh layouts (Reach in all)."""
     env = gym.make("GWMReal-Fetch-v0", task=name, obs_mode="state")

@@ -262,14 +262,38 @@ def push_expert(state: np.ndarray) -> np.ndarray:
     return np.append(np.clip(10 * (target - grip), -1, 1), -1.0).astype(np.float32)
 
 
-EXPERTS: dict[str, Callable[[np.ndarray], np.ndarray]] = {"FetchReach-v4": reach_expert, "FetchPush-v4": push_expert}
+FINGERS = slice(9, 11)
+"""the two finger joints' positions in Fetch's observation (each about 0.05 open, 0.025 around the 5 cm block)"""
+HOLDING_WIDTH = 0.06
+"""finger opening (the two positions summed, metres) below which fingers at the block hold it"""
+
+
+def pick_and_place_expert(state: np.ndarray) -> np.ndarray:
+    """FetchPickAndPlace: the open gripper goes above the block, down around it, closes, and carries the held block
+    to the goal (which may be in the air)."""
+    grip, obj, goal = state[:3], state[OBJECT_POS], state[-GOAL_DIM:]
+    at_block = np.linalg.norm(grip - obj) < 0.015
+    closed = state[FINGERS].sum() < HOLDING_WIDTH
+    if at_block and closed:  # held: carry it to the goal
+        target, fingers = grip + goal - obj, -1.0
+    elif at_block:  # around it: close
+        target, fingers = grip, -1.0
+    elif np.linalg.norm(grip[:2] - obj[:2]) < 0.01:  # above it: go down, open
+        target, fingers = obj, 1.0
+    else:  # travel above it, open
+        target, fingers = np.append(obj[:2], obj[2] + 0.05), 1.0
+    return np.append(np.clip(10 * (target - grip), -1, 1), fingers).astype(np.float32)
+
+
+EXPERTS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "FetchReach-v4": reach_expert, "FetchPush-v4": push_expert, "FetchPickAndPlace-v4": pick_and_place_expert}
 
 
 @dataclass(frozen=True)
 class FetchFamily:
     """The Fetch family (:class:`~gwm_gym.capture.protocol.TaskFamily`): gymnasium-robotics' four v4 tasks with
     their own episode (50 steps, no action repeat), the views ``external_camera_0`` and ``side``, and scripted
-    experts for Reach and Push."""
+    experts for Reach, Push and PickAndPlace."""
 
     name: str = "Fetch"
     default_task: str = "FetchReach-v4"
