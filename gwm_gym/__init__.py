@@ -24,19 +24,29 @@ def available_models() -> list[str]:
 
 
 def load(name_or_path: str | os.PathLike, device: str = "cpu") -> GaussianWorldModel:
-    """A trained :class:`~gwm_gym.models.world_model.GaussianWorldModel` by shipped name or checkpoint path.
+    """A trained :class:`~gwm_gym.models.world_model.GaussianWorldModel` by checkpoint path, shipped name or
+    Hugging Face Hub id (``org/name[@revision]``, see :mod:`gwm_gym.hub`), in that order.
 
     Raises:
-        FileNotFoundError: neither a checkpoint directory nor a shipped name; the message lists the names.
+        FileNotFoundError: none of the three; the message lists the shipped names (and, for a hub id, why the hub
+            gave none).
         ValueError: the checkpoint is corrupt, of another format version, has a malformed config field or
             NaN or inf weights, or its weights do not match the ``weights_sha256`` of its config; the message
             names the field or tensors (see :meth:`~gwm_gym.models.world_model.GaussianWorldModel.load`).
     """
+    from gwm_gym.hub import hub_checkpoint, hub_reference
     from gwm_gym.models.world_model import GaussianWorldModel
 
     path = Path(name_or_path)
     if not path.is_dir() and (CHECKPOINTS / str(name_or_path)).is_dir():
         path = CHECKPOINTS / str(name_or_path)
+    hub = None if path.is_dir() else hub_reference(str(name_or_path))
+    if hub is not None:
+        try:
+            path = hub_checkpoint(*hub)
+        except FileNotFoundError as exc:
+            raise FileNotFoundError(f"no checkpoint {str(name_or_path)!r}: not a directory, not a shipped model "
+                                    f"(shipped: {available_models() or 'none'}), and {exc}") from exc
     if not path.is_dir():
         raise FileNotFoundError(
             f"no checkpoint {str(name_or_path)!r}: not a directory, and not a shipped model "
