@@ -142,12 +142,27 @@ def test_ids_name_their_family_and_need_a_model_only_to_branch() -> None:
     """The MetaWorld ID refuses a Fetch task; a Fetch twin without a model has no dream context to give."""
     with pytest.raises(ValueError, match="'FetchReach-v4' is a Fetch task, not a MetaWorld one"):
         gym.make("GWMReal-MetaWorld-v0", task="FetchReach-v4", obs_mode="state")
-    env = gym.make("GWMReal-Fetch-v0", obs_mode="state")
+    env = gym.make("GWMReal-Fetch-v0", task="FetchSlide-v4", obs_mode="state")
     env.reset(seed=0)
     with pytest.raises(RuntimeError, match="no world model"):
         env.unwrapped.past_actions()
-    with pytest.raises(ValueError, match="no shipped model for 'FetchReach-v4'"):
-        gym.make("GWMReal-Fetch-v0", obs_mode="latent")
+    with pytest.raises(ValueError, match="no shipped model for 'FetchSlide-v4'"):
+        gym.make("GWMReal-Fetch-v0", task="FetchSlide-v4", obs_mode="latent")
+    env.close()
+
+
+def test_the_shipped_fetch_reach_model_runs_the_default_dream() -> None:
+    """``gym.make("GWMDream-Fetch-v0")`` runs the shipped FetchReach-v4 model: from a real start its predicted
+    gripper follows an action towards the goal, and the reward is the task's own of the predicted gripper."""
+    assert "FetchReach-v4" in gwm_gym.available_models()
+    env = gym.make("GWMDream-Fetch-v0", obs_mode="state")
+    obs, _ = env.reset(seed=5)
+    start = np.linalg.norm(obs["desired_goal"] - obs["achieved_goal"])
+    for _ in range(10):  # the Reach expert's rule, on the dream's own predicted gripper
+        toward = np.append(np.clip(10 * (obs["desired_goal"] - obs["achieved_goal"]), -1, 1), 0).astype(np.float32)
+        obs, reward, _, _, info = env.step(toward)
+    assert np.linalg.norm(obs["desired_goal"] - obs["achieved_goal"]) < 0.3 * start
+    assert reward == env.unwrapped.compute_reward(obs["achieved_goal"], obs["desired_goal"], info)
     env.close()
 
 
