@@ -69,6 +69,28 @@ class StageConfig:
     """peak learning rate (linear warm-up over the first 5 %, cosine decay to 10 %)"""
 
 
+@dataclass(frozen=True)
+class SizePreset:
+    """The model sizes of a named preset."""
+
+    vae: GaussianVAEConfig
+    dit_width: int
+    dit_depth: int
+    dit_heads: int
+
+
+PRESETS: dict[str, SizePreset] = {
+    "cpu-small": SizePreset(GaussianVAEConfig(latent_dim=16), dit_width=128, dit_depth=4, dit_heads=4),
+    "paper": SizePreset(GaussianVAEConfig(num_tokens=512, gaussians_per_token=4, latent_dim=16, width=512, heads=8,
+                                          encoder_layers=2, decoder_layers=6),
+                        dit_width=512, dit_depth=6, dit_heads=8),
+}
+"""``cpu-small``: the defaults, sized to train on a 2-core CPU in about two hours. ``paper``: the paper's 2048
+Gaussians into 512 latent tokens (4 Gaussians decoded per token), and, as the paper gives no DiT or VAE width,
+the width, depth and heads of its policy transformer (512, 6, 8) for the DiT and the VAE's width and heads; a GPU
+configuration (see bench/presets.py for its cost here)."""
+
+
 @dataclass
 class TrainConfig:
     """Train a task's world model: collect data if needed, then the VAE, state head, dynamics and reward head
@@ -99,6 +121,11 @@ class TrainConfig:
     """latent DiT width"""
     dit_depth: int = 4
     """latent DiT blocks"""
+    dit_heads: int = 4
+    """latent DiT attention heads"""
+    preset: str = "cpu-small"
+    """model sizes (``PRESETS``): "cpu-small" (the defaults) or "paper" (512 tokens, DiT width 512, depth 6); a
+    preset sets each of ``vae``, ``dit_width``, ``dit_depth`` and ``dit_heads`` left at its cpu-small value"""
     positions: str = "xyz"
     """RoPE over token anchors ("xyz") or token index ("index")"""
     edm: EDMConfig = field(default_factory=lambda: EDMConfig(p_mean=0.5))
@@ -159,6 +186,12 @@ class TrainConfig:
     the same settings in ``init`` as in this run (e.g. ``vae state dynamics reward`` retrains only the transition)"""
 
     def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {tuple(PRESETS)}, got {self.preset!r}")
+        small, chosen = PRESETS["cpu-small"], PRESETS[self.preset]
+        for name in ("vae", "dit_width", "dit_depth", "dit_heads"):
+            if getattr(self, name) == getattr(small, name):
+                setattr(self, name, getattr(chosen, name))
         if self.out is None:
             self.out = Path("runs/models") / self.task
         if self.scenes.reconstruct.workspace == Workspace():
@@ -183,6 +216,30 @@ class TrainConfig:
                              f"{self.init_stages}")
 
 
+def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldModelConfig:
+    """The model a run of ``config`` trains, on episodes of ``protocol`` (resolved)."""
+    with_state, with_transition = config.state_stage.steps > 0, config.transition_stage.steps > 0
+    layout = family_of(config.task).state_layout(config.task)
+    dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
+                    depth=config.dit_depth, heads=config.dit_heads, positions=config.positions,
+                    state_dim=condition_dim(layout) if with_transition else 0)
+    return WorldModelConfig(
+        task=config.task,
+        protocol=asdict(protocol),
+        scenes=config.scenes,
+        vae=config.vae,
+        dit=dit,
+        edm=config.edm,
+        state=StateHeadConfig(token_dim=config.vae.latent_dim, state_dim=layout.current_dim) if with_state else None,
+        transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None,
+                                    still_gate=config.transition_gate, loss_scale=config.transition_loss_scale)
+        if with_transition else None,
+        reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
+                                state_dim=layout.dim if with_state else 0,
+                                latent_input=config.reward_latents or not with_transition),
+    )
+
+
 @dataclass
 class Split:
     """Training and validation episodes of one task's scenes, with their anchors."""
@@ -205,26 +262,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     if state is not None:
         check_resume(state, config, path, STAGES)
     protocol = ProtocolConfig(max_episode_steps=config.max_episode_steps).resolved(config.task)
-    with_state, with_transition = config.state_stage.steps > 0, config.transition_stage.steps > 0
-    layout = family_of(config.task).state_layout(config.task)
-    dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
-                    depth=config.dit_depth, positions=config.positions,
-                    state_dim=condition_dim(layout) if with_transition else 0)
-    model_config = WorldModelConfig(
-        task=config.task,
-        protocol=asdict(protocol),
-        scenes=config.scenes,
-        vae=config.vae,
-        dit=dit,
-        edm=config.edm,
-        state=StateHeadConfig(token_dim=config.vae.latent_dim, state_dim=layout.current_dim) if with_state else None,
-        transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None,
-                                    still_gate=config.transition_gate, loss_scale=config.transition_loss_scale)
-        if with_transition else None,
-        reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
-                                state_dim=layout.dim if with_state else 0,
-                                latent_input=config.reward_latents or not with_transition),
-    )
+    model_config = world_model_config(config, protocol)
     source = _init_source(model_config, config) if config.init is not None and state is None else None
     timings: dict[str, float] = {}
     start = time.perf_counter()

@@ -98,7 +98,9 @@ def check_resume(state: dict, config: TrainConfig, path: Path, stages: tuple[str
         raise ValueError(f"{path} records no run settings (an older gwm-gym wrote it); {start_over(path.parent)}")
     started = {*state["history"].get("done", []), state["stage"]}
     unshaped = [f"{name}_stage" for name in stages if name not in started]  # nothing trained depends on them
-    differ = setting_differences(state["config"], run_record(config), ignore=unshaped)
+    # a setting added after the state was written was at its default then
+    stored = {**run_record(type(config)(task=config.task)), **state["config"]}
+    differ = setting_differences(stored, run_record(config), ignore=unshaped)
     if differ:
         raise ValueError(f"{path} is the state of another run; these settings differ (stored vs requested):\n  "
                          + "\n  ".join(differ) + f"\nResume with the stored settings, or {start_over(path.parent)}.")

@@ -16,7 +16,7 @@ from conftest import SCHEDULE, TINY_VAE, spy_steps, tensorboard_scalars, tiny_co
 import gwm_gym
 import gwm_gym.train as train_module
 from gwm_gym.capture.metaworld import METAWORLD_STATE
-from gwm_gym.data import open_dataset
+from gwm_gym.data import ProtocolConfig, open_dataset
 from gwm_gym.models.state import HAND, OBS_DIM
 from gwm_gym.models.transition import STATE_HALVES
 from gwm_gym.models.world_model import condition_dim
@@ -143,6 +143,24 @@ def test_resume_refuses_other_settings_and_unreadable_states(tmp_path: Path, tin
         train(fixture_config(tiny_model_path, out))
 
 
+def test_a_state_from_before_a_setting_existed_resumes_at_its_default(tmp_path: Path, tiny_model_path: Path,
+                                                                      monkeypatch) -> None:
+    """A state written before settings were added (here without ``dit_heads``, ``preset`` and ``transition_gate``)
+    resumes under their defaults, and is refused under other values."""
+    out = tmp_path / "model"
+    out.mkdir()
+    state = torch.load(tiny_model_path / STATE_FILE, weights_only=True)
+    for key in ("dit_heads", "preset", "transition_gate"):
+        del state["config"][key]
+    torch.save(state, out / STATE_FILE)
+    with pytest.raises(ValueError, match=r"  transition_gate: False vs True"):
+        train(fixture_config(tiny_model_path, out, transition_gate=True))
+    config = fixture_config(tiny_model_path, out)
+    calls = spy_steps(monkeypatch, config)
+    train(config)
+    assert calls == []  # the finished run, resumed: nothing left to train
+
+
 def test_bank_holds_the_real_start_observations(tiny_model_path: Path) -> None:
     """Bank start k holds the real observation (goal included) of training episode k's first frame, and a frame-0
     start's previous reward and past actions are 0, as in training."""
@@ -195,6 +213,21 @@ def test_transition_stage_records_its_validation_and_conditions_the_dit(tiny_mod
     assert log[-1]["val_hand_cm_h1"] == pytest.approx(sum(hand) / len(hand), rel=1e-4)
     assert log[-1]["const_hand_cm_h1"] == pytest.approx(sum(const) / len(const), rel=1e-4)
     assert model.transition.net[-1].weight.abs().sum() > 0  # trained off its zero initialisation
+
+
+def test_presets_set_the_sizes_left_at_their_defaults() -> None:
+    """"paper" sets the paper's 512 tokens of 2048 Gaussians and the larger DiT unless a size is given; the model
+    it trains is built with them; an unknown preset is named."""
+    paper = TrainConfig(preset="paper")
+    assert (paper.vae.num_tokens * paper.vae.gaussians_per_token, paper.vae.num_tokens) == (2048, 512)
+    assert (paper.dit_width, paper.dit_depth, paper.dit_heads) == (512, 6, 8)
+    assert TrainConfig(preset="paper", dit_depth=2).dit_depth == 2
+    small = TrainConfig()
+    assert (small.vae, small.dit_width, small.dit_depth) == (train_module.PRESETS["cpu-small"].vae, 128, 4)
+    built = train_module.world_model_config(paper, ProtocolConfig().resolved("reach-v3"))
+    assert (built.vae.num_tokens, built.dit.num_tokens, built.dit.width, built.dit.heads) == (512, 512, 512, 8)
+    with pytest.raises(ValueError, match=r"preset must be one of \('cpu-small', 'paper'\), got 'huge'"):
+        TrainConfig(preset="huge")
 
 
 @pytest.mark.parametrize(
