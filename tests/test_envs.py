@@ -8,7 +8,9 @@ import pickle
 import signal
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -83,6 +85,33 @@ def test_same_seed_same_dream_and_truncation(tiny_model_path: Path) -> None:
     np.testing.assert_array_equal(a[0], b[0])
     assert a[1] == b[1] and a[2] is True
     assert not np.array_equal(a[0], c[0])
+
+
+def test_sampling_steps_set_the_dreams_sampler(tiny_model_path: Path) -> None:
+    """``sampling_steps`` dreams as the model would with that many sampler steps (the shared model untouched),
+    single and batched; fewer than one is refused by name."""
+    model = gwm_gym.load(tiny_model_path)
+    one_step = gwm_gym.load(tiny_model_path)
+    one_step.config = replace(one_step.config, edm=replace(one_step.config.edm, num_steps=1))
+
+    def rollout(model: Any, **kw: Any) -> np.ndarray:
+        env = gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, start="bank", **kw)
+        obs, _ = env.reset(seed=4)
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            obs, *_ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        env.close()
+        return obs
+
+    fast = rollout(model, sampling_steps=1)
+    np.testing.assert_array_equal(fast, rollout(one_step))
+    assert not np.array_equal(fast, rollout(model)) and model.config.edm.num_steps == 3
+    vector = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=2, obs_mode="latent", model=model, start="bank",
+                          sampling_steps=1)
+    assert vector.unwrapped._batch.edm.num_steps == 1
+    vector.close()
+    with pytest.raises(ValueError, match="sampling_steps must be >= 1"):
+        gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, sampling_steps=0)
 
 
 @pytest.mark.parametrize(

@@ -118,6 +118,9 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
             layouts and goals; ``"bank"``: the checkpoint's recorded starts, no simulator.
         family: the task family the env ID names; None accepts any (goal-conditioned tasks are
             :class:`~gwm_gym.envs.goal_dream.GoalDreamEnv`'s).
+        sampling_steps: EDM sampler steps per dream step; None: the model's (3). One step draws the next frame
+            with a single DiT call, about 2.6x faster at one env (``bench/world_model.py``); what it costs in
+            fidelity, ``gwm-gym evaluate --sampling-steps 1`` measures.
 
     ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env of the same model
     (its current frames, past actions and observation), and ``reset(options={"from_moments": moments})`` from a
@@ -152,6 +155,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         appearance_memory: bool = True,
         start: str = "real",
         family: str | None = None,
+        sampling_steps: int | None = None,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self.start = check_start(start)
@@ -163,7 +167,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.model.config.dit.action_dim,), dtype=np.float32)
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory,
-                                 render=self.render_mode is not None)
+                                 render=self.render_mode is not None, sampling_steps=sampling_steps)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._needs_reset = True
 
@@ -244,6 +248,7 @@ class DreamVectorEnv(VectorEnv):
         appearance_memory: bool = True,
         start: str = "real",
         family: str | None = None,
+        sampling_steps: int | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -260,7 +265,7 @@ class DreamVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory,
-                                 render=self.render_mode is not None)
+                                 render=self.render_mode is not None, sampling_steps=sampling_steps)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._rngs: list[np.random.Generator] | None = None  # env i's np_random
         self._needs_reset = True

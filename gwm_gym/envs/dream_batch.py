@@ -12,6 +12,7 @@ any number of times keeps memory flat.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import gymnasium as gym
@@ -53,10 +54,14 @@ class DreamBatch:
 
     def __init__(
         self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True,
-        render: bool = True,
+        render: bool = True, sampling_steps: int | None = None,
     ) -> None:
         if model.bank_latents.shape[0] == 0:
             raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
+        if sampling_steps is not None and sampling_steps < 1:
+            raise ValueError(f"sampling_steps must be >= 1 (or None: the model's), got {sampling_steps}")
+        # the sampler's settings with another step count, or None for the model's own
+        self.edm = None if sampling_steps is None else replace(model.config.edm, num_steps=sampling_steps)
         self.model, self.num_envs, self.obs_mode = model, num_envs, obs_mode
         cfg = model.config.dit
         T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
@@ -125,7 +130,7 @@ class DreamBatch:
             if not self.draw_frames:  # the state alone; the context keeps the start frame
                 observed.append(self.model.transition(self.obs, history))
                 return window[:, -1]
-            frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs)
+            frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs, self.edm)
             observed.append(next_obs)
             return frame
 

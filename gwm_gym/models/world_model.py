@@ -299,15 +299,17 @@ class GaussianWorldModel(nn.Module):
 
     def predict(
         self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator,
-        states: Tensor | None = None,
+        states: Tensor | None = None, edm: EDMConfig | None = None,
     ) -> Tensor:
         """Sample the next frame's latents ``[B, M, C]`` from ``context [B, T, M, C]`` and ``history [B, A, D]``;
-        a model with a state transition also needs the DiT's ``states`` (:meth:`dynamics_states`)."""
+        a model with a state transition also needs the DiT's ``states`` (:meth:`dynamics_states`). ``edm``
+        replaces the model's sampler settings (e.g. fewer steps)."""
         cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
         if states is not None:
             cond["states"] = states.to(context)
-        sampled = sample(self.denoiser, tuple(context[:, 0].shape), self.config.edm, generator, device=context.device,
-                         dtype=context.dtype, context=self.dynamics_context(context), actions=history, **cond)
+        sampled = sample(self.denoiser, tuple(context[:, 0].shape), edm or self.config.edm, generator,
+                         device=context.device, dtype=context.dtype, context=self.dynamics_context(context),
+                         actions=history, **cond)
         return self.to_frame(sampled, context[:, -1])
 
     def dynamics_states(self, obs: Tensor, next_obs: Tensor) -> Tensor:
@@ -321,9 +323,11 @@ class GaussianWorldModel(nn.Module):
         return torch.cat(parts, dim=1)
 
     def dream_step(
-        self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator, obs: Tensor | None
+        self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator, obs: Tensor | None,
+        edm: EDMConfig | None = None,
     ) -> tuple[Tensor, Tensor | None]:
-        """One dream transition: ``(next latents [B, M, C], next state [B, S] or None)``.
+        """One dream transition: ``(next latents [B, M, C], next state [B, S] or None)``; ``edm`` as
+        :meth:`predict`'s.
 
         With a state transition the state ``obs [B, S]`` is advanced first and the next frame is drawn
         conditioned on both states; without one (older checkpoints) the next frame is drawn first and its current
@@ -338,8 +342,9 @@ class GaussianWorldModel(nn.Module):
                 raise ValueError("this model's dynamics are conditioned on the robot state: pass obs, the "
                                  "observation of the last context frame")
             next_obs = self.transition(obs, history)
-            return self.predict(context, history, anchors, generator, self.dynamics_states(obs, next_obs)), next_obs
-        frame = self.predict(context, history, anchors, generator)
+            states = self.dynamics_states(obs, next_obs)
+            return self.predict(context, history, anchors, generator, states, edm), next_obs
+        frame = self.predict(context, history, anchors, generator, edm=edm)
         if obs is None or self.state_head is None:
             return frame, None
         current = self.predict_state(frame, anchors).to(obs)
