@@ -43,7 +43,7 @@ from gwm_gym.envs import env_ids
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import check_start
 from gwm_gym.envs.models import resolve_model
-from gwm_gym.envs.observations import check_obs_mode
+from gwm_gym.envs.observations import check_obs_mode, obs_modes
 from gwm_gym.envs.real import capture_needed
 
 ALGOS = {"sac": SAC, "ppo": PPO}
@@ -198,7 +198,8 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     torch.set_num_threads(config.threads)
     out = config.run_dir
     resume = _resumable(config, out)
-    world_model = resolve_model(config.task, config.model)
+    model_free = config.world == "real" and config.model is None and set(obs_modes(config.obs_mode)) <= {"state", "rgb"}
+    world_model = None if model_free else resolve_model(config.task, config.model)  # the real twin needs none
     write_json_atomic(out / RUN_FILE, json_record(config), indent=1)
 
     dream = VecMonitor(DreamVecEnv(_training_envs(config, world_model)))

@@ -124,6 +124,20 @@ def test_agent_trains_sac_her_in_the_fetch_dream_and_scores_it_in_the_real_twin(
         AgentConfig(task="reach-v3", her=True)
 
 
+def test_a_real_reference_needs_no_world_model(tmp_path: Path) -> None:
+    """``--world real`` with state observations trains and scores SAC+HER on the real twin of a task that has no
+    world model at all, as the reference for a dream-trained agent."""
+    from gwm_gym.agents.train import AgentConfig, train_in_dream
+
+    assert "FetchSlide-v4" not in gwm_gym.available_models()
+    config = AgentConfig(task="FetchSlide-v4", obs_mode="state", her=True, world="real", num_envs=2,
+                         total_timesteps=128, learning_starts=110, batch_size=16, eval_episodes=1,
+                         out=tmp_path / "real", progress=False)
+    report = train_in_dream(config)
+    assert report["world"] == "real" and report["train"]["timesteps"] == 128
+    assert len(report["agent"]["successes"]) == 1
+
+
 def test_evaluate_scores_a_fetch_model_with_its_layout(tiny_fetch_model_path: Path, tmp_path: Path) -> None:
     """gwm-gym evaluate runs on a Fetch model: its "gwm" hand error is the transition's open loop against the real
     gripper (FetchReach's achieved goal), and the task without an object scores no object error."""
