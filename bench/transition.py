@@ -1,9 +1,11 @@
-"""Benchmark: hand error (cm) of models' state transitions, open loop from the first frame of a dataset's episodes
-under their recorded actions, by episode kind, beside the start state held constant; and one step ahead from
-every real state (teacher-forced), where staying put errs by the hand's own motion.
+"""Benchmark: hand (or object) error (cm) of models' state transitions, open loop from the first frame of a
+dataset's episodes under their recorded actions, by episode kind, beside the start state held constant; and one
+step ahead from every real state (teacher-forced), where staying put errs by the hand's own motion.
 
     python bench/transition.py --models runs/models/reach-v3-t runs/models/reach-v3-s --data runs/eval_data
     python bench/transition.py --models runs/models/button-press-topdown-v3-r3 --uniform-episodes 20
+    python bench/transition.py --models runs/models/FetchPush-v4-q runs/models/FetchPush-v4-g \
+        --data runs/eval_data_fetch_push --part object
 
 ``--uniform-episodes`` adds fresh capture-free episodes whose every action is drawn uniformly and independently
 per step (as SAC explores at first), from a seed no training run uses. Only the transition runs (no frames), so
@@ -21,7 +23,6 @@ import torch
 import tyro
 
 from gwm_gym.data import open_dataset
-from gwm_gym.models.state import HAND
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import action_histories
 
@@ -38,20 +39,22 @@ class Args:
     """fresh capture-free episodes of independent uniform random actions to score as well"""
     uniform_seed: int = 2000
     """seed of those episodes (their own: training runs use other seeds)"""
+    part: str = "hand"
+    """what is scored: the layout's "hand" or "object" position"""
 
 
-def hand_errors(model: GaussianWorldModel, obs: torch.Tensor, action: torch.Tensor) -> np.ndarray:
-    """``[F - 1]`` hand error (cm) of the transition's open loop from ``obs[0]`` under ``action [F - 1, D]``."""
+def open_loop_errors(model: GaussianWorldModel, obs: torch.Tensor, action: torch.Tensor, part: slice) -> np.ndarray:
+    """``[F - 1]`` error (cm) of ``part`` in the transition's open loop from ``obs[0]`` under ``action [F - 1, D]``."""
     with torch.no_grad():
         predicted = model.transition.rollout(obs[:1], action_histories(action, model.config.dit.action_history)[None])
-    return (100 * (predicted[0, :, HAND] - obs[1:, HAND]).norm(dim=-1)).numpy()
+    return (100 * (predicted[0, :, part] - obs[1:, part]).norm(dim=-1)).numpy()
 
 
-def one_step_errors(model: GaussianWorldModel, obs: torch.Tensor, action: torch.Tensor) -> np.ndarray:
-    """``[F - 1]`` hand error (cm) of the transition's prediction from every real state ``obs[t]``."""
+def one_step_errors(model: GaussianWorldModel, obs: torch.Tensor, action: torch.Tensor, part: slice) -> np.ndarray:
+    """``[F - 1]`` error (cm) of ``part`` in the transition's prediction from every real state ``obs[t]``."""
     with torch.no_grad():
         predicted = model.transition(obs[:-1], action_histories(action, model.config.dit.action_history))
-    return (100 * (predicted[:, HAND] - obs[1:, HAND]).norm(dim=-1)).numpy()
+    return (100 * (predicted[:, part] - obs[1:, part]).norm(dim=-1)).numpy()
 
 
 def uniform_runs(task: str, protocol: dict, count: int, seed: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -70,6 +73,9 @@ def main(args: Args) -> None:
     if len(tasks) != 1 or any(m.transition is None for m in models.values()):
         raise SystemExit(f"need models of one task, each with a state transition; got tasks {sorted(tasks)}")
     task = tasks.pop()
+    part = getattr(next(iter(models.values())).layout, args.part)
+    if args.part not in ("hand", "object") or part is None:
+        raise SystemExit(f"part must be 'hand' or 'object' (one the task's layout has), got {args.part!r}")
     dataset = open_dataset(args.data)
     recorded = (dataset[i] for i, r in enumerate(dataset.records) if r.task == task)
     episodes = [(e.kind, e.obs, e.action) for e in recorded]
@@ -77,7 +83,7 @@ def main(args: Args) -> None:
         protocol = next(iter(models.values())).config.protocol
         episodes += uniform_runs(task, protocol, args.uniform_episodes, args.uniform_seed)
     header = " | ".join(f"h={h}" for h in args.horizons)
-    print(f"{task}: hand error (cm), {len(episodes)} episodes ({args.data}"
+    print(f"{task}: {args.part} error (cm), {len(episodes)} episodes ({args.data}"
           f"{f', {args.uniform_episodes} fresh uniform' if args.uniform_episodes else ''})\n")
     print(f"| model | episodes | {header} | one step |\n" + "|---" * (len(args.horizons) + 3) + "|")
     for kind in sorted({k for k, _, _ in episodes}):
@@ -85,12 +91,12 @@ def main(args: Args) -> None:
         rows: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
         for obs, action in chosen:
             held = rows.setdefault("start state held", ([], []))
-            held[0].append((100 * (obs[1:, HAND] - obs[0, HAND]).norm(dim=-1)).numpy())
-            held[1].append((100 * (obs[1:, HAND] - obs[:-1, HAND]).norm(dim=-1)).numpy())  # staying put
+            held[0].append((100 * (obs[1:, part] - obs[0, part]).norm(dim=-1)).numpy())
+            held[1].append((100 * (obs[1:, part] - obs[:-1, part]).norm(dim=-1)).numpy())  # staying put
             for path, model in models.items():
                 row = rows.setdefault(str(path), ([], []))
-                row[0].append(hand_errors(model, obs, action))
-                row[1].append(one_step_errors(model, obs, action))
+                row[0].append(open_loop_errors(model, obs, action, part))
+                row[1].append(one_step_errors(model, obs, action, part))
         for name, (errors, steps) in rows.items():
             means = [np.mean([err[h - 1] for err in errors if len(err) >= h]) for h in args.horizons]
             print(f"| {name} | {len(chosen)} {kind} | " + " | ".join(f"{v:.2f}" for v in means)
