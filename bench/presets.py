@@ -18,14 +18,11 @@ from dataclasses import dataclass
 import torch
 import tyro
 from timing import median_seconds
-from world_model import scene
+from world_model import training_steps
 
 from gwm_gym.camera import Camera
 from gwm_gym.data import ProtocolConfig
-from gwm_gym.models.edm import edm_loss
-from gwm_gym.models.vae import VAELossConfig, vae_loss
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.render import RenderOutput
 from gwm_gym.train import PRESETS, TrainConfig, world_model_config
 
 
@@ -47,30 +44,7 @@ def measure(preset: str, args: Args) -> dict[str, float]:
     camera = Camera.cat([Camera.look_at([-1.1, -0.4, 0.6], [0, 0.6, 0.1], 45, 64, 64),
                          Camera.look_at([1.3, -0.2, 1.1], [0, 0.6, 0.1], 45, 64, 64)])
     model = GaussianWorldModel(cfg, camera, torch.rand(2, 64, 64, 3), bank_size=1)
-    B, M, C = args.batch, cfg.vae.num_tokens, cfg.vae.latent_dim
-    T, A = cfg.dit.context_frames, cfg.dit.action_history
-    gen = torch.Generator().manual_seed(0)
-    g = scene(B, cfg.scenes.num_gaussians)
-    bg = model.background.expand(B, *model.background.shape)
-    target = RenderOutput(torch.rand(B, 2, 64, 64, 3), torch.ones(B, 2, 64, 64), torch.ones(B, 2, 64, 64))
-    vae_opt, dit_opt = torch.optim.AdamW(model.vae.parameters()), torch.optim.AdamW(model.denoiser.parameters())
-
-    def vae_step() -> None:
-        loss = vae_loss(model.vae, g, model.camera, gen, VAELossConfig(render=cfg.scenes.render), background=bg,
-                        target=target).total
-        vae_opt.zero_grad()
-        loss.backward()
-        vae_opt.step()
-
-    x, ctx, act, pos = torch.randn(B, M, C), torch.randn(B, T, M, C), torch.randn(B, A, 4), torch.rand(B, M, 3)
-    states = torch.randn(B, cfg.dit.state_dim)
-
-    def dit_step() -> None:
-        loss = edm_loss(model.denoiser, x, gen, cfg.edm, context=ctx, actions=act, positions=pos, states=states)
-        dit_opt.zero_grad()
-        loss.backward()
-        dit_opt.step()
-
+    vae_step, dit_step = training_steps(model, args.batch, args.batch, torch.Generator().manual_seed(0))
     return {"vae_params": sum(p.numel() for p in model.vae.parameters()),
             "dit_params": sum(p.numel() for p in model.denoiser.parameters()),
             "params": sum(p.numel() for p in model.parameters()),

@@ -1,4 +1,5 @@
-"""Benchmark: world-model training steps/s per stage, and dream steps/s by batch size and sampling steps.
+"""Benchmark: world-model training steps/s per stage, and dream steps/s by batch size and sampling steps (the dream
+envs' batched step and observation, :class:`~gwm_gym.envs.dream_batch.DreamBatch`).
 
     python bench/world_model.py                  # the CPU default model (weights do not change the cost)
     python bench/world_model.py --model runs/models/reach-v3
@@ -9,14 +10,17 @@ head alone; "rgb" adds decoding and rendering the policy view.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 import tyro
 from timing import median_seconds
 
 from gwm_gym.camera import Camera
+from gwm_gym.envs.dream_batch import DreamBatch
 from gwm_gym.models.edm import edm_loss
 from gwm_gym.models.vae import VAELossConfig, vae_loss
 from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig
@@ -58,20 +62,17 @@ def scene(batch: int, n: int) -> Gaussians:
                      torch.full((batch, n), 0.9), torch.rand(batch, n, 3, generator=gen))
 
 
-def main(args: Args) -> None:
-    torch.set_num_threads(args.threads)
-    model = default_model() if args.model is None else GaussianWorldModel.load(args.model)
-    cfg, defaults = model.config, TrainConfig()
+def training_steps(model: GaussianWorldModel, vae_batch: int, dit_batch: int,
+                   gen: torch.Generator) -> tuple[Callable[[], None], Callable[[], None]]:
+    """One AdamW step of the VAE on ``vae_batch`` random scenes, and one of the DiT on ``dit_batch`` random
+    latents (and robot states, for a state-conditioned DiT)."""
+    cfg = model.config
     M, C, T, A = cfg.vae.num_tokens, cfg.vae.latent_dim, cfg.dit.context_frames, cfg.dit.action_history
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, M={M}, C={C}, "
-          f"{cfg.vae.num_tokens * cfg.vae.gaussians_per_token} decoded splats\n")
-
-    gen = torch.Generator().manual_seed(0)
-    vae_opt = torch.optim.AdamW(model.vae.parameters())
-    B = defaults.vae_stage.batch
-    g = scene(B, cfg.scenes.num_gaussians)
-    bg = model.background.expand(B, *model.background.shape)
-    target = RenderOutput(torch.rand(B, 2, 64, 64, 3), torch.ones(B, 2, 64, 64), torch.ones(B, 2, 64, 64))
+    g = scene(vae_batch, cfg.scenes.num_gaussians)
+    bg = model.background.expand(vae_batch, *model.background.shape)
+    shape = (vae_batch, 2, *model.background.shape[1:3])
+    target = RenderOutput(torch.rand(*shape, 3), torch.ones(shape), torch.ones(shape))
+    vae_opt, dit_opt = torch.optim.AdamW(model.vae.parameters()), torch.optim.AdamW(model.denoiser.parameters())
 
     def vae_step() -> None:
         loss = vae_loss(model.vae, g, model.camera, gen, VAELossConfig(render=cfg.scenes.render), background=bg,
@@ -80,15 +81,30 @@ def main(args: Args) -> None:
         loss.backward()
         vae_opt.step()
 
-    dit_opt = torch.optim.AdamW(model.denoiser.parameters())
-    D = defaults.dynamics_stage.batch
+    D = dit_batch
     x, ctx, act, pos = torch.randn(D, M, C), torch.randn(D, T, M, C), torch.randn(D, A, 4), torch.rand(D, M, 3)
+    states = {"states": torch.randn(D, cfg.dit.state_dim)} if cfg.dit.state_dim else {}
 
     def dit_step() -> None:
-        loss = edm_loss(model.denoiser, x, gen, cfg.edm, context=ctx, actions=act, positions=pos)
+        loss = edm_loss(model.denoiser, x, gen, cfg.edm, context=ctx, actions=act, positions=pos, **states)
         dit_opt.zero_grad()
         loss.backward()
         dit_opt.step()
+
+    return vae_step, dit_step
+
+
+def main(args: Args) -> None:
+    torch.set_num_threads(args.threads)
+    model = default_model() if args.model is None else GaussianWorldModel.load(args.model)
+    cfg, defaults = model.config, TrainConfig()
+    M, C = cfg.vae.num_tokens, cfg.vae.latent_dim
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, M={M}, C={C}, "
+          f"{cfg.vae.num_tokens * cfg.vae.gaussians_per_token} decoded splats\n")
+
+    gen = torch.Generator().manual_seed(0)
+    B, D = defaults.vae_stage.batch, defaults.dynamics_stage.batch
+    vae_step, dit_step = training_steps(model, B, D, gen)
 
     print("| stage | batch | steps/s |\n|---|---|---|")
     print(f"| vae | {B} | {1 / median_seconds(vae_step, 1, args.repeats):.2f} |")
@@ -98,19 +114,15 @@ def main(args: Args) -> None:
     for obs in ("latent", "rgb"):
         for b in args.batches:
             for steps in args.sampling_steps:
-                fast = replace(cfg, edm=replace(cfg.edm, num_steps=steps))
-                model.config = fast
-                context, history, anchors = torch.randn(b, T, M, C), torch.randn(b, A, 4), torch.rand(b, M, 3)
+                dreams = DreamBatch(model, b, obs, render=False, sampling_steps=steps)  # what the dream envs step
+                dreams.reset(np.arange(b), [np.random.default_rng(k) for k in range(b)])
+                actions = torch.rand(b, cfg.dit.action_dim) * 2 - 1
 
-                @torch.no_grad()
-                def dream_step(context=context, history=history, anchors=anchors, b=b, obs=obs) -> None:
-                    nxt = model.predict(context, history, anchors, gen)
-                    model.reward(torch.stack([context[:, -1], nxt], 1), history[:, -1:], torch.zeros(b, 1), anchors)
-                    if obs == "rgb":
-                        model.render(model.decode(nxt))
+                def dream_step(dreams=dreams, actions=actions) -> None:
+                    dreams.step(actions)
+                    dreams.observe()
 
                 print(f"| {obs} | {b} | {steps} | {b / median_seconds(dream_step, 1, args.repeats):.1f} |")
-    model.config = cfg
 
 
 if __name__ == "__main__":
