@@ -10,6 +10,7 @@ and progress; the others wait for it where they read what it wrote.
 
 from __future__ import annotations
 
+import inspect
 import os
 from dataclasses import dataclass
 
@@ -70,7 +71,10 @@ class Processes:
         The processes hold the same buffers by construction, so they are not broadcast on each call."""
         if self.world_size == 1:
             return module
-        return DistributedDataParallel(module, broadcast_buffers=False)
+        # torch 2.13 renamed the option (the old name warns); older releases know only the old one
+        options = inspect.signature(DistributedDataParallel).parameters
+        no_sync = "forward_sync_buffers" if "forward_sync_buffers" in options else "broadcast_buffers"
+        return DistributedDataParallel(module, **{no_sync: False})
 
     def mean(self, values: dict[str, float]) -> dict[str, float]:
         """``values`` averaged over the processes (each process's own alone)."""
