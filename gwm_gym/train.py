@@ -50,11 +50,11 @@ from gwm_gym.splats import Gaussians
 from gwm_gym.train_state import STATE_FILE, Checkpoint, check_resume, load_state, run_record, start_over
 
 STAGES = ("vae", "state", "transition", "dynamics", "reward")
+"""the stages in training order; stage ``name`` is configured by ``TrainConfig.<name>_stage``"""
 TENSORBOARD_DIR = "tensorboard"
 """the folder of ``<out>`` that holds the run's TensorBoard event files"""
 LOG_EVERY = 10
 """training steps between TensorBoard points of the losses, learning rate and steps per second"""
-"""the stages in training order; stage ``name`` is configured by ``TrainConfig.<name>_stage``"""
 
 
 @dataclass

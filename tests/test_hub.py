@@ -73,5 +73,5 @@ def test_a_hub_snapshot_is_checked_like_a_directory(tiny_model_path: Path, offli
     data = bytearray((snapshot / "model.safetensors").read_bytes())
     data[-1] ^= 0xFF
     (snapshot / "model.safetensors").write_bytes(bytes(data))
-    with pytest.raises(ValueError, match="weights_sha256|do not match|checksum"):
+    with pytest.raises(ValueError, match=r"does not match its config \(changed or corrupted\)"):
         gwm_gym.load("org/tiny-reach")

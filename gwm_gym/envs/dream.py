@@ -119,8 +119,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         family: the task family the env ID names; None accepts any (goal-conditioned tasks are
             :class:`~gwm_gym.envs.goal_dream.GoalDreamEnv`'s).
         sampling_steps: EDM sampler steps per dream step; None: the model's (3). One step draws the next frame
-            with a single DiT call, about 2.6x faster at one env (``bench/world_model.py``); what it costs in
-            fidelity, ``gwm-gym evaluate --sampling-steps 1`` measures.
+            with a single DiT call, 2.8x the steps per second of one latent dream (``bench/world_model.py``);
+            what it costs in fidelity, ``gwm-gym evaluate --sampling-steps 1`` measures.
 
     ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env of the same model
     (its current frames, past actions and observation), and ``reset(options={"from_moments": moments})`` from a
