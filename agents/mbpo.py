@@ -53,6 +53,7 @@ from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
 from gwm_gym.config_json import check_same_run, json_record
 from gwm_gym.data.episode import Behaviour
 from gwm_gym.data.runs import BehaviourRun, load_run, run_path, save_run
+from gwm_gym.device import resolve_device
 from gwm_gym.envs import DREAM_ID
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.moments import Moments
@@ -76,7 +77,7 @@ PARTS = ("real", "agent", "imagination", "model", "eval")
 """where the wall time goes, per part (``<part>_s`` columns of the CSV)"""
 COLUMNS = ("real_steps", "success_rate", "mean_return", "transition_loss", "reward_loss", "imagined", "cut_rollouts",
            "wall_s", *(f"{p}_s" for p in PARTS))
-RESUME_FREE = ("out", "threads", "progress", "verbose", "total_steps", "tensorboard_log")
+RESUME_FREE = ("out", "threads", "progress", "verbose", "total_steps", "tensorboard_log", "device")
 """settings a resume may change (a larger ``total_steps`` extends the run)"""
 
 
@@ -144,6 +145,8 @@ class MBPOConfig:
     """output directory, where a run with the same settings is resumed; default runs/mbpo/<task>-<method>-s<seed>"""
     threads: int = 1
     """torch CPU threads"""
+    device: str = "auto"
+    """where the agent and the world model run: auto, cpu, cuda or cuda:N"""
     progress: bool = True
     """show SB3's progress bar (needs rich and tqdm)"""
     verbose: int = 0
@@ -362,9 +365,9 @@ class Loop(BaseCallback):
         """init "seed-data": the transition (its statistics fitted to the seed episodes) and reward head trained
         afresh on the seed episodes alone."""
         model, config = self.world_model, self.config
-        model.transition = StateTransition(model.transition.config)
-        model.reward_head = RewardHead(model.reward_head.config)
-        runs = [StateRun.of(r) for r in self.runs]
+        model.transition = StateTransition(model.transition.config).to(model.device)
+        model.reward_head = RewardHead(model.reward_head.config).to(model.device)
+        runs = [StateRun.of(r).to(model.device) for r in self.runs]
         model.transition.fit(torch.cat([r.obs[:-1] for r in runs]), torch.cat([r.obs[1:] for r in runs]))
         seeding = ModelUpdater(model, UpdateConfig(**{**asdict(config.model_update), "lr": config.seed_model_lr}),
                                config.seed)
@@ -485,7 +488,8 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
     out = config.run_dir
     latest = _resumable(config, out)
     checkpoint = out / latest["checkpoint"] if latest else None
-    model = resolve_model(config.task, str(checkpoint / MODEL_DIR) if checkpoint else config.model)
+    device = resolve_device(config.device)
+    model = resolve_model(config.task, str(checkpoint / MODEL_DIR) if checkpoint else config.model, device)
     if config.imagination:
         check_updatable(model, repr(config.model or config.task))
     horizon = int(model.config.protocol["max_episode_steps"])
@@ -495,7 +499,7 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
         raise ValueError(f"eval_every ({config.eval_every}) must be a multiple of the episode length ({horizon}), so "
                          "checkpoints fall between episodes")
     write_json_atomic(out / RUN_FILE, json_record(config), indent=1)
-    state = torch.load(checkpoint / LOOP_FILE, weights_only=True) if checkpoint else None
+    state = torch.load(checkpoint / LOOP_FILE, map_location="cpu", weights_only=True) if checkpoint else None
     loop = Loop(config, model, state)
     if state is not None:
         for index in range(state["episodes"]):  # the ones written after the checkpoint are played again
@@ -508,7 +512,7 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
     loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task=config.task, obs_mode="state", model=model,
                               start="bank") if config.imagination else None
     try:
-        agent = _agent(config, real, checkpoint, config.verbose)
+        agent = _agent(config, real, checkpoint, device, config.verbose)
         done = agent.num_timesteps
         if done > config.total_steps:
             raise ValueError(f"{checkpoint} has trained {done} real steps, more than total_steps={config.total_steps}; "
@@ -535,9 +539,9 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
     return report
 
 
-def _agent(config: MBPOConfig, env: gym.Env, checkpoint: Path | None, verbose: int) -> TimedSAC:
+def _agent(config: MBPOConfig, env: gym.Env, checkpoint: Path | None, device: torch.device, verbose: int) -> TimedSAC:
     if checkpoint is not None:
-        agent = TimedSAC.load(checkpoint / AGENT_FILE, env=env, device="cpu", verbose=verbose,
+        agent = TimedSAC.load(checkpoint / AGENT_FILE, env=env, device=device, verbose=verbose,
                               tensorboard_log=config.tensorboard_log)
         agent.load_replay_buffer(checkpoint / REPLAY_FILE)
         agent.set_random_seed(config.seed + agent.num_timesteps)  # a fresh stream per resume point, reproducibly
@@ -547,7 +551,7 @@ def _agent(config: MBPOConfig, env: gym.Env, checkpoint: Path | None, verbose: i
                     train_freq=1, gradient_steps=config.updates_per_step, replay_buffer_class=MixedReplayBuffer,
                     replay_buffer_kwargs={"real_ratio": config.real_ratio if config.imagination else 1.0,
                                           "imagined_size": config.imagined_buffer_size},
-                    seed=config.seed, device="cpu", verbose=verbose, tensorboard_log=config.tensorboard_log)
+                    seed=config.seed, device=device, verbose=verbose, tensorboard_log=config.tensorboard_log)
 
 
 def _random_scores(config: MBPOConfig, model: GaussianWorldModel) -> dict[str, Any]:

@@ -34,11 +34,13 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
+from gwm_gym.agents.demos import add_demonstrations
 from gwm_gym.agents.extractors import policy_for, policy_kwargs_for
 from gwm_gym.agents.vec_env import DreamVecEnv
 from gwm_gym.atomic import write_atomic, write_json_atomic
 from gwm_gym.capture import goal_conditioned
 from gwm_gym.config_json import check_same_run, json_record
+from gwm_gym.device import resolve_device
 from gwm_gym.envs import env_ids
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import check_start
@@ -90,8 +92,8 @@ class AgentConfig:
     """the evaluation layouts' first seed (default ``seed``); a rerun with another scores the trained agent anew"""
     out: Path | None = None
     """output directory, where a run with the same settings is resumed; default runs/agents/<task>-<algo>-<obs_mode>"""
-    device: str = "cpu"
-    """torch device of the agent"""
+    device: str = "auto"
+    """where the agent and the world model run: auto, cpu, cuda or cuda:N (observations cross as numpy)"""
     threads: int = 1
     """torch CPU threads"""
     learning_rate: float = 3e-4
@@ -120,6 +122,11 @@ class AgentConfig:
     her: bool = False
     """SAC: hindsight experience replay (SB3's HerReplayBuffer, 4 future goals per transition); goal-conditioned
     tasks (Fetch) only"""
+    demos: int = 0
+    """SAC: episodes of the task's scripted expert played in the training world into the replay buffer before
+    learning (an obs mode with "state"); they are not counted in total_timesteps"""
+    demo_noise_std: float = 0.1
+    """std of the Gaussian noise on the demonstrating expert's actions"""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -145,6 +152,11 @@ class AgentConfig:
                 f"learning_starts must be >= 0 and gradient_steps >= 1 or -1, got {self.learning_starts}, "
                 f"{self.gradient_steps}"
             )
+        if self.demos and (self.algo != "sac" or "state" not in obs_modes(self.obs_mode)):
+            raise ValueError(f"demos need algo 'sac' and an obs mode with 'state' (the expert acts on the state), got "
+                             f"{self.algo!r} and {self.obs_mode!r}")
+        if self.demos < 0 or self.demo_noise_std < 0:
+            raise ValueError(f"need demos >= 0 and demo_noise_std >= 0, got {self.demos} and {self.demo_noise_std}")
         if not self.learning_rate > 0 or not 0 < self.gamma <= 1:
             raise ValueError(f"need learning_rate > 0 and 0 < gamma <= 1, got {self.learning_rate}, {self.gamma}")
 
@@ -199,12 +211,20 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     out = config.run_dir
     resume = _resumable(config, out)
     model_free = config.world == "real" and config.model is None and set(obs_modes(config.obs_mode)) <= {"state", "rgb"}
-    world_model = None if model_free else resolve_model(config.task, config.model)  # the real twin needs none
+    device = resolve_device(config.device)
+    # the real twin needs none
+    world_model = None if model_free else resolve_model(config.task, config.model, device)
     write_json_atomic(out / RUN_FILE, json_record(config), indent=1)
 
     dream = VecMonitor(DreamVecEnv(_training_envs(config, world_model)))
     try:
-        agent = _load_agent(config, out, dream, verbose) if resume else _new_agent(config, dream, verbose)
+        agent = _load_agent(config, out, dream, device, verbose) if resume else _new_agent(config, dream, device,
+                                                                                            verbose)
+        if config.demos and not resume:
+            added = add_demonstrations(agent, config.task, config.obs_mode, config.demos, config.demo_noise_std,
+                                       config.seed, progress=config.progress)
+            if verbose:
+                print(f"{added} expert transitions ({config.demos} episodes or more) in the replay buffer")
         resumed_from = agent.num_timesteps
         if resumed_from > config.total_timesteps:
             raise ValueError(f"{out / AGENT_FILE} has trained {resumed_from} steps, more than total_timesteps="
@@ -316,13 +336,13 @@ def _earlier_sessions(out: Path) -> list[dict[str, Any]]:
     return [{"from": train["resumed_from"], "to": train["timesteps"], "seconds": train["seconds"]}] if trained else []
 
 
-def _new_agent(config: AgentConfig, dream: VecEnv, verbose: int) -> BaseAlgorithm:
+def _new_agent(config: AgentConfig, dream: VecEnv, device: torch.device, verbose: int) -> BaseAlgorithm:
     if goal_conditioned(config.task):  # a Dict of the mode's observation and the goals: SB3's combined extractor
         policy, policy_kwargs = "MultiInputPolicy", {}
     else:
         policy, policy_kwargs = policy_for(config.obs_mode), policy_kwargs_for(config.obs_mode, config.features_dim)
     common = dict(learning_rate=config.learning_rate, batch_size=config.batch_size, gamma=config.gamma,
-                  policy_kwargs=policy_kwargs, seed=config.seed, device=config.device, verbose=verbose,
+                  policy_kwargs=policy_kwargs, seed=config.seed, device=device, verbose=verbose,
                   tensorboard_log=config.tensorboard_log)
     if config.algo == "sac":
         her = {"replay_buffer_class": HerReplayBuffer,
@@ -332,8 +352,8 @@ def _new_agent(config: AgentConfig, dream: VecEnv, verbose: int) -> BaseAlgorith
     return PPO(policy, dream, n_steps=config.n_steps, **common)
 
 
-def _load_agent(config: AgentConfig, out: Path, dream: VecEnv, verbose: int) -> BaseAlgorithm:
-    agent = ALGOS[config.algo].load(out / AGENT_FILE, env=dream, device=config.device, verbose=verbose,
+def _load_agent(config: AgentConfig, out: Path, dream: VecEnv, device: torch.device, verbose: int) -> BaseAlgorithm:
+    agent = ALGOS[config.algo].load(out / AGENT_FILE, env=dream, device=device, verbose=verbose,
                                     tensorboard_log=config.tensorboard_log)
     if isinstance(agent, SAC):
         agent.load_replay_buffer(out / REPLAY_FILE)
@@ -359,7 +379,9 @@ def _resumable(config: AgentConfig, out: Path) -> bool:
         if (out / AGENT_FILE).exists():
             raise ValueError(f"{out} holds {AGENT_FILE} but no {RUN_FILE} with its settings; use another out")
         return False
-    check_same_run(json.loads((out / RUN_FILE).read_text()), json_record(config), RESUME_FREE, out)
+    # a setting added after the run was written was at its default then
+    stored = {**json_record(AgentConfig(task=config.task)), **json.loads((out / RUN_FILE).read_text())}
+    check_same_run(stored, json_record(config), RESUME_FREE, out)
     if not (out / AGENT_FILE).is_file():
         return False  # interrupted before its first checkpoint
     if config.algo == "sac" and not (out / REPLAY_FILE).is_file():

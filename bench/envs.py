@@ -4,6 +4,7 @@
     python bench/envs.py --obs-mode latent --model runs/models/reach-v3
     python bench/envs.py --obs-mode state --model runs/models/reach-v3-r --no-real-capture   # frame-free dream
     python bench/envs.py --obs-mode state --model runs/models/reach-v3-r --no-real-capture --dream-render
+    python bench/envs.py --obs-mode latent --device cuda --num-envs 32 256 1024   # the dreams on a GPU
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ import numpy as np
 import torch
 import tyro
 
-import gwm_gym  # noqa: F401 - registers the IDs
+import gwm_gym
+from gwm_gym.device import resolve_device
 
 
 @dataclass
@@ -39,6 +41,8 @@ class Args:
     """timed repeats (median reported)"""
     threads: int = 2
     """torch threads"""
+    device: str = "cpu"
+    """where the dreams run (the envs' ``device``: cpu, cuda, cuda:N, auto); the real twin encodes there too"""
     real_capture: bool = True
     """the real twin captures every frame; off (``obs_mode`` "state" only) it runs the bare simulator"""
     dream_render: bool = False
@@ -65,12 +69,13 @@ def steps_per_second(env: gym.Env | gym.vector.VectorEnv, n: int, steps: int, re
 
 def main(args: Args) -> None:
     torch.set_num_threads(args.threads)
-    kw = {"task": args.task, "obs_mode": args.obs_mode, "model": args.model}
+    model = gwm_gym.load(args.model or args.task, device=resolve_device(args.device))
+    kw = {"task": args.task, "obs_mode": args.obs_mode, "model": model}
     real = gym.make("GWMReal-MetaWorld-v0", capture=args.real_capture, **kw)
     real_rate = steps_per_second(real, 1, args.steps, args.repeats)
     real.close()
     print(f"{args.task}, obs_mode={args.obs_mode}, real capture {args.real_capture}, dream render "
-          f"{args.dream_render}, torch threads {torch.get_num_threads()}\n")
+          f"{args.dream_render}, torch threads {torch.get_num_threads()}, device {model.device}\n")
     print(f"| env | envs | steps/s | ratio to real |\n|---|---|---|---|\n| real twin | 1 | {real_rate:.1f} | 1.00 |")
     for n in args.num_envs:
         envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=n, start=args.start,

@@ -20,6 +20,7 @@ import tyro
 from timing import median_seconds
 
 from gwm_gym.camera import Camera
+from gwm_gym.device import resolve_device
 from gwm_gym.envs.dream_batch import DreamBatch
 from gwm_gym.models.edm import edm_loss
 from gwm_gym.models.vae import VAELossConfig, vae_loss
@@ -41,6 +42,8 @@ class Args:
     """timed repeats (median reported)"""
     threads: int = 2
     """torch threads"""
+    device: str = "cpu"
+    """where the model, the batches and the dreams live (cpu, cuda, cuda:N, auto)"""
 
 
 def default_model() -> GaussianWorldModel:
@@ -65,13 +68,16 @@ def scene(batch: int, n: int) -> Gaussians:
 def training_steps(model: GaussianWorldModel, vae_batch: int, dit_batch: int,
                    gen: torch.Generator) -> tuple[Callable[[], None], Callable[[], None]]:
     """One AdamW step of the VAE on ``vae_batch`` random scenes, and one of the DiT on ``dit_batch`` random
-    latents (and robot states, for a state-conditioned DiT)."""
-    cfg = model.config
+    latents (and robot states, for a state-conditioned DiT), on the model's device; each step waits for the
+    device to finish."""
+    cfg, dev = model.config, model.device
     M, C, T, A = cfg.vae.num_tokens, cfg.vae.latent_dim, cfg.dit.context_frames, cfg.dit.action_history
-    g = scene(vae_batch, cfg.scenes.num_gaussians)
+    g = scene(vae_batch, cfg.scenes.num_gaussians).to(dev)
     bg = model.background.expand(vae_batch, *model.background.shape)
     shape = (vae_batch, 2, *model.background.shape[1:3])
-    target = RenderOutput(torch.rand(*shape, 3), torch.ones(shape), torch.ones(shape))
+    target = RenderOutput(torch.rand(*shape, 3, device=dev), torch.ones(shape, device=dev),
+                          torch.ones(shape, device=dev))
+    sync = torch.cuda.synchronize if dev.type == "cuda" else lambda: None
     vae_opt, dit_opt = torch.optim.AdamW(model.vae.parameters()), torch.optim.AdamW(model.denoiser.parameters())
 
     def vae_step() -> None:
@@ -80,16 +86,19 @@ def training_steps(model: GaussianWorldModel, vae_batch: int, dit_batch: int,
         vae_opt.zero_grad()
         loss.backward()
         vae_opt.step()
+        sync()
 
     D = dit_batch
-    x, ctx, act, pos = torch.randn(D, M, C), torch.randn(D, T, M, C), torch.randn(D, A, 4), torch.rand(D, M, 3)
-    states = {"states": torch.randn(D, cfg.dit.state_dim)} if cfg.dit.state_dim else {}
+    x, ctx, act, pos = (torch.randn(D, M, C, device=dev), torch.randn(D, T, M, C, device=dev),
+                        torch.randn(D, A, 4, device=dev), torch.rand(D, M, 3, device=dev))
+    states = {"states": torch.randn(D, cfg.dit.state_dim, device=dev)} if cfg.dit.state_dim else {}
 
     def dit_step() -> None:
         loss = edm_loss(model.denoiser, x, gen, cfg.edm, context=ctx, actions=act, positions=pos, **states)
         dit_opt.zero_grad()
         loss.backward()
         dit_opt.step()
+        sync()
 
     return vae_step, dit_step
 
@@ -97,9 +106,10 @@ def training_steps(model: GaussianWorldModel, vae_batch: int, dit_batch: int,
 def main(args: Args) -> None:
     torch.set_num_threads(args.threads)
     model = default_model() if args.model is None else GaussianWorldModel.load(args.model)
+    model.to(resolve_device(args.device))
     cfg, defaults = model.config, TrainConfig()
     M, C = cfg.vae.num_tokens, cfg.vae.latent_dim
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, M={M}, C={C}, "
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {model.device}, M={M}, C={C}, "
           f"{cfg.vae.num_tokens * cfg.vae.gaussians_per_token} decoded splats\n")
 
     gen = torch.Generator().manual_seed(0)
@@ -116,7 +126,7 @@ def main(args: Args) -> None:
             for steps in args.sampling_steps:
                 dreams = DreamBatch(model, b, obs, render=False, sampling_steps=steps)  # what the dream envs step
                 dreams.reset(np.arange(b), [np.random.default_rng(k) for k in range(b)])
-                actions = torch.rand(b, cfg.dit.action_dim) * 2 - 1
+                actions = torch.rand(b, cfg.dit.action_dim, device=model.device) * 2 - 1
 
                 def dream_step(dreams=dreams, actions=actions) -> None:
                     dreams.step(actions)

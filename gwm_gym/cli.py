@@ -58,7 +58,7 @@ def train(args: TrainConfig) -> None:
     from gwm_gym.train import train as run_train
 
     run_train(args)
-    if Processes.from_environment().main:
+    if Processes.from_environment(args.device).main:
         print(f"wrote the model to {args.out}")
     if dist.is_initialized():  # under torchrun
         dist.destroy_process_group()

@@ -5,7 +5,8 @@ and one noise seed per row) from one generator in the same state, and each train
 process r on rows ``r b .. (r + 1) b - 1`` of a batch of ``N b``. DistributedDataParallel averages the gradients
 of the processes' row means, which is the gradient of the whole batch's mean, so N processes take the steps that
 one process takes on the whole batch (to float rounding). Rank 0 alone collects data and writes checkpoints, logs
-and progress; the others wait for it where they read what it wrote.
+and progress; the others wait for it where they read what it wrote. On CPUs the processes talk over gloo; on GPUs
+each takes the GPU of its ``LOCAL_RANK`` and they talk over nccl.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import torch.distributed as dist
 from torch import Tensor, nn
 from torch.nn.parallel import DistributedDataParallel
 
+from gwm_gym.device import resolve_device
+
 SEED_RANGE = 2**62
 """noise seeds of the rows are drawn from ``[0, SEED_RANGE)``"""
 
@@ -30,20 +33,31 @@ class Processes:
     Attributes:
         rank: this process's index, 0 for the one that writes.
         world_size: N, the number of processes.
+        device: where this process trains.
     """
 
     rank: int = 0
     world_size: int = 1
+    device: torch.device = torch.device("cpu")
 
     @classmethod
-    def from_environment(cls) -> Processes:
-        """The processes torchrun started (its ``WORLD_SIZE``; the process group is joined here with the gloo
-        backend, the one for CPU tensors), or this process alone."""
+    def from_environment(cls, device: str | None = "cpu") -> Processes:
+        """The processes torchrun started (its ``WORLD_SIZE``), or this process alone, on ``device`` (see
+        :func:`~gwm_gym.device.resolve_device`). Under torchrun a CUDA device means this process's GPU
+        (``cuda:LOCAL_RANK``) and the nccl backend, the CPU the gloo backend; the process group is joined here.
+
+        Raises:
+            ValueError: an unknown device, or a CUDA device this machine lacks.
+        """
+        where = resolve_device(device)
         if int(os.environ.get("WORLD_SIZE", "1")) == 1:
-            return cls()
+            return cls(device=where)
+        if where.type == "cuda":
+            where = resolve_device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
+            torch.cuda.set_device(where)
         if not dist.is_initialized():
-            dist.init_process_group("gloo")
-        return cls(dist.get_rank(), dist.get_world_size())
+            dist.init_process_group("nccl" if where.type == "cuda" else "gloo")
+        return cls(dist.get_rank(), dist.get_world_size(), where)
 
     @property
     def main(self) -> bool:
@@ -74,13 +88,14 @@ class Processes:
         # torch 2.13 renamed the option (the old name warns); older releases know only the old one
         options = inspect.signature(DistributedDataParallel).parameters
         no_sync = "forward_sync_buffers" if "forward_sync_buffers" in options else "broadcast_buffers"
-        return DistributedDataParallel(module, **{no_sync: False})
+        devices = {"device_ids": [self.device.index]} if self.device.type == "cuda" else {}
+        return DistributedDataParallel(module, **devices, **{no_sync: False})
 
     def mean(self, values: dict[str, float]) -> dict[str, float]:
         """``values`` averaged over the processes (each process's own alone)."""
         if self.world_size == 1 or not values:
             return values
-        total = torch.tensor(list(values.values()), dtype=torch.float64)
+        total = torch.tensor(list(values.values()), dtype=torch.float64, device=self.device)  # nccl: on the GPU
         dist.all_reduce(total)
         return dict(zip(values, (total / self.world_size).tolist()))
 

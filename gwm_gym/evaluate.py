@@ -35,6 +35,7 @@ from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
 from gwm_gym.capture import family_of
 from gwm_gym.data import AGENT_INDEX_START, open_dataset
 from gwm_gym.data.scenes import build_task_scenes
+from gwm_gym.device import resolve_device
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import side_by_side
 from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr, psnr, ssim
@@ -91,6 +92,8 @@ class EvaluateConfig:
     """EDM sampler steps; default the model's own (3)"""
     threads: int = 2
     """torch CPU threads"""
+    device: str = "auto"
+    """where the model, the episodes and the rollouts live (auto, cpu, cuda, cuda:N)"""
     progress: bool = True
     """show a progress bar"""
 
@@ -117,7 +120,8 @@ def evaluate(config: EvaluateConfig) -> dict:
             written then.
     """
     torch.set_num_threads(config.threads)
-    model = GaussianWorldModel.load(config.model)
+    device = resolve_device(config.device)
+    model = GaussianWorldModel.load(config.model, device=device)
     if config.sampling_steps is not None:
         model.config = replace(model.config, edm=replace(model.config.edm, num_steps=config.sampling_steps))
     training = model.meta.get("training", {})
@@ -126,7 +130,7 @@ def evaluate(config: EvaluateConfig) -> dict:
                          "can be evaluated")
     dataset = open_dataset(config.data)
     task = model.config.task
-    scenes = build_task_scenes(dataset, task, model.config.scenes, progress=config.progress)
+    scenes = build_task_scenes(dataset, task, model.config.scenes, progress=config.progress).to(device)
     if config.episodes == "all":
         seed = training.get("config", {}).get("seed")
         if dataset.manifest.exploration.get("seed") == seed:
@@ -241,7 +245,7 @@ def evaluate(config: EvaluateConfig) -> dict:
     out = Path(config.out)
     write_json_atomic(out / "metrics.json", result, indent=1)
     _plot(result, out / "metrics.png", task)
-    real_u8, dream_u8 = ((f * 255).round().byte().numpy() for f in gif_frames)
+    real_u8, dream_u8 = ((f * 255).round().byte().cpu().numpy() for f in gif_frames)
     write_video(np.stack([side_by_side(a, b) for a, b in zip(real_u8, dream_u8)]), out / "rollout.gif", fps=4)
     write_text_atomic(out / "MODEL_CARD.md", card)
     return result
@@ -340,7 +344,7 @@ def _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config,
     table = {}
     for m, metrics in per_step.items():
         table[m] = {k: torch.stack(v).mean(0).tolist() for k, v in metrics.items()}  # [H] mean over rollouts
-    rp, rt = torch.cat(reward_pred), torch.cat(reward_true)
+    rp, rt = torch.cat(reward_pred).cpu(), torch.cat(reward_true).cpu()
     corr = float(np.corrcoef(rp.numpy(), rt.numpy())[0, 1]) if rt.std() > 0 and rp.std() > 0 else float("nan")
     return {
         "rollouts": rollouts,

@@ -31,6 +31,7 @@ from gwm_gym.config_json import check_same_run, json_record
 from gwm_gym.data import episode_split, load_runs, open_dataset
 from gwm_gym.data.dataset import MANIFEST_NAME
 from gwm_gym.data.episode import read_arrays
+from gwm_gym.device import resolve_device
 from gwm_gym.distributed import BatchDraw, Processes
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import (
@@ -45,7 +46,7 @@ from gwm_gym.train import (
 from gwm_gym.train_state import load_state
 
 STATE_FILE = "finetune_state.pt"
-RESUME_FREE = ("out", "threads", "progress", "checkpoint_every", "steps")
+RESUME_FREE = ("out", "threads", "progress", "checkpoint_every", "steps", "device")
 """settings a resume may change (a larger ``steps`` extends the run)"""
 
 
@@ -98,6 +99,7 @@ class ModelUpdater:
     def add(self, runs: Sequence[StateRun]) -> None:
         """Train on ``runs`` from now on as well (the transition's clamp range widens to hold their states)."""
         for run in runs:
+            run = run.to(self.model.device)
             self.model.transition.cover(run.obs)
             self.batches.add(run)
             self.sources.append(state_source(run))
@@ -133,6 +135,7 @@ class ModelUpdater:
 def validation(model: GaussianWorldModel, runs: Sequence[StateRun]) -> dict[str, float]:
     """The transition's open-loop position errors and the reward head's errors on whole episodes ``runs`` (the
     validations of their ``gwm-gym train`` stages)."""
+    runs = [r.to(model.device) for r in runs]
     return {**transition_validation(model.transition, runs, model.config.dit.action_history),
             **reward_validation(model, [state_source(r) for r in runs])}
 
@@ -175,6 +178,8 @@ class FinetuneConfig:
     """steps between resumable saves (and validations)"""
     threads: int = 1
     """torch CPU threads"""
+    device: str = "auto"
+    """where the model and the episodes live: auto, cpu, cuda or cuda:N"""
     progress: bool = True
     """show a progress bar"""
 
@@ -197,7 +202,7 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
         FileNotFoundError: the data hold no episodes of the model's task.
     """
     torch.set_num_threads(config.threads)
-    model = gwm_gym.load(config.model)
+    model = gwm_gym.load(config.model, device=resolve_device(config.device))
     check_updatable(model, repr(config.model))
     task = model.config.task
     out = Path(config.out) if config.out is not None else Path("runs/models") / f"{task}-finetuned"
@@ -215,7 +220,7 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
     updater = ModelUpdater(model, config.update, config.seed)
     updater.add([r for _, r in split["train"]])
     step, history = 0, []
-    state = load_state(out / STATE_FILE)
+    state = load_state(out / STATE_FILE)  # tensors on the CPU, copied into the model and optimisers where they are
     if state is not None:
         check_same_run(state["config"], record, RESUME_FREE, out / STATE_FILE)
     if state is not None:

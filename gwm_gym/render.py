@@ -112,11 +112,12 @@ def rasterize(
         (torch.Size([1, 1, 24, 32, 3]), torch.Size([1, 1, 24, 32]))
     """
     camera, background = _check_inputs(gaussians, camera, background)
-    if _choose_backend(gaussians, config) == "gsplat":
-        rgb, depth, alpha = _rasterize_gsplat(gaussians, camera, config)
-    else:
-        rgb, depth, alpha = _rasterize_tiles(gaussians, camera, config)
-    return _composite(rgb, depth, alpha, background)
+    with torch.autocast(gaussians.device.type, enabled=False):  # projections in the Gaussians' dtype, not bf16
+        if _choose_backend(gaussians, config) == "gsplat":
+            rgb, depth, alpha = _rasterize_gsplat(gaussians, camera, config)
+        else:
+            rgb, depth, alpha = _rasterize_tiles(gaussians, camera, config)
+        return _composite(rgb, depth, alpha, background)
 
 
 def rasterize_reference(

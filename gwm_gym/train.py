@@ -33,6 +33,7 @@ from gwm_gym.data import CollectConfig, ExplorationConfig, ProtocolConfig, colle
 from gwm_gym.data.collection import state_episodes
 from gwm_gym.data.runs import BehaviourRun
 from gwm_gym.data.scenes import EpisodeScenes, SceneConfig, TaskScenes, build_task_scenes
+from gwm_gym.device import autocast, check_precision
 from gwm_gym.distributed import BatchDraw, Processes
 from gwm_gym.metrics import psnr
 from gwm_gym.models.dit import DiTConfig
@@ -114,6 +115,12 @@ class TrainConfig:
     """seed of collection, initialisation and batches"""
     threads: int = 2
     """torch CPU threads"""
+    device: str = "auto"
+    """where the model and the dataset live (auto, cpu, cuda, cuda:N; auto: the GPU when there is one); under
+    torchrun a CUDA device means each process's own GPU (``LOCAL_RANK``), over nccl"""
+    precision: str = "fp32"
+    """"fp32", or "bf16": bfloat16 autocast of the training steps (matrix products in bfloat16, weights, optimiser
+    and losses in float32; for GPUs with bfloat16 units)"""
     scenes: SceneConfig = field(default_factory=SceneConfig)
     """how frames become scenes; a workspace left at its default (MetaWorld's) becomes the task family's"""
     vae: GaussianVAEConfig = field(default_factory=lambda: GaussianVAEConfig(latent_dim=16))
@@ -188,6 +195,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {tuple(PRESETS)}, got {self.preset!r}")
+        check_precision(self.precision)
         small, chosen = PRESETS["cpu-small"], PRESETS[self.preset]
         for name in ("vae", "dit_width", "dit_depth", "dit_heads"):
             if getattr(self, name) == getattr(small, name):
@@ -252,7 +260,8 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     """Run every stage (resuming a previous run in ``config.out``) and save the model there; under torchrun, on
     each of its processes (see :mod:`gwm_gym.distributed`)."""
     torch.set_num_threads(config.threads)
-    processes = Processes.from_environment()
+    processes = Processes.from_environment(config.device)
+    device = processes.device
     if not processes.main:  # the main process alone shows progress
         config = replace(config, progress=False)
     out = Path(config.out)
@@ -275,7 +284,8 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     start = time.perf_counter()
     dataset = open_dataset(config.data)
     # the collected episodes 0 .. episodes - 1 plus every recorded agent episode of the task
-    scenes = build_task_scenes(dataset, config.task, config.scenes, config.progress, collected=config.episodes)
+    scenes = build_task_scenes(dataset, config.task, config.scenes, config.progress,
+                               collected=config.episodes).to(device)
     split = Split([], [])
     for episode in scenes.episodes:
         getattr(split, episode_split(config.task, episode.index, config.val_fraction, config.seed)).append(episode)
@@ -289,7 +299,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     timings["scenes_s"] = time.perf_counter() - start
 
     torch.manual_seed(config.seed)
-    model = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=0)
+    model = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=0).to(device)
     if state is not None:
         try:
             model.load_state_dict(state["model"])
@@ -303,7 +313,8 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         history["init"] = {"path": str(config.init), "weights_sha256": source.weights_sha256,
                            "stages": list(config.init_stages)}
         history["done"] = list(config.init_stages)
-    runs = functools.cache(lambda: _state_runs(config, protocol))  # made once, by the first stage that needs them
+    # made once, by the first stage that needs them
+    runs = functools.cache(lambda: [run.to(device) for run in _state_runs(config, protocol)])
     stages: dict[str, Callable[[], None]] = {
         "vae": lambda: _vae_stage(model, scenes, split, anchors, config, history, checkpoint),
         "state": lambda: _state_stage(model, split, anchors, config, history, checkpoint),
@@ -320,8 +331,8 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         history.setdefault("done", []).append(name)
         checkpoint.save(model, None, name, 0, None, history)
 
-    final = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=min(config.bank_size,
-                                                                                               len(split.train)))
+    final = GaussianWorldModel(model_config, scenes.camera, scenes.background,
+                               bank_size=min(config.bank_size, len(split.train))).to(device)
     trained = model.state_dict()  # everything but the start bank, which is filled below
     final.load_state_dict({k: v if k.startswith("bank_") else trained[k] for k, v in final.state_dict().items()})
     _fill_bank(final, split.train, anchors)
@@ -385,6 +396,10 @@ class StateRun:
     def of(cls, run: BehaviourRun) -> StateRun:
         """``run``'s arrays as tensors."""
         return cls(*(torch.from_numpy(a) for a in (run.obs.astype("float32"), run.action, run.reward, run.success)))
+
+    def to(self, device: torch.device | str) -> StateRun:
+        """The episode on ``device``."""
+        return StateRun(*(t.to(device) for t in (self.obs, self.action, self.reward, self.success)))
 
 
 class TransitionBatches:
@@ -572,7 +587,8 @@ def _run_stage(
     since, last = step, time.perf_counter()
     while step < stage.steps:
         _schedule(optimizer, stage, step)
-        loss, terms = stage_loss(draw)
+        with autocast(processes.device, config.precision):
+            loss, terms = stage_loss(draw)
         optimizer_step(optimizer, loss, params)
         step += 1
         bar.update(1)
@@ -678,7 +694,7 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         if not with_states:
             return {}
         if noise:
-            states = states + noise * normal(states.shape, generator)
+            states = states + noise * normal(states.shape, generator).to(states)
         return {"states": model.dynamics_states(states[:, 0], states[:, 1])}
 
     with torch.no_grad():

@@ -24,7 +24,7 @@ if TYPE_CHECKING:
     from gwm_gym.train import TrainConfig
 
 STATE_FILE = "train_state.pt"
-RESUME_FREE = ("out", "progress", "threads", "workers", "tensorboard")
+RESUME_FREE = ("out", "progress", "threads", "workers", "tensorboard", "device", "precision")
 """TrainConfig fields a resume may change: where the run lives and how fast it goes, not what it learns"""
 
 
@@ -115,6 +115,6 @@ def load_state(path: Path) -> dict | None:
     if not path.is_file():
         return None
     try:
-        return torch.load(path, weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)  # a GPU run's state resumes anywhere
     except Exception as exc:  # noqa: BLE001 - any unreadable state is reported the same way
         raise ValueError(f"{path} is corrupt ({exc!r}); delete it to train from scratch") from exc

@@ -248,6 +248,9 @@ def test_splat_extractor_ignores_transparent_padding() -> None:
         (lambda: AgentConfig(gamma=1.5), "gamma"),
         (lambda: AgentConfig(checkpoint_every=0), "checkpoint_every"),
         (lambda: AgentConfig(world="moon"), r"world must be one of \('dream', 'real'\), got 'moon'"),
+        (lambda: AgentConfig(obs_mode="latent", demos=2), "demos need algo 'sac' and an obs mode with 'state'"),
+        (lambda: AgentConfig(algo="ppo", obs_mode="state", demos=2), "demos need algo 'sac'"),
+        (lambda: AgentConfig(obs_mode="state", demos=-1), "need demos >= 0"),
     ],
 )
 def test_invalid_settings_are_named(make, message: str) -> None:

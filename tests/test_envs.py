@@ -114,6 +114,27 @@ def test_sampling_steps_set_the_dreams_sampler(tiny_model_path: Path) -> None:
         gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, sampling_steps=0)
 
 
+
+def test_compile_dreams_as_the_plain_model_and_keeps_its_weights(tiny_model_path: Path) -> None:
+    """``compile=True`` compiles the shared model's DiT in place: the dream's latents match the uncompiled model's
+    to float rounding, and the state_dict (keys and weights hash) is unchanged."""
+    plain, model = gwm_gym.load(tiny_model_path), gwm_gym.load(tiny_model_path)
+    keys, sha256 = list(model.state_dict()), model.weights_sha256
+
+    def rollout(model: Any, **kw: Any) -> np.ndarray:
+        env = gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, start="bank", sampling_steps=1, **kw)
+        obs, _ = env.reset(seed=2)
+        rng, seen = np.random.default_rng(1), [obs]
+        for _ in range(2):
+            seen.append(env.step(rng.uniform(-1, 1, 4).astype(np.float32))[0])
+        env.close()
+        return np.stack(seen)
+
+    compiled = rollout(model, compile=True)
+    assert model.denoiser.network._compiled_call_impl is not None and plain.denoiser.network._compiled_call_impl is None
+    np.testing.assert_allclose(compiled, rollout(plain), atol=1e-4)
+    assert list(model.state_dict()) == keys and model.weights_sha256 == sha256
+
 @pytest.mark.parametrize(
     ("action", "message"),
     [

@@ -170,3 +170,33 @@ def test_evaluate_scores_a_fetch_model_with_its_layout(tiny_fetch_model_path: Pa
     assert "Gaussian World Model for Fetch `FetchReach-v4`" in card
     assert "held-out episodes of 8 agent steps" in card  # the protocol's, resolved, not the run's None
     assert "robot-state values: hand and gripper of the last and the next frame" in card  # Reach has no object
+
+
+@pytest.mark.parametrize("world", ["dream", "real"])
+def test_expert_demonstrations_fill_the_her_buffer_before_learning(tiny_fetch_model_path: Path, world: str) -> None:
+    """``add_demonstrations`` plays whole expert episodes into the agent's HER buffer through SB3's own storage:
+    every stored action is the expert's on the stored observation (no noise), episodes end where the env's do, the
+    real expert reaches its goals, and learning then goes on from the env's next observation."""
+    from gwm_gym.agents.demos import add_demonstrations, expert_input
+    from gwm_gym.agents.train import AgentConfig, _training_envs
+
+    config = AgentConfig(task="FetchReach-v4", model=str(tiny_fetch_model_path), obs_mode="state", her=True,
+                         num_envs=2, world=world)
+    model = gwm_gym.load(tiny_fetch_model_path)
+    env = DreamVecEnv(_training_envs(config, model))
+    agent = SAC("MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer, learning_starts=0, batch_size=8,
+                policy_kwargs={"net_arch": [16]}, seed=0)
+    added = add_demonstrations(agent, config.task, "state", episodes=3, noise_std=0.0, seed=0)
+    steps = int(model.config.protocol["max_episode_steps"])
+    buffer = agent.replay_buffer
+    assert added == 4 * steps and buffer.pos == 2 * steps and agent.num_timesteps == 0  # 3 rounded up to 2 x 2
+    obs = {k: v[: buffer.pos].reshape(-1, *v.shape[2:]) for k, v in buffer.observations.items()}
+    expert = family_of(config.task).expert(config.task)
+    wanted = np.stack([expert(s) for s in expert_input(obs, config.task, "state")])
+    np.testing.assert_allclose(buffer.actions[: buffer.pos].reshape(-1, 4), wanted, atol=1e-6)
+    assert (buffer.ep_length[: buffer.pos] == steps).all()
+    if world == "real":  # the scripted expert reaches every goal by its episode's last step
+        assert (buffer.rewards[steps - 1 :: steps, :] == 0).all()
+    agent.learn(2 * steps, reset_num_timesteps=False)
+    assert agent.num_timesteps == 2 * steps and buffer.pos == 3 * steps
+    env.close()

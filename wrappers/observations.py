@@ -52,12 +52,12 @@ class LatentObservation(gym.Wrapper):
         _, info = self.env.reset(**kwargs)
         foreground = self.pipeline.foreground(current_frame(self.env))
         self.anchors = self.pipeline.anchors(foreground)
-        return self.pipeline.latents([foreground], self.anchors)[0].numpy(), info
+        return self.pipeline.latents([foreground], self.anchors)[0].cpu().numpy(), info
 
     def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict]:
         _, reward, terminated, truncated, info = self.env.step(action)
         foreground = self.pipeline.foreground(current_frame(self.env))
-        return self.pipeline.latents([foreground], self.anchors)[0].numpy(), reward, terminated, truncated, info
+        return self.pipeline.latents([foreground], self.anchors)[0].cpu().numpy(), reward, terminated, truncated, info
 
 
 def task_of(env: gym.Env) -> str:

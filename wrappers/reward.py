@@ -32,7 +32,7 @@ class RewardHead(gym.Wrapper):
         self.model = resolve_model(task_of(env), model)
         self.pipeline = FramePipeline(self.model)
         self._latents = self._anchors = self._state = None
-        self._previous = torch.zeros(1, 1)
+        self._previous = torch.zeros(1, 1, device=self.model.device)
         self._goal = self._observation = None  # [1, 3] and [1, 39]: only for a state-conditioned head
 
     @torch.no_grad()
@@ -46,12 +46,13 @@ class RewardHead(gym.Wrapper):
         foreground = self.pipeline.foreground(current_frame(self.env))
         self._anchors = self.pipeline.anchors(foreground)
         self._latents = self.pipeline.latents([foreground], self._anchors)
-        self._state, self._previous = None, torch.zeros(1, 1)
+        self._state, self._previous = None, torch.zeros(1, 1, device=self.model.device)
         if self.model.config.reward.state_dim:
             if "state" not in info:
                 raise ValueError("this reward head needs the goal, from the env's info['state'] (the flat state), "
                                  "which its reset info lacks")
-            self._goal = torch.as_tensor(np.asarray(info["state"])[self.model.layout.goal], dtype=torch.float32)[None]
+            self._goal = torch.as_tensor(np.asarray(info["state"])[self.model.layout.goal], dtype=torch.float32,
+                                         device=self.model.device)[None]
             self._observation = self._observation_of(self._latents, info)
         return obs, info
 
@@ -59,7 +60,7 @@ class RewardHead(gym.Wrapper):
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         nxt = self.pipeline.latents([self.pipeline.foreground(current_frame(self.env))], self._anchors)
-        act = torch.as_tensor(np.clip(np.asarray(action, np.float32), -1, 1))[None, None]
+        act = torch.as_tensor(np.clip(np.asarray(action, np.float32), -1, 1), device=self.model.device)[None, None]
         pair = torch.stack([self._latents[0], nxt[0]])[None]  # [1, 2, M, C]: this transition's two frames
         observation = None
         if self._goal is not None:
@@ -77,4 +78,4 @@ class RewardHead(gym.Wrapper):
             return self.model.observations(latents[None], self._anchors, self._goal, previous)[:, 0]
         if "state" not in info:
             raise ValueError("this reward head reads the env's info['state'] (39 dims) every step, which is missing")
-        return torch.as_tensor(np.asarray(info["state"]), dtype=torch.float32)[None]
+        return torch.as_tensor(np.asarray(info["state"]), dtype=torch.float32, device=self.model.device)[None]

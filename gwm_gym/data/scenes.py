@@ -11,7 +11,7 @@ that image is the full frame; its rasterization cost is the foreground's alone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -74,6 +74,10 @@ class EpisodeScenes:
     success: Tensor
     obs: Tensor
 
+    def to(self, device: torch.device | str) -> EpisodeScenes:
+        """The episode with every tensor on ``device``."""
+        return EpisodeScenes(self.index, *(getattr(self, f.name).to(device) for f in fields(self)[1:]))
+
 
 @dataclass
 class TaskScenes:
@@ -95,6 +99,11 @@ class TaskScenes:
     background: Tensor
     sky: Tensor
     episodes: list[EpisodeScenes]
+
+    def to(self, device: torch.device | str) -> TaskScenes:
+        """The scenes with every tensor on ``device`` (a training device holds the whole dataset)."""
+        return TaskScenes(self.task, self.camera.to(device), self.backdrop.to(device), self.background.to(device),
+                          self.sky.to(device), [e.to(device) for e in self.episodes])
 
 
 def merge_backdrops(backdrops: list[Gaussians], voxel: float) -> Gaussians:

@@ -121,6 +121,11 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         sampling_steps: EDM sampler steps per dream step; None: the model's (3). One step draws the next frame
             with a single DiT call, 2.8x the steps per second of one latent dream (``bench/world_model.py``);
             what it costs in fidelity, ``gwm-gym evaluate --sampling-steps 1`` measures.
+        device: where the model, the dream's state and its sampling noise live (``auto``, ``cpu``, ``cuda``,
+            ``cuda:N``); None: a given model's device, the CPU for a named one. Observations, rewards and infos
+            come back as numpy whatever the device; a given model is moved there in place.
+        compile: compile the model's DiT network with ``torch.compile`` (in place, for every env that shares the
+            model): the first steps pay the compilation, later ones run faster (``bench/dream_step.py``).
 
     ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env of the same model
     (its current frames, past actions and observation), and ``reset(options={"from_moments": moments})`` from a
@@ -156,18 +161,21 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         start: str = "real",
         family: str | None = None,
         sampling_steps: int | None = None,
+        device: str | None = None,
+        compile: bool = False,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self.start = check_start(start)
         check_env_task(task, family, self.goal_env, "Dream")
         name = model
-        self.model = resolve_model(task, model)
+        self.model = resolve_model(task, model, device)
         self.task, self.obs_mode = task, check_dream_obs_mode(self.model, obs_mode, task, name)
         self.observation_space = observation_space(self.model, self.obs_mode)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.model.config.dit.action_dim,), dtype=np.float32)
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory,
-                                 render=self.render_mode is not None, sampling_steps=sampling_steps)
+                                 render=self.render_mode is not None, sampling_steps=sampling_steps,
+                                 compile=compile)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._needs_reset = True
 
@@ -249,6 +257,8 @@ class DreamVectorEnv(VectorEnv):
         start: str = "real",
         family: str | None = None,
         sampling_steps: int | None = None,
+        device: str | None = None,
+        compile: bool = False,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -256,7 +266,7 @@ class DreamVectorEnv(VectorEnv):
         self.start = check_start(start)
         check_env_task(task, family, self.goal_env, "Dream")
         name = model
-        self.model = resolve_model(task, model)
+        self.model = resolve_model(task, model, device)
         self.num_envs, self.task = num_envs, task
         self.obs_mode = check_dream_obs_mode(self.model, obs_mode, task, name)
         self.single_observation_space = observation_space(self.model, self.obs_mode)
@@ -265,7 +275,8 @@ class DreamVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory,
-                                 render=self.render_mode is not None, sampling_steps=sampling_steps)
+                                 render=self.render_mode is not None, sampling_steps=sampling_steps,
+                                 compile=compile)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._rngs: list[np.random.Generator] | None = None  # env i's np_random
         self._needs_reset = True

@@ -54,7 +54,7 @@ class DreamBatch:
 
     def __init__(
         self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True,
-        render: bool = True, sampling_steps: int | None = None,
+        render: bool = True, sampling_steps: int | None = None, compile: bool = False,
     ) -> None:
         if model.bank_latents.shape[0] == 0:
             raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
@@ -65,28 +65,33 @@ class DreamBatch:
         self.model, self.num_envs, self.obs_mode = model, num_envs, obs_mode
         cfg = model.config.dit
         T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
-        self.context = torch.zeros(num_envs, T, M, C)
-        self.anchors = torch.zeros(num_envs, M, 3)
-        self.past_actions = torch.zeros(num_envs, A - 1, D)
-        self.previous_reward = torch.zeros(num_envs)
+        self.device = device = model.device  # the dreams' state lives with the model; observations leave as numpy
+        self.context = torch.zeros(num_envs, T, M, C, device=device)
+        self.anchors = torch.zeros(num_envs, M, 3, device=device)
+        self.past_actions = torch.zeros(num_envs, A - 1, D, device=device)
+        self.previous_reward = torch.zeros(num_envs, device=device)
         # [B, S] float64 (the tasks' dtype, so a real start's goal is kept exactly); None without a state head
-        self.obs = None if model.state_head is None else torch.zeros(num_envs, model.layout.dim, dtype=torch.float64)
+        self.obs = None if model.state_head is None else torch.zeros(num_envs, model.layout.dim, dtype=torch.float64,
+                                                                     device=device)
         width = model.config.reward.width
-        self.lstm = (torch.zeros(1, num_envs, width), torch.zeros(1, num_envs, width))
+        self.lstm = (torch.zeros(1, num_envs, width, device=device), torch.zeros(1, num_envs, width, device=device))
         self.steps = np.zeros(num_envs, dtype=np.int64)
         width, height = model.image_size
-        self.memory = torch.zeros(num_envs, height, width, 3)  # real policy-camera frame at the dream's start
-        self.memory_render = torch.zeros(num_envs, height, width, 3)  # the model's render of that start
+        # real policy-camera frame at the dream's start, and the model's render of it
+        self.memory = torch.zeros(num_envs, height, width, 3, device=device)
+        self.memory_render = torch.zeros(num_envs, height, width, 3, device=device)
         self.appearance_memory = appearance_memory
         self.draw_frames = render or not frames_optional(model, obs_mode)
         self.horizon = int(model.config.protocol["max_episode_steps"])
-        self.generators = [torch.Generator() for _ in range(num_envs)]  # env i's sampling noise
+        self.generators = [torch.Generator(device) for _ in range(num_envs)]  # env i's sampling noise
+        if compile:  # in place and idempotent; the module's weights and state_dict keys stay as they are
+            model.denoiser.network.compile(dynamic=False)
 
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "generators": [g.get_state() for g in self.generators]}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        generators = [torch.Generator() for _ in state["generators"]]
+        generators = [torch.Generator(state["device"]) for _ in state["generators"]]
         for generator, saved in zip(generators, state.pop("generators")):
             generator.set_state(saved)
         self.__dict__.update(state, generators=generators)
@@ -114,7 +119,7 @@ class DreamBatch:
         if self.draw_frames:
             self.context[envs] = moments.context.to(self.context)
             self.anchors[envs] = moments.anchors.to(self.anchors)
-            self.memory[envs] = moments.rgb.float() / 255
+            self.memory[envs] = moments.rgb.to(self.memory) / 255
             if self.appearance_memory:
                 self.memory_render[envs] = self._render(self.context[envs, -1])
         self.lstm[0][:, envs] = 0
@@ -123,7 +128,8 @@ class DreamBatch:
 
     @torch.no_grad()
     def step(self, actions: Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """Advance every dream by ``actions [B, D]``; returns ``(reward [B], success [B])``."""
+        """Advance every dream by ``actions [B, D]`` (on any device); returns ``(reward [B], success [B])``."""
+        actions = actions.to(self.device)
         observed: list[Tensor | None] = []  # the next observation from the model's dream step (None: no state)
 
         def predict(window: Tensor, history: Tensor) -> Tensor:
@@ -148,7 +154,7 @@ class DreamBatch:
         reward = out.reward[:, 0]
         self.previous_reward = reward
         self.steps += 1
-        return reward.numpy().astype(np.float64), (out.success_logit[:, 0] > 0).numpy()
+        return reward.cpu().numpy().astype(np.float64), (out.success_logit[:, 0] > 0).cpu().numpy()
 
     @torch.no_grad()
     def observe(self, envs: np.ndarray | slice = slice(None)) -> Any:
@@ -172,7 +178,7 @@ class DreamBatch:
         """
         if self.obs is None:
             raise ValueError("this dream tracks no state: its model has no state head; retrain it with `gwm-gym train`")
-        return self.obs[envs].numpy().copy()
+        return self.obs[envs].cpu().numpy().copy()
 
     def infos(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
         """``{"state": [b, S]}`` where the dream tracks its state, else ``{}``."""
@@ -192,7 +198,7 @@ class DreamBatch:
         rgb = self._render(self.context[envs, -1])
         if self.appearance_memory:
             rgb = memory_composite(rgb, self.memory_render[envs], self.memory[envs])
-        return (rgb * 255).round().to(torch.uint8).numpy()
+        return (rgb * 255).round().to(torch.uint8).cpu().numpy()
 
     def _render(self, latents: Tensor) -> Tensor:
         """``[B, H, W, 3]`` float renders of the policy camera of decoded latents."""

@@ -6,16 +6,21 @@ from pathlib import Path
 
 import gwm_gym
 from gwm_gym.capture import family_of
+from gwm_gym.device import resolve_device
 from gwm_gym.models.world_model import GaussianWorldModel
 
 
-def resolve_model(task: str, model: str | Path | GaussianWorldModel | None) -> GaussianWorldModel:
-    """The model for ``task``.
+def resolve_model(task: str, model: str | Path | GaussianWorldModel | None,
+                  device: str | None = None) -> GaussianWorldModel:
+    """The model for ``task`` on ``device`` (see :func:`~gwm_gym.device.resolve_device`); None leaves a given
+    model where it is and loads a named one on the CPU. A given model on another device is moved there (in place,
+    so that the envs sharing it keep sharing it).
 
     Raises:
-        ValueError: an unknown task, no model for the task (the message lists the tasks that have one), or a
-            model trained on another task.
+        ValueError: an unknown task or device, no model for the task (the message lists the tasks that have one),
+            or a model trained on another task.
     """
+    where = None if device is None else resolve_device(device)
     family_of(task)  # an unknown task is refused with the list of tasks
     if model is None:
         if task not in gwm_gym.available_models():
@@ -25,7 +30,9 @@ def resolve_model(task: str, model: str | Path | GaussianWorldModel | None) -> G
             )
         model = task
     if not isinstance(model, GaussianWorldModel):
-        model = gwm_gym.load(model)
+        model = gwm_gym.load(model, device=where or "cpu")
     if model.config.task != task:
         raise ValueError(f"the model was trained on {model.config.task!r}, not on {task!r}")
+    if where is not None and model.device != where:
+        model.to(where)
     return model.eval()

@@ -172,8 +172,8 @@ def observe(obs_mode: str, foreground: Gaussians | None, latents: Tensor) -> np.
     """``splat`` or ``latent`` observations ``[B, ...]`` of B scenes given as Gaussians and normalised latents
     (``rgb`` frames come from the env's renderer)."""
     if obs_mode == "splat":
-        return foreground.pack().float().numpy()
-    return latents.float().numpy().copy()  # the caller keeps it; the env's state tensors change in place
+        return foreground.pack().float().cpu().numpy()
+    return latents.float().cpu().numpy().copy()  # the caller keeps it; the env's state tensors change in place
 
 
 class FramePipeline:
@@ -196,8 +196,9 @@ class FramePipeline:
 
     @torch.no_grad()
     def foreground(self, frame: Frame) -> Gaussians:
-        """The frame's foreground as the encoder takes it (B = 1, N = the model's scene size)."""
-        return self._encode_recon(frame.rgb, frame.depth, frame.camera).foreground
+        """The frame's foreground as the encoder takes it (B = 1, N = the model's scene size), on the model's
+        device."""
+        return self._encode_recon(frame.rgb, frame.depth, frame.camera).foreground.to(self.model.device)
 
     @torch.no_grad()
     def splats(self, frame: Frame) -> np.ndarray:

@@ -55,6 +55,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
             about as fast as the simulator itself (e.g. to train a state-based reference agent in the real task).
             None (the default): capture when the observation or rendering needs it or the task has a model.
         family: the task family the env ID names (e.g. ``"Fetch"``); None accepts any.
+        device: where the model encodes the frames (as the dream envs' ``device``); observations are numpy.
 
     ``info["state"]`` is the task's flat state (also in :attr:`last_state`), ``info["success"]`` the task's flag.
     The tasks of a goal-conditioned family (Fetch) are :class:`GoalRealEnv`'s. ``reset`` takes no options.
@@ -76,6 +77,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         model: str | GaussianWorldModel | None = None,
         capture: bool | None = None,
         family: str | None = None,
+        device: str | None = None,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self.obs_mode = check_obs_mode(obs_mode)
@@ -83,7 +85,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self.family = family_of(task)
         needs_model = bool({"splat", "latent"} & set(obs_modes(self.obs_mode)))
         if model is not None or needs_model or task in gwm_gym.available_models():
-            self.model = resolve_model(task, model)
+            self.model = resolve_model(task, model, device)
         else:
             self.model = None  # rgb and state observations need none; dreams cannot branch from this twin
         if capture is None:
@@ -191,7 +193,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
             return self._frame.rgb[0].copy()
         if mode == "splat":
             return self.pipeline.splats(self._frame)
-        return self.pipeline.latents([self._foregrounds[-1]], self.anchors)[0].numpy()
+        return self.pipeline.latents([self._foregrounds[-1]], self.anchors)[0].cpu().numpy()
 
 
 class GoalRealEnv(RealEnv):

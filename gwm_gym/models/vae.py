@@ -334,7 +334,8 @@ class GaussianVAE(nn.Module):
         x = self.latent_in(latents)  # [B, M, D]
         for block in self.decoder:
             x = block(x)
-        raw = self.head(x).view(B, M * cfg.gaussians_per_token, PACKED_DIM)  # [B, M k, 14]
+        # float32 Gaussians under a bf16 autocast too: unit quaternions and scales do not survive bfloat16
+        raw = self.head(x).float().view(B, M * cfg.gaussians_per_token, PACKED_DIM)  # [B, M k, 14]
         means, raw_scale, raw_quat, raw_opacity, raw_color = raw.split([3, 3, 4, 1, 3], dim=-1)
         log_lo, log_hi = math.log(cfg.scale_min), math.log(cfg.scale_max)
         scales = (log_lo + (log_hi - log_lo) * torch.sigmoid(raw_scale)).exp()

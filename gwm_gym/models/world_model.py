@@ -247,6 +247,11 @@ class GaussianWorldModel(nn.Module):
                      for name, t in self.state_dict(keep_vars=True).items())
 
     @property
+    def device(self) -> torch.device:
+        """Where the model's weights and buffers are."""
+        return self.camera_K.device
+
+    @property
     def camera(self) -> Camera:
         """The capture cameras (float32, on the model's device)."""
         return Camera(self.camera_K, self.camera_world_to_cam, *self.image_size)

@@ -1,0 +1,151 @@
+"""Benchmark: where one dream env's step goes, as a user steps it (``gym.make`` of one env), and what cuts it.
+
+    python bench/dream_step.py                              # shipped reach-v3 model, latent and rgb observations
+    python bench/dream_step.py --model runs/models/FetchReach-v4 --task FetchReach-v4
+
+Each configuration steps one env ``steps`` times with random actions (after ``warmup`` untimed steps) and splits
+the wall time of a step into nested parts, in ms per step (medians over ``repeats`` runs):
+
+- ``wrappers``: Gymnasium's wrappers around the env (order enforcing, the passive checker);
+- ``env``: the env's own step outside the parts below (action check, infos, truncation);
+- ``sampler``: the EDM sampler (``sampling_steps`` DiT calls per step), ``transition``: the state transition;
+- ``reward``: the reward head; ``step_rest``: the rest of the batched step (context shifts, stacking);
+- ``observe``: the observation (rgb: ``decode`` and ``render`` of the new frame, then the appearance memory).
+
+The configurations: the model's sampler (3 steps) as shipped (the envs step under ``no_grad``); the same inside
+``torch.inference_mode``; one sampling step (``sampling_steps=1``); and both sampler lengths with ``compile=True``
+(the DiT network compiled by ``torch.compile``). Ratios are steps/s against the first configuration of the same
+observation mode, in the same process; the last column is the wall time of the reset and first step, which holds
+the compilation.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager, nullcontext
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+import tyro
+
+import gwm_gym
+from gwm_gym.envs import env_ids
+
+PARTS = ("wrappers", "env", "sampler", "transition", "reward", "step_rest", "observe", "decode", "render")
+
+
+@dataclass
+class Args:
+    task: str = "reach-v3"
+    model: str | None = None
+    """checkpoint; default the task's shipped model"""
+    obs_modes: tuple[str, ...] = ("latent", "rgb")
+    steps: int = 40
+    warmup: int = 5
+    repeats: int = 3
+    threads: int = 1
+    compile: bool = True
+    """also time ``compile=True`` (torch.compile on the CPU needs a C++ compiler)"""
+
+
+class Timers:
+    """Wall time spent inside patched callables, by part; a part's own time excludes the parts nested in it."""
+
+    def __init__(self) -> None:
+        self.total: dict[str, float] = defaultdict(float)
+        self._stack: list[list[float]] = []
+
+    def wrap(self, name: str, fn: Callable) -> Callable:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            self._stack.append([0.0])
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                elapsed = time.perf_counter() - start
+                nested = self._stack.pop()[0]
+                self.total[name] += elapsed - nested
+                if self._stack:
+                    self._stack[-1][0] += elapsed
+        return timed
+
+
+@contextmanager
+def patched(obj: Any, name: str, timers: Timers, part: str) -> Iterator[None]:
+    original = getattr(obj, name)
+    setattr(obj, name, timers.wrap(part, original))
+    try:
+        yield
+    finally:
+        setattr(obj, name, original)
+
+
+def run(env: gym.Env, steps: int, warmup: int, mode: Callable[[], Any]) -> dict[str, float]:
+    """ms per step of each part, and steps/s, over ``steps`` steps after ``warmup``."""
+    inner, rng = env.unwrapped, np.random.default_rng(0)
+    batch, model = inner._batch, inner.model
+    env.reset(seed=0)
+    with mode():
+        for _ in range(warmup):
+            env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+    timers = Timers()
+    patches = [(model, "predict", "sampler"), (model, "reward", "reward"), (batch, "observe", "observe"),
+               (model, "decode", "decode"), (model, "render", "render"), (batch, "step", "step_rest"),
+               (inner, "step", "env")]
+    if model.transition is not None:
+        patches.append((model.transition, "forward", "transition"))
+    outer = timers.wrap("wrappers", env.step)
+    with ExitStack() as stack, mode():
+        for obj, name, part in patches:
+            stack.enter_context(patched(obj, name, timers, part))
+        start = time.perf_counter()
+        for _ in range(steps):
+            _, _, _, truncated, _ = outer(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+            if truncated:
+                env.reset()
+        seconds = time.perf_counter() - start
+    ms = {k: 1000 * v / steps for k, v in timers.total.items()}
+    return {**{p: ms.get(p, 0.0) for p in PARTS}, "steps_per_s": steps / seconds}
+
+
+def main(args: Args) -> None:
+    torch.set_num_threads(args.threads)
+    for obs_mode in args.obs_modes:
+        configs: list[tuple[str, dict, Callable[[], Any]]] = [
+            ("3 steps, no_grad (as shipped)", {}, nullcontext),
+            ("3 steps, inference_mode", {}, torch.inference_mode),
+            ("1 step (sampling_steps=1)", {"sampling_steps": 1}, nullcontext),
+        ]
+        if args.compile:
+            configs += [("3 steps, compile=True", {"compile": True}, nullcontext),
+                        ("1 step, compile=True", {"sampling_steps": 1, "compile": True}, nullcontext)]
+        rows = []
+        for name, kwargs, mode in configs:
+            model = gwm_gym.load(args.model or args.task)  # a fresh model: compile=True compiles it in place
+            env = gym.make(env_ids(args.task)[0], task=args.task, model=model, obs_mode=obs_mode, start="bank",
+                           **kwargs)
+            start = time.perf_counter()
+            env.reset(seed=0)
+            env.step(env.action_space.sample())
+            first_s = time.perf_counter() - start
+            results = [run(env, args.steps, args.warmup, mode) for _ in range(args.repeats)]
+            rows.append((name, {**{k: statistics.median(r[k] for r in results) for k in results[0]},
+                                "first_s": first_s}))
+            env.close()
+        base = rows[0][1]["steps_per_s"]
+        print(f"\n{args.task}, obs_mode {obs_mode!r}, one env, {args.threads} thread(s): ms per step")
+        print("| configuration | " + " | ".join(PARTS) + " | steps/s | ratio | reset + first step (s) |")
+        print("|---" * (len(PARTS) + 4) + "|")
+        for name, r in rows:
+            print(f"| {name} | " + " | ".join(f"{r[p]:.2f}" for p in PARTS)
+                  + f" | {r['steps_per_s']:.1f} | {r['steps_per_s'] / base:.2f}x | {r['first_s']:.1f} |")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
