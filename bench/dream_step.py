@@ -12,7 +12,8 @@ the wall time of a step into nested parts, in ms per step (medians over ``repeat
 - ``reward``: the reward head; ``step_rest``: the rest of the batched step (context shifts, stacking);
 - ``observe``: the observation (rgb: ``decode`` and ``render`` of the new frame, then the appearance memory).
 
-The configurations: the model's sampler (3 steps) as shipped (the envs step under ``no_grad``); the same inside
+The configurations: every capture view rendered for an rgb frame, as the envs did before they rendered the policy
+view alone; the model's sampler (3 steps) as shipped (the envs step under ``no_grad``); the same inside
 ``torch.inference_mode``; one sampling step (``sampling_steps=1``); and both sampler lengths with ``compile=True``
 (the DiT network compiled by ``torch.compile``). Ratios are steps/s against the first configuration of the same
 observation mode, in the same process; the last column is the wall time of the reset and first step, which holds
@@ -90,8 +91,8 @@ def run(env: gym.Env, steps: int, warmup: int, mode: Callable[[], Any]) -> dict[
     """ms per step of each part, and steps/s, over ``steps`` steps after ``warmup``."""
     inner, rng = env.unwrapped, np.random.default_rng(0)
     batch, model = inner._batch, inner.model
-    env.reset(seed=0)
-    with mode():
+    with mode():  # resets too: an env stepped under inference_mode holds inference tensors
+        env.reset(seed=0)
         for _ in range(warmup):
             env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
     timers = Timers()
@@ -118,6 +119,7 @@ def main(args: Args) -> None:
     torch.set_num_threads(args.threads)
     for obs_mode in args.obs_modes:
         configs: list[tuple[str, dict, Callable[[], Any]]] = [
+            ("3 steps, every view rendered (before)", {"every_view": True}, nullcontext),
             ("3 steps, no_grad (as shipped)", {}, nullcontext),
             ("3 steps, inference_mode", {}, torch.inference_mode),
             ("1 step (sampling_steps=1)", {"sampling_steps": 1}, nullcontext),
@@ -125,18 +127,26 @@ def main(args: Args) -> None:
         if args.compile:
             configs += [("3 steps, compile=True", {"compile": True}, nullcontext),
                         ("1 step, compile=True", {"sampling_steps": 1, "compile": True}, nullcontext)]
-        rows = []
-        for name, kwargs, mode in configs:
+        envs, first_s = [], []
+        for _, kwargs, _ in configs:
             model = gwm_gym.load(args.model or args.task)  # a fresh model: compile=True compiles it in place
+            every_view = kwargs.pop("every_view", False)
             env = gym.make(env_ids(args.task)[0], task=args.task, model=model, obs_mode=obs_mode, start="bank",
                            **kwargs)
+            if every_view:  # the frames as drawn before: every capture view rendered, the policy view kept
+                env.unwrapped._batch._render = lambda x, m=model: m.render(m.decode(x)).rgb[:, 0].clamp(0, 1)
             start = time.perf_counter()
             env.reset(seed=0)
             env.step(env.action_space.sample())
-            first_s = time.perf_counter() - start
-            results = [run(env, args.steps, args.warmup, mode) for _ in range(args.repeats)]
-            rows.append((name, {**{k: statistics.median(r[k] for r in results) for k in results[0]},
-                                "first_s": first_s}))
+            first_s.append(time.perf_counter() - start)
+            envs.append(env)
+        results: list[list[dict[str, float]]] = [[] for _ in configs]
+        for _ in range(args.repeats):  # round robin, so that a neighbour's load falls on every configuration
+            for k, (env, (_, _, mode)) in enumerate(zip(envs, configs)):
+                results[k].append(run(env, args.steps, args.warmup, mode))
+        rows = [(name, {**{key: statistics.median(r[key] for r in runs) for key in runs[0]}, "first_s": first})
+                for (name, _, _), runs, first in zip(configs, results, first_s)]
+        for env in envs:
             env.close()
         base = rows[0][1]["steps_per_s"]
         print(f"\n{args.task}, obs_mode {obs_mode!r}, one env, {args.threads} thread(s): ms per step")

@@ -173,10 +173,10 @@ def evaluate(config: EvaluateConfig) -> dict:
         predicted = predicted[0]
 
         decoded = model.decode(predicted)  # H scenes
-        render = model.render(decoded)
+        render = model.render(decoded, views=[0])  # the policy camera, the one scored
         truth = model.decode(latents[t0 + 1 : t0 + H + 1])
-        vae_render = model.render(truth)
-        start_render = model.render(model.decode(latents[t0 : t0 + 1])).rgb[:, 0].clamp(0, 1)
+        vae_render = model.render(truth, views=[0])
+        start_render = model.render(model.decode(latents[t0 : t0 + 1]), views=[0]).rgb[:, 0].clamp(0, 1)
         memory = memory_composite(render.rgb[:, 0].clamp(0, 1), start_render, real[:1])
         images = {"gwm": render.rgb[:, 0], "gwm_memory": memory, "vae": vae_render.rgb[:, 0],
                   "copy_last": real[:1].expand(H, -1, -1, -1)}

@@ -71,12 +71,17 @@ def scene(batch: int = 2) -> Gaussians:
 
 
 def test_encode_decode_render_predict_shapes() -> None:
-    """Encode gives normalised [B, M, C] latents with anchors; decode and render give full frames."""
+    """Encode gives normalised [B, M, C] latents with anchors; decode and render give full frames, of every view
+    or of the views asked for."""
     model = tiny_model()
     latents, anchors = model.encode(scene())
     assert latents.shape == (2, M, C) and anchors.shape == (2, M, 3)
     out = model.render(model.decode(latents))
     assert out.rgb.shape == (2, 2, 12, 16, 3)
+    second = model.render(model.decode(latents), views=[1])  # one view alone, as the dreams' policy frames
+    assert second.rgb.shape == (2, 1, 12, 16, 3)
+    torch.testing.assert_close(second.rgb[:, 0], out.rgb[:, 1])
+    torch.testing.assert_close(second.depth[:, 0], out.depth[:, 1])
     context = torch.stack([latents, latents], dim=1)
     history = torch.zeros(2, 2, 4)
     a = model.predict(context, history, anchors, torch.Generator().manual_seed(5))

@@ -202,7 +202,7 @@ class DreamBatch:
 
     def _render(self, latents: Tensor) -> Tensor:
         """``[B, H, W, 3]`` float renders of the policy camera of decoded latents."""
-        return self.model.render(self.model.decode(latents)).rgb[:, 0].clamp(0, 1)
+        return self.model.render(self.model.decode(latents), views=[0]).rgb[:, 0].clamp(0, 1)
 
 
 def real_twin(env: Any, model: GaussianWorldModel, frames: bool = True) -> RealEnv:

@@ -280,10 +280,14 @@ class GaussianWorldModel(nn.Module):
         """Normalised latents ``[B, M, C]`` -> foreground Gaussians."""
         return self.vae.decode(self.normalizer.denormalize(latents))
 
-    def render(self, foreground: Gaussians) -> RenderOutput:
-        """The full frame of every capture camera: the foreground over the static background."""
-        background = self.background.to(foreground.dtype).expand(foreground.batch_size, *self.background.shape)
-        return rasterize(foreground, self.camera.to(foreground.device), background, self.config.scenes.render)
+    def render(self, foreground: Gaussians, views: list[int] | None = None) -> RenderOutput:
+        """The full frame of the capture cameras ``views`` (indices; default all, view 0 the policy camera): the
+        foreground over the static background."""
+        views = list(range(self.background.shape[0])) if views is None else views
+        background = self.background[views].to(foreground.dtype)
+        camera = self.camera[views].to(foreground.device)
+        return rasterize(foreground, camera, background.expand(foreground.batch_size, *background.shape),
+                         self.config.scenes.render)
 
     def diffusion_target(self, next_latents: Tensor, last_latents: Tensor) -> Tensor:
         """What the diffusion models for a transition: the normalised change (residual) or the next frame."""
