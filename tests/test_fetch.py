@@ -166,6 +166,26 @@ def test_the_shipped_fetch_reach_model_runs_the_default_dream() -> None:
     env.close()
 
 
+def test_the_shipped_fetch_push_model_dreams_the_experts_pushes() -> None:
+    """``GWMDream-Fetch-v0`` with ``task="FetchPush-v4"`` runs the shipped FetchPush model: the scripted push expert,
+    acting on the dream's own predicted state from real starts, pushes the predicted block to the goal, and the
+    reward is the task's own of the predicted goals."""
+    from gwm_gym.agents.demos import expert_input
+
+    assert "FetchPush-v4" in gwm_gym.available_models()
+    env = gym.make("GWMDream-Fetch-v0", task="FetchPush-v4", obs_mode="state")
+    expert, reached = family_of("FetchPush-v4").expert("FetchPush-v4"), 0
+    for seed in range(4):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(50):
+            state = expert_input({k: v[None] for k, v in obs.items()}, "FetchPush-v4", "state")[0]
+            obs, reward, _, truncated, info = env.step(expert(state))
+        assert truncated and reward == env.unwrapped.compute_reward(obs["achieved_goal"], obs["desired_goal"], info)
+        reached += int(info["is_success"])
+    assert reached >= 3
+    env.close()
+
+
 def test_her_trains_in_the_real_fetch_env() -> None:
     """SB3's SAC with HerReplayBuffer runs on the goal env (compute_reward reached through the vec env)."""
     env = gym.make("GWMReal-Fetch-v0", task="FetchReach-v4", obs_mode="state")
