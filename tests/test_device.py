@@ -104,3 +104,24 @@ def test_cuda_training_writes_a_checkpoint_that_loads_on_the_cpu(tiny_model_path
     config = replace(tiny_config(tiny_model_path.parent), out=tmp_path / "cuda", device="cuda", precision="bf16")
     assert train(config).device.type == "cuda"
     assert gwm_gym.load(tmp_path / "cuda").device == torch.device("cpu")
+
+
+def test_commands_refuse_a_device_they_cannot_use_before_any_work(tiny_model_path: Path, tmp_path: Path) -> None:
+    """A bad --device stops training, evaluation and the agent at their start, with the device named; a run alone
+    on the CPU needs no process group."""
+    from gwm_gym.agents.train import AgentConfig, train_in_dream
+    from gwm_gym.distributed import Processes
+    from gwm_gym.evaluate import EvaluateConfig, evaluate
+
+    assert Processes.from_environment("cpu") == Processes(0, 1, torch.device("cpu"))
+    assert not torch.distributed.is_initialized()
+    with pytest.raises(ValueError, match="got 'tpu'"):
+        train(replace(tiny_config(tmp_path), device="tpu"))
+    assert not (tmp_path / "data").exists()  # refused before collecting
+    with pytest.raises(ValueError, match="got 'tpu'"):
+        evaluate(EvaluateConfig(model=tiny_model_path, data=tiny_model_path.parent / "data", out=tmp_path / "eval",
+                                device="tpu", progress=False))
+    with pytest.raises(ValueError, match="got 'tpu'"):
+        train_in_dream(AgentConfig(task="reach-v3", model=str(tiny_model_path), obs_mode="state", device="tpu",
+                                   out=tmp_path / "agent", progress=False))
+    assert not (tmp_path / "eval").exists() and not (tmp_path / "agent").exists()  # nothing written
