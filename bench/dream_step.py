@@ -25,10 +25,11 @@ from __future__ import annotations
 import statistics
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
-from contextlib import ExitStack, contextmanager, nullcontext
+from collections.abc import Callable
+from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass
 from typing import Any
+from unittest import mock
 
 import gymnasium as gym
 import numpy as np
@@ -77,16 +78,6 @@ class Timers:
         return timed
 
 
-@contextmanager
-def patched(obj: Any, name: str, timers: Timers, part: str) -> Iterator[None]:
-    original = getattr(obj, name)
-    setattr(obj, name, timers.wrap(part, original))
-    try:
-        yield
-    finally:
-        setattr(obj, name, original)
-
-
 def run(env: gym.Env, steps: int, warmup: int, mode: Callable[[], Any]) -> dict[str, float]:
     """ms per step of each part, and steps/s, over ``steps`` steps after ``warmup``."""
     inner, rng = env.unwrapped, np.random.default_rng(0)
@@ -104,7 +95,7 @@ def run(env: gym.Env, steps: int, warmup: int, mode: Callable[[], Any]) -> dict[
     outer = timers.wrap("wrappers", env.step)
     with ExitStack() as stack, mode():
         for obj, name, part in patches:
-            stack.enter_context(patched(obj, name, timers, part))
+            stack.enter_context(mock.patch.object(obj, name, timers.wrap(part, getattr(obj, name))))
         start = time.perf_counter()
         for _ in range(steps):
             _, _, _, truncated, _ = outer(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))

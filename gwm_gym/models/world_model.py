@@ -283,11 +283,11 @@ class GaussianWorldModel(nn.Module):
     def render(self, foreground: Gaussians, views: list[int] | None = None) -> RenderOutput:
         """The full frame of the capture cameras ``views`` (indices; default all, view 0 the policy camera): the
         foreground over the static background."""
-        views = list(range(self.background.shape[0])) if views is None else views
-        background = self.background[views].to(foreground.dtype)
-        camera = self.camera[views].to(foreground.device)
-        return rasterize(foreground, camera, background.expand(foreground.batch_size, *background.shape),
-                         self.config.scenes.render)
+        background, camera = self.background, self.camera
+        if views is not None:
+            background, camera = background[views], camera[views]
+        background = background.to(foreground.dtype).expand(foreground.batch_size, *background.shape)
+        return rasterize(foreground, camera.to(foreground.device), background, self.config.scenes.render)
 
     def diffusion_target(self, next_latents: Tensor, last_latents: Tensor) -> Tensor:
         """What the diffusion models for a transition: the normalised change (residual) or the next frame."""
