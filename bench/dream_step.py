@@ -125,7 +125,8 @@ def main(args: Args) -> None:
             env = gym.make(env_ids(args.task)[0], task=args.task, model=model, obs_mode=obs_mode, start="bank",
                            **kwargs)
             if every_view:  # the frames as drawn before: every capture view rendered, the policy view kept
-                env.unwrapped._batch._render = lambda x, m=model: m.render(m.decode(x)).rgb[:, 0].clamp(0, 1)
+                env.unwrapped._batch._render = lambda x, task, m=model: m.render(
+                    m.decode(x), task=task).rgb[:, 0].clamp(0, 1)
             start = time.perf_counter()
             env.reset(seed=0)
             env.step(env.action_space.sample())

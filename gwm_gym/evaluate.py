@@ -68,6 +68,8 @@ class EvaluateConfig:
 
     model: Path = Path("runs/models/reach-v3")
     """checkpoint directory"""
+    task: str | None = None
+    """the task to roll out, one of the model's; default its only task (a model of several needs it)"""
     data: Path = Path("runs/data")
     """the dataset it was trained on (its held-out episodes are listed in the checkpoint), or, with ``--episodes
     all``, a dataset collected apart from it"""
@@ -76,8 +78,9 @@ class EvaluateConfig:
     episode of the task: for a dataset collected with another seed than the training data, e.g. one with
     Ornstein-Uhlenbeck random episodes, ``gwm-gym collect --random-process ou``)"""
     out: Path | None = None
-    """output directory of metrics, plot, video and model card; default runs/eval/<model directory name>;
-    never the model directory, inside it, or inside the package's shipped checkpoints"""
+    """output directory of metrics, plot, video and model card; default runs/eval/<model directory name> (with a
+    ``task``: runs/eval/<model directory name>/<task>); never the model directory, inside it, or inside the package's
+    shipped checkpoints"""
     horizon: int = 50
     """open-loop steps per rollout"""
     starts: tuple[int, ...] = (0, 25, 50)
@@ -99,7 +102,7 @@ class EvaluateConfig:
 
     def __post_init__(self) -> None:
         if self.out is None:
-            self.out = Path("runs/eval") / Path(self.model).resolve().name
+            self.out = Path("runs/eval") / Path(self.model).resolve().name / (self.task or "")
         _check_out(Path(self.model), Path(self.out))
         if any(h < 1 or h > self.horizon for h in self.report_horizons):
             raise ValueError(f"report_horizons {self.report_horizons} must lie in [1, horizon={self.horizon}]")
@@ -128,8 +131,11 @@ def evaluate(config: EvaluateConfig) -> dict:
     if "val_episodes" not in training:
         raise ValueError(f"{config.model} records no held-out episodes; only a model made by `gwm-gym train` "
                          "can be evaluated")
+    if config.task is None and len(model.config.tasks) > 1:
+        raise ValueError(f"{config.model} covers {list(model.config.tasks)}: pass --task, one of them")
+    task = model.config.task if config.task is None else config.task
+    task_id = torch.tensor([model.task_index(task)], device=device)
     dataset = open_dataset(config.data)
-    task = model.config.task
     scenes = build_task_scenes(dataset, task, model.config.scenes, progress=config.progress).to(device)
     if config.episodes == "all":
         seed = training.get("config", {}).get("seed")
@@ -139,9 +145,10 @@ def evaluate(config: EvaluateConfig) -> dict:
                              "another --seed")
         held_out = [e for e in scenes.episodes if e.index < AGENT_INDEX_START]
     else:
-        held_out = [e for e in scenes.episodes if e.index in set(training["val_episodes"])]
+        held_out = [e for e in scenes.episodes if e.index in set(task_episodes(training["val_episodes"], task))]
     if not held_out:
-        raise ValueError(f"none of the held-out episodes {training['val_episodes']} of {task} is in {config.data}")
+        raise ValueError(f"none of the held-out episodes {task_episodes(training['val_episodes'], task)} of {task} "
+                         f"is in {config.data}")
     generator = torch.Generator().manual_seed(config.seed)
     H = config.horizon
     per_step = {m: {k: [] for k in ("psnr", "ssim", "depth_error")} for m in METHODS}
@@ -169,14 +176,16 @@ def evaluate(config: EvaluateConfig) -> dict:
         context, past = context[None], past[None]
         actions = episode.action[t0 : t0 + H][None]
         start_obs = episode.obs[t0 : t0 + 1].float() if model.state_head is not None else None
-        predicted, dream_obs = model.rollout(context, actions, past, anchors[None], generator, obs=start_obs)
+        predicted, dream_obs = model.rollout(context, actions, past, anchors[None], generator, obs=start_obs,
+                                             task=task_id)
         predicted = predicted[0]
 
         decoded = model.decode(predicted)  # H scenes
-        render = model.render(decoded, views=[0])  # the policy camera, the one scored
+        tasks = task_id.expand(H)
+        render = model.render(decoded, views=[0], task=tasks)  # the policy camera, the one scored
         truth = model.decode(latents[t0 + 1 : t0 + H + 1])
-        vae_render = model.render(truth, views=[0])
-        start_render = model.render(model.decode(latents[t0 : t0 + 1]), views=[0]).rgb[:, 0].clamp(0, 1)
+        vae_render = model.render(truth, views=[0], task=tasks)
+        start_render = model.render(model.decode(latents[t0 : t0 + 1]), views=[0], task=task_id).rgb[:, 0].clamp(0, 1)
         memory = memory_composite(render.rgb[:, 0].clamp(0, 1), start_render, real[:1])
         images = {"gwm": render.rgb[:, 0], "gwm_memory": memory, "vae": vae_render.rgb[:, 0],
                   "copy_last": real[:1].expand(H, -1, -1, -1)}
@@ -220,13 +229,14 @@ def evaluate(config: EvaluateConfig) -> dict:
         if t0 > 0:
             state = model.reward(latents[warm : t0 + 1][None], episode.action[warm:t0][None],
                                  prev_true[warm:t0][None], anchors[None],
-                                 observation=None if obs_real is None else obs_real[None, warm : t0 + 1]).state
+                                 observation=None if obs_real is None else obs_real[None, warm : t0 + 1],
+                                 task=task_id).state
         frames = torch.cat([latents[t0 : t0 + 1], predicted])[None]
         previous = prev_true[t0 : t0 + 1].clone()
         rewards, logits = [], []
         for h in range(H):
             out = model.reward(frames[:, h : h + 2], actions[:, h : h + 1], previous[None], anchors[None], state,
-                               observation=None if obs_dream is None else obs_dream[:, h : h + 2])
+                               observation=None if obs_dream is None else obs_dream[:, h : h + 2], task=task_id)
             state, previous = out.state, out.reward[0]
             rewards.append(out.reward[0, 0])
             logits.append(out.success_logit[0, 0])
@@ -241,7 +251,7 @@ def evaluate(config: EvaluateConfig) -> dict:
     result.update(_summarise_moved_and_state(moved, state_errors if model.state_head is not None else None,
                                              kinds, config))
     result["sampling_steps"] = model.config.edm.num_steps
-    card = model_card(model.meta, result)  # whole, or an error before anything is written
+    card = model_card(model.meta, result, task)  # whole, or an error before anything is written
     out = Path(config.out)
     write_json_atomic(out / "metrics.json", result, indent=1)
     _plot(result, out / "metrics.png", task)
@@ -265,12 +275,19 @@ def _check_out(model: Path, out: Path) -> None:
                              "choose another --out")
 
 
-def model_card(meta: dict, result: dict) -> str:
+def task_episodes(record: list[int] | dict[str, list[int]], task: str) -> list[int]:
+    """``task``'s episodes of a run's recorded ``train_episodes`` or ``val_episodes`` (one list per task for a run of
+    several, see :func:`gwm_gym.train.episode_record`)."""
+    return record.get(task, []) if isinstance(record, dict) else record
+
+
+def model_card(meta: dict, result: dict, task: str | None = None) -> str:
     """Markdown model card: what the model is, its data, its training, and the evaluation table.
 
     Args:
         meta: the checkpoint's ``config.json`` (``GaussianWorldModel.meta``).
         result: what :func:`evaluate` returns.
+        task: the task evaluated; default the model's first.
 
     Raises:
         ValueError: ``meta`` records no ``gwm-gym train`` run, or ``result`` lacks a metric of
@@ -292,18 +309,25 @@ def model_card(meta: dict, result: dict) -> str:
     if init:
         taken = ", ".join(init.get("stages", ["vae"]))  # runs before init_stages took the VAE only
         steps += f" (taken from {init['path']}, weights {init['weights_sha256'][:12]}, not retrained: {taken})"
-    layout = family_of(cfg["task"]).state_layout(cfg["task"])
+    task = task or cfg["task"]
+    tasks = cfg.get("tasks") or [cfg["task"]]
+    layout = family_of(task).state_layout(task)
     conditioned = "hand, gripper and object" if layout.object is not None and set(
         range(layout.dim)[layout.object]) & set(layout.condition) else "hand and gripper"
     lines = [
-        f"# gwm-gym world model: {cfg['task']}",
+        f"# gwm-gym world model: {task}",
         "",
-        f"Gaussian World Model for {family_of(cfg['task']).name} `{cfg['task']}` (package {meta['package_version']}, "
-        f"checkpoint format {meta['format_version']}), trained by `gwm-gym train --task {cfg['task']}` (its options "
-        "are in the model's `config.json`).",
+        f"Gaussian World Model for {family_of(task).name} `{task}` (package {meta['package_version']}, "
+        f"checkpoint format {meta['format_version']}), trained by `gwm-gym train "
+        + (f"--task {task}" if len(tasks) == 1 else f"--tasks {' '.join(tasks)}") + "` (its options are in the "
+        "model's `config.json`)"
+        + ("." if len(tasks) == 1 else f": one model of {len(tasks)} tasks, told apart by "
+           + ("a task embedding" if cfg.get("task_input") == "embedding" else "their scenes alone") + "."),
         "",
         "## Data",
-        f"- {len(training['train_episodes'])} training and {len(training['val_episodes'])} held-out episodes of "
+        f"- {len(task_episodes(training['train_episodes'], task))} training and "
+        f"{len(task_episodes(training['val_episodes'], task))} held-out episodes"
+        + (f" of {task}," if len(tasks) > 1 else "") + " of "
         f"{cfg['protocol']['max_episode_steps']} agent steps (scripted expert with exploration noise and off-expert "
         f"segments), collected with seed {tc['seed']}; protocol {cfg['protocol']}.",
         *([f"- The state transition also trained on {tc['state_episodes']} capture-free state episodes "

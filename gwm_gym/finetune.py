@@ -69,8 +69,11 @@ class UpdateConfig:
 
 
 def check_updatable(model: GaussianWorldModel, name: Any) -> None:
-    """Raise a ValueError unless ``model`` (shown as ``name``) has a state transition and a reward head over the
-    state alone, the parts a frame-free state dream runs on."""
+    """Raise a ValueError unless ``model`` (shown as ``name``) is a single-task model with a state transition and a
+    reward head over the state alone, the parts a frame-free state dream runs on."""
+    if len(model.config.tasks) > 1:
+        raise ValueError(f"model {name} covers {list(model.config.tasks)}; fine-tuning and the model-based loop update "
+                         "single-task models only (train one with `gwm-gym train --task ...`)")
     if model.transition is None or model.config.reward.latent_input:
         raise ValueError(f"model {name} has no state transition with a reward head over the state alone (heads "
                          f"{model.heads}, reward latent_input {model.config.reward.latent_input}); train one with "

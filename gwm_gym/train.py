@@ -16,6 +16,7 @@ validation metrics also go to TensorBoard event files in ``<out>/tensorboard`` (
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -42,6 +43,7 @@ from gwm_gym.models.noise import Generators, normal
 from gwm_gym.models.reward import RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import context_window, dynamics_windows
 from gwm_gym.models.state import StateHeadConfig, position_errors
+from gwm_gym.models.task_input import TASK_INPUTS, task_count
 from gwm_gym.models.transition import LOSS_SCALES, StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
 from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig, condition_dim
@@ -99,10 +101,17 @@ class TrainConfig:
 
     task: str = "reach-v3"
     """task of any family (e.g. reach-v3, FetchReach-v4)"""
+    tasks: tuple[str, ...] = ()
+    """several tasks of one family for one model (each collected to ``episodes`` episodes, with ``state_episodes``
+    state episodes of its own; the first becomes ``task``); empty: ``task`` alone"""
+    task_input: str = "embedding"
+    """how a model of several tasks tells them apart (``gwm_gym.models.task_input``): "embedding" (a task embedding
+    in the DiT, a one-hot task input to the transition and reward head) or "scene" (none: the task shows only in the
+    scene, and the reward head reads the latents)"""
     data: Path = Path("runs/data")
     """dataset root; collected (or extended) to ``episodes`` episodes of the task first"""
     out: Path | None = None
-    """checkpoint directory; default runs/models/<task>"""
+    """checkpoint directory; default runs/models/<task> (several tasks: their names joined by "+")"""
     episodes: int = 60
     """episodes of the task in the dataset"""
     workers: int = 2
@@ -196,12 +205,17 @@ class TrainConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {tuple(PRESETS)}, got {self.preset!r}")
         check_precision(self.precision)
+        self.tasks = tuple(self.tasks)
+        if self.tasks:
+            self.task = self.tasks[0]
+        if self.task_input not in TASK_INPUTS:
+            raise ValueError(f"task_input must be one of {TASK_INPUTS}, got {self.task_input!r}")
         small, chosen = PRESETS["cpu-small"], PRESETS[self.preset]
         for name in ("vae", "dit_width", "dit_depth", "dit_heads"):
             if getattr(self, name) == getattr(small, name):
                 setattr(self, name, getattr(chosen, name))
         if self.out is None:
-            self.out = Path("runs/models") / self.task
+            self.out = Path("runs/models") / "+".join(self.run_tasks)
         if self.scenes.reconstruct.workspace == Workspace():
             reconstruct = replace(self.scenes.reconstruct, workspace=Workspace.of_task(self.task))
             self.scenes = replace(self.scenes, reconstruct=reconstruct)
@@ -223,37 +237,54 @@ class TrainConfig:
             raise ValueError(f"init_stages must be distinct stages of {STAGES}, the VAE among them, got "
                              f"{self.init_stages}")
 
+    @property
+    def run_tasks(self) -> tuple[str, ...]:
+        """The tasks the run trains on: ``tasks``, or ``task`` alone."""
+        return self.tasks or (self.task,)
+
 
 def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldModelConfig:
     """The model a run of ``config`` trains, on episodes of ``protocol`` (resolved)."""
     with_state, with_transition = config.state_stage.steps > 0, config.transition_stage.steps > 0
     layout = family_of(config.task).state_layout(config.task)
+    K = task_count(config.run_tasks, config.task_input)
     dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
                     depth=config.dit_depth, heads=config.dit_heads, positions=config.positions,
-                    state_dim=condition_dim(layout) if with_transition else 0)
+                    state_dim=condition_dim(layout) if with_transition else 0, num_tasks=K)
+    told = len(config.run_tasks) == 1 or K > 0  # whether a reward head over the state alone knows which task pays
     return WorldModelConfig(
         task=config.task,
         protocol=asdict(protocol),
+        tasks=config.run_tasks,
+        task_input=config.task_input,
         scenes=config.scenes,
         vae=config.vae,
         dit=dit,
         edm=config.edm,
         state=StateHeadConfig(token_dim=config.vae.latent_dim, state_dim=layout.current_dim) if with_state else None,
         transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None,
-                                    still_gate=config.transition_gate, loss_scale=config.transition_loss_scale)
+                                    still_gate=config.transition_gate, loss_scale=config.transition_loss_scale,
+                                    num_tasks=K)
         if with_transition else None,
         reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
                                 state_dim=layout.dim if with_state else 0,
-                                latent_input=config.reward_latents or not with_transition),
+                                latent_input=config.reward_latents or not with_transition or not told, num_tasks=K),
     )
 
 
 @dataclass
 class Split:
-    """Training and validation episodes of one task's scenes, with their anchors."""
+    """Training and validation episodes of the run's scenes (of every task)."""
 
     train: list[EpisodeScenes]
     val: list[EpisodeScenes]
+
+
+def episode_record(episodes: Sequence[EpisodeScenes], tasks: Sequence[str]) -> list[int] | dict[str, list[int]]:
+    """The episodes' indices as a run records them: a list for a single-task run, else one list per task."""
+    if len(tasks) == 1:
+        return [e.index for e in episodes]
+    return {task: [e.index for e in episodes if e.task == task] for task in tasks}
 
 
 def train(config: TrainConfig) -> GaussianWorldModel:
@@ -276,22 +307,26 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     timings: dict[str, float] = {}
     start = time.perf_counter()
     if processes.main:
-        collect(config.data, CollectConfig(tasks=(config.task,), episodes=config.episodes, seed=config.seed,
+        collect(config.data, CollectConfig(tasks=config.run_tasks, episodes=config.episodes, seed=config.seed,
                                            workers=config.workers, capture=protocol), progress=config.progress)
     processes.barrier()
     timings["collect_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
     dataset = open_dataset(config.data)
-    # the collected episodes 0 .. episodes - 1 plus every recorded agent episode of the task
-    scenes = build_task_scenes(dataset, config.task, config.scenes, config.progress,
-                               collected=config.episodes).to(device)
+    # the collected episodes 0 .. episodes - 1 plus every recorded agent episode of each task
+    scenes = [build_task_scenes(dataset, task, config.scenes, config.progress, collected=config.episodes).to(device)
+              for task in config.run_tasks]
+    for other in scenes[1:]:
+        if other.camera.to_dict() != scenes[0].camera.to_dict():
+            raise ValueError(f"{other.task} was captured with other cameras than {config.task}; one model needs one "
+                             "set of cameras")
     split = Split([], [])
-    for episode in scenes.episodes:
-        getattr(split, episode_split(config.task, episode.index, config.val_fraction, config.seed)).append(episode)
+    for episode in (e for s in scenes for e in s.episodes):
+        getattr(split, episode_split(episode.task, episode.index, config.val_fraction, config.seed)).append(episode)
     if not split.train or not split.val:
         raise ValueError(f"{len(split.train)} training and {len(split.val)} validation episodes; collect more")
-    episodes = {"train": [e.index for e in split.train], "val": [e.index for e in split.val]}
+    episodes = {part: episode_record(getattr(split, part), config.run_tasks) for part in ("train", "val")}
     if state is not None and state.get("episodes") != episodes:
         raise ValueError(f"{path} was trained on other episodes of {config.data} (stored vs requested): "
                          f"{state.get('episodes')} vs {episodes}; {start_over(out)}")
@@ -299,13 +334,14 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     timings["scenes_s"] = time.perf_counter() - start
 
     torch.manual_seed(config.seed)
-    model = GaussianWorldModel(model_config, scenes.camera, scenes.background, bank_size=0).to(device)
+    camera, background = scenes[0].camera, torch.stack([s.background for s in scenes])  # [K, V, H, W, 3]
+    model = GaussianWorldModel(model_config, camera, background, bank_size=0).to(device)
     if state is not None:
         try:
             model.load_state_dict(state["model"])
         except RuntimeError as exc:  # same settings, other code: the weights no longer fit the model
             raise ValueError(f"{path} does not fit this model ({exc}); {start_over(out)}") from exc
-    anchors = {e.index: model.episode_anchors(e.foreground) for e in split.train + split.val}
+    anchors = {(e.task, e.index): model.episode_anchors(e.foreground) for e in split.train + split.val}
 
     history: dict[str, Any] = state["history"] if state else {}
     if source is not None:
@@ -331,7 +367,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         history.setdefault("done", []).append(name)
         checkpoint.save(model, None, name, 0, None, history)
 
-    final = GaussianWorldModel(model_config, scenes.camera, scenes.background,
+    final = GaussianWorldModel(model_config, camera, background,
                                bank_size=min(config.bank_size, len(split.train))).to(device)
     trained = model.state_dict()  # everything but the start bank, which is filled below
     final.load_state_dict({k: v if k.startswith("bank_") else trained[k] for k, v in final.state_dict().items()})
@@ -348,11 +384,11 @@ def train(config: TrainConfig) -> GaussianWorldModel:
 
 
 STAGE_PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "vae": (("vae", "normalizer"), ("task", "vae", "scenes")),
+    "vae": (("vae", "normalizer"), ("task", "tasks", "vae", "scenes")),
     "state": (("state_head",), ("state",)),
-    "transition": (("transition",), ("transition",)),
-    "dynamics": (("denoiser", "delta_normalizer"), ("dit", "edm", "residual", "delta_context")),
-    "reward": (("reward_head",), ("reward",)),
+    "transition": (("transition",), ("tasks", "transition")),
+    "dynamics": (("denoiser", "delta_normalizer"), ("tasks", "dit", "edm", "residual", "delta_context")),
+    "reward": (("reward_head",), ("tasks", "reward")),
 }
 """per stage: the model's modules it trains, and the ``WorldModelConfig`` fields that shape them"""
 
@@ -385,21 +421,23 @@ def _init_stages(model: GaussianWorldModel, source: GaussianWorldModel, stages: 
 @dataclass
 class StateRun:
     """One capture-free state episode as tensors: ``obs [T + 1, 39]`` float32, ``action [T, D]``, ``reward [T]``,
-    ``success [T]`` bool."""
+    ``success [T]`` bool, and ``task``, the index of its task among the model's."""
 
     obs: Tensor
     action: Tensor
     reward: Tensor
     success: Tensor
+    task: int = 0
 
     @classmethod
-    def of(cls, run: BehaviourRun) -> StateRun:
-        """``run``'s arrays as tensors."""
-        return cls(*(torch.from_numpy(a) for a in (run.obs.astype("float32"), run.action, run.reward, run.success)))
+    def of(cls, run: BehaviourRun, task: int = 0) -> StateRun:
+        """``run``'s arrays as tensors (of the model's task ``task``)."""
+        return cls(*(torch.from_numpy(a) for a in (run.obs.astype("float32"), run.action, run.reward, run.success)),
+                   task=task)
 
     def to(self, device: torch.device | str) -> StateRun:
         """The episode on ``device``."""
-        return StateRun(*(t.to(device) for t in (self.obs, self.action, self.reward, self.success)))
+        return StateRun(*(t.to(device) for t in (self.obs, self.action, self.reward, self.success)), task=self.task)
 
 
 class TransitionBatches:
@@ -436,24 +474,26 @@ class TransitionBatches:
         if not self.windows:
             raise ValueError(f"no training episode has transition_horizon={K} steps; lower --transition-horizon")
         pick = draw.indices(len(self.windows), batch).tolist()
-        obs, histories, targets = [], [], []
+        obs, histories, targets, tasks = [], [], [], []
         for i in pick:
             index, t = self.windows[i]
             o = self.runs[index].obs
             obs.append(o[t])
             histories.append(self.histories[index][t : t + K])
             targets.append(o[t + 1 : t + K + 1])
-        return transition.rollout_loss(torch.stack(obs), torch.stack(histories), torch.stack(targets))
+            tasks.append(self.runs[index].task)
+        task = torch.tensor(tasks, device=obs[0].device)
+        return transition.rollout_loss(torch.stack(obs), torch.stack(histories), torch.stack(targets), task)
 
 
-RewardSource = tuple[Tensor | None, Tensor | None, Tensor | None, Tensor, Tensor, Tensor]
-"""``(latents, anchors, observations, actions, rewards, successes)`` of one episode, None where the head reads
-nothing"""
+RewardSource = tuple[Tensor | None, Tensor | None, Tensor | None, Tensor, Tensor, Tensor, int]
+"""``(latents, anchors, observations, actions, rewards, successes, task)`` of one episode, None where the head reads
+nothing (``task``: the index of its task among the model's)"""
 
 
 def state_source(run: StateRun) -> RewardSource:
     """A state episode as the source of a reward head over the state alone."""
-    return None, None, run.obs, run.action, run.reward, run.success
+    return None, None, run.obs, run.action, run.reward, run.success, run.task
 
 
 def reward_windows(model: GaussianWorldModel, sources: Sequence[RewardSource], starts: Sequence[int],
@@ -461,7 +501,7 @@ def reward_windows(model: GaussianWorldModel, sources: Sequence[RewardSource], s
     """The reward head over ``length`` transitions of each source from its start (the LSTM starting afresh), with
     the true rewards and successes ``[B, length]``."""
     columns: list[list] = [[] for _ in range(7)]
-    for (x, pos, obs, action, reward, success), t in zip(sources, starts):
+    for (x, pos, obs, action, reward, success, _), t in zip(sources, starts):
         frames, steps = slice(t, t + length + 1), slice(t, t + length)
         previous = torch.cat([reward.new_zeros(1), reward[:-1]])[steps]
         row = (None if x is None else x[frames], pos, None if obs is None else obs[frames], action[steps],
@@ -469,7 +509,8 @@ def reward_windows(model: GaussianWorldModel, sources: Sequence[RewardSource], s
         for column, value in zip(columns, row):
             column.append(value)
     x, pos, obs, action, previous, reward, success = (None if c[0] is None else torch.stack(c) for c in columns)
-    return model.reward_head(x, action, previous, pos, observation=obs), reward, success
+    task = torch.tensor([src[6] for src in sources], device=action.device)
+    return model.reward_head(x, action, previous, pos, observation=obs, task=task), reward, success
 
 
 def reward_batch_loss(model: GaussianWorldModel, sources: Sequence[RewardSource], window: int, batch: int,
@@ -494,7 +535,7 @@ def transition_validation(transition: StateTransition, runs: Sequence[StateRun],
     horizon = min(r.action.shape[0] for r in runs)
     obs = torch.stack([r.obs[0] for r in runs])
     histories = torch.stack([action_histories(r.action, action_history)[:horizon] for r in runs])
-    predicted = transition.rollout(obs, histories)
+    predicted = transition.rollout(obs, histories, torch.tensor([r.task for r in runs], device=obs.device))
     real = torch.stack([r.obs[1 : horizon + 1] for r in runs])
     hand, obj = position_errors(predicted, real, transition.layout)
     const_hand, const_obj = position_errors(obs[:, None].expand_as(real), real, transition.layout)
@@ -521,11 +562,13 @@ def reward_validation(model: GaussianWorldModel, sources: Sequence[RewardSource]
 
 
 def _state_runs(config: TrainConfig, protocol: ProtocolConfig) -> list[StateRun]:
-    """The run's capture-free state episodes (``config.state_episodes``)."""
-    collect_config = CollectConfig(tasks=(config.task,), episodes=config.state_episodes, seed=config.seed,
-                                   capture=protocol, exploration=config.state_exploration)
-    runs = state_episodes(config.task, collect_config, config.progress) if config.state_episodes else []
-    return [StateRun.of(r) for r in runs]
+    """The run's capture-free state episodes (``config.state_episodes`` of each task)."""
+    out = []
+    for index, task in enumerate(config.run_tasks if config.state_episodes else ()):
+        collect_config = CollectConfig(tasks=(task,), episodes=config.state_episodes, seed=config.seed,
+                                       capture=protocol, exploration=config.state_exploration)
+        out += [StateRun.of(r, index) for r in state_episodes(task, collect_config, config.progress)]
+    return out
 
 
 def _schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:
@@ -623,19 +666,22 @@ def _run_stage(
         writer.close()
 
 
-def _vae_stage(model: GaussianWorldModel, scenes: TaskScenes, split: Split, anchors: dict, config: TrainConfig,
-               history: dict, checkpoint: Checkpoint) -> None:
+def _vae_stage(model: GaussianWorldModel, scenes: list[TaskScenes], split: Split, anchors: dict,
+               config: TrainConfig, history: dict, checkpoint: Checkpoint) -> None:
     loss_config = VAELossConfig(render=config.scenes.render)
     frames = [(e, t) for e in split.train for t in range(e.foreground.shape[0])]
-    val_frames = [(e, t) for e in split.val for t in range(0, e.foreground.shape[0], 20)][:16]
-    camera = scenes.camera
+    # up to 16 frames, every 20th of the held-out episodes taken task by task in turn
+    by_task = [[(e, t) for e in split.val if e.task == s.task for t in range(0, e.foreground.shape[0], 20)]
+               for s in scenes]
+    val_frames = [f for turn in itertools.zip_longest(*by_task) for f in turn if f is not None][:16]
+    camera, background = scenes[0].camera, {s.task: s.background for s in scenes}
 
     def batch(items: list[tuple[EpisodeScenes, int]]) -> tuple[Gaussians, Tensor, Tensor, RenderOutput]:
         g = Gaussians.unpack(torch.stack([e.foreground[t] for e, t in items]))
-        a = torch.stack([anchors[e.index] for e, _ in items])
+        a = torch.stack([anchors[e.task, e.index] for e, _ in items])
         rgb = torch.stack([e.rgb[t] for e, t in items]).float() / 255
         depth = torch.stack([e.depth[t] for e, t in items])
-        bg = scenes.background.expand(len(items), *scenes.background.shape)
+        bg = torch.stack([background[e.task] for e, _ in items])
         return g, a, bg, RenderOutput(rgb=rgb, depth=depth, alpha=torch.ones_like(depth))
 
     def loss_fn(draw: BatchDraw) -> tuple[Tensor, dict]:
@@ -662,7 +708,7 @@ def _encode_all(model: GaussianWorldModel, split: Split, anchors: dict, fit: boo
     (``fit``)."""
     model.eval()
     for episode in split.train + split.val:
-        episode.latents = model.encode_frames(episode.foreground, anchors[episode.index])
+        episode.latents = model.encode_frames(episode.foreground, anchors[episode.task, episode.index])
     if fit:
         model.normalizer.fit(torch.cat([e.latents for e in split.train]))
     model.train()
@@ -681,21 +727,24 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
     """Train the DiT on every (padded) window of the training episodes; with a state transition it is conditioned on
     the real states of the last context frame and the target frame (window t: observations t and t + 1), with
     ``state_noise`` added, and validated on the real ones."""
-    with_states = model.transition is not None
+    with_states, with_task = model.transition is not None, model.config.dit.num_tasks > 0
 
     def windows(episodes: list[EpisodeScenes]) -> tuple[Tensor, ...]:
-        parts = [(*padded_windows(model, e), anchors[e.index], e.obs.float()) for e in episodes]
+        parts = [(*padded_windows(model, e), anchors[e.task, e.index], e.obs.float()) for e in episodes]
         ctx, act, target = (torch.cat([p[i] for p in parts]) for i in range(3))
         pos = torch.cat([p[3].expand(len(p[0]), -1, -1) for p in parts])
         states = torch.cat([torch.stack([p[4][:-1], p[4][1:]], dim=1) for p in parts])  # [N, 2, 39]
-        return ctx, act, target, pos, states
+        task = torch.cat([torch.full((len(p[0]),), model.task_index(e.task), device=ctx.device)
+                          for p, e in zip(parts, episodes)])
+        return ctx, act, target, pos, states, task
 
-    def condition(states: Tensor, noise: float, generator: Generators | None) -> dict[str, Tensor]:
+    def condition(states: Tensor, task: Tensor, noise: float, generator: Generators | None) -> dict[str, Tensor]:
+        cond = {"task": task} if with_task else {}
         if not with_states:
-            return {}
+            return cond
         if noise:
             states = states + noise * normal(states.shape, generator).to(states)
-        return {"states": model.dynamics_states(states[:, 0], states[:, 1])}
+        return {**cond, "states": model.dynamics_states(states[:, 0], states[:, 1])}
 
     with torch.no_grad():
         train_w, val_w = windows(split.train), windows(split.val)
@@ -706,16 +755,17 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
     def loss_fn(draw: BatchDraw) -> tuple[Tensor, dict]:
         pick = draw.indices(len(train_w[0]), config.dynamics_stage.batch)
         generators = draw.generators(config.dynamics_stage.batch)
-        ctx, act, target, pos, states = (w[pick] for w in train_w)
+        ctx, act, target, pos, states, task = (w[pick] for w in train_w)
         cond = {"positions": pos} if positions else {}
         loss = edm_loss(model.denoiser, target, generators, model.config.edm, context=model.dynamics_context(ctx),
-                        actions=act, **cond, **condition(states, config.state_noise, generators))
+                        actions=act, **cond, **condition(states, task, config.state_noise, generators))
         return loss, {"edm": loss.item()}
 
     @torch.no_grad()
     def validate() -> dict[str, float]:
-        ctx, act, target, pos, states = (w[::7][:256] for w in val_w)
-        pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), **condition(states, 0.0, None))
+        ctx, act, target, pos, states, task = (w[::7][:256] for w in val_w)
+        cond = condition(states, task, 0.0, None)
+        pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task)
         return {"val_mse": (pred - target).square().mean().item(),
                 "copy_last_mse": (ctx[:, -1] - target).square().mean().item()}
 
@@ -733,7 +783,7 @@ def _state_stage(model: GaussianWorldModel, split: Split, anchors: dict, config:
 
     def frames(episodes: list[EpisodeScenes]) -> tuple[Tensor, Tensor, Tensor]:
         x = torch.cat([model.normalizer.normalize(e.latents) for e in episodes])
-        pos = torch.cat([anchors[e.index].expand(len(e.latents), -1, -1) for e in episodes])
+        pos = torch.cat([anchors[e.task, e.index].expand(len(e.latents), -1, -1) for e in episodes])
         return x, pos, torch.cat([e.obs[:, model.layout.current] for e in episodes])
 
     train_f, val_f = frames(split.train), frames(split.val)
@@ -774,7 +824,8 @@ def _transition_stage(model: GaussianWorldModel, split: Split, runs: list[StateR
     if transition is None:  # transition_stage.steps == 0
         return
     A, K = model.config.dit.action_history, config.transition_horizon
-    training = [StateRun(e.obs.float(), e.action, e.reward, e.success) for e in split.train] + list(runs)
+    training = [StateRun(e.obs.float(), e.action, e.reward, e.success, model.task_index(e.task))
+                for e in split.train] + list(runs)
     transition.fit(torch.cat([r.obs[:-1] for r in training]), torch.cat([r.obs[1:] for r in training]))
     batches = TransitionBatches(training, A, K)
 
@@ -782,7 +833,7 @@ def _transition_stage(model: GaussianWorldModel, split: Split, runs: list[StateR
         loss = batches.loss(transition, config.transition_stage.batch, draw)
         return loss, {"rollout_mse": loss.item()}
 
-    val = [StateRun(e.obs.float(), e.action, e.reward, e.success) for e in split.val]
+    val = [StateRun(e.obs.float(), e.action, e.reward, e.success, model.task_index(e.task)) for e in split.val]
 
     def validate() -> dict[str, float]:
         return transition_validation(transition, val, A)
@@ -798,18 +849,21 @@ def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, runs: 
     one the state head's predictions from the true latents and the episode's real goal. A head that reads the
     observations alone (no ``latent_input``) trains on the state episodes ``runs`` as well."""
     L, latent_input = config.reward_window, model.config.reward.latent_input
-    observed: dict[int, Tensor] = {}
+    observed: dict[tuple[str, int], Tensor] = {}
     if model.config.reward.state_dim:
         with torch.no_grad():
             for e in split.train + split.val:
                 x = model.normalizer.normalize(e.latents)
-                observed[e.index] = e.obs.float() if model.transition is not None else model.observations(
-                    x[None], anchors[e.index][None], e.obs[:1, model.layout.goal])[0]
+                key = e.task, e.index
+                observed[key] = e.obs.float() if model.transition is not None else model.observations(
+                    x[None], anchors[key][None], e.obs[:1, model.layout.goal])[0]
 
-    def source(e: EpisodeScenes) -> tuple:
-        """``(latents, anchors, observations, actions, rewards, successes)`` of an episode, None where unread."""
+    def source(e: EpisodeScenes) -> RewardSource:
+        """The episode as a :data:`RewardSource`."""
+        key = e.task, e.index
         x = model.normalizer.normalize(e.latents) if latent_input else None
-        return x, anchors[e.index] if latent_input else None, observed.get(e.index), e.action, e.reward, e.success
+        return (x, anchors[key] if latent_input else None, observed.get(key), e.action, e.reward, e.success,
+                model.task_index(e.task))
 
     train_sources, val_sources = [source(e) for e in split.train], [source(e) for e in split.val]
     if not latent_input:
@@ -829,18 +883,22 @@ def _reward_stage(model: GaussianWorldModel, split: Split, anchors: dict, runs: 
 @torch.no_grad()
 def _fill_bank(model: GaussianWorldModel, episodes: list[EpisodeScenes], anchors: dict) -> None:
     """Start contexts: each episode's first frame repeated T times, no past actions, and its real observation
-    (with a state head).
+    (with a state head) and task (with several), the tasks taken in turn.
 
     ``bank_rewards`` is the dream's first previous-reward input r_-1 of the reward head; a frame-0 start has had
     no step, and training feeds 0 there (see :func:`_reward_stage`), so 0 is the right value, not a missing one.
     """
     T = model.config.dit.context_frames
-    for k, episode in enumerate(episodes[: model.bank_latents.shape[0]]):
+    by_task = [[e for e in episodes if e.task == task] for task in model.config.tasks]
+    turns = [e for turn in itertools.zip_longest(*by_task) for e in turn if e is not None]
+    for k, episode in enumerate(turns[: model.bank_latents.shape[0]]):
         x0 = model.normalizer.normalize(episode.latents[0])
         model.bank_latents[k] = x0.expand(T, -1, -1)
-        model.bank_anchors[k] = anchors[episode.index]
+        model.bank_anchors[k] = anchors[episode.task, episode.index]
         model.bank_actions[k] = 0  # the zero actions before a start that training's padded windows use
         model.bank_rewards[k] = 0
         model.bank_rgb[k] = episode.rgb[0, 0]
         if model.state_head is not None:
             model.bank_obs[k] = episode.obs[0]
+        if len(model.config.tasks) > 1:
+            model.bank_tasks[k] = model.task_index(episode.task)

@@ -57,6 +57,7 @@ class EpisodeScenes:
     """One episode as scenes.
 
     Attributes:
+        task: its task.
         index: episode number within its task (agent episodes from ``AGENT_INDEX_START`` up).
         foreground: ``[F, N, 14]`` float32 packed Gaussians (transparent rows are padding).
         rgb: ``[F, C, H, W, 3]`` uint8 real frames.
@@ -65,6 +66,7 @@ class EpisodeScenes:
         obs: ``[F, 39]`` float32 the task's state observation with the goal (``gwm_gym.models.state`` layout).
     """
 
+    task: str
     index: int
     foreground: Tensor
     rgb: Tensor
@@ -76,7 +78,7 @@ class EpisodeScenes:
 
     def to(self, device: torch.device | str) -> EpisodeScenes:
         """The episode with every tensor on ``device``."""
-        return EpisodeScenes(self.index, *(getattr(self, f.name).to(device) for f in fields(self)[1:]))
+        return EpisodeScenes(self.task, self.index, *(getattr(self, f.name).to(device) for f in fields(self)[2:]))
 
 
 @dataclass
@@ -169,6 +171,7 @@ def build_task_scenes(
             bar.update(1)
         episodes.append(
             EpisodeScenes(
+                task=task,
                 index=episode.index,
                 foreground=torch.stack(foreground),
                 rgb=torch.from_numpy(episode.rgb),

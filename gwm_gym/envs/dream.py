@@ -53,7 +53,7 @@ checkpoint's bank"""
 
 
 def branch_moments(options: dict[str, Any], count: int | None, model: GaussianWorldModel,
-                   frames: bool) -> Moments | None:
+                   frames: bool, task: str | None = None) -> Moments | None:
     """The moments the ``from_real`` or ``from_moments`` reset option gives ``count`` reset envs of a vector env
     (None: a single env, whose ``from_real`` is one twin), checked against ``model`` (dreams drawing ``frames``
     or not); None without either option.
@@ -76,9 +76,9 @@ def branch_moments(options: dict[str, Any], count: int | None, model: GaussianWo
     if many and isinstance(real, (list, tuple)):
         if len(real) != count:
             raise ValueError(f"from_real holds {len(real)} envs; pass one, or one per reset env ({count})")
-        twins = [real_twin(r, model, frames) for r in real]
+        twins = [real_twin(r, model, frames, task) for r in real]
     else:
-        twins = [real_twin(real, model, frames)] * count
+        twins = [real_twin(real, model, frames, task)] * count
     return Moments.of_twins(twins, frames)
 
 
@@ -110,7 +110,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
             (MetaWorld's 39-dim observation as the dream predicts it; models with a state head), or a tuple of
             them (a ``Dict`` observation, one key per mode).
         render_mode: ``"rgb_array"`` or None.
-        model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
+        model: shipped name, checkpoint path or a loaded model that covers ``task`` (one model may cover several
+            tasks, ``model.config.tasks``); default the task's shipped model.
         appearance_memory: show the real start frame wherever the model predicts no change (rgb frames and
             observations; see :mod:`gwm_gym.models.memory`); False shows the bare splat render.
         start: ``"real"`` (default): every reset draws a fresh real layout from its seed (a hidden real twin,
@@ -175,13 +176,13 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None, sampling_steps=sampling_steps,
-                                 compile=compile)
+                                 compile=compile, task=task)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._needs_reset = True
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         moments = branch_moments(check_reset_options(options, RESET_OPTIONS), None, self.model,
-                                 self._batch.draw_frames)
+                                 self._batch.draw_frames, self.task)
         super().reset(seed=seed)
         if moments is None and self.start == "real":
             moments = Moments.of_twins([self._starts.draw(self.np_random)], self._batch.draw_frames)
@@ -276,7 +277,7 @@ class DreamVectorEnv(VectorEnv):
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None, sampling_steps=sampling_steps,
-                                 compile=compile)
+                                 compile=compile, task=task)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._rngs: list[np.random.Generator] | None = None  # env i's np_random
         self._needs_reset = True
@@ -294,7 +295,7 @@ class DreamVectorEnv(VectorEnv):
         """
         options = check_reset_options(options, VECTOR_RESET_OPTIONS)
         envs = self._chosen(options.get("envs"))
-        moments = branch_moments(options, len(envs), self.model, self._batch.draw_frames)
+        moments = branch_moments(options, len(envs), self.model, self._batch.draw_frames, self.task)
         seeds = self._seeds(seed)
         rngs = list(self._rngs) if self._rngs is not None else [None] * self.num_envs
         for i in envs:

@@ -54,10 +54,14 @@ class DreamBatch:
 
     def __init__(
         self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True,
-        render: bool = True, sampling_steps: int | None = None, compile: bool = False,
+        render: bool = True, sampling_steps: int | None = None, compile: bool = False, task: str | None = None,
     ) -> None:
         if model.bank_latents.shape[0] == 0:
             raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
+        task = model.config.task if task is None else task
+        self.bank_starts = model.bank_starts(task)  # the bank's starts of this task, which bank resets draw from
+        if len(self.bank_starts) == 0:
+            raise ValueError(f"the model's bank holds no start of {task!r}")
         if sampling_steps is not None and sampling_steps < 1:
             raise ValueError(f"sampling_steps must be >= 1 (or None: the model's), got {sampling_steps}")
         # the sampler's settings with another step count, or None for the model's own
@@ -66,6 +70,8 @@ class DreamBatch:
         cfg = model.config.dit
         T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
         self.device = device = model.device  # the dreams' state lives with the model; observations leave as numpy
+        # [B] the dreams' task among the model's (all the same), for the networks and the background that depend on it
+        self.task = torch.full((num_envs,), model.task_index(task), dtype=torch.long, device=device)
         self.context = torch.zeros(num_envs, T, M, C, device=device)
         self.anchors = torch.zeros(num_envs, M, 3, device=device)
         self.past_actions = torch.zeros(num_envs, A - 1, D, device=device)
@@ -108,7 +114,7 @@ class DreamBatch:
         for k, i in enumerate(envs):
             self.generators[i].manual_seed(int(rngs[k].integers(2**63 - 1)))
             if moments is None:
-                drawn.append(int(rngs[k].integers(self.model.bank_latents.shape[0])))
+                drawn.append(int(self.bank_starts[rngs[k].integers(len(self.bank_starts))]))
         if moments is None:
             moments = Moments.of_bank(self.model, drawn)
         moments.check(self.model, self.draw_frames, len(envs))
@@ -121,7 +127,7 @@ class DreamBatch:
             self.anchors[envs] = moments.anchors.to(self.anchors)
             self.memory[envs] = moments.rgb.to(self.memory) / 255
             if self.appearance_memory:
-                self.memory_render[envs] = self._render(self.context[envs, -1])
+                self.memory_render[envs] = self._render(self.context[envs, -1], self.task[envs])
         self.lstm[0][:, envs] = 0
         self.lstm[1][:, envs] = 0
         self.steps[envs] = 0
@@ -134,9 +140,10 @@ class DreamBatch:
 
         def predict(window: Tensor, history: Tensor) -> Tensor:
             if not self.draw_frames:  # the state alone; the context keeps the start frame
-                observed.append(self.model.transition(self.obs, history))
+                observed.append(self.model.transition(self.obs, history, self.task))
                 return window[:, -1]
-            frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs, self.edm)
+            frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs, self.edm,
+                                                    self.task)
             observed.append(next_obs)
             return frame
 
@@ -149,7 +156,7 @@ class DreamBatch:
                 observation = torch.stack([self.obs, observed[0]], dim=1).float()  # the transition's two frames
             self.obs = observed[0]
         out = self.model.reward(frames, actions[:, None], self.previous_reward[:, None], self.anchors, self.lstm,
-                                observation=observation)
+                                observation=observation, task=self.task)
         self.lstm = out.state
         reward = out.reward[:, 0]
         self.previous_reward = reward
@@ -195,19 +202,20 @@ class DreamBatch:
         if not self.draw_frames:
             raise RuntimeError("these dreams draw no frames (state observations and no render_mode); make the env "
                                "with render_mode='rgb_array' to see them")
-        rgb = self._render(self.context[envs, -1])
+        rgb = self._render(self.context[envs, -1], self.task[envs])
         if self.appearance_memory:
             rgb = memory_composite(rgb, self.memory_render[envs], self.memory[envs])
         return (rgb * 255).round().to(torch.uint8).cpu().numpy()
 
-    def _render(self, latents: Tensor) -> Tensor:
-        """``[B, H, W, 3]`` float renders of the policy camera of decoded latents."""
-        return self.model.render(self.model.decode(latents), views=[0]).rgb[:, 0].clamp(0, 1)
+    def _render(self, latents: Tensor, task: Tensor) -> Tensor:
+        """``[B, H, W, 3]`` float renders of the policy camera of decoded latents of tasks ``task [B]``."""
+        return self.model.render(self.model.decode(latents), views=[0], task=task).rgb[:, 0].clamp(0, 1)
 
 
-def real_twin(env: Any, model: GaussianWorldModel, frames: bool = True) -> RealEnv:
-    """``env`` (a ``GWMReal-<family>-v0`` env, wrapped or not) as a start for dreams of ``model`` that draw
-    ``frames`` (dreams that draw none also branch from a twin made with ``capture=False``).
+def real_twin(env: Any, model: GaussianWorldModel, frames: bool = True, task: str | None = None) -> RealEnv:
+    """``env`` (a ``GWMReal-<family>-v0`` env, wrapped or not) as a start for dreams of ``model`` on ``task``
+    (None: the model's first) that draw ``frames`` (dreams that draw none also branch from a twin made with
+    ``capture=False``).
 
     Raises:
         ValueError: ``env`` is not a real twin, holds no frames where they are needed, has not been reset, or
@@ -224,11 +232,11 @@ def real_twin(env: Any, model: GaussianWorldModel, frames: bool = True) -> RealE
                          "dreams draw frames")
     if inner.last_state is None:
         raise ValueError("from_real has not been reset; call its reset() first")
-    if inner.model.config.task != model.config.task:
-        raise ValueError(f"from_real runs {inner.model.config.task}, the dream {model.config.task}")
+    if task is not None and inner.task != task:
+        raise ValueError(f"from_real runs {inner.task}, the dream {task}")
     if inner.model is not model and inner.model.weights_sha256 != model.weights_sha256:
         raise ValueError(
-            f"from_real runs another {model.config.task} checkpoint than the dream (weights differ), so its frames "
+            f"from_real runs another {inner.task} checkpoint than the dream (weights differ), so its frames "
             "are encoded by another VAE; make both envs with the same model="
         )
     return inner

@@ -18,7 +18,7 @@ def resolve_model(task: str, model: str | Path | GaussianWorldModel | None,
 
     Raises:
         ValueError: an unknown task or device, no model for the task (the message lists the tasks that have one),
-            or a model trained on another task.
+            or a model that does not cover the task (one model may cover several, ``config.tasks``).
     """
     where = None if device is None else resolve_device(device)
     family_of(task)  # an unknown task is refused with the list of tasks
@@ -31,8 +31,7 @@ def resolve_model(task: str, model: str | Path | GaussianWorldModel | None,
         model = task
     if not isinstance(model, GaussianWorldModel):
         model = gwm_gym.load(model, device=where or "cpu")
-    if model.config.task != task:
-        raise ValueError(f"the model was trained on {model.config.task!r}, not on {task!r}")
+    model.task_index(task)
     if where is not None and model.device != where:
         model.to(where)
     return model.eval()

@@ -6,7 +6,8 @@ D action dimension, S state conditioning dims, W model width, h heads, d = W / h
 Each block refines the M noisy target tokens with RoPE self-attention, cross-attention to the T x M context
 tokens (RoPE on both sides, so target token i finds context token i by relative position), cross-attention to
 the A action tokens (and, with ``state_dim``, one robot-state token) and an MLP. The noise level enters through
-adaLN-Zero on every sublayer.
+adaLN-Zero on every sublayer, and so does the task of a model of several tasks (a learned embedding added to the
+noise embedding, as a class-conditional DiT adds its class label).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from gwm_gym.models.task_input import check_task
 
 POSITION_MODES = ("index", "xyz")
 _ROPE_INDEX_BASE = 10000.0
@@ -56,6 +59,8 @@ class DiTConfig:
             gripper and object of the last context frame and of the target frame (see
             :meth:`gwm_gym.models.world_model.GaussianWorldModel.dynamics_states`); it also joins the action
             cross-attention as one more token.
+        num_tasks: K, the tasks told apart by a learned embedding added to the noise embedding (0: none; see
+            :mod:`gwm_gym.models.task_input`).
     """
 
     token_dim: int
@@ -73,6 +78,7 @@ class DiTConfig:
     stack_context: bool = True
     stack_actions: bool = True
     state_dim: int = 0
+    num_tasks: int = 0
 
     def __post_init__(self) -> None:
         if self.action_history is None:
@@ -94,6 +100,8 @@ class DiTConfig:
             raise ValueError(f"dropout must lie in [0, 1), got {self.dropout}")
         if self.state_dim < 0:
             raise ValueError(f"state_dim must be >= 0, got {self.state_dim}")
+        if self.num_tasks < 0:
+            raise ValueError(f"num_tasks must be >= 0, got {self.num_tasks}")
         if self.xyz_max_frequency < 1:
             raise ValueError(f"xyz_max_frequency must be >= 1, got {self.xyz_max_frequency}")
 
@@ -224,6 +232,8 @@ class DiT(nn.Module):
         self.register_buffer("noise_freqs", noise_freqs.float(), persistent=False)
         self.register_buffer("rope_freqs", rope_frequencies(config), persistent=False)
         self.noise_mlp = nn.Sequential(nn.Linear(W, W), nn.SiLU(), nn.Linear(W, W))
+        if config.num_tasks:
+            self.task_embedding = nn.Embedding(config.num_tasks, W)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.depth))
         self.out_norm = nn.RMSNorm(W)
         self.out_modulation = nn.Linear(W, 2 * W)
@@ -242,6 +252,8 @@ class DiT(nn.Module):
         nn.init.normal_(self.action_time_embedding, std=0.02)
         nn.init.normal_(self.noise_mlp[0].weight, std=0.02)
         nn.init.normal_(self.noise_mlp[2].weight, std=0.02)
+        if self.config.num_tasks:
+            nn.init.normal_(self.task_embedding.weight, std=0.02)
         for layer in [*(block.modulation for block in self.blocks), self.out_modulation, self.token_out]:
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
@@ -274,7 +286,7 @@ class DiT(nn.Module):
 
     def forward(
         self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None = None,
-        states: Tensor | None = None,
+        states: Tensor | None = None, task: Tensor | None = None,
     ) -> Tensor:
         """Network output F for the noisy next frame.
 
@@ -285,6 +297,7 @@ class DiT(nn.Module):
             actions: ``[B, A, D]`` actions a_{t-A+1..t}, oldest first (see ``gwm_gym.models.rollout``).
             positions: ``[B, M, 3]`` anchor positions of the tokens (metres) for ``"xyz"``, else None.
             states: ``[B, S]`` the normalised robot-state vector when ``state_dim`` > 0, else None.
+            task: ``[B]`` task indices when ``num_tasks`` > 0 (not read otherwise).
 
         Returns:
             ``[B, M, C]``.
@@ -294,6 +307,7 @@ class DiT(nn.Module):
         """
         self._check_inputs(x, c_noise, context, actions, positions, states)
         B, M, _ = x.shape
+        task = check_task(task, self.config.num_tasks, B)
         T = self.config.context_frames
         if positions is None:
             positions = torch.arange(M, device=x.device, dtype=x.dtype)[None, :, None].expand(B, M, 1)
@@ -302,6 +316,8 @@ class DiT(nn.Module):
 
         angles = c_noise[:, None] * self.noise_freqs  # [B, W / 2]
         noise = self.noise_mlp(torch.cat([angles.cos(), angles.sin()], dim=-1))  # [B, W]
+        if task is not None:
+            noise = noise + self.task_embedding(task)
         ctx = self.context_in(context) + self.frame_embedding[:, None]  # [B, T, M, W]
         ctx = self.context_norm(ctx.flatten(1, 2))  # [B, T M, W]
         act = self.action_norm(self.action_in(actions) + self.action_time_embedding)  # [B, A, W]

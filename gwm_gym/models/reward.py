@@ -28,6 +28,7 @@ from torch import Tensor, nn
 from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.capture.protocol import StateLayout
 from gwm_gym.models.state import relation_dim, relation_features
+from gwm_gym.models.task_input import task_one_hot
 from gwm_gym.models.vae import fourier_embedding
 
 
@@ -55,6 +56,8 @@ class RewardHeadConfig:
             :func:`~gwm_gym.models.state.relation_features`.
         latent_input: read the frames' latents and the previous reward; False (``state_dim`` S needed): the state
             observations and the action alone.
+        num_tasks: K, the tasks told apart by a one-hot input to every step (0: none; see
+            :mod:`gwm_gym.models.task_input`).
     """
 
     token_dim: int
@@ -64,10 +67,12 @@ class RewardHeadConfig:
     success_weight: float = 1.0
     state_dim: int = 0
     latent_input: bool = True
+    num_tasks: int = 0
 
     def __post_init__(self) -> None:
-        if min(self.token_dim, self.action_dim, self.width) < 1 or self.fourier_frequencies < 0:
-            raise ValueError(f"token_dim, action_dim and width must be >= 1 and fourier_frequencies >= 0: {self}")
+        if min(self.token_dim, self.action_dim, self.width) < 1 or min(self.fourier_frequencies, self.num_tasks) < 0:
+            raise ValueError(f"token_dim, action_dim and width must be >= 1, fourier_frequencies and num_tasks >= 0: "
+                             f"{self}")
         if self.state_dim < 0:
             raise ValueError(f"state_dim must be 0 or the task's state dims, got {self.state_dim}")
         if not self.latent_input and not self.state_dim:
@@ -112,7 +117,7 @@ class RewardHead(nn.Module):
                                              nn.Linear(W, W)) if S else None
         observed = 2 * W if S else 0  # the embeddings of frames t and t+1
         latent = 4 * W + 1 if config.latent_input else 0  # pooled frames t and t+1, and the previous reward
-        self.step_in = nn.Sequential(nn.Linear(latent + observed + config.action_dim, W), nn.SiLU())
+        self.step_in = nn.Sequential(nn.Linear(latent + observed + config.action_dim + config.num_tasks, W), nn.SiLU())
         self.lstm = nn.LSTM(W, W, batch_first=True)
         self.out = nn.Linear(W, 2)
 
@@ -131,6 +136,7 @@ class RewardHead(nn.Module):
         state: tuple[Tensor, Tensor] | None = None,
         *,
         observation: Tensor | None = None,
+        task: Tensor | None = None,
     ) -> RewardOutput:
         """Predict L transitions.
 
@@ -142,6 +148,7 @@ class RewardHead(nn.Module):
             anchors: ``[B, M, 3]`` token anchors, metres.
             state: LSTM state carried from earlier transitions, or None to start afresh.
             observation: ``[B, L + 1, S]`` each frame's state observation (``config.state_dim`` S > 0 only).
+            task: ``[B]`` task indices for a head with ``num_tasks`` > 0 (not read otherwise).
 
         Raises:
             ValueError: ``observation`` is missing for a head with ``state_dim > 0``, given to one without, or
@@ -167,6 +174,7 @@ class RewardHead(nn.Module):
         parts.append(actions)
         if self.token_mlp is not None:
             parts.append(symlog(previous_reward)[..., None])
+        parts += [t[:, None].expand(B, L, -1) for t in task_one_hot(task, self.config.num_tasks, B, actions.dtype)]
         x = torch.cat(parts, dim=-1)
         h, state = self.lstm(self.step_in(x), state)
         reward, success = self.out(h).unbind(-1)

@@ -33,6 +33,7 @@ from torch import Tensor, nn
 from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.capture.protocol import StateLayout
 from gwm_gym.models.state import STATE_DIM
+from gwm_gym.models.task_input import task_one_hot
 
 STATE_HALVES = slice(0, 2 * STATE_DIM)
 """the current and previous halves of MetaWorld's observation, which its transition advances"""
@@ -69,6 +70,7 @@ class TransitionConfig:
             of its values (floored at :data:`LOSS_SCALE_MIN`), or ``"change"``, the spread of its change in one step
             (``delta_std``), so that a few millimetres of a block's drift weigh as much as the hand's error of the
             same share of its motion; ``"state"`` in checkpoints written before the field.
+        num_tasks: K, the tasks told apart by a one-hot input (0: none; see :mod:`gwm_gym.models.task_input`).
     """
 
     action_dim: int = 4
@@ -78,10 +80,11 @@ class TransitionConfig:
     velocity_input: bool = True
     still_gate: bool = False
     loss_scale: str = "state"
+    num_tasks: int = 0
 
     def __post_init__(self) -> None:
-        if min(self.action_dim, self.action_history, self.width, self.depth) < 1:
-            raise ValueError(f"action_dim, action_history, width and depth must be >= 1: {self}")
+        if min(self.action_dim, self.action_history, self.width, self.depth) < 1 or self.num_tasks < 0:
+            raise ValueError(f"action_dim, action_history, width and depth must be >= 1 and num_tasks >= 0: {self}")
         if self.loss_scale not in LOSS_SCALES:
             raise ValueError(f"loss_scale must be one of {LOSS_SCALES}, got {self.loss_scale!r}")
 
@@ -110,7 +113,8 @@ class StateTransition(nn.Module):
         self.register_buffer("advanced", torch.tensor(layout.advanced), persistent=False)
         self.register_buffer("base", torch.tensor(layout.base), persistent=False)
         P, W = len(layout.advanced), config.width
-        inputs = P + (layout.current_dim if config.velocity_input else 0) + config.action_history * config.action_dim
+        inputs = (P + (layout.current_dim if config.velocity_input else 0) + config.action_history * config.action_dim
+                  + config.num_tasks)
         self.net = _mlp(inputs, W, config.depth, P)
         nn.init.zeros_(self.net[-1].weight)  # starts as "the state moves by its mean change"
         nn.init.zeros_(self.net[-1].bias)
@@ -167,12 +171,13 @@ class StateTransition(nn.Module):
         self.low.copy_(torch.minimum(self.low, advanced.amin(0)))
         self.high.copy_(torch.maximum(self.high, advanced.amax(0)))
 
-    def forward(self, obs: Tensor, history: Tensor) -> Tensor:
+    def forward(self, obs: Tensor, history: Tensor, task: Tensor | None = None) -> Tensor:
         """The next state.
 
         Args:
             obs: ``[B, S]`` the current state (any float dtype; the result has the same).
             history: ``[B, A, D]`` actions a_{t-A+1..t}, oldest first.
+            task: ``[B]`` task indices for a transition with ``num_tasks`` > 0 (not read otherwise).
 
         Returns:
             ``[B, S]``: the predicted advanced dims, within ``[low, high]``, and ``obs``'s goal, copied exactly.
@@ -180,9 +185,9 @@ class StateTransition(nn.Module):
         Raises:
             ValueError: the shapes do not fit the config.
         """
-        return self._step(obs, history)[0]
+        return self._step(obs, history, task)[0]
 
-    def _step(self, obs: Tensor, history: Tensor) -> tuple[Tensor, Tensor | None]:
+    def _step(self, obs: Tensor, history: Tensor, task: Tensor | None) -> tuple[Tensor, Tensor | None]:
         """:meth:`forward` and the still gate's logits ``[B, P]`` (None without a gate)."""
         A, D, S = self.config.action_history, self.config.action_dim, self.layout.dim
         B = obs.shape[0]
@@ -195,7 +200,8 @@ class StateTransition(nn.Module):
             current, previous = self.layout.current, self.layout.previous
             scale = self.delta_std[current.stop - current.start:].clamp_min(VELOCITY_SCALE_MIN)
             parts.append((x[:, current] - x[:, previous]) / scale)
-        features = torch.cat([*parts, history.to(x).flatten(1)], dim=1)
+        features = torch.cat([*parts, history.to(x).flatten(1), *task_one_hot(task, self.config.num_tasks, B, x.dtype)],
+                             dim=1)
         change = self.delta_mean + self.delta_std * self.net(features)
         logits = None
         if self.gate is not None:
@@ -204,19 +210,20 @@ class StateTransition(nn.Module):
         advanced = torch.minimum(torch.maximum(x[:, self.base] + change, self.low), self.high).to(obs.dtype)
         return obs.clone().index_copy_(1, self.advanced, advanced), logits
 
-    def rollout(self, obs: Tensor, histories: Tensor) -> Tensor:
-        """Open loop ``[B, K, S]`` from ``obs [B, S]`` under ``histories [B, K, A, D]`` (step k's history)."""
-        return self._rollout(obs, histories)[0]
+    def rollout(self, obs: Tensor, histories: Tensor, task: Tensor | None = None) -> Tensor:
+        """Open loop ``[B, K, S]`` from ``obs [B, S]`` under ``histories [B, K, A, D]`` (step k's history);
+        ``task`` as :meth:`forward`'s."""
+        return self._rollout(obs, histories, task)[0]
 
-    def _rollout(self, obs: Tensor, histories: Tensor) -> tuple[Tensor, list[Tensor | None]]:
+    def _rollout(self, obs: Tensor, histories: Tensor, task: Tensor | None) -> tuple[Tensor, list[Tensor | None]]:
         out, logits = [], []
         for k in range(histories.shape[1]):
-            obs, step_logits = self._step(obs, histories[:, k])
+            obs, step_logits = self._step(obs, histories[:, k], task)
             out.append(obs)
             logits.append(step_logits)
         return torch.stack(out, dim=1), logits
 
-    def rollout_loss(self, obs: Tensor, histories: Tensor, targets: Tensor) -> Tensor:
+    def rollout_loss(self, obs: Tensor, histories: Tensor, targets: Tensor, task: Tensor | None = None) -> Tensor:
         """Mean squared error of :meth:`rollout` against ``targets [B, K, S]``, each advanced dim divided by its
         scale (``config.loss_scale``), averaged over the K steps and the advanced dims; with a still gate plus the
         binary cross-entropy of its logits against whether each real dim changed in each step."""
@@ -224,7 +231,7 @@ class StateTransition(nn.Module):
             scale = self.delta_std
         else:
             scale = self.std.clamp_min(LOSS_SCALE_MIN)
-        predicted, logits = self._rollout(obs, histories)
+        predicted, logits = self._rollout(obs, histories, task)
         targets = targets.to(self.mean)
         loss = ((predicted[..., self.advanced] - targets[..., self.advanced]) / scale).square().mean()
         if self.gate is not None:

@@ -40,6 +40,7 @@ from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import autoregressive_rollout
 from gwm_gym.models.state import StateHead, StateHeadConfig
+from gwm_gym.models.task_input import TASK_INPUTS, task_count
 from gwm_gym.models.transition import StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig
 from gwm_gym.render import RenderOutput, rasterize
@@ -53,7 +54,9 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.reward.state_dim": 0, "config.transition": None,
                                    "config.dit.state_dim": 0, "config.reward.latent_input": True,
                                    "config.transition.velocity_input": False, "config.transition.still_gate": False,
-                                   "config.transition.loss_scale": "state"}
+                                   "config.transition.loss_scale": "state", "config.tasks": (),
+                                   "config.task_input": "embedding", "config.dit.num_tasks": 0,
+                                   "config.reward.num_tasks": 0, "config.transition.num_tasks": 0}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 
@@ -74,7 +77,14 @@ class WorldModelConfig:
     """Everything needed to rebuild a world model (its weights aside).
 
     Attributes:
-        task: the task the model was trained on (its family's state layout sizes the state parts).
+        task: the (first) task the model was trained on (its family's state layout sizes the state parts).
+        tasks: every task the model covers, ``task`` first, all of one family and state layout; empty (the
+            default) means ``(task,)``, which is what the field holds after construction.
+        task_input: how a model of several tasks tells them apart (:mod:`gwm_gym.models.task_input`):
+            ``"embedding"``, a task embedding for the DiT and a one-hot task input for the transition and reward head
+            (their ``num_tasks`` is then K, the task count; 0 for a single task), or ``"scene"``, none (the task shows
+            only in the scene; the reward head must then read the latents, as the state alone does not say which
+            task pays).
         protocol: the capture protocol of its data (``gwm_gym.data.ProtocolConfig`` as a dict).
         scenes: how frames become scenes (reconstruction, N, rendering).
         vae: the Gaussian VAE. dit: the latent DiT. edm: diffusion training and sampling.
@@ -97,6 +107,8 @@ class WorldModelConfig:
 
     task: str
     protocol: dict[str, Any]
+    tasks: tuple[str, ...] = ()
+    task_input: str = "embedding"
     scenes: SceneConfig = field(default_factory=SceneConfig)
     vae: GaussianVAEConfig = field(default_factory=GaussianVAEConfig)
     dit: DiTConfig | None = None
@@ -109,25 +121,29 @@ class WorldModelConfig:
 
     def __post_init__(self) -> None:
         C, M = self.vae.latent_dim, self.vae.num_tokens
+        self._check_tasks()
         layout = self.layout
         condition = condition_dim(layout)
+        K = self.num_tasks
         if self.transition is _DEFAULT_HEAD:  # with a state head, unless a DiT without state input is given
             dit = self.dit or DiTConfig(token_dim=C, num_tokens=M, state_dim=condition)
             wanted = self.state is not None and dit.state_dim > 0
             object.__setattr__(self, "transition", TransitionConfig(
-                dit.action_dim, dit.action_history, velocity_input=layout.previous is not None) if wanted else None)
+                dit.action_dim, dit.action_history, velocity_input=layout.previous is not None, num_tasks=K)
+                if wanted else None)
         if self.dit is None:
             object.__setattr__(self, "dit", DiTConfig(token_dim=C, num_tokens=M,
-                                                      state_dim=condition if self.transition else 0))
+                                                      state_dim=condition if self.transition else 0, num_tasks=K))
         if self.state is _DEFAULT_HEAD:
             width, frequencies = (self.reward.width, self.reward.fourier_frequencies) if self.reward else (128, 4)
             object.__setattr__(self, "state", StateHeadConfig(token_dim=C, width=width, fourier_frequencies=frequencies,
                                                               state_dim=layout.current_dim))
         if self.reward is None:  # with a state transition the state alone, else the latents too
             state_dim = 0 if self.state is None else layout.dim
+            latent_input = self.transition is None or not state_dim or (len(self.tasks) > 1 and not K)
             object.__setattr__(self, "reward", RewardHeadConfig(token_dim=C, action_dim=self.dit.action_dim,
-                                                                state_dim=state_dim,
-                                                                latent_input=self.transition is None or not state_dim))
+                                                                state_dim=state_dim, latent_input=latent_input,
+                                                                num_tasks=K))
         if (self.dit.token_dim, self.dit.num_tokens, self.reward.token_dim) != (C, M, C) or (
             self.state is not None and self.state.token_dim != C
         ):
@@ -151,6 +167,34 @@ class WorldModelConfig:
         if self.reward.state_dim not in (0, layout.dim):
             raise ValueError(f"reward.state_dim must be 0 or {layout.dim}, the state of {self.task}, got "
                              f"{self.reward.state_dim}")
+        heads = {"dit": self.dit, "reward": self.reward, "transition": self.transition}
+        wrong = {name: head.num_tasks for name, head in heads.items() if head is not None and head.num_tasks != K}
+        if wrong:
+            raise ValueError(f"with {len(self.tasks)} task(s) and task_input {self.task_input!r} every num_tasks must "
+                             f"be {K}, got {wrong}")
+        if len(self.tasks) > 1 and not K and not self.reward.latent_input:
+            raise ValueError("a model of several tasks with task_input 'scene' needs a reward head over the latents "
+                             "(reward.latent_input): the state alone does not say which task pays")
+
+    def _check_tasks(self) -> None:
+        """Fill ``tasks`` and refuse tasks of other families or layouts, repeated ones, or an unknown input."""
+        if self.task_input not in TASK_INPUTS:
+            raise ValueError(f"task_input must be one of {TASK_INPUTS}, got {self.task_input!r}")
+        tasks = tuple(self.tasks) or (self.task,)
+        if tasks[0] != self.task or len(set(tasks)) < len(tasks):
+            raise ValueError(f"tasks must be distinct and begin with task {self.task!r}, got {list(tasks)}")
+        layout = family_of(self.task).state_layout(self.task)
+        other = [t for t in tasks if family_of(t).state_layout(t) != layout]
+        if other:
+            raise ValueError(f"one model covers tasks of one family and state layout: {other} differ from "
+                             f"{self.task!r}")
+        object.__setattr__(self, "tasks", tasks)
+
+    @property
+    def num_tasks(self) -> int:
+        """K, the ``num_tasks`` of the networks that read the task: the task count with ``task_input`` "embedding"
+        and several tasks, else 0."""
+        return task_count(self.tasks, self.task_input)
 
     @property
     def layout(self) -> StateLayout:
@@ -188,16 +232,22 @@ class WorldModelConfig:
 
 
 class GaussianWorldModel(nn.Module):
-    """Encoder, dynamics, reward head, state head (optional) and renderer of one task, with the task's static
-    background.
+    """Encoder, dynamics, reward head, state head (optional) and renderer of one task or several of one family,
+    with each task's static background.
+
+    The methods that depend on the task take ``task [B]``, indices into ``config.tasks`` (:meth:`task_index`);
+    None means the only task of a single-task model.
 
     Args:
         config: the model's configuration.
-        camera: the V capture cameras of the task.
-        background: ``[V, H, W, 3]`` render of the static backdrop, composited behind every prediction.
+        camera: the V capture cameras of its tasks (the same for all).
+        background: ``[V, H, W, 3]`` render of the static backdrop, composited behind every prediction, or
+            ``[K, V, H, W, 3]`` one per task of a K-task model (in ``config.tasks`` order; held as ``[K V, H, W,
+            3]``, so a single-task model's buffer keeps its shape).
         bank_size: K, start contexts held (filled by training, stored in the checkpoint): latents, anchors,
             past actions, previous reward, and the real policy-camera frame (the dream's appearance memory);
-            with a state head also ``bank_obs [K, S]``, the real flat state of the start frame (goal included).
+            with a state head also ``bank_obs [K, S]``, the real flat state of the start frame (goal included);
+            with several tasks also ``bank_tasks [K]``, the task of each start.
     """
 
     def __init__(self, config: WorldModelConfig, camera: Camera, background: Tensor, bank_size: int = 0) -> None:
@@ -218,13 +268,20 @@ class GaussianWorldModel(nn.Module):
         self.register_buffer("camera_K", camera.K.float().clone())
         self.register_buffer("camera_world_to_cam", camera.world_to_cam.float().clone())
         self.image_size = (camera.width, camera.height)
-        self.register_buffer("background", background.float().clone())
+        tasks, views = len(config.tasks), camera.K.shape[0]
+        if tuple(background.shape[-3:]) != (camera.height, camera.width, 3) or background.numel() != (
+                tasks * views * camera.height * camera.width * 3):
+            raise ValueError(f"background must be [{tasks}, {views}, {camera.height}, {camera.width}, 3] (tasks, "
+                             f"views, H, W, rgb), got {list(background.shape)}")
+        self.register_buffer("background", background.float().reshape(tasks * views, *background.shape[-3:]).clone())
         self.register_buffer("bank_latents", torch.zeros(bank_size, T, M, C))
         self.register_buffer("bank_anchors", torch.zeros(bank_size, M, 3))
         self.register_buffer("bank_actions", torch.zeros(bank_size, A - 1, D))
         self.register_buffer("bank_rewards", torch.zeros(bank_size))
         if self.state_head is not None:  # older checkpoints keep their tensor set
             self.register_buffer("bank_obs", torch.zeros(bank_size, self.layout.dim))
+        if tasks > 1:
+            self.register_buffer("bank_tasks", torch.zeros(bank_size, dtype=torch.long))
         width, height = camera.width, camera.height
         self.register_buffer("bank_rgb", torch.zeros(bank_size, height, width, 3, dtype=torch.uint8))  # policy view
         self._sha256_cache: tuple[tuple, str] | None = None  # (tensor fingerprint, hash), see weights_sha256
@@ -256,6 +313,25 @@ class GaussianWorldModel(nn.Module):
         """The capture cameras (float32, on the model's device)."""
         return Camera(self.camera_K, self.camera_world_to_cam, *self.image_size)
 
+    def task_index(self, task: str) -> int:
+        """The index of ``task`` in ``config.tasks``.
+
+        Raises:
+            ValueError: the model does not cover ``task`` (the message lists the tasks it covers).
+        """
+        tasks = self.config.tasks
+        if task not in tasks:
+            raise ValueError(f"the model was trained on {repr(tasks[0]) if len(tasks) == 1 else list(tasks)}, not on "
+                             f"{task!r}")
+        return self.config.tasks.index(task)
+
+    def bank_starts(self, task: str) -> Tensor:
+        """The indices of the bank's starts of ``task`` (all of them for a single-task model)."""
+        index = self.task_index(task)
+        if len(self.config.tasks) == 1:
+            return torch.arange(self.bank_latents.shape[0])
+        return (self.bank_tasks == index).nonzero()[:, 0].cpu()
+
     def encode(self, foreground: Gaussians, anchors: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Foreground Gaussians -> ``(normalised latents [B, M, C], anchors [B, M, 3])`` (posterior means).
 
@@ -280,13 +356,24 @@ class GaussianWorldModel(nn.Module):
         """Normalised latents ``[B, M, C]`` -> foreground Gaussians."""
         return self.vae.decode(self.normalizer.denormalize(latents))
 
-    def render(self, foreground: Gaussians, views: list[int] | None = None) -> RenderOutput:
+    def render(self, foreground: Gaussians, views: list[int] | None = None, task: Tensor | None = None) -> RenderOutput:
         """The full frame of the capture cameras ``views`` (indices; default all, view 0 the policy camera): the
-        foreground over the static background."""
-        background, camera = self.background, self.camera
+        foreground over the static background of its task (``task [B]``; None for a single-task model).
+
+        Raises:
+            ValueError: a model of several tasks is given no ``task``.
+        """
+        B, tasks, camera = foreground.batch_size, len(self.config.tasks), self.camera
+        backgrounds = self.background.reshape(tasks, -1, *self.background.shape[1:])  # [K, V, H, W, 3]
+        if task is None:
+            if tasks > 1:
+                raise ValueError(f"this model covers {list(self.config.tasks)}: pass task, [B] indices into them")
+            background = backgrounds[0].expand(B, *backgrounds.shape[1:])
+        else:
+            background = backgrounds[task.to(self.device)]
         if views is not None:
-            background, camera = background[views], camera[views]
-        background = background.to(foreground.dtype).expand(foreground.batch_size, *background.shape)
+            background, camera = background[:, views], camera[views]
+        background = background.to(foreground.dtype)
         return rasterize(foreground, camera.to(foreground.device), background, self.config.scenes.render)
 
     def diffusion_target(self, next_latents: Tensor, last_latents: Tensor) -> Tensor:
@@ -308,12 +395,14 @@ class GaussianWorldModel(nn.Module):
 
     def predict(
         self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator,
-        states: Tensor | None = None, edm: EDMConfig | None = None,
+        states: Tensor | None = None, edm: EDMConfig | None = None, task: Tensor | None = None,
     ) -> Tensor:
         """Sample the next frame's latents ``[B, M, C]`` from ``context [B, T, M, C]`` and ``history [B, A, D]``;
         a model with a state transition also needs the DiT's ``states`` (:meth:`dynamics_states`). ``edm``
         replaces the model's sampler settings (e.g. fewer steps)."""
         cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
+        if self.config.dit.num_tasks:
+            cond["task"] = task
         if states is not None:
             cond["states"] = states.to(context)
         sampled = sample(self.denoiser, tuple(context[:, 0].shape), edm or self.config.edm, generator,
@@ -333,7 +422,7 @@ class GaussianWorldModel(nn.Module):
 
     def dream_step(
         self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator, obs: Tensor | None,
-        edm: EDMConfig | None = None,
+        edm: EDMConfig | None = None, task: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """One dream transition: ``(next latents [B, M, C], next state [B, S] or None)``; ``edm`` as
         :meth:`predict`'s.
@@ -350,10 +439,10 @@ class GaussianWorldModel(nn.Module):
             if obs is None:
                 raise ValueError("this model's dynamics are conditioned on the robot state: pass obs, the "
                                  "observation of the last context frame")
-            next_obs = self.transition(obs, history)
+            next_obs = self.transition(obs, history, task)
             states = self.dynamics_states(obs, next_obs)
-            return self.predict(context, history, anchors, generator, states, edm), next_obs
-        frame = self.predict(context, history, anchors, generator, edm=edm)
+            return self.predict(context, history, anchors, generator, states, edm, task), next_obs
+        frame = self.predict(context, history, anchors, generator, edm=edm, task=task)
         if obs is None or self.state_head is None:
             return frame, None
         current = self.predict_state(frame, anchors).to(obs)
@@ -362,7 +451,7 @@ class GaussianWorldModel(nn.Module):
 
     def rollout(
         self, context: Tensor, actions: Tensor, past_actions: Tensor, anchors: Tensor, generator: torch.Generator,
-        obs: Tensor | None = None,
+        obs: Tensor | None = None, task: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """Open loop from ``context [B, T, M, C]``, future ``actions [B, H, D]``, ``past_actions [B, A - 1, D]``
         and the state ``obs [B, S]`` of the last context frame (needed by a model with a state transition):
@@ -377,7 +466,8 @@ class GaussianWorldModel(nn.Module):
         observed: list[Tensor] = []
 
         def step(window: Tensor, history: Tensor) -> Tensor:
-            frame, next_obs = self.dream_step(window, history, anchors, generator, observed[-1] if observed else obs)
+            frame, next_obs = self.dream_step(window, history, anchors, generator, observed[-1] if observed else obs,
+                                              task=task)
             if next_obs is not None:
                 observed.append(next_obs)
             return frame
@@ -387,11 +477,11 @@ class GaussianWorldModel(nn.Module):
 
     def reward(
         self, latents: Tensor, actions: Tensor, previous_reward: Tensor, anchors: Tensor,
-        state: tuple[Tensor, Tensor] | None = None, *, observation: Tensor | None = None,
+        state: tuple[Tensor, Tensor] | None = None, *, observation: Tensor | None = None, task: Tensor | None = None,
     ) -> RewardOutput:
         """Reward and success of transitions; see :meth:`gwm_gym.models.reward.RewardHead.forward` (a head with
         ``state_dim > 0`` needs ``observation``, e.g. from :meth:`observations`)."""
-        return self.reward_head(latents, actions, previous_reward, anchors, state, observation=observation)
+        return self.reward_head(latents, actions, previous_reward, anchors, state, observation=observation, task=task)
 
     def predict_state(self, latents: Tensor, anchors: Tensor) -> Tensor:
         """The current state ``[B, s]`` (the layout's current part, in the task's units) of frames given by
