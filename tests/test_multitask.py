@@ -117,7 +117,7 @@ def test_dreams_of_each_task_start_from_that_task_and_branch_from_its_twin(two_t
             assert min(np.abs(obs["state"] - s).max() for s in starts) < 1e-6
         obs, reward, *_ = env.step(env.action_space.sample())
         assert obs["rgb"].shape == (64, 64, 3) and np.isfinite(reward)
-        assert env.unwrapped._batch.task.tolist() == [i]
+        assert env.unwrapped._batch.task_ids.tolist() == [i]
 
         real = gym.make("GWMReal-MetaWorld-v0", task=task, model=model, obs_mode="state")
         real_obs, _ = real.reset(seed=11)
@@ -205,3 +205,11 @@ def test_old_single_task_checkpoints_load_as_models_of_their_task() -> None:
     assert model.config.tasks == ("reach-v3",) and model.config.num_tasks == 0
     assert not hasattr(model, "bank_tasks") and model.background.shape[0] == model.camera.K.shape[0]
     assert model.bank_starts("reach-v3").tolist() == list(range(model.bank_latents.shape[0]))
+
+
+def test_fine_tuning_and_the_model_based_loop_refuse_a_model_of_several_tasks(two_task_model_path: Path) -> None:
+    from gwm_gym.finetune import check_updatable
+
+    with pytest.raises(ValueError, match=r"covers \['reach-v3', 'button-press-topdown-v3'\]; fine-tuning and the "
+                                         "model-based loop update single-task models only"):
+        check_updatable(gwm_gym.load(two_task_model_path), "'two'")

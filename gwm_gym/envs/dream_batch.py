@@ -71,7 +71,7 @@ class DreamBatch:
         T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
         self.device = device = model.device  # the dreams' state lives with the model; observations leave as numpy
         # [B] the dreams' task among the model's (all the same), for the networks and the background that depend on it
-        self.task = torch.full((num_envs,), model.task_index(task), dtype=torch.long, device=device)
+        self.task_ids = torch.full((num_envs,), model.task_index(task), dtype=torch.long, device=device)
         self.context = torch.zeros(num_envs, T, M, C, device=device)
         self.anchors = torch.zeros(num_envs, M, 3, device=device)
         self.past_actions = torch.zeros(num_envs, A - 1, D, device=device)
@@ -127,7 +127,7 @@ class DreamBatch:
             self.anchors[envs] = moments.anchors.to(self.anchors)
             self.memory[envs] = moments.rgb.to(self.memory) / 255
             if self.appearance_memory:
-                self.memory_render[envs] = self._render(self.context[envs, -1], self.task[envs])
+                self.memory_render[envs] = self._render(self.context[envs, -1], self.task_ids[envs])
         self.lstm[0][:, envs] = 0
         self.lstm[1][:, envs] = 0
         self.steps[envs] = 0
@@ -140,10 +140,10 @@ class DreamBatch:
 
         def predict(window: Tensor, history: Tensor) -> Tensor:
             if not self.draw_frames:  # the state alone; the context keeps the start frame
-                observed.append(self.model.transition(self.obs, history, self.task))
+                observed.append(self.model.transition(self.obs, history, self.task_ids))
                 return window[:, -1]
             frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs, self.edm,
-                                                    self.task)
+                                                    self.task_ids)
             observed.append(next_obs)
             return frame
 
@@ -156,7 +156,7 @@ class DreamBatch:
                 observation = torch.stack([self.obs, observed[0]], dim=1).float()  # the transition's two frames
             self.obs = observed[0]
         out = self.model.reward(frames, actions[:, None], self.previous_reward[:, None], self.anchors, self.lstm,
-                                observation=observation, task=self.task)
+                                observation=observation, task=self.task_ids)
         self.lstm = out.state
         reward = out.reward[:, 0]
         self.previous_reward = reward
@@ -202,7 +202,7 @@ class DreamBatch:
         if not self.draw_frames:
             raise RuntimeError("these dreams draw no frames (state observations and no render_mode); make the env "
                                "with render_mode='rgb_array' to see them")
-        rgb = self._render(self.context[envs, -1], self.task[envs])
+        rgb = self._render(self.context[envs, -1], self.task_ids[envs])
         if self.appearance_memory:
             rgb = memory_composite(rgb, self.memory_render[envs], self.memory[envs])
         return (rgb * 255).round().to(torch.uint8).cpu().numpy()
@@ -232,7 +232,8 @@ def real_twin(env: Any, model: GaussianWorldModel, frames: bool = True, task: st
                          "dreams draw frames")
     if inner.last_state is None:
         raise ValueError("from_real has not been reset; call its reset() first")
-    if task is not None and inner.task != task:
+    task = model.config.task if task is None else task
+    if inner.task != task:
         raise ValueError(f"from_real runs {inner.task}, the dream {task}")
     if inner.model is not model and inner.model.weights_sha256 != model.weights_sha256:
         raise ValueError(
