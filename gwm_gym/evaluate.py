@@ -137,6 +137,7 @@ def evaluate(config: EvaluateConfig) -> dict:
     task_id = torch.tensor([model.task_index(task)], device=device)
     dataset = open_dataset(config.data)
     scenes = build_task_scenes(dataset, task, model.config.scenes, progress=config.progress).to(device)
+    val = task_episodes(training["val_episodes"], task)
     if config.episodes == "all":
         seed = training.get("config", {}).get("seed")
         if dataset.manifest.exploration.get("seed") == seed:
@@ -145,10 +146,9 @@ def evaluate(config: EvaluateConfig) -> dict:
                              "another --seed")
         held_out = [e for e in scenes.episodes if e.index < AGENT_INDEX_START]
     else:
-        held_out = [e for e in scenes.episodes if e.index in set(task_episodes(training["val_episodes"], task))]
+        held_out = [e for e in scenes.episodes if e.index in set(val)]
     if not held_out:
-        raise ValueError(f"none of the held-out episodes {task_episodes(training['val_episodes'], task)} of {task} "
-                         f"is in {config.data}")
+        raise ValueError(f"none of the held-out episodes {val} of {task} is in {config.data}")
     generator = torch.Generator().manual_seed(config.seed)
     H = config.horizon
     per_step = {m: {k: [] for k in ("psnr", "ssim", "depth_error")} for m in METHODS}

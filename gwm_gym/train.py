@@ -43,7 +43,7 @@ from gwm_gym.models.noise import Generators, normal
 from gwm_gym.models.reward import RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import context_window, dynamics_windows
 from gwm_gym.models.state import StateHeadConfig, position_errors
-from gwm_gym.models.task_input import TASK_INPUTS, task_count
+from gwm_gym.models.task_input import TASK_INPUTS, task_count, task_told
 from gwm_gym.models.transition import LOSS_SCALES, StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
 from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig, condition_dim
@@ -251,7 +251,6 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
     dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
                     depth=config.dit_depth, heads=config.dit_heads, positions=config.positions,
                     state_dim=condition_dim(layout) if with_transition else 0, num_tasks=K)
-    told = len(config.run_tasks) == 1 or K > 0  # whether a reward head over the state alone knows which task pays
     return WorldModelConfig(
         task=config.task,
         protocol=asdict(protocol),
@@ -268,7 +267,8 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
         if with_transition else None,
         reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
                                 state_dim=layout.dim if with_state else 0,
-                                latent_input=config.reward_latents or not with_transition or not told, num_tasks=K),
+                                latent_input=config.reward_latents or not with_transition
+                                or not task_told(config.run_tasks, config.task_input), num_tasks=K),
     )
 
 
@@ -278,6 +278,15 @@ class Split:
 
     train: list[EpisodeScenes]
     val: list[EpisodeScenes]
+
+
+_GAP = object()
+"""what :func:`in_turn` fills the shorter groups with"""
+
+
+def in_turn(groups: Sequence[Sequence[Any]]) -> list[Any]:
+    """The groups' items taken one from each group in turn (the first of every group, then the second, ...)."""
+    return [item for turn in itertools.zip_longest(*groups, fillvalue=_GAP) for item in turn if item is not _GAP]
 
 
 def episode_record(episodes: Sequence[EpisodeScenes], tasks: Sequence[str]) -> list[int] | dict[str, list[int]]:
@@ -671,9 +680,8 @@ def _vae_stage(model: GaussianWorldModel, scenes: list[TaskScenes], split: Split
     loss_config = VAELossConfig(render=config.scenes.render)
     frames = [(e, t) for e in split.train for t in range(e.foreground.shape[0])]
     # up to 16 frames, every 20th of the held-out episodes taken task by task in turn
-    by_task = [[(e, t) for e in split.val if e.task == s.task for t in range(0, e.foreground.shape[0], 20)]
-               for s in scenes]
-    val_frames = [f for turn in itertools.zip_longest(*by_task) for f in turn if f is not None][:16]
+    val_frames = in_turn([[(e, t) for e in split.val if e.task == s.task for t in range(0, e.foreground.shape[0], 20)]
+                          for s in scenes])[:16]
     camera, background = scenes[0].camera, {s.task: s.background for s in scenes}
 
     def batch(items: list[tuple[EpisodeScenes, int]]) -> tuple[Gaussians, Tensor, Tensor, RenderOutput]:
@@ -889,8 +897,7 @@ def _fill_bank(model: GaussianWorldModel, episodes: list[EpisodeScenes], anchors
     no step, and training feeds 0 there (see :func:`_reward_stage`), so 0 is the right value, not a missing one.
     """
     T = model.config.dit.context_frames
-    by_task = [[e for e in episodes if e.task == task] for task in model.config.tasks]
-    turns = [e for turn in itertools.zip_longest(*by_task) for e in turn if e is not None]
+    turns = in_turn([[e for e in episodes if e.task == task] for task in model.config.tasks])
     for k, episode in enumerate(turns[: model.bank_latents.shape[0]]):
         x0 = model.normalizer.normalize(episode.latents[0])
         model.bank_latents[k] = x0.expand(T, -1, -1)

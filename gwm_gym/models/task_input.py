@@ -43,6 +43,12 @@ def task_one_hot(task: Tensor | None, num_tasks: int, batch: int, dtype: torch.d
     return [] if task is None else [F.one_hot(task, num_tasks).to(dtype)]
 
 
+def task_told(tasks: tuple[str, ...], task_input: str) -> bool:
+    """Whether the networks of a model of ``tasks`` know which task they serve: a single task needs no telling,
+    several need ``task_input`` "embedding"."""
+    return len(tasks) == 1 or task_input == "embedding"
+
+
 def task_count(tasks: tuple[str, ...], task_input: str) -> int:
     """K, the ``num_tasks`` of the networks of a model of ``tasks`` that read the task: the task count with
     ``task_input`` "embedding" and several tasks, else 0."""

@@ -40,7 +40,7 @@ from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import autoregressive_rollout
 from gwm_gym.models.state import StateHead, StateHeadConfig
-from gwm_gym.models.task_input import TASK_INPUTS, task_count
+from gwm_gym.models.task_input import TASK_INPUTS, task_count, task_told
 from gwm_gym.models.transition import StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig
 from gwm_gym.render import RenderOutput, rasterize
@@ -140,7 +140,7 @@ class WorldModelConfig:
                                                               state_dim=layout.current_dim))
         if self.reward is None:  # with a state transition the state alone, else the latents too
             state_dim = 0 if self.state is None else layout.dim
-            latent_input = self.transition is None or not state_dim or (len(self.tasks) > 1 and not K)
+            latent_input = self.transition is None or not state_dim or not task_told(self.tasks, self.task_input)
             object.__setattr__(self, "reward", RewardHeadConfig(token_dim=C, action_dim=self.dit.action_dim,
                                                                 state_dim=state_dim, latent_input=latent_input,
                                                                 num_tasks=K))
@@ -172,7 +172,7 @@ class WorldModelConfig:
         if wrong:
             raise ValueError(f"with {len(self.tasks)} task(s) and task_input {self.task_input!r} every num_tasks must "
                              f"be {K}, got {wrong}")
-        if len(self.tasks) > 1 and not K and not self.reward.latent_input:
+        if not task_told(self.tasks, self.task_input) and not self.reward.latent_input:
             raise ValueError("a model of several tasks with task_input 'scene' needs a reward head over the latents "
                              "(reward.latent_input): the state alone does not say which task pays")
 
@@ -365,14 +365,14 @@ class GaussianWorldModel(nn.Module):
         """
         B, tasks, camera = foreground.batch_size, len(self.config.tasks), self.camera
         backgrounds = self.background.reshape(tasks, -1, *self.background.shape[1:])  # [K, V, H, W, 3]
+        if views is not None:  # before the per-row pick, which copies
+            backgrounds, camera = backgrounds[:, views], camera[views]
         if task is None:
             if tasks > 1:
                 raise ValueError(f"this model covers {list(self.config.tasks)}: pass task, [B] indices into them")
             background = backgrounds[0].expand(B, *backgrounds.shape[1:])
         else:
             background = backgrounds[task.to(self.device)]
-        if views is not None:
-            background, camera = background[:, views], camera[views]
         background = background.to(foreground.dtype)
         return rasterize(foreground, camera.to(foreground.device), background, self.config.scenes.render)
 
