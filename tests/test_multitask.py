@@ -213,3 +213,23 @@ def test_fine_tuning_and_the_model_based_loop_refuse_a_model_of_several_tasks(tw
     with pytest.raises(ValueError, match=r"covers \['reach-v3', 'button-press-topdown-v3'\]; fine-tuning and the "
                                          "model-based loop update single-task models only"):
         check_updatable(gwm_gym.load(two_task_model_path), "'two'")
+
+
+def test_an_async_vector_env_dreams_both_tasks_of_one_model(two_task_model_path: Path) -> None:
+    """AsyncVectorEnv workers (Gymnasium's default start method) each dream another task of the one model, each
+    starting from its own task's bank starts."""
+    model = gwm_gym.load(two_task_model_path)
+    envs = gym.vector.AsyncVectorEnv([
+        lambda task=task: gym.make("GWMDream-MetaWorld-v0", task=task, model=str(two_task_model_path),
+                                   obs_mode="state", start="bank")
+        for task in TASKS
+    ])
+    try:
+        obs, _ = envs.reset(seed=0)
+        for i, task in enumerate(TASKS):
+            starts = model.bank_obs[model.bank_starts(task)].double().numpy()
+            assert min(np.abs(obs[i] - s).max() for s in starts) < 1e-6
+        obs, reward, *_ = envs.step(np.zeros((2, 4), np.float32))
+        assert obs.shape == (2, 39) and np.isfinite(reward).all()
+    finally:
+        envs.close()
