@@ -446,6 +446,55 @@ def test_collect_gives_up_on_stalled_workers(tmp_path: Path) -> None:
         collect(tmp_path, config, progress=False, stall_timeout_s=0)
 
 
+def _children(pid: int) -> set[int]:
+    """Process ids of ``pid``'s children (Linux)."""
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return {int(p) for p in path.read_text().split()} if path.exists() else set()
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads child processes from Linux's /proc")
+def test_collect_workers_stop_when_the_collector_is_killed(tmp_path: Path) -> None:
+    """A collector killed outright (no cleanup of its own runs) leaves no worker recording on: each stops at
+    its next frame."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = (
+        "from gwm_gym.data import CollectConfig, ProtocolConfig, collect; "
+        f"collect({str(tmp_path)!r}, CollectConfig(tasks=('reach-v3',), episodes=40, workers=2, "
+        "capture=ProtocolConfig(max_episode_steps=50)), progress=False)"
+    )
+    collector = subprocess.Popen([sys.executable, "-c", script])
+    workers: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while len(workers) < 3 and time.monotonic() < deadline:  # two workers and the resource tracker
+            workers |= _children(collector.pid)
+            time.sleep(0.2)
+        assert len(workers) >= 3, f"the collector started {sorted(workers)} only"
+        collector.send_signal(signal.SIGKILL)
+        collector.wait()
+        deadline = time.monotonic() + 120
+        while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not [pid for pid in workers if _alive(pid)], "workers went on recording after the collector died"
+    finally:
+        collector.kill()
+        for pid in workers:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
 # ---------------------------------------------------------------- Ornstein-Uhlenbeck random actions
 
 OU_SEGMENTS = dict(random_episode_share=0.0, segment_share=0.6, segment_steps=5, segment_random_share=0.5)

@@ -227,21 +227,36 @@ def record_episode(
     )
 
 
+class _CollectorGone(Exception):
+    """The collecting process died (killed, or ended by a signal that skips its cleanup)."""
+
+
 def _worker(root: str, config: CollectConfig, jobs: mp.Queue, results: mp.Queue) -> None:
-    """Worker process: record the (task, index) jobs until the ``None`` sentinel, reporting every frame."""
+    """Worker process: record the (task, index) jobs until the ``None`` sentinel, reporting every frame.
+
+    It stops at its next frame once the collecting process is gone, so that no orphan records on."""
     import torch
 
     torch.set_num_threads(1)
+    parent = mp.parent_process()
+
+    def report_frame() -> None:
+        if not parent.is_alive():
+            raise _CollectorGone
+        results.put(("frame", None))
+
     envs: dict[str, CapturedTask] = {}
     try:
         while (job := jobs.get()) is not None:
             task, index = job
             if task not in envs:
                 envs[task] = family_of(task).make(config.capture.for_task(task))
-            episode = record_episode(envs[task], config, task, index, lambda: results.put(("frame", None)))
+            episode = record_episode(envs[task], config, task, index, report_frame)
             with dataset_lock(root, shared=True):
                 record = save_episode(root, episode)
             results.put(("done", asdict(record)))
+    except _CollectorGone:
+        results.cancel_join_thread()  # nobody reads the results any more: exit without flushing them
     except BaseException:
         results.put(("error", traceback.format_exc()))
         raise
