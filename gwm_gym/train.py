@@ -46,7 +46,7 @@ from gwm_gym.models.state import StateHeadConfig, position_errors
 from gwm_gym.models.task_input import TASK_INPUTS, task_count, task_told
 from gwm_gym.models.transition import LOSS_SCALES, StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig, vae_loss
-from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig, condition_dim
+from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig, condition_dim, point_count
 from gwm_gym.reconstruct import Workspace
 from gwm_gym.render import RenderOutput
 from gwm_gym.splats import Gaussians
@@ -144,6 +144,9 @@ class TrainConfig:
     preset sets each of ``vae``, ``dit_width``, ``dit_depth`` and ``dit_heads`` left at its cpu-small value"""
     positions: str = "xyz"
     """RoPE over token anchors ("xyz") or token index ("index")"""
+    point_inputs: bool = False
+    """the DiT also gets the hand's and object's offsets from each token's anchor, at the last context frame and
+    the target frame (``DiTConfig.point_inputs``; needs a state transition and positions "xyz")"""
     edm: EDMConfig = field(default_factory=lambda: EDMConfig(p_mean=0.5))
     """diffusion noise and sampler; the training noise sits higher than the paper's P_mean -0.4 because a
     3-step sampler from sigma 5 returns mostly what the network learned at high noise, the residual's mean"""
@@ -224,6 +227,10 @@ class TrainConfig:
         if self.transition_stage.steps > 0 and self.state_stage.steps == 0:
             raise ValueError("the state transition needs the state head: transition_stage.steps > 0 with "
                              "state_stage.steps 0")
+        if self.point_inputs and (self.transition_stage.steps == 0 or self.positions != "xyz"):
+            raise ValueError("point_inputs place the hand and object relative to each token's anchor: they need the "
+                             f"state transition (transition_stage.steps > 0, got {self.transition_stage.steps}) "
+                             f"and positions 'xyz' (got {self.positions!r})")
         if self.transition_horizon < 1 or self.state_noise < 0:
             raise ValueError(f"transition_horizon must be >= 1 and state_noise >= 0, got {self.transition_horizon} "
                              f"and {self.state_noise}")
@@ -250,7 +257,8 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
     K = task_count(config.run_tasks, config.task_input)
     dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
                     depth=config.dit_depth, heads=config.dit_heads, positions=config.positions,
-                    state_dim=condition_dim(layout) if with_transition else 0, num_tasks=K)
+                    state_dim=condition_dim(layout) if with_transition else 0, num_tasks=K,
+                    point_inputs=point_count(layout) if with_transition and config.point_inputs else 0)
     return WorldModelConfig(
         task=config.task,
         protocol=asdict(protocol),
@@ -752,7 +760,9 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
             return cond
         if noise:
             states = states + noise * normal(states.shape, generator).to(states)
-        return {**cond, "states": model.dynamics_states(states[:, 0], states[:, 1])}
+        cond["states"] = model.dynamics_states(states[:, 0], states[:, 1])
+        points = model.dynamics_points(states[:, 0], states[:, 1])
+        return cond if points is None else {**cond, "points": points}
 
     with torch.no_grad():
         train_w, val_w = windows(split.train), windows(split.val)
@@ -773,7 +783,8 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
     def validate() -> dict[str, float]:
         ctx, act, target, pos, states, task = (w[::7][:256] for w in val_w)
         cond = condition(states, task, 0.0, None)
-        pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task)
+        pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task,
+                             points=cond.get("points"))
         return {"val_mse": (pred - target).square().mean().item(),
                 "copy_last_mse": (ctx[:, -1] - target).square().mean().item()}
 

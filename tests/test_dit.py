@@ -8,7 +8,16 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from gwm_gym.models.dit import DiT, DiTConfig, apply_rope, rope, rope_frequencies
+from gwm_gym.models.dit import (
+    POINT_RADII,
+    POINT_SCALE,
+    DiT,
+    DiTConfig,
+    apply_rope,
+    point_features,
+    rope,
+    rope_frequencies,
+)
 from gwm_gym.models.edm import Denoiser, EDMConfig, edm_loss, sample
 from gwm_gym.models.rollout import StepFn, autoregressive_rollout, dynamics_windows
 
@@ -367,3 +376,61 @@ def test_states_reach_the_tokens_stacked_and_through_the_action_attention(stack_
             block.action_attn.proj.bias.zero_()
     change = (net(**moved) - net(**inputs)).abs().max().item()
     assert (change > 1e-3) if stack_actions else (change == 0)
+
+
+# ---------------------------------------------------------------- tracked points placed relative to the anchors
+
+
+def test_point_features_are_offsets_and_proximities_from_each_anchor() -> None:
+    """Per token and point: (point - anchor) / POINT_SCALE, then exp(-d^2 / 2 r^2) for each radius, points in order."""
+    anchors = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]]])
+    points = torch.tensor([[[0.1, 0.0, 0.0], [1.0, 2.0, 3.0]]])
+    features = point_features(anchors, points)
+    assert features.shape == (1, 2, 2 * (3 + len(POINT_RADII)))
+    d2 = 0.01
+    near = torch.tensor([0.1 / POINT_SCALE, 0, 0, *(torch.exp(torch.tensor(-d2 / (2 * r**2))) for r in POINT_RADII)])
+    torch.testing.assert_close(features[0, 0, :5], near)
+    torch.testing.assert_close(features[0, 1, 5:], torch.tensor([0.0, 0, 0, 1, 1]))  # the point sits on the anchor
+    far = torch.tensor([1.0, 2.0, 3.0]) / POINT_SCALE
+    torch.testing.assert_close(features[0, 0, 5:8], far)
+    assert features[0, 0, 8:].max() < 1e-20  # 3.7 m away: no proximity left
+
+
+def test_points_need_xyz_positions_and_are_required_exactly_when_configured() -> None:
+    """point_inputs need anchor positions; a DiT with them refuses missing or misshapen points, one without
+    refuses points."""
+    with pytest.raises(ValueError, match="point_inputs need positions 'xyz'"):
+        DiTConfig(token_dim=C, num_tokens=M, point_inputs=2)
+    with pytest.raises(ValueError, match="point_inputs must be >= 0"):
+        DiTConfig(token_dim=C, num_tokens=M, positions="xyz", point_inputs=-1)
+    cfg = DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz", point_inputs=2)
+    net, inputs = DiT(cfg), dit_inputs(cfg)
+    with pytest.raises(ValueError, match=r"points \[B, 2, 3\] are required when config.point_inputs is 2"):
+        net(**inputs)
+    with pytest.raises(ValueError, match=r"points must be \[3, 2, 3\] .*got \[3, 3, 3\]"):
+        net(**inputs, points=torch.zeros(3, 3, 3))
+    plain = DiT(DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz"))
+    with pytest.raises(ValueError, match="points must be None when config.point_inputs is 0"):
+        plain(**inputs, points=torch.zeros(3, 2, 3))
+
+
+def test_points_place_the_tokens_relative_to_them_and_nothing_else() -> None:
+    """The output moves with the points, per sample, but shifting every anchor and point together changes nothing
+    (only offsets reach the network); the points reach it without the action attention, stacked on the tokens."""
+    cfg = DiTConfig(token_dim=C, num_tokens=6, width=24, depth=2, heads=2, positions="xyz", xyz_max_frequency=20,
+                    point_inputs=2)
+    net = randomized(DiT(cfg)).double()
+    with torch.no_grad():
+        for block in net.blocks:
+            block.action_attn.proj.weight.zero_()
+            block.action_attn.proj.bias.zero_()
+    inputs = dit_inputs(cfg, dtype=torch.float64)
+    inputs["points"] = torch.rand(3, 2, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    out = net(**inputs)
+    shift = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
+    torch.testing.assert_close(net(**dict(inputs, positions=inputs["positions"] + shift,
+                                          points=inputs["points"] + shift)), out)
+    moved = inputs["points"].clone()
+    moved[1:, 0] += 0.05  # the first point of every sample but the first moves by 5 cm
+    change = net(**dict(inputs, points=moved)) - out
+    assert change[0].abs().max() < 1e-12 and change[1:].abs().max() > 1e-3

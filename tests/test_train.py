@@ -9,6 +9,8 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 from conftest import SCHEDULE, TINY_VAE, spy_steps, tensorboard_scalars, tiny_config
@@ -236,8 +238,11 @@ def test_presets_set_the_sizes_left_at_their_defaults() -> None:
         ({"state_stage": StageConfig(0, 4, 1e-3)}, "the state transition needs the state head"),
         ({"transition_horizon": 0}, "transition_horizon must be >= 1"),
         ({"state_noise": -0.1}, "state_noise >= 0"),
+        ({"point_inputs": True, "transition_stage": StageConfig(0, 4, 1e-3)},
+         r"point_inputs .* need the state transition \(transition_stage.steps > 0, got 0\)"),
+        ({"point_inputs": True, "positions": "index"}, r"and positions 'xyz' \(got 'index'\)"),
     ],
-    ids=["without state head", "horizon 0", "negative noise"],
+    ids=["without state head", "horizon 0", "negative noise", "points without transition", "points without xyz"],
 )
 def test_transition_settings_are_checked(tmp_path: Path, changes: dict, message: str) -> None:
     """Transition steps without state-head steps, a horizon below 1 and negative state noise are refused."""
@@ -283,6 +288,29 @@ def test_init_stages_take_those_stages_and_train_only_the_rest(
         assert_same_weights(getattr(loaded, name), getattr(init, name))
     assert not torch.equal(loaded.transition.net[-1].weight, init.transition.net[-1].weight)
     assert loaded.meta["training"]["history"]["init"]["stages"] == ["vae", "state", "dynamics", "reward"]
+
+
+def test_point_inputs_retrain_the_dynamics_placed_relative_to_the_hand_and_object(
+    tmp_path: Path, tiny_model_path: Path, monkeypatch
+) -> None:
+    """``point_inputs`` trains a DiT with the hand's and object's points (4 for reach-v3), taking every other stage
+    from a checkpoint without them; the model loads and dreams in the state mode."""
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, point_inputs=True,
+                            init_stages=("vae", "state", "transition", "reward"))
+    steps = spy_steps(monkeypatch, config)
+    train(config)
+    assert steps == [("dynamics", s) for s in range(6)]
+    loaded = gwm_gym.load(tmp_path / "model")
+    assert loaded.config.dit.point_inputs == 4 and gwm_gym.load(tiny_model_path).config.dit.point_inputs == 0
+    assert loaded.denoiser.network.token_in.in_features == (
+        gwm_gym.load(tiny_model_path).denoiser.network.token_in.in_features + 4 * 5)
+    env = gym.make("GWMDream-MetaWorld-v0", task="reach-v3", model=str(tmp_path / "model"), obs_mode="state",
+                   start="bank")
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        obs, reward, *_ = env.step(env.action_space.sample())
+    assert obs.shape == (39,) and np.isfinite(obs).all() and np.isfinite(reward)
+    env.close()
 
 
 @pytest.mark.parametrize(

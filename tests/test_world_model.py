@@ -30,6 +30,7 @@ from gwm_gym.models.world_model import (
     GaussianWorldModel,
     WorldModelConfig,
     condition_dim,
+    point_count,
     state_dict_sha256,
 )
 from gwm_gym.splats import Gaussians
@@ -37,9 +38,11 @@ from gwm_gym.splats import Gaussians
 M, C, N = 8, 4, 64
 
 
-def tiny_model(bank: int = 3, state: bool = True, transition: bool = False, **transition_options) -> GaussianWorldModel:
+def tiny_model(bank: int = 3, state: bool = True, transition: bool = False, points: bool = False,
+               **transition_options) -> GaussianWorldModel:
     """A random tiny model; ``state=False`` builds one as trained before state heads existed, ``transition=True``
-    one with a (small, untrained) state transition and a state-conditioned DiT (see :func:`tiny_transition_model`)."""
+    one with a (small, untrained) state transition and a state-conditioned DiT (see :func:`tiny_transition_model`),
+    and ``points=True`` with a DiT that also places its tokens relative to the hand and object."""
     torch.manual_seed(0)
     config = WorldModelConfig(
         task="reach-v3",
@@ -47,7 +50,8 @@ def tiny_model(bank: int = 3, state: bool = True, transition: bool = False, **tr
         vae=GaussianVAEConfig(num_tokens=M, gaussians_per_token=4, latent_dim=C, width=32, heads=2,
                               encoder_layers=1, decoder_layers=1),
         dit=DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, positions="xyz",
-                      state_dim=condition_dim(METAWORLD_STATE) if transition else 0),
+                      state_dim=condition_dim(METAWORLD_STATE) if transition else 0,
+                      point_inputs=point_count(METAWORLD_STATE) if points else 0),
         **({} if state else {"state": None}),
         **({"transition": TransitionConfig(width=16, depth=1, **transition_options)} if transition else {}),
     )
@@ -442,10 +446,10 @@ def random_obs(batch: int, seed: int, dtype: torch.dtype = torch.float64) -> tor
     return obs
 
 
-def tiny_transition_model(bank: int = 3) -> GaussianWorldModel:
+def tiny_transition_model(bank: int = 3, points: bool = False) -> GaussianWorldModel:
     """:func:`tiny_model` with a state transition, its statistics fitted to random observations and its output
     layer and the whole DiT perturbed, so that both the state and the states' effect on the frames are nontrivial."""
-    model = tiny_model(bank, transition=True)
+    model = tiny_model(bank, transition=True, points=points)
     obs = random_obs(64, seed=11)
     model.transition.fit(obs, obs + 0.02 * torch.randn(64, OBS_DIM, generator=torch.Generator().manual_seed(12),
                                                        dtype=obs.dtype))
@@ -498,9 +502,15 @@ def test_config_has_a_transition_by_default_with_a_state_head() -> None:
         ({"state": None, "transition": TransitionConfig()}, r"a state transition needs a state head"),
         ({"transition": TransitionConfig(action_history=3)}, r"transition must see the DiT's actions \(A=2, D=4\)"),
         ({"transition": TransitionConfig(action_dim=3)}, r"transition must see the DiT's actions \(A=2, D=4\)"),
+        ({"transition": TransitionConfig(), "dit": DiTConfig(token_dim=C, num_tokens=M, positions="xyz",
+                                                             state_dim=14, point_inputs=2)},
+         r"dit.point_inputs must be 0, or 4 \(the hand and object of reach-v3, at two frames\) .*got 2"),
+        ({"transition": None, "dit": DiTConfig(token_dim=C, num_tokens=M, positions="xyz", point_inputs=4)},
+         r"dit.point_inputs must be 0, or 4 .* with a state transition, got 4"),
     ],
     ids=["transition-without-dit-states", "dit-states-without-transition", "wrong-state-dim",
-         "dit-states-without-state-head", "transition-without-state-head", "other-history", "other-action-size"],
+         "dit-states-without-state-head", "transition-without-state-head", "other-history", "other-action-size",
+         "other-point-count", "points-without-transition"],
 )
 def test_transition_and_dit_state_input_must_fit_together(kwargs: dict[str, Any], message: str) -> None:
     """A transition needs a state head, the DiT's actions and a DiT conditioned on MetaWorld's condition states; a
@@ -542,6 +552,32 @@ def test_dream_step_advances_the_state_then_draws_the_frame_conditioned_on_it() 
         still = model.predict(context, history, anchors, torch.Generator().manual_seed(4),
                               states=model.dynamics_states(obs, obs))
         assert not torch.allclose(frame, still, atol=1e-4)
+
+
+def test_dream_step_places_the_tokens_relative_to_the_hand_and_object_of_both_states(tmp_path: Path) -> None:
+    """A DiT with point inputs gets the hand and object xyz of the last and the next observation (float32, metres);
+    ``dream_step`` draws the frame ``predict`` draws given those points, the points matter, and they survive a
+    save and load. A DiT without them gets none."""
+    model = tiny_transition_model(points=True).eval()
+    context, history, anchors, obs = transition_inputs(model)
+    nxt = model.transition(obs, history)
+    points = model.dynamics_points(obs, nxt)
+    expected = torch.stack([obs[:, 0:3], obs[:, 4:7], nxt[:, 0:3], nxt[:, 4:7]], dim=1).float()
+    assert points.dtype == torch.float32 and torch.equal(points, expected)
+    assert tiny_transition_model().dynamics_points(obs, nxt) is None
+    with torch.no_grad():
+        frame, _ = model.dream_step(context, history, anchors, torch.Generator().manual_seed(4), obs)
+        states = model.dynamics_states(obs, nxt)
+        same = model.predict(context, history, anchors, torch.Generator().manual_seed(4), states, points=points)
+        torch.testing.assert_close(frame, same, rtol=0, atol=0)
+        elsewhere = model.predict(context, history, anchors, torch.Generator().manual_seed(4), states,
+                                  points=points + torch.tensor([0.1, 0.0, 0.0]))
+        assert not torch.allclose(frame, elsewhere, atol=1e-4)
+        model.save(tmp_path)
+        loaded = GaussianWorldModel.load(tmp_path).eval()
+        assert loaded.config.dit.point_inputs == 4
+        torch.testing.assert_close(loaded.dream_step(context, history, anchors, torch.Generator().manual_seed(4),
+                                                     obs)[0], frame)
 
 
 def test_dream_step_without_a_transition_reads_the_state_off_the_frame() -> None:

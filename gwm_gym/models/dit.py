@@ -8,6 +8,11 @@ tokens (RoPE on both sides, so target token i finds context token i by relative 
 the A action tokens (and, with ``state_dim``, one robot-state token) and an MLP. The noise level enters through
 adaLN-Zero on every sublayer, and so does the task of a model of several tasks (a learned embedding added to the
 noise embedding, as a class-conditional DiT adds its class label).
+
+With ``point_inputs`` every token also gets where P tracked points (the hand and the object, at the last context
+frame and at the target frame) sit relative to its own anchor: the offset and two proximity kernels of each. The
+anchors otherwise reach the network only through RoPE between tokens, so without them a token cannot tell whether
+the hand the state vector names is at it or across the table.
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ from gwm_gym.models.task_input import check_task
 POSITION_MODES = ("index", "xyz")
 _ROPE_INDEX_BASE = 10000.0
 _NOISE_MAX_FREQUENCY = 100.0  # rad per unit of c_noise = log(sigma) / 4, which spans about [-2, 1]
+POINT_SCALE = 0.1  # metres per unit of a point's offset from a token's anchor
+POINT_RADII = (0.05, 0.15)  # metres: the widths of the proximity kernels exp(-d^2 / 2 r^2)
 
 Rope = tuple[Tensor, Tensor]  # (cos, sin), each [B, 1, L, R] for R rotated pairs of a head
 
@@ -61,6 +68,8 @@ class DiTConfig:
             cross-attention as one more token.
         num_tasks: K, the tasks told apart by a learned embedding added to the noise embedding (0: none; see
             :mod:`gwm_gym.models.task_input`).
+        point_inputs: P, tracked points (metres, the anchors' frame) whose offsets from each token's anchor and
+            proximities to it (:func:`point_features`) are stacked onto the token (0: none; needs ``"xyz"``).
     """
 
     token_dim: int
@@ -79,6 +88,7 @@ class DiTConfig:
     stack_actions: bool = True
     state_dim: int = 0
     num_tasks: int = 0
+    point_inputs: int = 0
 
     def __post_init__(self) -> None:
         if self.action_history is None:
@@ -102,12 +112,25 @@ class DiTConfig:
             raise ValueError(f"state_dim must be >= 0, got {self.state_dim}")
         if self.num_tasks < 0:
             raise ValueError(f"num_tasks must be >= 0, got {self.num_tasks}")
+        if self.point_inputs < 0:
+            raise ValueError(f"point_inputs must be >= 0, got {self.point_inputs}")
+        if self.point_inputs and self.positions != "xyz":
+            raise ValueError("point_inputs need positions 'xyz': a point is placed relative to each token's anchor")
         if self.xyz_max_frequency < 1:
             raise ValueError(f"xyz_max_frequency must be >= 1, got {self.xyz_max_frequency}")
 
     @property
     def head_dim(self) -> int:
         return self.width // self.heads
+
+
+def point_features(anchors: Tensor, points: Tensor) -> Tensor:
+    """``[B, M, P (3 + R)]``: for every token anchor ``[B, M, 3]`` and point ``[B, P, 3]`` the offset
+    (point - anchor) / :data:`POINT_SCALE` and the R proximities exp(-d^2 / 2 r^2) of :data:`POINT_RADII`."""
+    offset = points[:, None] - anchors[:, :, None]  # [B, M, P, 3]
+    d2 = offset.square().sum(-1, keepdim=True)
+    radii = torch.tensor(POINT_RADII, dtype=anchors.dtype, device=anchors.device)
+    return torch.cat([offset / POINT_SCALE, torch.exp(-d2 / (2 * radii**2))], dim=-1).flatten(2)
 
 
 def rope_frequencies(config: DiTConfig) -> Tensor:
@@ -219,7 +242,8 @@ class DiT(nn.Module):
         W = config.width
         stacked = config.token_dim * (1 + config.context_frames * config.stack_context)
         conditions = config.action_history * config.action_dim + config.state_dim
-        self.token_in = nn.Linear(stacked + conditions * config.stack_actions, W)
+        points = config.point_inputs * (3 + len(POINT_RADII))
+        self.token_in = nn.Linear(stacked + conditions * config.stack_actions + points, W)
         self.context_in = nn.Linear(config.token_dim, W)
         self.frame_embedding = nn.Parameter(torch.empty(config.context_frames, W))
         self.context_norm = nn.RMSNorm(W)
@@ -260,7 +284,7 @@ class DiT(nn.Module):
 
     def _check_inputs(
         self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None,
-        states: Tensor | None,
+        states: Tensor | None, points: Tensor | None,
     ) -> None:
         cfg = self.config
         B = x.shape[0]
@@ -279,6 +303,13 @@ class DiT(nn.Module):
             expected["states"] = (states, (B, cfg.state_dim))
         elif states is not None:
             raise ValueError("states must be None when config.state_dim is 0")
+        if cfg.point_inputs:
+            if points is None:
+                raise ValueError(f"points [B, {cfg.point_inputs}, 3] are required when config.point_inputs is "
+                                 f"{cfg.point_inputs}")
+            expected["points"] = (points, (B, cfg.point_inputs, 3))
+        elif points is not None:
+            raise ValueError("points must be None when config.point_inputs is 0")
         for name, (value, shape) in expected.items():
             if tuple(value.shape) != shape:
                 raise ValueError(f"{name} must be {list(shape)} (B, M, C, T, A, D = {B}, {M}, {C}, {T}, {A}, {D}), "
@@ -286,7 +317,7 @@ class DiT(nn.Module):
 
     def forward(
         self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None = None,
-        states: Tensor | None = None, task: Tensor | None = None,
+        states: Tensor | None = None, task: Tensor | None = None, points: Tensor | None = None,
     ) -> Tensor:
         """Network output F for the noisy next frame.
 
@@ -298,6 +329,7 @@ class DiT(nn.Module):
             positions: ``[B, M, 3]`` anchor positions of the tokens (metres) for ``"xyz"``, else None.
             states: ``[B, S]`` the normalised robot-state vector when ``state_dim`` > 0, else None.
             task: ``[B]`` task indices when ``num_tasks`` > 0 (not read otherwise).
+            points: ``[B, P, 3]`` tracked points (metres) when ``point_inputs`` > 0, else None.
 
         Returns:
             ``[B, M, C]``.
@@ -305,7 +337,7 @@ class DiT(nn.Module):
         Raises:
             ValueError: on a shape that does not match the config, naming the input.
         """
-        self._check_inputs(x, c_noise, context, actions, positions, states)
+        self._check_inputs(x, c_noise, context, actions, positions, states, points)
         B, M, _ = x.shape
         task = check_task(task, self.config.num_tasks, B)
         T = self.config.context_frames
@@ -329,6 +361,8 @@ class DiT(nn.Module):
             stacked.append(actions.flatten(1)[:, None].expand(B, M, -1))
             if states is not None:
                 stacked.append(states[:, None].expand(B, M, -1))
+        if points is not None:
+            stacked.append(point_features(positions, points))
         h = self.token_in(torch.cat(stacked, dim=-1))  # [B, M, W]
         for block in self.blocks:
             h = block(h, noise, ctx, act, rope_x, rope_c)

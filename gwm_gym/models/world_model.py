@@ -56,7 +56,8 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.transition.velocity_input": False, "config.transition.still_gate": False,
                                    "config.transition.loss_scale": "state", "config.tasks": (),
                                    "config.task_input": "embedding", "config.dit.num_tasks": 0,
-                                   "config.reward.num_tasks": 0, "config.transition.num_tasks": 0}
+                                   "config.reward.num_tasks": 0, "config.transition.num_tasks": 0,
+                                   "config.dit.point_inputs": 0}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 
@@ -65,6 +66,13 @@ def condition_dim(layout: StateLayout) -> int:
     """``dit.state_dim`` of a model with a state transition: the ``condition`` dims of the layout, of the last
     context frame's state and of the target frame's (see :meth:`GaussianWorldModel.dynamics_states`)."""
     return 2 * len(layout.condition)
+
+
+def point_count(layout: StateLayout) -> int:
+    """``dit.point_inputs`` of a model whose DiT places its tokens relative to tracked points: the hand and, in a
+    task with objects, the first object, each at the last context frame and at the target frame (see
+    :meth:`GaussianWorldModel.dynamics_points`)."""
+    return 2 * (1 + (layout.object is not None))
 
 
 _DEFAULT_HEAD: Any = object()
@@ -161,6 +169,9 @@ class WorldModelConfig:
         if self.dit.state_dim not in (0, condition) or bool(self.dit.state_dim) != (self.transition is not None):
             raise ValueError(f"dit.state_dim must be {condition} with a transition and 0 without, got "
                              f"{self.dit.state_dim} (transition {self.transition})")
+        if self.dit.point_inputs not in (0, point_count(layout)) or (self.dit.point_inputs and not self.transition):
+            raise ValueError(f"dit.point_inputs must be 0, or {point_count(layout)} (the hand and object of "
+                             f"{self.task}, at two frames) with a state transition, got {self.dit.point_inputs}")
         if self.state is not None and self.state.state_dim != layout.current_dim:
             raise ValueError(f"state.state_dim must be {layout.current_dim}, the current state of {self.task}, got "
                              f"{self.state.state_dim}")
@@ -396,15 +407,19 @@ class GaussianWorldModel(nn.Module):
     def predict(
         self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator,
         states: Tensor | None = None, edm: EDMConfig | None = None, task: Tensor | None = None,
+        points: Tensor | None = None,
     ) -> Tensor:
         """Sample the next frame's latents ``[B, M, C]`` from ``context [B, T, M, C]`` and ``history [B, A, D]``;
-        a model with a state transition also needs the DiT's ``states`` (:meth:`dynamics_states`). ``edm``
-        replaces the model's sampler settings (e.g. fewer steps)."""
+        a model with a state transition also needs the DiT's ``states`` (:meth:`dynamics_states`), and one whose
+        DiT has point inputs its ``points`` (:meth:`dynamics_points`). ``edm`` replaces the model's sampler
+        settings (e.g. fewer steps)."""
         cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
         if self.config.dit.num_tasks:
             cond["task"] = task
         if states is not None:
             cond["states"] = states.to(context)
+        if points is not None:
+            cond["points"] = points.to(context)
         sampled = sample(self.denoiser, tuple(context[:, 0].shape), edm or self.config.edm, generator,
                          device=context.device, dtype=context.dtype, context=self.dynamics_context(context),
                          actions=history, **cond)
@@ -419,6 +434,15 @@ class GaussianWorldModel(nn.Module):
         mean, std = self.transition.mean[self._condition_at], self.transition.std[self._condition_at]
         parts = [(o[:, self._condition].to(mean) - mean) / std for o in (obs, next_obs)]
         return torch.cat(parts, dim=1)
+
+    def dynamics_points(self, obs: Tensor, next_obs: Tensor) -> Tensor | None:
+        """The DiT's point input ``[B, P, 3]`` (metres): the hand, then the object, of the states ``[B, S]`` of the
+        last context frame and of the target frame; None for a DiT without point inputs."""
+        if not self.config.dit.point_inputs:
+            return None
+        layout = self.layout
+        parts = [layout.hand] + ([layout.object] if layout.object is not None else [])
+        return torch.stack([o[:, part].float() for o in (obs, next_obs) for part in parts], dim=1)
 
     def dream_step(
         self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator, obs: Tensor | None,
@@ -440,8 +464,8 @@ class GaussianWorldModel(nn.Module):
                 raise ValueError("this model's dynamics are conditioned on the robot state: pass obs, the "
                                  "observation of the last context frame")
             next_obs = self.transition(obs, history, task)
-            states = self.dynamics_states(obs, next_obs)
-            return self.predict(context, history, anchors, generator, states, edm, task), next_obs
+            states, points = self.dynamics_states(obs, next_obs), self.dynamics_points(obs, next_obs)
+            return self.predict(context, history, anchors, generator, states, edm, task, points), next_obs
         frame = self.predict(context, history, anchors, generator, edm=edm, task=task)
         if obs is None or self.state_head is None:
             return frame, None
