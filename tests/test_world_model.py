@@ -554,6 +554,22 @@ def test_dream_step_advances_the_state_then_draws_the_frame_conditioned_on_it() 
         assert not torch.allclose(frame, still, atol=1e-4)
 
 
+def test_each_network_draws_its_initial_weights_from_a_seed_of_its_own() -> None:
+    """Under one seed, a model whose DiT takes more inputs starts every other network (VAE, state head, transition,
+    reward head) at the same weights; the DiTs differ, and another seed changes everything."""
+    plain, pointed = tiny_model(transition=True), tiny_model(transition=True, points=True)
+    torch.manual_seed(1)
+    other = GaussianWorldModel(plain.config, plain.camera, plain.background.clone())
+    for name in ("vae", "state_head", "transition", "reward_head"):
+        for (key, a), b in zip(getattr(plain, name).state_dict().items(),
+                               getattr(pointed, name).state_dict().values()):
+            assert torch.equal(a, b), f"{name}.{key}"
+        assert any(not torch.equal(a, c) for a, c in zip(getattr(plain, name).parameters(),
+                                                          getattr(other, name).parameters())), name
+    blocks = [(a, b) for a, b in zip(plain.denoiser.parameters(), pointed.denoiser.parameters()) if a.shape == b.shape]
+    assert any(not torch.equal(a, b) for a, b in blocks)
+
+
 def test_dream_step_places_the_tokens_relative_to_the_hand_and_object_of_both_states(tmp_path: Path) -> None:
     """A DiT with point inputs gets the hand and object xyz of the last and the next observation (float32, metres);
     ``dream_step`` draws the frame ``predict`` draws given those points, the points matter, and they survive a

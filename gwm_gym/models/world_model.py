@@ -18,7 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -264,16 +264,26 @@ class GaussianWorldModel(nn.Module):
     def __init__(self, config: WorldModelConfig, camera: Camera, background: Tensor, bank_size: int = 0) -> None:
         super().__init__()
         self.config = config
-        self.vae = GaussianVAE(config.vae)
+        self.layout = config.layout
+        # One initialisation seed per network, drawn up front: changing one network's size (e.g. the DiT's inputs)
+        # leaves every other network's initial weights, and so a seeded run's other stages, as they were.
+        seeds = iter(torch.randint(2**62, (5,)).tolist())
+
+        def seeded(build: Callable[[], Any]) -> Any:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(next(seeds))
+                return build()
+
+        self.vae = seeded(lambda: GaussianVAE(config.vae))
         self.normalizer = LatentNormalizer(config.vae.latent_dim, config.edm.sigma_data)
         self.delta_normalizer = LatentNormalizer(config.vae.latent_dim, config.edm.sigma_data)
-        self.denoiser = Denoiser(DiT(config.dit), config.edm.sigma_data)
-        self.layout = config.layout
+        self.denoiser = seeded(lambda: Denoiser(DiT(config.dit), config.edm.sigma_data))
         self._condition = list(self.layout.condition)  # the state dims the DiT reads
         self._condition_at = [i - self.layout.current.start for i in self._condition]  # in the transition's stats
-        self.reward_head = RewardHead(config.reward, self.layout)
-        self.state_head = StateHead(config.state) if config.state is not None else None
-        self.transition = StateTransition(config.transition, self.layout) if config.transition is not None else None
+        self.reward_head = seeded(lambda: RewardHead(config.reward, self.layout))
+        self.state_head = seeded(lambda: StateHead(config.state) if config.state is not None else None)
+        self.transition = seeded(lambda: StateTransition(config.transition, self.layout)
+                                 if config.transition is not None else None)
         T, A, D = config.dit.context_frames, config.dit.action_history, config.dit.action_dim
         M, C = config.vae.num_tokens, config.vae.latent_dim
         self.register_buffer("camera_K", camera.K.float().clone())
