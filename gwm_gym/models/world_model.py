@@ -271,7 +271,7 @@ class GaussianWorldModel(nn.Module):
 
         def seeded(build: Callable[[], Any]) -> Any:
             with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(next(seeds))
+                torch.default_generator.manual_seed(next(seeds))  # the CPU generator alone, as forked
                 return build()
 
         self.vae = seeded(lambda: GaussianVAE(config.vae))
