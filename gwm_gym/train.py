@@ -258,7 +258,7 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
     dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
                     depth=config.dit_depth, heads=config.dit_heads, positions=config.positions,
                     state_dim=condition_dim(layout) if with_transition else 0, num_tasks=K,
-                    point_inputs=point_count(layout) if with_transition and config.point_inputs else 0)
+                    point_inputs=point_count(layout) if config.point_inputs else 0)  # with a transition (checked)
     return WorldModelConfig(
         task=config.task,
         protocol=asdict(protocol),
@@ -762,7 +762,9 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
             states = states + noise * normal(states.shape, generator).to(states)
         cond["states"] = model.dynamics_states(states[:, 0], states[:, 1])
         points = model.dynamics_points(states[:, 0], states[:, 1])
-        return cond if points is None else {**cond, "points": points}
+        if points is not None:
+            cond["points"] = points
+        return cond
 
     with torch.no_grad():
         train_w, val_w = windows(split.train), windows(split.val)

@@ -265,13 +265,13 @@ class GaussianWorldModel(nn.Module):
         super().__init__()
         self.config = config
         self.layout = config.layout
-        # One initialisation seed per network, drawn up front: changing one network's size (e.g. the DiT's inputs)
-        # leaves every other network's initial weights, and so a seeded run's other stages, as they were.
-        seeds = iter(torch.randint(2**62, (5,)).tolist())
-
+        # One initialisation seed per network, one draw of the caller's generator each: changing one network's size
+        # (e.g. the DiT's inputs) leaves every other network's initial weights, and so a seeded run's other stages,
+        # as they were.
         def seeded(build: Callable[[], Any]) -> Any:
+            seed = int(torch.randint(2**62, ()))
             with torch.random.fork_rng(devices=[]):
-                torch.default_generator.manual_seed(next(seeds))  # the CPU generator alone, as forked
+                torch.default_generator.manual_seed(seed)  # the CPU generator alone, as forked
                 return build()
 
         self.vae = seeded(lambda: GaussianVAE(config.vae))
