@@ -294,7 +294,8 @@ def test_point_inputs_retrain_the_dynamics_placed_relative_to_the_hand_and_objec
     tmp_path: Path, tiny_model_path: Path, monkeypatch
 ) -> None:
     """``point_inputs`` trains a DiT with the hand's and object's points (4 for reach-v3), taking every other stage
-    from a checkpoint without them; the model loads and dreams in the state mode."""
+    from a checkpoint without them; the model loads and dreams in the state mode, in an AsyncVectorEnv worker as
+    in this process."""
     config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, point_inputs=True,
                             init_stages=("vae", "state", "transition", "reward"))
     steps = spy_steps(monkeypatch, config)
@@ -304,13 +305,25 @@ def test_point_inputs_retrain_the_dynamics_placed_relative_to_the_hand_and_objec
     assert loaded.config.dit.point_inputs == 4 and gwm_gym.load(tiny_model_path).config.dit.point_inputs == 0
     assert loaded.denoiser.network.token_in.in_features == (
         gwm_gym.load(tiny_model_path).denoiser.network.token_in.in_features + 4 * 5)
-    env = gym.make("GWMDream-MetaWorld-v0", task="reach-v3", model=str(tmp_path / "model"), obs_mode="state",
-                   start="bank")
-    obs, _ = env.reset(seed=0)
-    for _ in range(3):
-        obs, reward, *_ = env.step(env.action_space.sample())
-    assert obs.shape == (39,) and np.isfinite(obs).all() and np.isfinite(reward)
-    env.close()
+    def make() -> gym.Env:
+        return gym.make("GWMDream-MetaWorld-v0", task="reach-v3", model=str(tmp_path / "model"), obs_mode="state",
+                        start="bank")
+
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(3, 2, 4)).astype(np.float32)
+    env, envs = make(), gym.vector.AsyncVectorEnv([make, make])  # Gymnasium's default start method
+    try:
+        obs, _ = env.reset(seed=0)
+        vec_obs, _ = envs.reset(seed=0)
+        for action in actions:
+            obs, reward, *_ = env.step(action[0])
+            vec_obs, vec_reward, *_ = envs.step(action)
+        assert obs.shape == (39,) and np.isfinite(obs).all() and np.isfinite(reward)
+        # a worker process dreams what the same env dreams in this one
+        np.testing.assert_allclose(vec_obs[0], obs, rtol=0, atol=1e-6)
+        assert vec_reward[0] == pytest.approx(reward, abs=1e-5)
+    finally:
+        env.close()
+        envs.close()
 
 
 @pytest.mark.parametrize(
