@@ -107,10 +107,12 @@ class BatchDraw:
     Attributes:
         generator: the step's generator, in the same state on every process.
         processes: this process's place, which picks the rows.
+        step: the optimiser steps the stage has taken before this one.
     """
 
     generator: torch.Generator
     processes: Processes
+    step: int = 0
 
     def indices(self, count: int, batch: int) -> Tensor:
         """This process's rows of ``batch`` indices drawn uniformly from ``range(count)``."""

@@ -114,6 +114,11 @@ class TrainConfig:
     """checkpoint directory; default runs/models/<task> (several tasks: their names joined by "+")"""
     episodes: int = 60
     """episodes of the task in the dataset"""
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    """the behaviour policy of the dataset's collected episodes (a dataset that already holds episodes must have
+    been collected with the same; e.g. ``--exploration.random-episode-share 0.5 --exploration.random-process mixed``
+    for a dataset where half the episodes act at random, so that the action, not the expert's plan, explains the
+    motion the dynamics learn)"""
     workers: int = 2
     """collection worker processes"""
     max_episode_steps: int | None = None
@@ -178,6 +183,12 @@ class TrainConfig:
     reward_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, batch=32, lr=1e-3))
     """the reward head (3000 steps of batch 32 took 2 minutes here with a head over the state alone; 600 of batch 16
     took 2-2.5 minutes with one that reads the latents too)"""
+    dynamics_rollout: int = 0
+    """own predictions in the context of half of each dynamics batch from the stage's second half on (the first half
+    trains on real contexts alone, so that the rollouts start from a DiT that predicts): those windows (R or more
+    frames into their episode) start from the real context R frames earlier, the DiT samples R frames from it with
+    the real actions and states, and it learns the real next frame from where its own rollout left it, the lag that
+    compounds in an open-loop dream included; 0: real contexts only"""
     state_noise: float = 0.005
     """std of the Gaussian noise added to the robot states the DiT is conditioned on in training (metres, or
     gripper units), so that it tolerates the transition's errors in the dream"""
@@ -238,6 +249,10 @@ class TrainConfig:
             raise ValueError(f"transition_loss_scale must be one of {LOSS_SCALES}, got {self.transition_loss_scale!r}")
         if self.state_episodes < 0:
             raise ValueError(f"state_episodes must be >= 0, got {self.state_episodes}")
+        steps = ProtocolConfig(max_episode_steps=self.max_episode_steps).resolved(self.task).max_episode_steps
+        if not 0 <= self.dynamics_rollout < steps - 1:
+            raise ValueError(f"dynamics_rollout must be in [0, {steps - 2}] for episodes of {steps} steps (a window "
+                             f"R frames into its episode and its target), got {self.dynamics_rollout}")
         self.init_stages = tuple(self.init_stages)
         unknown = [s for s in self.init_stages if s not in STAGES]
         if unknown or "vae" not in self.init_stages or len(set(self.init_stages)) < len(self.init_stages):
@@ -325,7 +340,8 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     start = time.perf_counter()
     if processes.main:
         collect(config.data, CollectConfig(tasks=config.run_tasks, episodes=config.episodes, seed=config.seed,
-                                           workers=config.workers, capture=protocol), progress=config.progress)
+                                           workers=config.workers, capture=protocol, exploration=config.exploration),
+                progress=config.progress)
     processes.barrier()
     timings["collect_s"] = time.perf_counter() - start
 
@@ -637,7 +653,6 @@ def _run_stage(
         generator.set_state(resume["generator"])
         step = resume["step"]
     stage_loss = processes.wrap(_StageLoss(trained, loss_fn))
-    draw = BatchDraw(generator, processes)
     log = history.setdefault(name, [])
     seconds = history.setdefault("seconds", {})
     before, start = seconds.get(name, 0.0), time.perf_counter()  # time of earlier, interrupted runs included
@@ -648,7 +663,7 @@ def _run_stage(
     while step < stage.steps:
         _schedule(optimizer, stage, step)
         with autocast(processes.device, config.precision):
-            loss, terms = stage_loss(draw)
+            loss, terms = stage_loss(BatchDraw(generator, processes, step))
         optimizer_step(optimizer, loss, params)
         step += 1
         bar.update(1)
@@ -752,7 +767,8 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         states = torch.cat([torch.stack([p[4][:-1], p[4][1:]], dim=1) for p in parts])  # [N, 2, 39]
         task = torch.cat([torch.full((len(p[0]),), model.task_index(e.task), device=ctx.device)
                           for p, e in zip(parts, episodes)])
-        return ctx, act, target, pos, states, task
+        frame = torch.cat([torch.arange(len(p[0]), device=ctx.device) for p in parts])  # each window's last context
+        return ctx, act, target, pos, states, task, frame
 
     def condition(states: Tensor, task: Tensor, noise: float, generator: Generators | None) -> dict[str, Tensor]:
         cond = {"task": task} if with_task else {}
@@ -769,21 +785,40 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
     with torch.no_grad():
         train_w, val_w = windows(split.train), windows(split.val)
         model.delta_normalizer.fit(train_w[2] - train_w[0][:, -1])
-        train_w = (*train_w[:2], model.diffusion_target(train_w[2], train_w[0][:, -1]), *train_w[3:])
-    positions = model.config.dit.positions == "xyz"
+    positions, rollout = model.config.dit.positions == "xyz", config.dynamics_rollout
+
+    @torch.no_grad()
+    def own_context(first: Tensor, generators: list[torch.Generator]) -> Tensor:
+        """The context of windows ``first + R`` as the DiT's own R-step rollout from window ``first`` draws it."""
+        ctx = train_w[0][first]
+        for k in range(rollout):
+            _, act, _, pos, states, task, _ = (w[first + k] for w in train_w)
+            cond = condition(states, task, config.state_noise, generators)
+            frame = model.predict(ctx, act, pos, generators, cond.get("states"), task=task, points=cond.get("points"))
+            ctx = torch.cat([ctx[:, 1:], frame[:, None]], dim=1)
+        return ctx
 
     def loss_fn(draw: BatchDraw) -> tuple[Tensor, dict]:
-        pick = draw.indices(len(train_w[0]), config.dynamics_stage.batch)
-        generators = draw.generators(config.dynamics_stage.batch)
-        ctx, act, target, pos, states, task = (w[pick] for w in train_w)
+        batch = config.dynamics_stage.batch
+        pick = draw.indices(len(train_w[0]), batch)
+        generators = draw.generators(batch)
+        ctx, act, target, pos, states, task, frame = (w[pick] for w in train_w)
+        if rollout and 2 * draw.step >= config.dynamics_stage.steps:
+            # the even rows of the global batch that lie far enough into their episode
+            row = torch.arange(batch, device=pick.device)[draw.processes.rows(batch)]
+            own = ((row % 2 == 0) & (frame >= rollout)).nonzero().flatten().tolist()
+            if own:
+                ctx = ctx.clone()
+                ctx[own] = own_context(pick[own] - rollout, [generators[i] for i in own])
         cond = {"positions": pos} if positions else {}
-        loss = edm_loss(model.denoiser, target, generators, model.config.edm, context=model.dynamics_context(ctx),
-                        actions=act, **cond, **condition(states, task, config.state_noise, generators))
+        loss = edm_loss(model.denoiser, model.diffusion_target(target, ctx[:, -1]), generators, model.config.edm,
+                        context=model.dynamics_context(ctx), actions=act, **cond,
+                        **condition(states, task, config.state_noise, generators))
         return loss, {"edm": loss.item()}
 
     @torch.no_grad()
     def validate() -> dict[str, float]:
-        ctx, act, target, pos, states, task = (w[::7][:256] for w in val_w)
+        ctx, act, target, pos, states, task, _ = (w[::7][:256] for w in val_w)
         cond = condition(states, task, 0.0, None)
         pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task,
                              points=cond.get("points"))

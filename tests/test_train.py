@@ -6,7 +6,7 @@ import json
 import math
 import re
 import shutil
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -19,9 +19,11 @@ import gwm_gym
 import gwm_gym.train as train_module
 from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.data import ProtocolConfig, open_dataset
+from gwm_gym.data.exploration import ExplorationConfig
+from gwm_gym.distributed import BatchDraw
 from gwm_gym.models.state import HAND, OBS_DIM
 from gwm_gym.models.transition import STATE_HALVES
-from gwm_gym.models.world_model import condition_dim
+from gwm_gym.models.world_model import GaussianWorldModel, condition_dim
 from gwm_gym.train import STAGES, STATE_FILE, StageConfig, TrainConfig, train
 
 
@@ -176,6 +178,22 @@ def test_bank_holds_the_real_start_observations(tiny_model_path: Path) -> None:
     assert not model.bank_rewards.any() and not model.bank_actions.any()
 
 
+def test_exploration_sets_how_the_dataset_is_collected_and_must_match_a_dataset_it_extends(tmp_path: Path) -> None:
+    """``exploration`` is the behaviour policy of the episodes a run collects (here every one random, each an
+    Ornstein-Uhlenbeck process); the model records it, and a run that would extend that dataset with other settings
+    is refused before anything is written."""
+    random_ou = ExplorationConfig(random_episode_share=1.0, random_process="ou")
+    train(replace(tiny_config(tmp_path), episodes=2, exploration=random_ou))
+    dataset = open_dataset(tmp_path / "data")
+    assert [r.kind for r in dataset.records] == ["random", "random"]
+    assert dataset.manifest.exploration == {"seed": 1, **asdict(random_ou)}
+    assert gwm_gym.load(tmp_path / "model").meta["training"]["config"]["exploration"] == asdict(random_ou)
+    before = (tmp_path / "data" / "manifest.json").read_bytes()
+    with pytest.raises(ValueError, match="exploration differs.*random_episode_share"):
+        train(replace(tiny_config(tmp_path), out=tmp_path / "other"))
+    assert (tmp_path / "data" / "manifest.json").read_bytes() == before
+
+
 def test_zero_state_steps_train_a_model_without_a_state_head(tmp_path: Path, tiny_model_path: Path) -> None:
     """A run with ``state_stage.steps`` 0 (and so no transition steps) trains no state head and no state
     transition; its reward head takes no observation and its DiT no robot state."""
@@ -324,6 +342,66 @@ def test_point_inputs_retrain_the_dynamics_placed_relative_to_the_hand_and_objec
     finally:
         env.close()
         envs.close()
+
+
+def test_dynamics_rollout_trains_half_the_batch_from_the_dits_own_context(
+    tmp_path: Path, tiny_model_path: Path, monkeypatch
+) -> None:
+    """With ``dynamics_rollout`` R = 2, from the stage's second half on (steps 3-5 of 6) the even rows of each batch
+    that lie R or more frames into their episode get
+    the context the DiT's own 2-step rollout draws from the real window R frames earlier (with that window's real
+    actions), and learn the real next frame as a change from the last frame of that rollout; the other rows train as
+    before, on the real windows."""
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, dynamics_rollout=2,
+                            init_stages=("vae", "state", "transition", "reward"))
+    windows, picks, predicted, losses = [], [], [], []
+    real_windows, real_indices = train_module.padded_windows, BatchDraw.indices
+    real_predict, real_loss = GaussianWorldModel.predict, train_module.edm_loss
+
+    def padded_windows(model, episode):
+        windows.append(real_windows(model, episode))
+        return windows[-1]
+
+    def indices(self, count, batch):
+        picks.append(real_indices(self, count, batch))
+        return picks[-1]
+
+    def predict(self, context, history, *args, **kw):
+        predicted.append((context, history, real_predict(self, context, history, *args, **kw)))
+        return predicted[-1][2]
+
+    def loss(denoiser, x0, generators, edm, **cond):
+        losses.append((x0, cond["context"], len(predicted)))
+        return real_loss(denoiser, x0, generators, edm, **cond)
+
+    for owner, name, spy in ((train_module, "padded_windows", padded_windows), (BatchDraw, "indices", indices),
+                             (GaussianWorldModel, "predict", predict), (train_module, "edm_loss", loss)):
+        monkeypatch.setattr(owner, name, spy)
+    train(config)
+    model = gwm_gym.load(tmp_path / "model")
+    split = model.meta["training"]
+    train_windows = windows[:len(split["train_episodes"])]
+    ctx, act, target = (torch.cat([w[i] for w in train_windows]) for i in range(3))
+    frame = torch.cat([torch.arange(len(w[0])) for w in train_windows])
+    assert len(picks) == len(losses) == 6
+    own_rows = 0
+    for step, (pick, (x0, context, made)) in enumerate(zip(picks, losses)):
+        own = [r for r in range(len(pick)) if step >= 3 and r % 2 == 0 and frame[pick[r]] >= 2]
+        rest = [r for r in range(len(pick)) if r not in own]
+        last = ctx[pick, -1].clone()
+        if own:
+            (first_ctx, first_act, first), (second_ctx, second_act, second) = predicted[made - 2:made]
+            start = pick[own] - 2
+            assert torch.equal(first_ctx, ctx[start]) and torch.equal(first_act, act[start])
+            assert torch.equal(second_ctx, torch.cat([ctx[start][:, 1:], first[:, None]], dim=1))
+            assert torch.equal(second_act, act[start + 1])
+            expected = model.dynamics_context(torch.cat([second_ctx[:, 1:], second[:, None]], dim=1))
+            torch.testing.assert_close(context[own], expected)
+            last[own] = second
+            own_rows += len(own)
+        torch.testing.assert_close(context[rest], model.dynamics_context(ctx[pick[rest]]))
+        torch.testing.assert_close(x0, model.diffusion_target(target[pick], last))
+    assert own_rows >= 2
 
 
 @pytest.mark.parametrize(
