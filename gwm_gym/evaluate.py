@@ -329,7 +329,7 @@ def model_card(meta: dict, result: dict, task: str | None = None) -> str:
         f"{len(task_episodes(training['val_episodes'], task))} held-out episodes"
         + (f" of {task}," if len(tasks) > 1 else "") + " of "
         f"{cfg['protocol']['max_episode_steps']} agent steps (scripted expert with exploration noise and off-expert "
-        f"segments, some episodes random throughout), collected with seed {tc['seed']}"
+        f"segments), collected with seed {tc['seed']}"
         + (f" (exploration {tc['exploration']})" if "exploration" in tc else "") + f"; protocol {cfg['protocol']}.",
         *([f"- The state transition also trained on {tc['state_episodes']} capture-free state episodes "
            f"(exploration {tc['state_exploration']}) from a seed stream of their own."]

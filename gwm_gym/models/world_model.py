@@ -37,6 +37,7 @@ from gwm_gym.config_json import check_json, from_json
 from gwm_gym.data.scenes import SceneConfig
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
+from gwm_gym.models.noise import Generators
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import autoregressive_rollout
 from gwm_gym.models.state import StateHead, StateHeadConfig
@@ -415,11 +416,12 @@ class GaussianWorldModel(nn.Module):
         return torch.cat([self.delta_normalizer.normalize(window[:, 1:] - window[:, :-1]), window[:, -1:]], dim=1)
 
     def predict(
-        self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator,
+        self, context: Tensor, history: Tensor, anchors: Tensor, generator: Generators,
         states: Tensor | None = None, edm: EDMConfig | None = None, task: Tensor | None = None,
         points: Tensor | None = None,
     ) -> Tensor:
         """Sample the next frame's latents ``[B, M, C]`` from ``context [B, T, M, C]`` and ``history [B, A, D]``;
+        ``generator`` is one, or one per row (see :func:`~gwm_gym.models.edm.sample`);
         a model with a state transition also needs the DiT's ``states`` (:meth:`dynamics_states`), and one whose
         DiT has point inputs its ``points`` (:meth:`dynamics_points`). ``edm`` replaces the model's sampler
         settings (e.g. fewer steps)."""
