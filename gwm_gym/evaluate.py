@@ -51,8 +51,8 @@ METHODS = ("gwm", "gwm_memory", "copy_last", "vae")
 CARD_METRICS = ("rollouts", "sampling_steps", "report_horizons", "per_horizon", "chamfer_m", "reward_mae",
                 "reward_corr", "success_acc", "moved_horizons", "moved_psnr", "state_horizons", "by_kind")
 """the evaluation results a model card reports"""
-MOVED_METHODS = ("gwm", "gwm_memory", "copy_last")
-"""the methods scored on the moved region"""
+MOVED_METHODS = ("gwm", "gwm_memory", "copy_last", "vae")
+"""the methods scored on the moved region (``vae``: the ceiling of any dynamics decoded by this VAE)"""
 STATE_ROWS = {"gwm": "gwm (the dream's state)", "shown": "shown (state head on the dream's frames)",
               "constant": "constant (start state held)"}
 """the state errors reported: the dream's own state (its state transition's, or the state head's reading of its
@@ -307,8 +307,11 @@ def model_card(meta: dict, result: dict, task: str | None = None) -> str:
     steps = ", ".join(f"{stage} {tc[f'{stage}_stage']['steps']}" for stage in STAGES if f"{stage}_stage" in tc)
     init = history.get("init")
     if init:
-        taken = ", ".join(init.get("stages", ["vae"]))  # runs before init_stages took the VAE only
-        steps += f" (taken from {init['path']}, weights {init['weights_sha256'][:12]}, not retrained: {taken})"
+        continued = init.get("continued", [])
+        taken = ", ".join(s for s in init.get("stages", ["vae"]) if s not in continued)  # older runs: the VAE only
+        parts = [f"not retrained: {taken}"] if taken else []
+        parts += [f"trained on from it: {', '.join(continued)}"] if continued else []
+        steps += f" (taken from {init['path']}, weights {init['weights_sha256'][:12]}, {'; '.join(parts)})"
     task = task or cfg["task"]
     tasks = cfg.get("tasks") or [cfg["task"]]
     layout = family_of(task).state_layout(task)

@@ -214,6 +214,10 @@ class TrainConfig:
     init_stages: tuple[str, ...] = ("vae",)
     """the stages whose weights come from ``init`` (the VAE always: every other stage reads its latents); each needs
     the same settings in ``init`` as in this run (e.g. ``vae state dynamics reward`` retrains only the transition)"""
+    init_continue: tuple[str, ...] = ()
+    """stages of ``init_stages`` that train on from the taken weights for their own ``steps`` (a warm start, e.g. a
+    longer VAE: ``--init-stages vae transition --init-continue vae --vae-stage.steps 3000``); a continued VAE changes
+    the latents, so the stages that read them (state, dynamics, a reward head over latents) cannot be taken beside it"""
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -258,6 +262,15 @@ class TrainConfig:
         if unknown or "vae" not in self.init_stages or len(set(self.init_stages)) < len(self.init_stages):
             raise ValueError(f"init_stages must be distinct stages of {STAGES}, the VAE among them, got "
                              f"{self.init_stages}")
+        self.init_continue = tuple(self.init_continue)
+        if not set(self.init_continue) <= set(self.init_stages):
+            raise ValueError(f"init_continue {self.init_continue} must be among init_stages {self.init_stages}")
+        readers = ("state", "dynamics", "reward") if self.reward_latents or not self.transition_stage.steps else (
+            "state", "dynamics")  # a reward head beside a state transition reads the state alone (in one task)
+        stale = [s for s in readers if s in self.init_stages and s not in self.init_continue]
+        if "vae" in self.init_continue and stale:
+            raise ValueError(f"a continued VAE changes the latents that {', '.join(stale)} read: train them here (drop "
+                             "them from init_stages) or continue them too")
 
     @property
     def run_tasks(self) -> tuple[str, ...]:
@@ -380,8 +393,8 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     if source is not None:
         _init_stages(model, source, config.init_stages)
         history["init"] = {"path": str(config.init), "weights_sha256": source.weights_sha256,
-                           "stages": list(config.init_stages)}
-        history["done"] = list(config.init_stages)
+                           "stages": list(config.init_stages), "continued": list(config.init_continue)}
+        history["done"] = [s for s in config.init_stages if s not in config.init_continue]
     # made once, by the first stage that needs them
     runs = functools.cache(lambda: [run.to(device) for run in _state_runs(config, protocol)])
     stages: dict[str, Callable[[], None]] = {

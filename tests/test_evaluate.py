@@ -104,7 +104,7 @@ def test_evaluate_reports_moved_region_psnr_and_state_errors(tmp_path: Path, tin
     assert result["moved_horizons"] == [1, 4] and result["moved_psnr"]["pixels"] == [pixels[0], pixels[3]]
     expected = [10 * math.log10(3 * pixels[h - 1] / sse[h - 1]) for h in (1, 4)]
     assert result["moved_psnr"]["copy_last"] == pytest.approx(expected)
-    assert all(math.isfinite(v) for m in ("gwm", "gwm_memory") for v in result["moved_psnr"][m])
+    assert all(math.isfinite(v) for m in ("gwm", "gwm_memory", "vae") for v in result["moved_psnr"][m])
 
     assert result["state_horizons"] == [1, 2, 4]
     errors = result["state_errors"]

@@ -287,7 +287,7 @@ def test_init_takes_the_vae_of_a_checkpoint_and_skips_its_stage(
         assert torch.equal(trained.normalizer.std, init.normalizer.std)
     history = loaded.meta["training"]["history"]
     assert history["init"] == {"path": str(tiny_model_path), "weights_sha256": init.weights_sha256,
-                               "stages": ["vae"]}
+                               "stages": ["vae"], "continued": []}
     assert history["done"] == list(STAGES) and "vae" not in history
 
 
@@ -306,6 +306,38 @@ def test_init_stages_take_those_stages_and_train_only_the_rest(
         assert_same_weights(getattr(loaded, name), getattr(init, name))
     assert not torch.equal(loaded.transition.net[-1].weight, init.transition.net[-1].weight)
     assert loaded.meta["training"]["history"]["init"]["stages"] == ["vae", "state", "dynamics", "reward"]
+
+
+def test_init_continue_trains_on_from_the_taken_vae(tmp_path: Path, tiny_model_path: Path, monkeypatch) -> None:
+    """``init_continue`` starts the VAE stage from the checkpoint's VAE (not from scratch) and runs its steps; the
+    latent normaliser is refitted on the new latents, the taken transition is copied exactly, and the record says
+    which stages were trained on."""
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path,
+                            init_stages=("vae", "transition"), init_continue=("vae",))
+    init = gwm_gym.load(tiny_model_path)
+    started: list[bool] = []
+    real_vae_loss = train_module.vae_loss
+
+    def vae_loss(vae, *args, **kw):
+        if not started:  # the weights the stage starts from
+            started.append(all(torch.equal(v, init.vae.state_dict()[k]) for k, v in vae.state_dict().items()))
+        return real_vae_loss(vae, *args, **kw)
+
+    monkeypatch.setattr(train_module, "vae_loss", vae_loss)
+    steps = spy_steps(monkeypatch, config)
+    train(config)
+    counts = {"vae": 4, "state": 4, "dynamics": 6, "reward": 4}
+    assert steps == [(stage, s) for stage, n in counts.items() for s in range(n)]
+    assert started == [True]
+    loaded = gwm_gym.load(tmp_path / "model")
+    assert any(not torch.equal(v, init.vae.state_dict()[k]) for k, v in loaded.vae.state_dict().items())
+    assert not torch.equal(loaded.normalizer.mean, init.normalizer.mean)
+    assert_same_weights(loaded.transition, init.transition)
+    history = loaded.meta["training"]["history"]
+    assert history["init"]["stages"] == ["vae", "transition"] and history["init"]["continued"] == ["vae"]
+    # a reward head over the state alone reads no latents, so it may be taken beside a continued VAE
+    assert replace(config, init_stages=("vae", "transition", "reward")).init_continue == ("vae",)
+    assert [h["step"] for h in history["vae"]][-1] == 4
 
 
 def test_point_inputs_retrain_the_dynamics_placed_relative_to_the_hand_and_object(
@@ -411,8 +443,15 @@ def test_dynamics_rollout_trains_half_the_batch_from_the_dits_own_context(
         ({"init_stages": ("vae", "policy")}, "init_stages must be distinct stages"),
         ({"init_stages": ("vae", "vae")}, "init_stages must be distinct stages"),
         ({"state_episodes": -1}, "state_episodes must be >= 0, got -1"),
+        ({"init_continue": ("state",)}, r"init_continue \('state',\) must be among init_stages \('vae',\)"),
+        ({"init_stages": ("vae", "state", "transition"), "init_continue": ("vae",)},
+         "a continued VAE changes the latents that state read"),
+        ({"init_stages": ("vae", "reward"), "init_continue": ("vae",), "reward_latents": True},
+         "a continued VAE changes the latents that reward read"),
     ],
-    ids=["without vae", "unknown stage", "duplicate", "negative state episodes"],
+    ids=["without vae", "unknown stage", "duplicate", "negative state episodes", "continue untaken",
+         "continued vae under taken heads",
+         "continued vae under a latent reward head"],
 )
 def test_init_stage_and_state_episode_settings_are_checked(tmp_path: Path, changes: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
