@@ -265,8 +265,7 @@ class TrainConfig:
         self.init_continue = tuple(self.init_continue)
         if not set(self.init_continue) <= set(self.init_stages):
             raise ValueError(f"init_continue {self.init_continue} must be among init_stages {self.init_stages}")
-        readers = ("state", "dynamics", "reward") if self.reward_latents or not self.transition_stage.steps else (
-            "state", "dynamics")  # a reward head beside a state transition reads the state alone (in one task)
+        readers = ("state", "dynamics", "reward") if self.reward_latent_input else ("state", "dynamics")
         stale = [s for s in readers if s in self.init_stages and s not in self.init_continue]
         if "vae" in self.init_continue and stale:
             raise ValueError(f"a continued VAE changes the latents that {', '.join(stale)} read: train them here (drop "
@@ -276,6 +275,13 @@ class TrainConfig:
     def run_tasks(self) -> tuple[str, ...]:
         """The tasks the run trains on: ``tasks``, or ``task`` alone."""
         return self.tasks or (self.task,)
+
+    @property
+    def reward_latent_input(self) -> bool:
+        """Whether the reward head reads the latents: asked to, or without a state transition, or in a model of
+        several tasks that does not tell them apart (only the scene shows the task)."""
+        return (self.reward_latents or self.transition_stage.steps == 0
+                or not task_told(self.run_tasks, self.task_input))
 
 
 def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldModelConfig:
@@ -303,8 +309,7 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
         if with_transition else None,
         reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
                                 state_dim=layout.dim if with_state else 0,
-                                latent_input=config.reward_latents or not with_transition
-                                or not task_told(config.run_tasks, config.task_input), num_tasks=K),
+                                latent_input=config.reward_latent_input, num_tasks=K),
     )
 
 

@@ -448,10 +448,12 @@ def test_dynamics_rollout_trains_half_the_batch_from_the_dits_own_context(
          "a continued VAE changes the latents that state read"),
         ({"init_stages": ("vae", "reward"), "init_continue": ("vae",), "reward_latents": True},
          "a continued VAE changes the latents that reward read"),
+        ({"tasks": ("reach-v3", "button-press-topdown-v3"), "task_input": "scene", "init_stages": ("vae", "reward"),
+          "init_continue": ("vae",)}, "a continued VAE changes the latents that reward read"),
     ],
     ids=["without vae", "unknown stage", "duplicate", "negative state episodes", "continue untaken",
          "continued vae under taken heads",
-         "continued vae under a latent reward head"],
+         "continued vae under a latent reward head", "continued vae under a scene-only multi-task reward head"],
 )
 def test_init_stage_and_state_episode_settings_are_checked(tmp_path: Path, changes: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
