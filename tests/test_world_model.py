@@ -9,6 +9,8 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
@@ -18,6 +20,7 @@ from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.camera import Camera
 from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.data.collection import ProtocolConfig
+from gwm_gym.envs.compare import expert_policy
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser
 from gwm_gym.models.reward import RewardHeadConfig
@@ -424,15 +427,41 @@ def test_heads_that_do_not_match_the_config_are_refused(tmp_path: Path) -> None:
         GaussianWorldModel.load(path)
 
 
-@pytest.mark.parametrize("name", ["reach-v3", "button-press-topdown-v3"])
-def test_shipped_models_load_as_models_without_a_state_head(name: str) -> None:
-    """The shipped checkpoints (trained before state heads) load with no state head, a reward head without the
-    observation input and their old tensor set (no ``bank_obs``), and refuse ``predict_state``."""
-    model = gwm_gym.load(name)
+def test_shipped_reach_model_loads_as_a_model_without_a_state_head() -> None:
+    """The shipped reach-v3 checkpoint (trained before state heads) loads with no state head, a reward head
+    without the observation input and its old tensor set (no ``bank_obs``), and refuses ``predict_state``."""
+    model = gwm_gym.load("reach-v3")
     assert model.state_head is None and model.config.state is None and model.config.reward.state_dim == 0
     assert model.heads == ["dynamics", "reward"] and "bank_obs" not in model.state_dict()
     with pytest.raises(ValueError, match="this model has no state head"):
         model.predict_state(model.bank_latents[:1, -1], model.bank_anchors[:1])
+
+
+def test_shipped_button_press_state_dream_follows_the_scripted_expert() -> None:
+    """The shipped button-press-topdown-v3 model has every head; in its state dream (bank starts, no simulator)
+    MetaWorld's scripted expert, reading the dream's own observation, presses the button: success within 100
+    steps, the hand over the button, and a return far above random actions' on the same starts."""
+    model = gwm_gym.load("button-press-topdown-v3")
+    assert model.heads == ["dynamics", "reward", "state", "transition"]
+    env = gym.make("GWMDream-MetaWorld-v0", task="button-press-topdown-v3", model=model, obs_mode="state",
+                   start="bank")
+    assert env.observation_space == gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float64)
+    expert, rng = expert_policy("button-press-topdown-v3"), np.random.default_rng(0)
+
+    def episode(seed: int, act: Any) -> tuple[float, bool, np.ndarray]:
+        obs, _ = env.reset(seed=seed)
+        ret, success = 0.0, False
+        for _ in range(100):
+            obs, reward, _, _, info = env.step(act(obs))
+            ret, success = ret + reward, success or bool(info["success"])
+        return ret, success, obs
+
+    for seed in (0, 1):
+        ret, success, obs = episode(seed, lambda obs: expert({"state": obs}))
+        random_ret, random_success, _ = episode(seed, lambda obs: rng.uniform(-1, 1, 4).astype(np.float32))
+        assert success and not random_success
+        assert np.linalg.norm(obs[:2] - obs[4:6]) < 0.01  # hand xy over the button's, metres
+        assert ret > 5 * random_ret > 0
 
 
 def random_obs(batch: int, seed: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
