@@ -51,6 +51,7 @@ from gwm_gym.envs.real import capture_needed
 ALGOS = {"sac": SAC, "ppo": PPO}
 WORLDS = ("dream", "real")
 REPORT_FILE = "report.json"
+SESSIONS_FILE = "sessions.json"
 RUN_FILE = "run.json"
 AGENT_FILE = "agent.zip"
 REPLAY_FILE = "replay_buffer.pkl"
@@ -198,7 +199,8 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         The report: ``train`` (``timesteps`` in all, ``resumed_from`` (0 for a fresh run), seconds,
         ``steps_per_s`` (None when nothing was left to train) and ``mean_return`` and ``episodes``, of the training
         episodes (in the dream, or the real twin with ``world="real"``) finished in this call, and ``sessions``:
-        ``from``, ``to`` and ``seconds`` of every call that trained this run and wrote a report), ``agent`` and
+        ``from``, ``to`` and ``seconds`` of every call that trained this run, an interrupted one up to its last
+        checkpoint, also in ``sessions.json``), ``agent`` and
         ``random`` (real-twin ``success_rate``, ``mean_return``, per-episode ``returns`` and ``successes``),
         ``world``, ``eval_seeds``, ``out``, the written ``files`` and the config.
 
@@ -231,13 +233,22 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
                              f"{config.total_timesteps}; ask for at least {resumed_from}, or use another out")
         if resume and verbose:
             print(f"resuming {out / AGENT_FILE} at {resumed_from} of {config.total_timesteps} {config.world} steps")
-        progress = DreamProgress(lambda: save_checkpoint(agent, out), config.checkpoint_every)
+        earlier = _earlier_sessions(out) if resume else []
+
+        def checkpoint(seconds: float | None = None) -> None:
+            # the sessions up to this save, so that an interrupted call's training is on record too
+            save_checkpoint(agent, out)
+            seconds = time.perf_counter() - start if seconds is None else seconds
+            record = [{"from": int(resumed_from), "to": int(agent.num_timesteps), "seconds": round(seconds, 2)}]
+            write_json_atomic(out / SESSIONS_FILE, earlier + record * (agent.num_timesteps > resumed_from), indent=1)
+
+        progress = DreamProgress(checkpoint, config.checkpoint_every)
         start = time.perf_counter()
         if resumed_from < config.total_timesteps:
             agent.learn(config.total_timesteps - resumed_from, callback=[progress, *([callback] if callback else [])],
                         reset_num_timesteps=False, progress_bar=config.progress and _progress_bar_available())
         train_s = time.perf_counter() - start
-        save_checkpoint(agent, out)
+        checkpoint(train_s)
     finally:
         dream.close()
 
@@ -257,9 +268,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     write_video(np.stack(frames), out / VIDEO_FILE, fps=fps, scale=1)
 
     trained = agent.num_timesteps - resumed_from
-    sessions = _earlier_sessions(out) if resume else []
-    if trained:
-        sessions.append({"from": int(resumed_from), "to": int(agent.num_timesteps), "seconds": round(train_s, 2)})
+    sessions = _earlier_sessions(out)
     report = {
         "task": config.task,
         "algo": config.algo,
@@ -278,7 +287,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         "random": random_result,
         "eval_seeds": seeds,
         "out": str(out),
-        "files": {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE,
+        "files": {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE, "sessions": SESSIONS_FILE,
                   **({"replay_buffer": REPLAY_FILE} if config.algo == "sac" else {})},
         "config": asdict(config),
     }
@@ -325,8 +334,10 @@ def save_checkpoint(agent: BaseAlgorithm, out: Path) -> None:
 
 
 def _earlier_sessions(out: Path) -> list[dict[str, Any]]:
-    """The training calls recorded by the report in ``out`` (none without one; a report from before sessions were
-    recorded gives its own call)."""
+    """The training calls recorded in ``out``: ``sessions.json``, written at every checkpoint, or else (runs from
+    before it) the report's, where a report from before sessions were recorded gives its own call."""
+    if (out / SESSIONS_FILE).is_file():
+        return json.loads((out / SESSIONS_FILE).read_text())
     if not (out / REPORT_FILE).is_file():
         return []
     train = json.loads((out / REPORT_FILE).read_text())["train"]

@@ -31,7 +31,16 @@ from gwm_gym.agents import (
     run_real_episodes,
 )
 from gwm_gym.agents.extractors import OPACITY, policy_for
-from gwm_gym.agents.train import AGENT_FILE, REPLAY_FILE, REPORT_FILE, RUN_FILE, VIDEO_FILE, run, train_in_dream
+from gwm_gym.agents.train import (
+    AGENT_FILE,
+    REPLAY_FILE,
+    REPORT_FILE,
+    RUN_FILE,
+    SESSIONS_FILE,
+    VIDEO_FILE,
+    run,
+    train_in_dream,
+)
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.envs import DREAM_ID, REAL_ID
 from gwm_gym.envs.real import RealEnv
@@ -287,7 +296,9 @@ def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Pat
     assert (train["timesteps"], train["resumed_from"]) == (128, 0)  # two rollouts of 16 steps x 4 envs
     assert train["episodes"] == 128 // HORIZON and np.isfinite(train["mean_return"])
     assert report["eval_seeds"] == [3, 4] and report["config"] == asdict(config) and report["out"] == str(tmp_path)
-    assert report["files"] == {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE}
+    assert report["files"] == {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE, "sessions": SESSIONS_FILE}
+    assert json.loads((tmp_path / SESSIONS_FILE).read_text()) == train["sessions"] == [
+        {"from": 0, "to": 128, "seconds": train["seconds"]}]
     assert json.loads((tmp_path / RUN_FILE).read_text()) == json.loads(json.dumps(asdict(config), default=str))
     agent = PPO.load(tmp_path / AGENT_FILE, device="cpu")
     assert agent.num_timesteps == 128
@@ -331,6 +342,8 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
     agent.load_replay_buffer(tmp_path / REPLAY_FILE)
     assert agent.num_timesteps == 8 and agent.replay_buffer.size() == 8 // 2  # checkpoints at 4 and 8 of 2 envs
     assert not list(tmp_path.glob(f"*{TEMP_SUFFIX}")) and not (tmp_path / REPORT_FILE).exists()
+    interrupted = json.loads((tmp_path / SESSIONS_FILE).read_text())  # its training, up to the last checkpoint
+    assert [(c["from"], c["to"]) for c in interrupted] == [(0, 8)] and interrupted[0]["seconds"] > 0
 
     with pytest.raises(ValueError, match=r"other settings.*learning_rate: 0.0003 vs 0.001"):
         train_in_dream(replace(config, learning_rate=1e-3))
@@ -343,8 +356,9 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
 
     extended = train_in_dream(replace(config, total_timesteps=24))  # a larger budget continues the finished run
     assert (extended["train"]["resumed_from"], extended["train"]["timesteps"]) == (16, 24)
-    assert [(c["from"], c["to"]) for c in extended["train"]["sessions"]] == [(8, 16), (16, 24)]
-    assert extended["train"]["sessions"][1]["seconds"] == extended["train"]["seconds"]
+    assert [(c["from"], c["to"]) for c in extended["train"]["sessions"]] == [(0, 8), (8, 16), (16, 24)]
+    assert extended["train"]["sessions"][:2] == interrupted + report["train"]["sessions"][1:]
+    assert extended["train"]["sessions"][2]["seconds"] == extended["train"]["seconds"]
     evaluated = train_in_dream(replace(config, total_timesteps=24, eval_episodes=2))  # nothing left to train
     assert evaluated["train"]["sessions"] == extended["train"]["sessions"] and len(evaluated["agent"]["returns"]) == 2
     assert json.loads((tmp_path / RUN_FILE).read_text())["total_timesteps"] == 24
