@@ -1,0 +1,74 @@
+"""Benchmark: where a model's one-step latent error lies. For every frame of a dataset's episodes (of the model's
+task, by episode kind), the squared error per latent token of copying the last frame and of the DiT's one-step
+sample (real context, real states), grouped by the distance of the token's anchor from the hand: whether the DiT
+solves the tokens at the hand and leaves the rest, or removes the same share everywhere.
+
+    python bench/latent_error.py --model runs/models/reach-v3-vae --data runs/eval_data
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import tyro
+
+from gwm_gym.data import open_dataset
+from gwm_gym.data.scenes import build_task_scenes
+from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.train import padded_windows
+
+
+@dataclass
+class Args:
+    model: Path
+    """checkpoint directory of a model with a state transition"""
+    data: Path = Path("runs/eval_data")
+    """dataset whose episodes of the model's task are scored"""
+    bins_cm: tuple[float, ...] = (0, 20, 40, 60)
+    """lower edges of the anchor-to-hand distance groups (cm)"""
+    seed: int = 0
+    """sampler seed"""
+
+
+@torch.no_grad()
+def main(args: Args) -> None:
+    torch.set_num_threads(1)
+    model = GaussianWorldModel.load(args.model).eval()
+    if model.transition is None:
+        raise ValueError(f"{args.model} has no state transition: the DiT's one-step sample needs its states")
+    dataset = open_dataset(args.data)
+    scenes = build_task_scenes(dataset, model.config.task, model.config.scenes, progress=False)
+    kind_of = {r.index: r.kind for r in dataset.records if r.task == model.config.task}
+    edges = torch.tensor([*args.bins_cm, float("inf")]) / 100
+    generator = torch.Generator().manual_seed(args.seed)
+    sums: dict[str, torch.Tensor] = {}  # kind -> [3, bins]: copy-last error, DiT error, token count
+    for episode in scenes.episodes:
+        anchors = model.episode_anchors(episode.foreground)
+        episode.latents = model.encode_frames(episode.foreground, anchors)
+        context, history, target = padded_windows(model, episode)
+        obs = episode.obs.float()
+        states, points = model.dynamics_states(obs[:-1], obs[1:]), model.dynamics_points(obs[:-1], obs[1:])
+        predicted = model.predict(context, history, anchors.expand(len(context), -1, -1), generator, states,
+                                  points=points)
+        distance = (anchors[None] - obs[1:, None, :3]).norm(dim=-1)  # [T, M] anchor to the target frame's hand
+        group = torch.bucketize(distance, edges, right=True) - 1
+        part = sums.setdefault(kind_of[episode.index], torch.zeros(3, len(args.bins_cm), dtype=torch.float64))
+        errors = ((context[:, -1] - target).square().mean(-1), (predicted - target).square().mean(-1),
+                  torch.ones_like(distance))
+        for row, error in enumerate(errors):
+            part[row].index_add_(0, group.flatten(), error.flatten().double())
+    for kind, part in sorted(sums.items()):
+        copy_total, dit_total = part[0].sum(), part[1].sum()
+        print(f"{kind}: one-step MSE copy-last {copy_total / part[2].sum():.3g}, DiT {dit_total / part[2].sum():.3g} "
+              f"({dit_total / copy_total:.2f} of copy-last)")
+        for b, low in enumerate(args.bins_cm):
+            high = f"{args.bins_cm[b + 1]:g}" if b + 1 < len(args.bins_cm) else "inf"
+            print(f"  anchor {low:g}-{high} cm from the hand: {part[2, b]:.0f} tokens, copy-last "
+                  f"{part[0, b] / part[2, b]:.3g} ({part[0, b] / copy_total:.0%} of its error), DiT "
+                  f"{part[1, b] / part[2, b]:.3g} ({part[1, b] / part[0, b]:.2f} of copy-last)")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
