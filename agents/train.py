@@ -235,12 +235,16 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
             print(f"resuming {out / AGENT_FILE} at {resumed_from} of {config.total_timesteps} {config.world} steps")
         earlier = _earlier_sessions(out) if resume else []
 
-        def checkpoint(seconds: float | None = None) -> None:
-            # the sessions up to this save, so that an interrupted call's training is on record too
+        def checkpoint(seconds: float | None = None) -> list[dict[str, Any]]:
+            """Save the agent, then the training calls up to this save (so an interrupted call's is on record)."""
             save_checkpoint(agent, out)
-            seconds = time.perf_counter() - start if seconds is None else seconds
-            record = [{"from": int(resumed_from), "to": int(agent.num_timesteps), "seconds": round(seconds, 2)}]
-            write_json_atomic(out / SESSIONS_FILE, earlier + record * (agent.num_timesteps > resumed_from), indent=1)
+            sessions = list(earlier)
+            if agent.num_timesteps > resumed_from:
+                seconds = time.perf_counter() - start if seconds is None else seconds
+                sessions.append({"from": int(resumed_from), "to": int(agent.num_timesteps),
+                                 "seconds": round(seconds, 2)})
+            write_json_atomic(out / SESSIONS_FILE, sessions, indent=1)
+            return sessions
 
         progress = DreamProgress(checkpoint, config.checkpoint_every)
         start = time.perf_counter()
@@ -248,7 +252,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
             agent.learn(config.total_timesteps - resumed_from, callback=[progress, *([callback] if callback else [])],
                         reset_num_timesteps=False, progress_bar=config.progress and _progress_bar_available())
         train_s = time.perf_counter() - start
-        checkpoint(train_s)
+        sessions = checkpoint(train_s)
     finally:
         dream.close()
 
@@ -268,7 +272,6 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     write_video(np.stack(frames), out / VIDEO_FILE, fps=fps, scale=1)
 
     trained = agent.num_timesteps - resumed_from
-    sessions = _earlier_sessions(out)
     report = {
         "task": config.task,
         "algo": config.algo,
