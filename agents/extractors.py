@@ -99,7 +99,7 @@ class LatentExtractor(BaseFeaturesExtractor):
     def forward(self, observations: Tensor) -> Tensor:
         """``[B, M, C]`` latents -> ``[B, features_dim]``."""
         h = self.token_mlp(observations)  # [B, M, H]
-        return self.head(masked_max_mean(h, torch.ones_like(h[..., 0])))
+        return self.head(torch.cat([h.amax(dim=1), h.mean(dim=1)], dim=-1))  # every token counts: no mask
 
 
 EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {
