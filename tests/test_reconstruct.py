@@ -116,6 +116,7 @@ def test_resample_to_fixed_count(frame: Frame) -> None:
         ).foreground
         assert fg.num_splats == n
         kept = min(n, full.num_splats)
-        distances = torch.cdist(fg.means[0, :kept].double(), full.means[0].double()).min(dim=1).values
+        distances = torch.cdist(fg.means[0, :kept].double(), full.means[0].double(),
+                                compute_mode="donot_use_mm_for_euclid_dist").min(dim=1).values  # exact, no matmul
         assert distances.max() == 0  # sampled splats are splats of the full reconstruction
         assert (fg.opacities[0, :kept] > 0).all() and (fg.opacities[0, kept:] == 0).all()
