@@ -1,5 +1,7 @@
 """Expert demonstrations in an off-policy agent's replay buffer: the task's scripted expert, with Gaussian noise,
 plays whole episodes in the agent's own training world (the dream, or the real twin) before learning starts.
+Where the observation holds no state (latent, splat or rgb observations of a MetaWorld task), the expert acts on
+the env's ``info["state"]``: in a dream its own predicted state, so the demonstration is dreamed end to end.
 
 Dimensions: B envs, S flat state dims.
 
@@ -58,11 +60,16 @@ def add_demonstrations(agent: OffPolicyAlgorithm, task: str, obs_mode: ObsMode, 
     """
     if episodes < 1 or noise_std < 0:
         raise ValueError(f"need episodes >= 1 and noise_std >= 0, got {episodes} and {noise_std}")
+    from_info = "state" not in obs_modes(obs_mode)
+    if from_info and goal_conditioned(task):
+        raise ValueError(f"expert demonstrations of the goal task {task!r} read the state from the observation, "
+                         f"and obs_mode {obs_mode!r} has no 'state'")
     env, expert, rng = agent.env, family_of(task).expert(task), np.random.default_rng(seed)
     obs, finished, added = env.reset(), 0, 0
+    states = _info_states(env.reset_infos, obs_mode) if from_info else expert_input(obs, task, obs_mode)
     with tqdm(total=episodes, desc=f"expert demonstrations {task}", disable=not progress) as bar:
         while finished < episodes:
-            actions = np.stack([expert(state) for state in expert_input(obs, task, obs_mode)])
+            actions = np.stack([expert(state) for state in states])
             actions = np.clip(actions + rng.normal(0.0, noise_std, actions.shape), -1, 1).astype(np.float32)
             new_obs, rewards, dones, infos = env.step(actions)
             agent._last_obs = obs
@@ -71,4 +78,22 @@ def add_demonstrations(agent: OffPolicyAlgorithm, task: str, obs_mode: ObsMode, 
             obs, added = new_obs, added + env.num_envs
             finished += int(dones.sum())
             bar.update(min(int(dones.sum()), episodes - bar.n))
+            if not from_info:
+                states = expert_input(obs, task, obs_mode)
+            elif dones.any() and finished < episodes:  # a finished env's info is its last step's: reset all
+                if not dones.all():
+                    raise ValueError("expert demonstrations from info['state'] need episodes of equal length")
+                obs = env.reset()
+                states = _info_states(env.reset_infos, obs_mode)
+            else:
+                states = _info_states(infos, obs_mode)
+    agent._last_obs = obs
     return added
+
+
+def _info_states(infos: list[dict[str, Any]], obs_mode: ObsMode) -> np.ndarray:
+    """``[B, S]``: the envs' states from their infos' ``"state"``."""
+    if any("state" not in info for info in infos):
+        raise ValueError(f"expert demonstrations with obs_mode {obs_mode!r} act on the env's info['state'], which this "
+                         "env does not give (the real twin and dreams of a model with a state head give it)")
+    return np.stack([np.asarray(info["state"]) for info in infos])

@@ -125,7 +125,8 @@ class AgentConfig:
     tasks (Fetch) only"""
     demos: int = 0
     """SAC: episodes of the task's scripted expert played in the training world into the replay buffer before
-    learning (an obs mode with "state"); they are not counted in total_timesteps"""
+    learning (in any obs mode: without "state" the expert reads the state from the env's info); they are not
+    counted in total_timesteps"""
     demo_noise_std: float = 0.1
     """std of the Gaussian noise on the demonstrating expert's actions"""
 
@@ -153,9 +154,8 @@ class AgentConfig:
                 f"learning_starts must be >= 0 and gradient_steps >= 1 or -1, got {self.learning_starts}, "
                 f"{self.gradient_steps}"
             )
-        if self.demos and (self.algo != "sac" or "state" not in obs_modes(self.obs_mode)):
-            raise ValueError(f"demos need algo 'sac' and an obs mode with 'state' (the expert acts on the state), got "
-                             f"{self.algo!r} and {self.obs_mode!r}")
+        if self.demos and self.algo != "sac":
+            raise ValueError(f"demos need algo 'sac' (an off-policy replay buffer), got {self.algo!r}")
         if self.demos < 0 or self.demo_noise_std < 0:
             raise ValueError(f"need demos >= 0 and demo_noise_std >= 0, got {self.demos} and {self.demo_noise_std}")
         if not self.learning_rate > 0 or not 0 < self.gamma <= 1:

@@ -21,6 +21,7 @@ from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.preprocessing import get_obs_shape
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+import gwm_gym
 from gwm_gym.agents import (
     AgentArgs,
     AgentConfig,
@@ -38,6 +39,7 @@ from gwm_gym.agents.train import (
     RUN_FILE,
     SESSIONS_FILE,
     VIDEO_FILE,
+    _training_envs,
     run,
     train_in_dream,
 )
@@ -257,8 +259,7 @@ def test_splat_extractor_ignores_transparent_padding() -> None:
         (lambda: AgentConfig(gamma=1.5), "gamma"),
         (lambda: AgentConfig(checkpoint_every=0), "checkpoint_every"),
         (lambda: AgentConfig(world="moon"), r"world must be one of \('dream', 'real'\), got 'moon'"),
-        (lambda: AgentConfig(obs_mode="latent", demos=2), "demos need algo 'sac' and an obs mode with 'state'"),
-        (lambda: AgentConfig(algo="ppo", obs_mode="state", demos=2), "demos need algo 'sac'"),
+        (lambda: AgentConfig(algo="ppo", obs_mode="latent", demos=2), r"demos need algo 'sac' .*, got 'ppo'"),
         (lambda: AgentConfig(obs_mode="state", demos=-1), "need demos >= 0"),
     ],
 )
@@ -266,6 +267,41 @@ def test_invalid_settings_are_named(make, message: str) -> None:
     """Unknown modes or algorithms and out-of-range settings raise a ValueError that names them."""
     with pytest.raises(ValueError, match=message):
         make()
+
+
+def test_latent_dream_demonstrations_act_on_the_dreams_state(model_path: str) -> None:
+    """In a latent dream the expert acts on the dream's ``info["state"]``: its noiseless actions are those it takes
+    in the state dream of the same seeds (the state transition reads no latents), stored through SB3's storage as
+    whole episodes; an env whose info has no state is refused by name."""
+    from gwm_gym.agents.demos import add_demonstrations
+
+    model = gwm_gym.load(model_path)
+    buffers = {}
+    for mode in ("latent", "state"):
+        config = AgentConfig(model=model_path, obs_mode=mode, num_envs=2)
+        env = DreamVecEnv(_training_envs(config, model))
+        agent = SAC(policy_for(mode), env, learning_starts=0, batch_size=8, seed=0,
+                    policy_kwargs=policy_kwargs_for(mode, features_dim=8))
+        added = add_demonstrations(agent, config.task, mode, episodes=2, noise_std=0.0, seed=0)
+        steps = int(model.config.protocol["max_episode_steps"])
+        assert added == 2 * steps and agent.replay_buffer.pos == steps and agent.num_timesteps == 0
+        buffers[mode] = agent.replay_buffer
+        env.close()
+    np.testing.assert_allclose(buffers["latent"].actions[:steps], buffers["state"].actions[:steps], atol=1e-5)
+    assert np.abs(buffers["state"].actions[:steps]).max() > 0.1  # the expert moves the arm
+    assert buffers["latent"].dones[steps - 1].all() and not buffers["latent"].dones[: steps - 1].any()
+
+    class NoState(gym.Wrapper):
+        def reset(self, **kwargs):
+            obs, info = self.env.reset(**kwargs)
+            return obs, {k: v for k, v in info.items() if k != "state"}
+
+    real = DummyVecEnv([lambda: NoState(gym.make(REAL_ID, task="reach-v3", obs_mode="latent", model=model))])
+    agent = SAC(policy_for("latent"), real, learning_starts=0, batch_size=8,
+                policy_kwargs=policy_kwargs_for("latent", 8))
+    with pytest.raises(ValueError, match=r"act on the env's info\['state'\], which this env does not give"):
+        add_demonstrations(agent, "reach-v3", "latent", episodes=1, noise_std=0.0, seed=0)
+    real.close()
 
 
 def test_cli_args_fill_the_config_and_its_default_out() -> None:
