@@ -66,7 +66,8 @@ def add_demonstrations(agent: OffPolicyAlgorithm, task: str, obs_mode: ObsMode, 
                          f"and obs_mode {obs_mode!r} has no 'state'")
     env, expert, rng = agent.env, family_of(task).expert(task), np.random.default_rng(seed)
     obs, finished, added = env.reset(), 0, 0
-    states = _info_states(env.reset_infos, obs_mode) if from_info else expert_input(obs, task, obs_mode)
+    # reset infos from the base env: wrappers such as VecMonitor keep an empty list of their own
+    states = _info_states(env.unwrapped.reset_infos, obs_mode) if from_info else expert_input(obs, task, obs_mode)
     with tqdm(total=episodes, desc=f"expert demonstrations {task}", disable=not progress) as bar:
         while finished < episodes:
             actions = np.stack([expert(state) for state in states])
@@ -84,7 +85,7 @@ def add_demonstrations(agent: OffPolicyAlgorithm, task: str, obs_mode: ObsMode, 
                 if not dones.all():
                     raise ValueError("expert demonstrations from info['state'] need episodes of equal length")
                 obs = env.reset()
-                states = _info_states(env.reset_infos, obs_mode)
+                states = _info_states(env.unwrapped.reset_infos, obs_mode)
             else:
                 states = _info_states(infos, obs_mode)
     agent._last_obs = obs

@@ -19,7 +19,7 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.preprocessing import get_obs_shape
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
 import gwm_gym
 from gwm_gym.agents import (
@@ -279,7 +279,7 @@ def test_latent_dream_demonstrations_act_on_the_dreams_state(model_path: str) ->
     buffers = {}
     for mode in ("latent", "state"):
         config = AgentConfig(model=model_path, obs_mode=mode, num_envs=2)
-        env = DreamVecEnv(_training_envs(config, model))
+        env = VecMonitor(DreamVecEnv(_training_envs(config, model)))  # as the agent job wraps it
         agent = SAC(policy_for(mode), env, learning_starts=0, batch_size=8, seed=0,
                     policy_kwargs=policy_kwargs_for(mode, features_dim=8))
         added = add_demonstrations(agent, config.task, mode, episodes=2, noise_std=0.0, seed=0)
