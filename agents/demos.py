@@ -46,7 +46,7 @@ def add_demonstrations(agent: OffPolicyAlgorithm, task: str, obs_mode: ObsMode, 
     """Play ``episodes`` expert episodes (rounded up to a multiple of B) in ``agent.env`` into its replay buffer.
 
     Args:
-        agent: an SB3 off-policy agent whose env is a B-env ``VecEnv`` of ``task`` with episodes of equal length.
+        agent: an SB3 off-policy agent whose env is a B-env ``VecEnv`` of ``task``.
         task: the task, whose family's scripted expert acts.
         obs_mode: the env's observation mode (it must hold ``state``).
         episodes: how many episodes, >= 1.
@@ -81,13 +81,10 @@ def add_demonstrations(agent: OffPolicyAlgorithm, task: str, obs_mode: ObsMode, 
             bar.update(min(int(dones.sum()), episodes - bar.n))
             if not from_info:
                 states = expert_input(obs, task, obs_mode)
-            elif dones.any() and finished < episodes:  # a finished env's info is its last step's: reset all
-                if not dones.all():
-                    raise ValueError("expert demonstrations from info['state'] need episodes of equal length")
-                obs = env.reset()
-                states = _info_states(env.unwrapped.reset_infos, obs_mode)
-            else:
-                states = _info_states(infos, obs_mode)
+            else:  # a finished env's info is its last step's; the restart's is in reset_infos
+                reset_infos = env.unwrapped.reset_infos
+                states = _info_states([reset_infos[i] if done else info for i, (done, info) in
+                                       enumerate(zip(dones, infos))], obs_mode)
     agent._last_obs = obs
     return added
 

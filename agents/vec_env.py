@@ -58,9 +58,8 @@ class DreamVecEnv(VecEnv):
     Per-env infos follow SB3's ``DummyVecEnv``: ``terminal_observation`` on finished episodes,
     ``TimeLimit.truncated`` on every step (True where a time limit, not the task, ended the episode), and
     ``is_success`` beside ``success`` so SB3's success statistics see it. For a finished env the info is the
-    one of its last step: Gymnasium's ``final_info`` where the vector env gives one (then the info of the
-    reset that followed goes to ``reset_infos``), else the top-level info, which the dream fills before it
-    restarts.
+    one of its last step (Gymnasium's ``final_info``), and the info of the reset that followed goes to
+    ``reset_infos``.
 
     Example:
         >>> venv = DreamVecEnv(gym.make_vec("GWMDream-MetaWorld-v0", num_envs=8))   # doctest: +SKIP
@@ -104,9 +103,7 @@ class DreamVecEnv(VecEnv):
         dones = np.logical_or(terminated, truncated)
         for i in np.flatnonzero(dones):
             final_obs = infos[i].pop("final_obs")
-            step_info = infos[i].pop("final_info", None)
-            if step_info is not None:  # Sync/Async: the top level holds the info of the reset that followed
-                self.reset_infos[i], infos[i] = infos[i], dict(step_info)
+            self.reset_infos[i], infos[i] = infos[i], dict(infos[i].pop("final_info"))  # the top level: the reset's
             infos[i]["terminal_observation"] = final_obs
         for i, env_info in enumerate(infos):
             env_info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])  # on every step, as SB3's own

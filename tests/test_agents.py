@@ -173,6 +173,24 @@ def test_adapter_matches_dummy_vec_env_on_sync_envs() -> None:
     adapted.close()
 
 
+def test_adapter_on_the_dream_reports_the_last_step_and_the_restart(model_path: str) -> None:
+    """On the native dream, as on Sync/Async envs, a finished env's info is its last step's (its state, its
+    success) and the restarted episode's first state goes to reset_infos, as a reset's info does."""
+    venv = dream_vec(model_path, num_envs=2, obs_mode="state")
+    venv.seed(3)
+    obs = venv.reset()
+    np.testing.assert_array_equal([info["state"] for info in venv.reset_infos], obs)
+    for _ in range(HORIZON):
+        obs, _, dones, infos = venv.step(np.full((2, 4), 0.5, np.float32))
+    assert dones.all()
+    for i, info in enumerate(infos):
+        assert {"terminal_observation", "success", "is_success", "state"} <= info.keys()
+        np.testing.assert_array_equal(info["state"], info["terminal_observation"])
+        np.testing.assert_array_equal(venv.reset_infos[i]["state"], obs[i])  # the new episode's start
+        assert "success" not in venv.reset_infos[i]
+    venv.close()
+
+
 def test_adapter_on_real_twin_reports_the_last_step(model_path: str) -> None:
     """On a finished real episode the info is the last step's (final_info), the next reset's goes to reset_infos."""
     same_step = {"autoreset_mode": AutoresetMode.SAME_STEP}

@@ -506,7 +506,9 @@ def test_state_and_dict_observations_share_spaces_and_pass_the_checker(tiny_mode
 
 def test_vector_dict_observations_batch_and_final_obs_holds_dicts(tiny_model_path: Path) -> None:
     """The vector env's Dict observations are dicts of batched arrays in batch_space of the single space;
-    ``info["state"]`` holds every env's state and ``info["final_obs"]`` per-env dicts at an autoreset."""
+    ``info["state"]`` holds every env's state, and at an autoreset, as in Gymnasium's SAME_STEP vector envs,
+    ``info["final_obs"]`` per-env dicts, ``info["final_info"]`` the last step's state and success, and the top
+    level the reset's state (no success)."""
     envs = DreamVectorEnv(2, obs_mode=("latent", "state"), model=str(tiny_model_path), start="bank")
     assert envs.observation_space == gym.vector.utils.batch_space(envs.single_observation_space, 2)
     obs, info = envs.reset(seed=0)
@@ -515,12 +517,17 @@ def test_vector_dict_observations_batch_and_final_obs_holds_dicts(tiny_model_pat
     goal = obs["state"][:, GOAL].copy()
     for _ in range(envs._batch.horizon):
         obs, _, _, truncated, info = envs.step(np.zeros((2, 4), np.float32))
-        np.testing.assert_array_equal(info["state"][:, GOAL], goal)  # the last step's state at the autoreset too
+        np.testing.assert_array_equal(info["state"], obs["state"])  # at the autoreset too: the new start's
         if not truncated.any():
-            np.testing.assert_array_equal(info["state"], obs["state"])
+            np.testing.assert_array_equal(info["state"][:, GOAL], goal)
+            assert "final_info" not in info and info["_success"].all()
     assert truncated.all() and isinstance(info["final_obs"][0], dict)
     assert info["final_obs"][1] in envs.single_observation_space
-    np.testing.assert_array_equal(info["final_obs"][1]["state"], info["state"][1])  # the last step's state
+    final = info["final_info"]
+    assert info["_final_info"].all() and final["_state"].all() and final["_success"].all()
+    np.testing.assert_array_equal(info["final_obs"][1]["state"], final["state"][1])  # the last step's state
+    np.testing.assert_array_equal(final["state"][:, GOAL], goal)
+    assert final["success"].shape == (2,) and not info["_success"].any()
     assert obs in envs.observation_space
 
 

@@ -76,6 +76,9 @@ def test_vector_dream_matches_goal_semantics_through_autoreset(tiny_fetch_model_
     assert set(final) == {"observation", "achieved_goal", "desired_goal"}
     np.testing.assert_array_equal(reward[1], envs.unwrapped.compute_reward(final["achieved_goal"],
                                                                            final["desired_goal"], {}))
+    np.testing.assert_array_equal(info["final_info"]["is_success"], (reward == 0).astype(np.float64))
+    assert info["final_info"]["_is_success"].all() and not info["_success"].any()
+    np.testing.assert_array_equal(info["is_success"], np.zeros(3))  # the top level: the resets' infos
     assert obs["observation"].shape == (3, 10)  # the restarted envs' first observations
     envs.close()
 

@@ -223,8 +223,10 @@ class DreamVectorEnv(VectorEnv):
     Starts are those of :class:`DreamEnv` (``start="real"`` or ``"bank"``). With ``start="real"`` one hidden
     real twin serves every reset and autoreset, one env after the other (each env's layout seeded from its own
     RNG), so a reset of B envs costs B real resets and captures (no capture for dreams that draw no frames).
-    Truncated dreams restart within the same ``step``; their last observation is in ``info["final_obs"]`` (an
-    object array of observations, dicts for a ``Dict`` space, with the ``info["_final_obs"]`` mask).
+    Truncated dreams restart within the same ``step``, as in Gymnasium's ``SAME_STEP`` vector envs: their last
+    observation is in ``info["final_obs"]`` (an object array of observations, dicts for a ``Dict`` space, with
+    the ``info["_final_obs"]`` mask), their last step's info in ``info["final_info"]`` (batched, with masks),
+    and the top-level info holds what their reset gives (``state``, not ``success``).
 
     Reset options (all optional, in one call; ``from_real`` and ``from_moments`` exclude each other):
 
@@ -318,9 +320,12 @@ class DreamVectorEnv(VectorEnv):
             final = np.full(self.num_envs, None, dtype=object)
             for i in done:
                 final[i] = obs_at(obs, i)  # obs[i] is overwritten by the reset below
-            info["final_obs"], info["_final_obs"] = final, truncated.copy()
             self._start(done, None)
             set_obs_at(obs, done, self._batch.observe(done))
+            # as Gymnasium's SAME_STEP vector envs: the restarted envs' top-level info is their reset's
+            info = {**restrict_info(info, ~truncated), **self._vector_info(), "final_obs": final,
+                    "_final_obs": truncated.copy(), "final_info": restrict_info(info, truncated),
+                    "_final_info": truncated.copy()}
         return obs, reward, np.zeros(self.num_envs, bool), truncated, info
 
     def render(self) -> tuple[np.ndarray, ...] | None:
@@ -381,6 +386,11 @@ def side_by_side(real: np.ndarray, dream: np.ndarray) -> np.ndarray:
     """``[H, 3 W, 3]`` uint8: real | dream | |real - dream| (scaled 2x)."""
     error = np.clip(np.abs(real.astype(np.int16) - dream.astype(np.int16)) * 2, 0, 255).astype(np.uint8)
     return np.concatenate([real, dream, error], axis=1)
+
+
+def restrict_info(info: dict[str, Any], envs: np.ndarray) -> dict[str, Any]:
+    """A batched info whose masks (``_key``) also require ``envs`` (``[B]`` bool), values kept as they are."""
+    return {k: v & envs if k.startswith("_") else v for k, v in info.items()}
 
 
 def _first(info: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

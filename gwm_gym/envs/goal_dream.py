@@ -113,14 +113,21 @@ class GoalDreamVectorEnv(DreamVectorEnv):
 
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         obs, _, terminated, truncated, info = super().step(actions)
-        reached = info["state"]  # the states this step reached, before any autoreset
+        reached = info["state"].copy()  # the states this step reached: restarted envs' are in final_info
+        if "final_info" in info:
+            reached[truncated] = info["final_info"]["state"][truncated]
         reward, success = self._goal.outcome(reached)
-        obs = self._goal.observation(obs, self._batch.state())  # restarted envs show their new start
-        if "final_obs" in info:
-            for i in np.flatnonzero(info["_final_obs"]):
+        obs = self._goal.observation(obs, info["state"])  # restarted envs show their new start
+        outcome = {"success": success, "_success": ~truncated, "is_success": success.astype(np.float64),
+                   "_is_success": ~truncated}
+        if "final_info" in info:
+            for i in np.flatnonzero(truncated):
                 info["final_obs"][i] = self._goal.observation(info["final_obs"][i], reached[i])
-        info = {**info, "success": success, "is_success": success.astype(np.float64)}
-        return obs, reward.astype(np.float64), terminated, truncated, info
+            final = {**outcome, "_success": truncated, "_is_success": truncated}
+            info["final_info"] = {**info["final_info"], **final}
+            outcome["is_success"] = np.where(truncated, 0.0, outcome["is_success"])  # as a reset's
+            outcome["_is_success"] = np.ones(self.num_envs, bool)
+        return obs, reward.astype(np.float64), terminated, truncated, {**info, **outcome}
 
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
         """The task's own reward of goals ``[..., 3]``, vectorised (``[...]``), as the real twin's."""
