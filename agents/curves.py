@@ -1,5 +1,6 @@
 """Success curves of model-based and model-free runs: the ``progress.csv`` of many ``gwm-gym mbpo`` runs grouped
-by method, drawn with their spread over seeds, and the real steps each run needs to reach a success rate.
+by method and by the settings that tell the runs apart, drawn with their spread over seeds, and the real steps
+each run needs to reach a success rate.
 """
 
 from __future__ import annotations
@@ -8,7 +9,7 @@ import csv
 import io
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,11 +22,16 @@ LEVELS = (0.5, 0.8)
 """the success rates whose first real step the summary reports"""
 RECENT = 5
 """evaluations the summary's recent success is averaged over (one evaluation of 20 episodes is noisy)"""
+UNLABELLED = ("task", "init", "imagination", "seed", "total_steps", "out", "threads", "device", "progress", "verbose",
+              "tensorboard_log")
+"""run settings that never name a group: the method and task say the first three, the rest do not change what a
+run learns (a longer run is the same run extended)"""
 
 
 @dataclass
 class Curve:
-    """One run's evaluations: ``steps`` and ``success`` (rate over its evaluation episodes) per row."""
+    """One run's evaluations: ``steps`` and ``success`` (rate over its evaluation episodes) per row; ``label``
+    names its group (see :func:`label_curves`), ``settings`` are the run's flattened ``run.json``."""
 
     method: str
     seed: int
@@ -33,6 +39,11 @@ class Curve:
     steps: np.ndarray
     success: np.ndarray
     rows: list[dict[str, Any]] = field(default_factory=list)
+    settings: dict[str, Any] = field(default_factory=dict)
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        self.label = self.label or self.method
 
 
 def load_curve(run: str | Path) -> Curve:
@@ -45,12 +56,38 @@ def load_curve(run: str | Path) -> Curve:
     for name in (RUN_FILE, PROGRESS_FILE):
         if not (run / name).is_file():
             raise FileNotFoundError(f"{run} is not an mbpo run: {name} is missing")
-    config = MBPOConfig(**{k: v for k, v in json.loads((run / RUN_FILE).read_text()).items()
-                           if k in ("task", "init", "imagination", "seed")})
+    settings = _flat(json.loads((run / RUN_FILE).read_text()))
+    config = MBPOConfig(**{k: settings[k] for k in ("task", "init", "imagination", "seed")})
     rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(io.StringIO((run / PROGRESS_FILE)
                                                                                         .read_text()))]
     return Curve(config.method, config.seed, config.task, np.array([r["real_steps"] for r in rows], np.int64),
-                 np.array([r["success_rate"] for r in rows]), rows)
+                 np.array([r["success_rate"] for r in rows]), rows, settings)
+
+
+def label_curves(curves: Sequence[Curve]) -> list[Curve]:
+    """Label each curve with its method and, where runs of one method and task differ in other settings, its own
+    values of those settings where they differ from the defaults (e.g. ``mbpo-pretrained, real_ratio 0.8``), so
+    that only runs of the same settings are averaged as seeds of one line; runs of several tasks are also labelled
+    with their task."""
+    defaults, tasks = _flat(asdict(MBPOConfig())), dict.fromkeys(c.task for c in curves)
+    for curve in curves:
+        peers = [c for c in curves if (c.method, c.task) == (curve.method, curve.task)]
+        varying = [k for k in curve.settings if k not in UNLABELLED and
+                   len({json.dumps(c.settings.get(k)) for c in peers}) > 1]
+        own = [f"{k} {curve.settings[k]}" for k in varying if curve.settings[k] != defaults.get(k)]
+        curve.label = ", ".join([curve.task] * (len(tasks) > 1) + [curve.method, *own])
+    return list(curves)
+
+
+def _flat(settings: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested settings as one level, ``outer.inner`` keys."""
+    out: dict[str, Any] = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def steps_to(curve: Curve, level: float) -> int | None:
@@ -60,13 +97,13 @@ def steps_to(curve: Curve, level: float) -> int | None:
 
 
 def summary(curves: Sequence[Curve]) -> dict[str, dict[str, Any]]:
-    """Per method: its seeds, the last evaluated step, the final success and the recent success (of the last
-    :data:`RECENT` evaluations), each averaged over the seeds, and per level the real steps each seed needed (None
-    where it never got there)."""
+    """Per label (a method, with the settings that set its runs apart): its seeds, the last evaluated step, the
+    final success and the recent success (of the last :data:`RECENT` evaluations), each averaged over the seeds,
+    and per level the real steps each seed needed (None where it never got there)."""
     out: dict[str, dict[str, Any]] = {}
-    for method in dict.fromkeys(c.method for c in curves):
-        group = [c for c in curves if c.method == method]
-        out[method] = {"seeds": [c.seed for c in group], "last_step": [int(c.steps[-1]) for c in group],
+    for label in dict.fromkeys(c.label for c in curves):
+        group = [c for c in curves if c.label == label]
+        out[label] = {"seeds": [c.seed for c in group], "last_step": [int(c.steps[-1]) for c in group],
                        "final_success": float(np.mean([c.success[-1] for c in group])),
                        "recent_success": float(np.mean([c.success[-RECENT:].mean() for c in group])),
                        **{f"steps_to_{round(level * 100)}": [steps_to(c, level) for c in group] for level in LEVELS}}
@@ -76,7 +113,7 @@ def summary(curves: Sequence[Curve]) -> dict[str, dict[str, Any]]:
 def format_summary(table: dict[str, dict[str, Any]]) -> str:
     """The summary as a Markdown table."""
     levels = [f"steps_to_{round(level * 100)}" for level in LEVELS]
-    lines = [f"| method | seeds | real steps | final success | mean of the last {RECENT} | " + " | ".join(
+    lines = [f"| run | seeds | real steps | final success | mean of the last {RECENT} | " + " | ".join(
         f"real steps to {round(level * 100)} %" for level in LEVELS) + " |", "|" + "---|" * (5 + len(LEVELS))]
     for method, row in table.items():
         reached = [", ".join("never" if s is None else str(s) for s in row[k]) for k in levels]
@@ -86,7 +123,7 @@ def format_summary(table: dict[str, dict[str, Any]]) -> str:
 
 
 def plot_curves(curves: Sequence[Curve], path: str | Path, title: str | None = None) -> Path:
-    """Success against real steps, one line per method (the mean over its seeds, on the steps all of them
+    """Success against real steps, one line per label (the mean over its seeds, on the steps all of them
     reached) with the band between its lowest and highest seed; written atomically to ``path`` (PNG)."""
     import matplotlib
 
@@ -94,11 +131,11 @@ def plot_curves(curves: Sequence[Curve], path: str | Path, title: str | None = N
     import matplotlib.pyplot as plt
 
     figure, axis = plt.subplots(figsize=(6, 4))
-    for method in dict.fromkeys(c.method for c in curves):
-        group = [c for c in curves if c.method == method]
+    for label in dict.fromkeys(c.label for c in curves):
+        group = [c for c in curves if c.label == label]
         length = min(len(c.steps) for c in group)
         steps, success = group[0].steps[:length], np.stack([c.success[:length] for c in group])
-        line, = axis.plot(steps, success.mean(0), label=f"{method} ({len(group)} seed{'s' * (len(group) > 1)})")
+        line, = axis.plot(steps, success.mean(0), label=f"{label} ({len(group)} seed{'s' * (len(group) > 1)})")
         if len(group) > 1:
             axis.fill_between(steps, success.min(0), success.max(0), color=line.get_color(), alpha=0.2)
     axis.set_xlabel("real environment steps")
@@ -115,7 +152,8 @@ def plot_curves(curves: Sequence[Curve], path: str | Path, title: str | None = N
 
 @dataclass
 class CurvesArgs:
-    """Draw the success curves of mbpo runs (one line per method, spread over seeds) and print their table."""
+    """Draw the success curves of mbpo runs (one line per method and settings, spread over seeds) and print their
+    table."""
 
     runs: tuple[Path, ...] = ()
     """mbpo run directories"""
@@ -129,7 +167,7 @@ def run(args: CurvesArgs) -> dict[str, dict[str, Any]]:
     """The ``curves`` subcommand: plot, print the table; returns the summary."""
     if not args.runs:
         raise ValueError("give the run directories: --runs runs/mbpo/<run> ...")
-    curves = [load_curve(r) for r in args.runs]
+    curves = label_curves([load_curve(r) for r in args.runs])
     plot_curves(curves, args.out, args.title)
     table = summary(curves)
     print(format_summary(table))

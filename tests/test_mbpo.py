@@ -15,7 +15,7 @@ from conftest import tensorboard_scalars
 from stable_baselines3.common.callbacks import BaseCallback
 
 import gwm_gym
-from gwm_gym.agents.curves import CurvesArgs, format_summary, load_curve, steps_to, summary
+from gwm_gym.agents.curves import CurvesArgs, Curve, format_summary, label_curves, load_curve, steps_to, summary
 from gwm_gym.agents.curves import run as run_curves
 from gwm_gym.agents.mbpo import (
     AGENT_FILE,
@@ -278,3 +278,23 @@ def test_finetune_resumes_to_the_weights_of_an_uninterrupted_run(tiny_model_path
           str(tmp_path / "cli"), "--no-progress"])
     assert "wrote the model to" in capsys.readouterr().out
     assert gwm_gym.load(tmp_path / "cli").config == gwm_gym.load(tiny_model_path).config
+
+
+def test_curves_group_runs_by_the_settings_that_set_them_apart() -> None:
+    """Runs of one method that differ in a setting are separate lines, labelled with their non-default values;
+    seeds, lengths and output folders never split a group; several tasks are labelled with their task."""
+    def curve(method: str, seed: int, task: str = "button-press-topdown-v3", **settings) -> Curve:
+        flat = {"task": task, "seed": seed, "out": f"runs/{seed}", "total_steps": 1000 * (seed + 1),
+                "real_ratio": 0.5, "model_update.lr": 1e-4, **settings}
+        return Curve(method, seed, task, np.array([0, 1000]), np.array([0.0, 0.1 * seed]), [], flat)
+
+    curves = label_curves([curve("mbpo-pretrained", 0), curve("mbpo-pretrained", 1),
+                           curve("mbpo-pretrained", 0, real_ratio=0.8), curve("mbpo-pretrained", 1, real_ratio=0.8),
+                           curve("mbpo-pretrained", 2, **{"model_update.lr": 1e-5}), curve("sac", 0), curve("sac", 1)])
+    assert [c.label for c in curves] == ["mbpo-pretrained"] * 2 + ["mbpo-pretrained, real_ratio 0.8"] * 2 + [
+        "mbpo-pretrained, model_update.lr 1e-05", "sac", "sac"]
+    table = summary(curves)
+    assert table["mbpo-pretrained, real_ratio 0.8"]["seeds"] == [0, 1] and table["sac"]["seeds"] == [0, 1]
+    assert table["mbpo-pretrained"]["final_success"] == pytest.approx(0.05)
+    tasks = label_curves([curve("sac", 0), curve("sac", 0, task="door-lock-v3")])
+    assert [c.label for c in tasks] == ["button-press-topdown-v3, sac", "door-lock-v3, sac"]
