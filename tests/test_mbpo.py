@@ -15,7 +15,7 @@ from conftest import tensorboard_scalars
 from stable_baselines3.common.callbacks import BaseCallback
 
 import gwm_gym
-from gwm_gym.agents.curves import CurvesArgs, Curve, format_summary, label_curves, load_curve, steps_to, summary
+from gwm_gym.agents.curves import Curve, CurvesArgs, format_summary, label_curves, load_curve, steps_to, summary
 from gwm_gym.agents.curves import run as run_curves
 from gwm_gym.agents.mbpo import (
     AGENT_FILE,
