@@ -115,9 +115,9 @@ def format_summary(table: dict[str, dict[str, Any]]) -> str:
     levels = [f"steps_to_{round(level * 100)}" for level in LEVELS]
     lines = [f"| run | seeds | real steps | final success | mean of the last {RECENT} | " + " | ".join(
         f"real steps to {round(level * 100)} %" for level in LEVELS) + " |", "|" + "---|" * (5 + len(LEVELS))]
-    for method, row in table.items():
+    for label, row in table.items():
         reached = [", ".join("never" if s is None else str(s) for s in row[k]) for k in levels]
-        lines.append(f"| {method} | {len(row['seeds'])} | {max(row['last_step'])} | {row['final_success']:.2f} | "
+        lines.append(f"| {label} | {len(row['seeds'])} | {max(row['last_step'])} | {row['final_success']:.2f} | "
                      f"{row['recent_success']:.2f} | " + " | ".join(reached) + " |")
     return "\n".join(lines)
 
