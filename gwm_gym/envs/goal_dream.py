@@ -20,7 +20,7 @@ import numpy as np
 from gymnasium.vector.utils import batch_space
 
 from gwm_gym.capture import family_of
-from gwm_gym.envs.dream import DreamEnv, DreamVectorEnv
+from gwm_gym.envs.dream import DreamEnv, DreamVectorEnv, restrict_info
 from gwm_gym.envs.observations import ObsMode, goal_observation, goal_space, observation_space
 from gwm_gym.models.world_model import GaussianWorldModel
 
@@ -113,20 +113,21 @@ class GoalDreamVectorEnv(DreamVectorEnv):
 
     def step(self, actions: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         obs, _, terminated, truncated, info = super().step(actions)
-        reached = info["state"].copy()  # the states this step reached: restarted envs' are in final_info
-        if "final_info" in info:
-            reached[truncated] = info["final_info"]["state"][truncated]
+        restarted = "final_info" in info
+        # the states this step reached: restarted envs' are in final_info, the top level holds their new starts
+        reached = np.where(truncated[:, None], info["final_info"]["state"], info["state"]) if restarted else (
+            info["state"])
         reward, success = self._goal.outcome(reached)
-        obs = self._goal.observation(obs, info["state"])  # restarted envs show their new start
-        outcome = {"success": success, "_success": ~truncated, "is_success": success.astype(np.float64),
-                   "_is_success": ~truncated}
-        if "final_info" in info:
+        obs = self._goal.observation(obs, info["state"])
+        every = np.ones(self.num_envs, bool)
+        outcome = {"success": success, "_success": every, "is_success": success.astype(np.float64),
+                   "_is_success": every}
+        if restarted:
             for i in np.flatnonzero(truncated):
                 info["final_obs"][i] = self._goal.observation(info["final_obs"][i], reached[i])
-            final = {**outcome, "_success": truncated, "_is_success": truncated}
-            info["final_info"] = {**info["final_info"], **final}
-            outcome["is_success"] = np.where(truncated, 0.0, outcome["is_success"])  # as a reset's
-            outcome["_is_success"] = np.ones(self.num_envs, bool)
+            info["final_info"] = {**info["final_info"], **restrict_info(outcome, truncated)}
+            outcome = {**restrict_info(outcome, ~truncated), "_is_success": every,
+                       "is_success": np.where(truncated, 0.0, outcome["is_success"])}  # a restart's is a reset's
         return obs, reward.astype(np.float64), terminated, truncated, {**info, **outcome}
 
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> np.ndarray:
