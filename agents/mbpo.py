@@ -14,6 +14,9 @@ on windows of the real episodes (:class:`~gwm_gym.finetune.ModelUpdater`; the VA
 are: the loop runs the real task without frames, which a state dream does not need). An imagined rollout is cut
 short (and counted) at a step whose predictions are not finite or whose reward leaves the range the real rewards
 span, widened by ``cut_margin`` of it on each side; the state cannot leave its range, as the transition clamps it.
+With an ensemble transition (``ensemble`` > 1 members, trained afresh under ``init="seed-data"``) a rollout is also
+cut where the members disagree by more than ``cut_disagreement`` times what they do on the run's real steps: there
+the model guesses, and an agent trained on its guesses learns to seek them out.
 
 ``init="seed-data"`` starts the transition and reward head afresh and trains them on the run's own seed episodes
 alone (``seed_model_steps`` updates at ``seed_model_lr``, at the end of the seed steps), as the paper does not
@@ -36,7 +39,7 @@ import json
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -75,6 +78,8 @@ LOOP_FILE = "loop.pt"
 MODEL_DIR = "model"
 PARTS = ("real", "agent", "imagination", "model", "eval")
 """where the wall time goes, per part (``<part>_s`` columns of the CSV)"""
+CALIBRATION_STEPS = 2048
+"""real steps that the ensemble's disagreement limit is set on at each imagination"""
 COLUMNS = ("real_steps", "success_rate", "mean_return", "transition_loss", "reward_loss", "imagined", "cut_rollouts",
            "wall_s", *(f"{p}_s" for p in PARTS))
 RESUME_FREE = ("out", "threads", "progress", "verbose", "total_steps", "tensorboard_log", "device")
@@ -123,6 +128,12 @@ class MBPOConfig:
     cut_margin: float = 0.5
     """an imagined rollout is cut at a predicted reward outside the real rewards' range widened by this share of it
     on each side"""
+    ensemble: int | None = None
+    """init "seed-data": members of the fresh state transition (default the model's own count); with more than one,
+    rollouts are also cut where they disagree (``cut_disagreement``)"""
+    cut_disagreement: float = 2.0
+    """with an ensemble transition: an imagined rollout is cut at a step whose members' disagreement exceeds this
+    multiple of their disagreement's 95th percentile on real steps of the run"""
     success_bonus: float = 10.0
     """added to the reward of every success step, real and imagined"""
     imagined_buffer_size: int = 20_000
@@ -170,9 +181,12 @@ class MBPOConfig:
         small = {k: v for k, v in counts.items() if v < 1}
         if small:
             raise ValueError(f"these must be >= 1: {small}")
-        if self.seed_steps < 0 or self.seed_model_steps < 0 or self.cut_margin < 0:
-            raise ValueError(f"seed_steps, seed_model_steps and cut_margin must be >= 0, got {self.seed_steps}, "
-                             f"{self.seed_model_steps}, {self.cut_margin}")
+        if self.seed_steps < 0 or self.seed_model_steps < 0 or self.cut_margin < 0 or self.cut_disagreement < 0:
+            raise ValueError(f"seed_steps, seed_model_steps, cut_margin and cut_disagreement must be >= 0, got "
+                             f"{self.seed_steps}, {self.seed_model_steps}, {self.cut_margin}, {self.cut_disagreement}")
+        if self.ensemble is not None and (self.ensemble < 1 or self.init != "seed-data"):
+            raise ValueError(f"ensemble ({self.ensemble}) must be >= 1 and needs init 'seed-data' (a pretrained "
+                             f"transition keeps its own members), got init {self.init!r}")
         if not 0 <= self.real_ratio <= 1:
             raise ValueError(f"real_ratio must lie in [0, 1], got {self.real_ratio}")
         if self.total_steps % self.eval_every:
@@ -365,7 +379,9 @@ class Loop(BaseCallback):
         """init "seed-data": the transition (its statistics fitted to the seed episodes) and reward head trained
         afresh on the seed episodes alone."""
         model, config = self.world_model, self.config
-        model.transition = StateTransition(model.transition.config).to(model.device)
+        transition = replace(model.transition.config, ensemble=config.ensemble or model.transition.config.ensemble)
+        model.config = replace(model.config, transition=transition)
+        model.transition = StateTransition(transition, model.layout).to(model.device)
         model.reward_head = RewardHead(model.reward_head.config).to(model.device)
         runs = [StateRun.of(r).to(model.device) for r in self.runs]
         model.transition.fit(torch.cat([r.obs[:-1] for r in runs]), torch.cat([r.obs[1:] for r in runs]))
@@ -380,17 +396,36 @@ class Loop(BaseCallback):
 
     # -------------------------------------------------------------------------------- imagination
 
-    def moments(self, count: int) -> Moments:
-        """``count`` real moments drawn uniformly over the frames of the episodes so far that a real step
-        followed."""
+    def _draw(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(episode, t)`` of ``count`` real steps drawn uniformly over those of the episodes so far."""
         lengths = np.array([len(r.action) for r in self.runs])
         flat = self.rng.integers(lengths.sum(), size=count)
         episode = np.searchsorted(np.cumsum(lengths), flat, side="right")
-        t = flat - np.concatenate([[0], np.cumsum(lengths)[:-1]])[episode]
+        return episode, flat - np.concatenate([[0], np.cumsum(lengths)[:-1]])[episode]
+
+    def moments(self, count: int) -> Moments:
+        """``count`` real moments drawn uniformly over the frames of the episodes so far that a real step
+        followed."""
+        episode, t = self._draw(count)
         runs = [self.runs[e] for e in episode]
         return Moments(past_actions=np.stack([self.histories[e][k][:-1] for e, k in zip(episode, t)]),
                        previous_reward=np.array([r.reward[k - 1] if k else 0.0 for r, k in zip(runs, t)], np.float32),
                        obs=np.stack([r.obs[k] for r, k in zip(runs, t)]))
+
+    @torch.no_grad()
+    def disagreement_limit(self) -> float:
+        """``cut_disagreement`` times the 95th percentile of the ensemble transition's disagreement on up to
+        :data:`CALIBRATION_STEPS` real steps of the run (inf without an ensemble)."""
+        transition = self.world_model.transition
+        if transition.config.ensemble == 1:
+            return float("inf")
+        episode, t = self._draw(min(CALIBRATION_STEPS, sum(len(r.action) for r in self.runs)))
+        device = self.world_model.device
+        obs = torch.from_numpy(np.stack([self.runs[e].obs[k] for e, k in zip(episode, t)])).to(device)
+        history = torch.from_numpy(np.stack([self.histories[e][k] for e, k in zip(episode, t)])).to(device)
+        task = torch.full((len(obs),), self.world_model.task_index(self.config.task), device=device)
+        spread = transition.disagreement(obs, history, task)
+        return self.config.cut_disagreement * float(torch.quantile(spread.double(), 0.95))
 
     def imagine(self) -> None:
         """R rollouts of H steps from real moments under the policy's sampled actions, into the imagined buffer."""
@@ -398,6 +433,7 @@ class Loop(BaseCallback):
         rewards = np.concatenate([r.reward for r in self.runs])
         low, high = float(rewards.min()), float(rewards.max())
         margin = config.cut_margin * (high - low) + 1e-6
+        limit = self.disagreement_limit()
         obs, _ = self.dream.reset(seed=[int(s) for s in self.rng.integers(2**31, size=config.rollouts)],
                                   options={"from_moments": self.moments(config.rollouts)})
         alive = np.ones(config.rollouts, bool)
@@ -405,7 +441,7 @@ class Loop(BaseCallback):
             action, _ = self.model.predict(obs, deterministic=False)
             next_obs, reward, _, _, info = self.dream.step(action)
             bad = ~np.isfinite(next_obs).all(axis=1) | ~np.isfinite(reward) | (reward < low - margin) | (
-                reward > high + margin)
+                reward > high + margin) | (info.get("disagreement", 0.0) > limit)
             self.cuts += int((alive & bad).sum())
             alive &= ~bad
             bonus = reward + config.success_bonus * info["success"]
@@ -573,7 +609,9 @@ def _resumable(config: MBPOConfig, out: Path) -> dict[str, Any] | None:
         if (out / LATEST_FILE).exists():
             raise ValueError(f"{out} holds {LATEST_FILE} but no {RUN_FILE} with its settings; use another out")
         return None
-    check_same_run(json.loads((out / RUN_FILE).read_text()), json_record(config), RESUME_FREE, out)
+    # a setting added after the run was written was at its default then
+    stored = {**json_record(MBPOConfig(task=config.task)), **json.loads((out / RUN_FILE).read_text())}
+    check_same_run(stored, json_record(config), RESUME_FREE, out)
     if not (out / LATEST_FILE).is_file():
         return None  # interrupted before its first checkpoint
     latest = json.loads((out / LATEST_FILE).read_text())

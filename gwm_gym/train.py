@@ -169,6 +169,9 @@ class TrainConfig:
     transition_loss_scale: str = "state"
     """what the transition's rollout loss divides each dim's error by: "state" (the spread of its values) or
     "change" (the spread of its change in a step; ``TransitionConfig.loss_scale``)"""
+    transition_ensemble: int = 1
+    """members of the state transition (``TransitionConfig.ensemble``): the dream steps by their mean and reports
+    their disagreement"""
     state_episodes: int = 200
     """capture-free episodes of the task (the simulator's states and actions, no frames: about a minute for 200 here)
     that the state transition trains on besides the dataset's; their layouts and actions come from a seed stream
@@ -253,6 +256,8 @@ class TrainConfig:
             raise ValueError(f"transition_loss_scale must be one of {LOSS_SCALES}, got {self.transition_loss_scale!r}")
         if self.state_episodes < 0:
             raise ValueError(f"state_episodes must be >= 0, got {self.state_episodes}")
+        if self.transition_ensemble < 1:
+            raise ValueError(f"transition_ensemble must be >= 1, got {self.transition_ensemble}")
         steps = ProtocolConfig(max_episode_steps=self.max_episode_steps).resolved(self.task).max_episode_steps
         if not 0 <= self.dynamics_rollout < steps - 1:
             raise ValueError(f"dynamics_rollout must be in [0, {steps - 2}] for episodes of {steps} steps (a window "
@@ -305,7 +310,7 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
         state=StateHeadConfig(token_dim=config.vae.latent_dim, state_dim=layout.current_dim) if with_state else None,
         transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None,
                                     still_gate=config.transition_gate, loss_scale=config.transition_loss_scale,
-                                    num_tasks=K)
+                                    num_tasks=K, ensemble=config.transition_ensemble)
         if with_transition else None,
         reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
                                 state_dim=layout.dim if with_state else 0,

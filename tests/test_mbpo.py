@@ -233,8 +233,29 @@ def test_model_free_baseline_and_seed_data_start(tiny_model_path: Path, tmp_path
     np.testing.assert_allclose(trained.transition.mean[:3].numpy(), seed_obs[:-1, :3].mean(0), atol=1e-4)
 
 
+def test_an_ensemble_transition_cuts_rollouts_where_its_members_disagree(tiny_model_path: Path,
+                                                                         tmp_path: Path) -> None:
+    """Seed-data runs with a 3-member transition: with no room for disagreement every rollout is cut at its first
+    step (its members never agree exactly), with ample room none is; the checkpoint's model keeps the members."""
+    free = run_mbpo(tiny_run(tiny_model_path, tmp_path / "free", init="seed-data", ensemble=3, cut_disagreement=1e9))
+    assert free["rows"][-1]["imagined"] == 36 and free["rows"][-1]["cut_rollouts"] == 0
+    strict = run_mbpo(tiny_run(tiny_model_path, tmp_path / "strict", init="seed-data", ensemble=3,
+                               cut_disagreement=0.0))
+    assert strict["rows"][-1]["imagined"] == 0 and strict["rows"][-1]["cut_rollouts"] == 3 * 4
+    checkpoint = json.loads((tmp_path / "strict" / LATEST_FILE).read_text())["checkpoint"]
+    model = gwm_gym.load(tmp_path / "strict" / checkpoint / "model")
+    assert model.config.transition.ensemble == 3 and len(model.transition.others) == 2
+    dream = gym.make_vec(DREAM_ID, num_envs=2, task="reach-v3", obs_mode="state", model=model, start="bank")
+    _, info = dream.reset(seed=0)
+    np.testing.assert_array_equal(info["disagreement"], [0.0, 0.0])
+    _, _, _, _, info = dream.step(np.zeros((2, 4), np.float32))
+    assert info["disagreement"].shape == (2,) and (info["disagreement"] > 0).all() and info["_disagreement"].all()
+    dream.close()
+
+
 @pytest.mark.parametrize("settings, message", [
     ({"obs_mode": "latent"}, "runs state dreams only"),
+    ({"ensemble": 3}, "needs init 'seed-data'"),
     ({"total_steps": 30}, "multiple of eval_every"),
     ({"init": "scratch"}, "init must be one of"),
     ({"real_ratio": 1.5}, "real_ratio"),

@@ -246,6 +246,10 @@ def test_presets_set_the_sizes_left_at_their_defaults() -> None:
     assert (small.vae, small.dit_width, small.dit_depth) == (train_module.PRESETS["cpu-small"].vae, 128, 4)
     built = train_module.world_model_config(paper, ProtocolConfig().resolved("reach-v3"))
     assert (built.vae.num_tokens, built.dit.num_tokens, built.dit.width, built.dit.heads) == (512, 512, 512, 8)
+    assert built.transition.ensemble == 1
+    protocol = ProtocolConfig().resolved("reach-v3")
+    ensembled = train_module.world_model_config(TrainConfig(transition_ensemble=3), protocol)
+    assert ensembled.transition.ensemble == 3
     with pytest.raises(ValueError, match=r"preset must be one of \('cpu-small', 'paper'\), got 'huge'"):
         TrainConfig(preset="huge")
 
@@ -255,15 +259,18 @@ def test_presets_set_the_sizes_left_at_their_defaults() -> None:
     [
         ({"state_stage": StageConfig(0, 4, 1e-3)}, "the state transition needs the state head"),
         ({"transition_horizon": 0}, "transition_horizon must be >= 1"),
+        ({"transition_ensemble": 0}, "transition_ensemble must be >= 1, got 0"),
         ({"state_noise": -0.1}, "state_noise >= 0"),
         ({"point_inputs": True, "transition_stage": StageConfig(0, 4, 1e-3)},
          r"point_inputs .* need the state transition \(transition_stage.steps > 0, got 0\)"),
         ({"point_inputs": True, "positions": "index"}, r"and positions 'xyz' \(got 'index'\)"),
     ],
-    ids=["without state head", "horizon 0", "negative noise", "points without transition", "points without xyz"],
+    ids=["without state head", "horizon 0", "no members", "negative noise", "points without transition",
+         "points without xyz"],
 )
 def test_transition_settings_are_checked(tmp_path: Path, changes: dict, message: str) -> None:
-    """Transition steps without state-head steps, a horizon below 1 and negative state noise are refused."""
+    """Transition steps without state-head steps, a horizon below 1, no ensemble member and negative state noise
+    are refused."""
     config = tiny_config(tmp_path)
     with pytest.raises(ValueError, match=message):
         replace(config, **changes)

@@ -75,7 +75,8 @@ def fitted(model: StateTransition, seed: int = 0) -> StateTransition:
     return model.fit(obs, truth[:, 0])
 
 
-@pytest.mark.parametrize("kwargs", [{"action_dim": 0}, {"action_history": 0}, {"width": 0}, {"depth": 0}])
+@pytest.mark.parametrize("kwargs", [{"action_dim": 0}, {"action_history": 0}, {"width": 0}, {"depth": 0},
+                                    {"ensemble": 0}])
 def test_config_rejects_sizes_below_one(kwargs: dict) -> None:
     """Each size of the config must be at least 1."""
     with pytest.raises(ValueError, match=">= 1"):
@@ -359,3 +360,44 @@ def test_still_gate_keeps_an_untouched_object_still() -> None:
     (drift, push_error), (gated_drift, gated_push_error) = results[False], results[True]
     assert gated_drift < 0.7 * drift, results  # 0.53 here
     assert gated_push_error < push_error, results
+
+
+def test_an_ensemble_steps_by_its_members_mean_and_trains_each_through_its_own_rollouts() -> None:
+    """Three members: the step is the mean of the members' unclamped changes, the loss the mean of each member's
+    own rollout loss, the disagreement the largest per-dim std of their changes; one member reports zeros."""
+    torch.manual_seed(0)
+    model = fitted(StateTransition(TransitionConfig(action_dim=D, action_history=A, width=32, depth=2, ensemble=3)))
+    assert sum(p.numel() for p in model.parameters()) == 3 * sum(p.numel() for p in small(32).parameters())
+    obs, histories, truth = episodes(16, 3, torch.Generator().manual_seed(1))
+    model.low.fill_(-torch.inf)
+    model.high.fill_(torch.inf)
+    members = [model._step(obs, histories[:, 0], None, member=e)[0] for e in range(3)]
+    torch.testing.assert_close(model(obs, histories[:, 0]), torch.stack(members).mean(0))
+    changes = torch.stack([m[:, :36] - obs[:, :18].repeat(1, 2) for m in members])
+    torch.testing.assert_close(model.disagreement(obs, histories[:, 0]), changes.std(0).amax(1))
+    per_member = []
+    for e in range(3):
+        scale = model.std.clamp_min(LOSS_SCALE_MIN)
+        predicted = model._rollout(obs, histories, None, member=e)[0]
+        per_member.append(((predicted[..., :36] - truth[..., :36]) / scale).square().mean())
+    torch.testing.assert_close(model.rollout_loss(obs, histories, truth), torch.stack(per_member).mean())
+    assert torch.equal(small().disagreement(obs, histories[:, 0]), torch.zeros(16))
+
+
+def test_trained_members_agree_on_the_data_and_disagree_off_it() -> None:
+    """Trained on the synthetic system with actions in [-1, 1], five members agree closely there, and disagree
+    many times more under actions far outside it (where a policy exploiting the model would go)."""
+    torch.manual_seed(0)
+    model = fitted(StateTransition(TransitionConfig(action_dim=D, action_history=A, width=64, depth=2, ensemble=5)))
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(10)
+    for _ in range(200):
+        loss = model.rollout_loss(*episodes(64, 2, gen))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    obs, histories, _ = episodes(256, 1, torch.Generator().manual_seed(99))
+    with torch.no_grad():
+        seen = model.disagreement(obs, histories[:, 0])
+        unseen = model.disagreement(obs, 4 * histories[:, 0].sign())
+    assert unseen.median() > 10 * seen.median(), (unseen.median(), seen.median())  # 22-39x over 3 seeds

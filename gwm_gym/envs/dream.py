@@ -137,7 +137,9 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
     actions and observation, so it also branches from a twin made with ``capture=False``, and its hidden twin
     captures nothing.
     ``info["success"]`` is the predicted success and the reward the predicted reward; with a state head
-    ``info["state"]`` is the dream's 39-dim observation.
+    ``info["state"]`` is the dream's 39-dim observation, and with an ensemble state transition
+    ``info["disagreement"]`` how far its members disagreed on the step (0 at a reset; see
+    :meth:`~gwm_gym.models.transition.StateTransition.disagreement`).
 
     Raises:
         ValueError: an unknown ``obs_mode``, ``render_mode`` or ``start``, a task of another family than

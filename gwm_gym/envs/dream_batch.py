@@ -79,6 +79,8 @@ class DreamBatch:
         # [B, S] float64 (the tasks' dtype, so a real start's goal is kept exactly); None without a state head
         self.obs = None if model.state_head is None else torch.zeros(num_envs, model.layout.dim, dtype=torch.float64,
                                                                      device=device)
+        # [B] the ensemble transition's disagreement on each dream's last step (0 after a reset; see ensembled)
+        self.disagreement = torch.zeros(num_envs, dtype=torch.float64, device=device)
         width = model.config.reward.width
         self.lstm = (torch.zeros(1, num_envs, width, device=device), torch.zeros(1, num_envs, width, device=device))
         self.steps = np.zeros(num_envs, dtype=np.int64)
@@ -131,6 +133,7 @@ class DreamBatch:
         self.lstm[0][:, envs] = 0
         self.lstm[1][:, envs] = 0
         self.steps[envs] = 0
+        self.disagreement[envs] = 0
 
     @torch.no_grad()
     def step(self, actions: Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -139,6 +142,8 @@ class DreamBatch:
         observed: list[Tensor | None] = []  # the next observation from the model's dream step (None: no state)
 
         def predict(window: Tensor, history: Tensor) -> Tensor:
+            if self.ensembled:
+                self.disagreement = self.model.transition.disagreement(self.obs, history, self.task_ids).double()
             if not self.draw_frames:  # the state alone; the context keeps the start frame
                 observed.append(self.model.transition(self.obs, history, self.task_ids))
                 return window[:, -1]
@@ -187,9 +192,20 @@ class DreamBatch:
             raise ValueError("this dream tracks no state: its model has no state head; retrain it with `gwm-gym train`")
         return self.obs[envs].cpu().numpy().copy()
 
+    @property
+    def ensembled(self) -> bool:
+        """Whether the model's state transition is an ensemble (read at every step: the model-based loop may swap
+        the transition)."""
+        return self.model.transition is not None and self.model.transition.config.ensemble > 1
+
     def infos(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
-        """``{"state": [b, S]}`` where the dream tracks its state, else ``{}``."""
-        return {} if self.obs is None else {"state": self.state(envs)}
+        """``{"state": [b, S]}`` where the dream tracks its state (else ``{}``), and with an ensemble transition
+        ``"disagreement" [b]``, its members' disagreement on the last step
+        (:meth:`~gwm_gym.models.transition.StateTransition.disagreement`; 0 at a start)."""
+        infos = {} if self.obs is None else {"state": self.state(envs)}
+        if self.ensembled:
+            infos["disagreement"] = self.disagreement[envs].cpu().numpy().copy()
+        return infos
 
     @torch.no_grad()
     def frames(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:

@@ -20,6 +20,11 @@ Predictions are clamped to the range the training states span: the real hand sto
 bounds however hard an action pushes, and an agent trained in the dream finds every place where the model would
 otherwise let the hand drift through them (measured on reach-v3: under a real-trained SAC policy that pushes
 against the y bound, the unclamped dream's hand drifted 20 cm past the real one in 100 steps).
+
+With ``ensemble`` > 1 the change network is an ensemble of independently initialised members (E), each trained
+through its own rollouts; the dream steps by their mean, and :meth:`StateTransition.disagreement` (how far the
+members' predictions spread) tells where the model is guessing, which is where an agent that learns in the dream
+would exploit it (the model-based loop cuts imagined rollouts there).
 """
 
 from __future__ import annotations
@@ -71,6 +76,7 @@ class TransitionConfig:
             (``delta_std``), so that a few millimetres of a block's drift weigh as much as the hand's error of the
             same share of its motion; ``"state"`` in checkpoints written before the field.
         num_tasks: K, the tasks told apart by a one-hot input (0: none; see :mod:`gwm_gym.models.task_input`).
+        ensemble: E, members of the change network (1: a single MLP, as in checkpoints written before the field).
     """
 
     action_dim: int = 4
@@ -81,10 +87,12 @@ class TransitionConfig:
     still_gate: bool = False
     loss_scale: str = "state"
     num_tasks: int = 0
+    ensemble: int = 1
 
     def __post_init__(self) -> None:
-        if min(self.action_dim, self.action_history, self.width, self.depth) < 1 or self.num_tasks < 0:
-            raise ValueError(f"action_dim, action_history, width and depth must be >= 1 and num_tasks >= 0: {self}")
+        if min(self.action_dim, self.action_history, self.width, self.depth, self.ensemble) < 1 or self.num_tasks < 0:
+            raise ValueError(f"action_dim, action_history, width, depth and ensemble must be >= 1 and num_tasks >= 0: "
+                             f"{self}")
         if self.loss_scale not in LOSS_SCALES:
             raise ValueError(f"loss_scale must be one of {LOSS_SCALES}, got {self.loss_scale!r}")
 
@@ -115,9 +123,11 @@ class StateTransition(nn.Module):
         P, W = len(layout.advanced), config.width
         inputs = (P + (layout.current_dim if config.velocity_input else 0) + config.action_history * config.action_dim
                   + config.num_tasks)
-        self.net = _mlp(inputs, W, config.depth, P)
-        nn.init.zeros_(self.net[-1].weight)  # starts as "the state moves by its mean change"
-        nn.init.zeros_(self.net[-1].bias)
+        self.net = _mlp(inputs, W, config.depth, P)  # the first member (its name as before the ensemble)
+        self.others = nn.ModuleList(_mlp(inputs, W, config.depth, P) for _ in range(config.ensemble - 1))
+        if config.ensemble == 1:  # starts as "the state moves by its mean change"; members must differ from the start
+            nn.init.zeros_(self.net[-1].weight)
+            nn.init.zeros_(self.net[-1].bias)
         self.gate = _mlp(inputs, W, config.depth, P) if config.still_gate else None
         if self.gate is not None:  # starts open: every dim changes
             nn.init.zeros_(self.gate[-1].weight)
@@ -172,7 +182,7 @@ class StateTransition(nn.Module):
         self.high.copy_(torch.maximum(self.high, advanced.amax(0)))
 
     def forward(self, obs: Tensor, history: Tensor, task: Tensor | None = None) -> Tensor:
-        """The next state.
+        """The next state (with an ensemble, the members' mean change).
 
         Args:
             obs: ``[B, S]`` the current state (any float dtype; the result has the same).
@@ -187,8 +197,16 @@ class StateTransition(nn.Module):
         """
         return self._step(obs, history, task)[0]
 
-    def _step(self, obs: Tensor, history: Tensor, task: Tensor | None) -> tuple[Tensor, Tensor | None]:
-        """:meth:`forward` and the still gate's logits ``[B, P]`` (None without a gate)."""
+    def disagreement(self, obs: Tensor, history: Tensor, task: Tensor | None = None) -> Tensor:
+        """``[B]`` how far the ensemble's members disagree on the next state: the largest, over the advanced dims,
+        of the standard deviation of their predicted changes, in the state's units (metres for positions); zeros
+        for a single member. Arguments as :meth:`forward`'s."""
+        changes = self._member_changes(self._features(obs, history, task))
+        if len(changes) == 1:
+            return torch.zeros(obs.shape[0], dtype=obs.dtype, device=obs.device)
+        return torch.stack(changes).std(0).amax(1).to(obs.dtype)
+
+    def _features(self, obs: Tensor, history: Tensor, task: Tensor | None) -> Tensor:
         A, D, S = self.config.action_history, self.config.action_dim, self.layout.dim
         B = obs.shape[0]
         if obs.shape != (B, S) or history.shape != (B, A, D):
@@ -200,13 +218,26 @@ class StateTransition(nn.Module):
             current, previous = self.layout.current, self.layout.previous
             scale = self.delta_std[current.stop - current.start:].clamp_min(VELOCITY_SCALE_MIN)
             parts.append((x[:, current] - x[:, previous]) / scale)
-        features = torch.cat([*parts, history.to(x).flatten(1), *task_one_hot(task, self.config.num_tasks, B, x.dtype)],
-                             dim=1)
-        change = self.delta_mean + self.delta_std * self.net(features)
+        return torch.cat([*parts, history.to(x).flatten(1), *task_one_hot(task, self.config.num_tasks, B, x.dtype)],
+                         dim=1)
+
+    def _member_changes(self, features: Tensor, member: int | None = None) -> list[Tensor]:
+        """Each member's ``[B, P]`` change (only ``member``'s where given)."""
+        members = [self.net, *self.others]
+        members = members if member is None else [members[member]]
+        return [self.delta_mean + self.delta_std * net(features) for net in members]
+
+    def _step(self, obs: Tensor, history: Tensor, task: Tensor | None,
+              member: int | None = None) -> tuple[Tensor, Tensor | None]:
+        """:meth:`forward` (by ``member`` alone where given) and the still gate's logits ``[B, P]`` (None without a
+        gate)."""
+        features = self._features(obs, history, task)
+        change = torch.stack(self._member_changes(features, member)).mean(0)
         logits = None
         if self.gate is not None:
             logits = self.gate(features)
             change = torch.sigmoid(logits) * change
+        x = obs.to(self.mean)
         advanced = torch.minimum(torch.maximum(x[:, self.base] + change, self.low), self.high).to(obs.dtype)
         return obs.clone().index_copy_(1, self.advanced, advanced), logits
 
@@ -215,10 +246,11 @@ class StateTransition(nn.Module):
         ``task`` as :meth:`forward`'s."""
         return self._rollout(obs, histories, task)[0]
 
-    def _rollout(self, obs: Tensor, histories: Tensor, task: Tensor | None) -> tuple[Tensor, list[Tensor | None]]:
+    def _rollout(self, obs: Tensor, histories: Tensor, task: Tensor | None,
+                 member: int | None = None) -> tuple[Tensor, list[Tensor | None]]:
         out, logits = [], []
         for k in range(histories.shape[1]):
-            obs, step_logits = self._step(obs, histories[:, k], task)
+            obs, step_logits = self._step(obs, histories[:, k], task, member)
             out.append(obs)
             logits.append(step_logits)
         return torch.stack(out, dim=1), logits
@@ -226,19 +258,24 @@ class StateTransition(nn.Module):
     def rollout_loss(self, obs: Tensor, histories: Tensor, targets: Tensor, task: Tensor | None = None) -> Tensor:
         """Mean squared error of :meth:`rollout` against ``targets [B, K, S]``, each advanced dim divided by its
         scale (``config.loss_scale``), averaged over the K steps and the advanced dims; with a still gate plus the
-        binary cross-entropy of its logits against whether each real dim changed in each step."""
+        binary cross-entropy of its logits against whether each real dim changed in each step. An ensemble's
+        members each roll out on their own predictions, and their losses are averaged."""
         if self.config.loss_scale == "change":
             scale = self.delta_std
         else:
             scale = self.std.clamp_min(LOSS_SCALE_MIN)
-        predicted, logits = self._rollout(obs, histories, task)
         targets = targets.to(self.mean)
-        loss = ((predicted[..., self.advanced] - targets[..., self.advanced]) / scale).square().mean()
-        if self.gate is not None:
+        if self.gate is not None:  # the gate's targets: whether each real dim changed in each step
             before = torch.cat([obs.to(self.mean)[:, None], targets[:, :-1]], dim=1)
             changed = (targets[..., self.advanced] - before[..., self.base]).abs() > STILL_TOLERANCE * self.delta_std
-            loss = loss + F.binary_cross_entropy_with_logits(torch.stack(logits, dim=1), changed.float())
-        return loss
+        losses = []
+        for member in range(self.config.ensemble):
+            predicted, logits = self._rollout(obs, histories, task, member)
+            loss = ((predicted[..., self.advanced] - targets[..., self.advanced]) / scale).square().mean()
+            if self.gate is not None:
+                loss = loss + F.binary_cross_entropy_with_logits(torch.stack(logits, dim=1), changed.float())
+            losses.append(loss)
+        return torch.stack(losses).mean()
 
 
 def _mlp(inputs: int, width: int, depth: int, outputs: int) -> nn.Sequential:

@@ -58,7 +58,7 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.transition.loss_scale": "state", "config.tasks": (),
                                    "config.task_input": "embedding", "config.dit.num_tasks": 0,
                                    "config.reward.num_tasks": 0, "config.transition.num_tasks": 0,
-                                   "config.dit.point_inputs": 0}
+                                   "config.dit.point_inputs": 0, "config.transition.ensemble": 1}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 
