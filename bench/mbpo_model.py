@@ -6,7 +6,9 @@ model of the run's last checkpoint (fine-tuned in the loop) beside the models gi
 
 Per model: the transition's open-loop hand and object errors (cm) at 1 and 10 steps from each episode's start, the
 reward head's mean absolute error per step, and its success predictions against the real successes (false
-positives are what an agent can exploit: imagined success bonuses where the real task gives none).
+positives are what an agent can exploit: imagined success bonuses where the real task gives none). For an ensemble
+transition also its members' mean disagreement per step (cm; ``StateTransition.disagreement``) and how it
+correlates with the step's one-step hand error (Pearson), i.e. whether cutting rollouts on it cuts where the model errs.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import gwm_gym
 from gwm_gym.agents.mbpo import EPISODES_DIR, LATEST_FILE, MODEL_DIR
 from gwm_gym.data import load_runs
 from gwm_gym.finetune import validation
-from gwm_gym.train import StateRun, reward_windows, state_source
+from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.train import StateRun, action_histories, reward_windows, state_source
 
 
 @dataclass
@@ -47,7 +50,23 @@ def score(model_path: Path, runs: list[StateRun]) -> dict[str, float]:
             counts["false_success"] += int((predicted & ~success[0]).sum())
             counts["missed_success"] += int((~predicted & success[0]).sum())
     keys = ("val_hand_cm_h1", "val_hand_cm_h10", "val_object_cm_h10", "val_reward_mae")
-    return {**{k: round(v[k], 3) for k in keys if k in v}, **counts}
+    return {**{k: round(v[k], 3) for k in keys if k in v}, **counts, **ensemble_scores(model, runs)}
+
+
+@torch.no_grad()
+def ensemble_scores(model: GaussianWorldModel, runs: list[StateRun]) -> dict[str, float]:
+    """An ensemble transition's mean one-step disagreement (cm) over the runs' steps and its correlation with the
+    one-step hand error; {} for a single member."""
+    transition = model.transition
+    if transition.config.ensemble == 1:
+        return {}
+    obs = torch.cat([r.obs[:-1] for r in runs])
+    history = torch.cat([action_histories(r.action, model.config.dit.action_history) for r in runs])
+    hand = model.layout.hand
+    error = (transition(obs, history)[:, hand] - torch.cat([r.obs[1:] for r in runs])[:, hand]).norm(dim=1)
+    spread = transition.disagreement(obs, history)
+    corr = torch.corrcoef(torch.stack([spread.double(), error.double()]))[0, 1]
+    return {"disagreement_cm": round(100 * spread.mean().item(), 3), "disagreement_error_corr": round(corr.item(), 2)}
 
 
 def main(args: Args) -> None:
