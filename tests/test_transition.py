@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from functools import partial
 
 import pytest
 import torch
@@ -66,6 +67,17 @@ def randomized_last_layer(model: StateTransition, std: float = 0.1) -> StateTran
     with torch.no_grad():
         last.weight.copy_(std * torch.randn(last.weight.shape, generator=gen))
         last.bias.copy_(std * torch.randn(last.bias.shape, generator=gen))
+    return model
+
+
+def trained(model: StateTransition, draw, steps: int) -> StateTransition:
+    """The model after ``steps`` AdamW steps (lr 3e-3) of ``rollout_loss`` on the batches ``draw()`` gives."""
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for _ in range(steps):
+        loss = model.rollout_loss(*draw())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
     return model
 
 
@@ -206,15 +218,7 @@ def test_training_through_rollouts_learns_the_open_loop_dynamics() -> None:
     """Trained with ``rollout_loss`` over 4-step rollouts, the transition predicts 6 steps open loop far better
     than assuming the state stays where it is, at every step, for the hand, the gripper and the previous half."""
     torch.manual_seed(0)
-    model = fitted(small(width=64, depth=2))
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    gen = torch.Generator().manual_seed(10)
-    for _ in range(300):
-        obs, histories, truth = episodes(64, 4, gen)
-        loss = model.rollout_loss(obs, histories, truth)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    model = trained(fitted(small(width=64, depth=2)), partial(episodes, 64, 4, torch.Generator().manual_seed(10)), 300)
 
     obs, histories, truth = episodes(512, 6, torch.Generator().manual_seed(99))
     with torch.no_grad():
@@ -344,13 +348,7 @@ def test_still_gate_keeps_an_untouched_object_still() -> None:
                                                  still_gate=gate, loss_scale="change"))
         obs, histories, truth = pushing_episodes(512, 1, torch.Generator().manual_seed(0))
         model.fit(obs, truth[:, 0])
-        opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-        gen = torch.Generator().manual_seed(10)
-        for _ in range(600):
-            loss = model.rollout_loss(*pushing_episodes(64, 3, gen))
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+        trained(model, partial(pushing_episodes, 64, 3, torch.Generator().manual_seed(10)), 600)
         obs, histories, truth = pushing_episodes(2000, 1, torch.Generator().manual_seed(99))
         with torch.no_grad():
             moved = (model(obs, histories[:, 0]) - obs)[:, OBJECT1_POS].norm(dim=1)
@@ -389,13 +387,7 @@ def test_trained_members_agree_on_the_data_and_disagree_off_it() -> None:
     many times more under actions far outside it (where a policy exploiting the model would go)."""
     torch.manual_seed(0)
     model = fitted(StateTransition(TransitionConfig(action_dim=D, action_history=A, width=64, depth=2, ensemble=5)))
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    gen = torch.Generator().manual_seed(10)
-    for _ in range(200):
-        loss = model.rollout_loss(*episodes(64, 2, gen))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    trained(model, partial(episodes, 64, 2, torch.Generator().manual_seed(10)), 200)
     obs, histories, _ = episodes(256, 1, torch.Generator().manual_seed(99))
     with torch.no_grad():
         seen = model.disagreement(obs, histories[:, 0])
