@@ -10,8 +10,11 @@ sampled actions run them H steps; their predicted rewards, plus ``success_bonus`
 (as the real rewards get it where the task reports success), fill a buffer of imagined transitions. SAC's batches
 are ``real_ratio`` real and the rest imagined (:class:`MixedReplayBuffer`), ``updates_per_step`` per real step.
 Every ``model_update_every`` real steps the world model's state transition and reward head take one gradient step
-on windows of the real episodes (:class:`~gwm_gym.finetune.ModelUpdater`; the VAE, state head and DiT stay as they
-are: the loop runs the real task without frames, which a state dream does not need). An imagined rollout is cut
+on windows of the real episodes (:class:`~gwm_gym.finetune.ModelUpdater`). In ``obs_mode="state"`` the real task
+runs uncaptured and the dreams draw no frames. In a frame mode (latent, splat, rgb) every real frame is captured
+and encoded: the episodes keep their latents and images, the moments carry their context, the dreams draw frames
+with the DiT, and the DiT takes a gradient step on the episodes' windows with each model update. The VAE and the
+state head stay as they are (see :mod:`gwm_gym.finetune`). An imagined rollout is cut
 short (and counted) at a step whose predictions are not finite or whose reward leaves the range the real rewards
 span, widened by ``cut_margin`` of it on each side; the state cannot leave its range, as the transition clamps it.
 With an ensemble transition (``ensemble`` > 1 members, trained afresh under ``init="seed-data"``) a rollout is also
@@ -50,10 +53,12 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.vec_env import VecTransposeImage
 
+from gwm_gym.agents.extractors import MODES, policy_for, policy_kwargs_for
 from gwm_gym.agents.train import _progress_bar_available, run_real_episodes
 from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
-from gwm_gym.config_json import check_same_run, json_record
+from gwm_gym.config_json import check_same_run, json_record, with_defaults
 from gwm_gym.data.episode import Behaviour
 from gwm_gym.data.runs import BehaviourRun, load_run, run_path, save_run
 from gwm_gym.device import resolve_device
@@ -63,6 +68,7 @@ from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.finetune import ModelUpdater, UpdateConfig, check_updatable
 from gwm_gym.models.reward import RewardHead
+from gwm_gym.models.rollout import context_window
 from gwm_gym.models.transition import StateTransition
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import StateRun, action_histories
@@ -80,8 +86,8 @@ PARTS = ("real", "agent", "imagination", "model", "eval")
 """where the wall time goes, per part (``<part>_s`` columns of the CSV)"""
 CALIBRATION_STEPS = 2048
 """real steps that the ensemble's disagreement limit is set on at each imagination"""
-COLUMNS = ("real_steps", "success_rate", "mean_return", "transition_loss", "reward_loss", "imagined", "cut_rollouts",
-           "wall_s", *(f"{p}_s" for p in PARTS))
+COLUMNS = ("real_steps", "success_rate", "mean_return", "transition_loss", "reward_loss", "dynamics_loss", "imagined",
+           "cut_rollouts", "wall_s", *(f"{p}_s" for p in PARTS))
 RESUME_FREE = ("out", "threads", "progress", "verbose", "total_steps", "tensorboard_log", "device")
 """settings a resume may change (a larger ``total_steps`` extends the run)"""
 
@@ -102,7 +108,11 @@ class MBPOConfig:
     imagination: bool = True
     """False: the model-free baseline (no dreams, no model updates)"""
     obs_mode: str = "state"
-    """the agent's observation; "state" (MetaWorld's 39 dims), the mode whose dream needs no frames"""
+    """the agent's observation, one mode the real and dream envs share: "state" (MetaWorld's 39 dims; the dreams draw
+    no frames and the real task runs uncaptured), or "latent", "splat" or "rgb" (every real frame is captured and
+    encoded, and the dreams draw frames with the DiT)"""
+    features_dim: int = 128
+    """features of the splat, latent and rgb extractors (``gwm_gym.agents.extractors``)"""
     total_steps: int = 30_000
     """real environment steps"""
     seed_steps: int = 2_000
@@ -169,15 +179,14 @@ class MBPOConfig:
     def __post_init__(self) -> None:
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
-        if self.obs_mode != "state":
-            raise ValueError(f"obs_mode {self.obs_mode!r}: the model-based loop runs state dreams only (obs_mode "
-                             "'state'); dreams that draw frames would need each real moment's frames, captured and "
-                             "encoded, and a DiT fine-tuned on them, which it does not do yet")
+        if self.obs_mode not in MODES:
+            raise ValueError(f"obs_mode must be one of {MODES}, got {self.obs_mode!r} (the loop's buffers hold one "
+                             "mode's observations, not a Dict of several)")
         counts = {"total_steps": self.total_steps, "rollouts": self.rollouts, "rollout_horizon": self.rollout_horizon,
                   "updates_per_step": self.updates_per_step, "batch_size": self.batch_size,
                   "model_update_every": self.model_update_every, "imagined_buffer_size": self.imagined_buffer_size,
                   "buffer_size": self.buffer_size, "eval_every": self.eval_every,
-                  "eval_episodes": self.eval_episodes, "threads": self.threads}
+                  "eval_episodes": self.eval_episodes, "threads": self.threads, "features_dim": self.features_dim}
         small = {k: v for k, v in counts.items() if v < 1}
         if small:
             raise ValueError(f"these must be >= 1: {small}")
@@ -194,6 +203,11 @@ class MBPOConfig:
         if not (self.learning_rate > 0 and self.seed_model_lr > 0 and 0 < self.gamma <= 1):
             raise ValueError(f"need learning rates > 0 and 0 < gamma <= 1: {self.learning_rate}, "
                              f"{self.seed_model_lr}, {self.gamma}")
+
+    @property
+    def captured(self) -> bool:
+        """Whether the real task is captured and the dreams draw frames (every mode but "state")."""
+        return self.obs_mode != "state"
 
     @property
     def method(self) -> str:
@@ -249,10 +263,10 @@ class TimedSAC(SAC):
 class RealEpisodes(gym.Wrapper):
     """The loop's training env: episode n resets with :func:`episode_seed` (seed, n), success steps earn
     ``bonus`` more reward, and every finished episode goes to ``on_episode`` as its states, actions, raw rewards
-    and successes (behaviour "agent").
+    and successes (behaviour "agent"), and where the twin captures, its frames' latents and images.
 
     Args:
-        env: the real twin (``GWMReal-MetaWorld-v0``, state observations).
+        env: the real twin (``GWMReal-MetaWorld-v0``; a :class:`~gwm_gym.envs.real.RealEnv` underneath).
         seed: the run's seed.
         bonus: the success bonus.
         on_episode: called with each finished episode.
@@ -268,21 +282,35 @@ class RealEpisodes(gym.Wrapper):
         self._actions: list[np.ndarray] = []
         self._rewards: list[float] = []
         self._successes: list[bool] = []
+        self._latents: list[np.ndarray] = []
+        self._rgb: list[np.ndarray] = []
+        self._anchors: np.ndarray | None = None
         self._seed = 0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         start = time.perf_counter()
         self._seed = episode_seed(self.seed, self.episodes)
         obs, info = self.env.reset(seed=self._seed, options=options)
-        self._obs, self._actions, self._rewards, self._successes = [np.asarray(obs, np.float64)], [], [], []
+        self._obs, self._actions, self._rewards, self._successes, self._latents, self._rgb = [], [], [], [], [], []
+        real = self.env.unwrapped
+        self._anchors = real.anchors[0].cpu().numpy() if real.capture else None
+        self._record()
         self.seconds += time.perf_counter() - start
         return obs, info
+
+    def _record(self) -> None:
+        """The current frame's state, and its latents and image where the twin captures."""
+        real = self.env.unwrapped
+        self._obs.append(np.asarray(real.last_state, np.float64))
+        if real.capture:
+            self._latents.append(real.frame_latents().cpu().numpy())
+            self._rgb.append(real.last_frame.rgb[0].copy())
 
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         start = time.perf_counter()
         obs, reward, terminated, truncated, info = self.env.step(action)
         success = bool(info["success"])
-        self._obs.append(np.asarray(obs, np.float64))
+        self._record()
         self._actions.append(np.clip(np.asarray(action, np.float32), -1, 1))
         self._rewards.append(float(reward))
         self._successes.append(success)
@@ -290,7 +318,9 @@ class RealEpisodes(gym.Wrapper):
         if terminated or truncated:
             run = BehaviourRun(self._seed, np.zeros(0), np.stack(self._obs), np.stack(self._actions),
                                np.asarray(self._rewards, np.float32), np.asarray(self._successes),
-                               np.full(len(self._actions), Behaviour.AGENT, np.int8))
+                               np.full(len(self._actions), Behaviour.AGENT, np.int8),
+                               *((np.stack(self._latents), self._anchors, np.stack(self._rgb))
+                                 if self._anchors is not None else ()))
             self.episodes += 1
             self.on_episode(run)
         return obs, float(reward) + self.bonus * success, terminated, truncated, info
@@ -349,6 +379,8 @@ class Loop(BaseCallback):
             save_run(self.out / EPISODES_DIR, self.config.task, index, run)
         if self.updater is not None:
             self.updater.add([StateRun.of(run)])
+            if run.captured:
+                self.updater.add_frames([run])
 
     # -------------------------------------------------------------------------------- SB3 hooks
 
@@ -385,13 +417,14 @@ class Loop(BaseCallback):
         model.reward_head = RewardHead(model.reward_head.config).to(model.device)
         runs = [StateRun.of(r).to(model.device) for r in self.runs]
         model.transition.fit(torch.cat([r.obs[:-1] for r in runs]), torch.cat([r.obs[1:] for r in runs]))
-        seeding = ModelUpdater(model, UpdateConfig(**{**asdict(config.model_update), "lr": config.seed_model_lr}),
-                               config.seed)
+        seeding = ModelUpdater(model, UpdateConfig(**{**asdict(config.model_update), "lr": config.seed_model_lr,
+                                                      "dynamics_batch": 0}), config.seed)
         seeding.add(runs)
         for _ in range(config.seed_model_steps):
             seeding.step()
         self.updater = ModelUpdater(model, config.model_update, config.seed + 1)
         self.updater.add(runs)
+        self.updater.add_frames([r for r in self.runs if r.captured])
         self.seeded = True
 
     # -------------------------------------------------------------------------------- imagination
@@ -408,9 +441,17 @@ class Loop(BaseCallback):
         followed."""
         episode, t = self._draw(count)
         runs = [self.runs[e] for e in episode]
+        frames = {}
+        if self.config.captured:  # the context as the real twin held it there (start padded), anchors and image
+            cfg = self.world_model.config.dit
+            frames = {"context": np.stack([context_window(torch.from_numpy(r.latents), torch.from_numpy(r.action), k,
+                                                          cfg.context_frames, cfg.action_history)[0].numpy()
+                                           for r, k in zip(runs, t)]),
+                      "anchors": np.stack([r.anchors for r in runs]),
+                      "rgb": np.stack([r.rgb[k] for r, k in zip(runs, t)])}
         return Moments(past_actions=np.stack([self.histories[e][k][:-1] for e, k in zip(episode, t)]),
                        previous_reward=np.array([r.reward[k - 1] if k else 0.0 for r, k in zip(runs, t)], np.float32),
-                       obs=np.stack([r.obs[k] for r, k in zip(runs, t)]))
+                       obs=np.stack([r.obs[k] for r, k in zip(runs, t)]), **frames)
 
     @torch.no_grad()
     def disagreement_limit(self) -> float:
@@ -437,16 +478,21 @@ class Loop(BaseCallback):
         obs, _ = self.dream.reset(seed=[int(s) for s in self.rng.integers(2**31, size=config.rollouts)],
                                   options={"from_moments": self.moments(config.rollouts)})
         alive = np.ones(config.rollouts, bool)
+        # SB3 stores images channel first (VecTransposeImage); its predict takes them either way
+        transposed = isinstance(self.model.get_env(), VecTransposeImage)
+        stored = VecTransposeImage.transpose_image if transposed else np.asarray
         for _ in range(config.rollout_horizon):
             action, _ = self.model.predict(obs, deterministic=False)
             next_obs, reward, _, _, info = self.dream.step(action)
-            bad = ~np.isfinite(next_obs).all(axis=1) | ~np.isfinite(reward) | (reward < low - margin) | (
+            bad = ~np.isfinite(next_obs.reshape(len(next_obs), -1)).all(axis=1) | ~np.isfinite(reward) | (
+                reward < low - margin) | (
                 reward > high + margin) | (info.get("disagreement", 0.0) > limit)
             self.cuts += int((alive & bad).sum())
             alive &= ~bad
             bonus = reward + config.success_bonus * info["success"]
+            before, after = stored(obs), stored(next_obs)
             for i in np.flatnonzero(alive):
-                buffer.add(obs[i : i + 1], next_obs[i : i + 1], action[i : i + 1], bonus[i : i + 1],
+                buffer.add(before[i : i + 1], after[i : i + 1], action[i : i + 1], bonus[i : i + 1],
                            np.zeros(1, bool), [{}])
             self.imagined += int(alive.sum())
             obs = next_obs
@@ -457,7 +503,8 @@ class Loop(BaseCallback):
         """A CSV row: the agent on the held-out real layouts, the model's losses since the last row, counts and
         times."""
         start = time.perf_counter()
-        env = RealEnv(self.config.task, obs_mode="state", model=self.world_model, capture=False)
+        env = RealEnv(self.config.task, obs_mode=self.config.obs_mode, model=self.world_model,
+                      capture=self.config.captured)
         seeds = [self.config.eval_seed + k for k in range(self.config.eval_episodes)]
         try:
             result = run_real_episodes(env, lambda obs: self.model.predict(obs, deterministic=True)[0], seeds)
@@ -466,12 +513,13 @@ class Loop(BaseCallback):
         self.seconds["eval"] += time.perf_counter() - start
         self.seconds["real"] = self.real_env.seconds if self.real_env is not None else self.seconds["real"]
         self.seconds["agent"] = getattr(self.model, "train_seconds", 0.0)
-        losses = {k: float(np.mean([d[k] for d in self.losses])) if self.losses else float("nan")
-                  for k in ("transition", "reward")}
+        losses = {k: float(np.mean([d[k] for d in self.losses if k in d] or np.nan))
+                  for k in ("transition", "reward", "dynamics")}
         self.losses.clear()
         return {"real_steps": int(self.model.num_timesteps), "success_rate": result["success_rate"],
                 "mean_return": result["mean_return"], "transition_loss": losses["transition"],
-                "reward_loss": losses["reward"], "imagined": self.imagined, "cut_rollouts": self.cuts,
+                "reward_loss": losses["reward"], "dynamics_loss": losses["dynamics"], "imagined": self.imagined,
+                "cut_rollouts": self.cuts,
                 "wall_s": round(self.wall_before + time.perf_counter() - self.started, 2),
                 **{f"{p}_s": round(s, 2) for p, s in self.seconds.items()}}
 
@@ -540,13 +588,13 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
     if state is not None:
         for index in range(state["episodes"]):  # the ones written after the checkpoint are played again
             loop.add_episode(load_run(run_path(out / EPISODES_DIR, config.task, index)), save=False)
-    real = RealEpisodes(RealEnv(config.task, obs_mode="state", model=model, capture=False), config.seed,
-                        config.success_bonus, loop.add_episode, episodes=len(loop.runs))
+    real = RealEpisodes(RealEnv(config.task, obs_mode=config.obs_mode, model=model, capture=config.captured),
+                        config.seed, config.success_bonus, loop.add_episode, episodes=len(loop.runs))
     loop.real_env = real
     if state is not None:
         real.seconds = state["seconds"]["real"]
-    loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task=config.task, obs_mode="state", model=model,
-                              start="bank") if config.imagination else None
+    loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task=config.task, obs_mode=config.obs_mode,
+                              model=model, start="bank") if config.imagination else None
     try:
         agent = _agent(config, real, checkpoint, device, config.verbose)
         done = agent.num_timesteps
@@ -582,7 +630,9 @@ def _agent(config: MBPOConfig, env: gym.Env, checkpoint: Path | None, device: to
         agent.load_replay_buffer(checkpoint / REPLAY_FILE)
         agent.set_random_seed(config.seed + agent.num_timesteps)  # a fresh stream per resume point, reproducibly
         return agent
-    return TimedSAC("MlpPolicy", env, learning_rate=config.learning_rate, buffer_size=config.buffer_size,
+    return TimedSAC(policy_for(config.obs_mode), env, policy_kwargs=policy_kwargs_for(config.obs_mode,
+                                                                                    config.features_dim),
+                    learning_rate=config.learning_rate, buffer_size=config.buffer_size,
                     learning_starts=config.seed_steps, batch_size=config.batch_size, gamma=config.gamma,
                     train_freq=1, gradient_steps=config.updates_per_step, replay_buffer_class=MixedReplayBuffer,
                     replay_buffer_kwargs={"real_ratio": config.real_ratio if config.imagination else 1.0,
@@ -610,7 +660,7 @@ def _resumable(config: MBPOConfig, out: Path) -> dict[str, Any] | None:
             raise ValueError(f"{out} holds {LATEST_FILE} but no {RUN_FILE} with its settings; use another out")
         return None
     # a setting added after the run was written was at its default then
-    stored = {**json_record(MBPOConfig(task=config.task)), **json.loads((out / RUN_FILE).read_text())}
+    stored = with_defaults(json.loads((out / RUN_FILE).read_text()), json_record(MBPOConfig(task=config.task)))
     check_same_run(stored, json_record(config), RESUME_FREE, out)
     if not (out / LATEST_FILE).is_file():
         return None  # interrupted before its first checkpoint

@@ -117,6 +117,16 @@ def json_record(config: Any) -> dict[str, Any]:
     return json.loads(json.dumps(asdict(config), default=str))
 
 
+def with_defaults(stored: Mapping[str, Any], defaults: Mapping[str, Any]) -> dict[str, Any]:
+    """``stored`` with every setting it lacks, nested ones too, taken from ``defaults`` (a record written before
+    those settings existed, when they were at their defaults)."""
+    merged = dict(defaults)
+    for key, value in stored.items():
+        nested = isinstance(value, Mapping) and isinstance(defaults.get(key), Mapping)
+        merged[key] = with_defaults(value, defaults[key]) if nested else value
+    return merged
+
+
 def check_same_run(stored: Mapping[str, Any], requested: Mapping[str, Any], ignore: Iterable[str], where: Any) -> None:
     """Refuse to continue the run stored at ``where`` with other settings than its own.
 

@@ -1,4 +1,4 @@
-"""``gwm-gym finetune`` and the model updates of ``gwm-gym mbpo``: a world model's state dream fine-tuned on real
+"""``gwm-gym finetune`` and the model updates of ``gwm-gym mbpo``: a world model's dream fine-tuned on real
 episodes.
 
 Dimensions: K transition rollout steps, L reward window.
@@ -6,23 +6,30 @@ Dimensions: K transition rollout steps, L reward window.
 A frame-free state dream (see :func:`~gwm_gym.envs.dream_batch.frames_optional`) runs on the state transition and
 the reward head over the state alone, and these are what real episodes without frames can teach: the
 :class:`ModelUpdater` trains them with the losses of their ``gwm-gym train`` stages (the transition through its own
-predictions over K steps, the reward head on windows of L transitions). The VAE, the state head and the DiT stay as
-they are: they learn from frames, which capture-free episodes do not hold. The transition's normalising statistics
-stay too (its inputs keep their meaning); only its clamp range widens to the real states seen.
+predictions over K steps, the reward head on windows of L transitions). Episodes captured with their frames'
+latents (an MBPO run in a frame mode) also train the DiT, with its training stage's loss on their windows (teacher
+forced, real states as its conditioning). The VAE and the state head stay as they are: a new VAE would change the
+meaning of every latent the DiT, the agent's buffers and the dreams hold, and the state head maps those latents to
+states that the real episodes already give. Normalising statistics stay too (the transition's, the latents' and the
+DiT's target scale: their inputs keep their meaning); only the transition's clamp range widens to the real states
+seen.
 
 ``gwm-gym finetune --model M --data D`` does this offline on a dataset (the collection format's states, or the run
-files an MBPO run writes, :mod:`gwm_gym.data.runs`), resumable from ``<out>/finetune_state.pt``, and writes the
-fine-tuned model in the checkpoint format to ``<out>``.
+files an MBPO run writes, :mod:`gwm_gym.data.runs`, whose frames, where they hold them, train the DiT), resumable
+from ``<out>/finetune_state.pt``, and writes the fine-tuned model in the checkpoint format to ``<out>``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+from torch import Tensor
 from tqdm.auto import tqdm
 
 import gwm_gym
@@ -31,12 +38,18 @@ from gwm_gym.config_json import check_same_run, json_record
 from gwm_gym.data import episode_split, load_runs, open_dataset
 from gwm_gym.data.dataset import MANIFEST_NAME
 from gwm_gym.data.episode import read_arrays
+from gwm_gym.data.runs import BehaviourRun
 from gwm_gym.device import resolve_device
 from gwm_gym.distributed import BatchDraw, Processes
+from gwm_gym.models.rollout import dynamics_windows
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import (
     StateRun,
+    TrainConfig,
     TransitionBatches,
+    dynamics_condition,
+    dynamics_loss,
+    episode_windows,
     optimizer_step,
     reward_batch_loss,
     reward_validation,
@@ -52,7 +65,8 @@ RESUME_FREE = ("out", "threads", "progress", "checkpoint_every", "steps", "devic
 
 @dataclass
 class UpdateConfig:
-    """One model update: a gradient step of the state transition and one of the reward head."""
+    """One model update: a gradient step of the state transition, one of the reward head and, once captured episodes
+    are given, one of the DiT."""
 
     lr: float = 1e-4
     """AdamW learning rate of both (constant; a tenth of their training peak, as they start trained)"""
@@ -62,10 +76,16 @@ class UpdateConfig:
     """K, open-loop steps of each transition window (``gwm-gym train``'s transition_horizon)"""
     window: int = 32
     """L, transitions of each reward window (``gwm-gym train``'s reward_window)"""
+    dynamics_batch: int = 16
+    """DiT windows per step, from the captured episodes (0: the DiT stays as it is)"""
+    state_noise: float = TrainConfig.state_noise
+    """standard deviation of the noise on the DiT's state conditioning (``gwm-gym train``'s)"""
 
     def __post_init__(self) -> None:
         if min(self.batch, self.horizon, self.window) < 1 or not self.lr > 0:
             raise ValueError(f"need lr > 0 and batch, horizon and window >= 1: {self}")
+        if self.dynamics_batch < 0 or self.state_noise < 0:
+            raise ValueError(f"need dynamics_batch >= 0 and state_noise >= 0: {self}")
 
 
 def check_updatable(model: GaussianWorldModel, name: Any) -> None:
@@ -81,7 +101,8 @@ def check_updatable(model: GaussianWorldModel, name: Any) -> None:
 
 
 class ModelUpdater:
-    """Fine-tunes ``model``'s state transition and state reward head on real state episodes, in place.
+    """Fine-tunes ``model``'s state transition and state reward head on real state episodes, and its DiT on captured
+    ones, in place.
 
     Args:
         model: a model that passes :func:`check_updatable`.
@@ -93,11 +114,14 @@ class ModelUpdater:
         check_updatable(model, repr(model.config.task))
         self.model, self.config = model, config
         self.modules = {"transition": model.transition, "reward": model.reward_head}
+        if config.dynamics_batch:
+            self.modules["dynamics"] = model.denoiser
         self.optimizers = {name: torch.optim.AdamW(m.parameters(), lr=config.lr, weight_decay=1e-4)
                            for name, m in self.modules.items()}
         self.generator = torch.Generator().manual_seed(seed)
         self.batches = TransitionBatches([], model.config.dit.action_history, config.horizon)
         self.sources: list = []
+        self.windows: list[tuple[Tensor, ...]] = []  # the DiT's windows of each captured episode
 
     def add(self, runs: Sequence[StateRun]) -> None:
         """Train on ``runs`` from now on as well (the transition's clamp range widens to hold their states)."""
@@ -107,9 +131,21 @@ class ModelUpdater:
             self.batches.add(run)
             self.sources.append(state_source(run))
 
+    @torch.no_grad()
+    def add_frames(self, runs: Sequence[BehaviourRun]) -> None:
+        """Train the DiT on the windows of the captured ``runs`` (their latents, start padded as a dream's context)
+        from now on as well (nothing without ``dynamics_batch``).
+
+        Raises:
+            ValueError: a run holds no frames.
+        """
+        if self.config.dynamics_batch:
+            self.windows += [frame_windows(self.model, run) for run in runs]
+
     def step(self) -> dict[str, float]:
         """One gradient step of each module on windows of the runs added so far; returns their losses
-        (``transition``: the scaled rollout MSE, ``reward``: symlog MSE plus success BCE).
+        (``transition``: the scaled rollout MSE, ``reward``: symlog MSE plus success BCE, and once captured runs are
+        added, ``dynamics``: the DiT's EDM loss).
 
         Raises:
             ValueError: no run has been added, or none has ``horizon`` steps.
@@ -120,6 +156,13 @@ class ModelUpdater:
         losses = {"transition": self.batches.loss(self.model.transition, self.config.batch, draw),
                   "reward": reward_batch_loss(self.model, self.sources, self.config.window, self.config.batch,
                                               draw)[0]}
+        if self.windows:  # windows drawn uniformly over those of all captured episodes
+            batch, ends = self.config.dynamics_batch, np.cumsum([len(w[0]) for w in self.windows])
+            pick = draw.indices(int(ends[-1]), batch).numpy()
+            episode = np.searchsorted(ends, pick, side="right")
+            rows = [(self.windows[e], i - (ends[e] - len(self.windows[e][0]))) for e, i in zip(episode, pick)]
+            fields = [torch.stack([w[f][i] for w, i in rows]) for f in range(6)]
+            losses["dynamics"] = dynamics_loss(self.model, fields, draw.generators(batch), self.config.state_noise)
         for name, loss in losses.items():
             optimizer_step(self.optimizers[name], loss, list(self.modules[name].parameters()))
         return {name: loss.item() for name, loss in losses.items()}
@@ -130,22 +173,55 @@ class ModelUpdater:
                 "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """The optimisers and generator of :meth:`state_dict` (a state saved before the DiT was updated leaves its
+        optimiser fresh)."""
         for name, optimizer in self.optimizers.items():
-            optimizer.load_state_dict(state["optimizers"][name])
+            if name in state["optimizers"]:
+                optimizer.load_state_dict(state["optimizers"][name])
         self.generator.set_state(state["generator"])
 
 
-def validation(model: GaussianWorldModel, runs: Sequence[StateRun]) -> dict[str, float]:
+@torch.no_grad()
+def frame_windows(model: GaussianWorldModel, run: BehaviourRun) -> tuple[Tensor, ...]:
+    """The DiT's training windows (:func:`~gwm_gym.train.episode_windows`) of a captured episode of the model's task,
+    on the model's device.
+
+    Raises:
+        ValueError: the run holds no frames.
+    """
+    if not run.captured:
+        raise ValueError("the DiT trains on captured episodes (BehaviourRun.latents); this one holds no frames")
+    cfg, device = model.config.dit, model.device
+    latents, action = (torch.from_numpy(a).to(device) for a in (run.latents, run.action))
+    windows = dynamics_windows(latents[None], action[None], cfg.context_frames, cfg.action_history, padded=True)
+    return episode_windows(model, windows, torch.from_numpy(run.anchors).to(device)[None],
+                           torch.from_numpy(run.obs).float().to(device), model.config.task)
+
+
+@torch.no_grad()
+def validation(model: GaussianWorldModel, runs: Sequence[StateRun],
+               frames: Sequence[BehaviourRun] = ()) -> dict[str, float]:
     """The transition's open-loop position errors and the reward head's errors on whole episodes ``runs`` (the
-    validations of their ``gwm-gym train`` stages)."""
+    validations of their ``gwm-gym train`` stages), and given captured episodes ``frames``, the DiT's one-step
+    latent MSE on their windows (``val_dit_mse``) beside copying the last frame's (``copy_last_mse``)."""
     runs = [r.to(model.device) for r in runs]
-    return {**transition_validation(model.transition, runs, model.config.dit.action_history),
-            **reward_validation(model, [state_source(r) for r in runs])}
+    out = {**transition_validation(model.transition, runs, model.config.dit.action_history),
+           **reward_validation(model, [state_source(r) for r in runs])}
+    if frames:
+        ctx, act, target, pos, states, task = (torch.cat(f) for f in list(zip(*map(partial(frame_windows, model),
+                                                                                      frames)))[:6])
+        cond = dynamics_condition(model, states, task)
+        pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task,
+                             points=cond.get("points"))
+        out.update(val_dit_mse=(pred - target).square().mean().item(),
+                   copy_last_mse=(ctx[:, -1] - target).square().mean().item())
+    return out
 
 
-def task_runs(data: Path, task: str) -> list[tuple[int, StateRun]]:
-    """``(index, episode)`` of every episode of ``task`` in ``data``: a dataset of the collection format (its
-    states, actions, rewards and successes; frames are not read) or a root of run files."""
+def task_runs(data: Path, task: str) -> list[tuple[int, StateRun, BehaviourRun | None]]:
+    """``(index, episode, captured)`` of every episode of ``task`` in ``data``: a dataset of the collection format (its
+    states, actions, rewards and successes; frames are not read) or a root of run files, where ``captured`` is the
+    run with its frames if its file holds them (else None)."""
     if (data / MANIFEST_NAME).is_file():
         dataset = open_dataset(data)
         out = []
@@ -153,16 +229,18 @@ def task_runs(data: Path, task: str) -> list[tuple[int, StateRun]]:
             if record.task == task:
                 a = read_arrays(dataset.path(i), ("obs", "action", "reward", "success"))
                 out.append((record.index, StateRun(torch.from_numpy(a["obs"]).float(),
-                                                   *(torch.from_numpy(a[k]) for k in ("action", "reward", "success")))))
+                                                   *(torch.from_numpy(a[k]) for k in ("action", "reward", "success"))),
+                            None))
         if not out:
             raise FileNotFoundError(f"dataset {data} holds no episodes of {task}")
         return out
-    return [(index, StateRun.of(run)) for index, run in load_runs(data, task)]
+    return [(index, StateRun.of(run), run if run.captured else None) for index, run in load_runs(data, task)]
 
 
 @dataclass
 class FinetuneConfig:
-    """Fine-tune a model's state transition and state reward head on a dataset's real episodes (resumable)."""
+    """Fine-tune a model's state transition and state reward head on a dataset's real episodes, and its DiT on those
+    captured with their frames (resumable)."""
 
     model: str = "reach-v3"
     """world-model checkpoint path or shipped name"""
@@ -210,18 +288,18 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
     task = model.config.task
     out = Path(config.out) if config.out is not None else Path("runs/models") / f"{task}-finetuned"
     record = json_record(config)
-    runs = task_runs(Path(config.data), task)
     split = {"train": [], "val": []}
-    for index, run in runs:
-        split[episode_split(task, index, config.val_fraction, config.seed)].append((index, run))
+    for index, run, captured in task_runs(Path(config.data), task):
+        split[episode_split(task, index, config.val_fraction, config.seed)].append((index, run, captured))
     if not split["train"] or not split["val"]:
         raise ValueError(f"{len(split['train'])} training and {len(split['val'])} held-out episodes of {task} in "
                          f"{config.data}; need at least one of each")
-    val = [r for _, r in split["val"]]
+    val = ([r for _, r, _ in split["val"]], [c for _, _, c in split["val"] if c is not None])
     source_sha = model.weights_sha256
-    before = validation(model, val)
+    before = validation(model, *val)
     updater = ModelUpdater(model, config.update, config.seed)
-    updater.add([r for _, r in split["train"]])
+    updater.add([r for _, r, _ in split["train"]])
+    updater.add_frames([c for _, _, c in split["train"] if c is not None])
     step, history = 0, []
     state = load_state(out / STATE_FILE)  # tensors on the CPU, copied into the model and optimisers where they are
     if state is not None:
@@ -238,7 +316,7 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
         bar.update(1)
         if step % config.checkpoint_every == 0 or step == config.steps:
             mean = {k: sum(d[k] for d in losses) / len(losses) for k in losses[0]}
-            history.append({"step": step, **mean, **validation(model, val)})
+            history.append({"step": step, **mean, **validation(model, *val)})
             losses.clear()
             bar.write(f"finetune step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in history[-1].items()
                                                             if k != "step"))
@@ -246,8 +324,8 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
                      "history": history, "before": before}
             write_atomic(out / STATE_FILE, lambda f, state=state: torch.save(state, f))
     bar.close()
-    split_indices = {k: [i for i, _ in v] for k, v in split.items()}
-    result = {"before": before, "after": history[-1] if history else validation(model, val), "history": history,
+    split_indices = {k: [i for i, *_ in v] for k, v in split.items()}
+    result = {"before": before, "after": history[-1] if history else validation(model, *val), "history": history,
               "split": split_indices, "out": str(out)}
     model.save(out, extra={"finetune": {"config": record, "from_weights_sha256": source_sha, **result}})
     return result

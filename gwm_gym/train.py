@@ -776,39 +776,59 @@ def padded_windows(model: GaussianWorldModel, episode: EpisodeScenes) -> tuple[T
     return dynamics_windows(x[None], episode.action[None], cfg.context_frames, cfg.action_history, padded=True)
 
 
+def episode_windows(model: GaussianWorldModel, windows: tuple[Tensor, Tensor, Tensor], anchors: Tensor, obs: Tensor,
+                    task: str) -> tuple[Tensor, ...]:
+    """The DiT's training windows of one episode of ``task``: its padded ``windows`` (context, actions and target,
+    :func:`padded_windows`), its token ``anchors [1, M, 3]`` and its real states ``obs [L + 1, S]``, as ``(context,
+    actions, target, positions [N, M, 3], states [N, 2, S], task [N], frame [N])``; window t's states are
+    observations t and t + 1, and its frame is t, the last context frame's index."""
+    ctx, act, target = windows
+    n = len(ctx)
+    return (ctx, act, target, anchors.expand(n, -1, -1), torch.stack([obs[:-1], obs[1:]], dim=1),
+            torch.full((n,), model.task_index(task), device=ctx.device), torch.arange(n, device=ctx.device))
+
+
+def dynamics_condition(model: GaussianWorldModel, states: Tensor, task: Tensor, noise: float = 0.0,
+                       generator: Generators | None = None) -> dict[str, Tensor]:
+    """The DiT's conditioning of windows of tasks ``task [N]``: with a state transition, on the states ``[N, 2, S]``
+    of the last context frame and the target frame, with ``noise`` (a standard deviation) added."""
+    cond = {"task": task} if model.config.dit.num_tasks > 0 else {}
+    if model.transition is None:
+        return cond
+    if noise:
+        states = states + noise * normal(states.shape, generator).to(states)
+    cond["states"] = model.dynamics_states(states[:, 0], states[:, 1])
+    points = model.dynamics_points(states[:, 0], states[:, 1])
+    if points is not None:
+        cond["points"] = points
+    return cond
+
+
+def dynamics_loss(model: GaussianWorldModel, windows: Sequence[Tensor], generators: Generators,
+                  state_noise: float) -> Tensor:
+    """The DiT's EDM loss on a batch of :func:`episode_windows` (their first six fields)."""
+    ctx, act, target, pos, states, task = windows[:6]
+    cond = {"positions": pos} if model.config.dit.positions == "xyz" else {}
+    return edm_loss(model.denoiser, model.diffusion_target(target, ctx[:, -1]), generators, model.config.edm,
+                    context=model.dynamics_context(ctx), actions=act, **cond,
+                    **dynamics_condition(model, states, task, state_noise, generators))
+
+
 def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
                     history: dict, checkpoint: Checkpoint) -> None:
     """Train the DiT on every (padded) window of the training episodes; with a state transition it is conditioned on
     the real states of the last context frame and the target frame (window t: observations t and t + 1), with
     ``state_noise`` added, and validated on the real ones."""
-    with_states, with_task = model.transition is not None, model.config.dit.num_tasks > 0
 
     def windows(episodes: list[EpisodeScenes]) -> tuple[Tensor, ...]:
-        parts = [(*padded_windows(model, e), anchors[e.task, e.index], e.obs.float()) for e in episodes]
-        ctx, act, target = (torch.cat([p[i] for p in parts]) for i in range(3))
-        pos = torch.cat([p[3].expand(len(p[0]), -1, -1) for p in parts])
-        states = torch.cat([torch.stack([p[4][:-1], p[4][1:]], dim=1) for p in parts])  # [N, 2, 39]
-        task = torch.cat([torch.full((len(p[0]),), model.task_index(e.task), device=ctx.device)
-                          for p, e in zip(parts, episodes)])
-        frame = torch.cat([torch.arange(len(p[0]), device=ctx.device) for p in parts])  # each window's last context
-        return ctx, act, target, pos, states, task, frame
-
-    def condition(states: Tensor, task: Tensor, noise: float, generator: Generators | None) -> dict[str, Tensor]:
-        cond = {"task": task} if with_task else {}
-        if not with_states:
-            return cond
-        if noise:
-            states = states + noise * normal(states.shape, generator).to(states)
-        cond["states"] = model.dynamics_states(states[:, 0], states[:, 1])
-        points = model.dynamics_points(states[:, 0], states[:, 1])
-        if points is not None:
-            cond["points"] = points
-        return cond
+        parts = [episode_windows(model, padded_windows(model, e), anchors[e.task, e.index], e.obs.float(), e.task)
+                 for e in episodes]
+        return tuple(torch.cat(field) for field in zip(*parts))
 
     with torch.no_grad():
         train_w, val_w = windows(split.train), windows(split.val)
         model.delta_normalizer.fit(train_w[2] - train_w[0][:, -1])
-    positions, rollout = model.config.dit.positions == "xyz", config.dynamics_rollout
+    rollout = config.dynamics_rollout
 
     @torch.no_grad()
     def own_context(first: Tensor, generators: list[torch.Generator]) -> Tensor:
@@ -816,7 +836,7 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         ctx = train_w[0][first]
         for k in range(rollout):
             _, act, _, pos, states, task, _ = (w[first + k] for w in train_w)
-            cond = condition(states, task, config.state_noise, generators)
+            cond = dynamics_condition(model, states, task, config.state_noise, generators)
             frame = model.predict(ctx, act, pos, generators, cond.get("states"), task=task, points=cond.get("points"))
             ctx = torch.cat([ctx[:, 1:], frame[:, None]], dim=1)
         return ctx
@@ -833,16 +853,13 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
             if own:
                 ctx = ctx.clone()
                 ctx[own] = own_context(pick[own] - rollout, [generators[i] for i in own])
-        cond = {"positions": pos} if positions else {}
-        loss = edm_loss(model.denoiser, model.diffusion_target(target, ctx[:, -1]), generators, model.config.edm,
-                        context=model.dynamics_context(ctx), actions=act, **cond,
-                        **condition(states, task, config.state_noise, generators))
+        loss = dynamics_loss(model, (ctx, act, target, pos, states, task), generators, config.state_noise)
         return loss, {"edm": loss.item()}
 
     @torch.no_grad()
     def validate() -> dict[str, float]:
         ctx, act, target, pos, states, task, _ = (w[::7][:256] for w in val_w)
-        cond = condition(states, task, 0.0, None)
+        cond = dynamics_condition(model, states, task)
         pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task,
                              points=cond.get("points"))
         return {"val_mse": (pred - target).square().mean().item(),

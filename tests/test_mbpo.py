@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -26,7 +27,9 @@ from gwm_gym.agents.mbpo import (
     Loop,
     MBPOConfig,
     MixedReplayBuffer,
+    RealEpisodes,
     TimedSAC,
+    episode_seed,
     run_mbpo,
 )
 from gwm_gym.cli import main
@@ -35,6 +38,7 @@ from gwm_gym.data.runs import run_path
 from gwm_gym.envs import DREAM_ID
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.finetune import FinetuneConfig, ModelUpdater, UpdateConfig, finetune, validation
+from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import StateRun
 
 HORIZON = 8  # steps per episode of the tiny model (tests/conftest.py)
@@ -214,6 +218,120 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
     assert (tmp_path / "cut" / PROGRESS_FILE).read_text().count("\n") == 5
 
 
+def captured_runs(model: GaussianWorldModel, episodes: int, obs_mode: str = "latent") -> list[BehaviourRun]:
+    """Random real episodes of the tiny model's task as the loop records them (frames included)."""
+    runs: list[BehaviourRun] = []
+    env = RealEpisodes(RealEnv("reach-v3", obs_mode=obs_mode, model=model), seed=5, bonus=10.0, on_episode=runs.append)
+    env.action_space.seed(0)
+    for _ in range(episodes):
+        env.reset()
+        done = False
+        while not done:
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            done = terminated or truncated
+    env.close()
+    return runs
+
+
+def test_captured_episodes_record_the_real_frames_and_dreams_branch_from_them(tiny_model_path: Path,
+                                                                               tmp_path: Path) -> None:
+    model = gwm_gym.load(tiny_model_path)
+    cfg = model.config.dit
+    runs = captured_runs(model, 2)
+    run = runs[1]
+    width, height = model.image_size
+    assert run.captured and run.latents.shape == (HORIZON + 1, cfg.num_tokens, cfg.token_dim)
+    assert run.rgb.shape == (HORIZON + 1, height, width, 3) and run.anchors.shape == (cfg.num_tokens, 3)
+    # the frames are the real twin's own observations of that layout under those actions
+    twin = RealEnv("reach-v3", obs_mode="latent", model=model)
+    obs, _ = twin.reset(seed=episode_seed(5, 1))
+    np.testing.assert_allclose(obs, run.latents[0], atol=1e-5)
+    for t in range(3):
+        obs, *_ = twin.step(run.action[t])
+    np.testing.assert_allclose(obs, run.latents[3], atol=1e-5)
+    np.testing.assert_array_equal(twin.last_frame.rgb[0], run.rgb[3])
+    twin.close()
+    # they survive the run file
+    save_run(tmp_path, "reach-v3", 0, run)
+    loaded = load_run(run_path(tmp_path, "reach-v3", 0))
+    for name in ("latents", "anchors", "rgb"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(run, name))
+    with pytest.raises(ValueError, match="need all of"):
+        replace(run, rgb=None)
+    # a latent loop's moments carry each moment's context; its imagined rollouts start from them
+    config = tiny_run(tiny_model_path, tmp_path / "run", obs_mode="latent")
+    loop = Loop(config, model, None)
+    for r in runs:
+        loop.add_episode(r)
+    state = loop.rng.bit_generator.state
+    loop.rng.integers(2**31, size=config.rollouts)  # imagine() draws the dreams' seeds first
+    episode, t = loop._draw(config.rollouts)
+    loop.rng.bit_generator.state = state
+    real = RealEnv("reach-v3", obs_mode="latent", model=model)
+    loop.model = TimedSAC("MlpPolicy", real, policy_kwargs={"net_arch": [8]}, replay_buffer_class=MixedReplayBuffer,
+                          device="cpu", seed=0)
+    loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task="reach-v3", obs_mode="latent", model=model,
+                              start="bank")
+    loop.imagine()
+    buffer = loop.model.replay_buffer.imagined
+    assert buffer.size() == config.rollouts * config.rollout_horizon
+    starts = np.stack([runs[e].latents[k] for e, k in zip(episode, t)])
+    np.testing.assert_allclose(buffer.observations[: config.rollouts, 0], starts, atol=1e-6)
+    assert not np.allclose(buffer.next_observations[: config.rollouts, 0], starts, atol=1e-4)  # the DiT moved them
+    for env in (real, loop.dream):
+        env.close()
+
+
+def test_dit_updates_lower_its_error_on_captured_real_frames(tiny_model_path: Path, tmp_path: Path) -> None:
+    model = gwm_gym.load(tiny_model_path)
+    runs = captured_runs(model, 4)
+    states = [StateRun.of(r) for r in runs]
+    updater = ModelUpdater(model, UpdateConfig(lr=3e-3, batch=8, horizon=2, window=4, dynamics_batch=16), seed=0)
+    updater.add(states)
+    updater.add_frames(runs)
+    assert [len(w[0]) for w in updater.windows] == [HORIZON] * 4  # one window per real step, the start padded
+    before, dit = validation(model, states, runs), copy.deepcopy(model.denoiser.state_dict())
+    losses = [updater.step()["dynamics"] for _ in range(60)]
+    after = validation(model, states, runs)
+    assert after["val_dit_mse"] < 0.8 * before["val_dit_mse"] and np.mean(losses[-10:]) < np.mean(losses[:10])
+    assert after["copy_last_mse"] == pytest.approx(before["copy_last_mse"])
+    with pytest.raises(ValueError, match="holds no frames"):
+        updater.add_frames(real_runs(tiny_model_path, 1))
+    # without dynamics_batch the DiT stays as it is, and the state runs alone are trained on
+    frozen = ModelUpdater(model, UpdateConfig(batch=8, horizon=2, window=4, dynamics_batch=0), seed=0)
+    frozen.add(states)
+    frozen.add_frames(runs)
+    dit = copy.deepcopy(model.denoiser.state_dict())
+    assert set(frozen.step()) == {"transition", "reward"}
+    assert all(torch.equal(v, model.denoiser.state_dict()[k]) for k, v in dit.items())
+    # offline, from the run files: gwm-gym finetune trains the DiT on the captured ones too
+    for k, run in enumerate(runs):
+        save_run(tmp_path / "episodes", "reach-v3", k, run)
+    result = finetune(FinetuneConfig(model=str(tiny_model_path), data=tmp_path / "episodes", out=tmp_path / "tuned",
+                                     steps=40, val_fraction=0.5, checkpoint_every=40, progress=False,
+                                     update=UpdateConfig(lr=3e-3, batch=8, horizon=2, window=4)))
+    assert result["split"]["val"] and result["after"]["val_dit_mse"] < 0.95 * result["before"]["val_dit_mse"]
+
+
+@pytest.mark.parametrize("obs_mode", ["latent", "rgb"])
+def test_a_frame_run_trains_on_captured_real_and_dreamed_frames(obs_mode: str, tiny_model_path: Path,
+                                                                tmp_path: Path) -> None:
+    report = run_mbpo(tiny_run(tiny_model_path, tmp_path / obs_mode, obs_mode=obs_mode, features_dim=8))
+    assert [r["real_steps"] for r in report["rows"]] == [0, 16, 32] and report["rows"][-1]["imagined"] == 36
+    assert np.isnan(report["rows"][0]["dynamics_loss"]) and report["rows"][-1]["dynamics_loss"] > 0  # the DiT learns
+    checkpoint = tmp_path / obs_mode / json.loads((tmp_path / obs_mode / LATEST_FILE).read_text())["checkpoint"]
+    agent = TimedSAC.load(checkpoint / AGENT_FILE, device="cpu")
+    agent.load_replay_buffer(checkpoint / REPLAY_FILE)
+    model = gwm_gym.load(tiny_model_path)
+    width, height = model.image_size
+    shape = {"latent": (1, model.config.dit.num_tokens, model.config.dit.token_dim), "rgb": (1, 3, height, width)}
+    real, imagined = agent.replay_buffer, agent.replay_buffer.imagined  # images channel first, as SB3 stores them
+    assert real.observations.shape[1:] == shape[obs_mode] == imagined.observations.shape[1:]
+    if obs_mode == "rgb":
+        assert imagined.observations.dtype == np.uint8 and imagined.observations[:36].std() > 0
+    assert all(r.captured for _, r in load_runs(tmp_path / obs_mode / EPISODES_DIR, "reach-v3"))
+
+
 def test_model_free_baseline_and_seed_data_start(tiny_model_path: Path, tmp_path: Path, capsys) -> None:
     # the baseline through the command line, with the settings of tiny_run
     main(["mbpo", "--task", "reach-v3", "--model", str(tiny_model_path), "--no-imagination", "--total-steps", "32",
@@ -254,7 +372,7 @@ def test_an_ensemble_transition_cuts_rollouts_where_its_members_disagree(tiny_mo
 
 
 @pytest.mark.parametrize("settings, message", [
-    ({"obs_mode": "latent"}, "runs state dreams only"),
+    ({"obs_mode": ("rgb", "state")}, "one mode's observations"),
     ({"ensemble": 3}, "needs init 'seed-data'"),
     ({"total_steps": 30}, "multiple of eval_every"),
     ({"init": "scratch"}, "init must be one of"),

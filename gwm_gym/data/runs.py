@@ -1,13 +1,15 @@
-"""Capture-free episodes: the simulator's states, actions, rewards and successes of one episode, no frames, and
-their files.
+"""Behaviour episodes: the simulator's states, actions, rewards and successes of one episode (and, where the
+episode was captured, its frames' latents and policy-camera images), and their files.
 
-Dimensions: T agent steps, A action dims, S state dims, D layout dims.
+Dimensions: T agent steps, A action dims, S state dims, D layout dims, M tokens, C latent channels, H x W the
+policy camera.
 
 They are what a state dream learns from: ``gwm-gym train``'s state episodes (drawn afresh by each run) and the
 real episodes of a model-based run (``gwm-gym mbpo``), which it writes one by one for ``gwm-gym finetune`` to read,
 as ``<root>/<task>/<index:06d>.npz`` (written atomically; arrays ``obs`` [T + 1, S] float64, ``action`` [T, A]
 float32, ``reward`` [T] float32, ``success`` [T] bool, ``behaviour`` [T] int8, ``layout`` [D] float64, and ``meta``,
-JSON of ``format_version``, ``task``, ``index``, ``seed`` and ``steps``).
+JSON of ``format_version``, ``task``, ``index``, ``seed`` and ``steps``; a captured episode adds :data:`FRAME_KEYS`:
+``latents`` [T + 1, M, C] float32, ``anchors`` [M, 3] float32 and ``rgb`` [T + 1, H, W, 3] uint8).
 """
 
 from __future__ import annotations
@@ -22,17 +24,22 @@ from gwm_gym.data.episode import read_arrays, write_arrays
 
 RUN_FORMAT_VERSION = 1
 RUN_KEYS = ("obs", "action", "reward", "success", "behaviour", "layout")
+FRAME_KEYS = ("latents", "anchors", "rgb")
+"""the arrays of a captured episode (all or none)"""
 
 
 @dataclass
 class BehaviourRun:
-    """One episode as the simulator's states only (T agent steps, A action dims).
+    """One episode as the simulator's states (T agent steps, A action dims), and its frames where it was captured.
 
     Attributes:
         seed: the task's reset seed. layout: the layout vector after the reset.
         obs: ``[T + 1, S]`` float64 flat states (MetaWorld's 39-dim observation). action: ``[T, A]`` float32.
         reward: ``[T]`` float32. success: ``[T]`` bool. behaviour: ``[T]`` int8 who acted
             (:class:`~gwm_gym.data.episode.Behaviour`).
+        latents: ``[T + 1, M, C]`` float32 normalised latents of every frame, encoded with ``anchors``
+            ``[M, 3]``, the episode's token anchors; rgb: ``[T + 1, H, W, 3]`` uint8 policy-camera frames. All
+            three or none (None: a capture-free episode).
 
     Raises:
         ValueError: the arrays do not fit each other (the message names the first that does not).
@@ -45,6 +52,9 @@ class BehaviourRun:
     reward: np.ndarray
     success: np.ndarray
     behaviour: np.ndarray
+    latents: np.ndarray | None = None
+    anchors: np.ndarray | None = None
+    rgb: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         T = self.action.shape[0]
@@ -56,6 +66,21 @@ class BehaviourRun:
                                  f"{getattr(self, name).shape}")
         if T < 1 or self.action.ndim != 2:
             raise ValueError(f"BehaviourRun.action must be [T >= 1, A], got {self.action.shape}")
+        given = [name for name in FRAME_KEYS if getattr(self, name) is not None]
+        if given and len(given) < len(FRAME_KEYS):
+            raise ValueError(f"BehaviourRun frames need all of {FRAME_KEYS}, got only {tuple(given)}")
+        if given:
+            M = self.anchors.shape[0]
+            if self.anchors.shape != (M, 3) or self.latents.ndim != 3 or self.latents.shape[:2] != (T + 1, M):
+                raise ValueError(f"BehaviourRun.latents must be [T + 1, M, C] and anchors [M, 3] for {T} actions, "
+                                 f"got {self.latents.shape} and {self.anchors.shape}")
+            if self.rgb.ndim != 4 or self.rgb.shape[0] != T + 1 or self.rgb.shape[-1] != 3:
+                raise ValueError(f"BehaviourRun.rgb must be [T + 1, H, W, 3] for {T} actions, got {self.rgb.shape}")
+
+    @property
+    def captured(self) -> bool:
+        """Whether the run holds its frames."""
+        return self.latents is not None
 
 
 def run_path(root: str | Path, task: str, index: int) -> Path:
@@ -71,6 +96,9 @@ def save_run(root: str | Path, task: str, index: int, run: BehaviourRun) -> Path
     arrays = {"obs": run.obs.astype(np.float64), "action": run.action.astype(np.float32),
               "reward": run.reward.astype(np.float32), "success": run.success.astype(bool),
               "behaviour": run.behaviour.astype(np.int8), "layout": np.asarray(run.layout, np.float64)}
+    if run.captured:
+        arrays.update(latents=run.latents.astype(np.float32), anchors=run.anchors.astype(np.float32),
+                      rgb=run.rgb.astype(np.uint8))
     write_arrays(path, {**arrays, "meta": np.array(json.dumps(meta, sort_keys=True))})
     return path
 
@@ -82,12 +110,12 @@ def load_run(path: str | Path) -> BehaviourRun:
         FileNotFoundError: the file does not exist.
         ValueError: the file is corrupt, of another format version, or its arrays do not fit (names the file).
     """
-    arrays = read_arrays(path, (*RUN_KEYS, "meta"))
+    arrays = read_arrays(path)
     try:
         meta = json.loads(str(arrays.pop("meta")))
         if meta.get("format_version") != RUN_FORMAT_VERSION:
             raise ValueError(f"format version {meta.get('format_version')}; this gwm_gym reads {RUN_FORMAT_VERSION}")
-        return BehaviourRun(seed=int(meta["seed"]), **arrays)
+        return BehaviourRun(seed=int(meta["seed"]), **{k: arrays[k] for k in (*RUN_KEYS, *FRAME_KEYS) if k in arrays})
     except (json.JSONDecodeError, AttributeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"run file {path} is corrupt or unreadable: {exc}") from exc
 

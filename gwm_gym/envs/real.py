@@ -113,6 +113,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self.last_state: np.ndarray | None = None  # [S] float64, the task's flat state now
         self.anchors: Tensor | None = None
         self._frame: Frame | None = None
+        self._latents: Tensor | None = None  # the current frame's, once encoded
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         check_reset_options(options, ())
@@ -121,6 +122,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self.last_state = info["state"]
         self._foregrounds.clear()
         self._actions.clear()
+        self._latents = None
         if self.capture:
             self._frame = self.real.capture()
             if self.pipeline is not None:
@@ -133,6 +135,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
     def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         _, reward, terminated, truncated, info = self.real.step(action)
         self.last_state = info["state"]
+        self._latents = None
         if self.capture:
             self._frame = self.real.capture()
             if self.pipeline is not None:
@@ -158,6 +161,14 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         frame_index, _ = self._context()
         first = len(self._actions) + 1 - len(self._foregrounds)  # the episode index of the oldest frame held
         return self.pipeline.latents([self._foregrounds[i - first] for i in frame_index.tolist()], self.anchors)[None]
+
+    def frame_latents(self) -> Tensor:
+        """``[M, C]`` normalised latents of the current frame with the episode's anchors (encoded once per frame; the
+        latent observation)."""
+        self._context()  # raises where there is no model, no capture or no reset
+        if self._latents is None:
+            self._latents = self.pipeline.latents([self._foregrounds[-1]], self.anchors)[0]
+        return self._latents
 
     def past_actions(self) -> Tensor:
         """``[1, A - 1, D]`` float32 actions before the current frame, oldest first (zeros before the start); also
@@ -193,7 +204,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
             return self._frame.rgb[0].copy()
         if mode == "splat":
             return self.pipeline.splats(self._frame)
-        return self.pipeline.latents([self._foregrounds[-1]], self.anchors)[0].cpu().numpy()
+        return self.frame_latents().cpu().numpy()
 
 
 class GoalRealEnv(RealEnv):
