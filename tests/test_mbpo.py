@@ -24,6 +24,7 @@ from gwm_gym.agents.mbpo import (
     LATEST_FILE,
     PROGRESS_FILE,
     REPLAY_FILE,
+    RUN_FILE,
     Loop,
     MBPOConfig,
     MixedReplayBuffer,
@@ -205,6 +206,13 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
     # extending: a larger total continues from the last checkpoint
     longer = run_mbpo(replace(config, total_steps=48))
     assert [r["real_steps"] for r in longer["rows"]] == [0, 16, 32, 48]
+    # a run.json written before some settings existed (top level and nested) resumes with them at their defaults
+    saved = json.loads((tmp_path / "cut" / RUN_FILE).read_text())
+    del saved["ensemble"], saved["model_update"]["dynamics_batch"]
+    (tmp_path / "cut" / RUN_FILE).write_text(json.dumps(saved))
+    assert len(run_mbpo(replace(config, total_steps=48))["rows"]) == 4
+    with pytest.raises(ValueError, match="model_update.lr"):
+        run_mbpo(replace(config, total_steps=48, model_update=replace(config.model_update, lr=1e-3)))
     # the curves of both runs, one method
     table = run_curves(CurvesArgs(runs=(tmp_path / "whole", tmp_path / "cut"), out=tmp_path / "curves.png"))
     assert table["mbpo-pretrained"]["seeds"] == [0, 0] and table["mbpo-pretrained"]["last_step"] == [32, 48]
