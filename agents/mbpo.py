@@ -16,7 +16,8 @@ and encoded: the episodes keep their latents and images, the moments carry their
 with the DiT, and the DiT takes a gradient step on the episodes' windows with each model update. The VAE and the
 state head stay as they are (see :mod:`gwm_gym.finetune`). An imagined rollout is cut
 short (and counted) at a step whose predictions are not finite or whose reward leaves the range the real rewards
-span, widened by ``cut_margin`` of it on each side; the state cannot leave its range, as the transition clamps it.
+span, widened by ``cut_margin`` of it on each side; in a frame mode also where the frame's largest latent magnitude
+leaves the real frames' range so widened; the state cannot leave its range, as the transition clamps it.
 With an ensemble transition (``ensemble`` > 1 members, trained afresh under ``init="seed-data"``) a rollout is also
 cut where the members disagree by more than ``cut_disagreement`` times what they do on the run's real steps: there
 the model guesses, and an agent trained on its guesses learns to seek them out.
@@ -137,7 +138,7 @@ class MBPOConfig:
     """init "seed-data": their learning rate"""
     cut_margin: float = 0.5
     """an imagined rollout is cut at a predicted reward outside the real rewards' range widened by this share of it
-    on each side"""
+    on each side (in a frame mode also at a latent magnitude outside the real frames' range, so widened)"""
     ensemble: int | None = None
     """init "seed-data": members of the fresh state transition (default the model's own count); with more than one,
     rollouts are also cut where they disagree (``cut_disagreement``)"""
@@ -359,6 +360,7 @@ class Loop(BaseCallback):
         self.real_env: RealEpisodes | None = None
         self.wall_before = 0.0
         self.imagined_at = 0  # real episodes finished when the last imagination ran
+        self.latent_peak = 0.0  # the largest latent magnitude of the captured real frames so far
         if state is not None:
             self.rng.bit_generator.state = state["rng"]
             self.rows, self.seconds, self.seeded = state["rows"], state["seconds"], state["seeded"]
@@ -373,6 +375,8 @@ class Loop(BaseCallback):
         """A finished real episode: kept for moments, written to ``<out>/episodes``, and given to the model."""
         index = len(self.runs)
         self.runs.append(run)
+        if run.captured:
+            self.latent_peak = max(self.latent_peak, float(np.abs(run.latents).max()))
         self.histories.append(action_histories(torch.from_numpy(run.action),
                                                self.world_model.config.dit.action_history).numpy())
         if save:
@@ -475,6 +479,7 @@ class Loop(BaseCallback):
         low, high = float(rewards.min()), float(rewards.max())
         margin = config.cut_margin * (high - low) + 1e-6
         limit = self.disagreement_limit()
+        latent_limit = (1 + 2 * config.cut_margin) * self.latent_peak if config.captured else np.inf
         obs, _ = self.dream.reset(seed=[int(s) for s in self.rng.integers(2**31, size=config.rollouts)],
                                   options={"from_moments": self.moments(config.rollouts)})
         alive = np.ones(config.rollouts, bool)
@@ -486,7 +491,8 @@ class Loop(BaseCallback):
             next_obs, reward, _, _, info = self.dream.step(action)
             bad = ~np.isfinite(next_obs.reshape(len(next_obs), -1)).all(axis=1) | ~np.isfinite(reward) | (
                 reward < low - margin) | (
-                reward > high + margin) | (info.get("disagreement", 0.0) > limit)
+                reward > high + margin) | (info.get("disagreement", 0.0) > limit) | (
+                info.get("latent_peak", 0.0) > latent_limit)
             self.cuts += int((alive & bad).sum())
             alive &= ~bad
             bonus = reward + config.success_bonus * info["success"]

@@ -9,6 +9,7 @@ reward head's mean absolute error per step, and its success predictions against 
 positives are what an agent can exploit: imagined success bonuses where the real task gives none). For an ensemble
 transition also its members' mean disagreement per step (cm; ``StateTransition.disagreement``) and how it
 correlates with the step's one-step hand error (Pearson), i.e. whether cutting rollouts on it cuts where the model errs.
+For a frame-mode run (its episodes captured) also the DiT's one-step latent MSE on them beside copying the last frame.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import tyro
 
 import gwm_gym
 from gwm_gym.agents.mbpo import EPISODES_DIR, LATEST_FILE, MODEL_DIR
-from gwm_gym.data import load_runs
+from gwm_gym.data import BehaviourRun, load_runs
 from gwm_gym.finetune import validation
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import StateRun, action_histories, reward_windows, state_source
@@ -38,9 +39,9 @@ class Args:
     """the run's latest real episodes to score on"""
 
 
-def score(model_path: Path, runs: list[StateRun]) -> dict[str, float]:
+def score(model_path: Path, runs: list[StateRun], frames: list[BehaviourRun]) -> dict[str, float]:
     model = gwm_gym.load(model_path)
-    v = validation(model, runs)
+    v = validation(model, runs, frames)
     counts = {"true_success": 0, "false_success": 0, "missed_success": 0}
     with torch.no_grad():
         for r in runs:
@@ -50,7 +51,8 @@ def score(model_path: Path, runs: list[StateRun]) -> dict[str, float]:
             counts["false_success"] += int((predicted & ~success[0]).sum())
             counts["missed_success"] += int((~predicted & success[0]).sum())
     keys = ("val_hand_cm_h1", "val_hand_cm_h10", "val_object_cm_h10", "val_reward_mae")
-    return {**{k: round(v[k], 3) for k in keys if k in v}, **counts, **ensemble_scores(model, runs)}
+    dit = {k: float(f"{v[k]:.4g}") for k in ("val_dit_mse", "copy_last_mse") if k in v}
+    return {**{k: round(v[k], 3) for k in keys if k in v}, **dit, **counts, **ensemble_scores(model, runs)}
 
 
 @torch.no_grad()
@@ -72,14 +74,15 @@ def ensemble_scores(model: GaussianWorldModel, runs: list[StateRun]) -> dict[str
 def main(args: Args) -> None:
     torch.set_num_threads(1)
     task = json.loads((args.run / "run.json").read_text())["task"]
-    runs = [StateRun.of(r) for _, r in load_runs(args.run / EPISODES_DIR, task)][-args.episodes :]
+    latest_runs = [r for _, r in load_runs(args.run / EPISODES_DIR, task)][-args.episodes :]
+    runs, frames = [StateRun.of(r) for r in latest_runs], [r for r in latest_runs if r.captured]
     latest = json.loads((args.run / LATEST_FILE).read_text())
     print(f"{len(runs)} latest real episodes of {args.run} ({sum(bool(r.success.any()) for r in runs)} successful, "
           f"{sum(r.action.shape[0] for r in runs)} steps)")
     named = {f"checkpoint at {latest['real_steps']} steps": args.run / latest["checkpoint"] / MODEL_DIR,
              **{str(p): p for p in args.models}}
     for name, path in named.items():
-        print(f"{name}: {score(path, runs)}")
+        print(f"{name}: {score(path, runs, frames)}")
 
 
 if __name__ == "__main__":

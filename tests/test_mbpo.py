@@ -286,6 +286,13 @@ def test_captured_episodes_record_the_real_frames_and_dreams_branch_from_them(ti
     starts = np.stack([runs[e].latents[k] for e, k in zip(episode, t)])
     np.testing.assert_allclose(buffer.observations[: config.rollouts, 0], starts, atol=1e-6)
     assert not np.allclose(buffer.next_observations[: config.rollouts, 0], starts, atol=1e-4)  # the DiT moved them
+    assert loop.cuts == 0 and loop.latent_peak == pytest.approx(max(np.abs(r.latents).max() for r in runs))
+    # a dream frame's latent peak, as the dream reports it; rollouts whose peak leaves the real range are cut
+    obs, info = loop.dream.reset(seed=0, options={"from_moments": loop.moments(config.rollouts)})
+    np.testing.assert_allclose(info["latent_peak"], np.abs(obs).max(axis=(1, 2)), rtol=1e-6)
+    loop.latent_peak = 1e-6
+    loop.imagine()
+    assert loop.cuts == config.rollouts and buffer.size() == config.rollouts * config.rollout_horizon
     for env in (real, loop.dream):
         env.close()
 

@@ -139,7 +139,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
     ``info["success"]`` is the predicted success and the reward the predicted reward; with a state head
     ``info["state"]`` is the dream's 39-dim observation, and with an ensemble state transition
     ``info["disagreement"]`` how far its members disagreed on the step (0 at a reset; see
-    :meth:`~gwm_gym.models.transition.StateTransition.disagreement`).
+    :meth:`~gwm_gym.models.transition.StateTransition.disagreement`); a dream that draws frames reports in
+    ``info["latent_peak"]`` the largest magnitude among its frame's normalised latents.
 
     Raises:
         ValueError: an unknown ``obs_mode``, ``render_mode`` or ``start``, a task of another family than
@@ -365,7 +366,7 @@ class DreamVectorEnv(VectorEnv):
         return np.array([int(i) for i in items])
 
     def _vector_info(self) -> dict[str, Any]:
-        """``state`` (and its ``_state`` mask) of every env where the dream tracks its state."""
+        """The batch's infos of every env (:meth:`DreamBatch.infos`), each with its mask."""
         info = self._batch.infos()
         return {**info, **{f"_{k}": np.ones(self.num_envs, bool) for k in info}}
 

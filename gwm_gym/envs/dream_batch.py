@@ -199,12 +199,16 @@ class DreamBatch:
         return self.model.transition is not None and self.model.transition.config.ensemble > 1
 
     def infos(self, envs: np.ndarray | slice = slice(None)) -> dict[str, np.ndarray]:
-        """``{"state": [b, S]}`` where the dream tracks its state (else ``{}``), and with an ensemble transition
+        """``{"state": [b, S]}`` where the dream tracks its state (else ``{}``); with an ensemble transition
         ``"disagreement" [b]``, its members' disagreement on the last step
-        (:meth:`~gwm_gym.models.transition.StateTransition.disagreement`; 0 at a start)."""
+        (:meth:`~gwm_gym.models.transition.StateTransition.disagreement`; 0 at a start); and where the dreams draw
+        frames ``"latent_peak" [b]``, the largest magnitude among the current frame's normalised latents (of unit
+        scale on the training data; one far above the real frames' says the dream has left them)."""
         infos = {} if self.obs is None else {"state": self.state(envs)}
         if self.ensembled:
             infos["disagreement"] = self.disagreement[envs].cpu().numpy().copy()
+        if self.draw_frames:
+            infos["latent_peak"] = self.context[envs, -1].abs().amax(dim=(-2, -1)).double().cpu().numpy()
         return infos
 
     @torch.no_grad()
