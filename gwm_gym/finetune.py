@@ -23,7 +23,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +33,7 @@ from tqdm.auto import tqdm
 
 import gwm_gym
 from gwm_gym.atomic import write_atomic
-from gwm_gym.config_json import check_same_run, json_record
+from gwm_gym.config_json import check_same_run, json_record, with_defaults
 from gwm_gym.data import episode_split, load_runs, open_dataset
 from gwm_gym.data.dataset import MANIFEST_NAME
 from gwm_gym.data.episode import read_arrays
@@ -47,8 +46,8 @@ from gwm_gym.train import (
     StateRun,
     TrainConfig,
     TransitionBatches,
-    dynamics_condition,
     dynamics_loss,
+    dynamics_validation,
     episode_windows,
     optimizer_step,
     reward_batch_loss,
@@ -208,13 +207,8 @@ def validation(model: GaussianWorldModel, runs: Sequence[StateRun],
     out = {**transition_validation(model.transition, runs, model.config.dit.action_history),
            **reward_validation(model, [state_source(r) for r in runs])}
     if frames:
-        ctx, act, target, pos, states, task = (torch.cat(f) for f in list(zip(*map(partial(frame_windows, model),
-                                                                                      frames)))[:6])
-        cond = dynamics_condition(model, states, task)
-        pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task,
-                             points=cond.get("points"))
-        out.update(val_dit_mse=(pred - target).square().mean().item(),
-                   copy_last_mse=(ctx[:, -1] - target).square().mean().item())
+        dit = dynamics_validation(model, [torch.cat(f) for f in zip(*(frame_windows(model, r) for r in frames))])
+        out.update(val_dit_mse=dit["val_mse"], copy_last_mse=dit["copy_last_mse"])
     return out
 
 
@@ -303,7 +297,9 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
     step, history = 0, []
     state = load_state(out / STATE_FILE)  # tensors on the CPU, copied into the model and optimisers where they are
     if state is not None:
-        check_same_run(state["config"], record, RESUME_FREE, out / STATE_FILE)
+        # a setting added after the state was written was at its default then
+        check_same_run(with_defaults(state["config"], json_record(FinetuneConfig())), record, RESUME_FREE,
+                       out / STATE_FILE)
     if state is not None:
         model.load_state_dict(state["model"])
         updater.load_state_dict(state["updater"])

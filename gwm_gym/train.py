@@ -814,6 +814,18 @@ def dynamics_loss(model: GaussianWorldModel, windows: Sequence[Tensor], generato
                     **dynamics_condition(model, states, task, state_noise, generators))
 
 
+@torch.no_grad()
+def dynamics_validation(model: GaussianWorldModel, windows: Sequence[Tensor]) -> dict[str, float]:
+    """The DiT's one-step MSE on :func:`episode_windows` (their first six fields; fixed sampling noise, real states as
+    its conditioning), beside copying the last context frame's."""
+    ctx, act, target, pos, states, task = windows[:6]
+    cond = dynamics_condition(model, states, task)
+    pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task,
+                         points=cond.get("points"))
+    return {"val_mse": (pred - target).square().mean().item(),
+            "copy_last_mse": (ctx[:, -1] - target).square().mean().item()}
+
+
 def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
                     history: dict, checkpoint: Checkpoint) -> None:
     """Train the DiT on every (padded) window of the training episodes; with a state transition it is conditioned on
@@ -856,14 +868,8 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         loss = dynamics_loss(model, (ctx, act, target, pos, states, task), generators, config.state_noise)
         return loss, {"edm": loss.item()}
 
-    @torch.no_grad()
     def validate() -> dict[str, float]:
-        ctx, act, target, pos, states, task, _ = (w[::7][:256] for w in val_w)
-        cond = dynamics_condition(model, states, task)
-        pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task,
-                             points=cond.get("points"))
-        return {"val_mse": (pred - target).square().mean().item(),
-                "copy_last_mse": (ctx[:, -1] - target).square().mean().item()}
+        return dynamics_validation(model, [w[::7][:256] for w in val_w])
 
     _run_stage("dynamics", model, model.denoiser, config.dynamics_stage, config, history,
                loss_fn, validate, checkpoint)

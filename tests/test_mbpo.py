@@ -38,6 +38,7 @@ from gwm_gym.data import BehaviourRun, load_run, load_runs, save_run
 from gwm_gym.data.runs import run_path
 from gwm_gym.envs import DREAM_ID
 from gwm_gym.envs.real import RealEnv
+from gwm_gym.finetune import STATE_FILE as FINETUNE_STATE
 from gwm_gym.finetune import FinetuneConfig, ModelUpdater, UpdateConfig, finetune, validation
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import StateRun
@@ -419,6 +420,10 @@ def test_finetune_resumes_to_the_weights_of_an_uninterrupted_run(tiny_model_path
     assert [h["step"] for h in whole["history"]] == [3, 6]
     half = finetune(FinetuneConfig(**{**settings, "steps": 3}, out=tmp_path / "half"))
     assert [h["step"] for h in half["history"]] == [3]
+    # a state written before a setting existed (update.dynamics_batch) resumes with it at its default
+    state = torch.load(tmp_path / "half" / FINETUNE_STATE, weights_only=False)
+    del state["config"]["update"]["dynamics_batch"]
+    torch.save(state, tmp_path / "half" / FINETUNE_STATE)
     rest = finetune(FinetuneConfig(**settings, out=tmp_path / "half"))  # resumes at step 3
     assert [h["step"] for h in rest["history"]] == [3, 6] and rest["before"] == whole["before"]
     a, b = gwm_gym.load(tmp_path / "whole"), gwm_gym.load(tmp_path / "half")
