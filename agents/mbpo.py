@@ -20,7 +20,9 @@ span, widened by ``cut_margin`` of it on each side; in a frame mode also where t
 leaves the real frames' range so widened; the state cannot leave its range, as the transition clamps it.
 With an ensemble transition (``ensemble`` > 1 members, trained afresh under ``init="seed-data"``) a rollout is also
 cut where the members disagree by more than ``cut_disagreement`` times what they do on the run's real steps: there
-the model guesses, and an agent trained on its guesses learns to seek them out.
+the model guesses, and an agent trained on its guesses learns to seek them out. In a frame mode with
+``spread_draws`` > 0 the DiT draws each imagined frame that many more times, and a rollout is cut where the draws
+spread more than ``cut_spread`` times what they do from the run's real moments under their real actions.
 
 ``init="seed-data"`` starts the transition and reward head afresh and trains them on the run's own seed episodes
 alone (``seed_model_steps`` updates at ``seed_model_lr``, at the end of the seed steps), as the paper does not
@@ -87,6 +89,8 @@ PARTS = ("real", "agent", "imagination", "model", "eval")
 """where the wall time goes, per part (``<part>_s`` columns of the CSV)"""
 CALIBRATION_STEPS = 2048
 """real steps that the ensemble's disagreement limit is set on at each imagination"""
+CALIBRATION_MOMENTS = 128
+"""real moments that the DiT's sample-spread limit is set on at each imagination (frame modes)"""
 COLUMNS = ("real_steps", "success_rate", "mean_return", "transition_loss", "reward_loss", "dynamics_loss", "imagined",
            "cut_rollouts", "wall_s", *(f"{p}_s" for p in PARTS))
 RESUME_FREE = ("out", "threads", "progress", "verbose", "total_steps", "tensorboard_log", "device")
@@ -145,6 +149,12 @@ class MBPOConfig:
     cut_disagreement: float = 2.0
     """with an ensemble transition: an imagined rollout is cut at a step whose members' disagreement exceeds this
     multiple of their disagreement's 95th percentile on real steps of the run"""
+    spread_draws: int = 0
+    """frame modes: the DiT draws each imagined frame this many more times (at that many times its cost); with one
+    or more, rollouts are also cut where the draws spread (``cut_spread``)"""
+    cut_spread: float = 2.0
+    """with ``spread_draws``: an imagined rollout is cut at a step whose frame's sample spread exceeds this multiple
+    of the spread's 95th percentile one step from real moments of the run under their real actions"""
     success_bonus: float = 10.0
     """added to the reward of every success step, real and imagined"""
     imagined_buffer_size: int = 20_000
@@ -191,9 +201,15 @@ class MBPOConfig:
         small = {k: v for k, v in counts.items() if v < 1}
         if small:
             raise ValueError(f"these must be >= 1: {small}")
-        if self.seed_steps < 0 or self.seed_model_steps < 0 or self.cut_margin < 0 or self.cut_disagreement < 0:
-            raise ValueError(f"seed_steps, seed_model_steps, cut_margin and cut_disagreement must be >= 0, got "
-                             f"{self.seed_steps}, {self.seed_model_steps}, {self.cut_margin}, {self.cut_disagreement}")
+        limits = {"seed_steps": self.seed_steps, "seed_model_steps": self.seed_model_steps,
+                  "cut_margin": self.cut_margin, "cut_disagreement": self.cut_disagreement,
+                  "spread_draws": self.spread_draws, "cut_spread": self.cut_spread}
+        negative = {k: v for k, v in limits.items() if v < 0}
+        if negative:
+            raise ValueError(f"these must be >= 0: {negative}")
+        if self.spread_draws and self.obs_mode == "state":
+            raise ValueError(f"spread_draws ({self.spread_draws}) needs a frame obs_mode (latent, splat, rgb): a state "
+                             "loop's dreams draw no frames")
         if self.ensemble is not None and (self.ensemble < 1 or self.init != "seed-data"):
             raise ValueError(f"ensemble ({self.ensemble}) must be >= 1 and needs init 'seed-data' (a pretrained "
                              f"transition keeps its own members), got init {self.init!r}")
@@ -443,7 +459,10 @@ class Loop(BaseCallback):
     def moments(self, count: int) -> Moments:
         """``count`` real moments drawn uniformly over the frames of the episodes so far that a real step
         followed."""
-        episode, t = self._draw(count)
+        return self._moments(*self._draw(count))
+
+    def _moments(self, episode: np.ndarray, t: np.ndarray) -> Moments:
+        """The real moments at frames ``t`` of episodes ``episode``."""
         runs = [self.runs[e] for e in episode]
         frames = {}
         if self.config.captured:  # the context as the real twin held it there (start padded), anchors and image
@@ -472,13 +491,28 @@ class Loop(BaseCallback):
         spread = transition.disagreement(obs, history, task)
         return self.config.cut_disagreement * float(torch.quantile(spread.double(), 0.95))
 
+    def spread_limit(self) -> float:
+        """``cut_spread`` times the 95th percentile of the DiT's sample spread one dream step from
+        :data:`CALIBRATION_MOMENTS` real moments of the run under their real actions (inf without ``spread_draws``)."""
+        config = self.config
+        if not config.spread_draws:
+            return float("inf")
+        spreads = []
+        for _ in range(-(-CALIBRATION_MOMENTS // config.rollouts)):
+            episode, t = self._draw(config.rollouts)
+            self.dream.reset(seed=[int(s) for s in self.rng.integers(2**31, size=config.rollouts)],
+                             options={"from_moments": self._moments(episode, t)})
+            actions = np.stack([self.runs[e].action[k] for e, k in zip(episode, t)])
+            spreads.append(self.dream.step(actions)[4]["sample_spread"])
+        return config.cut_spread * float(np.quantile(np.concatenate(spreads), 0.95))
+
     def imagine(self) -> None:
         """R rollouts of H steps from real moments under the policy's sampled actions, into the imagined buffer."""
         config, buffer = self.config, self.model.replay_buffer.imagined
         rewards = np.concatenate([r.reward for r in self.runs])
         low, high = float(rewards.min()), float(rewards.max())
         margin = config.cut_margin * (high - low) + 1e-6
-        limit = self.disagreement_limit()
+        limit, spread_limit = self.disagreement_limit(), self.spread_limit()
         latent_limit = (1 + 2 * config.cut_margin) * self.latent_peak if config.captured else np.inf
         obs, _ = self.dream.reset(seed=[int(s) for s in self.rng.integers(2**31, size=config.rollouts)],
                                   options={"from_moments": self.moments(config.rollouts)})
@@ -492,7 +526,7 @@ class Loop(BaseCallback):
             bad = ~np.isfinite(next_obs.reshape(len(next_obs), -1)).all(axis=1) | ~np.isfinite(reward) | (
                 reward < low - margin) | (
                 reward > high + margin) | (info.get("disagreement", 0.0) > limit) | (
-                info.get("latent_peak", 0.0) > latent_limit)
+                info.get("latent_peak", 0.0) > latent_limit) | (info.get("sample_spread", 0.0) > spread_limit)
             self.cuts += int((alive & bad).sum())
             alive &= ~bad
             bonus = reward + config.success_bonus * info["success"]
@@ -600,7 +634,8 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
     if state is not None:
         real.seconds = state["seconds"]["real"]
     loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task=config.task, obs_mode=config.obs_mode,
-                              model=model, start="bank") if config.imagination else None
+                              model=model, start="bank", spread_draws=config.spread_draws
+                              ) if config.imagination else None
     try:
         agent = _agent(config, real, checkpoint, device, config.verbose)
         done = agent.num_timesteps

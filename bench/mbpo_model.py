@@ -9,7 +9,10 @@ reward head's mean absolute error per step, and its success predictions against 
 positives are what an agent can exploit: imagined success bonuses where the real task gives none). For an ensemble
 transition also its members' mean disagreement per step (cm; ``StateTransition.disagreement``) and how it
 correlates with the step's one-step hand error (Pearson), i.e. whether cutting rollouts on it cuts where the model errs.
-For a frame-mode run (its episodes captured) also the DiT's one-step latent MSE on them beside copying the last frame.
+For a frame-mode run (its episodes captured) also the DiT's one-step latent MSE on them beside copying the last frame,
+and the spread of ``--spread-draws`` more draws of each frame (``GaussianWorldModel.sample_spread``, what
+``gwm-gym mbpo --spread-draws`` cuts rollouts on): its mean, its correlation with the drawn frame's squared error
+(Pearson), and the error of the 5 % of frames that spread most against the others'.
 """
 
 from __future__ import annotations
@@ -24,9 +27,9 @@ import tyro
 import gwm_gym
 from gwm_gym.agents.mbpo import EPISODES_DIR, LATEST_FILE, MODEL_DIR
 from gwm_gym.data import BehaviourRun, load_runs
-from gwm_gym.finetune import validation
+from gwm_gym.finetune import frame_windows, validation
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.train import StateRun, action_histories, reward_windows, state_source
+from gwm_gym.train import StateRun, action_histories, dynamics_condition, reward_windows, state_source
 
 
 @dataclass
@@ -37,9 +40,11 @@ class Args:
     """further models to score beside the run's last checkpoint"""
     episodes: int = 30
     """the run's latest real episodes to score on"""
+    spread_draws: int = 2
+    """frame-mode runs: draws beside each frame's whose spread is scored"""
 
 
-def score(model_path: Path, runs: list[StateRun], frames: list[BehaviourRun]) -> dict[str, float]:
+def score(model_path: Path, runs: list[StateRun], frames: list[BehaviourRun], draws: int) -> dict[str, float]:
     model = gwm_gym.load(model_path)
     v = validation(model, runs, frames)
     counts = {"true_success": 0, "false_success": 0, "missed_success": 0}
@@ -52,7 +57,25 @@ def score(model_path: Path, runs: list[StateRun], frames: list[BehaviourRun]) ->
             counts["missed_success"] += int((~predicted & success[0]).sum())
     keys = ("val_hand_cm_h1", "val_hand_cm_h10", "val_object_cm_h10", "val_reward_mae")
     dit = {k: float(f"{v[k]:.4g}") for k in ("val_dit_mse", "copy_last_mse") if k in v}
-    return {**{k: round(v[k], 3) for k in keys if k in v}, **dit, **counts, **ensemble_scores(model, runs)}
+    spread = spread_scores(model, frames, draws) if frames and draws else {}
+    return {**{k: round(v[k], 3) for k in keys if k in v}, **dit, **spread, **counts, **ensemble_scores(model, runs)}
+
+
+@torch.no_grad()
+def spread_scores(model: GaussianWorldModel, frames: list[BehaviourRun], draws: int) -> dict[str, float]:
+    """The DiT's sample spread over every window of the captured episodes and how it tells the one-step error."""
+    ctx, act, target, pos, states, task = (torch.cat(f) for f in zip(*(frame_windows(model, r)[:6] for r in frames)))
+    cond = dynamics_condition(model, states, task)
+    pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task,
+                         points=cond.get("points"))
+    spread = model.sample_spread(pred, ctx, act, pos, torch.Generator().manual_seed(1), draws, states[:, 0],
+                                 states[:, 1], task=task).double()
+    error = (pred - target).square().mean(dim=(-2, -1)).double()
+    top = spread >= torch.quantile(spread, 0.95)
+    return {"spread_mean": float(f"{spread.mean().item():.4g}"),
+            "spread_error_corr": round(torch.corrcoef(torch.stack([spread, error]))[0, 1].item(), 2),
+            "dit_mse_top5_spread": float(f"{error[top].mean().item():.4g}"),
+            "dit_mse_rest": float(f"{error[~top].mean().item():.4g}")}
 
 
 @torch.no_grad()
@@ -82,7 +105,7 @@ def main(args: Args) -> None:
     named = {f"checkpoint at {latest['real_steps']} steps": args.run / latest["checkpoint"] / MODEL_DIR,
              **{str(p): p for p in args.models}}
     for name, path in named.items():
-        print(f"{name}: {score(path, runs, frames)}")
+        print(f"{name}: {score(path, runs, frames, args.spread_draws)}")
 
 
 if __name__ == "__main__":

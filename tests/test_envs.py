@@ -114,6 +114,46 @@ def test_sampling_steps_set_the_dreams_sampler(tiny_model_path: Path) -> None:
         gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, sampling_steps=0)
 
 
+def test_spread_draws_report_the_frames_spread_and_leave_the_dream_as_it_is(tiny_model_path: Path) -> None:
+    """With ``spread_draws`` a vector dream dreams what it dreams without them (the extra draws have noise of their
+    own) and reports ``info["sample_spread"]`` (0 at a reset, positive after a step) as the model computes it from
+    the state before the step; a dream that draws no frames, or a negative count, is refused by name."""
+    model = gwm_gym.load(tiny_model_path)
+    actions = np.random.default_rng(0).uniform(-1, 1, (3, 2, 4)).astype(np.float32)
+
+    def rollout(**kw: Any) -> tuple[np.ndarray, list[dict]]:
+        env = gym.make_vec(DREAM, num_envs=2, obs_mode="latent", model=model, start="bank", **kw)
+        obs, info = env.reset(seed=3)
+        seen, infos = [obs], [info]
+        for action in actions:
+            if kw:  # the spread the next step will report, from the dreams' state before it
+                batch = env.unwrapped._batch
+                before = (batch.context.clone(), batch.past_actions.clone(), batch.obs.clone(),
+                          [g.get_state() for g in batch.spread_generators])
+            obs, _, _, _, info = env.step(action)
+            seen.append(obs), infos.append(info)
+        env.close()
+        if kw:
+            context, past, obs_before, states = before
+            history = torch.cat([past, torch.from_numpy(actions[-1])[:, None]], dim=1)
+            generators = [torch.Generator().set_state(s) for s in states]
+            expected = model.sample_spread(batch.context[:, -1], context, history, batch.anchors, generators,
+                                           kw["spread_draws"], obs_before, batch.obs, task=batch.task_ids)
+            np.testing.assert_allclose(infos[-1]["sample_spread"], expected.double().numpy(), rtol=1e-5)
+        return np.stack(seen), infos
+
+    plain, plain_infos = rollout()
+    spread, infos = rollout(spread_draws=2)
+    np.testing.assert_array_equal(spread, plain)
+    assert "sample_spread" not in plain_infos[-1]
+    np.testing.assert_array_equal(infos[0]["sample_spread"], [0.0, 0.0])
+    assert all(info["sample_spread"].shape == (2,) and (info["sample_spread"] > 0).all() for info in infos[1:])
+    with pytest.raises(ValueError, match="spread_draws=2 needs dreams that draw frames"):
+        gym.make("GWMDream-MetaWorld-v0", obs_mode="state", model=model, spread_draws=2)
+    with pytest.raises(ValueError, match="spread_draws must be >= 0"):
+        gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, spread_draws=-1)
+
+
 
 def test_compile_dreams_as_the_plain_model_and_keeps_its_weights(tiny_model_path: Path) -> None:
     """``compile=True`` compiles the shared model's DiT in place: the dream's latents match the uncompiled model's

@@ -298,6 +298,36 @@ def test_captured_episodes_record_the_real_frames_and_dreams_branch_from_them(ti
         env.close()
 
 
+def test_rollouts_are_cut_where_the_dits_draws_spread_beyond_those_from_real_moments(tiny_model_path: Path,
+                                                                                     tmp_path: Path) -> None:
+    """A latent loop with ``spread_draws``: its limit is ``cut_spread`` times the spread's 95th percentile one step
+    from real moments (finite and positive; inf without draws); with no room (0) every rollout is cut at its first
+    step, with ample room none is."""
+    model = gwm_gym.load(tiny_model_path)
+    runs = captured_runs(model, 2)
+    real = RealEnv("reach-v3", obs_mode="latent", model=model)
+    for draws, cut, cuts in ((0, 0.0, 0), (2, 1e9, 0), (2, 0.0, 4)):
+        config = tiny_run(tiny_model_path, tmp_path / f"run{draws}-{cut}", obs_mode="latent", spread_draws=draws,
+                          cut_spread=cut)
+        loop = Loop(config, model, None)
+        for r in runs:
+            loop.add_episode(r)
+        loop.model = TimedSAC("MlpPolicy", real, policy_kwargs={"net_arch": [8]},
+                              replay_buffer_class=MixedReplayBuffer, device="cpu", seed=0)
+        loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task="reach-v3", obs_mode="latent",
+                                  model=model, start="bank", spread_draws=draws)
+        limit = loop.spread_limit()
+        if not draws:
+            assert limit == float("inf")
+        else:
+            assert limit == 0.0 if not cut else 0 < limit < float("inf")
+        loop.imagine()
+        assert loop.cuts == cuts
+        assert loop.model.replay_buffer.imagined.size() == (config.rollouts - cuts) * config.rollout_horizon
+        loop.dream.close()
+    real.close()
+
+
 def test_dit_updates_lower_its_error_on_captured_real_frames(tiny_model_path: Path, tmp_path: Path) -> None:
     model = gwm_gym.load(tiny_model_path)
     runs = captured_runs(model, 4)
@@ -394,6 +424,8 @@ def test_an_ensemble_transition_cuts_rollouts_where_its_members_disagree(tiny_mo
     ({"init": "scratch"}, "init must be one of"),
     ({"real_ratio": 1.5}, "real_ratio"),
     ({"rollouts": 0}, "rollouts"),
+    ({"cut_spread": -1.0}, "cut_spread"),
+    ({"spread_draws": 2}, "needs a frame obs_mode"),
 ])
 def test_invalid_settings_are_named(settings: dict, message: str, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=message):

@@ -583,6 +583,30 @@ def test_dream_step_advances_the_state_then_draws_the_frame_conditioned_on_it() 
         assert not torch.allclose(frame, still, atol=1e-4)
 
 
+def test_sample_spread_is_the_spread_of_the_drawn_frame_and_more_draws_from_each_rows_generator() -> None:
+    """``sample_spread`` of a frame and 2 more draws is the mean standard deviation of the 3 frames that
+    ``predict`` draws, row b's extra draws coming one after the other from its own generator; the drawn frame
+    itself counts (a frame far from the draws spreads more)."""
+    model = tiny_transition_model().eval()
+    context, history, anchors, obs = transition_inputs(model)
+    with torch.no_grad():
+        frame, nxt = model.dream_step(context, history, anchors, torch.Generator().manual_seed(4), obs)
+        spread = model.sample_spread(frame, context, history, anchors,
+                                     [torch.Generator().manual_seed(s) for s in (7, 8)], 2, obs, nxt)
+        states = model.dynamics_states(obs, nxt)
+        for b, seed in enumerate((7, 8)):
+            generator = torch.Generator().manual_seed(seed)
+            rows = slice(b, b + 1)
+            more = [model.predict(context[rows], history[rows], anchors[rows], generator, states[rows])
+                    for _ in range(2)]
+            expected = torch.stack([frame[rows], *more]).std(dim=0).mean()
+            torch.testing.assert_close(spread[b], expected)
+        assert spread.shape == (2,) and (spread > 0).all()
+        far = model.sample_spread(frame + 5, context, history, anchors,
+                                  [torch.Generator().manual_seed(s) for s in (7, 8)], 2, obs, nxt)
+        assert (far > spread).all()
+
+
 def test_each_network_draws_its_initial_weights_from_a_seed_of_its_own() -> None:
     """Under one seed, a model whose DiT takes more inputs starts every other network (VAE, state head, transition,
     reward head) at the same weights; the DiTs differ, and another seed changes everything."""

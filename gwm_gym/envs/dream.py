@@ -127,6 +127,9 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
             come back as numpy whatever the device; a given model is moved there in place.
         compile: compile the model's DiT network with ``torch.compile`` (in place, for every env that shares the
             model): the first steps pay the compilation, later ones run faster (``bench/dream_step.py``).
+        spread_draws: draw each next frame this many more times (from noise of their own, so the dream is the same
+            with or without them), at that many times the DiT's cost, and report how far the draws spread in
+            ``info["sample_spread"]``: a measure of the model's doubt about the frame (0 draws none).
 
     ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env of the same model
     (its current frames, past actions and observation), and ``reset(options={"from_moments": moments})`` from a
@@ -140,7 +143,9 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
     ``info["state"]`` is the dream's 39-dim observation, and with an ensemble state transition
     ``info["disagreement"]`` how far its members disagreed on the step (0 at a reset; see
     :meth:`~gwm_gym.models.transition.StateTransition.disagreement`); a dream that draws frames reports in
-    ``info["latent_peak"]`` the largest magnitude among its frame's normalised latents.
+    ``info["latent_peak"]`` the largest magnitude among its frame's normalised latents, and with ``spread_draws``
+    ``info["sample_spread"]`` the spread of its frame's draws
+    (:meth:`~gwm_gym.models.world_model.GaussianWorldModel.sample_spread`).
 
     Raises:
         ValueError: an unknown ``obs_mode``, ``render_mode`` or ``start``, a task of another family than
@@ -167,6 +172,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         sampling_steps: int | None = None,
         device: str | None = None,
         compile: bool = False,
+        spread_draws: int = 0,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self.start = check_start(start)
@@ -179,7 +185,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None, sampling_steps=sampling_steps,
-                                 compile=compile, task=task)
+                                 compile=compile, task=task, spread_draws=spread_draws)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._needs_reset = True
 
@@ -265,6 +271,7 @@ class DreamVectorEnv(VectorEnv):
         sampling_steps: int | None = None,
         device: str | None = None,
         compile: bool = False,
+        spread_draws: int = 0,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -282,7 +289,7 @@ class DreamVectorEnv(VectorEnv):
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None, sampling_steps=sampling_steps,
-                                 compile=compile, task=task)
+                                 compile=compile, task=task, spread_draws=spread_draws)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._rngs: list[np.random.Generator] | None = None  # env i's np_random
         self._needs_reset = True

@@ -33,6 +33,9 @@ from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import rollout_step
 from gwm_gym.models.world_model import GaussianWorldModel
 
+GENERATORS = ("generators", "spread_generators")
+"""a DreamBatch's lists of generators, pickled as their states"""
+
 
 def frames_optional(model: GaussianWorldModel, obs_mode: ObsMode) -> bool:
     """Whether dreams of ``model`` in ``obs_mode`` may skip drawing frames: the observation is the state alone, the
@@ -49,12 +52,14 @@ class DreamBatch:
 
     Dreams that nobody renders (``render`` False) and that :func:`frames_optional` allows advance the state alone
     (``draw_frames`` False): the transition and a reward head over the state need no frame, and the context
-    latents stay those of the start.
+    latents stay those of the start. Dreams that draw frames with ``spread_draws`` > 0 also draw each next frame
+    that many more times and report how far the draws spread (:meth:`infos`), at that many times the DiT's cost.
     """
 
     def __init__(
         self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True,
         render: bool = True, sampling_steps: int | None = None, compile: bool = False, task: str | None = None,
+        spread_draws: int = 0,
     ) -> None:
         if model.bank_latents.shape[0] == 0:
             raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
@@ -64,6 +69,8 @@ class DreamBatch:
             raise ValueError(f"the model's bank holds no start of {task!r}")
         if sampling_steps is not None and sampling_steps < 1:
             raise ValueError(f"sampling_steps must be >= 1 (or None: the model's), got {sampling_steps}")
+        if spread_draws < 0:
+            raise ValueError(f"spread_draws must be >= 0, got {spread_draws}")
         # the sampler's settings with another step count, or None for the model's own
         self.edm = None if sampling_steps is None else replace(model.config.edm, num_steps=sampling_steps)
         self.model, self.num_envs, self.obs_mode = model, num_envs, obs_mode
@@ -92,17 +99,26 @@ class DreamBatch:
         self.draw_frames = render or not frames_optional(model, obs_mode)
         self.horizon = int(model.config.protocol["max_episode_steps"])
         self.generators = [torch.Generator(device) for _ in range(num_envs)]  # env i's sampling noise
+        # extra draws of every next frame, from generators of their own so the dream itself draws the same
+        if spread_draws and not self.draw_frames:
+            raise ValueError(f"spread_draws={spread_draws} needs dreams that draw frames (a frame obs_mode, or a "
+                             "render_mode); these advance the state alone")
+        self.spread_draws = spread_draws
+        self.spread_generators = [torch.Generator(device) for _ in range(num_envs if self.spread_draws else 0)]
+        self.spread = torch.zeros(num_envs, dtype=torch.float64, device=device)  # 0 after a reset
         if compile:  # in place and idempotent; the module's weights and state_dict keys stay as they are
             model.denoiser.network.compile(dynamic=False)
 
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "generators": [g.get_state() for g in self.generators]}
+        return {**self.__dict__, **{k: [g.get_state() for g in self.__dict__[k]] for k in GENERATORS}}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        generators = [torch.Generator(state["device"]) for _ in state["generators"]]
-        for generator, saved in zip(generators, state.pop("generators")):
-            generator.set_state(saved)
-        self.__dict__.update(state, generators=generators)
+        for key in GENERATORS:
+            generators = [torch.Generator(state["device"]) for _ in state[key]]
+            for generator, saved in zip(generators, state.pop(key)):
+                generator.set_state(saved)
+            state[key] = generators
+        self.__dict__.update(state)
 
     @torch.no_grad()
     def reset(self, envs: np.ndarray, rngs: Sequence[np.random.Generator], moments: Moments | None = None) -> None:
@@ -114,7 +130,10 @@ class DreamBatch:
         """
         drawn = []
         for k, i in enumerate(envs):
-            self.generators[i].manual_seed(int(rngs[k].integers(2**63 - 1)))
+            seed = int(rngs[k].integers(2**63 - 1))
+            self.generators[i].manual_seed(seed)
+            if self.spread_draws:  # a stream of its own, drawing nothing more from the env's RNG
+                self.spread_generators[i].manual_seed(int(np.random.SeedSequence([seed, 0x5D]).generate_state(1)[0]))
             if moments is None:
                 drawn.append(int(self.bank_starts[rngs[k].integers(len(self.bank_starts))]))
         if moments is None:
@@ -134,6 +153,7 @@ class DreamBatch:
         self.lstm[1][:, envs] = 0
         self.steps[envs] = 0
         self.disagreement[envs] = 0
+        self.spread[envs] = 0
 
     @torch.no_grad()
     def step(self, actions: Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -149,6 +169,10 @@ class DreamBatch:
                 return window[:, -1]
             frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs, self.edm,
                                                     self.task_ids)
+            if self.spread_draws:
+                self.spread = self.model.sample_spread(frame, window, history, self.anchors, self.spread_generators,
+                                                       self.spread_draws, self.obs, next_obs, self.edm,
+                                                       self.task_ids).double()
             observed.append(next_obs)
             return frame
 
@@ -203,12 +227,17 @@ class DreamBatch:
         ``"disagreement" [b]``, its members' disagreement on the last step
         (:meth:`~gwm_gym.models.transition.StateTransition.disagreement`; 0 at a start); and where the dreams draw
         frames ``"latent_peak" [b]``, the largest magnitude among the current frame's normalised latents (of unit
-        scale on the training data; one far above the real frames' says the dream has left them)."""
+        scale on the training data; one far above the real frames' says the dream has left them); with
+        ``spread_draws`` ``"sample_spread" [b]``, how much the last frame depended on the sampling noise
+        (:meth:`~gwm_gym.models.world_model.GaussianWorldModel.sample_spread` of the drawn frame and
+        ``spread_draws`` more; 0 at a start)."""
         infos = {} if self.obs is None else {"state": self.state(envs)}
         if self.ensembled:
             infos["disagreement"] = self.disagreement[envs].cpu().numpy().copy()
         if self.draw_frames:
             infos["latent_peak"] = self.context[envs, -1].abs().amax(dim=(-2, -1)).double().cpu().numpy()
+        if self.spread_draws:
+            infos["sample_spread"] = self.spread[envs].cpu().numpy().copy()
         return infos
 
     @torch.no_grad()

@@ -68,9 +68,9 @@ class GoalDreamEnv(DreamEnv):
     def __init__(self, task: str = "FetchReach-v4", obs_mode: ObsMode = "state", render_mode: str | None = None,
                  model: str | GaussianWorldModel | None = None, appearance_memory: bool = True,
                  start: str = "real", family: str | None = None, sampling_steps: int | None = None,
-                 device: str | None = None, compile: bool = False) -> None:
+                 device: str | None = None, compile: bool = False, spread_draws: int = 0) -> None:
         super().__init__(task, obs_mode, render_mode, model, appearance_memory, start, family, sampling_steps,
-                         device, compile)
+                         device, compile, spread_draws)
         self._goal = _GoalTerms(task, self.model, self.obs_mode)
         self.observation_space = self._goal.space
 
@@ -100,9 +100,10 @@ class GoalDreamVectorEnv(DreamVectorEnv):
     def __init__(self, num_envs: int = 1, task: str = "FetchReach-v4", obs_mode: ObsMode = "state",
                  render_mode: str | None = None, model: str | GaussianWorldModel | None = None,
                  appearance_memory: bool = True, start: str = "real", family: str | None = None,
-                 sampling_steps: int | None = None, device: str | None = None, compile: bool = False) -> None:
+                 sampling_steps: int | None = None, device: str | None = None, compile: bool = False,
+                 spread_draws: int = 0) -> None:
         super().__init__(num_envs, task, obs_mode, render_mode, model, appearance_memory, start, family,
-                         sampling_steps, device, compile)
+                         sampling_steps, device, compile, spread_draws)
         self._goal = _GoalTerms(task, self.model, self.obs_mode)
         self.single_observation_space = self._goal.space
         self.observation_space = batch_space(self._goal.space, num_envs)
