@@ -150,7 +150,7 @@ class MBPOConfig:
     """with an ensemble transition: an imagined rollout is cut at a step whose members' disagreement exceeds this
     multiple of their disagreement's 95th percentile on real steps of the run"""
     spread_draws: int = 0
-    """frame modes: the DiT draws each imagined frame this many more times (at that many times its cost); with one
+    """frame modes: the DiT draws each imagined frame this many more times (each up to one more sampling); with one
     or more, rollouts are also cut where the draws spread (``cut_spread``)"""
     cut_spread: float = 2.0
     """with ``spread_draws``: an imagined rollout is cut at a step whose frame's sample spread exceeds this multiple

@@ -128,7 +128,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         compile: compile the model's DiT network with ``torch.compile`` (in place, for every env that shares the
             model): the first steps pay the compilation, later ones run faster (``bench/dream_step.py``).
         spread_draws: draw each next frame this many more times (from noise of their own, so the dream is the same
-            with or without them), at that many times the DiT's cost, and report how far the draws spread in
+            with or without them), each costing up to one more sampling, and report how far the draws spread in
             ``info["sample_spread"]``: a measure of the model's doubt about the frame (0 draws none).
 
     ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env of the same model

@@ -53,7 +53,7 @@ class DreamBatch:
     Dreams that nobody renders (``render`` False) and that :func:`frames_optional` allows advance the state alone
     (``draw_frames`` False): the transition and a reward head over the state need no frame, and the context
     latents stay those of the start. Dreams that draw frames with ``spread_draws`` > 0 also draw each next frame
-    that many more times and report how far the draws spread (:meth:`infos`), at that many times the DiT's cost.
+    that many more times (in one batched sampling) and report how far the draws spread (:meth:`infos`).
     """
 
     def __init__(
