@@ -27,9 +27,9 @@ import tyro
 import gwm_gym
 from gwm_gym.agents.mbpo import EPISODES_DIR, LATEST_FILE, MODEL_DIR
 from gwm_gym.data import BehaviourRun, load_runs
-from gwm_gym.finetune import frame_windows, validation
+from gwm_gym.finetune import captured_windows, validation
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.train import StateRun, action_histories, dynamics_condition, reward_windows, state_source
+from gwm_gym.train import StateRun, action_histories, dynamics_errors, reward_windows, state_source
 
 
 @dataclass
@@ -46,7 +46,7 @@ class Args:
 
 def score(model_path: Path, runs: list[StateRun], frames: list[BehaviourRun], draws: int) -> dict[str, float]:
     model = gwm_gym.load(model_path)
-    v = validation(model, runs, frames)
+    v = validation(model, runs)
     counts = {"true_success": 0, "false_success": 0, "missed_success": 0}
     with torch.no_grad():
         for r in runs:
@@ -56,23 +56,25 @@ def score(model_path: Path, runs: list[StateRun], frames: list[BehaviourRun], dr
             counts["false_success"] += int((predicted & ~success[0]).sum())
             counts["missed_success"] += int((~predicted & success[0]).sum())
     keys = ("val_hand_cm_h1", "val_hand_cm_h10", "val_object_cm_h10", "val_reward_mae")
-    dit = {k: float(f"{v[k]:.4g}") for k in ("val_dit_mse", "copy_last_mse") if k in v}
-    spread = spread_scores(model, frames, draws) if frames and draws else {}
-    return {**{k: round(v[k], 3) for k in keys if k in v}, **dit, **spread, **counts, **ensemble_scores(model, runs)}
+    dit = dit_scores(model, frames, draws) if frames else {}
+    return {**{k: round(v[k], 3) for k in keys if k in v}, **dit, **counts, **ensemble_scores(model, runs)}
 
 
 @torch.no_grad()
-def spread_scores(model: GaussianWorldModel, frames: list[BehaviourRun], draws: int) -> dict[str, float]:
-    """The DiT's sample spread over every window of the captured episodes and how it tells the one-step error."""
-    ctx, act, target, pos, states, task = (torch.cat(f) for f in zip(*(frame_windows(model, r)[:6] for r in frames)))
-    cond = dynamics_condition(model, states, task)
-    pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task,
-                         points=cond.get("points"))
+def dit_scores(model: GaussianWorldModel, frames: list[BehaviourRun], draws: int) -> dict[str, float]:
+    """The DiT's one-step MSE over every window of the captured episodes beside copy-last's (as
+    ``finetune.validation`` gives them), and with ``draws`` its sample spread and how it tells the one-step error."""
+    windows = captured_windows(model, frames)
+    pred, error, copy_last = dynamics_errors(model, windows)
+    out = {"val_dit_mse": float(f"{error.mean().item():.4g}"), "copy_last_mse": float(f"{copy_last.mean().item():.4g}")}
+    if not draws:
+        return out
+    ctx, act, _, pos, states, task = windows[:6]
     spread = model.sample_spread(pred, ctx, act, pos, torch.Generator().manual_seed(1), draws, states[:, 0],
                                  states[:, 1], task=task).double()
-    error = (pred - target).square().mean(dim=(-2, -1)).double()
+    error = error.mean(dim=(-2, -1)).double()
     top = spread >= torch.quantile(spread, 0.95)
-    return {"spread_mean": float(f"{spread.mean().item():.4g}"),
+    return {**out, "spread_mean": float(f"{spread.mean().item():.4g}"),
             "spread_error_corr": round(torch.corrcoef(torch.stack([spread, error]))[0, 1].item(), 2),
             "dit_mse_top5_spread": float(f"{error[top].mean().item():.4g}"),
             "dit_mse_rest": float(f"{error[~top].mean().item():.4g}")}

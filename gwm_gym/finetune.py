@@ -197,6 +197,11 @@ def frame_windows(model: GaussianWorldModel, run: BehaviourRun) -> tuple[Tensor,
                            torch.from_numpy(run.obs).float().to(device), model.config.task)
 
 
+def captured_windows(model: GaussianWorldModel, runs: Sequence[BehaviourRun]) -> tuple[Tensor, ...]:
+    """:func:`frame_windows` of every run, concatenated."""
+    return tuple(torch.cat(field) for field in zip(*(frame_windows(model, r) for r in runs)))
+
+
 @torch.no_grad()
 def validation(model: GaussianWorldModel, runs: Sequence[StateRun],
                frames: Sequence[BehaviourRun] = ()) -> dict[str, float]:
@@ -207,7 +212,7 @@ def validation(model: GaussianWorldModel, runs: Sequence[StateRun],
     out = {**transition_validation(model.transition, runs, model.config.dit.action_history),
            **reward_validation(model, [state_source(r) for r in runs])}
     if frames:
-        dit = dynamics_validation(model, [torch.cat(f) for f in zip(*(frame_windows(model, r) for r in frames))])
+        dit = dynamics_validation(model, captured_windows(model, frames))
         out.update(val_dit_mse=dit["val_mse"], copy_last_mse=dit["copy_last_mse"])
     return out
 

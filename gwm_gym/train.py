@@ -815,15 +815,22 @@ def dynamics_loss(model: GaussianWorldModel, windows: Sequence[Tensor], generato
 
 
 @torch.no_grad()
-def dynamics_validation(model: GaussianWorldModel, windows: Sequence[Tensor]) -> dict[str, float]:
-    """The DiT's one-step MSE on :func:`episode_windows` (their first six fields; fixed sampling noise, real states as
-    its conditioning), beside copying the last context frame's."""
+def dynamics_errors(model: GaussianWorldModel, windows: Sequence[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+    """The DiT's one-step prediction ``[N, M, C]`` of :func:`episode_windows` (their first six fields; fixed sampling
+    noise, real states as its conditioning), its squared error and copying the last context frame's (``[N, M, C]``
+    each)."""
     ctx, act, target, pos, states, task = windows[:6]
     cond = dynamics_condition(model, states, task)
     pred = model.predict(ctx, act, pos, torch.Generator().manual_seed(0), cond.get("states"), task=task,
                          points=cond.get("points"))
-    return {"val_mse": (pred - target).square().mean().item(),
-            "copy_last_mse": (ctx[:, -1] - target).square().mean().item()}
+    return pred, (pred - target).square(), (ctx[:, -1] - target).square()
+
+
+def dynamics_validation(model: GaussianWorldModel, windows: Sequence[Tensor]) -> dict[str, float]:
+    """The DiT's one-step MSE on :func:`episode_windows` (:func:`dynamics_errors`), beside copying the last context
+    frame's."""
+    _, error, copy_last = dynamics_errors(model, windows)
+    return {"val_mse": error.mean().item(), "copy_last_mse": copy_last.mean().item()}
 
 
 def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, config: TrainConfig,
