@@ -148,6 +148,14 @@ def test_spread_draws_report_the_frames_spread_and_leave_the_dream_as_it_is(tiny
     assert "sample_spread" not in plain_infos[-1]
     np.testing.assert_array_equal(infos[0]["sample_spread"], [0.0, 0.0])
     assert all(info["sample_spread"].shape == (2,) and (info["sample_spread"] > 0).all() for info in infos[1:])
+    # a pickled dream (as a worker process receives one) goes on drawing the same spread
+    env = gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, start="bank", spread_draws=2)
+    env.reset(seed=1)
+    batch = env.unwrapped._batch
+    copy = pickle.loads(pickle.dumps(batch))
+    batch.step(torch.from_numpy(actions[0, :1])), copy.step(torch.from_numpy(actions[0, :1]))
+    torch.testing.assert_close(copy.spread, batch.spread, rtol=0, atol=0)
+    env.close()
     with pytest.raises(ValueError, match="spread_draws=2 needs dreams that draw frames"):
         gym.make("GWMDream-MetaWorld-v0", obs_mode="state", model=model, spread_draws=2)
     with pytest.raises(ValueError, match="spread_draws must be >= 0"):
