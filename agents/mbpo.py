@@ -8,7 +8,8 @@ episode R dreams branch from real moments drawn from the episodes so far (the dr
 ``reset(options={"from_moments": ...})``; one batched model call per step serves all R) and the current policy's
 sampled actions run them H steps; their predicted rewards, plus ``success_bonus`` where the model predicts success
 (as the real rewards get it where the task reports success), fill a buffer of imagined transitions. SAC's batches
-are ``real_ratio`` real and the rest imagined (:class:`MixedReplayBuffer`), ``updates_per_step`` per real step.
+are ``real_ratio`` real and the rest imagined (:class:`MixedReplayBuffer`), ``updates_per_step`` per real step
+(with ``critic_norm``, on critics with normalised hidden layers, :mod:`gwm_gym.agents.critics`).
 Every ``model_update_every`` real steps the world model's state transition and reward head take one gradient step
 on windows of the real episodes (:class:`~gwm_gym.finetune.ModelUpdater`). In ``obs_mode="state"`` the real task
 runs uncaptured and the dreams draw no frames. In a frame mode (latent, splat, rgb) every real frame is captured
@@ -58,6 +59,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecTransposeImage
 
+from gwm_gym.agents.critics import NormedCriticPolicy
 from gwm_gym.agents.extractors import MODES, policy_for, policy_kwargs_for
 from gwm_gym.agents.train import _progress_bar_available, run_real_episodes
 from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
@@ -165,6 +167,8 @@ class MBPOConfig:
     """SAC's Adam learning rate"""
     gamma: float = 0.99
     """discount factor"""
+    critic_norm: bool = False
+    """a LayerNorm after every hidden layer of SAC's critics (:class:`~gwm_gym.agents.critics.NormedCriticPolicy`)"""
     eval_every: int = 1_000
     """real steps between evaluations and checkpoints (a multiple of the episode length)"""
     eval_episodes: int = 20
@@ -671,8 +675,8 @@ def _agent(config: MBPOConfig, env: gym.Env, checkpoint: Path | None, device: to
         agent.load_replay_buffer(checkpoint / REPLAY_FILE)
         agent.set_random_seed(config.seed + agent.num_timesteps)  # a fresh stream per resume point, reproducibly
         return agent
-    return TimedSAC(policy_for(config.obs_mode), env, policy_kwargs=policy_kwargs_for(config.obs_mode,
-                                                                                    config.features_dim),
+    policy = NormedCriticPolicy if config.critic_norm else policy_for(config.obs_mode)
+    return TimedSAC(policy, env, policy_kwargs=policy_kwargs_for(config.obs_mode, config.features_dim),
                     learning_rate=config.learning_rate, buffer_size=config.buffer_size,
                     learning_starts=config.seed_steps, batch_size=config.batch_size, gamma=config.gamma,
                     train_freq=1, gradient_steps=config.updates_per_step, replay_buffer_class=MixedReplayBuffer,

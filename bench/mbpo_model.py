@@ -4,7 +4,8 @@ model of the run's last checkpoint (fine-tuned in the loop) beside the models gi
     python bench/mbpo_model.py --run runs/mbpo/button-press-topdown-v3-mbpo-pretrained-s0 \
         --models runs/models/button-press-topdown-v3-v
 
-Per model: the transition's open-loop hand and object errors (cm) at 1 and 10 steps from each episode's start, the
+Per model: the transition's open-loop hand and object errors (cm) at 1 and 10 steps from each episode's start and at
+10 steps from every 5th moment (``moment_*``, beside holding the moment's state, ``moment_const_*``), the
 reward head's mean absolute error per step, and its success predictions against the real successes (false
 positives are what an agent can exploit: imagined success bonuses where the real task gives none). For an ensemble
 transition also its members' mean disagreement per step (cm; ``StateTransition.disagreement``) and how it
@@ -55,7 +56,8 @@ def score(model_path: Path, runs: list[StateRun], frames: list[BehaviourRun], dr
             counts["true_success"] += int((predicted & success[0]).sum())
             counts["false_success"] += int((predicted & ~success[0]).sum())
             counts["missed_success"] += int((~predicted & success[0]).sum())
-    keys = ("val_hand_cm_h1", "val_hand_cm_h10", "val_object_cm_h10", "val_reward_mae")
+    keys = ("val_hand_cm_h1", "val_hand_cm_h10", "val_object_cm_h10", "moment_val_hand_cm_h10",
+            "moment_const_hand_cm_h10", "moment_val_object_cm_h10", "moment_const_object_cm_h10", "val_reward_mae")
     dit = dit_scores(model, frames, draws) if frames else {}
     return {**{k: round(v[k], 3) for k in keys if k in v}, **dit, **counts, **ensemble_scores(model, runs)}
 

@@ -583,25 +583,47 @@ def reward_batch_loss(model: GaussianWorldModel, sources: Sequence[RewardSource]
     return model.reward_head.loss(out, reward, success)
 
 
+MOMENT_STRIDE = 5
+"""steps between the moments of a held-out episode that :func:`transition_validation` also rolls out from"""
+
+
 @torch.no_grad()
 def transition_validation(transition: StateTransition, runs: Sequence[StateRun],
                           action_history: int) -> dict[str, float]:
-    """Hand and object position errors (cm) of open-loop rollouts of ``runs`` from their first frame at 1, 10 and 25
-    steps (those within the shortest run), beside those of the start state held constant."""
+    """Hand and object position errors (cm) of open-loop rollouts of ``runs`` beside those of the start state held
+    constant: from their first frame at 1, 10 and 25 steps (``val_*`` and ``const_*``, those within the shortest
+    run), and from every :data:`MOMENT_STRIDE`-th moment of each run at 1 and 10 steps (``moment_*``, those that fit
+    in it; the branches a model-based agent imagines start at any moment, where an arm in mid-motion or in contact
+    errs more than from a still start)."""
     horizon = min(r.action.shape[0] for r in runs)
-    obs = torch.stack([r.obs[0] for r in runs])
-    histories = torch.stack([action_histories(r.action, action_history)[:horizon] for r in runs])
-    predicted = transition.rollout(obs, histories, torch.tensor([r.task for r in runs], device=obs.device))
-    real = torch.stack([r.obs[1 : horizon + 1] for r in runs])
+    histories = [action_histories(r.action, action_history) for r in runs]
+    out = _open_loop_errors(transition, [(r, h, 0) for r, h in zip(runs, histories)], horizon, (1, 10, 25), "")
+    for h in (1, 10):
+        starts = [(r, hist, t) for r, hist in zip(runs, histories)
+                  for t in range(0, r.action.shape[0] - h + 1, MOMENT_STRIDE)]
+        if starts:
+            out.update(_open_loop_errors(transition, starts, h, (h,), "moment_"))
+    return out
+
+
+def _open_loop_errors(transition: StateTransition, starts: Sequence[tuple[StateRun, Tensor, int]], horizon: int,
+                      steps: Sequence[int], prefix: str) -> dict[str, float]:
+    """Mean hand and object errors (cm) at ``steps`` (those within ``horizon``) of ``horizon``-step rollouts from each
+    ``(run, its action histories, start)``, and of the start state held constant, keyed ``<prefix>val_*`` and
+    ``<prefix>const_*``."""
+    obs = torch.stack([r.obs[t] for r, _, t in starts])
+    histories = torch.stack([h[t : t + horizon] for _, h, t in starts])
+    predicted = transition.rollout(obs, histories, torch.tensor([r.task for r, _, _ in starts], device=obs.device))
+    real = torch.stack([r.obs[t + 1 : t + horizon + 1] for r, _, t in starts])
     hand, obj = position_errors(predicted, real, transition.layout)
     const_hand, const_obj = position_errors(obs[:, None].expand_as(real), real, transition.layout)
     out = {}
-    for h in (1, 10, 25):
+    for h in steps:
         if h <= horizon:
-            out.update({f"val_hand_cm_h{h}": hand[:, h - 1].mean().item(),
-                        f"const_hand_cm_h{h}": const_hand[:, h - 1].mean().item(),
-                        f"val_object_cm_h{h}": obj[:, h - 1].mean().item(),
-                        f"const_object_cm_h{h}": const_obj[:, h - 1].mean().item()})
+            out.update({f"{prefix}val_hand_cm_h{h}": hand[:, h - 1].mean().item(),
+                        f"{prefix}const_hand_cm_h{h}": const_hand[:, h - 1].mean().item(),
+                        f"{prefix}val_object_cm_h{h}": obj[:, h - 1].mean().item(),
+                        f"{prefix}const_object_cm_h{h}": const_obj[:, h - 1].mean().item()})
     return out
 
 

@@ -16,6 +16,7 @@ from conftest import tensorboard_scalars
 from stable_baselines3.common.callbacks import BaseCallback
 
 import gwm_gym
+from gwm_gym.agents.critics import NormedCriticPolicy
 from gwm_gym.agents.curves import Curve, CurvesArgs, format_summary, label_curves, load_curve, steps_to, summary
 from gwm_gym.agents.curves import run as run_curves
 from gwm_gym.agents.mbpo import (
@@ -395,6 +396,31 @@ def test_model_free_baseline_and_seed_data_start(tiny_model_path: Path, tmp_path
     seed_obs = np.concatenate([r.obs for _, r in load_runs(tmp_path / "seed" / EPISODES_DIR, "reach-v3")[:1]])
     assert not torch.equal(trained.transition.mean, pretrained.transition.mean)
     np.testing.assert_allclose(trained.transition.mean[:3].numpy(), seed_obs[:-1, :3].mean(0), atol=1e-4)
+
+
+def test_normed_critics_train_and_resume(tiny_model_path: Path, tmp_path: Path) -> None:
+    """critic_norm: both Q networks of the critic and its target put a LayerNorm after each hidden layer (the
+    linear layers as SB3's own critic's), their weights move off the target's, and a run stopped at its first
+    checkpoint resumes on the saved critics to the end."""
+    config = tiny_run(tiny_model_path, tmp_path / "run", critic_norm=True, total_steps=16)
+    run_mbpo(config)
+    first = tmp_path / "run" / json.loads((tmp_path / "run" / LATEST_FILE).read_text())["checkpoint"]
+    agent = TimedSAC.load(first / AGENT_FILE, device="cpu")
+    env = RealEnv("reach-v3", obs_mode="state", model=str(tiny_model_path), capture=False)
+    plain = TimedSAC("MlpPolicy", env, device="cpu")  # SB3's own critic
+    env.close()
+    assert isinstance(agent.policy, NormedCriticPolicy)
+    for critic in (agent.critic, agent.critic_target):
+        for q_net, plain_net in zip(critic.q_networks, plain.critic.q_networks, strict=True):
+            kinds = [type(m) for m in q_net]
+            assert kinds == [torch.nn.Linear, torch.nn.LayerNorm, torch.nn.ReLU] * 2 + [torch.nn.Linear]
+            assert ([m.weight.shape for m in q_net if isinstance(m, torch.nn.Linear)]
+                    == [m.weight.shape for m in plain_net if isinstance(m, torch.nn.Linear)])
+    assert not torch.equal(agent.critic.qf0[0].weight, agent.critic_target.qf0[0].weight)  # trained 8 steps
+    resumed = run_mbpo(replace(config, total_steps=32))
+    assert [r["real_steps"] for r in resumed["rows"]] == [0, 16, 32]
+    last = tmp_path / "run" / json.loads((tmp_path / "run" / LATEST_FILE).read_text())["checkpoint"]
+    assert isinstance(TimedSAC.load(last / AGENT_FILE, device="cpu").policy, NormedCriticPolicy)
 
 
 def test_an_ensemble_transition_cuts_rollouts_where_its_members_disagree(tiny_model_path: Path,

@@ -24,7 +24,7 @@ from gwm_gym.distributed import BatchDraw
 from gwm_gym.models.state import HAND, OBS_DIM
 from gwm_gym.models.transition import STATE_HALVES
 from gwm_gym.models.world_model import GaussianWorldModel, condition_dim
-from gwm_gym.train import STAGES, STATE_FILE, StageConfig, TrainConfig, train
+from gwm_gym.train import MOMENT_STRIDE, STAGES, STATE_FILE, StageConfig, TrainConfig, train
 
 
 def fixture_config(tiny_model_path: Path, out: Path, **changes) -> TrainConfig:
@@ -208,12 +208,14 @@ def test_zero_state_steps_train_a_model_without_a_state_head(tmp_path: Path, tin
 
 def test_transition_stage_records_its_validation_and_conditions_the_dit(tiny_model_path: Path) -> None:
     """The transition stage logs its rollout loss and the 1-step hand and object errors of held-out episodes beside
-    the constant-state baseline (no 10-step error in episodes of 8 steps); its last validation is the saved
-    transition's own error from each held-out first frame; the model lists the head and its DiT takes the state."""
+    the constant-state baseline, from each first frame and from every MOMENT_STRIDE-th moment (no 10-step error in
+    episodes of 8 steps); its last validation is the saved transition's own error from those frames; the model
+    lists the head and its DiT takes the state."""
     meta = json.loads((tiny_model_path / "config.json").read_text())
     log = meta["training"]["history"]["transition"]
     assert [h["step"] for h in log] == [2, 4]
-    keys = {"step", "rollout_mse", "val_hand_cm_h1", "const_hand_cm_h1", "val_object_cm_h1", "const_object_cm_h1"}
+    keys = {"step", "rollout_mse", *(f"{p}{k}_cm_h1" for p in ("", "moment_") for k in
+                                     ("val_hand", "const_hand", "val_object", "const_object"))}
     assert log[-1].keys() == keys and all(math.isfinite(v) and v >= 0 for v in log[-1].values())
     assert "transition" in meta["heads"]
 
@@ -222,16 +224,21 @@ def test_transition_stage_records_its_validation_and_conditions_the_dit(tiny_mod
     A, D = model.config.dit.action_history, model.config.dit.action_dim
     dataset = open_dataset(tiny_model_path.parent / "data")
     val = set(meta["training"]["val_episodes"])
-    hand, const = [], []
+    hand, const, moments = [], [], []
     for episode in (dataset[i] for i, r in enumerate(dataset.records) if r.task == "reach-v3" and r.index in val):
-        obs = torch.from_numpy(episode.obs).float()
-        history = torch.cat([torch.zeros(A - 1, D), torch.from_numpy(episode.action[:1]).float()])[None]
-        with torch.no_grad():
-            predicted = model.transition(obs[:1], history)[0]
-        hand.append((predicted[HAND] - obs[1, HAND]).norm().item() * 100)
-        const.append((obs[0, HAND] - obs[1, HAND]).norm().item() * 100)
+        obs, action = torch.from_numpy(episode.obs).float(), torch.from_numpy(episode.action).float()
+        actions = torch.cat([torch.zeros(A - 1, D), action])
+        for t in range(0, len(action), MOMENT_STRIDE):  # one step from every MOMENT_STRIDE-th moment
+            with torch.no_grad():
+                predicted = model.transition(obs[t : t + 1], actions[None, t : t + A])[0]
+            moments.append((predicted[HAND] - obs[t + 1, HAND]).norm().item() * 100)
+            if t == 0:
+                hand.append(moments[-1])
+                const.append((obs[0, HAND] - obs[1, HAND]).norm().item() * 100)
+    assert len(moments) > len(hand)
     assert log[-1]["val_hand_cm_h1"] == pytest.approx(sum(hand) / len(hand), rel=1e-4)
     assert log[-1]["const_hand_cm_h1"] == pytest.approx(sum(const) / len(const), rel=1e-4)
+    assert log[-1]["moment_val_hand_cm_h1"] == pytest.approx(sum(moments) / len(moments), rel=1e-4)
     assert model.transition.net[-1].weight.abs().sum() > 0  # trained off its zero initialisation
 
 
