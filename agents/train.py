@@ -32,8 +32,10 @@ import tyro
 from stable_baselines3 import PPO, SAC, HerReplayBuffer
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.torch_layers import CombinedExtractor
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
+from gwm_gym.agents.critics import NormedCriticPolicy
 from gwm_gym.agents.demos import add_demonstrations
 from gwm_gym.agents.extractors import policy_for, policy_kwargs_for
 from gwm_gym.agents.vec_env import DreamVecEnv
@@ -129,6 +131,8 @@ class AgentConfig:
     counted in total_timesteps"""
     demo_noise_std: float = 0.1
     """std of the Gaussian noise on the demonstrating expert's actions"""
+    critic_norm: bool = False
+    """SAC: a LayerNorm after every hidden layer of the critics (:class:`~gwm_gym.agents.critics.NormedCriticPolicy`)"""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -154,6 +158,8 @@ class AgentConfig:
                 f"learning_starts must be >= 0 and gradient_steps >= 1 or -1, got {self.learning_starts}, "
                 f"{self.gradient_steps}"
             )
+        if self.critic_norm and self.algo != "sac":
+            raise ValueError(f"critic_norm needs algo 'sac' (its twin Q critics), got {self.algo!r}")
         if self.demos and self.algo != "sac":
             raise ValueError(f"demos need algo 'sac' (an off-policy replay buffer), got {self.algo!r}")
         if self.demos < 0 or self.demo_noise_std < 0:
@@ -352,9 +358,11 @@ def _earlier_sessions(out: Path) -> list[dict[str, Any]]:
 
 def _new_agent(config: AgentConfig, dream: VecEnv, device: torch.device, verbose: int) -> BaseAlgorithm:
     if goal_conditioned(config.task):  # a Dict of the mode's observation and the goals: SB3's combined extractor
-        policy, policy_kwargs = "MultiInputPolicy", {}
+        policy, policy_kwargs = "MultiInputPolicy", {"features_extractor_class": CombinedExtractor}
     else:
         policy, policy_kwargs = policy_for(config.obs_mode), policy_kwargs_for(config.obs_mode, config.features_dim)
+    if config.critic_norm:  # every extractor is named in policy_kwargs, so the plain SACPolicy base serves any space
+        policy = NormedCriticPolicy
     common = dict(learning_rate=config.learning_rate, batch_size=config.batch_size, gamma=config.gamma,
                   policy_kwargs=policy_kwargs, seed=config.seed, device=device, verbose=verbose,
                   tensorboard_log=config.tensorboard_log)

@@ -31,6 +31,7 @@ from gwm_gym.agents import (
     policy_kwargs_for,
     run_real_episodes,
 )
+from gwm_gym.agents.critics import NormedCriticPolicy
 from gwm_gym.agents.extractors import OPACITY, policy_for
 from gwm_gym.agents.train import (
     AGENT_FILE,
@@ -279,6 +280,7 @@ def test_splat_extractor_ignores_transparent_padding() -> None:
         (lambda: AgentConfig(world="moon"), r"world must be one of \('dream', 'real'\), got 'moon'"),
         (lambda: AgentConfig(algo="ppo", obs_mode="latent", demos=2), r"demos need algo 'sac' .*, got 'ppo'"),
         (lambda: AgentConfig(obs_mode="state", demos=-1), "need demos >= 0"),
+        (lambda: AgentConfig(algo="ppo", critic_norm=True), r"critic_norm needs algo 'sac' .*, got 'ppo'"),
     ],
 )
 def test_invalid_settings_are_named(make, message: str) -> None:
@@ -419,6 +421,26 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
     with pytest.raises(ValueError, match=r"has trained 24 steps, more than total_timesteps=16"):
         train_in_dream(config)
     assert SAC.load(tmp_path / AGENT_FILE, device="cpu").num_timesteps == 24  # the refused rerun lost nothing
+
+
+def test_latent_sac_with_normed_critics_trains_and_resumes(model_path: str, tmp_path: Path) -> None:
+    """critic_norm on a latent dream: the saved agent's critics (and their targets) put a LayerNorm after each
+    hidden layer behind the latent set extractor, they have trained, and a rerun with a larger budget resumes them."""
+    config = AgentConfig(model=model_path, obs_mode="latent", start="bank", num_envs=2, total_timesteps=12,
+                         checkpoint_every=4, learning_starts=4, batch_size=8, buffer_size=64, features_dim=16,
+                         eval_episodes=1, critic_norm=True, out=tmp_path, progress=False)
+    train_in_dream(config)
+    agent = SAC.load(tmp_path / AGENT_FILE, device="cpu")
+    assert isinstance(agent.policy, NormedCriticPolicy)
+    assert isinstance(agent.critic.features_extractor, LatentExtractor)
+    for critic in (agent.critic, agent.critic_target):
+        for q_net in critic.q_networks:
+            assert [type(m) for m in q_net] == [torch.nn.Linear, torch.nn.LayerNorm, torch.nn.ReLU] * 2 + [
+                torch.nn.Linear]
+    assert not torch.equal(agent.critic.qf0[0].weight, agent.critic_target.qf0[0].weight)
+    extended = train_in_dream(replace(config, total_timesteps=16))
+    assert (extended["train"]["resumed_from"], extended["train"]["timesteps"]) == (12, 16)
+    assert isinstance(SAC.load(tmp_path / AGENT_FILE, device="cpu").policy, NormedCriticPolicy)
 
 
 def test_agent_without_its_run_settings_is_not_resumed(tmp_path: Path) -> None:
