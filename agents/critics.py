@@ -12,7 +12,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from gymnasium import spaces
 from stable_baselines3.common.policies import ContinuousCritic
+from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, create_mlp
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
@@ -22,15 +24,15 @@ class NormedCritic(ContinuousCritic):
     """SB3's ``ContinuousCritic`` (same arguments, same ``qf<i>`` modules) with a LayerNorm after every hidden
     linear layer of each Q network."""
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        first = self.q_networks[0]
-        linears = [m for m in first if isinstance(m, nn.Linear)]
-        activation = type(first[1])
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Box, net_arch: list[int],
+                 features_extractor: BaseFeaturesExtractor, features_dim: int,
+                 activation_fn: type[nn.Module] = nn.ReLU, **kwargs: Any) -> None:
+        super().__init__(observation_space, action_space, net_arch, features_extractor, features_dim, activation_fn,
+                         **kwargs)
         self.q_networks = []
         for index in range(self.n_critics):
-            q_net = nn.Sequential(*create_mlp(linears[0].in_features, 1, [m.out_features for m in linears[:-1]],
-                                              activation, post_linear_modules=[nn.LayerNorm]))
+            q_net = nn.Sequential(*create_mlp(features_dim + get_action_dim(action_space), 1, net_arch, activation_fn,
+                                              post_linear_modules=[nn.LayerNorm]))
             self.add_module(f"qf{index}", q_net)  # replaces the parent's
             self.q_networks.append(q_net)
 
