@@ -9,7 +9,7 @@ import csv
 import io
 import json
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -90,6 +90,22 @@ def _flat(settings: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def cut_curves(curves: Sequence[Curve], until: int) -> list[Curve]:
+    """The curves' evaluations up to ``until`` real steps, so that runs of different lengths compare at one budget.
+
+    Raises:
+        ValueError: a curve has no evaluation by then.
+    """
+    out = []
+    for curve in curves:
+        keep = curve.steps <= until
+        if not keep.any():
+            raise ValueError(f"{curve.label} (seed {curve.seed}) has no evaluation by {until} real steps")
+        out.append(replace(curve, steps=curve.steps[keep], success=curve.success[keep],
+                           rows=[r for r in curve.rows if r["real_steps"] <= until]))
+    return out
+
+
 def steps_to(curve: Curve, level: float) -> int | None:
     """The first evaluated real step at which ``curve``'s success rate reaches ``level`` (None: never)."""
     hit = np.flatnonzero(curve.success >= level)
@@ -97,28 +113,38 @@ def steps_to(curve: Curve, level: float) -> int | None:
 
 
 def summary(curves: Sequence[Curve]) -> dict[str, dict[str, Any]]:
-    """Per label (a method, with the settings that set its runs apart): its seeds, the last evaluated step, the
-    final success and the recent success (of the last :data:`RECENT` evaluations), each averaged over the seeds,
-    and per level the real steps each seed needed (None where it never got there)."""
+    """Per label (a method, with the settings that set its runs apart): its seeds, each seed's last evaluated step
+    and best success with its step, the final success, the recent success and return (of the last :data:`RECENT`
+    evaluations), each averaged over the seeds, and per level the real steps each seed needed (None where it never
+    got there)."""
     out: dict[str, dict[str, Any]] = {}
     for label in dict.fromkeys(c.label for c in curves):
         group = [c for c in curves if c.label == label]
+        best = [int(np.argmax(c.success)) for c in group]  # the first of equal bests
         out[label] = {"seeds": [c.seed for c in group], "last_step": [int(c.steps[-1]) for c in group],
+                       "best_success": [(float(c.success[i]), int(c.steps[i])) for c, i in zip(group, best)],
                        "final_success": float(np.mean([c.success[-1] for c in group])),
                        "recent_success": float(np.mean([c.success[-RECENT:].mean() for c in group])),
+                       "recent_return": float(np.mean([np.mean([r["mean_return"] for r in c.rows[-RECENT:]])
+                                                       for c in group if c.rows] or [np.nan])),
                        **{f"steps_to_{round(level * 100)}": [steps_to(c, level) for c in group] for level in LEVELS}}
     return out
 
 
 def format_summary(table: dict[str, dict[str, Any]]) -> str:
-    """The summary as a Markdown table."""
+    """The summary as a Markdown table (per-seed entries in seed order, comma separated; one real-step count
+    where every seed ran as far)."""
     levels = [f"steps_to_{round(level * 100)}" for level in LEVELS]
-    lines = [f"| run | seeds | real steps | final success | mean of the last {RECENT} | " + " | ".join(
-        f"real steps to {round(level * 100)} %" for level in LEVELS) + " |", "|" + "---|" * (5 + len(LEVELS))]
+    lines = [f"| run | seeds | real steps | best success (at) | final success | mean of the last {RECENT} | "
+             f"mean return, last {RECENT} | " + " | ".join(f"real steps to {round(level * 100)} %" for level in LEVELS)
+             + " |", "|" + "---|" * (7 + len(LEVELS))]
     for label, row in table.items():
         reached = [", ".join("never" if s is None else str(s) for s in row[k]) for k in levels]
-        lines.append(f"| {label} | {len(row['seeds'])} | {max(row['last_step'])} | {row['final_success']:.2f} | "
-                     f"{row['recent_success']:.2f} | " + " | ".join(reached) + " |")
+        ran = ", ".join(str(s) for s in row["last_step"]) if len(set(row["last_step"])) > 1 else \
+            str(row["last_step"][0])
+        best = ", ".join(f"{rate:.2f} ({step})" for rate, step in row["best_success"])
+        lines.append(f"| {label} | {len(row['seeds'])} | {ran} | {best} | {row['final_success']:.2f} | "
+                     f"{row['recent_success']:.2f} | {row['recent_return']:.0f} | " + " | ".join(reached) + " |")
     return "\n".join(lines)
 
 
@@ -161,6 +187,8 @@ class CurvesArgs:
     """the picture"""
     title: str | None = None
     """the picture's title; default the tasks"""
+    until: int | None = None
+    """only the evaluations up to this many real steps (runs of different lengths compared at one budget)"""
 
 
 def run(args: CurvesArgs) -> dict[str, dict[str, Any]]:
@@ -168,6 +196,8 @@ def run(args: CurvesArgs) -> dict[str, dict[str, Any]]:
     if not args.runs:
         raise ValueError("give the run directories: --runs runs/mbpo/<run> ...")
     curves = label_curves([load_curve(r) for r in args.runs])
+    if args.until is not None:
+        curves = cut_curves(curves, args.until)
     plot_curves(curves, args.out, args.title)
     table = summary(curves)
     print(format_summary(table))

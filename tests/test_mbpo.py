@@ -17,7 +17,16 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 import gwm_gym
 from gwm_gym.agents.critics import NormedCriticPolicy
-from gwm_gym.agents.curves import Curve, CurvesArgs, format_summary, label_curves, load_curve, steps_to, summary
+from gwm_gym.agents.curves import (
+    Curve,
+    CurvesArgs,
+    cut_curves,
+    format_summary,
+    label_curves,
+    load_curve,
+    steps_to,
+    summary,
+)
 from gwm_gym.agents.curves import run as run_curves
 from gwm_gym.agents.mbpo import (
     AGENT_FILE,
@@ -224,7 +233,18 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
     assert steps_to(curve, 0.5) == 16 and steps_to(curve, 0.8) == 32
     assert summary([curve])["mbpo-pretrained"]["recent_success"] == pytest.approx(0.6)  # the last 5 (all 4) rows
     curve.success = np.array([0.0, 0.5, 0.6, 0.7])
-    assert steps_to(curve, 0.8) is None and format_summary(summary([curve])).endswith("| 0.70 | 0.45 | 16 | never |")
+    recent_return = np.mean([r["mean_return"] for r in curve.rows])
+    assert steps_to(curve, 0.8) is None and format_summary(summary([curve])).endswith(
+        f"| 48 | 0.70 (48) | 0.70 | 0.45 | {recent_return:.0f} | 16 | never |")
+    # at a common budget: the evaluations after it are dropped, from the table and its steps-to columns alike
+    early = cut_curves([curve], 16)[0]
+    assert list(early.steps) == [0, 16] and len(early.rows) == 2 and steps_to(early, 0.5) == 16
+    assert summary([early])["mbpo-pretrained"]["best_success"] == [(0.5, 16)]
+    with pytest.raises(ValueError, match="no evaluation by -1 real steps"):
+        cut_curves([curve], -1)
+    whole_and_cut = run_curves(CurvesArgs(runs=(tmp_path / "whole", tmp_path / "cut"), out=tmp_path / "early.png",
+                                          until=16))
+    assert whole_and_cut["mbpo-pretrained"]["last_step"] == [16, 16]
     assert (tmp_path / "cut" / PROGRESS_FILE).read_text().count("\n") == 5
 
 
