@@ -168,7 +168,7 @@ def plot_curves(curves: Sequence[Curve], path: str | Path, title: str | None = N
     axis.set_ylabel("success rate (held-out layouts)")
     axis.set_ylim(-0.02, 1.02)
     axis.grid(alpha=0.3)
-    axis.legend(loc="upper left")
+    axis.legend(loc="best")
     axis.set_title(title or ", ".join(dict.fromkeys(c.task for c in curves)))
     figure.tight_layout()
     write_atomic(path, lambda f: figure.savefig(f, format="png", dpi=120))
