@@ -3,12 +3,12 @@ task, by episode kind), the squared error per latent token of copying the last f
 sample (real context, real states), grouped by the distance of the token's anchor from the hand: whether the DiT
 solves the tokens at the hand and leaves the rest, or removes the same share everywhere.
 
-    python bench/latent_error.py --model runs/models/reach-v3-vae --data runs/eval_data
+    python bench/latent_error.py --model runs/models/reach-v3-vae --data runs/eval_data [--sampling-steps 1]
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -30,6 +30,8 @@ class Args:
     """lower edges of the anchor-to-hand distance groups (cm)"""
     seed: int = 0
     """sampler seed"""
+    sampling_steps: int | None = None
+    """sampler steps of the DiT's one-step sample (None: the model's own)"""
 
 
 @torch.no_grad()
@@ -43,6 +45,7 @@ def main(args: Args) -> None:
     kind_of = {r.index: r.kind for r in dataset.records if r.task == model.config.task}
     edges = torch.tensor([*args.bins_cm, float("inf")]) / 100
     generator = torch.Generator().manual_seed(args.seed)
+    edm = None if args.sampling_steps is None else replace(model.config.edm, num_steps=args.sampling_steps)
     sums: dict[str, torch.Tensor] = {}  # kind -> [3, bins]: copy-last error, DiT error, token count
     for episode in scenes.episodes:
         anchors = model.episode_anchors(episode.foreground)
@@ -51,7 +54,7 @@ def main(args: Args) -> None:
         obs = episode.obs.float()
         states, points = model.dynamics_states(obs[:-1], obs[1:]), model.dynamics_points(obs[:-1], obs[1:])
         predicted = model.predict(context, history, anchors.expand(len(context), -1, -1), generator, states,
-                                  points=points)
+                                  edm=edm, points=points)
         distance = (anchors[None] - obs[1:, None, :3]).norm(dim=-1)  # [T, M] anchor to the target frame's hand
         group = torch.bucketize(distance, edges, right=True) - 1
         part = sums.setdefault(kind_of[episode.index], torch.zeros(3, len(args.bins_cm), dtype=torch.float64))
