@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -21,6 +22,27 @@ def available_models() -> list[str]:
     if not CHECKPOINTS.is_dir():
         return []
     return sorted(p.name for p in CHECKPOINTS.iterdir() if (p / "config.json").is_file())
+
+
+def shipped_tasks() -> dict[str, str]:
+    """Every task a shipped checkpoint covers, mapped to that checkpoint's name: the checkpoint named after the task
+    if there is one, else the first by name of the shipped models of several tasks whose ``config.tasks`` lists it.
+
+    Raises:
+        ValueError: a shipped ``config.json`` that is not a checkpoint's config (the message names the file).
+    """
+    covered: dict[str, str] = {}
+    for name in available_models():
+        path = CHECKPOINTS / name / "config.json"
+        try:
+            config = json.loads(path.read_text())["config"]
+            tasks = config.get("tasks") or [config["task"]]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"shipped checkpoint config {path} is not a gwm-gym checkpoint's: {exc!r}") from exc
+        for task in tasks:
+            if task == name or task not in covered:
+                covered[task] = name
+    return dict(sorted(covered.items()))
 
 
 def load(name_or_path: str | os.PathLike, device: str = "cpu") -> GaussianWorldModel:

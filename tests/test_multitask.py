@@ -207,6 +207,35 @@ def test_old_single_task_checkpoints_load_as_models_of_their_task() -> None:
     assert model.bank_starts("reach-v3").tolist() == list(range(model.bank_latents.shape[0]))
 
 
+def test_model_none_takes_the_shipped_checkpoint_that_covers_the_task(
+        two_task_model_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With ``model=None`` a task without a checkpoint of its own name dreams on a shipped model of several tasks
+    that lists it; a checkpoint named after the task wins; a task none covers is refused with the covered ones."""
+    shipped = tmp_path / "checkpoints"
+    shipped.mkdir()
+    (shipped / "metaworld-two").symlink_to(two_task_model_path)
+    monkeypatch.setattr(gwm_gym, "CHECKPOINTS", shipped)
+    assert gwm_gym.shipped_tasks() == {task: "metaworld-two" for task in sorted(TASKS)}
+
+    env = gym.make("GWMDream-MetaWorld-v0", task="button-press-topdown-v3", obs_mode="state", start="bank")
+    model = env.unwrapped.model
+    assert model.config.tasks == TASKS and env.unwrapped._batch.task_ids.tolist() == [1]
+    assert env.reset(seed=0)[0].shape == (39,)
+    env.close()
+    with pytest.raises(ValueError, match=r"no shipped model for 'door-lock-v3'; tasks with a model: "
+                                         r"\['button-press-topdown-v3', 'reach-v3'\]"):
+        gym.make("GWMDream-MetaWorld-v0", task="door-lock-v3", start="bank")
+
+    (shipped / "reach-v3").symlink_to(Path(gwm_gym.__file__).parent / "checkpoints" / "reach-v3")
+    assert gwm_gym.shipped_tasks()["reach-v3"] == "reach-v3"
+    assert gwm_gym.shipped_tasks()["button-press-topdown-v3"] == "metaworld-two"
+
+    (shipped / "broken").mkdir()
+    (shipped / "broken" / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="broken/config.json is not a gwm-gym checkpoint's"):
+        gwm_gym.shipped_tasks()
+
+
 def test_fine_tuning_and_the_model_based_loop_refuse_a_model_of_several_tasks(two_task_model_path: Path) -> None:
     from gwm_gym.finetune import check_updatable
 

@@ -13,7 +13,8 @@ from gwm_gym.models.world_model import GaussianWorldModel
 def resolve_model(task: str, model: str | Path | GaussianWorldModel | None,
                   device: str | None = None) -> GaussianWorldModel:
     """The model for ``task`` on ``device`` (see :func:`~gwm_gym.device.resolve_device`); None leaves a given
-    model where it is and loads a named one on the CPU. A given model on another device is moved there (in place,
+    model where it is and loads a named one on the CPU. ``model=None`` takes the shipped checkpoint that covers the
+    task (:func:`gwm_gym.shipped_tasks`). A given model on another device is moved there (in place,
     so that the envs sharing it keep sharing it).
 
     Raises:
@@ -23,12 +24,13 @@ def resolve_model(task: str, model: str | Path | GaussianWorldModel | None,
     where = None if device is None else resolve_device(device)
     family_of(task)  # an unknown task is refused with the list of tasks
     if model is None:
-        if task not in gwm_gym.available_models():
+        shipped = gwm_gym.shipped_tasks()
+        if task not in shipped:
             raise ValueError(
-                f"no shipped model for {task!r}; tasks with a model: {gwm_gym.available_models()} "
+                f"no shipped model for {task!r}; tasks with a model: {list(shipped)} "
                 "(or pass model= a checkpoint trained with `gwm-gym train`)"
             )
-        model = task
+        model = shipped[task]
     if not isinstance(model, GaussianWorldModel):
         model = gwm_gym.load(model, device=where or "cpu")
     model.task_index(task)

@@ -84,7 +84,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         check_env_task(task, family, self.goal_env, "Real")
         self.family = family_of(task)
         needs_model = bool({"splat", "latent"} & set(obs_modes(self.obs_mode)))
-        if model is not None or needs_model or task in gwm_gym.available_models():
+        if model is not None or needs_model or task in gwm_gym.shipped_tasks():
             self.model = resolve_model(task, model, device)
         else:
             self.model = None  # rgb and state observations need none; dreams cannot branch from this twin
