@@ -6,6 +6,7 @@ step ahead from every real state (teacher-forced), where staying put errs by the
     python bench/transition.py --models runs/models/button-press-topdown-v3-r3 --uniform-episodes 20
     python bench/transition.py --models runs/models/FetchPush-v4-q runs/models/FetchPush-v4-g \
         --data runs/eval_data_fetch_push --part object
+    python bench/transition.py --models runs/models/metaworld-six --task hammer-v3 --data runs/eval_data6
 
 ``--uniform-episodes`` adds fresh capture-free episodes whose every action is drawn uniformly and independently
 per step (as SAC explores at first), from a seed no training run uses. Only the transition runs (no frames), so
@@ -30,7 +31,9 @@ from gwm_gym.train import action_histories
 @dataclass
 class Args:
     models: tuple[Path, ...]
-    """checkpoint directories of models with a state transition (of one task)"""
+    """checkpoint directories of models with a state transition, each covering ``task``"""
+    task: str | None = None
+    """the task scored; default the models' one task (needed when a model covers several)"""
     data: Path = Path("runs/eval_data")
     """dataset whose episodes of the models' task are scored"""
     horizons: tuple[int, ...] = (1, 10, 25, 50)
@@ -43,17 +46,21 @@ class Args:
     """what is scored: the layout's "hand" or "object" position"""
 
 
-def open_loop_errors(model: GaussianWorldModel, obs: torch.Tensor, action: torch.Tensor, part: slice) -> np.ndarray:
+def open_loop_errors(model: GaussianWorldModel, task: str, obs: torch.Tensor, action: torch.Tensor,
+                     part: slice) -> np.ndarray:
     """``[F - 1]`` error (cm) of ``part`` in the transition's open loop from ``obs[0]`` under ``action [F - 1, D]``."""
     with torch.no_grad():
-        predicted = model.transition.rollout(obs[:1], action_histories(action, model.config.dit.action_history)[None])
+        predicted = model.transition.rollout(obs[:1], action_histories(action, model.config.dit.action_history)[None],
+                                             torch.full((1,), model.task_index(task)))
     return (100 * (predicted[0, :, part] - obs[1:, part]).norm(dim=-1)).numpy()
 
 
-def one_step_errors(model: GaussianWorldModel, obs: torch.Tensor, action: torch.Tensor, part: slice) -> np.ndarray:
+def one_step_errors(model: GaussianWorldModel, task: str, obs: torch.Tensor, action: torch.Tensor,
+                    part: slice) -> np.ndarray:
     """``[F - 1]`` error (cm) of ``part`` in the transition's prediction from every real state ``obs[t]``."""
     with torch.no_grad():
-        predicted = model.transition(obs[:-1], action_histories(action, model.config.dit.action_history))
+        predicted = model.transition(obs[:-1], action_histories(action, model.config.dit.action_history),
+                                     torch.full((len(obs) - 1,), model.task_index(task)))
     return (100 * (predicted[:, part] - obs[1:, part]).norm(dim=-1)).numpy()
 
 
@@ -69,10 +76,11 @@ def uniform_runs(task: str, protocol: dict, count: int, seed: int) -> list[tuple
 def main(args: Args) -> None:
     torch.set_num_threads(1)
     models = {path: GaussianWorldModel.load(path) for path in args.models}
-    tasks = {m.config.task for m in models.values()}
-    if len(tasks) != 1 or any(m.transition is None for m in models.values()):
-        raise SystemExit(f"need models of one task, each with a state transition; got tasks {sorted(tasks)}")
-    task = tasks.pop()
+    covered = set.intersection(*(set(m.config.tasks) for m in models.values()))
+    task = args.task or (next(iter(covered)) if len(covered) == 1 else None)
+    if task not in covered or any(m.transition is None for m in models.values()):
+        raise SystemExit(f"need models with a state transition that all cover the task ({args.task or 'one task'}); "
+                         f"they share {sorted(covered)}")
     part = getattr(next(iter(models.values())).layout, args.part)
     if args.part not in ("hand", "object") or part is None:
         raise SystemExit(f"part must be 'hand' or 'object' (one the task's layout has), got {args.part!r}")
@@ -95,8 +103,8 @@ def main(args: Args) -> None:
             held[1].append((100 * (obs[1:, part] - obs[:-1, part]).norm(dim=-1)).numpy())  # staying put
             for path, model in models.items():
                 row = rows.setdefault(str(path), ([], []))
-                row[0].append(open_loop_errors(model, obs, action, part))
-                row[1].append(one_step_errors(model, obs, action, part))
+                row[0].append(open_loop_errors(model, task, obs, action, part))
+                row[1].append(one_step_errors(model, task, obs, action, part))
         for name, (errors, steps) in rows.items():
             means = [np.mean([err[h - 1] for err in errors if len(err) >= h]) for h in args.horizons]
             print(f"| {name} | {len(chosen)} {kind} | " + " | ".join(f"{v:.2f}" for v in means)

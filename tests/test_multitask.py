@@ -236,6 +236,35 @@ def test_model_none_takes_the_shipped_checkpoint_that_covers_the_task(
         gwm_gym.shipped_tasks()
 
 
+def test_the_shipped_six_task_model_dreams_each_tasks_expert_motion() -> None:
+    """``model=None`` runs the shipped model of iVideoGPT's six MetaWorld tasks for each of them: branched from a
+    real layout and given the actions the scripted expert takes in the real twin, the dream's own hand is, after 25
+    steps, far nearer the real hand than the start is (a dream that stood still would score 1)."""
+    from gwm_gym.capture import family_of
+
+    six = ("button-press-topdown-wall-v3", "plate-slide-v3", "hammer-v3", "door-lock-v3", "handle-pull-side-v3",
+           "coffee-push-v3")
+    assert {task: gwm_gym.shipped_tasks()[task] for task in six} == dict.fromkeys(six, "metaworld-six")
+    ratios = []
+    for task in six:
+        real = gym.make("GWMReal-MetaWorld-v0", task=task, obs_mode="state")
+        dream = gym.make("GWMDream-MetaWorld-v0", task=task, obs_mode="state")
+        expert = family_of(task).expert(task)
+        obs, _ = real.reset(seed=7)
+        dreamed, _ = dream.reset(options={"from_real": real})
+        np.testing.assert_array_equal(dreamed, obs)
+        start = obs[:3].copy()
+        for _ in range(25):
+            action = np.clip(expert(obs), -1, 1).astype(np.float32)
+            obs, *_ = real.step(action)
+            dreamed, *_ = dream.step(action)
+        ratios.append(np.linalg.norm(dreamed[:3] - obs[:3]) / np.linalg.norm(obs[:3] - start))
+        assert np.abs(dreamed[-3:] - obs[-3:]).max() < 1e-6, f"{task}: the dream lost the real goal"
+        real.close()
+        dream.close()
+    assert max(ratios) < 0.6 and np.mean(ratios) < 0.3, dict(zip(six, np.round(ratios, 3)))
+
+
 def test_fine_tuning_and_the_model_based_loop_refuse_a_model_of_several_tasks(two_task_model_path: Path) -> None:
     from gwm_gym.finetune import check_updatable
 
