@@ -31,12 +31,13 @@ def shipped_tasks() -> dict[str, str]:
     Raises:
         ValueError: a shipped ``config.json`` that is not a checkpoint's config (the message names the file).
     """
+    from gwm_gym.models.world_model import CONFIG_FILE, stored_tasks
+
     covered: dict[str, str] = {}
     for name in available_models():
-        path = CHECKPOINTS / name / "config.json"
+        path = CHECKPOINTS / name / CONFIG_FILE
         try:
-            config = json.loads(path.read_text())["config"]
-            tasks = config.get("tasks") or [config["task"]]
+            tasks = stored_tasks(json.loads(path.read_text())["config"])
         except (ValueError, KeyError, TypeError) as exc:
             raise ValueError(f"shipped checkpoint config {path} is not a gwm-gym checkpoint's: {exc!r}") from exc
         for task in tasks:

@@ -88,9 +88,9 @@ def _dream_vs_real(args: DemoArgs, task: str) -> dict[str, float]:
     import gwm_gym
     from gwm_gym.envs.compare import compare_rollout, expert_policy, write_video
 
-    if args.model is None and task not in gwm_gym.shipped_tasks():
-        print(f"no world model for {task} (tasks with a shipped model: {list(gwm_gym.shipped_tasks())}); "
-              "skipping the dream rollout")
+    shipped = gwm_gym.shipped_tasks()
+    if args.model is None and task not in shipped:
+        print(f"no world model for {task} (tasks with a shipped model: {list(shipped)}); skipping the dream rollout")
         return {}
     kw = {"task": task, "model": args.model, "render_mode": "rgb_array"}
     real, dream = gym.make("GWMReal-MetaWorld-v0", **kw), gym.make("GWMDream-MetaWorld-v0", **kw)

@@ -43,7 +43,7 @@ from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import context_window
 from gwm_gym.models.state import position_errors
-from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.models.world_model import GaussianWorldModel, stored_tasks
 from gwm_gym.splats import Gaussians
 from gwm_gym.train import STAGES
 
@@ -313,7 +313,7 @@ def model_card(meta: dict, result: dict, task: str | None = None) -> str:
         parts += [f"trained on from it: {', '.join(continued)}"] if continued else []
         steps += f" (taken from {init['path']}, weights {init['weights_sha256'][:12]}, {'; '.join(parts)})"
     task = task or cfg["task"]
-    tasks = cfg.get("tasks") or [cfg["task"]]
+    tasks = stored_tasks(cfg)
     layout = family_of(task).state_layout(task)
     conditioned = "hand, gripper and object" if layout.object is not None and set(
         range(layout.dim)[layout.object]) & set(layout.condition) else "hand and gripper"

@@ -50,6 +50,13 @@ from gwm_gym.splats import Gaussians
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
+
+
+def stored_tasks(config: Mapping[str, Any]) -> list[str]:
+    """The tasks a checkpoint's stored ``config`` record covers: its ``tasks``, or the one ``task`` of a checkpoint
+    written before models of several tasks (as :class:`WorldModelConfig` fills them)."""
+    return list(config.get("tasks") or [config["task"]])
+
 LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.stack_context": False,
                                    "config.dit.stack_actions": False, "config.state": None,
                                    "config.reward.state_dim": 0, "config.transition": None,
