@@ -341,7 +341,10 @@ def model_card(meta: dict, result: dict, task: str | None = None) -> str:
         "## Model",
         f"- VAE: {vae['num_tokens']} tokens x {vae['latent_dim']} channels, {vae['gaussians_per_token']} Gaussians "
         f"per token, width {vae['width']}; DiT width {dit['width']}, depth {dit['depth']}, RoPE over "
-        f"{dit['positions']}; EDM sampler {cfg['edm']['sampler']}, {cfg['edm']['num_steps']} steps; heads "
+        f"{dit['positions']}, {dit['context_frames']} context frames"
+        + (f", the offsets of {dit['point_inputs']} tracked points from each token's anchor"
+           if dit.get("point_inputs") else "")
+        + f"; EDM sampler {cfg['edm']['sampler']}, {cfg['edm']['num_steps']} steps; heads "
         f"{', '.join(meta.get('heads', ['dynamics', 'reward']))}"
         + (f" (the DiT conditioned on {dit['state_dim']} robot-state values: {conditioned} of the last "
            "and the next frame, the next one from the state transition)" if dit.get("state_dim") else "")

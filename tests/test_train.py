@@ -390,6 +390,50 @@ def test_point_inputs_retrain_the_dynamics_placed_relative_to_the_hand_and_objec
         envs.close()
 
 
+def test_context_frames_train_a_dit_that_dreams_from_the_last_three_real_frames(
+    tmp_path: Path, tiny_model_path: Path
+) -> None:
+    """``context_frames=3`` trains a DiT over three past frames and the last two actions, as the state transition
+    sees them (every other stage taken); its bank
+    starts hold the first frame three times, and a dream branched from the real twin after four real steps predicts
+    what the model's rollout gives for the twin's last three frames and actions; taking that DiT into a run of
+    two frames is refused."""
+    from gwm_gym.models.rollout import context_window
+
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path,
+                            init_stages=("vae", "state", "transition", "reward"), context_frames=3)
+    train(config)
+    model = gwm_gym.load(tmp_path / "model")
+    assert (model.config.dit.context_frames, model.config.dit.action_history) == (3, 2)
+    assert model.denoiser.network.frame_embedding.shape[0] == 3
+    torch.testing.assert_close(model.bank_latents[:, 1:], model.bank_latents[:, :1].expand(-1, 2, -1, -1))
+
+    real = gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=str(tmp_path / "model"))
+    dream = gym.make("GWMDream-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=str(tmp_path / "model"))
+    rng = np.random.default_rng(2)
+    past = rng.uniform(-1, 1, (4, 4)).astype(np.float32)
+    latents = [real.reset(seed=3)[0]]
+    latents += [real.step(action)[0] for action in past]
+    dream.reset(options={"from_real": real})
+    generator = torch.Generator()
+    generator.set_state(dream.unwrapped._batch.generators[0].get_state())
+    action = rng.uniform(-1, 1, 4).astype(np.float32)
+    dreamed = dream.step(action)[0]
+    context, history = context_window(torch.from_numpy(np.stack(latents)), torch.from_numpy(past), 4, 3, 2)
+    np.testing.assert_array_equal(context.numpy(), np.stack(latents[2:]))  # the last three real frames
+    np.testing.assert_array_equal(history.numpy(), past[3:])  # with the one to take, two
+    with torch.no_grad():
+        start = torch.from_numpy(real.unwrapped.last_state).float()[None]
+        predicted, _ = model.rollout(context[None], torch.from_numpy(action)[None, None], history[None],
+                                     real.unwrapped.anchors, generator, obs=start)
+    np.testing.assert_allclose(dreamed, predicted[0, 0].numpy(), atol=1e-5)
+    real.close()
+    dream.close()
+    with pytest.raises(ValueError, match="another dit than this run, so its dynamics stage cannot be taken"):
+        train(fixture_config(tiny_model_path, tmp_path / "two", init=tmp_path / "model",
+                             init_stages=("vae", "dynamics")))
+
+
 def test_dynamics_rollout_trains_half_the_batch_from_the_dits_own_context(
     tmp_path: Path, tiny_model_path: Path, monkeypatch
 ) -> None:

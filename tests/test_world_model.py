@@ -427,26 +427,20 @@ def test_heads_that_do_not_match_the_config_are_refused(tmp_path: Path) -> None:
         GaussianWorldModel.load(path)
 
 
-def test_shipped_reach_model_loads_as_a_model_without_a_state_head() -> None:
-    """The shipped reach-v3 checkpoint (trained before state heads) loads with no state head, a reward head
-    without the observation input and its old tensor set (no ``bank_obs``), and refuses ``predict_state``."""
-    model = gwm_gym.load("reach-v3")
-    assert model.state_head is None and model.config.state is None and model.config.reward.state_dim == 0
-    assert model.heads == ["dynamics", "reward"] and "bank_obs" not in model.state_dict()
-    with pytest.raises(ValueError, match="this model has no state head"):
-        model.predict_state(model.bank_latents[:1, -1], model.bank_anchors[:1])
-
-
-def test_shipped_button_press_state_dream_follows_the_scripted_expert() -> None:
-    """The shipped button-press-topdown-v3 model has every head; in its state dream (bank starts, no simulator)
-    MetaWorld's scripted expert, reading the dream's own observation, presses the button: success within 100
-    steps, the hand over the button, and a return far above random actions' on the same starts."""
-    model = gwm_gym.load("button-press-topdown-v3")
+@pytest.mark.parametrize("task", ["button-press-topdown-v3", "reach-v3"])
+def test_shipped_state_dream_follows_the_scripted_expert(task: str) -> None:
+    """The shipped button-press-topdown-v3 and reach-v3 models have every head; in their state dream (bank starts,
+    no simulator) MetaWorld's scripted expert, reading the dream's own observation, solves the task: success
+    within 100 steps, the hand over the button (at the goal), and a return far above random actions' on the same
+    starts."""
+    model = gwm_gym.load(task)
     assert model.heads == ["dynamics", "reward", "state", "transition"]
-    env = gym.make("GWMDream-MetaWorld-v0", task="button-press-topdown-v3", model=model, obs_mode="state",
-                   start="bank")
+    env = gym.make("GWMDream-MetaWorld-v0", task=task, model=model, obs_mode="state", start="bank")
     assert env.observation_space == gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float64)
-    expert, rng = expert_policy("button-press-topdown-v3"), np.random.default_rng(0)
+    expert, rng = expert_policy(task), np.random.default_rng(0)
+    # the hand's xy over the button's (1 cm), or the hand within reach-v3's success radius of the goal (5 cm)
+    hand, target, radius = {"button-press-topdown-v3": (slice(0, 2), slice(4, 6), 0.01),
+                            "reach-v3": (slice(0, 3), GOAL, 0.05)}[task]
 
     def episode(seed: int, act: Any) -> tuple[float, bool, np.ndarray]:
         obs, _ = env.reset(seed=seed)
@@ -460,7 +454,7 @@ def test_shipped_button_press_state_dream_follows_the_scripted_expert() -> None:
         ret, success, obs = episode(seed, lambda obs: expert({"state": obs}))
         random_ret, random_success, _ = episode(seed, lambda obs: rng.uniform(-1, 1, 4).astype(np.float32))
         assert success and not random_success
-        assert np.linalg.norm(obs[:2] - obs[4:6]) < 0.01  # hand xy over the button's, metres
+        assert np.linalg.norm(obs[hand] - obs[target]) < radius
         assert ret > 5 * random_ret > 0
 
 

@@ -69,7 +69,8 @@ def check_state_head(model: GaussianWorldModel, obs_mode: ObsMode, name: str) ->
     """
     if "state" in obs_modes(obs_mode) and model.state_head is None:
         raise ValueError(f"obs_mode 'state' needs a state head, and the model {name} has no state head "
-                         "(trained before state heads existed); retrain it with `gwm-gym train`")
+                         "(trained before state heads existed, or with --state-stage.steps 0); retrain it with "
+                         "`gwm-gym train`")
 
 
 def combine(obs_mode: ObsMode, parts: dict[str, Any]) -> Any:
