@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -44,6 +45,16 @@ def tiny_fetch_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("tiny_fetch_model")
     train(tiny_config(root, task="FetchReach-v4"))
     return root / "model"
+
+
+@pytest.fixture(scope="session")
+def stateless_model_path(tiny_model_path: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny model's VAE with a DiT and reward head but no state head or transition (as checkpoints trained
+    before state heads were), trained once per test process."""
+    out = tmp_path_factory.mktemp("stateless_model") / "model"
+    train(replace(tiny_config(tiny_model_path.parent), out=out, init=tiny_model_path,
+                  state_stage=StageConfig(0, 4, 1e-3), transition_stage=StageConfig(0, 4, 1e-3)))
+    return out
 
 
 SCHEDULE = train_module._schedule

@@ -17,7 +17,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_config
 from gymnasium.utils.env_checker import check_env
 
 import gwm_gym
@@ -28,7 +27,6 @@ from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.models.rollout import context_window
 from gwm_gym.models.state import GOAL, HAND, OBS_DIM
-from gwm_gym.train import StageConfig, train
 
 MODES = ["rgb", "splat", "latent"]
 DREAM, REAL = "GWMDream-MetaWorld-v0", "GWMReal-MetaWorld-v0"
@@ -673,13 +671,11 @@ def test_vector_env_resets_chosen_envs_only(tiny_model_path: Path) -> None:
     real.close()
 
 
-def test_state_is_refused_for_a_model_without_state_head(tmp_path: Path, tiny_model_path: Path) -> None:
+def test_state_is_refused_for_a_model_without_state_head(stateless_model_path: Path) -> None:
     """A model without a state head (trained with no state stage, as checkpoints before state heads were) refuses
     ``state`` naming its model, and still runs its other modes from both starts (the real twin gives MetaWorld's
     own state)."""
-    path = tmp_path / "stateless"
-    train(replace(tiny_config(tiny_model_path.parent), out=path, init=tiny_model_path,
-                  state_stage=StageConfig(0, 4, 1e-3), transition_stage=StageConfig(0, 4, 1e-3)))
+    path = stateless_model_path
     with pytest.raises(ValueError, match=re.escape(f"the model '{path}' has no state head (trained before state "
                                                    "heads existed, or with --state-stage.steps 0)")):
         gym.make(DREAM, task="reach-v3", model=str(path), obs_mode=("latent", "state"))

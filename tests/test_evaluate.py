@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,6 @@ from gwm_gym.cli import main
 from gwm_gym.data import open_dataset
 from gwm_gym.evaluate import STATE_ROWS, EvaluateConfig, evaluate, format_table, model_card
 from gwm_gym.models.state import HAND, OBJECT1_POS
-from gwm_gym.train import StageConfig, train
 
 
 def tree(root: Path) -> dict[str, bytes | None]:
@@ -118,12 +116,12 @@ def test_evaluate_reports_moved_region_psnr_and_state_errors(tmp_path: Path, tin
     assert "| constant (start state held) | hand |" in card and "Held-out episodes of kind random: none." in card
 
 
-def test_evaluate_of_a_model_without_state_head_reports_no_state_errors(tmp_path: Path, tiny_model_path: Path) -> None:
+def test_evaluate_of_a_model_without_state_head_reports_no_state_errors(
+    tmp_path: Path, tiny_model_path: Path, stateless_model_path: Path
+) -> None:
     """A model without a state head reports no state errors, and its card says why; the image metrics remain."""
-    config = replace(tiny_config(tiny_model_path.parent), out=tmp_path / "model", state_stage=StageConfig(0, 4, 1e-3),
-                     transition_stage=StageConfig(0, 4, 1e-3))
-    train(config)
-    result = evaluate(EvaluateConfig(model=tmp_path / "model", data=config.data, out=tmp_path / "eval", horizon=2,
+    data = tiny_config(tiny_model_path.parent).data
+    result = evaluate(EvaluateConfig(model=stateless_model_path, data=data, out=tmp_path / "eval", horizon=2,
                                      starts=(0,), report_horizons=(1, 2), progress=False, threads=1))
     assert result["state_errors"] is None and result["by_kind"]["expert"]["state_errors"] is None
     assert len(result["moved_psnr"]["copy_last"]) == 2

@@ -478,13 +478,13 @@ def test_invalid_settings_are_named(settings: dict, message: str, tmp_path: Path
         tiny_run(tmp_path, tmp_path / "x", **settings)
 
 
-def test_runs_that_cannot_work_are_refused(tiny_model_path: Path, tmp_path: Path) -> None:
+def test_runs_that_cannot_work_are_refused(tiny_model_path: Path, stateless_model_path: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="exceeds the model's episode"):
         run_mbpo(tiny_run(tiny_model_path, tmp_path / "a", rollout_horizon=HORIZON + 1))
     with pytest.raises(ValueError, match="multiple of the episode length"):
         run_mbpo(tiny_run(tiny_model_path, tmp_path / "b", eval_every=12, total_steps=24))
-    with pytest.raises(ValueError, match="no state transition"):  # the shipped model has none
-        run_mbpo(tiny_run("reach-v3", tmp_path / "c"))
+    with pytest.raises(ValueError, match="no state transition"):
+        run_mbpo(tiny_run(stateless_model_path, tmp_path / "c"))
 
 
 def test_finetune_resumes_to_the_weights_of_an_uninterrupted_run(tiny_model_path: Path, tmp_path: Path,
