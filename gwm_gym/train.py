@@ -146,7 +146,8 @@ class TrainConfig:
     """latent DiT attention heads"""
     context_frames: int = 2
     """past frames the DiT sees (``DiTConfig.context_frames``; a dream starts with its first frame repeated that
-    often); the DiT and the state transition see the last two actions whatever it is"""
+    often); the DiT sees the actions the state transition sees (``TransitionConfig.action_history``, the last two)
+    whatever it is"""
     preset: str = "cpu-small"
     """model sizes (``PRESETS``): "cpu-small" (the defaults) or "paper" (512 tokens, DiT width 512, depth 6); a
     preset sets each of ``vae``, ``dit_width``, ``dit_depth`` and ``dit_heads`` left at its cpu-small value"""
@@ -299,7 +300,7 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
     K = task_count(config.run_tasks, config.task_input)
     dit = DiTConfig(token_dim=config.vae.latent_dim, num_tokens=config.vae.num_tokens, width=config.dit_width,
                     depth=config.dit_depth, heads=config.dit_heads, positions=config.positions,
-                    context_frames=config.context_frames, action_history=2,
+                    context_frames=config.context_frames, action_history=TransitionConfig.action_history,
                     state_dim=condition_dim(layout) if with_transition else 0, num_tasks=K,
                     point_inputs=point_count(layout) if config.point_inputs else 0)  # with a transition (checked)
     return WorldModelConfig(

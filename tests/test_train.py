@@ -21,6 +21,7 @@ from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.data import ProtocolConfig, open_dataset
 from gwm_gym.data.exploration import ExplorationConfig
 from gwm_gym.distributed import BatchDraw
+from gwm_gym.models.rollout import context_window
 from gwm_gym.models.state import HAND, OBS_DIM
 from gwm_gym.models.transition import STATE_HALVES
 from gwm_gym.models.world_model import GaussianWorldModel, condition_dim
@@ -398,8 +399,6 @@ def test_context_frames_train_a_dit_that_dreams_from_the_last_three_real_frames(
     starts hold the first frame three times, and a dream branched from the real twin after four real steps predicts
     what the model's rollout gives for the twin's last three frames and actions; taking that DiT into a run of
     two frames is refused."""
-    from gwm_gym.models.rollout import context_window
-
     config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path,
                             init_stages=("vae", "state", "transition", "reward"), context_frames=3)
     train(config)
