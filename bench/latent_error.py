@@ -1,7 +1,10 @@
 """Benchmark: where a model's one-step latent error lies. For every frame of a dataset's episodes (of the model's
 task, by episode kind), the squared error per latent token of copying the last frame and of the DiT's one-step
 sample (real context, real states), grouped by the distance of the token's anchor from the hand: whether the DiT
-solves the tokens at the hand and leaves the rest, or removes the same share everywhere.
+solves the tokens at the hand and leaves the rest, or removes the same share everywhere. Then what the sample
+depends on: the same one-step error with the robot states (and points) of both frames moved by ``--shift-cm``
+along x (where the arm is), with the target frame's state held at the last context frame's (how it moves), and
+with the actions zeroed; a DiT that uses its states errs more when they are moved or held.
 
     python bench/latent_error.py --model runs/models/reach-v3-vae --data runs/eval_data [--sampling-steps 1]
 """
@@ -32,6 +35,8 @@ class Args:
     """sampler seed"""
     sampling_steps: int | None = None
     """sampler steps of the DiT's one-step sample (None: the model's own)"""
+    shift_cm: float = 10.0
+    """how far the probe moves the hand and object of both states the DiT is given (cm, along x)"""
 
 
 @torch.no_grad()
@@ -47,14 +52,29 @@ def main(args: Args) -> None:
     generator = torch.Generator().manual_seed(args.seed)
     edm = None if args.sampling_steps is None else replace(model.config.edm, num_steps=args.sampling_steps)
     sums: dict[str, torch.Tensor] = {}  # kind -> [3, bins]: copy-last error, DiT error, token count
+    probes: dict[str, torch.Tensor] = {}  # kind -> [3]: squared error with the states moved, held, actions zeroed
     for episode in scenes.episodes:
         anchors = model.episode_anchors(episode.foreground)
         episode.latents = model.encode_frames(episode.foreground, anchors)
         context, history, target = padded_windows(model, episode)
         obs = episode.obs.float()
-        states, points = model.dynamics_states(obs[:-1], obs[1:]), model.dynamics_points(obs[:-1], obs[1:])
-        predicted = model.predict(context, history, anchors.expand(len(context), -1, -1), generator, states,
-                                  edm=edm, points=points)
+        positions = anchors.expand(len(context), -1, -1)
+
+        def sample(obs: torch.Tensor, history: torch.Tensor, next_obs: torch.Tensor | None = None,
+                   context: torch.Tensor = context, positions: torch.Tensor = positions) -> torch.Tensor:
+            next_obs = obs[1:] if next_obs is None else next_obs
+            states, points = model.dynamics_states(obs[:-1], next_obs), model.dynamics_points(obs[:-1], next_obs)
+            return model.predict(context, history, positions, generator, states, edm=edm, points=points)
+
+        predicted = sample(obs, history)
+        moved = obs.clone()
+        moved[:, model.layout.hand.start] += args.shift_cm / 100
+        if model.layout.object is not None:
+            moved[:, model.layout.object.start] += args.shift_cm / 100
+        probe = probes.setdefault(kind_of[episode.index], torch.zeros(3, dtype=torch.float64))
+        for i, probed in enumerate((sample(moved, history), sample(obs, history, obs[:-1]),
+                                    sample(obs, torch.zeros_like(history)))):
+            probe[i] += (probed - target).square().mean(-1).sum().double()
         distance = (anchors[None] - obs[1:, None, :3]).norm(dim=-1)  # [T, M] anchor to the target frame's hand
         group = torch.bucketize(distance, edges, right=True) - 1
         part = sums.setdefault(kind_of[episode.index], torch.zeros(3, len(args.bins_cm), dtype=torch.float64))
@@ -65,7 +85,9 @@ def main(args: Args) -> None:
     for kind, part in sorted(sums.items()):
         copy_total, dit_total = part[0].sum(), part[1].sum()
         print(f"{kind}: one-step MSE copy-last {copy_total / part[2].sum():.3g}, DiT {dit_total / part[2].sum():.3g} "
-              f"({dit_total / copy_total:.2f} of copy-last)")
+              f"({dit_total / copy_total:.2f} of copy-last); states moved {args.shift_cm:g} cm "
+              f"{probes[kind][0] / copy_total:.2f}, target state held {probes[kind][1] / copy_total:.2f}, actions "
+              f"zeroed {probes[kind][2] / copy_total:.2f}")
         for b, low in enumerate(args.bins_cm):
             high = f"{args.bins_cm[b + 1]:g}" if b + 1 < len(args.bins_cm) else "inf"
             print(f"  anchor {low:g}-{high} cm from the hand: {part[2, b]:.0f} tokens, copy-last "
