@@ -153,9 +153,6 @@ class TrainConfig:
     preset sets each of ``vae``, ``dit_width``, ``dit_depth`` and ``dit_heads`` left at its cpu-small value"""
     positions: str = "xyz"
     """RoPE over token anchors ("xyz") or token index ("index")"""
-    state_motion: bool = False
-    """the DiT reads the robot's motion to the target frame, normalised by the transition's change statistics, in
-    place of the target frame's state (``WorldModelConfig.state_motion``; needs a state transition)"""
     point_inputs: bool = False
     """the DiT also gets the hand's and object's offsets from each token's anchor, at the last context frame and
     the target frame (``DiTConfig.point_inputs``; needs a state transition and positions "xyz")"""
@@ -199,16 +196,6 @@ class TrainConfig:
     frames into their episode) start from the real context R frames earlier, the DiT samples R frames from it with
     the real actions and states, and it learns the real next frame from where its own rollout left it, the lag that
     compounds in an open-loop dream included; 0: real contexts only"""
-    dynamics_lag: int = 0
-    """K > 0: the even rows of each dynamics batch see the real context that ends k frames earlier (k uniform in
-    1..K; rows fewer than k frames into their episode keep their own) while their actions, states and target stay
-    the window's, so the DiT learns to bring a frame that lags behind the robot state to where the state says, the
-    lag an open-loop dream builds up; unlike ``dynamics_rollout`` it samples nothing in training; 0: real contexts
-    only"""
-    dynamics_action_dropout: float = 0.0
-    """share of each dynamics batch's rows whose actions are zeroed (drawn per row), so that the DiT (which
-    otherwise learns the arm's motion from the action alone and ignores the robot states) learns it from the
-    states of the last context frame and the target frame too"""
     state_noise: float = 0.005
     """std of the Gaussian noise added to the robot states the DiT is conditioned on in training (metres, or
     gripper units), so that it tolerates the transition's errors in the dream"""
@@ -262,9 +249,6 @@ class TrainConfig:
         if self.transition_stage.steps > 0 and self.state_stage.steps == 0:
             raise ValueError("the state transition needs the state head: transition_stage.steps > 0 with "
                              "state_stage.steps 0")
-        if self.state_motion and self.transition_stage.steps == 0:
-            raise ValueError("state_motion reads the robot's motion with the state transition's statistics: it needs "
-                             "a state transition (transition_stage.steps > 0)")
         if self.point_inputs and (self.transition_stage.steps == 0 or self.positions != "xyz"):
             raise ValueError("point_inputs place the hand and object relative to each token's anchor: they need the "
                              f"state transition (transition_stage.steps > 0, got {self.transition_stage.steps}) "
@@ -282,13 +266,6 @@ class TrainConfig:
         if not 0 <= self.dynamics_rollout < steps - 1:
             raise ValueError(f"dynamics_rollout must be in [0, {steps - 2}] for episodes of {steps} steps (a window "
                              f"R frames into its episode and its target), got {self.dynamics_rollout}")
-        if not 0 <= self.dynamics_lag < steps - 1:
-            raise ValueError(f"dynamics_lag must be in [0, {steps - 2}] for episodes of {steps} steps, got "
-                             f"{self.dynamics_lag}")
-        if not 0 <= self.dynamics_action_dropout <= 1:
-            raise ValueError(f"dynamics_action_dropout must be in [0, 1], got {self.dynamics_action_dropout}")
-        if self.dynamics_lag and self.dynamics_rollout:
-            raise ValueError("dynamics_lag and dynamics_rollout both replace the context of the even rows; set one")
         self.init_stages = tuple(self.init_stages)
         unknown = [s for s in self.init_stages if s not in STAGES]
         if unknown or "vae" not in self.init_stages or len(set(self.init_stages)) < len(self.init_stages):
@@ -335,7 +312,6 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
         vae=config.vae,
         dit=dit,
         edm=config.edm,
-        state_motion=config.state_motion,
         state=StateHeadConfig(token_dim=config.vae.latent_dim, state_dim=layout.current_dim) if with_state else None,
         transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None,
                                     still_gate=config.transition_gate, loss_scale=config.transition_loss_scale,
@@ -472,8 +448,7 @@ STAGE_PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "vae": (("vae", "normalizer"), ("task", "tasks", "vae", "scenes")),
     "state": (("state_head",), ("state",)),
     "transition": (("transition",), ("tasks", "transition")),
-    "dynamics": (("denoiser", "delta_normalizer"), ("tasks", "dit", "edm", "residual", "delta_context",
-                                                         "state_motion")),
+    "dynamics": (("denoiser", "delta_normalizer"), ("tasks", "dit", "edm", "residual", "delta_context")),
     "reward": (("reward_head",), ("tasks", "reward")),
 }
 """per stage: the model's modules it trains, and the ``WorldModelConfig`` fields that shape them"""
@@ -912,25 +887,15 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
             ctx = torch.cat([ctx[:, 1:], frame[:, None]], dim=1)
         return ctx
 
-    def even_rows(draw: BatchDraw, batch: int, device: torch.device) -> Tensor:
-        """Which of this process's rows are even rows of the global batch."""
-        return torch.arange(batch, device=device)[draw.processes.rows(batch)] % 2 == 0
-
     def loss_fn(draw: BatchDraw) -> tuple[Tensor, dict]:
         batch = config.dynamics_stage.batch
         pick = draw.indices(len(train_w[0]), batch)
         generators = draw.generators(batch)
         ctx, act, target, pos, states, task, frame = (w[pick] for w in train_w)
-        if config.dynamics_lag:
-            lag = 1 + torch.randint(config.dynamics_lag, (batch,), generator=draw.generator)[draw.processes.rows(batch)]
-            lag = lag.to(pick.device)
-            lagged = even_rows(draw, batch, pick.device) & (frame >= lag)
-            ctx = torch.where(lagged[:, None, None, None], train_w[0][pick - lag * lagged], ctx)
-        if config.dynamics_action_dropout:
-            drop = torch.rand(batch, generator=draw.generator)[draw.processes.rows(batch)].to(pick.device)
-            act = torch.where((drop < config.dynamics_action_dropout)[:, None, None], 0.0, act)
         if rollout and 2 * draw.step >= config.dynamics_stage.steps:
-            own = (even_rows(draw, batch, pick.device) & (frame >= rollout)).nonzero().flatten().tolist()
+            # the even rows of the global batch that lie far enough into their episode
+            row = torch.arange(batch, device=pick.device)[draw.processes.rows(batch)]
+            own = ((row % 2 == 0) & (frame >= rollout)).nonzero().flatten().tolist()
             if own:
                 ctx = ctx.clone()
                 ctx[own] = own_context(pick[own] - rollout, [generators[i] for i in own])

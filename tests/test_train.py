@@ -272,11 +272,9 @@ def test_presets_set_the_sizes_left_at_their_defaults() -> None:
         ({"point_inputs": True, "transition_stage": StageConfig(0, 4, 1e-3)},
          r"point_inputs .* need the state transition \(transition_stage.steps > 0, got 0\)"),
         ({"point_inputs": True, "positions": "index"}, r"and positions 'xyz' \(got 'index'\)"),
-        ({"state_motion": True, "transition_stage": StageConfig(0, 4, 1e-3)},
-         r"state_motion .* needs a state transition \(transition_stage.steps > 0\)"),
     ],
     ids=["without state head", "horizon 0", "no members", "negative noise", "points without transition",
-         "points without xyz", "motion without transition"],
+         "points without xyz"],
 )
 def test_transition_settings_are_checked(tmp_path: Path, changes: dict, message: str) -> None:
     """Transition steps without state-head steps, a horizon below 1, no ensemble member and negative state noise
@@ -355,36 +353,6 @@ def test_init_continue_trains_on_from_the_taken_vae(tmp_path: Path, tiny_model_p
     # a reward head over the state alone reads no latents, so it may be taken beside a continued VAE
     assert replace(config, init_stages=("vae", "transition", "reward")).init_continue == ("vae",)
     assert [h["step"] for h in history["vae"]][-1] == 4
-
-
-def test_state_motion_gives_the_dit_the_robots_normalised_change_to_the_target_frame(
-    tmp_path: Path, tiny_model_path: Path
-) -> None:
-    """``state_motion`` retrains the DiT on the last context frame's state and the normalised change to the target
-    frame's, taking every other stage from a checkpoint without it; that checkpoint keeps reading two states (as
-    the shipped ones, written before the field, do), and the dynamics of one cannot be taken into a run of the
-    other."""
-    train(fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, state_motion=True,
-                         init_stages=("vae", "state", "transition", "reward")))
-    moving, still = gwm_gym.load(tmp_path / "model"), gwm_gym.load(tiny_model_path)
-    assert moving.config.state_motion and not still.config.state_motion
-    shipped = gwm_gym.CHECKPOINTS / "reach-v3"
-    assert "state_motion" not in json.loads((shipped / "config.json").read_text())["config"]
-    assert not gwm_gym.load(shipped).config.state_motion
-    obs = torch.randn(3, OBS_DIM, generator=torch.Generator().manual_seed(0))
-    next_obs = obs.clone()
-    next_obs[:, :3] += 0.01
-    t = moving.transition
-    c = moving.config.dit.state_dim // 2
-    states = moving.dynamics_states(obs, next_obs)
-    torch.testing.assert_close(states[:, :c], still.dynamics_states(obs, next_obs)[:, :c])
-    torch.testing.assert_close(states[:, :3], (obs[:, :3] - t.mean[:3]) / t.std[:3])
-    torch.testing.assert_close(states[:, c:c + 3], ((0.01 - t.delta_mean[:3]) / t.delta_std[:3]).expand(3, -1))
-    target = (next_obs[:, :3] - t.mean[:3]) / t.std[:3]
-    torch.testing.assert_close(still.dynamics_states(obs, next_obs)[:, c:c + 3], target)
-    with pytest.raises(ValueError, match="has another state_motion than this run, so its dynamics stage cannot"):
-        train(fixture_config(tiny_model_path, tmp_path / "two", init=tmp_path / "model",
-                             init_stages=("vae", "state", "transition", "dynamics")))
 
 
 def test_point_inputs_retrain_the_dynamics_placed_relative_to_the_hand_and_object(
@@ -525,54 +493,6 @@ def test_dynamics_rollout_trains_half_the_batch_from_the_dits_own_context(
     assert own_rows >= 2
 
 
-def test_dynamics_lag_trains_the_even_rows_from_a_context_that_ends_earlier(
-    tmp_path: Path, tiny_model_path: Path, monkeypatch
-) -> None:
-    """With ``dynamics_lag`` K = 3, the even rows of every batch that lie k or more frames into their episode see the
-    real context of the window k frames earlier (k in 1..K), with their own actions and states, and learn their own
-    next frame as a change from that context's last frame; odd rows, and even rows too close to the start, keep
-    their own window."""
-    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, dynamics_lag=3,
-                            state_noise=0.0, init_stages=("vae", "state", "transition", "reward"))
-    windows, picks, losses = [], [], []
-    real_windows, real_indices, real_loss = train_module.episode_windows, BatchDraw.indices, train_module.edm_loss
-
-    def episode_windows(*args):
-        windows.append(real_windows(*args))
-        return windows[-1]
-
-    def indices(self, count, batch):
-        picks.append(real_indices(self, count, batch))
-        return picks[-1]
-
-    def loss(denoiser, x0, generators, edm, **cond):
-        losses.append((x0, cond["context"], cond["actions"], cond["states"]))
-        return real_loss(denoiser, x0, generators, edm, **cond)
-
-    for owner, name, spy in ((train_module, "episode_windows", episode_windows), (BatchDraw, "indices", indices),
-                             (train_module, "edm_loss", loss)):
-        monkeypatch.setattr(owner, name, spy)
-    train(config)
-    model = gwm_gym.load(tmp_path / "model")
-    episodes = len(model.meta["training"]["train_episodes"])
-    ctx, act, target, _, real_states, _, frame = (torch.cat(field) for field in zip(*windows[:episodes]))
-    assert len(picks) == len(losses) == 6
-    lags = []
-    for pick, (x0, context, actions, states) in zip(picks, losses):
-        torch.testing.assert_close(actions, act[pick])
-        torch.testing.assert_close(states, model.dynamics_states(real_states[pick, 0], real_states[pick, 1]))
-        for row, index in enumerate(pick.tolist()):
-            lag = next(k for k in range(4) if frame[index] >= k and torch.allclose(
-                context[row], model.dynamics_context(ctx[index - k][None])[0]))
-            assert row % 2 == 0 or lag == 0
-            if row % 2 == 0 and frame[index] >= 3:
-                assert lag >= 1
-            expected = model.diffusion_target(target[index][None], ctx[index - lag][None, -1])
-            torch.testing.assert_close(x0[row], expected[0])
-            lags.append(lag)
-    assert {1, 2, 3} <= set(lags) and lags.count(0) >= len(lags) // 2
-
-
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
@@ -580,7 +500,6 @@ def test_dynamics_lag_trains_the_even_rows_from_a_context_that_ends_earlier(
         ({"init_stages": ("vae", "policy")}, "init_stages must be distinct stages"),
         ({"init_stages": ("vae", "vae")}, "init_stages must be distinct stages"),
         ({"state_episodes": -1}, "state_episodes must be >= 0, got -1"),
-        ({"dynamics_lag": 2, "dynamics_rollout": 2}, "dynamics_lag and dynamics_rollout both replace the context"),
         ({"init_continue": ("state",)}, r"init_continue \('state',\) must be among init_stages \('vae',\)"),
         ({"init_stages": ("vae", "state", "transition"), "init_continue": ("vae",)},
          "a continued VAE changes the latents that state read"),
@@ -589,7 +508,7 @@ def test_dynamics_lag_trains_the_even_rows_from_a_context_that_ends_earlier(
         ({"tasks": ("reach-v3", "button-press-topdown-v3"), "task_input": "scene", "init_stages": ("vae", "reward"),
           "init_continue": ("vae",)}, "a continued VAE changes the latents that reward read"),
     ],
-    ids=["without vae", "unknown stage", "duplicate", "negative state episodes", "lag and rollout", "continue untaken",
+    ids=["without vae", "unknown stage", "duplicate", "negative state episodes", "continue untaken",
          "continued vae under taken heads",
          "continued vae under a latent reward head", "continued vae under a scene-only multi-task reward head"],
 )

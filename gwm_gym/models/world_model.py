@@ -65,8 +65,7 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.transition.loss_scale": "state", "config.tasks": (),
                                    "config.task_input": "embedding", "config.dit.num_tasks": 0,
                                    "config.reward.num_tasks": 0, "config.transition.num_tasks": 0,
-                                   "config.dit.point_inputs": 0, "config.transition.ensemble": 1,
-                                   "config.state_motion": False}
+                                   "config.dit.point_inputs": 0, "config.transition.ensemble": 1}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 
@@ -116,10 +115,6 @@ class WorldModelConfig:
         delta_context: the DiT sees its T context frames as the T - 1 normalised changes between consecutive
             frames followed by the last frame (see :meth:`GaussianWorldModel.dynamics_context`): the motion is
             then on the same unit scale as the target instead of a few percent of each token.
-        state_motion: the DiT's second robot state is the motion from the last context frame to the target frame,
-            normalised by the transition's change statistics, instead of the target frame's state normalised like
-            the first: a step's motion is a few percent of the states' spread, too little for the DiT to read off
-            the difference of two states (one trained on them predicted the same with the target state held).
         transition: the state transition (next observation from the current one and the actions); by default
             one with the DiT's action history when the model has a state head, and none otherwise. With it the
             DiT is conditioned on the robot state (``dit.state_dim`` :func:`condition_dim`), and the dream
@@ -137,7 +132,6 @@ class WorldModelConfig:
     reward: RewardHeadConfig | None = None
     residual: bool = True
     delta_context: bool = True
-    state_motion: bool = False
     state: StateHeadConfig | None = _DEFAULT_HEAD
     transition: TransitionConfig | None = _DEFAULT_HEAD
 
@@ -183,9 +177,6 @@ class WorldModelConfig:
         if self.dit.state_dim not in (0, condition) or bool(self.dit.state_dim) != (self.transition is not None):
             raise ValueError(f"dit.state_dim must be {condition} with a transition and 0 without, got "
                              f"{self.dit.state_dim} (transition {self.transition})")
-        if self.state_motion and not self.transition:
-            raise ValueError("state_motion is the DiT's robot motion from the state transition's statistics: it "
-                             "needs a transition")
         if self.dit.point_inputs not in (0, point_count(layout)) or (self.dit.point_inputs and not self.transition):
             raise ValueError(f"dit.point_inputs must be 0, or {point_count(layout)} (the hand and object of "
                              f"{self.task}, at two frames) with a state transition, got {self.dit.point_inputs}")
@@ -246,8 +237,7 @@ class WorldModelConfig:
         Configs written before ``delta_context`` and the DiT's ``stack_context`` and ``stack_actions`` existed
         lack them and mean off; those written before state heads lack ``state`` and ``reward.state_dim`` and mean
         no state head and a reward head without the observation input; those written before the state transition
-        lack ``transition`` and ``dit.state_dim`` and mean none; those written before ``state_motion`` mean two
-        states (:data:`LEGACY_DEFAULTS`).
+        lack ``transition`` and ``dit.state_dim`` and mean none (:data:`LEGACY_DEFAULTS`).
 
         Raises:
             ValueError: a field is missing, unknown, of the wrong type or out of range; the message names it
@@ -455,18 +445,14 @@ class GaussianWorldModel(nn.Module):
         return self.to_frame(sampled, context[:, -1])
 
     def dynamics_states(self, obs: Tensor, next_obs: Tensor) -> Tensor:
-        """The DiT's state input ``[B, 2 c]``: the layout's ``condition`` dims (c of them) of the state ``[B, S]``
-        of the last context frame, and of the target frame's (with ``state_motion``: the change to it), normalised
-        by the transition's statistics (float32)."""
+        """The DiT's state input ``[B, 2 c]``: the layout's ``condition`` dims (c of them) of the states
+        ``[B, S]`` of the last context frame and of the target frame, normalised by the transition's statistics
+        (float32)."""
         if self.transition is None:
             raise ValueError("this model has no state transition; its dynamics take no states")
-        at = self._condition_at
-        mean, std = self.transition.mean[at], self.transition.std[at]
-        now, then = (o[:, self._condition].to(mean) for o in (obs, next_obs))
-        if self.config.state_motion:
-            motion = (then - now - self.transition.delta_mean[at]) / self.transition.delta_std[at]
-            return torch.cat([(now - mean) / std, motion], dim=1)
-        return torch.cat([(now - mean) / std, (then - mean) / std], dim=1)
+        mean, std = self.transition.mean[self._condition_at], self.transition.std[self._condition_at]
+        parts = [(o[:, self._condition].to(mean) - mean) / std for o in (obs, next_obs)]
+        return torch.cat(parts, dim=1)
 
     def dynamics_points(self, obs: Tensor, next_obs: Tensor) -> Tensor | None:
         """The DiT's point input ``[B, P, 3]`` (metres): the hand, then the object, of the states ``[B, S]`` of the
