@@ -18,7 +18,7 @@ import torch
 import tyro
 
 from gwm_gym.data import open_dataset
-from gwm_gym.data.scenes import build_task_scenes
+from gwm_gym.data.scenes import EpisodeScenes, build_task_scenes
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import padded_windows
 
@@ -39,21 +39,27 @@ class Args:
     """how far the probe moves the hand and object of both states the DiT is given (cm, along x)"""
 
 
+def scored_episodes(path: Path, data: Path) -> tuple[GaussianWorldModel, list[EpisodeScenes], dict[int, str]]:
+    """The model at ``path`` (one with a state transition, whose DiT takes states), the episodes of its task in
+    ``data`` and each episode's kind by index."""
+    model = GaussianWorldModel.load(path).eval()
+    if model.transition is None:
+        raise ValueError(f"{path} has no state transition: its DiT takes no states")
+    dataset = open_dataset(data)
+    scenes = build_task_scenes(dataset, model.config.task, model.config.scenes, progress=False)
+    return model, scenes.episodes, {r.index: r.kind for r in dataset.records if r.task == model.config.task}
+
+
 @torch.no_grad()
 def main(args: Args) -> None:
     torch.set_num_threads(1)
-    model = GaussianWorldModel.load(args.model).eval()
-    if model.transition is None:
-        raise ValueError(f"{args.model} has no state transition: the DiT's one-step sample needs its states")
-    dataset = open_dataset(args.data)
-    scenes = build_task_scenes(dataset, model.config.task, model.config.scenes, progress=False)
-    kind_of = {r.index: r.kind for r in dataset.records if r.task == model.config.task}
+    model, episodes, kind_of = scored_episodes(args.model, args.data)
     edges = torch.tensor([*args.bins_cm, float("inf")]) / 100
     generator = torch.Generator().manual_seed(args.seed)
     edm = None if args.sampling_steps is None else replace(model.config.edm, num_steps=args.sampling_steps)
     sums: dict[str, torch.Tensor] = {}  # kind -> [3, bins]: copy-last error, DiT error, token count
     probes: dict[str, torch.Tensor] = {}  # kind -> [3]: squared error with the states moved, held, actions zeroed
-    for episode in scenes.episodes:
+    for episode in episodes:
         anchors = model.episode_anchors(episode.foreground)
         episode.latents = model.encode_frames(episode.foreground, anchors)
         context, history, target = padded_windows(model, episode)

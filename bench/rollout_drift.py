@@ -20,12 +20,11 @@ from pathlib import Path
 
 import torch
 import tyro
+from latent_error import scored_episodes
 
-from gwm_gym.data import AGENT_INDEX_START, open_dataset
-from gwm_gym.data.scenes import build_task_scenes
+from gwm_gym.data import AGENT_INDEX_START
 from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr
 from gwm_gym.models.rollout import autoregressive_rollout, context_window
-from gwm_gym.models.world_model import GaussianWorldModel
 
 METHODS = ("dream", "real_states", "one_step", "vae", "start")
 
@@ -49,16 +48,11 @@ class Args:
 @torch.no_grad()
 def main(args: Args) -> None:
     torch.set_num_threads(1)
-    model = GaussianWorldModel.load(args.model).eval()
-    if model.transition is None:
-        raise ValueError(f"{args.model} has no state transition: its DiT takes no states to replace")
+    model, episodes, kind_of = scored_episodes(args.model, args.data)
     cfg, H = model.config.dit, args.horizon
-    dataset = open_dataset(args.data)
-    scenes = build_task_scenes(dataset, model.config.task, model.config.scenes, progress=False)
-    kind_of = {r.index: r.kind for r in dataset.records if r.task == model.config.task}
     generator = torch.Generator().manual_seed(args.seed)
     pooled: dict[tuple[str, str], list[torch.Tensor]] = {}  # (kind, method) -> [summed squared error, pixels]
-    for episode in (e for e in scenes.episodes if e.index < AGENT_INDEX_START):
+    for episode in (e for e in episodes if e.index < AGENT_INDEX_START):
         anchors = model.episode_anchors(episode.foreground)
         latents = model.normalizer.normalize(model.encode_frames(episode.foreground, anchors))
         obs = episode.obs.float()
