@@ -20,7 +20,7 @@ import tyro
 from gwm_gym.data import open_dataset
 from gwm_gym.data.scenes import EpisodeScenes, build_task_scenes
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.train import padded_windows
+from gwm_gym.train import dynamics_condition, padded_windows
 
 
 @dataclass
@@ -56,6 +56,7 @@ def main(args: Args) -> None:
     model, episodes, kind_of = scored_episodes(args.model, args.data)
     edges = torch.tensor([*args.bins_cm, float("inf")]) / 100
     generator = torch.Generator().manual_seed(args.seed)
+    task = torch.tensor([model.task_index(model.config.task)])
     edm = None if args.sampling_steps is None else replace(model.config.edm, num_steps=args.sampling_steps)
     sums: dict[str, torch.Tensor] = {}  # kind -> [3, bins]: copy-last error, DiT error, token count
     probes: dict[str, torch.Tensor] = {}  # kind -> [3]: squared error with the states moved, held, actions zeroed
@@ -68,9 +69,9 @@ def main(args: Args) -> None:
 
         def sample(obs: torch.Tensor, history: torch.Tensor, next_obs: torch.Tensor | None = None,
                    context: torch.Tensor = context, positions: torch.Tensor = positions) -> torch.Tensor:
-            next_obs = obs[1:] if next_obs is None else next_obs
-            states, points = model.dynamics_states(obs[:-1], next_obs), model.dynamics_points(obs[:-1], next_obs)
-            return model.predict(context, history, positions, generator, states, edm=edm, points=points)
+            states = torch.stack([obs[:-1], obs[1:] if next_obs is None else next_obs], dim=1)
+            return model.predict(context, history, positions, generator, edm=edm,
+                                 **dynamics_condition(model, states, task.expand(len(states))))
 
         predicted = sample(obs, history)
         moved = obs.clone()

@@ -25,6 +25,7 @@ from latent_error import scored_episodes
 from gwm_gym.data import AGENT_INDEX_START
 from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr
 from gwm_gym.models.rollout import autoregressive_rollout, context_window
+from gwm_gym.train import dynamics_condition
 
 METHODS = ("dream", "real_states", "one_step", "vae", "start")
 
@@ -51,6 +52,7 @@ def main(args: Args) -> None:
     model, episodes, kind_of = scored_episodes(args.model, args.data)
     cfg, H = model.config.dit, args.horizon
     generator = torch.Generator().manual_seed(args.seed)
+    task = torch.tensor([model.task_index(model.config.task)])
     pooled: dict[tuple[str, str], list[torch.Tensor]] = {}  # (kind, method) -> [summed squared error, pixels]
     for episode in (e for e in episodes if e.index < AGENT_INDEX_START):
         anchors = model.episode_anchors(episode.foreground)
@@ -60,9 +62,8 @@ def main(args: Args) -> None:
         def predict(window: torch.Tensor, history: torch.Tensor, t: int, anchors: torch.Tensor = anchors,
                     obs: torch.Tensor = obs) -> torch.Tensor:
             """The DiT's next frame after frame t, given the real states of frames t and t + 1."""
-            now, then = obs[t : t + 1], obs[t + 1 : t + 2]
-            return model.predict(window, history, anchors[None], generator, model.dynamics_states(now, then),
-                                 points=model.dynamics_points(now, then))
+            return model.predict(window, history, anchors[None], generator,
+                                 **dynamics_condition(model, obs[None, t : t + 2], task))
 
         for t0 in (t for t in args.starts if t + H <= episode.action.shape[0]):
             real = episode.rgb[t0 : t0 + H + 1, 0].float() / 255
@@ -71,7 +72,8 @@ def main(args: Args) -> None:
             actions = episode.action[t0 : t0 + H][None]
             step = iter(range(t0, t0 + H))
             frames = {
-                "dream": model.rollout(context, actions, past, anchors[None], generator, obs=obs[t0 : t0 + 1])[0][0],
+                "dream": model.rollout(context, actions, past, anchors[None], generator, obs=obs[t0 : t0 + 1],
+                                       task=task)[0][0],
                 "real_states": autoregressive_rollout(lambda w, h, step=step: predict(w, h, next(step)), context,
                                                       actions, past)[0],
                 "vae": latents[t0 + 1 : t0 + H + 1],
