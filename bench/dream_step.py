@@ -8,17 +8,18 @@ the wall time of a step into nested parts, in ms per step (medians over ``repeat
 
 - ``wrappers``: Gymnasium's wrappers around the env (order enforcing, the passive checker);
 - ``env``: the env's own step outside the parts below (action check, infos, truncation);
-- ``sampler``: the EDM sampler (``sampling_steps`` DiT calls per step), ``transition``: the state transition;
+- ``sampler``: the EDM sampler (``sampling_steps`` DiT calls per step), ``transition``: the state transition,
+  ``guidance``: the state guidance of the frame (state-head gradient steps);
 - ``reward``: the reward head; ``step_rest``: the rest of the batched step (context shifts, stacking);
 - ``observe``: the observation (rgb: ``decode`` and ``render`` of the new frame, then the appearance memory).
 
 The configurations: every capture view rendered for an rgb frame, as the envs did before they rendered the policy
 view alone; the model's sampler (3 steps) as shipped (the envs step under ``no_grad``); the same inside
 ``torch.inference_mode``; one sampling step (``sampling_steps=1``); two more draws of each frame for its sample spread
-(``spread_draws=2``, the sampler then holds all three); and both sampler lengths with ``compile=True``
-(the DiT network compiled by ``torch.compile``). Ratios are steps/s against the first configuration of the same
-observation mode, in the same process; the last column is the wall time of the reset and first step, which holds
-the compilation.
+(``spread_draws=2``, the sampler then holds all three); five state-guidance steps (``guidance_steps=5``); and
+both sampler lengths with ``compile=True`` (the DiT network compiled by ``torch.compile``). Ratios are steps/s
+against the first configuration of the same observation mode, in the same process; the last column is the wall
+time of the reset and first step, which holds the compilation.
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ import tyro
 import gwm_gym
 from gwm_gym.envs import env_ids
 
-PARTS = ("wrappers", "env", "sampler", "transition", "reward", "step_rest", "observe", "decode", "render")
+PARTS = ("wrappers", "env", "sampler", "transition", "guidance", "reward", "step_rest", "observe", "decode",
+         "render")
 
 
 @dataclass
@@ -88,9 +90,9 @@ def run(env: gym.Env, steps: int, warmup: int, mode: Callable[[], Any]) -> dict[
         for _ in range(warmup):
             env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
     timers = Timers()
-    patches = [(model, "predict", "sampler"), (model, "reward", "reward"), (batch, "observe", "observe"),
-               (model, "decode", "decode"), (model, "render", "render"), (batch, "step", "step_rest"),
-               (inner, "step", "env")]
+    patches = [(model, "predict", "sampler"), (model, "guided", "guidance"), (model, "reward", "reward"),
+               (batch, "observe", "observe"), (model, "decode", "decode"), (model, "render", "render"),
+               (batch, "step", "step_rest"), (inner, "step", "env")]
     if model.transition is not None:
         patches.append((model.transition, "forward", "transition"))
     outer = timers.wrap("wrappers", env.step)
@@ -116,6 +118,7 @@ def main(args: Args) -> None:
             ("3 steps, inference_mode", {}, torch.inference_mode),
             ("1 step (sampling_steps=1)", {"sampling_steps": 1}, nullcontext),
             ("3 steps, spread_draws=2", {"spread_draws": 2}, nullcontext),
+            ("3 steps, guidance_steps=5", {"guidance_steps": 5}, nullcontext),
         ]
         if args.compile:
             configs += [("3 steps, compile=True", {"compile": True}, nullcontext),

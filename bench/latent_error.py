@@ -4,7 +4,9 @@ sample (real context, real states), grouped by the distance of the token's ancho
 solves the tokens at the hand and leaves the rest, or removes the same share everywhere. Then what the sample
 depends on: the same one-step error with the robot states (and points) of both frames moved by ``--shift-cm``
 along x (where the arm is), with the target frame's state held at the last context frame's (how it moves), and
-with the actions zeroed; a DiT that uses its states errs more when they are moved or held.
+with the actions zeroed; a DiT that uses its states errs more when they are moved or held. Last, the one-step
+error of the sample after ``--guidance-steps`` of state guidance to the real target frame's hand
+(:mod:`gwm_gym.models.guidance`, the model's step size and tolerance), as a guided dream takes its step.
 
     python bench/latent_error.py --model runs/models/reach-v3-vae --data runs/eval_data [--sampling-steps 1]
 """
@@ -37,6 +39,8 @@ class Args:
     """sampler steps of the DiT's one-step sample (None: the model's own)"""
     shift_cm: float = 10.0
     """how far the probe moves the hand and object of both states the DiT is given (cm, along x)"""
+    guidance_steps: int = 5
+    """state-guidance steps of the guided one-step sample"""
 
 
 def scored_episodes(path: Path, data: Path) -> tuple[GaussianWorldModel, list[EpisodeScenes], dict[int, str]]:
@@ -59,7 +63,9 @@ def main(args: Args) -> None:
     task = torch.tensor([model.task_index(model.config.task)])
     edm = None if args.sampling_steps is None else replace(model.config.edm, num_steps=args.sampling_steps)
     sums: dict[str, torch.Tensor] = {}  # kind -> [3, bins]: copy-last error, DiT error, token count
-    probes: dict[str, torch.Tensor] = {}  # kind -> [3]: squared error with the states moved, held, actions zeroed
+    probes: dict[str, torch.Tensor] = {}  # kind -> [4]: squared error with the states moved, held, actions zeroed,
+    # and of the guided sample
+    guidance = replace(model.config.guidance, steps=args.guidance_steps)
     for episode in episodes:
         anchors = model.episode_anchors(episode.foreground)
         episode.latents = model.encode_frames(episode.foreground, anchors)
@@ -78,9 +84,10 @@ def main(args: Args) -> None:
         moved[:, model.layout.hand.start] += args.shift_cm / 100
         if model.layout.object is not None:
             moved[:, model.layout.object.start] += args.shift_cm / 100
-        probe = probes.setdefault(kind_of[episode.index], torch.zeros(3, dtype=torch.float64))
+        probe = probes.setdefault(kind_of[episode.index], torch.zeros(4, dtype=torch.float64))
         for i, probed in enumerate((sample(moved, history), sample(obs, history, obs[:-1]),
-                                    sample(obs, torch.zeros_like(history)))):
+                                    sample(obs, torch.zeros_like(history)),
+                                    model.guided(predicted, positions, obs[1:], guidance))):
             probe[i] += (probed - target).square().mean(-1).sum().double()
         distance = (anchors[None] - obs[1:, None, :3]).norm(dim=-1)  # [T, M] anchor to the target frame's hand
         group = torch.bucketize(distance, edges, right=True) - 1
@@ -94,7 +101,8 @@ def main(args: Args) -> None:
         print(f"{kind}: one-step MSE copy-last {copy_total / part[2].sum():.3g}, DiT {dit_total / part[2].sum():.3g} "
               f"({dit_total / copy_total:.2f} of copy-last); states moved {args.shift_cm:g} cm "
               f"{probes[kind][0] / copy_total:.2f}, target state held {probes[kind][1] / copy_total:.2f}, actions "
-              f"zeroed {probes[kind][2] / copy_total:.2f}")
+              f"zeroed {probes[kind][2] / copy_total:.2f}; guided ({args.guidance_steps} steps) "
+              f"{probes[kind][3] / copy_total:.2f}")
         for b, low in enumerate(args.bins_cm):
             high = f"{args.bins_cm[b + 1]:g}" if b + 1 < len(args.bins_cm) else "inf"
             print(f"  anchor {low:g}-{high} cm from the hand: {part[2, b]:.0f} tokens, copy-last "

@@ -115,6 +115,34 @@ def test_sampling_steps_set_the_dreams_sampler(tiny_model_path: Path) -> None:
         gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, sampling_steps=0)
 
 
+def test_guidance_steps_set_the_dreams_state_guidance(tiny_model_path: Path, stateless_model_path: Path) -> None:
+    """``guidance_steps`` dreams as the model would with that guidance (the shared model untouched), single and
+    batched; a model without a state transition refuses it."""
+    model = gwm_gym.load(tiny_model_path)
+    guided = gwm_gym.load(tiny_model_path)
+    guided.config = replace(guided.config, guidance=replace(guided.config.guidance, steps=3, tolerance=1e-4))
+
+    def rollout(model: Any, **kw: Any) -> np.ndarray:
+        env = gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, start="bank", **kw)
+        obs, _ = env.reset(seed=4)
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            obs, *_ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        env.close()
+        return obs
+
+    np.testing.assert_array_equal(rollout(guided, guidance_steps=0), rollout(model))
+    three = rollout(model, guidance_steps=3)
+    assert model.config.guidance.steps == 0 and not np.array_equal(three, rollout(model))
+    vector = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=2, obs_mode="latent", model=model, start="bank",
+                          guidance_steps=3)
+    assert vector.unwrapped._batch.guidance.steps == 3
+    vector.close()
+    with pytest.raises(ValueError, match="guidance_steps pull the frames to the state transition's hand: this model"):
+        gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=stateless_model_path, start="bank",
+                 guidance_steps=2)
+
+
 def test_spread_draws_report_the_frames_spread_and_leave_the_dream_as_it_is(tiny_model_path: Path) -> None:
     """With ``spread_draws`` a vector dream dreams what it dreams without them (the extra draws have noise of their
     own) and reports ``info["sample_spread"]`` (0 at a reset, positive after a step) as the model computes it from

@@ -130,6 +130,9 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         spread_draws: draw each next frame this many more times (from noise of their own, so the dream is the same
             with or without them), each costing up to one more sampling, and report how far the draws spread in
             ``info["sample_spread"]``: a measure of the model's doubt about the frame (0 draws none).
+        guidance_steps: state-guidance steps per dream step (:mod:`gwm_gym.models.guidance`: the frame's hand pulled
+            to the state transition's); None: the model's (``config.guidance``), 0: none. Frames only: a dream in
+            the state mode draws none.
 
     ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env of the same model
     (its current frames, past actions and observation), and ``reset(options={"from_moments": moments})`` from a
@@ -173,6 +176,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         device: str | None = None,
         compile: bool = False,
         spread_draws: int = 0,
+        guidance_steps: int | None = None,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self.start = check_start(start)
@@ -185,7 +189,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None, sampling_steps=sampling_steps,
-                                 compile=compile, task=task, spread_draws=spread_draws)
+                                 compile=compile, task=task, spread_draws=spread_draws,
+                                 guidance_steps=guidance_steps)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._needs_reset = True
 
@@ -272,6 +277,7 @@ class DreamVectorEnv(VectorEnv):
         device: str | None = None,
         compile: bool = False,
         spread_draws: int = 0,
+        guidance_steps: int | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -289,7 +295,8 @@ class DreamVectorEnv(VectorEnv):
         self.metadata = {**self.metadata, "render_fps": _render_fps(self.model)}
         self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None, sampling_steps=sampling_steps,
-                                 compile=compile, task=task, spread_draws=spread_draws)
+                                 compile=compile, task=task, spread_draws=spread_draws,
+                                 guidance_steps=guidance_steps)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._rngs: list[np.random.Generator] | None = None  # env i's np_random
         self._needs_reset = True

@@ -59,7 +59,7 @@ class DreamBatch:
     def __init__(
         self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True,
         render: bool = True, sampling_steps: int | None = None, compile: bool = False, task: str | None = None,
-        spread_draws: int = 0,
+        spread_draws: int = 0, guidance_steps: int | None = None,
     ) -> None:
         if model.bank_latents.shape[0] == 0:
             raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
@@ -71,8 +71,12 @@ class DreamBatch:
             raise ValueError(f"sampling_steps must be >= 1 (or None: the model's), got {sampling_steps}")
         if spread_draws < 0:
             raise ValueError(f"spread_draws must be >= 0, got {spread_draws}")
-        # the sampler's settings with another step count, or None for the model's own
+        # the sampler's settings with another step count, or None for the model's own; the same for the guidance
         self.edm = None if sampling_steps is None else replace(model.config.edm, num_steps=sampling_steps)
+        self.guidance = None if guidance_steps is None else replace(model.config.guidance, steps=guidance_steps)
+        if self.guidance is not None and self.guidance.steps and model.transition is None:
+            raise ValueError("guidance_steps pull the frames to the state transition's hand: this model has no "
+                             "state transition")
         self.model, self.num_envs, self.obs_mode = model, num_envs, obs_mode
         cfg = model.config.dit
         T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
@@ -168,7 +172,7 @@ class DreamBatch:
                 observed.append(self.model.transition(self.obs, history, self.task_ids))
                 return window[:, -1]
             frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs, self.edm,
-                                                    self.task_ids)
+                                                    self.task_ids, self.guidance)
             if self.spread_draws:
                 self.spread = self.model.sample_spread(frame, window, history, self.anchors, self.spread_generators,
                                                        self.spread_draws, self.obs, next_obs, self.edm,
