@@ -93,9 +93,6 @@ class EvaluateConfig:
     """sampler seed"""
     sampling_steps: int | None = None
     """EDM sampler steps; default the model's own (3)"""
-    context_noise: float | None = None
-    """noise added to the DiT's context before each step, for a DiT trained on noisy contexts
-    (``EDMConfig.context_noise``); default the model's own"""
     guidance_steps: int | None = None
     """state-guidance steps per dream step (``GuidanceConfig.steps``; 0: none); default the model's own"""
     threads: int = 2
@@ -130,10 +127,8 @@ def evaluate(config: EvaluateConfig) -> dict:
     torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
     model = GaussianWorldModel.load(config.model, device=device)
-    sampler = {"num_steps": config.sampling_steps, "context_noise": config.context_noise}
-    sampler = {k: v for k, v in sampler.items() if v is not None}
-    if sampler:
-        model.config = replace(model.config, edm=replace(model.config.edm, **sampler))
+    if config.sampling_steps is not None:
+        model.config = replace(model.config, edm=replace(model.config.edm, num_steps=config.sampling_steps))
     if config.guidance_steps is not None:
         model.config = replace(model.config, guidance=replace(model.config.guidance, steps=config.guidance_steps))
     training = model.meta.get("training", {})
@@ -260,7 +255,6 @@ def evaluate(config: EvaluateConfig) -> dict:
     result.update(_summarise_moved_and_state(moved, state_errors if model.state_head is not None else None,
                                              kinds, config))
     result["sampling_steps"] = model.config.edm.num_steps
-    result["context_noise"] = model.config.edm.context_noise
     result["guidance"] = asdict(model.config.guidance)
     card = model_card(model.meta, result, task)  # whole, or an error before anything is written
     out = Path(config.out)
@@ -355,10 +349,7 @@ def model_card(meta: dict, result: dict, task: str | None = None) -> str:
         f"{dit['positions']}, {dit['context_frames']} context frames"
         + (f", the offsets of {dit['point_inputs']} tracked points from each token's anchor"
            if dit.get("point_inputs") else "")
-        + f"; EDM sampler {cfg['edm']['sampler']}, {cfg['edm']['num_steps']} steps"
-        + (f", contexts noised up to {cfg['edm']['context_noise_max']:g} in training"
-           if cfg["edm"].get("context_noise_max") else "")
-        + "; heads "
+        + f"; EDM sampler {cfg['edm']['sampler']}, {cfg['edm']['num_steps']} steps; heads "
         f"{', '.join(meta.get('heads', ['dynamics', 'reward']))}"
         + (f" (the DiT conditioned on {dit['state_dim']} robot-state values: {conditioned} of the last "
            "and the next frame, the next one from the state transition)" if dit.get("state_dim") else "")
@@ -375,7 +366,6 @@ def model_card(meta: dict, result: dict, task: str | None = None) -> str:
         "",
         f"## Evaluation ({result['rollouts']} open-loop rollouts on held-out episodes, policy camera, "
         f"{result['sampling_steps']} sampling steps"
-        + (f", context noise {result['context_noise']:g}" if result.get("context_noise") else "")
         + (", {steps} state-guidance steps of {step_size:g}".format(**result["guidance"])
            if (result.get("guidance") or {}).get("steps") else "") + ")",
         "",
@@ -397,7 +387,6 @@ def _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config,
     return {
         "rollouts": rollouts,
         "sampling_steps": None,
-        "context_noise": None,
         "guidance": None,
         "horizon": config.horizon,
         "report_horizons": list(config.report_horizons),

@@ -39,7 +39,7 @@ from gwm_gym.distributed import BatchDraw, Processes
 from gwm_gym.metrics import psnr
 from gwm_gym.models.dit import DiTConfig
 from gwm_gym.models.edm import EDMConfig, edm_loss
-from gwm_gym.models.noise import Generators, normal, uniform
+from gwm_gym.models.noise import Generators, normal
 from gwm_gym.models.reward import RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import context_window, dynamics_windows
 from gwm_gym.models.state import StateHeadConfig, position_errors
@@ -156,10 +156,6 @@ class TrainConfig:
     point_inputs: bool = False
     """the DiT also gets the hand's and object's offsets from each token's anchor, at the last context frame and
     the target frame (``DiTConfig.point_inputs``; needs a state transition and positions "xyz")"""
-    shown_state: bool = False
-    """the DiT's points also hold where the state head reads the hand and object in the last context frame
-    (``WorldModelConfig.shown_state``; needs ``point_inputs``), so that with ``dynamics_lag`` it learns to bring a
-    lagging frame to the state without hedging on every context"""
     edm: EDMConfig = field(default_factory=lambda: EDMConfig(p_mean=0.5))
     """diffusion noise and sampler; the training noise sits higher than the paper's P_mean -0.4 because a
     3-step sampler from sigma 5 returns mostly what the network learned at high noise, the residual's mean"""
@@ -200,11 +196,6 @@ class TrainConfig:
     frames into their episode) start from the real context R frames earlier, the DiT samples R frames from it with
     the real actions and states, and it learns the real next frame from where its own rollout left it, the lag that
     compounds in an open-loop dream included; 0: real contexts only"""
-    dynamics_lag: int = 0
-    """K > 0: the even rows of each dynamics batch see the real context that ends k frames earlier (k uniform in
-    1..K; rows fewer than k frames into their episode keep their own), while their actions, states and target stay
-    the window's, so the DiT learns to bring a frame that lags behind the robot state to where the state says, the
-    lag an open-loop dream builds up; 0: real contexts only"""
     state_noise: float = 0.005
     """std of the Gaussian noise added to the robot states the DiT is conditioned on in training (metres, or
     gripper units), so that it tolerates the transition's errors in the dream"""
@@ -275,13 +266,6 @@ class TrainConfig:
         if not 0 <= self.dynamics_rollout < steps - 1:
             raise ValueError(f"dynamics_rollout must be in [0, {steps - 2}] for episodes of {steps} steps (a window "
                              f"R frames into its episode and its target), got {self.dynamics_rollout}")
-        if not 0 <= self.dynamics_lag < steps - 1:
-            raise ValueError(f"dynamics_lag must be in [0, {steps - 2}] for episodes of {steps} steps, got "
-                             f"{self.dynamics_lag}")
-        if self.dynamics_lag and self.dynamics_rollout:
-            raise ValueError("dynamics_lag and dynamics_rollout both replace the context of the even rows; set one")
-        if self.shown_state and not self.point_inputs:
-            raise ValueError("shown_state adds points: it needs point_inputs")
         self.init_stages = tuple(self.init_stages)
         unknown = [s for s in self.init_stages if s not in STAGES]
         if unknown or "vae" not in self.init_stages or len(set(self.init_stages)) < len(self.init_stages):
@@ -318,8 +302,7 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
                     depth=config.dit_depth, heads=config.dit_heads, positions=config.positions,
                     context_frames=config.context_frames, action_history=TransitionConfig.action_history,
                     state_dim=condition_dim(layout) if with_transition else 0, num_tasks=K,
-                    point_inputs=point_count(layout, config.shown_state) if config.point_inputs else 0,
-                    context_noise=config.edm.context_noise_max > 0)
+                    point_inputs=point_count(layout) if config.point_inputs else 0)  # with a transition (checked)
     return WorldModelConfig(
         task=config.task,
         protocol=asdict(protocol),
@@ -329,7 +312,6 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
         vae=config.vae,
         dit=dit,
         edm=config.edm,
-        shown_state=config.shown_state,
         state=StateHeadConfig(token_dim=config.vae.latent_dim, state_dim=layout.current_dim) if with_state else None,
         transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None,
                                     still_gate=config.transition_gate, loss_scale=config.transition_loss_scale,
@@ -466,8 +448,7 @@ STAGE_PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "vae": (("vae", "normalizer"), ("task", "tasks", "vae", "scenes")),
     "state": (("state_head",), ("state",)),
     "transition": (("transition",), ("tasks", "transition")),
-    "dynamics": (("denoiser", "delta_normalizer"), ("tasks", "dit", "edm", "residual", "delta_context",
-                                                         "shown_state")),
+    "dynamics": (("denoiser", "delta_normalizer"), ("tasks", "dit", "edm", "residual", "delta_context")),
     "reward": (("reward_head",), ("tasks", "reward")),
 }
 """per stage: the model's modules it trains, and the ``WorldModelConfig`` fields that shape them"""
@@ -827,30 +808,24 @@ def episode_windows(model: GaussianWorldModel, windows: tuple[Tensor, Tensor, Te
     """The DiT's training windows of one episode of ``task``: its padded ``windows`` (context, actions and target,
     :func:`padded_windows`), its token ``anchors [1, M, 3]`` and its real states ``obs [L + 1, S]``, as ``(context,
     actions, target, positions [N, M, 3], states [N, 2, S], task [N], frame [N])``; window t's states are
-    observations t and t + 1 (with ``shown_state`` a third, the state its last context frame shows:
-    :meth:`~gwm_gym.models.world_model.GaussianWorldModel.shown_states`), and its frame is t, the last context frame's
-    index."""
+    observations t and t + 1, and its frame is t, the last context frame's index."""
     ctx, act, target = windows
     n = len(ctx)
-    positions, states = anchors.expand(n, -1, -1), [obs[:-1], obs[1:]]
-    if model.config.shown_state:
-        states.append(model.shown_states(ctx[:, -1], positions, obs[:-1]))
-    return (ctx, act, target, positions, torch.stack(states, dim=1),
+    return (ctx, act, target, anchors.expand(n, -1, -1), torch.stack([obs[:-1], obs[1:]], dim=1),
             torch.full((n,), model.task_index(task), device=ctx.device), torch.arange(n, device=ctx.device))
 
 
 def dynamics_condition(model: GaussianWorldModel, states: Tensor, task: Tensor, noise: float = 0.0,
                        generator: Generators | None = None) -> dict[str, Tensor]:
     """The DiT's conditioning of windows of tasks ``task [N]``: with a state transition, on the states ``[N, 2, S]``
-    of the last context frame and the target frame (``[N, 3, S]`` with ``shown_state``: the state the last context
-    frame shows third), with ``noise`` (a standard deviation) added."""
+    of the last context frame and the target frame, with ``noise`` (a standard deviation) added."""
     cond = {"task": task} if model.config.dit.num_tasks > 0 else {}
     if model.transition is None:
         return cond
     if noise:
         states = states + noise * normal(states.shape, generator).to(states)
     cond["states"] = model.dynamics_states(states[:, 0], states[:, 1])
-    points = model.dynamics_points(states[:, 0], states[:, 1], states[:, 2] if states.shape[1] > 2 else None)
+    points = model.dynamics_points(states[:, 0], states[:, 1])
     if points is not None:
         cond["points"] = points
     return cond
@@ -858,14 +833,9 @@ def dynamics_condition(model: GaussianWorldModel, states: Tensor, task: Tensor, 
 
 def dynamics_loss(model: GaussianWorldModel, windows: Sequence[Tensor], generators: Generators,
                   state_noise: float) -> Tensor:
-    """The DiT's EDM loss on a batch of :func:`episode_windows` (their first six fields); a DiT trained on noisy
-    contexts gets each row's with noise of a level drawn from U[0, ``edm.context_noise_max``], and learns the
-    change from its noisy last frame to the clean target."""
+    """The DiT's EDM loss on a batch of :func:`episode_windows` (their first six fields)."""
     ctx, act, target, pos, states, task = windows[:6]
     cond = {"positions": pos} if model.config.dit.positions == "xyz" else {}
-    if model.config.dit.context_noise:
-        levels = model.config.edm.context_noise_max * uniform((len(ctx),), generators).to(ctx)
-        ctx, cond["context_noise"] = model.noisy_context(ctx, generators, levels)
     return edm_loss(model.denoiser, model.diffusion_target(target, ctx[:, -1]), generators, model.config.edm,
                     context=model.dynamics_context(ctx), actions=act, **cond,
                     **dynamics_condition(model, states, task, state_noise, generators))
@@ -912,8 +882,6 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         ctx = train_w[0][first]
         for k in range(rollout):
             _, act, _, pos, states, task, _ = (w[first + k] for w in train_w)
-            if model.config.shown_state:  # what its own last frame shows
-                states = torch.stack([*states[:, :2].unbind(1), model.shown_states(ctx[:, -1], pos, states[:, 0])], 1)
             cond = dynamics_condition(model, states, task, config.state_noise, generators)
             frame = model.predict(ctx, act, pos, generators, cond.get("states"), task=task, points=cond.get("points"))
             ctx = torch.cat([ctx[:, 1:], frame[:, None]], dim=1)
@@ -924,14 +892,6 @@ def _dynamics_stage(model: GaussianWorldModel, split: Split, anchors: dict, conf
         pick = draw.indices(len(train_w[0]), batch)
         generators = draw.generators(batch)
         ctx, act, target, pos, states, task, frame = (w[pick] for w in train_w)
-        if config.dynamics_lag:
-            rows = draw.processes.rows(batch)
-            lag = (1 + torch.randint(config.dynamics_lag, (batch,), generator=draw.generator)[rows]).to(pick.device)
-            even = torch.arange(batch, device=pick.device)[rows] % 2 == 0
-            earlier = pick - lag * (even & (frame >= lag))
-            ctx = train_w[0][earlier]
-            if model.config.shown_state:  # what the earlier context's last frame shows
-                states = torch.cat([states[:, :2], train_w[4][earlier, 2:]], dim=1)
         if rollout and 2 * draw.step >= config.dynamics_stage.steps:
             # the even rows of the global batch that lie far enough into their episode
             row = torch.arange(batch, device=pick.device)[draw.processes.rows(batch)]

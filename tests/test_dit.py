@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
 
 import pytest
 import torch
@@ -435,19 +434,3 @@ def test_points_place_the_tokens_relative_to_them_and_nothing_else() -> None:
     moved[1:, 0] += 0.05  # the first point of every sample but the first moves by 5 cm
     change = net(**dict(inputs, points=moved)) - out
     assert change[0].abs().max() < 1e-12 and change[1:].abs().max() > 1e-3
-
-
-def test_context_noise_level_is_required_exactly_when_configured_and_conditions_each_sample() -> None:
-    """A DiT told its context's noise refuses a missing or misshapen level and one without refuses a level; the
-    level reaches the output per sample (through the adaLN embedding, with the context itself unchanged)."""
-    cfg = DiTConfig(token_dim=C, num_tokens=M, width=24, depth=1, heads=2, context_noise=True)
-    net, inputs = randomized(DiT(cfg)).double(), dit_inputs(cfg, dtype=torch.float64)
-    with pytest.raises(ValueError, match=r"context_noise \[B\] is required when config.context_noise is set"):
-        net(**inputs)
-    with pytest.raises(ValueError, match=r"context_noise must be \[3\] .*got \[3, 1\]"):
-        net(**inputs, context_noise=torch.zeros(3, 1, dtype=torch.float64))
-    with pytest.raises(ValueError, match="context_noise must be None when config.context_noise is off"):
-        DiT(replace(cfg, context_noise=False))(**dit_inputs(cfg), context_noise=torch.zeros(3))
-    clean = net(**inputs, context_noise=torch.zeros(3, dtype=torch.float64))
-    change = net(**inputs, context_noise=torch.tensor([0.0, 0.02, 0.1], dtype=torch.float64)) - clean
-    assert change[0].abs().max() == 0 and change[1:].flatten(1).abs().amax(1).min() > 1e-4

@@ -21,7 +21,6 @@ from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.data import ProtocolConfig, open_dataset
 from gwm_gym.data.exploration import ExplorationConfig
 from gwm_gym.distributed import BatchDraw
-from gwm_gym.evaluate import EvaluateConfig, evaluate
 from gwm_gym.models.rollout import context_window
 from gwm_gym.models.state import HAND, OBS_DIM
 from gwm_gym.models.transition import STATE_HALVES
@@ -579,44 +578,3 @@ def test_reward_head_of_a_transition_model_reads_the_state_and_trains_on_the_sta
     latent = train(fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, reward_latents=True,
                                   init_stages=("vae", "state", "transition", "dynamics")))
     assert latent.config.reward.latent_input and latent.reward_head.token_mlp is not None
-
-
-def test_noisy_context_training_draws_each_rows_level_and_evaluates_at_any_sampling_level(
-    tmp_path: Path, tiny_model_path: Path, monkeypatch
-) -> None:
-    """``edm.context_noise_max`` retrains the DiT (every other stage taken) on contexts noised at levels drawn per row
-    from [0, max] and validates it at the sampling level; ``gwm-gym evaluate --context-noise`` scores it at another
-    level, which its metrics and card record."""
-    edm = replace(tiny_config(tiny_model_path.parent).edm, context_noise_max=2.0, context_noise=0.5)
-    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, edm=edm,
-                            init_stages=("vae", "state", "transition", "reward"))
-    levels: list[torch.Tensor] = []
-    noisy_context = GaussianWorldModel.noisy_context
-
-    def spy(model: GaussianWorldModel, context: torch.Tensor, generator, level) -> tuple[torch.Tensor, torch.Tensor]:
-        noisy, drawn = noisy_context(model, context, generator, level)
-        levels.append(drawn)
-        return noisy, drawn
-
-    monkeypatch.setattr(GaussianWorldModel, "noisy_context", spy)
-    steps = spy_steps(monkeypatch, config)
-    train(config)
-    assert steps == [("dynamics", s) for s in range(6)]
-    batch = config.dynamics_stage.batch
-    trained = torch.cat([drawn for drawn in levels if len(drawn) == batch and drawn.unique().numel() > 1])
-    assert len(trained) == 6 * batch and 0 <= trained.min() and trained.max() <= 2 and trained.std() > 0.2
-    assert any((drawn == 0.5).all() for drawn in levels)  # validation samples at the model's level
-    loaded = gwm_gym.load(tmp_path / "model")
-    assert loaded.config.dit.context_noise and loaded.config.edm == edm
-    monkeypatch.undo()
-    result = evaluate(EvaluateConfig(model=tmp_path / "model", data=tiny_model_path.parent / "data",
-                                     out=tmp_path / "eval", horizon=2, starts=(0,), report_horizons=(1, 2),
-                                     state_horizons=(1,), context_noise=0.0, progress=False, threads=1))
-    assert result["context_noise"] == 0.0 and np.isfinite(result["per_horizon"]["gwm"]["psnr"]).all()
-    card = (tmp_path / "eval" / "MODEL_CARD.md").read_text()
-    assert "contexts noised up to 2 in training" in card and "context noise" not in card.split("## Evaluation")[1]
-    with pytest.raises(ValueError, match=r"edm.context_noise \(0.1\) needs it on"):
-        evaluate(EvaluateConfig(model=tiny_model_path, data=tiny_model_path.parent / "data", out=tmp_path / "e2",
-                                horizon=2, starts=(0,), report_horizons=(1, 2), context_noise=0.1, progress=False,
-                                threads=1))
-    assert not (tmp_path / "e2").exists()

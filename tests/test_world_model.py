@@ -22,7 +22,7 @@ from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.data.collection import ProtocolConfig
 from gwm_gym.envs.compare import expert_policy
 from gwm_gym.models.dit import DiT, DiTConfig
-from gwm_gym.models.edm import Denoiser, EDMConfig, sample
+from gwm_gym.models.edm import Denoiser
 from gwm_gym.models.guidance import GuidanceConfig
 from gwm_gym.models.reward import RewardHeadConfig
 from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS, StateHeadConfig
@@ -528,7 +528,7 @@ def test_config_has_a_transition_by_default_with_a_state_head() -> None:
         ({"transition": TransitionConfig(action_dim=3)}, r"transition must see the DiT's actions \(A=2, D=4\)"),
         ({"transition": TransitionConfig(), "dit": DiTConfig(token_dim=C, num_tokens=M, positions="xyz",
                                                              state_dim=14, point_inputs=2)},
-         r"dit.point_inputs must be 0, or 4 \(the hand and object of reach-v3, at 2 frames\) .*got 2"),
+         r"dit.point_inputs must be 0, or 4 \(the hand and object of reach-v3, at two frames\) .*got 2"),
         ({"transition": None, "dit": DiTConfig(token_dim=C, num_tokens=M, positions="xyz", point_inputs=4)},
          r"dit.point_inputs must be 0, or 4 .* with a state transition, got 4"),
     ],
@@ -750,80 +750,20 @@ def test_checkpoint_from_before_the_transition_loads_without_one(tmp_path: Path)
         GaussianWorldModel.load(tmp_path / "new")
 
 
-def noisy_context_model() -> GaussianWorldModel:
-    """:func:`tiny_model` with a DiT trained on contexts noised up to 1 that samples at 0.5 (weights perturbed so
-    that every input reaches the output, and a step's change fitted per channel)."""
-    model = tiny_model()
-    dit = replace(model.config.dit, context_noise=True)
-    model.config = replace(model.config, dit=dit, edm=replace(model.config.edm, context_noise_max=1.0,
-                                                             context_noise=0.5))
-    model.denoiser = Denoiser(DiT(dit), model.config.edm.sigma_data)
-    gen = torch.Generator().manual_seed(2)
-    with torch.no_grad():
-        for p in model.denoiser.parameters():
-            p.add_(0.1 * torch.randn(p.shape, generator=gen))
-    model.delta_normalizer.std.copy_(torch.linspace(0.01, 0.04, C))
-    return model.eval()
-
-
-def test_noisy_context_dit_samples_the_change_from_its_noised_last_frame(tmp_path: Path) -> None:
-    """A DiT trained on noisy contexts gets its context with the sampling level's noise drawn first from the
-    generator (each channel's scaled by its change in a step), is told that level, and its sample is the change from
-    the noised last frame; at level 0 the context stays clean; the settings round-trip through a checkpoint."""
-    model = noisy_context_model()
-    context, history, anchors = torch.randn(2, 2, M, C), torch.zeros(2, 2, 4), torch.rand(2, M, 3)
-    out = model.predict(context, history, anchors, torch.Generator().manual_seed(5))
-    gen = torch.Generator().manual_seed(5)
-    noisy = context + 0.5 * torch.randn(context.shape, generator=gen) * torch.linspace(0.01, 0.04, C)
-    cond = {"positions": anchors, "context_noise": torch.full((2,), 0.5)}
-    sampled = sample(model.denoiser, (2, M, C), model.config.edm, gen, context=model.dynamics_context(noisy),
-                     actions=history, **cond)
-    torch.testing.assert_close(out, model.to_frame(sampled, noisy[:, -1]))
-    clean_edm = replace(model.config.edm, context_noise=0.0)
-    clean = model.predict(context, history, anchors, torch.Generator().manual_seed(5), edm=clean_edm)
-    sampled = sample(model.denoiser, (2, M, C), clean_edm, torch.Generator().manual_seed(5),
-                     context=model.dynamics_context(context), actions=history, positions=anchors,
-                     context_noise=torch.zeros(2))
-    torch.testing.assert_close(clean, model.to_frame(sampled, context[:, -1]))
-    assert (clean - out).abs().max() > 1e-3
-    model.save(tmp_path)
-    loaded = GaussianWorldModel.load(tmp_path)
-    assert loaded.config.edm == model.config.edm and loaded.config.dit.context_noise
-    torch.testing.assert_close(loaded.predict(context, history, anchors, torch.Generator().manual_seed(5)), out)
-    with pytest.raises(ValueError, match="edm.context_noise 0.5 needs a DiT trained on noisy contexts"):
-        tiny_model().predict(context, history, anchors, torch.Generator(), edm=model.config.edm)
-
-
-@pytest.mark.parametrize(
-    ("dit_noise", "edm", "message"),
-    [(True, {}, r"dit.context_noise \(True\) must be on exactly when .*context_noise_max 0.0"),
-     (False, {"context_noise_max": 0.1}, r"dit.context_noise \(False\) must be on exactly when"),
-     (False, {"context_noise": 0.1}, r"edm.context_noise \(0.1\) needs it on")],
-    ids=["dit-without-training-noise", "training-noise-without-dit-input", "sampling-noise-without-dit-input"],
-)
-def test_context_noise_settings_must_fit_together(dit_noise: bool, edm: dict[str, float], message: str) -> None:
-    """The DiT's noise-level input exists exactly when training noises the contexts, and sampling noise needs it."""
-    vae = GaussianVAEConfig(num_tokens=M, latent_dim=C)
-    with pytest.raises(ValueError, match=message):
-        WorldModelConfig(task="reach-v3", protocol={}, vae=vae, edm=EDMConfig(**edm),
-                         dit=DiTConfig(token_dim=C, num_tokens=M, state_dim=14, context_noise=dit_noise))
-
-
-def test_configs_without_context_noise_or_guidance_load_with_both_off(tmp_path: Path) -> None:
-    """A checkpoint written before noisy contexts, shown states and state guidance existed loads with them off and
-    predicts as before."""
-    model = tiny_model().eval()
+def test_configs_without_guidance_load_with_it_off(tmp_path: Path) -> None:
+    """A checkpoint written before state guidance existed loads with it off and dreams as before."""
+    model = tiny_transition_model().eval()
     model.save(tmp_path)
     meta = json.loads((tmp_path / CONFIG_FILE).read_text())
-    del meta["config"]["dit"]["context_noise"], meta["config"]["edm"]["context_noise"]
-    del meta["config"]["edm"]["context_noise_max"], meta["config"]["shown_state"], meta["config"]["guidance"]
+    del meta["config"]["guidance"]
     (tmp_path / CONFIG_FILE).write_text(json.dumps(meta))
-    loaded = GaussianWorldModel.load(tmp_path)
-    assert not loaded.config.dit.context_noise and loaded.config.edm == model.config.edm
-    assert not loaded.config.shown_state and loaded.config.guidance == GuidanceConfig(steps=0)
-    args = (torch.randn(2, 2, M, C), torch.zeros(2, 2, 4), torch.rand(2, M, 3))
-    torch.testing.assert_close(loaded.predict(*args, torch.Generator().manual_seed(1)),
-                               model.predict(*args, torch.Generator().manual_seed(1)))
+    loaded = GaussianWorldModel.load(tmp_path).eval()
+    assert loaded.config.guidance == GuidanceConfig(steps=0)
+    context, history, anchors, obs = transition_inputs(model)
+    with torch.no_grad():
+        dreamt = [m.dream_step(context, history, anchors, torch.Generator().manual_seed(1), obs)
+                  for m in (loaded, model)]
+    torch.testing.assert_close(dreamt[0], dreamt[1])
 
 
 def test_guided_dream_step_pulls_the_frames_hand_to_the_transitions() -> None:

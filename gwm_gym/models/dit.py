@@ -6,9 +6,8 @@ D action dimension, S state conditioning dims, W model width, h heads, d = W / h
 Each block refines the M noisy target tokens with RoPE self-attention, cross-attention to the T x M context
 tokens (RoPE on both sides, so target token i finds context token i by relative position), cross-attention to
 the A action tokens (and, with ``state_dim``, one robot-state token) and an MLP. The noise level enters through
-adaLN-Zero on every sublayer, and so do the task of a model of several tasks (a learned embedding added to the
-noise embedding, as a class-conditional DiT adds its class label) and, with ``context_noise``, the noise level of
-the context frames (a second Fourier embedding).
+adaLN-Zero on every sublayer, and so does the task of a model of several tasks (a learned embedding added to the
+noise embedding, as a class-conditional DiT adds its class label).
 
 With ``point_inputs`` every token also gets where P tracked points (the hand and the object, at the last context
 frame and at the target frame) sit relative to its own anchor: the offset and two proximity kernels of each. The
@@ -71,8 +70,6 @@ class DiTConfig:
             :mod:`gwm_gym.models.task_input`).
         point_inputs: P, tracked points (metres, the anchors' frame) whose offsets from each token's anchor and
             proximities to it (:func:`point_features`) are stacked onto the token (0: none; needs ``"xyz"``).
-        context_noise: the network is told the standard deviation of the noise on its context frames (see
-            ``EDMConfig.context_noise_max``), embedded like the noise level and added to its embedding.
     """
 
     token_dim: int
@@ -92,7 +89,6 @@ class DiTConfig:
     state_dim: int = 0
     num_tasks: int = 0
     point_inputs: int = 0
-    context_noise: bool = False
 
     def __post_init__(self) -> None:
         if self.action_history is None:
@@ -260,8 +256,6 @@ class DiT(nn.Module):
         self.register_buffer("noise_freqs", noise_freqs.float(), persistent=False)
         self.register_buffer("rope_freqs", rope_frequencies(config), persistent=False)
         self.noise_mlp = nn.Sequential(nn.Linear(W, W), nn.SiLU(), nn.Linear(W, W))
-        if config.context_noise:
-            self.context_noise_mlp = nn.Sequential(nn.Linear(W, W), nn.SiLU(), nn.Linear(W, W))
         if config.num_tasks:
             self.task_embedding = nn.Embedding(config.num_tasks, W)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.depth))
@@ -282,9 +276,6 @@ class DiT(nn.Module):
         nn.init.normal_(self.action_time_embedding, std=0.02)
         nn.init.normal_(self.noise_mlp[0].weight, std=0.02)
         nn.init.normal_(self.noise_mlp[2].weight, std=0.02)
-        if self.config.context_noise:
-            nn.init.normal_(self.context_noise_mlp[0].weight, std=0.02)
-            nn.init.normal_(self.context_noise_mlp[2].weight, std=0.02)
         if self.config.num_tasks:
             nn.init.normal_(self.task_embedding.weight, std=0.02)
         for layer in [*(block.modulation for block in self.blocks), self.out_modulation, self.token_out]:
@@ -293,7 +284,7 @@ class DiT(nn.Module):
 
     def _check_inputs(
         self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None,
-        states: Tensor | None, points: Tensor | None, context_noise: Tensor | None,
+        states: Tensor | None, points: Tensor | None,
     ) -> None:
         cfg = self.config
         B = x.shape[0]
@@ -319,12 +310,6 @@ class DiT(nn.Module):
             expected["points"] = (points, (B, cfg.point_inputs, 3))
         elif points is not None:
             raise ValueError("points must be None when config.point_inputs is 0")
-        if cfg.context_noise:
-            if context_noise is None:
-                raise ValueError("context_noise [B] is required when config.context_noise is set")
-            expected["context_noise"] = (context_noise, (B,))
-        elif context_noise is not None:
-            raise ValueError("context_noise must be None when config.context_noise is off")
         for name, (value, shape) in expected.items():
             if tuple(value.shape) != shape:
                 raise ValueError(f"{name} must be {list(shape)} (B, M, C, T, A, D = {B}, {M}, {C}, {T}, {A}, {D}), "
@@ -333,7 +318,6 @@ class DiT(nn.Module):
     def forward(
         self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None = None,
         states: Tensor | None = None, task: Tensor | None = None, points: Tensor | None = None,
-        context_noise: Tensor | None = None,
     ) -> Tensor:
         """Network output F for the noisy next frame.
 
@@ -346,8 +330,6 @@ class DiT(nn.Module):
             states: ``[B, S]`` the normalised robot-state vector when ``state_dim`` > 0, else None.
             task: ``[B]`` task indices when ``num_tasks`` > 0 (not read otherwise).
             points: ``[B, P, 3]`` tracked points (metres) when ``point_inputs`` > 0, else None.
-            context_noise: ``[B]`` the noise level of ``context`` (see ``EDMConfig.context_noise_max``) when
-                ``config.context_noise``, else None.
 
         Returns:
             ``[B, M, C]``.
@@ -355,7 +337,7 @@ class DiT(nn.Module):
         Raises:
             ValueError: on a shape that does not match the config, naming the input.
         """
-        self._check_inputs(x, c_noise, context, actions, positions, states, points, context_noise)
+        self._check_inputs(x, c_noise, context, actions, positions, states, points)
         B, M, _ = x.shape
         task = check_task(task, self.config.num_tasks, B)
         T = self.config.context_frames
@@ -366,9 +348,6 @@ class DiT(nn.Module):
 
         angles = c_noise[:, None] * self.noise_freqs  # [B, W / 2]
         noise = self.noise_mlp(torch.cat([angles.cos(), angles.sin()], dim=-1))  # [B, W]
-        if context_noise is not None:
-            angles = context_noise[:, None] * self.noise_freqs
-            noise = noise + self.context_noise_mlp(torch.cat([angles.cos(), angles.sin()], dim=-1))
         if task is not None:
             noise = noise + self.task_embedding(task)
         ctx = self.context_in(context) + self.frame_embedding[:, None]  # [B, T, M, W]

@@ -34,13 +34,6 @@ class EDMConfig:
         rho: curvature of the Karras schedule, > 0.
         num_steps: sampler steps, >= 1 (Euler calls the denoiser once a step, Heun twice except the last).
         sampler: ``"euler"`` or ``"heun"``.
-        context_noise_max: training: every row's context frames get Gaussian noise of a level drawn uniformly from
-            [0, max], which the network is told (its ``context_noise`` input), so that it learns to predict the clean
-            next frame from a corrupted past, as a dream's past is (the noise augmentation of GameNGen, Valevski et
-            al. 2024); a level is in units of one step's change (the noise of each latent channel has the standard
-            deviation of that channel's change in a step, times the level); 0: clean contexts.
-        context_noise: sampling: the standard deviation of the noise added to the context frames before each
-            prediction, and told to the network; > 0 only for a network trained with ``context_noise_max``.
     """
 
     sigma_data: float = 0.5
@@ -51,8 +44,6 @@ class EDMConfig:
     rho: float = 7.0
     num_steps: int = 3
     sampler: Literal["euler", "heun"] = "euler"
-    context_noise_max: float = 0.0
-    context_noise: float = 0.0
 
     def __post_init__(self) -> None:
         if self.sigma_data <= 0:
@@ -67,9 +58,6 @@ class EDMConfig:
             raise ValueError(f"num_steps must be >= 1, got {self.num_steps}")
         if self.sampler not in SAMPLERS:
             raise ValueError(f"sampler must be one of {SAMPLERS}, got {self.sampler!r}")
-        if self.context_noise_max < 0 or self.context_noise < 0:
-            raise ValueError(f"context_noise_max and context_noise must be >= 0, got {self.context_noise_max} and "
-                             f"{self.context_noise}")
 
 
 def preconditioning(sigma: Tensor, sigma_data: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:

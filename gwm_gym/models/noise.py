@@ -4,7 +4,7 @@ what the whole batch draws in one process."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -20,18 +20,8 @@ def normal(shape: tuple[int, ...] | torch.Size, generator: Generators, dtype: to
     Raises:
         ValueError: a sequence of another length than ``shape[0]``.
     """
-    return _draw(torch.randn, shape, generator, dtype)
-
-
-def uniform(shape: tuple[int, ...] | torch.Size, generator: Generators, dtype: torch.dtype = torch.float32) -> Tensor:
-    """``[*shape]`` draws of U[0, 1), drawn as :func:`normal` draws."""
-    return _draw(torch.rand, shape, generator, dtype)
-
-
-def _draw(fn: Callable[..., Tensor], shape: tuple[int, ...] | torch.Size, generator: Generators,
-          dtype: torch.dtype) -> Tensor:
     if isinstance(generator, torch.Generator):
-        return fn(shape, generator=generator, device=generator.device, dtype=dtype)
+        return torch.randn(shape, generator=generator, device=generator.device, dtype=dtype)
     if len(generator) != shape[0]:
         raise ValueError(f"need one generator or one per row ({shape[0]}), got {len(generator)}")
-    return torch.stack([fn(shape[1:], generator=g, device=g.device, dtype=dtype) for g in generator])
+    return torch.stack([torch.randn(shape[1:], generator=g, device=g.device, dtype=dtype) for g in generator])

@@ -38,7 +38,7 @@ from gwm_gym.data.scenes import SceneConfig
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
 from gwm_gym.models.guidance import GuidanceConfig, guide
-from gwm_gym.models.noise import Generators, normal
+from gwm_gym.models.noise import Generators
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput
 from gwm_gym.models.rollout import autoregressive_rollout
 from gwm_gym.models.state import StateHead, StateHeadConfig
@@ -67,8 +67,6 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.task_input": "embedding", "config.dit.num_tasks": 0,
                                    "config.reward.num_tasks": 0, "config.transition.num_tasks": 0,
                                    "config.dit.point_inputs": 0, "config.transition.ensemble": 1,
-                                   "config.dit.context_noise": False, "config.edm.context_noise_max": 0.0,
-                                   "config.edm.context_noise": 0.0, "config.shown_state": False,
                                    "config.guidance": GuidanceConfig()}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
@@ -80,11 +78,11 @@ def condition_dim(layout: StateLayout) -> int:
     return 2 * len(layout.condition)
 
 
-def point_count(layout: StateLayout, shown: bool = False) -> int:
+def point_count(layout: StateLayout) -> int:
     """``dit.point_inputs`` of a model whose DiT places its tokens relative to tracked points: the hand and, in a
-    task with objects, the first object, each at the last context frame and at the target frame, and with ``shown``
-    also where the last context frame shows them (see :meth:`GaussianWorldModel.dynamics_points`)."""
-    return (2 + shown) * (1 + (layout.object is not None))
+    task with objects, the first object, each at the last context frame and at the target frame (see
+    :meth:`GaussianWorldModel.dynamics_points`)."""
+    return 2 * (1 + (layout.object is not None))
 
 
 _DEFAULT_HEAD: Any = object()
@@ -123,10 +121,6 @@ class WorldModelConfig:
             one with the DiT's action history when the model has a state head, and none otherwise. With it the
             DiT is conditioned on the robot state (``dit.state_dim`` :func:`condition_dim`), and the dream
             advances its state with it instead of reading the state off the predicted latents.
-        shown_state: the DiT's points also hold the hand and object where the state head reads them in the last
-            context frame (:meth:`GaussianWorldModel.shown_states`), beside where the robot state says they are,
-            so that it can tell a context that lags behind the state (a dream's own frames) from one that does
-            not, and bring the arm to the state (trained with ``TrainConfig.dynamics_lag``); needs point inputs.
         guidance: state guidance of the dream's frames (:mod:`gwm_gym.models.guidance`): after each DiT sample,
             gradient steps pull the hand the state head reads in the frame to the transition's; needs a state
             transition; off by default.
@@ -145,7 +139,6 @@ class WorldModelConfig:
     delta_context: bool = True
     state: StateHeadConfig | None = _DEFAULT_HEAD
     transition: TransitionConfig | None = _DEFAULT_HEAD
-    shown_state: bool = False
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
 
     def __post_init__(self) -> None:
@@ -192,19 +185,9 @@ class WorldModelConfig:
                              f"{self.dit.state_dim} (transition {self.transition})")
         if self.guidance.steps and self.transition is None:
             raise ValueError("guidance pulls the frames to the state transition's hand: it needs a state transition")
-        if self.shown_state and not self.dit.point_inputs:
-            raise ValueError("shown_state adds the hand and object the last context frame shows to the DiT's points: "
-                             "it needs dit.point_inputs")
-        points = point_count(layout, self.shown_state)
-        if self.dit.point_inputs not in (0, points) or (self.dit.point_inputs and not self.transition):
-            raise ValueError(f"dit.point_inputs must be 0, or {points} (the hand and object of {self.task}, at "
-                             f"{2 + self.shown_state} frames) with a state transition, got {self.dit.point_inputs}")
-        if self.dit.context_noise != (self.edm.context_noise_max > 0) or (
-            self.edm.context_noise and not self.dit.context_noise
-        ):
-            raise ValueError(f"dit.context_noise ({self.dit.context_noise}) must be on exactly when the DiT trains on "
-                             f"noisy contexts (edm.context_noise_max {self.edm.context_noise_max}), and edm."
-                             f"context_noise ({self.edm.context_noise}) needs it on")
+        if self.dit.point_inputs not in (0, point_count(layout)) or (self.dit.point_inputs and not self.transition):
+            raise ValueError(f"dit.point_inputs must be 0, or {point_count(layout)} (the hand and object of "
+                             f"{self.task}, at two frames) with a state transition, got {self.dit.point_inputs}")
         if self.state is not None and self.state.state_dim != layout.current_dim:
             raise ValueError(f"state.state_dim must be {layout.current_dim}, the current state of {self.task}, got "
                              f"{self.state.state_dim}")
@@ -456,36 +439,18 @@ class GaussianWorldModel(nn.Module):
         ``generator`` is one, or one per row (see :func:`~gwm_gym.models.edm.sample`);
         a model with a state transition also needs the DiT's ``states`` (:meth:`dynamics_states`), and one whose
         DiT has point inputs its ``points`` (:meth:`dynamics_points`). ``edm`` replaces the model's sampler
-        settings (e.g. fewer steps). A DiT trained on noisy contexts gets its context with ``edm.context_noise``
-        added (from ``generator``, before the sampler's noise) and samples the change from that noisy last frame,
-        as it was trained to."""
-        edm = edm or self.config.edm
+        settings (e.g. fewer steps)."""
         cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
-        if self.config.dit.context_noise:
-            context, cond["context_noise"] = self.noisy_context(context, generator, edm.context_noise)
-        elif edm.context_noise:
-            raise ValueError(f"edm.context_noise {edm.context_noise} needs a DiT trained on noisy contexts "
-                             "(edm.context_noise_max > 0 in training)")
         if self.config.dit.num_tasks:
             cond["task"] = task
         if states is not None:
             cond["states"] = states.to(context)
         if points is not None:
             cond["points"] = points.to(context)
-        sampled = sample(self.denoiser, tuple(context[:, 0].shape), edm, generator,
+        sampled = sample(self.denoiser, tuple(context[:, 0].shape), edm or self.config.edm, generator,
                          device=context.device, dtype=context.dtype, context=self.dynamics_context(context),
                          actions=history, **cond)
         return self.to_frame(sampled, context[:, -1])
-
-    def noisy_context(self, context: Tensor, generator: Generators, level: float | Tensor) -> tuple[Tensor, Tensor]:
-        """``context [B, T, M, C]`` with Gaussian noise of ``level`` (a number, or ``[B]`` one per row; in units of
-        each channel's change in a step, ``delta_normalizer.std``) added, and the levels ``[B]`` (the DiT's
-        ``context_noise`` input)."""
-        levels = torch.as_tensor(level, dtype=context.dtype, device=context.device).expand(context.shape[0])
-        if not levels.any():
-            return context, levels
-        noise = normal(context.shape, generator, context.dtype).to(context.device) * self.delta_normalizer.std
-        return context + levels[:, None, None, None] * noise, levels
 
     def dynamics_states(self, obs: Tensor, next_obs: Tensor) -> Tensor:
         """The DiT's state input ``[B, 2 c]``: the layout's ``condition`` dims (c of them) of the states
@@ -497,23 +462,14 @@ class GaussianWorldModel(nn.Module):
         parts = [(o[:, self._condition].to(mean) - mean) / std for o in (obs, next_obs)]
         return torch.cat(parts, dim=1)
 
-    def dynamics_points(self, obs: Tensor, next_obs: Tensor, shown: Tensor | None = None) -> Tensor | None:
+    def dynamics_points(self, obs: Tensor, next_obs: Tensor) -> Tensor | None:
         """The DiT's point input ``[B, P, 3]`` (metres): the hand, then the object, of the states ``[B, S]`` of the
-        last context frame and of the target frame, and with ``shown_state`` of ``shown`` ``[B, S]``, the state the
-        last context frame shows (:meth:`shown_states`); None for a DiT without point inputs.
-
-        Raises:
-            ValueError: a model with ``shown_state`` is given no ``shown``.
-        """
+        last context frame and of the target frame; None for a DiT without point inputs."""
         if not self.config.dit.point_inputs:
             return None
-        if self.config.shown_state and shown is None:
-            raise ValueError("this model's DiT also reads where its last context frame shows the hand and object: "
-                             "pass shown (see shown_states)")
         layout = self.layout
         parts = [layout.hand] + ([layout.object] if layout.object is not None else [])
-        states = (obs, next_obs, shown) if self.config.shown_state else (obs, next_obs)
-        return torch.stack([o[:, part].float() for o in states for part in parts], dim=1)
+        return torch.stack([o[:, part].float() for o in (obs, next_obs) for part in parts], dim=1)
 
     def guided(self, latents: Tensor, anchors: Tensor, obs: Tensor, guidance: GuidanceConfig) -> Tensor:
         """Frames ``latents [B, M, C]`` guided (:func:`~gwm_gym.models.guidance.guide`) to show the hand of the
@@ -526,15 +482,6 @@ class GaussianWorldModel(nn.Module):
             anchors = anchors.clone()  # a normal tensor, which autograd can save, whatever mode the caller is in
         return guide(latents, lambda x: self.predict_state(x, anchors)[:, hand], obs[:, layout.hand], guidance)
 
-    @torch.no_grad()
-    def shown_states(self, latents: Tensor, anchors: Tensor, obs: Tensor) -> Tensor:
-        """The states ``[B, S]`` that frames ``latents [B, M, C]`` show: their current part as the state head reads
-        it (:meth:`predict_state`), the rest from ``obs [B, S]``."""
-        layout = self.layout
-        current = self.predict_state(latents, anchors).to(obs)
-        previous = obs[:, layout.previous] if layout.previous is not None else None
-        return layout.assemble(current, previous, obs[:, layout.goal])
-
     def dream_step(
         self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator, obs: Tensor | None,
         edm: EDMConfig | None = None, task: Tensor | None = None, guidance: GuidanceConfig | None = None,
@@ -544,9 +491,9 @@ class GaussianWorldModel(nn.Module):
 
         With a state transition the state ``obs [B, S]`` is advanced first and the next frame is drawn
         conditioned on both states, then guided to the new state's hand (:mod:`gwm_gym.models.guidance`); without
-        one (older checkpoints) the next frame is drawn first and its current
-        state read off it by the state head, the previous half being the last frame's; without a state head either
-        (or with ``obs`` None) no state is tracked. The goal is carried unchanged.
+        one (older checkpoints) the next frame is drawn first and its current state read off it by the state head,
+        the previous half being the last frame's; without a state head either (or with ``obs`` None) no state is
+        tracked. The goal is carried unchanged.
 
         Raises:
             ValueError: a model with a state transition is given no ``obs`` (its DiT needs the states).
@@ -556,8 +503,7 @@ class GaussianWorldModel(nn.Module):
                 raise ValueError("this model's dynamics are conditioned on the robot state: pass obs, the "
                                  "observation of the last context frame")
             next_obs = self.transition(obs, history, task)
-            shown = self.shown_states(context[:, -1], anchors, obs) if self.config.shown_state else None
-            states, points = self.dynamics_states(obs, next_obs), self.dynamics_points(obs, next_obs, shown)
+            states, points = self.dynamics_states(obs, next_obs), self.dynamics_points(obs, next_obs)
             frame = self.predict(context, history, anchors, generator, states, edm, task, points)
             return self.guided(frame, anchors, next_obs, guidance or self.config.guidance), next_obs
         frame = self.predict(context, history, anchors, generator, edm=edm, task=task)
@@ -579,8 +525,7 @@ class GaussianWorldModel(nn.Module):
         and of the target frame (``obs``, ``next_obs`` [B, S]), as :meth:`dream_step` conditions on them."""
         states = points = None
         if self.transition is not None:
-            shown = self.shown_states(context[:, -1], anchors, obs) if self.config.shown_state else None
-            states, points = self.dynamics_states(obs, next_obs), self.dynamics_points(obs, next_obs, shown)
+            states, points = self.dynamics_states(obs, next_obs), self.dynamics_points(obs, next_obs)
 
         def repeat(x: Tensor | None) -> Tensor | None:
             return None if x is None else x.repeat_interleave(draws, dim=0)
