@@ -16,10 +16,11 @@ the wall time of a step into nested parts, in ms per step (medians over ``repeat
 The configurations: every capture view rendered for an rgb frame, as the envs did before they rendered the policy
 view alone; the model's sampler (3 steps) as shipped (the envs step under ``no_grad``); the same inside
 ``torch.inference_mode``; one sampling step (``sampling_steps=1``); two more draws of each frame for its sample spread
-(``spread_draws=2``, the sampler then holds all three); five state-guidance steps (``guidance_steps=5``); and
-both sampler lengths with ``compile=True`` (the DiT network compiled by ``torch.compile``). Ratios are steps/s
-against the first configuration of the same observation mode, in the same process; the last column is the wall
-time of the reset and first step, which holds the compilation.
+(``spread_draws=2``, the sampler then holds all three); no state guidance and five state-guidance steps
+(``guidance_steps`` 0 and 5; the shipped reach-v3 model takes 5); and both sampler lengths with ``compile=True``
+(the DiT network compiled by ``torch.compile``). Ratios are steps/s against the first configuration of the same
+observation mode, in the same process; the last column is the wall time of the reset and first step, which holds
+the compilation.
 """
 
 from __future__ import annotations
@@ -118,6 +119,7 @@ def main(args: Args) -> None:
             ("3 steps, inference_mode", {}, torch.inference_mode),
             ("1 step (sampling_steps=1)", {"sampling_steps": 1}, nullcontext),
             ("3 steps, spread_draws=2", {"spread_draws": 2}, nullcontext),
+            ("3 steps, no guidance (guidance_steps=0)", {"guidance_steps": 0}, nullcontext),
             ("3 steps, guidance_steps=5", {"guidance_steps": 5}, nullcontext),
         ]
         if args.compile:
