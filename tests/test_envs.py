@@ -88,6 +88,17 @@ def test_same_seed_same_dream_and_truncation(tiny_model_path: Path) -> None:
     assert not np.array_equal(a[0], c[0])
 
 
+def latent_rollout(model: Any, **kw: Any) -> np.ndarray:
+    """The latent observation after three random steps of a bank-start dream of ``model`` (``kw`` to ``gym.make``)."""
+    env = gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, start="bank", **kw)
+    obs, _ = env.reset(seed=4)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        obs, *_ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+    env.close()
+    return obs
+
+
 def test_sampling_steps_set_the_dreams_sampler(tiny_model_path: Path) -> None:
     """``sampling_steps`` dreams as the model would with that many sampler steps (the shared model untouched),
     single and batched; fewer than one is refused by name."""
@@ -95,18 +106,9 @@ def test_sampling_steps_set_the_dreams_sampler(tiny_model_path: Path) -> None:
     one_step = gwm_gym.load(tiny_model_path)
     one_step.config = replace(one_step.config, edm=replace(one_step.config.edm, num_steps=1))
 
-    def rollout(model: Any, **kw: Any) -> np.ndarray:
-        env = gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, start="bank", **kw)
-        obs, _ = env.reset(seed=4)
-        rng = np.random.default_rng(0)
-        for _ in range(3):
-            obs, *_ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
-        env.close()
-        return obs
-
-    fast = rollout(model, sampling_steps=1)
-    np.testing.assert_array_equal(fast, rollout(one_step))
-    assert not np.array_equal(fast, rollout(model)) and model.config.edm.num_steps == 3
+    fast = latent_rollout(model, sampling_steps=1)
+    np.testing.assert_array_equal(fast, latent_rollout(one_step))
+    assert not np.array_equal(fast, latent_rollout(model)) and model.config.edm.num_steps == 3
     vector = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=2, obs_mode="latent", model=model, start="bank",
                           sampling_steps=1)
     assert vector.unwrapped._batch.edm.num_steps == 1
@@ -120,20 +122,11 @@ def test_guidance_steps_set_the_dreams_state_guidance(tiny_model_path: Path, sta
     batched; a model without a state transition refuses it."""
     model = gwm_gym.load(tiny_model_path)
     guided = gwm_gym.load(tiny_model_path)
-    guided.config = replace(guided.config, guidance=replace(guided.config.guidance, steps=3, tolerance=1e-4))
-
-    def rollout(model: Any, **kw: Any) -> np.ndarray:
-        env = gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, start="bank", **kw)
-        obs, _ = env.reset(seed=4)
-        rng = np.random.default_rng(0)
-        for _ in range(3):
-            obs, *_ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
-        env.close()
-        return obs
-
-    np.testing.assert_array_equal(rollout(guided, guidance_steps=0), rollout(model))
-    three = rollout(model, guidance_steps=3)
-    assert model.config.guidance.steps == 0 and not np.array_equal(three, rollout(model))
+    guided.config = replace(guided.config, guidance=replace(guided.config.guidance, steps=3))
+    np.testing.assert_array_equal(latent_rollout(guided, guidance_steps=0), latent_rollout(model))
+    three = latent_rollout(model, guidance_steps=3)
+    np.testing.assert_array_equal(three, latent_rollout(guided))
+    assert model.config.guidance.steps == 0 and not np.array_equal(three, latent_rollout(model))
     vector = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=2, obs_mode="latent", model=model, start="bank",
                           guidance_steps=3)
     assert vector.unwrapped._batch.guidance.steps == 3
