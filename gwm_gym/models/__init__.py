@@ -1,8 +1,10 @@
-"""Learned models of the world model: the Gaussian VAE, the latent DiT, EDM diffusion, rollouts and the state head."""
+"""Learned models of the world model: the Gaussian VAE, the latent DiT, EDM diffusion, rollouts, the state head and
+the state guidance of drawn frames."""
 
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, edm_loss, karras_sigmas, preconditioning, sample
+from gwm_gym.models.guidance import GuidanceConfig, guide
 from gwm_gym.models.rollout import autoregressive_rollout, dynamics_windows
 from gwm_gym.models.state import StateHead, StateHeadConfig, position_errors, state_observation
 from gwm_gym.models.vae import (
@@ -23,6 +25,7 @@ __all__ = [
     "EDMConfig",
     "GaussianVAE",
     "GaussianVAEConfig",
+    "GuidanceConfig",
     "LatentNormalizer",
     "StateHead",
     "StateHeadConfig",
@@ -34,6 +37,7 @@ __all__ = [
     "dynamics_windows",
     "edm_loss",
     "fourier_embedding",
+    "guide",
     "karras_sigmas",
     "position_errors",
     "preconditioning",
