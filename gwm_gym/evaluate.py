@@ -95,6 +95,8 @@ class EvaluateConfig:
     """EDM sampler steps; default the model's own (3)"""
     guidance_steps: int | None = None
     """state-guidance steps per dream step (``GuidanceConfig.steps``; 0: none); default the model's own"""
+    guidance_step_size: float | None = None
+    """the size of a state-guidance step (``GuidanceConfig.step_size``); default the model's own"""
     threads: int = 2
     """torch CPU threads"""
     device: str = "auto"
@@ -129,8 +131,10 @@ def evaluate(config: EvaluateConfig) -> dict:
     model = GaussianWorldModel.load(config.model, device=device)
     if config.sampling_steps is not None:
         model.config = replace(model.config, edm=replace(model.config.edm, num_steps=config.sampling_steps))
-    if config.guidance_steps is not None:
-        model.config = replace(model.config, guidance=replace(model.config.guidance, steps=config.guidance_steps))
+    guidance = {"steps": config.guidance_steps, "step_size": config.guidance_step_size}
+    guidance = {k: v for k, v in guidance.items() if v is not None}
+    if guidance:
+        model.config = replace(model.config, guidance=replace(model.config.guidance, **guidance))
     training = model.meta.get("training", {})
     if "val_episodes" not in training:
         raise ValueError(f"{config.model} records no held-out episodes; only a model made by `gwm-gym train` "

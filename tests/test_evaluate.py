@@ -172,17 +172,17 @@ def test_evaluate_of_a_transition_model_reports_the_dreams_own_and_the_shown_sta
 
 
 def test_evaluate_with_guidance_steps_guides_the_dream_and_records_it(tmp_path: Path, tiny_model_path: Path) -> None:
-    """``guidance_steps`` evaluates the dream with that much state guidance (its frames move, its states do not);
-    the metrics and the card record the guidance."""
+    """``guidance_steps`` and ``guidance_step_size`` evaluate the dream with that state guidance (its frames move,
+    its states do not); the metrics and the card record the guidance."""
     runs = {}
     for steps in (0, 2):
         runs[steps] = evaluate(EvaluateConfig(model=tiny_model_path, data=tiny_model_path.parent / "data",
                                               out=tmp_path / f"eval{steps}", horizon=3, starts=(0,),
                                               report_horizons=(1, 3), state_horizons=(1, 3), guidance_steps=steps,
-                                              progress=False, threads=1))
-    assert runs[2]["guidance"] == {"steps": 2, "step_size": 0.02, "tolerance": 0.01}
+                                              guidance_step_size=0.03, progress=False, threads=1))
+    assert runs[2]["guidance"] == {"steps": 2, "step_size": 0.03, "tolerance": 0.01}
     assert runs[0]["guidance"]["steps"] == 0
     assert runs[2]["per_horizon"]["gwm"]["psnr"] != runs[0]["per_horizon"]["gwm"]["psnr"]
     assert runs[2]["state_errors"]["gwm"] == runs[0]["state_errors"]["gwm"]
     cards = {steps: (tmp_path / f"eval{steps}" / "MODEL_CARD.md").read_text() for steps in runs}
-    assert "2 state-guidance steps of 0.02" in cards[2] and "state-guidance" not in cards[0]
+    assert "2 state-guidance steps of 0.03" in cards[2] and "state-guidance" not in cards[0]
