@@ -29,6 +29,7 @@ import gwm_gym
 from gwm_gym.agents.mbpo import EPISODES_DIR, LATEST_FILE, MODEL_DIR
 from gwm_gym.data import BehaviourRun, load_runs
 from gwm_gym.finetune import captured_windows, validation
+from gwm_gym.models.guidance import GuidanceConfig
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import StateRun, action_histories, dynamics_errors, reward_windows, state_source
 
@@ -73,7 +74,7 @@ def dit_scores(model: GaussianWorldModel, frames: list[BehaviourRun], draws: int
         return out
     ctx, act, _, pos, states, task = windows[:6]
     spread = model.sample_spread(pred, ctx, act, pos, torch.Generator().manual_seed(1), draws, states[:, 0],
-                                 states[:, 1], task=task).double()
+                                 states[:, 1], task=task, guidance=GuidanceConfig()).double()  # unguided, as pred
     error = error.mean(dim=(-2, -1)).double()
     top = spread >= torch.quantile(spread, 0.95)
     return {**out, "spread_mean": float(f"{spread.mean().item():.4g}"),

@@ -118,8 +118,8 @@ def test_sampling_steps_set_the_dreams_sampler(tiny_model_path: Path) -> None:
 
 
 def test_guidance_steps_set_the_dreams_state_guidance(tiny_model_path: Path, stateless_model_path: Path) -> None:
-    """``guidance_steps`` dreams as the model would with that guidance (the shared model untouched), single and
-    batched; a model without a state transition refuses it."""
+    """``guidance_steps`` dreams as the model would with that guidance (the shared model untouched), single, batched
+    and in an AsyncVectorEnv worker; a model without a state transition refuses it."""
     model = gwm_gym.load(tiny_model_path)
     guided = gwm_gym.load(tiny_model_path)
     guided.config = replace(guided.config, guidance=replace(guided.config.guidance, steps=3))
@@ -131,6 +131,20 @@ def test_guidance_steps_set_the_dreams_state_guidance(tiny_model_path: Path, sta
                           guidance_steps=3)
     assert vector.unwrapped._batch.guidance.steps == 3
     vector.close()
+
+    def make() -> gym.Env:
+        return gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=str(tiny_model_path), start="bank",
+                        guidance_steps=3)
+
+    workers = gym.vector.AsyncVectorEnv([make])  # Gymnasium's default start method: autograd in a worker
+    try:
+        obs, _ = workers.reset(seed=4)
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            obs, *_ = workers.step(rng.uniform(-1, 1, (1, 4)).astype(np.float32))
+    finally:
+        workers.close()
+    np.testing.assert_allclose(obs[0], three, rtol=0, atol=1e-5)
     with pytest.raises(ValueError, match="guidance_steps pull the frames to the state transition's hand: this model"):
         gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=stateless_model_path, start="bank",
                  guidance_steps=2)

@@ -768,7 +768,8 @@ def test_configs_without_guidance_load_with_it_off(tmp_path: Path) -> None:
 
 def test_guided_dream_step_pulls_the_frames_hand_to_the_transitions() -> None:
     """With state guidance the dream step's frame is its unguided frame after the guidance steps, and the state head
-    reads its hand closer to the new state's; the state itself is the same; ``guidance=`` replaces the model's."""
+    reads its hand closer to the new state's; the state itself is the same; ``guidance=`` replaces the model's; its
+    sample spread compares it with draws guided alike."""
     model = tiny_transition_model().eval()
     context, history, anchors, obs = transition_inputs(model)
     guidance = GuidanceConfig(steps=5, step_size=0.05, tolerance=1e-3)
@@ -789,6 +790,15 @@ def test_guided_dream_step_pulls_the_frames_hand_to_the_transitions() -> None:
     with torch.inference_mode():  # as a user may step a dream
         inferred, _ = model.dream_step(context, history, anchors, torch.Generator().manual_seed(4), obs)
     torch.testing.assert_close(inferred, guided)
+    with torch.no_grad():  # the spread of a guided frame is over draws guided alike, each from its row's generator
+        spread = model.sample_spread(guided, context, history, anchors,
+                                     [torch.Generator().manual_seed(s) for s in (7, 8)], 2, obs, nxt)
+        states = model.dynamics_states(obs, nxt)
+        for b, seed in enumerate((7, 8)):
+            generator, rows = torch.Generator().manual_seed(seed), slice(b, b + 1)
+            more = [model.guided(model.predict(context[rows], history[rows], anchors[rows], generator, states[rows]),
+                                 anchors[rows], nxt[rows], guidance) for _ in range(2)]
+            torch.testing.assert_close(spread[b], torch.stack([guided[rows], *more]).std(dim=0).mean())
     with pytest.raises(ValueError, match="guidance pulls the frames to the state transition's hand: it needs"):
         WorldModelConfig(task="reach-v3", protocol={}, vae=GaussianVAEConfig(num_tokens=M, latent_dim=C),
                          transition=None, guidance=guidance)

@@ -176,7 +176,7 @@ class DreamBatch:
             if self.spread_draws:
                 self.spread = self.model.sample_spread(frame, window, history, self.anchors, self.spread_generators,
                                                        self.spread_draws, self.obs, next_obs, self.edm,
-                                                       self.task_ids).double()
+                                                       self.task_ids, self.guidance).double()
             observed.append(next_obs)
             return frame
 

@@ -516,13 +516,15 @@ class GaussianWorldModel(nn.Module):
     def sample_spread(
         self, frame: Tensor, context: Tensor, history: Tensor, anchors: Tensor, generator: Generators, draws: int,
         obs: Tensor | None = None, next_obs: Tensor | None = None, edm: EDMConfig | None = None,
-        task: Tensor | None = None,
+        task: Tensor | None = None, guidance: GuidanceConfig | None = None,
     ) -> Tensor:
         """How much the DiT's next frame depends on its sampling noise: ``[B]``, the mean over tokens and channels
         of the standard deviation of ``frame [B, M, C]`` (one draw of :meth:`predict`) and ``draws`` more drawn
         from ``generator`` (one, or one per row: row b's ``draws`` rows then all come from its generator), in
         normalised latent units. A model with a state transition is given the states of the last context frame
-        and of the target frame (``obs``, ``next_obs`` [B, S]), as :meth:`dream_step` conditions on them."""
+        and of the target frame (``obs``, ``next_obs`` [B, S]), as :meth:`dream_step` conditions on them, and
+        each extra draw is guided to ``next_obs`` as :meth:`dream_step` guides its frame (``guidance`` as there),
+        so that a guided ``frame`` is compared with guided draws."""
         states = points = None
         if self.transition is not None:
             states, points = self.dynamics_states(obs, next_obs), self.dynamics_points(obs, next_obs)
@@ -533,6 +535,8 @@ class GaussianWorldModel(nn.Module):
         rows = generator if isinstance(generator, torch.Generator) else [g for g in generator for _ in range(draws)]
         more = self.predict(repeat(context), repeat(history), repeat(anchors), rows, repeat(states), edm,
                             repeat(task), repeat(points))
+        if self.transition is not None:
+            more = self.guided(more, repeat(anchors), repeat(next_obs), guidance or self.config.guidance)
         drawn = torch.cat([frame[:, None], more.unflatten(0, (len(frame), draws))], dim=1)
         return drawn.std(dim=1).mean(dim=(-2, -1))
 
