@@ -8,7 +8,8 @@ the moved-region PSNR at each horizon of
 - ``vae``: the real frames through the VAE (the ceiling) and ``start``: the start frame re-shown.
 
 A dream near ``one_step`` loses nothing to its own feedback; one near ``real_states`` loses nothing to the
-transition.
+transition. The DiT's frames of every column are guided as the model's dream guides them (``config.guidance``;
+none in a model without it), so the columns compare alike.
 
     python bench/rollout_drift.py --model runs/models/reach-v3-c4 --data runs/eval_data
 """
@@ -61,9 +62,11 @@ def main(args: Args) -> None:
 
         def predict(window: torch.Tensor, history: torch.Tensor, t: int, anchors: torch.Tensor = anchors,
                     obs: torch.Tensor = obs) -> torch.Tensor:
-            """The DiT's next frame after frame t, given the real states of frames t and t + 1."""
-            return model.predict(window, history, anchors[None], generator,
-                                 **dynamics_condition(model, obs[None, t : t + 2], task))
+            """The DiT's next frame after frame t, given the real states of frames t and t + 1 (guided to the real
+            hand as the model's dream guides its frames)."""
+            frame = model.predict(window, history, anchors[None], generator,
+                                  **dynamics_condition(model, obs[None, t : t + 2], task))
+            return model.guided(frame, anchors[None], obs[None, t + 1], model.config.guidance)
 
         for t0 in (t for t in args.starts if t + H <= episode.action.shape[0]):
             real = episode.rgb[t0 : t0 + H + 1, 0].float() / 255
