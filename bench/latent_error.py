@@ -1,7 +1,9 @@
 """Benchmark: where a model's one-step latent error lies. For every frame of a dataset's episodes (of the model's
 task, by episode kind), the squared error per latent token of copying the last frame and of the DiT's one-step
 sample (real context, real states), grouped by the distance of the token's anchor from the hand: whether the DiT
-solves the tokens at the hand and leaves the rest, or removes the same share everywhere. Then what the sample
+solves the tokens at the hand and leaves the rest, or removes the same share everywhere; and the frames grouped by
+how far the hand is from the nearest anchor (whether the DiT errs more where no token lies near the arm, as with
+episode anchors once the arm has left its start; ``WorldModelConfig.anchors``). Then what the sample
 depends on: the same one-step error with the robot states (and points) of both frames moved by ``--shift-cm``
 along x (where the arm is), with the target frame's state held at the last context frame's (how it moves), and
 with the actions zeroed; a DiT that uses its states errs more when they are moved or held. Last, the one-step
@@ -33,6 +35,8 @@ class Args:
     """dataset whose episodes of the model's task are scored"""
     bins_cm: tuple[float, ...] = (0, 20, 40, 60)
     """lower edges of the anchor-to-hand distance groups (cm)"""
+    nearest_bins_cm: tuple[float, ...] = (0, 10, 20, 30)
+    """lower edges of the groups of frames by the hand's distance from its nearest anchor (cm)"""
     seed: int = 0
     """sampler seed"""
     sampling_steps: int | None = None
@@ -59,6 +63,8 @@ def main(args: Args) -> None:
     torch.set_num_threads(1)
     model, episodes, kind_of = scored_episodes(args.model, args.data)
     edges = torch.tensor([*args.bins_cm, float("inf")]) / 100
+    nearest_edges = torch.tensor([*args.nearest_bins_cm, float("inf")]) / 100
+    frames: dict[str, torch.Tensor] = {}  # kind -> [3, bins]: copy-last error, DiT error, frame count
     generator = torch.Generator().manual_seed(args.seed)
     task = torch.tensor([model.task_index(model.config.task)])
     edm = None if args.sampling_steps is None else replace(model.config.edm, num_steps=args.sampling_steps)
@@ -67,7 +73,7 @@ def main(args: Args) -> None:
     # and of the guided sample
     guidance = replace(model.config.guidance, steps=args.guidance_steps)
     for episode in episodes:
-        anchors = model.episode_anchors(episode.foreground)
+        anchors = model.episode_anchors(episode.foreground, episode.task)
         episode.latents = model.encode_frames(episode.foreground, anchors)
         context, history, target = padded_windows(model, episode)
         obs = episode.obs.float()
@@ -91,6 +97,12 @@ def main(args: Args) -> None:
             probe[i] += (probed - target).square().mean(-1).sum().double()
         distance = (anchors[None] - obs[1:, None, :3]).norm(dim=-1)  # [T, M] anchor to the target frame's hand
         group = torch.bucketize(distance, edges, right=True) - 1
+        nearest = torch.bucketize(distance.min(dim=1).values, nearest_edges, right=True) - 1  # [T]
+        by_frame = frames.setdefault(kind_of[episode.index], torch.zeros(3, len(args.nearest_bins_cm),
+                                                                         dtype=torch.float64))
+        for row, error in enumerate(((context[:, -1] - target).square().mean((1, 2)),
+                                     (predicted - target).square().mean((1, 2)), torch.ones(len(target)))):
+            by_frame[row].index_add_(0, nearest, error.double())
         part = sums.setdefault(kind_of[episode.index], torch.zeros(3, len(args.bins_cm), dtype=torch.float64))
         errors = ((context[:, -1] - target).square().mean(-1), (predicted - target).square().mean(-1),
                   torch.ones_like(distance))
@@ -108,6 +120,12 @@ def main(args: Args) -> None:
             print(f"  anchor {low:g}-{high} cm from the hand: {part[2, b]:.0f} tokens, copy-last "
                   f"{part[0, b] / part[2, b]:.3g} ({part[0, b] / copy_total:.0%} of its error), DiT "
                   f"{part[1, b] / part[2, b]:.3g} ({part[1, b] / part[0, b]:.2f} of copy-last)")
+        by_frame = frames[kind]
+        for b, low in enumerate(args.nearest_bins_cm):
+            high = f"{args.nearest_bins_cm[b + 1]:g}" if b + 1 < len(args.nearest_bins_cm) else "inf"
+            if by_frame[2, b]:
+                print(f"  hand {low:g}-{high} cm from its nearest anchor: {by_frame[2, b]:.0f} frames, copy-last "
+                      f"{by_frame[0, b] / by_frame[2, b]:.3g}, DiT {by_frame[1, b] / by_frame[0, b]:.2f} of copy-last")
 
 
 if __name__ == "__main__":
