@@ -2,8 +2,8 @@
 task, by episode kind), the squared error per latent token of copying the last frame and of the DiT's one-step
 sample (real context, real states), grouped by the distance of the token's anchor from the hand: whether the DiT
 solves the tokens at the hand and leaves the rest, or removes the same share everywhere; and the frames grouped by
-how far the hand is from the nearest anchor (whether the DiT errs more where no token lies near the arm, as with
-episode anchors once the arm has left its start; ``WorldModelConfig.anchors``). Then what the sample
+how far the hand is from the nearest anchor (whether the DiT errs more where no token lies near the arm, as once
+the arm has left the start frame that placed the anchors). Then what the sample
 depends on: the same one-step error with the robot states (and points) of both frames moved by ``--shift-cm``
 along x (where the arm is), with the target frame's state held at the last context frame's (how it moves), and
 with the actions zeroed; a DiT that uses its states errs more when they are moved or held. Last, the one-step
@@ -73,7 +73,7 @@ def main(args: Args) -> None:
     # and of the guided sample
     guidance = replace(model.config.guidance, steps=args.guidance_steps)
     for episode in episodes:
-        anchors = model.episode_anchors(episode.foreground, episode.task)
+        anchors = model.episode_anchors(episode.foreground)
         episode.latents = model.encode_frames(episode.foreground, anchors)
         context, history, target = padded_windows(model, episode)
         obs = episode.obs.float()

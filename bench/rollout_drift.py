@@ -56,7 +56,7 @@ def main(args: Args) -> None:
     task = torch.tensor([model.task_index(model.config.task)])
     pooled: dict[tuple[str, str], list[torch.Tensor]] = {}  # (kind, method) -> [summed squared error, pixels]
     for episode in (e for e in episodes if e.index < AGENT_INDEX_START):
-        anchors = model.episode_anchors(episode.foreground, episode.task)
+        anchors = model.episode_anchors(episode.foreground)
         latents = model.normalizer.normalize(model.encode_frames(episode.foreground, anchors))
         obs = episode.obs.float()
 

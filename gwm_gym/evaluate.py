@@ -175,7 +175,7 @@ def evaluate(config: EvaluateConfig) -> dict:
         real = episode.rgb[t0 : t0 + H + 1, 0].float() / 255  # [H+1, h, w, 3] policy camera
         real_depth = episode.depth[t0 : t0 + H + 1, 0]
         if episode.index not in encoded:  # every start of an episode shares one encoding of all its frames
-            anchors = model.episode_anchors(episode.foreground, episode.task)
+            anchors = model.episode_anchors(episode.foreground)
             latents = model.normalizer.normalize(model.encode_frames(episode.foreground, anchors))
             encoded[episode.index] = latents, anchors
         latents, anchors = encoded[episode.index]

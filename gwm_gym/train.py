@@ -153,10 +153,6 @@ class TrainConfig:
     preset sets each of ``vae``, ``dit_width``, ``dit_depth`` and ``dit_heads`` left at its cpu-small value"""
     positions: str = "xyz"
     """RoPE over token anchors ("xyz") or token index ("index")"""
-    anchors: str = "episode"
-    """where the VAE's token queries sit (``WorldModelConfig.anchors``): "episode", the farthest point sample of each
-    episode's first frame; "task", one fixed sample per task over frames spread over its training episodes (every
-    10th frame), so that some token lies near wherever the arm goes"""
     point_inputs: bool = False
     """the DiT also gets the hand's and object's offsets from each token's anchor, at the last context frame and
     the target frame (``DiTConfig.point_inputs``; needs a state transition and positions "xyz")"""
@@ -316,7 +312,6 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
         vae=config.vae,
         dit=dit,
         edm=config.edm,
-        anchors=config.anchors,
         state=StateHeadConfig(token_dim=config.vae.latent_dim, state_dim=layout.current_dim) if with_state else None,
         transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None,
                                     still_gate=config.transition_gate, loss_scale=config.transition_loss_scale,
@@ -407,6 +402,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
             model.load_state_dict(state["model"])
         except RuntimeError as exc:  # same settings, other code: the weights no longer fit the model
             raise ValueError(f"{path} does not fit this model ({exc}); {start_over(out)}") from exc
+    anchors = {(e.task, e.index): model.episode_anchors(e.foreground) for e in split.train + split.val}
 
     history: dict[str, Any] = state["history"] if state else {}
     if source is not None:
@@ -414,13 +410,6 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         history["init"] = {"path": str(config.init), "weights_sha256": source.weights_sha256,
                            "stages": list(config.init_stages), "continued": list(config.init_continue)}
         history["done"] = [s for s in config.init_stages if s not in config.init_continue]
-    if model.config.anchors == "task" and state is None:  # a resumed run has them in its weights
-        if source is not None and source.config.anchors == "task":  # the VAE taken was trained on the source's
-            model.task_anchors.copy_(source.task_anchors)
-        else:
-            for task in config.run_tasks:
-                model.fit_task_anchors(task, [e.foreground for e in split.train if e.task == task])
-    anchors = {(e.task, e.index): model.episode_anchors(e.foreground, e.task) for e in split.train + split.val}
     # made once, by the first stage that needs them
     runs = functools.cache(lambda: [run.to(device) for run in _state_runs(config, protocol)])
     stages: dict[str, Callable[[], None]] = {
@@ -474,10 +463,6 @@ def _init_source(model_config: WorldModelConfig, config: TrainConfig) -> Gaussia
             or would mean something else); the message names the field.
     """
     source = GaussianWorldModel.load(config.init)
-    if "vae" not in config.init_continue and source.config.anchors != model_config.anchors:
-        raise ValueError(f"--init {config.init} has anchors {source.config.anchors!r}, this run "
-                         f"{model_config.anchors!r}: its VAE encodes other tokens; continue it (--init-continue vae) "
-                         "to train it on these anchors")
     for stage in config.init_stages:
         for name in STAGE_PARTS[stage][1]:
             if getattr(source.config, name) != getattr(model_config, name):

@@ -20,13 +20,11 @@ import gwm_gym.train as train_module
 from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.data import ProtocolConfig, open_dataset
 from gwm_gym.data.exploration import ExplorationConfig
-from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.distributed import BatchDraw
 from gwm_gym.models.rollout import context_window
 from gwm_gym.models.state import HAND, OBS_DIM
 from gwm_gym.models.transition import STATE_HALVES
 from gwm_gym.models.world_model import GaussianWorldModel, condition_dim
-from gwm_gym.splats import Gaussians, farthest_point_sample
 from gwm_gym.train import MOMENT_STRIDE, STAGES, STATE_FILE, StageConfig, TrainConfig, train
 
 
@@ -580,41 +578,3 @@ def test_reward_head_of_a_transition_model_reads_the_state_and_trains_on_the_sta
     latent = train(fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, reward_latents=True,
                                   init_stages=("vae", "state", "transition", "dynamics")))
     assert latent.config.reward.latent_input and latent.reward_head.token_mlp is not None
-
-
-def test_task_anchors_fix_one_anchor_set_for_every_episode_and_capture(tmp_path: Path, tiny_model_path: Path) -> None:
-    """``anchors="task"`` fits one anchor set to the training frames (continuing the VAE on it), stores it, and uses
-    it for the bank and for every real capture whatever its layout. A VAE taken as it is must keep its anchors, an
-    unknown kind is refused, and a config written before the field reads as episode anchors."""
-    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, anchors="task",
-                            init_stages=("vae", "transition"), init_continue=("vae",))
-    train(config)
-    model = gwm_gym.load(tmp_path / "model")
-    assert model.config.anchors == "task" and model.task_anchors.shape == (1, TINY_VAE.num_tokens, 3)
-    task_anchors = model.task_anchors[0]
-    # the farthest point sample of the valid centres of every 10th frame of the training episodes, in their order
-    scenes = build_task_scenes(open_dataset(config.data), "reach-v3", model.config.scenes, progress=False)
-    by_index = {e.index: e for e in scenes.episodes}
-    frames = Gaussians.unpack(torch.cat([by_index[i].foreground[::10]
-                                         for i in model.meta["training"]["train_episodes"]]))
-    points = frames.means[frames.opacities >= 1 / 255]
-    assert torch.equal(task_anchors, points[farthest_point_sample(points[None], TINY_VAE.num_tokens)[0]])
-    assert torch.cdist(task_anchors, task_anchors).topk(2, largest=False).values[:, 1].min() > 0  # distinct points
-    assert all(torch.equal(a, task_anchors) for a in model.bank_anchors)
-
-    def real_anchors(path: Path, seed: int) -> torch.Tensor:
-        env = gym.make("GWMReal-MetaWorld-v0", task="reach-v3", obs_mode="latent", model=str(path))
-        env.reset(seed=seed)
-        anchors = env.unwrapped.anchors[0].clone()
-        env.close()
-        return anchors
-
-    assert torch.equal(real_anchors(tmp_path / "model", 0), task_anchors)
-    assert torch.equal(real_anchors(tmp_path / "model", 1), task_anchors)
-    with pytest.raises(ValueError, match="has anchors 'episode', this run 'task'"):
-        train(replace(config, out=tmp_path / "other", init_continue=()))
-    with pytest.raises(ValueError, match="anchors must be one of"):
-        train(replace(config, out=tmp_path / "bad", anchors="grid"))
-    legacy = model.config.to_dict()
-    del legacy["anchors"]
-    assert type(model.config).from_dict(legacy).anchors == "episode"

@@ -26,7 +26,7 @@ class SplatObservation(gym.ObservationWrapper):
     def __init__(self, env: gym.Env, model: str | GaussianWorldModel | None = None) -> None:
         super().__init__(env)
         self.model = resolve_model(task_of(env), model)
-        self.pipeline = FramePipeline(self.model, task_of(env))
+        self.pipeline = FramePipeline(self.model)
         self.observation_space = observation_space(self.model, "splat")
 
     def observation(self, observation: Any) -> np.ndarray:
@@ -44,7 +44,7 @@ class LatentObservation(gym.Wrapper):
     def __init__(self, env: gym.Env, model: str | GaussianWorldModel | None = None) -> None:
         super().__init__(env)
         self.model = resolve_model(task_of(env), model)
-        self.pipeline = FramePipeline(self.model, task_of(env))
+        self.pipeline = FramePipeline(self.model)
         self.observation_space = observation_space(self.model, "latent")
         self.anchors = None
 

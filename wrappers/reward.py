@@ -30,7 +30,7 @@ class RewardHead(gym.Wrapper):
     def __init__(self, env: gym.Env, model: str | GaussianWorldModel | None = None) -> None:
         super().__init__(env)
         self.model = resolve_model(task_of(env), model)
-        self.pipeline = FramePipeline(self.model, task_of(env))
+        self.pipeline = FramePipeline(self.model)
         self._latents = self._anchors = self._state = None
         self._previous = torch.zeros(1, 1, device=self.model.device)
         self._goal = self._observation = None  # [1, 3] and [1, 39]: only for a state-conditioned head

@@ -182,11 +182,10 @@ class FramePipeline:
 
     Args:
         model: the world model whose scene settings (reconstruction, N) and encoder are used.
-        task: the task of the captures (None: the model's first), whose anchors a task-anchored model uses.
     """
 
-    def __init__(self, model: GaussianWorldModel, task: str | None = None) -> None:
-        self.model, self.task = model, task
+    def __init__(self, model: GaussianWorldModel) -> None:
+        self.model = model
         scenes, vae = model.config.scenes, model.config.vae
         base = scenes.reconstruct.__dict__
         self._encode_recon = PixelAlignedReconstructor(
@@ -209,8 +208,8 @@ class FramePipeline:
 
     @torch.no_grad()
     def anchors(self, foreground: Gaussians) -> Tensor:
-        """``[1, M, 3]`` token anchors of an episode's first foreground (:meth:`GaussianWorldModel.anchors`)."""
-        return self.model.anchors(foreground, self.task)
+        """``[1, M, 3]`` token anchors of an episode's first foreground."""
+        return self.model.vae.anchors(foreground)
 
     @torch.no_grad()
     def latents(self, foregrounds: list[Gaussians], anchors: Tensor) -> Tensor:

@@ -105,7 +105,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         if self.goal_env:
             self.observation_space = goal_space(self.layout, self.obs_mode, self.observation_space)
         self.action_space = self.real.action_space
-        self.pipeline = None if self.model is None else FramePipeline(self.model, task)
+        self.pipeline = None if self.model is None else FramePipeline(self.model)
         context = 1 if self.model is None else self.model.config.dit.context_frames
         self._foregrounds: deque[Gaussians] = deque(maxlen=context)  # the last T
         self._actions: list[np.ndarray] = []  # a_0..a_{t-1} of the episode

@@ -44,9 +44,9 @@ from gwm_gym.models.rollout import autoregressive_rollout
 from gwm_gym.models.state import StateHead, StateHeadConfig
 from gwm_gym.models.task_input import TASK_INPUTS, task_count, task_told
 from gwm_gym.models.transition import StateTransition, TransitionConfig
-from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig, valid_mask
+from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig
 from gwm_gym.render import RenderOutput, rasterize
-from gwm_gym.splats import Gaussians, farthest_point_sample
+from gwm_gym.splats import Gaussians
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
@@ -58,9 +58,6 @@ def stored_tasks(config: Mapping[str, Any]) -> list[str]:
     written before models of several tasks (as :class:`WorldModelConfig` fills them)."""
     return list(config.get("tasks") or [config["task"]])
 
-ANCHORS = ("episode", "task")
-"""where a model's token anchors come from (``WorldModelConfig.anchors``)"""
-
 LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.stack_context": False,
                                    "config.dit.stack_actions": False, "config.state": None,
                                    "config.reward.state_dim": 0, "config.transition": None,
@@ -70,7 +67,7 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.task_input": "embedding", "config.dit.num_tasks": 0,
                                    "config.reward.num_tasks": 0, "config.transition.num_tasks": 0,
                                    "config.dit.point_inputs": 0, "config.transition.ensemble": 1,
-                                   "config.guidance": GuidanceConfig(), "config.anchors": "episode"}
+                                   "config.guidance": GuidanceConfig()}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 
@@ -127,10 +124,6 @@ class WorldModelConfig:
         guidance: state guidance of the dream's frames (:mod:`gwm_gym.models.guidance`): after each DiT sample,
             gradient steps pull the hand the state head reads in the frame to the transition's; needs a state
             transition; off by default.
-        anchors: where the VAE's token queries sit (:data:`ANCHORS`): ``"episode"``, the farthest point sample of
-            each episode's first frame, so token i stays in place through an episode; ``"task"``, one fixed sample
-            per task over the foregrounds of frames spread over its training episodes (``task_anchors``), so that
-            some token lies near wherever the arm goes and token i is at one place in every episode.
     """
 
     task: str
@@ -147,12 +140,9 @@ class WorldModelConfig:
     state: StateHeadConfig | None = _DEFAULT_HEAD
     transition: TransitionConfig | None = _DEFAULT_HEAD
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
-    anchors: str = "episode"
 
     def __post_init__(self) -> None:
         C, M = self.vae.latent_dim, self.vae.num_tokens
-        if self.anchors not in ANCHORS:
-            raise ValueError(f"anchors must be one of {ANCHORS}, got {self.anchors!r}")
         self._check_tasks()
         layout = self.layout
         condition = condition_dim(layout)
@@ -321,8 +311,6 @@ class GaussianWorldModel(nn.Module):
             raise ValueError(f"background must be [{tasks}, {views}, {camera.height}, {camera.width}, 3] (tasks, "
                              f"views, H, W, rgb), got {list(background.shape)}")
         self.register_buffer("background", background.float().reshape(tasks * views, *background.shape[-3:]).clone())
-        if config.anchors == "task":  # filled by training (fit_task_anchors)
-            self.register_buffer("task_anchors", torch.zeros(tasks, M, 3))
         self.register_buffer("bank_latents", torch.zeros(bank_size, T, M, C))
         self.register_buffer("bank_anchors", torch.zeros(bank_size, M, 3))
         self.register_buffer("bank_actions", torch.zeros(bank_size, A - 1, D))
@@ -389,28 +377,10 @@ class GaussianWorldModel(nn.Module):
         encoding = self.vae.encode(foreground, anchors=anchors)
         return self.normalizer.normalize(encoding.mean), encoding.anchors
 
-    def anchors(self, foreground: Gaussians, task: str | None = None) -> Tensor:
-        """``[B, M, 3]`` token anchors of B episodes of ``task`` (None: the model's first) whose first frames are
-        ``foreground``: their FPS anchors, or the task's fixed ones (``config.anchors``)."""
-        if self.config.anchors == "task":
-            return self.task_anchors[self.task_index(task or self.config.task)].expand(foreground.batch_size, -1, -1)
-        return self.vae.anchors(foreground)
-
-    def episode_anchors(self, foreground: Tensor, task: str | None = None) -> Tensor:
-        """``[M, 3]`` anchors (:meth:`anchors`) of an episode of ``task`` whose packed foregrounds are
-        ``[F, N, 14]``, used for every frame of the episode (see :meth:`encode_frames`)."""
-        return self.anchors(Gaussians.unpack(foreground[:1]), task)[0]
-
-    @torch.no_grad()
-    def fit_task_anchors(self, task: str, foregrounds: list[Tensor], stride: int = 10) -> None:
-        """Set ``task``'s fixed anchors to the farthest point sample of the valid centres of every ``stride``-th frame
-        of its episodes' packed foregrounds ``[F, N, 14]`` (a model with ``config.anchors == "task"``)."""
-        if self.config.anchors != "task":
-            raise ValueError(f"a model with anchors {self.config.anchors!r} has no task anchors")
-        frames = Gaussians.unpack(torch.cat([f[::stride] for f in foregrounds]).to(self.device))
-        points = frames.means[valid_mask(frames)][None]  # [1, P, 3]
-        index = farthest_point_sample(points, self.config.vae.num_tokens)[0]
-        self.task_anchors[self.task_index(task)] = points[0, index]
+    def episode_anchors(self, foreground: Tensor) -> Tensor:
+        """``[M, 3]`` FPS anchors of the first of an episode's packed foregrounds ``[F, N, 14]``, used for every
+        frame of the episode (see :meth:`encode_frames`)."""
+        return self.vae.anchors(Gaussians.unpack(foreground[:1]))[0]
 
     @torch.no_grad()
     def encode_frames(self, foreground: Tensor, anchors: Tensor, chunk: int = 64) -> Tensor:
