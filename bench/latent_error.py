@@ -98,16 +98,14 @@ def main(args: Args) -> None:
         distance = (anchors[None] - obs[1:, None, :3]).norm(dim=-1)  # [T, M] anchor to the target frame's hand
         group = torch.bucketize(distance, edges, right=True) - 1
         nearest = torch.bucketize(distance.min(dim=1).values, nearest_edges, right=True) - 1  # [T]
+        part = sums.setdefault(kind_of[episode.index], torch.zeros(3, len(args.bins_cm), dtype=torch.float64))
         by_frame = frames.setdefault(kind_of[episode.index], torch.zeros(3, len(args.nearest_bins_cm),
                                                                          dtype=torch.float64))
-        for row, error in enumerate(((context[:, -1] - target).square().mean((1, 2)),
-                                     (predicted - target).square().mean((1, 2)), torch.ones(len(target)))):
-            by_frame[row].index_add_(0, nearest, error.double())
-        part = sums.setdefault(kind_of[episode.index], torch.zeros(3, len(args.bins_cm), dtype=torch.float64))
         errors = ((context[:, -1] - target).square().mean(-1), (predicted - target).square().mean(-1),
-                  torch.ones_like(distance))
+                  torch.ones_like(distance))  # [T, M] each: per token; their means over M are per frame
         for row, error in enumerate(errors):
             part[row].index_add_(0, group.flatten(), error.flatten().double())
+            by_frame[row].index_add_(0, nearest, error.mean(dim=1).double())
     for kind, part in sorted(sums.items()):
         copy_total, dit_total = part[0].sum(), part[1].sum()
         print(f"{kind}: one-step MSE copy-last {copy_total / part[2].sum():.3g}, DiT {dit_total / part[2].sum():.3g} "
