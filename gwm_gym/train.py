@@ -160,6 +160,10 @@ class TrainConfig:
     """diffusion noise and sampler; the training noise sits higher than the paper's P_mean -0.4 because a
     3-step sampler from sigma 5 returns mostly what the network learned at high noise, the residual's mean"""
     vae_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=1500, batch=8, lr=1e-3))
+    vae_temporal: float = 0.0
+    """weight of the VAE's temporal term (``VAELossConfig.temporal_weight``): each batch is then half frames and half
+    their successors, and a posterior mean's change between the two costs, in units of each channel's spread, so
+    that a code changes only where the renders need it; 0: single frames, no such term"""
     state_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=600, batch=32, lr=1e-3))
     """the state head (frames' latents -> robot and object state); 0 steps: a model without a state head, whose
     reward head takes no state observation"""
@@ -253,6 +257,9 @@ class TrainConfig:
             raise ValueError("point_inputs place the hand and object relative to each token's anchor: they need the "
                              f"state transition (transition_stage.steps > 0, got {self.transition_stage.steps}) "
                              f"and positions 'xyz' (got {self.positions!r})")
+        if self.vae_temporal < 0 or (self.vae_temporal > 0 and self.vae_stage.batch < 2):
+            raise ValueError("vae_temporal must be >= 0, and > 0 needs vae_stage.batch >= 2 (a frame and its "
+                             f"successor), got {self.vae_temporal} and {self.vae_stage.batch}")
         if self.transition_horizon < 1 or self.state_noise < 0:
             raise ValueError(f"transition_horizon must be >= 1 and state_noise >= 0, got {self.transition_horizon} "
                              f"and {self.state_noise}")
@@ -750,8 +757,9 @@ def _run_stage(
 
 def _vae_stage(model: GaussianWorldModel, scenes: list[TaskScenes], split: Split, anchors: dict,
                config: TrainConfig, history: dict, checkpoint: Checkpoint) -> None:
-    loss_config = VAELossConfig(render=config.scenes.render)
+    loss_config = VAELossConfig(temporal_weight=config.vae_temporal, render=config.scenes.render)
     frames = [(e, t) for e in split.train for t in range(e.foreground.shape[0])]
+    firsts = [(e, t) for e in split.train for t in range(e.foreground.shape[0] - 1)]  # frames with a successor
     # up to 16 frames, every 20th of the held-out episodes taken task by task in turn
     val_frames = in_turn([[(e, t) for e in split.val if e.task == s.task for t in range(0, e.foreground.shape[0], 20)]
                           for s in scenes])[:16]
@@ -766,11 +774,20 @@ def _vae_stage(model: GaussianWorldModel, scenes: list[TaskScenes], split: Split
         return g, a, bg, RenderOutput(rgb=rgb, depth=depth, alpha=torch.ones_like(depth))
 
     def loss_fn(draw: BatchDraw) -> tuple[Tensor, dict]:
-        pick = draw.indices(len(frames), config.vae_stage.batch).tolist()
-        noise = draw.generators(config.vae_stage.batch)
-        g, a, bg, target = batch([frames[i] for i in pick])
-        out = vae_loss(model.vae, g, camera, noise, loss_config, anchors=a, background=bg, target=target)
-        return out.total, {"chamfer": out.chamfer.item(), "l1": out.render.item(), "kl": out.kl.item()}
+        size, pairs = config.vae_stage.batch, None
+        if config.vae_temporal > 0:
+            half = draw.indices(len(firsts), size // 2).tolist()
+            items = [firsts[i] for i in half]
+            items += [(e, t + 1) for e, t in items]
+            pairs = torch.arange(len(half)).repeat(2, 1).T + torch.tensor([0, len(half)])
+            noise = draw.generators(size // 2) + draw.generators(size // 2)
+        else:
+            items = [frames[i] for i in draw.indices(len(frames), size).tolist()]
+            noise = draw.generators(size)
+        g, a, bg, target = batch(items)
+        out = vae_loss(model.vae, g, camera, noise, loss_config, anchors=a, background=bg, target=target, pairs=pairs)
+        logs = {"chamfer": out.chamfer.item(), "l1": out.render.item(), "kl": out.kl.item()}
+        return out.total, logs | ({"temporal": out.temporal.item()} if pairs is not None else {})
 
     @torch.no_grad()
     def validate() -> dict[str, float]:

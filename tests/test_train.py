@@ -14,12 +14,14 @@ import numpy as np
 import pytest
 import torch
 from conftest import SCHEDULE, TINY_VAE, spy_steps, tensorboard_scalars, tiny_config
+from torch import Tensor
 
 import gwm_gym
 import gwm_gym.train as train_module
 from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.data import ProtocolConfig, open_dataset
 from gwm_gym.data.exploration import ExplorationConfig
+from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.distributed import BatchDraw
 from gwm_gym.models.rollout import context_window
 from gwm_gym.models.state import HAND, OBS_DIM
@@ -353,6 +355,43 @@ def test_init_continue_trains_on_from_the_taken_vae(tmp_path: Path, tiny_model_p
     # a reward head over the state alone reads no latents, so it may be taken beside a continued VAE
     assert replace(config, init_stages=("vae", "transition", "reward")).init_continue == ("vae",)
     assert [h["step"] for h in history["vae"]][-1] == 4
+
+
+def test_vae_temporal_trains_on_frames_and_their_successors(tmp_path: Path, tiny_model_path: Path,
+                                                           monkeypatch) -> None:
+    """With ``vae_temporal`` every VAE batch is training frames followed by their successors in the same episode
+    under the same anchors, paired row by row; the stage logs the temporal term; a negative weight, or a batch too
+    small for a pair, is refused."""
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, init_stages=("vae",),
+                            init_continue=("vae",), vae_temporal=1.0, vae_stage=StageConfig(4, 4, 1e-3))
+    calls: list[tuple[Tensor, Tensor, Tensor | None]] = []
+    real_vae_loss = train_module.vae_loss
+
+    def vae_loss(vae, gaussians, *args, anchors=None, pairs=None, **kw):
+        calls.append((gaussians.pack(), anchors, pairs))
+        return real_vae_loss(vae, gaussians, *args, anchors=anchors, pairs=pairs, **kw)
+
+    monkeypatch.setattr(train_module, "vae_loss", vae_loss)
+    model = train(config)
+    scenes = build_task_scenes(open_dataset(config.data), "reach-v3", model.config.scenes, progress=False)
+    frame_of = {}
+    for episode in scenes.episodes:
+        for t, packed in enumerate(episode.foreground):
+            frame_of.setdefault(packed.numpy().tobytes(), (episode.index, t))
+    trained = [(g, a, p) for g, a, p in calls if p is not None]
+    assert len(trained) == 4  # the other calls validate, on single frames
+    for packed, anchors, pairs in trained:
+        assert pairs.tolist() == [[0, 2], [1, 3]]
+        for first, later in pairs.tolist():
+            episode, t = frame_of[packed[first].numpy().tobytes()]
+            assert frame_of[packed[later].numpy().tobytes()] == (episode, t + 1)
+            assert torch.equal(anchors[first], anchors[later])
+    history = gwm_gym.load(tmp_path / "model").meta["training"]["history"]["vae"]
+    assert all(entry["temporal"] > 0 for entry in history)
+    with pytest.raises(ValueError, match="vae_temporal must be >= 0"):
+        replace(config, vae_temporal=-0.5)
+    with pytest.raises(ValueError, match=r"needs vae_stage.batch >= 2 .* got 1.0 and 1"):
+        replace(config, vae_stage=StageConfig(4, 1, 1e-3))
 
 
 def test_point_inputs_retrain_the_dynamics_placed_relative_to_the_hand_and_object(

@@ -258,3 +258,64 @@ def test_tiny_vae_overfits_a_few_scenes() -> None:
     assert mean_psnr < 14 and untrained_psnr < 18
     assert chamfer < 0.03  # a third of the centroid guess, near the splats' own 2.2 cm nearest-neighbour spacing
     assert trained_psnr > 25
+
+
+def test_temporal_term_is_the_scaled_change_of_paired_means() -> None:
+    """With ``pairs`` the loss adds the squared change of the paired frames' posterior means, each channel divided
+    by its variance over the batch, times ``temporal_weight``; without pairs the term is 0; bad pairs are named."""
+    torch.manual_seed(0)
+    vae = GaussianVAE(TINY)
+    scenes, cams = toy_scenes(4), capture_cameras()
+    anchors = vae.anchors(scenes)
+    target = rasterize(scenes, cams, None, TORCH_RENDER)
+    pairs = torch.tensor([[0, 1], [2, 3]])
+    plain = vae_loss(vae, scenes, cams, None, VAELossConfig(render=TORCH_RENDER), anchors=anchors, target=target)
+    weighted = vae_loss(vae, scenes, cams, None, VAELossConfig(temporal_weight=2.0, render=TORCH_RENDER),
+                        anchors=anchors, target=target, pairs=pairs)
+    mean = vae.encode(scenes, anchors=anchors).mean.detach()
+    spread = mean.reshape(-1, TINY.latent_dim).var(dim=0)
+    expected = torch.stack([((mean[b] - mean[a]).square() / spread).mean() for a, b in pairs.tolist()]).mean()
+    assert plain.temporal.item() == 0
+    torch.testing.assert_close(weighted.temporal, expected)
+    torch.testing.assert_close(weighted.total, plain.total + 2.0 * expected)
+    for bad in (torch.tensor([[0, 4]]), torch.tensor([[0.0, 1.0]]), torch.tensor([0, 1]), torch.zeros(0, 2).long()):
+        with pytest.raises(ValueError, match="pairs must be a non-empty integer"):
+            vae_loss(vae, scenes, cams, None, VAELossConfig(render=TORCH_RENDER), anchors=anchors, pairs=bad)
+    with pytest.raises(ValueError, match="temporal_weight must be >= 0"):
+        VAELossConfig(temporal_weight=-1.0)
+
+
+def test_temporal_term_keeps_codes_still_between_frames_that_barely_differ() -> None:
+    """Two frames whose box moved 1 cm, trained as a pair: with the temporal term the posterior means change far
+    less between them than a VAE trained the same way without it, and both still reconstruct the frames."""
+    scene = toy_scenes(1, seed=3)
+    moved_means = scene.means.clone()
+    moved_means[:, 128:, 0] += 0.01
+    frames = Gaussians.cat([scene, Gaussians(moved_means, scene.scales, scene.quats, scene.opacities, scene.colors)],
+                           dim=0)
+    cams = capture_cameras()
+    target = rasterize(frames, cams, None, TORCH_RENDER)
+    pairs = torch.tensor([[0, 1]])
+
+    def train(weight: float) -> tuple[float, float]:
+        torch.manual_seed(0)
+        vae = GaussianVAE(TINY)
+        anchors = vae.anchors(frames[:1]).expand(2, -1, -1)
+        cfg = VAELossConfig(temporal_weight=weight, render=TORCH_RENDER)
+        opt = torch.optim.Adam(vae.parameters(), lr=3e-3)
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(120):
+            loss = vae_loss(vae, frames, cams, gen, cfg, anchors=anchors, target=target, pairs=pairs)
+            opt.zero_grad()
+            loss.total.backward()
+            opt.step()
+        with torch.no_grad():
+            mean = vae.encode(frames, anchors=anchors).mean
+            render = rasterize(vae.decode(mean), cams, None, TORCH_RENDER)
+        change = ((mean[1] - mean[0]).square().mean() / mean.reshape(-1, TINY.latent_dim).var(dim=0).mean()).item()
+        return change, psnr(render.rgb, target.rgb).min().item()
+
+    free_change, free_psnr = train(0.0)
+    still_change, still_psnr = train(1.0)
+    assert still_change < 0.1 * free_change
+    assert free_psnr > 22 and still_psnr > 22

@@ -91,6 +91,7 @@ class VAELossConfig:
         render_weight: weight of the L1 error of the rendered rgb, >= 0.
         depth_weight: weight of the L1 error of the rendered depth (metres) where the target is opaque, >= 0.
         kl_weight: weight of the KL divergence to N(0, I), per latent element, >= 0 (0 allowed).
+        temporal_weight: weight of the temporal term (see :func:`vae_loss`'s ``pairs``), >= 0; 0 leaves it out.
         render: rasterizer options for both renders.
     """
 
@@ -98,10 +99,11 @@ class VAELossConfig:
     render_weight: float = 1.0
     depth_weight: float = 0.0
     kl_weight: float = 1e-4
+    temporal_weight: float = 0.0
     render: RenderConfig = field(default_factory=RenderConfig)
 
     def __post_init__(self) -> None:
-        for name in ("chamfer_weight", "render_weight", "depth_weight", "kl_weight"):
+        for name in ("chamfer_weight", "render_weight", "depth_weight", "kl_weight", "temporal_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -137,6 +139,8 @@ class VAELoss:
         render: mean L1 rgb error.
         depth: mean L1 depth error over opaque target pixels, metres (0 when ``depth_weight`` is 0).
         kl: mean KL per latent element.
+        temporal: mean squared change of the posterior means between paired frames, per element, in units of each
+            channel's variance over the batch (0 without pairs).
         prediction: render of the decoded Gaussians, ``[B, V, H, W, ...]``.
     """
 
@@ -145,6 +149,7 @@ class VAELoss:
     render: Tensor
     depth: Tensor
     kl: Tensor
+    temporal: Tensor
     prediction: RenderOutput
 
 
@@ -356,8 +361,10 @@ def vae_loss(
     anchors: Tensor | None = None,
     background: Tensor | None = None,
     target: RenderOutput | None = None,
+    pairs: Tensor | None = None,
 ) -> VAELoss:
-    """The VAE training loss: Chamfer(centres) + L1(render) [+ L1(depth)] + KL, each weighted by ``config``.
+    """The VAE training loss: Chamfer(centres) + L1(render) [+ L1(depth)] + KL [+ temporal], each weighted by
+    ``config``.
 
     The decoded Gaussians are rendered from the capture cameras and compared with renders of the input
     Gaussians (or with ``target``, to reuse renders across steps).
@@ -373,9 +380,16 @@ def vae_loss(
         anchors: optional ``[B, M, 3]`` query positions.
         background: rgb ``[3]`` or image ``[B, V, H, W, 3]`` behind both renders; black if None.
         target: renders of ``gaussians`` from ``camera`` over ``background``; rendered here when None.
+        pairs: optional ``[P, 2]`` batch rows of consecutive frames of one episode (earlier, later; same anchors).
+            The temporal term is the squared change of their posterior means, each channel divided by its
+            variance over the batch. Changes that the render and Chamfer terms do not need then cost, so the
+            latents move with what the scene moves, not with whatever the encoder's mean drifts to.
 
     Returns:
         :class:`VAELoss`.
+
+    Raises:
+        ValueError: ``pairs`` is not an integer ``[P, 2]`` tensor of rows in ``[0, B)``.
     """
     mask = valid_mask(gaussians, mask, vae.config.num_tokens)
     encoding = vae.encode(gaussians, mask=mask, anchors=anchors, generator=generator)
@@ -392,6 +406,17 @@ def vae_loss(
         opaque = target.alpha > 0.5  # [B, V, H, W]
         depth = ((prediction.depth - target.depth).abs() * opaque).sum() / opaque.sum().clamp_min(1)
     kl = encoding.kl().mean()
+    temporal = render.new_zeros(())
+    if pairs is not None:
+        B = gaussians.batch_size
+        if (pairs.is_floating_point() or pairs.dtype == torch.bool or pairs.ndim != 2 or pairs.shape[1] != 2
+                or len(pairs) == 0 or bool(((pairs < 0) | (pairs >= B)).any())):
+            raise ValueError(f"pairs must be a non-empty integer [P, 2] tensor of rows in [0, B={B}), got "
+                             f"{pairs.dtype} {list(pairs.shape)}")
+        mean = encoding.mean
+        spread = mean.detach().flatten(0, 1).var(dim=0).clamp_min(1e-8)  # [C]
+        temporal = ((mean[pairs[:, 1]] - mean[pairs[:, 0]]).square() / spread).mean()
     total = (config.chamfer_weight * chamfer + config.render_weight * render + config.depth_weight * depth
-             + config.kl_weight * kl)
-    return VAELoss(total=total, chamfer=chamfer, render=render, depth=depth, kl=kl, prediction=prediction)
+             + config.kl_weight * kl + config.temporal_weight * temporal)
+    return VAELoss(total=total, chamfer=chamfer, render=render, depth=depth, kl=kl, temporal=temporal,
+                   prediction=prediction)
