@@ -161,7 +161,7 @@ class TrainConfig:
     3-step sampler from sigma 5 returns mostly what the network learned at high noise, the residual's mean"""
     vae_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=1500, batch=8, lr=1e-3))
     vae_temporal: float = 0.0
-    """weight of the VAE's temporal term (``VAELossConfig.temporal_weight``): each batch is then half frames and half
+    """weight of the VAE's temporal term (``VAELossConfig.temporal_weight``): each batch is then batch // 2 frames and
     their successors, and a posterior mean's change between the two costs, in units of each channel's spread, so
     that a code changes only where the renders need it; 0: single frames, no such term"""
     state_stage: StageConfig = field(default_factory=lambda: StageConfig(steps=600, batch=32, lr=1e-3))
