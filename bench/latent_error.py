@@ -109,14 +109,15 @@ def main(args: Args) -> None:
         part = sums.setdefault(kind_of[episode.index], torch.zeros(3, len(args.bins_cm), dtype=torch.float64))
         by_frame = frames.setdefault(kind_of[episode.index], torch.zeros(3, len(args.nearest_bins_cm),
                                                                          dtype=torch.float64))
-        errors = ((context[:, -1] - target).square().mean(-1), (predicted - target).square().mean(-1),
+        copy_error, dit_error = (context[:, -1] - target).square(), (predicted - target).square()  # [T, M, C]
+        errors = (copy_error.mean(-1), dit_error.mean(-1),
                   torch.ones_like(distance))  # [T, M] each: per token; their means over M are per frame
         for row, error in enumerate(errors):
             part[row].index_add_(0, group.flatten(), error.flatten().double())
             by_frame[row].index_add_(0, nearest, error.mean(dim=1).double())
         per_channel = channels.setdefault(kind_of[episode.index], torch.zeros(3, target.shape[-1], dtype=torch.float64))
-        per_channel[0] += (context[:, -1] - target).square().sum((0, 1)).double()
-        per_channel[1] += (predicted - target).square().sum((0, 1)).double()
+        per_channel[0] += copy_error.sum((0, 1)).double()
+        per_channel[1] += dit_error.sum((0, 1)).double()
         logvar = model.vae.encode(Gaussians.unpack(episode.foreground[:1]), anchors=anchors[None]).logvar[0]
         per_channel[2] += ((0.5 * logvar).exp() / model.normalizer.std * model.normalizer.sigma_data).mean(0).double()
     for kind, part in sorted(sums.items()):
