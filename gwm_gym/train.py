@@ -779,7 +779,8 @@ def _vae_stage(model: GaussianWorldModel, scenes: list[TaskScenes], split: Split
             half = draw.indices(len(firsts), size // 2).tolist()
             items = [firsts[i] for i in half]
             items += [(e, t + 1) for e, t in items]
-            pairs = torch.arange(len(half)).repeat(2, 1).T + torch.tensor([0, len(half)])
+            rows = torch.arange(len(half))
+            pairs = torch.stack([rows, rows + len(half)], dim=1)  # row i and its successor, len(half) rows later
             noise = draw.generators(size // 2) + draw.generators(size // 2)
         else:
             items = [frames[i] for i in draw.indices(len(frames), size).tolist()]
