@@ -9,7 +9,7 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from gwm_gym.capture import CaptureConfig, MetaWorldTask, SimState, list_tasks
+from gwm_gym.capture import CaptureConfig, MetaWorldTask, Pose, SimState, family_of, list_tasks
 from gwm_gym.capture.metaworld import METAWORLD_PRIVATE, METAWORLD_TESTED
 
 
@@ -175,6 +175,39 @@ def test_restored_state_replays_exactly(task: str) -> None:
     np.testing.assert_array_equal(frame.rgb, last_frame.rgb)
     np.testing.assert_allclose(frame.depth, last_frame.depth, atol=1e-5)
     twin.close()
+
+
+@pytest.mark.parametrize(("task", "hide_goal"), [("reach-v3", True), ("push-v3", True), ("FetchPush-v4", True),
+                                               ("FetchReach-v4", False)])
+def test_capture_of_a_kept_pose_is_the_capture_of_its_moment(task: str, hide_goal: bool) -> None:
+    """``capture(pose=p)`` of a pose kept at an earlier step gives that step's capture bit for bit (images, depth,
+    cameras), and capturing it leaves the simulation exactly where it was: the next steps match an env that never
+    captured."""
+    rng = np.random.default_rng(1)
+    actions = rng.uniform(-1, 1, (12, 4))
+    envs = [family_of(task).make(CaptureConfig(task=task, max_episode_steps=40, hide_goal=hide_goal)) for _ in "ab"]
+    for env in envs:
+        env.reset(seed=3)
+    poses, frames = [envs[0].pose()], [envs[0].capture()]
+    for a in actions[:8]:
+        envs[0].step(a)
+        envs[1].step(a)
+        poses.append(envs[0].pose())
+        frames.append(envs[0].capture())
+    for pose, frame in reversed(list(zip(poses, frames))):
+        again = envs[0].capture(pose=pose)
+        np.testing.assert_array_equal(again.rgb, frame.rgb)
+        np.testing.assert_array_equal(again.depth, frame.depth)
+        torch.testing.assert_close(again.camera.world_to_cam, frame.camera.world_to_cam, rtol=0, atol=0)
+    np.testing.assert_array_equal(envs[0].capture(envs[0].config.cameras[:1], pose=poses[2]).rgb, frames[2].rgb[:1])
+    for a in actions[8:]:
+        (obs, reward, *_), (obs2, reward2, *_) = (env.step(a) for env in envs)
+        np.testing.assert_array_equal(*(o["observation"] if isinstance(o, dict) else o for o in (obs, obs2)))
+        assert reward == reward2
+    with pytest.raises(ValueError, match="pose is of another model"):
+        envs[0].capture(pose=Pose(np.zeros(3), poses[0].mocap_pos, poses[0].mocap_quat))
+    for env in envs:
+        env.close()
 
 
 def test_set_state_of_another_task_is_refused() -> None:

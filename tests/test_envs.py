@@ -24,6 +24,7 @@ from gwm_gym.capture import CaptureConfig, MetaWorldTask
 from gwm_gym.envs.dream import STARTS, DreamVectorEnv, side_by_side
 from gwm_gym.envs.dream_batch import DreamBatch
 from gwm_gym.envs.moments import Moments
+from gwm_gym.envs.observations import FramePipeline
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.models.rollout import context_window
 from gwm_gym.models.state import GOAL, HAND, OBS_DIM
@@ -722,6 +723,89 @@ def test_state_is_refused_for_a_model_without_state_head(stateless_model_path: P
     real = gym.make(REAL, task="reach-v3", model=str(path), obs_mode="state")
     assert real.reset(seed=0)[0].shape == (OBS_DIM,)
     real.close()
+
+
+def count_renders(twin: gym.Env) -> list[int]:
+    """A list that grows by one for every camera the twin's renderer draws from now on."""
+    renderer, calls = twin.unwrapped.real._renderer, []
+    draw = renderer.render
+
+    def render(data: Any, cam_ids: list[int], segmentation: bool = False) -> Any:
+        calls.extend(cam_ids)
+        return draw(data, cam_ids, segmentation)
+
+    renderer.render = render
+    return calls
+
+
+def test_real_twin_renders_only_what_is_asked_and_branches_as_from_every_steps_captures(
+        tiny_model_path: Path) -> None:
+    """A state twin renders nothing while it steps; asked for a branch it captures its context frames and its first
+    (the anchors') once each, and gives bit for bit the context latents, anchors, start frame, past actions and
+    dream that the captures taken at every step give (at the reset, within the context and past it). An rgb twin
+    renders the policy camera alone per step, its observation and render the policy view of the step's capture."""
+    path = str(tiny_model_path)
+    twin = gym.make(REAL, obs_mode="state", model=path)
+    inner = twin.unwrapped
+    cfg = inner.model.config.dit
+    T, A = cfg.context_frames, cfg.action_history
+    pipeline = FramePipeline(inner.model)
+    calls = count_renders(twin)
+    actions = np.random.default_rng(2).uniform(-1, 1, (T + 3, 4)).astype(np.float32)
+    twin.reset(seed=4)
+    captures = [inner.real.capture()]  # what a twin that captured at every step saw
+    branched_at, captured = [], set()
+    for t in range(len(actions) + 1):
+        if t in (0, 1, T + 3):
+            rendered = len(calls)
+            moments = Moments.of_twins([inner])
+            needed = {0, *range(max(0, t - T + 1), t + 1)} - captured  # frames of an earlier branch are kept
+            assert len(calls) - rendered == len(needed) * len(inner.real.config.cameras)
+            Moments.of_twins([inner])
+            assert len(calls) - rendered == len(needed) * len(inner.real.config.cameras)  # each frame once
+            captured |= needed
+            foregrounds = [pipeline.foreground(frame) for frame in captures]
+            anchors = pipeline.anchors(foregrounds[0])
+            index, past = context_window(torch.arange(t + 1), torch.from_numpy(actions[:t]).reshape(t, 4), t, T, A)
+            context = pipeline.latents([foregrounds[i] for i in index.tolist()], anchors)
+            torch.testing.assert_close(moments.context[0], context, rtol=0, atol=0)
+            torch.testing.assert_close(moments.anchors, anchors, rtol=0, atol=0)
+            torch.testing.assert_close(moments.past_actions[0], past, rtol=0, atol=0)
+            np.testing.assert_array_equal(moments.rgb[0].numpy(), captures[-1].rgb[0])
+            np.testing.assert_array_equal(inner.last_frame.depth, captures[-1].depth)
+            eager = Moments(past_actions=past[None], previous_reward=moments.previous_reward, obs=moments.obs,
+                            context=context[None], anchors=anchors, rgb=captures[-1].rgb[:1])
+            dreams = [DreamVectorEnv(1, obs_mode=("latent", "state"), model=path, start="bank") for _ in "ab"]
+            for dream in dreams:
+                dream.reset(seed=0)
+            starts = dreams[0].reset(seed=7, options={"from_real": twin}), dreams[1].reset(
+                seed=7, options={"from_moments": eager})
+            steps = [dream.step(np.full((1, 4), 0.3, np.float32)) for dream in dreams]
+            for (a, _), (b, _) in [starts, [s[:1] + (None,) for s in steps]]:
+                for key in a:
+                    np.testing.assert_array_equal(a[key], b[key])
+            for dream in dreams:
+                dream.close()
+            branched_at.append(t)
+        if t < len(actions):
+            rendered = len(calls)
+            twin.step(actions[t])
+            assert len(calls) == rendered  # a state step renders nothing
+            captures.append(inner.real.capture())
+    assert branched_at == [0, 1, T + 3]
+    twin.close()
+
+    rgb = gym.make(REAL, obs_mode="rgb", render_mode="rgb_array", model=path)
+    calls = count_renders(rgb)
+    obs, _ = rgb.reset(seed=4)
+    for action in actions[:3]:
+        frame = rgb.unwrapped.real.capture()
+        np.testing.assert_array_equal(obs, frame.rgb[0])
+        np.testing.assert_array_equal(rgb.render(), frame.rgb[0])
+        del calls[:]
+        obs, *_ = rgb.step(action)
+        assert calls == [rgb.unwrapped.real._cam_ids[0]]  # the policy camera, once
+    rgb.close()
 
 
 def test_real_env_without_capture_steps_exactly_as_a_capturing_one(tiny_model_path: Path) -> None:

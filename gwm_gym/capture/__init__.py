@@ -1,5 +1,5 @@
 """Real tasks with cameras: the task-family seam and its families (MetaWorld, Fetch), one-pass RGB-D, state save
-and restore."""
+and restore, captures of earlier poses."""
 
 from gwm_gym.capture.metaworld import ACTION_DIM, OBS_DIM, MetaWorldTask, SimState, list_tasks
 from gwm_gym.capture.protocol import (
@@ -18,14 +18,17 @@ from gwm_gym.capture.protocol import (
     validate_action,
 )
 from gwm_gym.capture.rgbd import RGBDRenderer, upright_cameras
+from gwm_gym.capture.task import CameraTask, Pose
 
 __all__ = [
     "ACTION_DIM",
     "OBS_DIM",
+    "CameraTask",
     "CaptureConfig",
     "CapturedTask",
     "Frame",
     "MetaWorldTask",
+    "Pose",
     "RGBDRenderer",
     "SimState",
     "StateLayout",

@@ -25,7 +25,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from gwm_gym.capture.protocol import CaptureConfig, Frame, StateLayout, StoredState
+from gwm_gym.capture.protocol import CaptureConfig, StateLayout, StoredState
 from gwm_gym.capture.rgbd import HIDDEN_SITE_GROUP, RGBDRenderer, camera_id
 from gwm_gym.capture.task import CameraTask
 
@@ -161,6 +161,7 @@ class FetchTask(CameraTask):
         obs, _ = self._raw.reset(seed=int(self.np_random.integers(2**31)))
         start = [self.goal] + ([obs["observation"][OBJECT_POS][:2]] if self._raw.has_object else [])
         self._layout = np.concatenate(start).astype(np.float64)
+        self._place_goal_marker()
         self._steps = 0
         self._needs_reset = False
         return obs, self._info(obs, False)
@@ -177,12 +178,6 @@ class FetchTask(CameraTask):
             obs, reward, _, _, info = self._raw.step(action)
         truncated = self._end_step()
         return obs, float(reward), False, truncated, self._info(obs, bool(info["is_success"]))
-
-    def capture(self, cameras: tuple[str, ...] | None = None, segmentation: bool = False) -> Frame:
-        """RGB-D of ``cameras`` (default: the config's) at the current state, in one pass per camera."""
-        if not self.config.hide_goal:
-            self._raw._render_callback()  # the goal marker moves to the goal only here
-        return super().capture(cameras, segmentation)
 
     def get_state(self) -> FetchState:
         """A copy of the full simulation state."""
@@ -204,12 +199,19 @@ class FetchTask(CameraTask):
         data.qpos[:], data.qvel[:] = state.qpos, state.qvel
         data.mocap_pos[:], data.mocap_quat[:] = state.mocap_pos, state.mocap_quat
         data.ctrl[:] = state.ctrl
-        mujoco.mj_forward(self.model, data)
-        data.qacc_warmstart[:] = state.warmstart
         self._raw.goal = np.array(state.goal)
+        mujoco.mj_forward(self.model, data)
+        self._place_goal_marker()
+        data.qacc_warmstart[:] = state.warmstart
         self._layout = np.array(state.layout)
         self._steps = state.step
         self._needs_reset = state.step >= self.config.max_episode_steps
+
+    def _place_goal_marker(self) -> None:
+        """Move the shown goal marker to the episode's goal (Fetch's own render callback), once per episode, so
+        that captures never touch the simulation."""
+        if not self.config.hide_goal:
+            self._raw._render_callback()
 
     def _install_views(self) -> None:
         """Put :data:`VIEWS` (one for now) into the model as fixed world cameras."""

@@ -3,6 +3,7 @@ closing, over a wrapped simulator env (``_raw``) and a :class:`~gwm_gym.capture.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -11,6 +12,20 @@ import numpy as np
 
 from gwm_gym.capture.protocol import CaptureConfig, Frame, validate_action
 from gwm_gym.capture.rgbd import RGBDRenderer, camera_id, upright_cameras
+
+
+@dataclass(frozen=True)
+class Pose:
+    """What a capture of a moment depends on: the joint positions and the mocap targets (the kinematics follow from
+    them), cheap to keep for every step.
+
+    Attributes:
+        qpos: ``[nq]`` joint positions. mocap_pos: ``[nmocap, 3]``. mocap_quat: ``[nmocap, 4]`` wxyz.
+    """
+
+    qpos: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
 
 
 class CameraTask(gym.Env):
@@ -25,6 +40,7 @@ class CameraTask(gym.Env):
     _cam_ids: list[int]
     _steps: int
     _needs_reset: bool
+    _posed: mujoco.MjData | None = None  # scratch data that captures of earlier poses render from
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -36,12 +52,36 @@ class CameraTask(gym.Env):
         """The MuJoCo data."""
         return self._raw.data
 
-    def capture(self, cameras: tuple[str, ...] | None = None, segmentation: bool = False) -> Frame:
-        """RGB-D of ``cameras`` (default: the config's) at the current state, in one pass per camera."""
+    def pose(self) -> Pose:
+        """A copy of the current :class:`Pose`: a later ``capture(pose=...)`` of it gives this moment's capture."""
+        data = self.data
+        return Pose(data.qpos.copy(), data.mocap_pos.copy(), data.mocap_quat.copy())
+
+    def capture(self, cameras: tuple[str, ...] | None = None, segmentation: bool = False,
+                pose: Pose | None = None) -> Frame:
+        """RGB-D of ``cameras`` (default: the config's) in one pass per camera, at the current state or at ``pose``
+        (a moment of this episode; the simulation is left as it is).
+
+        Raises:
+            ValueError: ``pose`` is of another model (its sizes differ).
+        """
         ids = self._cam_ids if cameras is None else [self._camera_id(c) for c in cameras]
-        rgb, depth, seg = self._renderer.render(self.data, ids, segmentation)
-        views = upright_cameras(self.model, self.data, ids, self.config.width, self.config.height)
+        data = self.data if pose is None else self._data_at(pose)
+        rgb, depth, seg = self._renderer.render(data, ids, segmentation)
+        views = upright_cameras(self.model, data, ids, self.config.width, self.config.height)
         return Frame(rgb, depth, views, seg)
+
+    def _data_at(self, pose: Pose) -> mujoco.MjData:
+        """Scratch data with ``pose``'s kinematics (as the live data had them at that moment)."""
+        if self._posed is None:
+            self._posed = mujoco.MjData(self.model)
+        data = self._posed
+        if pose.qpos.shape != data.qpos.shape or pose.mocap_pos.shape != data.mocap_pos.shape:
+            raise ValueError(f"pose is of another model: qpos {pose.qpos.shape} and mocap {pose.mocap_pos.shape}, "
+                             f"this one has {data.qpos.shape} and {data.mocap_pos.shape}")
+        data.qpos[:], data.mocap_pos[:], data.mocap_quat[:] = pose.qpos, pose.mocap_pos, pose.mocap_quat
+        mujoco.mj_forward(self.model, data)
+        return data
 
     def render(self) -> np.ndarray | None:
         """The policy camera's upright ``[H, W, 3]`` uint8 frame when ``render_mode="rgb_array"``."""

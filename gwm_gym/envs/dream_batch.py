@@ -312,10 +312,9 @@ class RealStarts:
 
     def draw(self, rng: np.random.Generator) -> RealEnv:
         """The twin reset on a fresh layout seeded from ``rng``."""
-        if self.env is None:  # rgb: the cheapest observation of a capturing twin
+        if self.env is None:  # its state observation renders nothing: a branch captures what it needs
             twin = GoalRealEnv if self.model.layout.goal_conditioned else RealEnv
-            self.env = twin(self.task, obs_mode="rgb" if self.capture else "state", model=self.model,
-                            capture=self.capture)
+            self.env = twin(self.task, obs_mode="state", model=self.model, capture=self.capture)
         self.env.reset(seed=int(rng.integers(2**31)))
         return self.env
 

@@ -6,7 +6,6 @@ Dimensions: T context frames, A action history, D action dims, N splats, M token
 
 from __future__ import annotations
 
-from collections import deque
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -30,6 +29,7 @@ from gwm_gym.envs.observations import (
     obs_modes,
     observation_space,
 )
+from gwm_gym.envs.real_frames import RealFrames
 from gwm_gym.models.rollout import context_window
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats import Gaussians
@@ -41,7 +41,11 @@ def capture_needed(obs_mode: ObsMode, render_mode: str | None = None) -> bool:
 
 
 class RealEnv(gym.Env[Any, np.ndarray]):
-    """The real task with the dream's observations; it keeps its last frames so a dream can branch from it.
+    """The real task with the dream's observations; a dream can branch from its current frame.
+
+    It renders and reconstructs only what is asked for: a ``state`` twin steps at the simulator's pace, and the
+    frames a branching dream needs (the context and the episode's first frame, for its anchors) are captured then,
+    from the poses the twin keeps, exactly as they were.
 
     Args:
         task: task name of any family (see :func:`gwm_gym.capture.all_tasks`).
@@ -50,10 +54,9 @@ class RealEnv(gym.Env[Any, np.ndarray]):
             one key per mode).
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
-        capture: render and encode every frame (needed by image, splat and latent observations, by rendering and
-            by dreams that branch from this env); ``False`` runs the bare simulator behind a ``"state"`` observation,
-            about as fast as the simulator itself (e.g. to train a state-based reference agent in the real task).
-            None (the default): capture when the observation or rendering needs it or the task has a model.
+        capture: keep the frames on demand (image, splat and latent observations, rendering and dreams that draw
+            frames branching from this env need them); ``False`` keeps none and refuses all of these (the bare
+            simulator behind a ``"state"`` observation).
         family: the task family the env ID names (e.g. ``"Fetch"``); None accepts any.
         device: where the model encodes the frames (as the dream envs' ``device``); observations are numpy.
 
@@ -75,7 +78,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         obs_mode: ObsMode = "rgb",
         render_mode: str | None = None,
         model: str | GaussianWorldModel | None = None,
-        capture: bool | None = None,
+        capture: bool = True,
         family: str | None = None,
         device: str | None = None,
     ) -> None:
@@ -88,8 +91,6 @@ class RealEnv(gym.Env[Any, np.ndarray]):
             self.model = resolve_model(task, model, device)
         else:
             self.model = None  # rgb and state observations need none; dreams cannot branch from this twin
-        if capture is None:
-            capture = capture_needed(self.obs_mode, self.render_mode) or self.model is not None
         if not capture and capture_needed(self.obs_mode, self.render_mode):
             raise ValueError(f"capture=False needs obs_mode 'state' and no render_mode (obs_mode {self.obs_mode!r}, "
                              f"render_mode {self.render_mode!r} need the frames)")
@@ -107,12 +108,11 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self.action_space = self.real.action_space
         self.pipeline = None if self.model is None else FramePipeline(self.model)
         context = 1 if self.model is None else self.model.config.dit.context_frames
-        self._foregrounds: deque[Gaussians] = deque(maxlen=context)  # the last T
+        self._frames = RealFrames(self.real, keep=context) if capture else None
         self._actions: list[np.ndarray] = []  # a_0..a_{t-1} of the episode
         self.last_reward = 0.0
         self.last_state: np.ndarray | None = None  # [S] float64, the task's flat state now
-        self.anchors: Tensor | None = None
-        self._frame: Frame | None = None
+        self._anchors: Tensor | None = None  # [1, M, 3], fixed for the episode once made
         self._latents: Tensor | None = None  # the current frame's, once encoded
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
@@ -120,15 +120,10 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         super().reset(seed=seed)
         _, info = self.real.reset(seed=int(self.np_random.integers(2**31)))
         self.last_state = info["state"]
-        self._foregrounds.clear()
         self._actions.clear()
-        self._latents = None
-        if self.capture:
-            self._frame = self.real.capture()
-            if self.pipeline is not None:
-                foreground = self.pipeline.foreground(self._frame)
-                self.anchors = self.pipeline.anchors(foreground)  # [1, M, 3], fixed for the episode
-                self._foregrounds.append(foreground)
+        self._latents = self._anchors = None
+        if self._frames is not None:
+            self._frames.start()
         self.last_reward = 0.0
         return self._observation(), info
 
@@ -136,10 +131,8 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         _, reward, terminated, truncated, info = self.real.step(action)
         self.last_state = info["state"]
         self._latents = None
-        if self.capture:
-            self._frame = self.real.capture()
-            if self.pipeline is not None:
-                self._foregrounds.append(self.pipeline.foreground(self._frame))
+        if self._frames is not None:
+            self._frames.record()
         self._actions.append(np.clip(np.asarray(action, np.float32), -1, 1))
         self.last_reward = float(reward)
         return self._observation(), reward, terminated, truncated, info
@@ -148,26 +141,37 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         """The real policy-camera frame (the one the last capture saw)."""
         if self.render_mode is None:
             return None
-        return self._frame.rgb[0]
+        return self._frames.policy_rgb()
 
     @property
-    def last_frame(self) -> Frame:
-        """The capture of the current state (every camera)."""
-        return self._frame
+    def last_frame(self) -> Frame | None:
+        """The capture of the current state (every camera); None without capture or before a reset."""
+        if self._frames is None or self.last_state is None:
+            return None
+        return self._frames.frame()
+
+    @property
+    def anchors(self) -> Tensor | None:
+        """``[1, M, 3]`` the episode's token anchors (of its first frame's foreground); None without a model,
+        capture or reset."""
+        if self.pipeline is None or self._frames is None or self.last_state is None:
+            return None
+        if self._anchors is None:
+            self._anchors = self.pipeline.anchors(self._foreground(0))
+        return self._anchors
 
     def context_latents(self) -> Tensor:
         """``[1, T, M, C]`` normalised latents of the dream context at the current frame, encoded with the
         episode's anchors (start padded: frame 0 repeated; see :func:`~gwm_gym.models.rollout.context_window`)."""
         frame_index, _ = self._context()
-        first = len(self._actions) + 1 - len(self._foregrounds)  # the episode index of the oldest frame held
-        return self.pipeline.latents([self._foregrounds[i - first] for i in frame_index.tolist()], self.anchors)[None]
+        return self.pipeline.latents([self._foreground(i) for i in frame_index.tolist()], self.anchors)[None]
 
     def frame_latents(self) -> Tensor:
         """``[M, C]`` normalised latents of the current frame with the episode's anchors (encoded once per frame; the
         latent observation)."""
         self._context()  # raises where there is no model, no capture or no reset
         if self._latents is None:
-            self._latents = self.pipeline.latents([self._foregrounds[-1]], self.anchors)[0]
+            self._latents = self.pipeline.latents([self._foreground(len(self._actions))], self.anchors)[0]
         return self._latents
 
     def past_actions(self) -> Tensor:
@@ -191,6 +195,10 @@ class RealEnv(gym.Env[Any, np.ndarray]):
     def close(self) -> None:
         self.real.close()
 
+    def _foreground(self, index: int) -> Gaussians:
+        """Frame ``index``'s foreground as the encoder takes it."""
+        return self._frames.foreground(index, self.pipeline.foreground)
+
     def _observation(self) -> Any:
         observation = combine(self.obs_mode, {m: self._mode_observation(m) for m in obs_modes(self.obs_mode)})
         if not self.goal_env:
@@ -201,9 +209,9 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         if mode == "state":
             return self.last_state[: self._state_dim].copy()
         if mode == "rgb":
-            return self._frame.rgb[0].copy()
+            return self._frames.policy_rgb().copy()
         if mode == "splat":
-            return self.pipeline.splats(self._frame)
+            return self.pipeline.splats(self._frames.frame())
         return self.frame_latents().cpu().numpy()
 
 
