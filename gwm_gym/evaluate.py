@@ -13,9 +13,13 @@ foreground in the real frame and covered by the prediction or the VAE reconstruc
 
 Whole-frame PSNR hides a dream that stays still, because most pixels never change: the moved-region PSNR scores
 only the pixels that the real task changed since the start frame (:func:`gwm_gym.metrics.moved_mask`), pooling
-the squared errors of every rollout's moved pixels at each horizon. A model with a state head also reports the
+the squared errors of every rollout's moved pixels at each horizon. Beside it, the stale share: of those moved
+pixels, the share where the dream is nearer the start frame than the real frame (:func:`gwm_gym.metrics.stale_pixels`,
+pooled the same way), the part of the real motion the dream did not draw. A model with a state head also reports the
 hand and object position errors (cm) of its predicted state against the real one, beside the real start state
-held constant. Both are split by the held-out episode's kind (scripted expert or random actions).
+held constant. All are split by the held-out episode's kind (scripted expert or random actions), and the report
+names the driver of the dataset's random actions (uniform, or Ornstein-Uhlenbeck and its theta, from the manifest),
+which tells apart the same model scored on data of slow and of fast random actions.
 
 Everything it writes (``metrics.json``, ``metrics.png``, ``rollout.gif``, ``MODEL_CARD.md``) goes to the output
 directory, never into the model it reads: a shipped model's card is a copy of that file placed by hand.
@@ -34,11 +38,12 @@ from gwm_gym import CHECKPOINTS
 from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
 from gwm_gym.capture import family_of
 from gwm_gym.data import AGENT_INDEX_START, open_dataset
+from gwm_gym.data.exploration import LEGACY_EXPLORATION
 from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.device import resolve_device
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import side_by_side
-from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr, psnr, ssim
+from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr, psnr, ssim, stale_pixels
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import context_window
@@ -49,10 +54,14 @@ from gwm_gym.train import STAGES
 
 METHODS = ("gwm", "gwm_memory", "copy_last", "vae")
 CARD_METRICS = ("rollouts", "sampling_steps", "report_horizons", "per_horizon", "chamfer_m", "reward_mae",
-                "reward_corr", "success_acc", "moved_horizons", "moved_psnr", "state_horizons", "by_kind")
+                "reward_corr", "success_acc", "moved_horizons", "moved_psnr", "stale_share", "state_horizons",
+                "by_kind", "driver")
 """the evaluation results a model card reports"""
 MOVED_METHODS = ("gwm", "gwm_memory", "copy_last", "vae")
 """the methods scored on the moved region (``vae``: the ceiling of any dynamics decoded by this VAE)"""
+STALE_METHODS = ("gwm", "gwm_memory", "vae")
+"""the methods whose stale share is reported: those of :data:`MOVED_METHODS` but ``copy_last``, which shows the start
+frame itself and so is stale on every moved pixel (share 1) by construction"""
 STATE_ROWS = {"gwm": "gwm (the dream's state)", "shown": "shown (state head on the dream's frames)",
               "constant": "constant (start state held)"}
 """the state errors reported: the dream's own state (its state transition's, or the state head's reading of its
@@ -161,8 +170,10 @@ def evaluate(config: EvaluateConfig) -> dict:
     H = config.horizon
     per_step = {m: {k: [] for k in ("psnr", "ssim", "depth_error")} for m in METHODS}
     chamfer, reward_pred, reward_true, success_hit = [], [], [], []
-    # per rollout: (sse, pixels) [H] of every moved-region method, and (hand, object) errors [H] in cm
+    # per rollout: (sse, pixels) [H] of every moved-region method, (stale, moved) pixels [H] of every stale-share
+    # method, and (hand, object) errors [H] in cm
     moved: list[dict[str, tuple[torch.Tensor, torch.Tensor]]] = []
+    stale: list[dict[str, tuple[torch.Tensor, torch.Tensor]]] = []
     state_errors: list[dict[str, tuple[torch.Tensor, torch.Tensor]]] = []
     kind_of = {r.index: r.kind for r in dataset.records if r.task == task}
     gif_frames = None
@@ -211,6 +222,7 @@ def evaluate(config: EvaluateConfig) -> dict:
                                                            for e, f in zip(error, foreground)]))
         mask = moved_mask(real[1:], real[0])
         moved.append({m: masked_squared_error(images[m].clamp(0, 1), real[1:], mask) for m in MOVED_METHODS})
+        stale.append({m: stale_pixels(images[m].clamp(0, 1), real[1:], real[0]) for m in STALE_METHODS})
         if model.state_head is not None:
             real_state = episode.obs[t0 + 1 : t0 + H + 1].float()
             shown = model.predict_state(predicted, anchors[None].expand(H, -1, -1))
@@ -256,8 +268,9 @@ def evaluate(config: EvaluateConfig) -> dict:
 
     result = _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config, len(jobs))
     kinds = [kind_of[e.index] for e, _ in jobs]
-    result.update(_summarise_moved_and_state(moved, state_errors if model.state_head is not None else None,
+    result.update(_summarise_moved_and_state(moved, stale, state_errors if model.state_head is not None else None,
                                              kinds, config))
+    result["driver"] = random_driver(dataset.manifest.exploration)
     result["sampling_steps"] = model.config.edm.num_steps
     result["guidance"] = asdict(model.config.guidance)
     card = model_card(model.meta, result, task)  # whole, or an error before anything is written
@@ -402,12 +415,13 @@ def _summarise(per_step, chamfer, reward_pred, reward_true, success_hit, config,
     }
 
 
-def _summarise_moved_and_state(moved: list[dict], state_errors: list[dict] | None, kinds: list[str],
-                               config: EvaluateConfig) -> dict:
-    """The moved-region PSNR and the state errors over all rollouts and over each kind's.
+def _summarise_moved_and_state(moved: list[dict], stale: list[dict], state_errors: list[dict] | None,
+                               kinds: list[str], config: EvaluateConfig) -> dict:
+    """The moved-region PSNR, the stale share and the state errors over all rollouts and over each kind's.
 
     Args:
         moved: per rollout, ``{method: (sse [H], pixels [H])}``.
+        stale: per rollout, ``{method: (stale pixels [H], moved pixels [H])}`` of :data:`STALE_METHODS`.
         state_errors: per rollout, ``{"gwm" | "shown" | "constant": (hand [H], object [H])}`` in cm (see
             :data:`STATE_ROWS`); None: no state head.
         kinds: per rollout, its episode's kind.
@@ -424,6 +438,11 @@ def _summarise_moved_and_state(moved: list[dict], state_errors: list[dict] | Non
             pixels = torch.stack([moved[i][m][1] for i in rows]).sum(0)
             pooled[m] = [_finite_or_none(pooled_psnr(sse, pixels)[h - 1]) for h in moved_hs]
         pooled["pixels"] = [int(pixels[h - 1]) for h in moved_hs]  # the same mask for every method
+        shares = {}
+        for m in STALE_METHODS:
+            n_stale, n_moved = (torch.stack([stale[i][m][j] for i in rows]).sum(0).double() for j in (0, 1))
+            share = n_stale / n_moved  # NaN where no pixel moved
+            shares[m] = [_finite_or_none(share[h - 1]) for h in moved_hs]
         states = None
         if state_errors is not None:
             states = {}
@@ -431,29 +450,52 @@ def _summarise_moved_and_state(moved: list[dict], state_errors: list[dict] | Non
                 hand, obj = (torch.stack([state_errors[i][who][j] for i in rows]).mean(0) for j in (0, 1))
                 states[who] = {"hand_cm": [float(hand[h - 1]) for h in state_hs],
                                "object_cm": [float(obj[h - 1]) for h in state_hs]}
-        return {"rollouts": len(rows), "moved_psnr": pooled, "state_errors": states}
+        return {"rollouts": len(rows), "moved_psnr": pooled, "stale_share": shares, "state_errors": states}
 
     everything = summary(list(range(len(moved))))
     by_kind = {}
     for kind in dict.fromkeys([*KINDS, *sorted(set(kinds))]):
         rows = [i for i, k in enumerate(kinds) if k == kind]
         by_kind[kind] = summary(rows) if rows else None  # None: no held-out episode of this kind
-    return {"moved_horizons": moved_hs, "moved_psnr": everything["moved_psnr"], "state_horizons": state_hs,
+    return {"moved_horizons": moved_hs, "moved_psnr": everything["moved_psnr"],
+            "stale_share": everything["stale_share"], "state_horizons": state_hs,
             "state_errors": everything["state_errors"], "by_kind": by_kind}
 
 
 def _finite_or_none(value: torch.Tensor) -> float | None:
-    """A PSNR as a JSON number: None where no pixel moved (NaN), +inf stays a float."""
+    """A PSNR or share as a JSON number: None where no pixel moved (NaN), +inf stays a float."""
     return None if value.isnan() else float(value)
 
 
+def random_driver(exploration: dict) -> dict:
+    """What drove the random actions of a dataset, from its manifest's ``exploration`` (a setting it lacks at its
+    :data:`~gwm_gym.data.exploration.LEGACY_EXPLORATION` value): ``{"random_process": "uniform" | "ou" | "mixed",
+    "ou_theta": float, or None for "uniform"}``."""
+    settings = {**LEGACY_EXPLORATION, **exploration}
+    process = settings["random_process"]
+    return {"random_process": process, "ou_theta": None if process == "uniform" else settings["ou_theta"]}
+
+
+def _driver_text(driver: dict) -> str:
+    """The driver of :func:`random_driver` in words."""
+    theta = driver["ou_theta"]
+    ou = "" if theta is None else (f"Ornstein-Uhlenbeck with theta {theta:g} (correlated over about "
+                                   f"{1 / theta:.3g} steps)")
+    return {"uniform": "uniform in [-1, 1], independent per step", "ou": ou,
+            "mixed": f"each run of random steps {ou} or uniform per step, by a coin"}[driver["random_process"]]
+
+
 def _moved_and_state_tables(part: dict, moved_hs: list[int], state_hs: list[int]) -> list[str]:
-    """Markdown rows of one part (all rollouts or one kind's): moved-region PSNR, then the state errors."""
-    lines = ["| method | moved-region PSNR (dB) | " + " | ".join(f"h={h}" for h in moved_hs) + " |",
+    """Markdown rows of one part (all rollouts or one kind's): moved-region PSNR and stale share, then the state
+    errors."""
+    lines = ["| method | moved region | " + " | ".join(f"h={h}" for h in moved_hs) + " |",
              "|---|---|" + "---|" * len(moved_hs)]
     for m in MOVED_METHODS:
-        lines.append(f"| {m} | psnr | " + " | ".join("-" if v is None else f"{v:.4g}" for v in part["moved_psnr"][m])
-                     + " |")
+        rows = [("psnr (dB)", part["moved_psnr"][m], ".4g")]
+        rows += [("stale share", part["stale_share"][m], ".3f")] if m in STALE_METHODS else []
+        for name, values, spec in rows:
+            lines.append(f"| {m} | {name} | " + " | ".join("-" if v is None else format(v, spec) for v in values)
+                         + " |")
     lines.append("| (moved pixels) | count | " + " | ".join(str(n) for n in part["moved_psnr"]["pixels"]) + " |")
     lines.append("")
     if part["state_errors"] is None:
@@ -471,8 +513,9 @@ def _moved_and_state_tables(part: dict, moved_hs: list[int], state_hs: list[int]
 
 
 def format_table(result: dict) -> str:
-    """Markdown tables: PSNR / SSIM / depth error at the report horizons for every method, then the moved-region
-    PSNR and the state errors (or why there are none) of all rollouts and of each episode kind's."""
+    """Markdown tables: PSNR / SSIM / depth error at the report horizons for every method, then the driver of the
+    random actions and the moved-region PSNR, stale share and state errors (or why there are none) of all rollouts
+    and of each episode kind's."""
     hs = result["report_horizons"]
     lines = ["| method | metric | " + " | ".join(f"h={h}" for h in hs) + " |", "|---|---|" + "---|" * len(hs)]
     for m, metrics in result["per_horizon"].items():
@@ -480,8 +523,10 @@ def format_table(result: dict) -> str:
             lines.append(f"| {m} | {k} | " + " | ".join(f"{values[h - 1]:.4g}" for h in hs) + " |")
     lines.append("| gwm | chamfer (m) | " + " | ".join(f"{result['chamfer_m'][h - 1]:.4g}" for h in hs) + " |")
     moved_hs, state_hs = result["moved_horizons"], result["state_horizons"]
-    lines += ["", f"All {result['rollouts']} rollouts, pixels the real task changed since the start frame "
-              "(errors pooled over rollouts):", ""]
+    driver = _driver_text(result["driver"])
+    lines += ["", f"Random actions of the data (random episodes and random segments): {driver}.", "",
+              f"All {result['rollouts']} rollouts, pixels the real task changed since the start frame (errors and "
+              "counts pooled over rollouts; stale: the dream nearer the start frame than the real frame):", ""]
     lines += _moved_and_state_tables(result, moved_hs, state_hs)
     for kind, part in result["by_kind"].items():
         if part is None:

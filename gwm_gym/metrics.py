@@ -108,3 +108,31 @@ def pooled_psnr(sse: Tensor, pixels: Tensor, channels: int = 3, max_value: float
     no pixel was pooled, +inf where the error is zero)."""
     mse = sse.double() / (pixels.double() * channels)
     return torch.where(pixels > 0, 10 * torch.log10(max_value**2 / mse), torch.nan)
+
+
+def stale_pixels(pred: Tensor, target: Tensor, start: Tensor,
+                 threshold: float = MOVED_THRESHOLD) -> tuple[Tensor, Tensor]:
+    """Per image, the stale and the moved pixel counts: a pixel moved where ``target`` changed since ``start``
+    (:func:`moved_mask`), and a moved pixel is *stale* where ``pred`` is nearer ``start`` than ``target``
+    (Euclidean over the channels; a tie is not stale). Pool both over many images and divide for the stale share,
+    the part of the real motion a dream left undone.
+
+    Args:
+        pred: ``[..., H, W, 3]`` float in [0, 1] predicted frames.
+        target: same shape, the real frames.
+        start: ``[H, W, 3]`` (or broadcastable to ``target``) the start frame.
+        threshold: the change a pixel needs to count as moved, in [0, 1).
+
+    Returns:
+        ``([...] int64 stale pixels, [...] int64 moved pixels)``.
+
+    Raises:
+        ValueError: ``pred`` and ``target`` differ in shape, ``start`` does not broadcast to them, or ``threshold``
+            is outside [0, 1).
+    """
+    if pred.shape != target.shape:
+        raise ValueError(f"pred and target shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+    moved = moved_mask(target, start, threshold)
+    pred, target, start = pred.double(), target.double(), start.double()
+    stale = moved & ((pred - start).norm(dim=-1) < (pred - target).norm(dim=-1))
+    return stale.sum(dim=(-2, -1)), moved.sum(dim=(-2, -1))

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from gwm_gym.atomic import write_atomic
-from gwm_gym.config_json import setting_differences
+from gwm_gym.config_json import setting_differences, with_defaults
 from gwm_gym.distributed import Processes
 
 if TYPE_CHECKING:
@@ -98,8 +98,8 @@ def check_resume(state: dict, config: TrainConfig, path: Path, stages: tuple[str
         raise ValueError(f"{path} records no run settings (an older gwm-gym wrote it); {start_over(path.parent)}")
     started = {*state["history"].get("done", []), state["stage"]}
     unshaped = [f"{name}_stage" for name in stages if name not in started]  # nothing trained depends on them
-    # a setting added after the state was written was at its default then
-    stored = {**run_record(type(config)(task=config.task)), **state["config"]}
+    # a setting added after the state was written (nested ones too) was at its default then
+    stored = with_defaults(state["config"], run_record(type(config)(task=config.task)))
     differ = setting_differences(stored, run_record(config), ignore=unshaped)
     if differ:
         raise ValueError(f"{path} is the state of another run; these settings differ (stored vs requested):\n  "

@@ -595,6 +595,35 @@ def lag1_autocorrelation(actions: np.ndarray) -> float:
     return float(np.mean([np.corrcoef(a[:-1], a[1:])[0, 1] for a in actions.T]))
 
 
+def test_ou_plan_with_the_default_theta_draws_the_actions_it_always_drew() -> None:
+    """The default ``ou_theta`` (OU_THETA) gives bit for bit the path recorded before the setting existed."""
+    plan = plan_behaviour(ExplorationConfig(random_episode_share=1.0, random_process="ou"), 0, 4, 2,
+                          np.random.default_rng(0))
+    assert plan.offset.tolist() == [[0.03771906632801799, -0.039631458987390566],
+                                    [0.2241880015117999, -0.0022167049933700736],
+                                    [0.029858989336696645, 0.10659431722848085],
+                                    [0.41658015447523333, 0.37472945858298135]]
+
+
+def test_larger_ou_theta_drives_less_autocorrelated_actions() -> None:
+    """On a long random episode the path's lag-1 autocorrelation is about 1 - ou_theta (0.85, 0.5, 0), and the
+    clipped actions the arm gets decorrelate with ``ou_theta`` as well."""
+    correlations = []
+    for theta in (0.15, 0.5, 1.0):
+        config = ExplorationConfig(random_episode_share=1.0, random_process="ou", ou_theta=theta)
+        plan = plan_behaviour(config, 0, 5000, 4, np.random.default_rng(0))
+        assert lag1_autocorrelation(plan.offset) == pytest.approx(1 - theta, abs=0.04)
+        correlations.append(lag1_autocorrelation(np.clip(plan.offset, -1, 1)))
+    assert correlations[0] > correlations[1] + 0.2 > correlations[2] + 0.4
+
+
+@pytest.mark.parametrize("theta", [0.0, -0.1, 1.5, float("nan")])
+def test_ou_theta_outside_the_unit_interval_is_refused(theta: float) -> None:
+    """An ``ou_theta`` outside (0, 1] raises ValueError naming the setting and its range."""
+    with pytest.raises(ValueError, match=r"ExplorationConfig.ou_theta must be in \(0, 1\], got"):
+        ExplorationConfig(ou_theta=theta)
+
+
 def test_choose_action_plays_the_ou_path_clipped_and_keeps_expert_and_perturbed_actions() -> None:
     """``choose_action`` returns the clipped OU path on random steps (long random episodes are strongly
     autocorrelated where uniform ones are not); expert and perturbed steps act as with ``"uniform"`` given the
@@ -637,13 +666,15 @@ def test_unknown_random_process_is_refused() -> None:
 
 
 def test_dataset_without_random_process_extends_as_uniform_only(tmp_path: Path) -> None:
-    """A dataset recorded before ``random_process`` existed (its manifest's exploration lacks the key) is
-    extended by a default collection, keeping its episode; extending it with ``"ou"`` is refused by name."""
+    """A dataset recorded before ``random_process`` and ``ou_theta`` existed (its manifest's exploration lacks the
+    keys) is extended by a default collection, keeping its episode; extending it with ``"ou"`` or another
+    ``ou_theta`` is refused by name."""
     protocol = ProtocolConfig(max_episode_steps=1)
     collect(tmp_path, CollectConfig(tasks=("reach-v3",), episodes=1, capture=protocol), progress=False)
     path = tmp_path / MANIFEST_NAME
     stored = json.loads(path.read_text())
     assert stored["exploration"].pop("random_process") == "uniform"
+    assert stored["exploration"].pop("ou_theta") == 0.15
     path.write_text(json.dumps(stored))
     digests = file_digests(tmp_path)
 
@@ -655,4 +686,7 @@ def test_dataset_without_random_process_extends_as_uniform_only(tmp_path: Path) 
                        exploration=ExplorationConfig(random_process="ou"))
     with pytest.raises(ValueError, match="exploration differs.*random_process: 'uniform' vs 'ou'"):
         collect(tmp_path, ou, progress=False)
+    fast = dataclasses.replace(ou, exploration=ExplorationConfig(ou_theta=0.5))
+    with pytest.raises(ValueError, match="exploration differs.*ou_theta: 0.15 vs 0.5"):
+        collect(tmp_path, fast, progress=False)
     assert [r.index for r in open_dataset(tmp_path).records] == [0, 1]

@@ -12,10 +12,20 @@ import torch
 from conftest import tiny_config
 
 import gwm_gym
+from gwm_gym import evaluate as evaluate_module
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.cli import main
 from gwm_gym.data import open_dataset
-from gwm_gym.evaluate import STATE_ROWS, EvaluateConfig, evaluate, format_table, model_card
+from gwm_gym.evaluate import (
+    STALE_METHODS,
+    STATE_ROWS,
+    EvaluateConfig,
+    evaluate,
+    format_table,
+    model_card,
+    random_driver,
+)
+from gwm_gym.metrics import stale_pixels
 from gwm_gym.models.state import HAND, OBJECT1_POS
 
 
@@ -76,10 +86,20 @@ def test_evaluate_default_out_is_outside_the_model(tiny_model_path: Path, capsys
     assert "evaluation never writes into a model" in " ".join(capsys.readouterr().err.replace("│", " ").split())
 
 
-def test_evaluate_reports_moved_region_psnr_and_state_errors(tmp_path: Path, tiny_model_path: Path) -> None:
+def test_evaluate_reports_moved_region_psnr_and_state_errors(tmp_path: Path, tiny_model_path: Path,
+                                                             monkeypatch) -> None:
     """The moved-region PSNR of copy_last pools the squared errors of every rollout's moved pixels as a hand
-    computation does, and the state errors (cm) come at each requested horizon within the rollout beside the
-    constant-state baseline, split by episode kind (a kind without held-out episodes reported as none)."""
+    computation does, the stale share of every other method pools its dream's pixels nearer the start frame than
+    the real one over the same moved pixels, the driver of the uniform dataset is named, and the state errors (cm)
+    come at each requested horizon within the rollout beside the constant-state baseline, split by episode kind (a
+    kind without held-out episodes reported as none)."""
+    calls = []  # (pred, real, start) as evaluate scores them: per rollout, one call per method of STALE_METHODS
+
+    def recording(pred: torch.Tensor, target: torch.Tensor, start: torch.Tensor):
+        calls.append((pred.double().numpy(), target.double().numpy(), start.double().numpy()))
+        return stale_pixels(pred, target, start)
+
+    monkeypatch.setattr(evaluate_module, "stale_pixels", recording)
     out = tmp_path / "eval"
     H, starts = 4, (0, 2, 4)
     main(["evaluate", "--model", str(tiny_model_path), "--data", str(tiny_model_path.parent / "data"),
@@ -104,6 +124,20 @@ def test_evaluate_reports_moved_region_psnr_and_state_errors(tmp_path: Path, tin
     assert result["moved_psnr"]["copy_last"] == pytest.approx(expected)
     assert all(math.isfinite(v) for m in ("gwm", "gwm_memory", "vae") for v in result["moved_psnr"][m])
 
+    assert set(result["stale_share"]) == set(STALE_METHODS) == {"gwm", "gwm_memory", "vae"}  # copy_last: 1
+    for j, m in enumerate(STALE_METHODS):
+        scored = calls[j :: len(STALE_METHODS)]
+        stale, moved = np.zeros(H), np.zeros(H)
+        for pred, real, start in scored:
+            mask = np.abs(real - start).max(axis=-1) > 0.1
+            nearer = np.linalg.norm(pred - start, axis=-1) < np.linalg.norm(pred - real, axis=-1)
+            stale += (mask & nearer).sum(axis=(1, 2))
+            moved += mask.sum(axis=(1, 2))
+        assert len(scored) == len(episodes) * len(starts) and moved.tolist() == pixels.tolist(), m
+        assert result["stale_share"][m] == pytest.approx([stale[h - 1] / moved[h - 1] for h in (1, 4)]), m
+    assert result["by_kind"]["expert"]["stale_share"] == result["stale_share"]
+    assert result["driver"] == {"random_process": "uniform", "ou_theta": None}
+
     assert result["state_horizons"] == [1, 2, 4]
     errors = result["state_errors"]
     n = len(episodes) * len(starts)
@@ -114,6 +148,28 @@ def test_evaluate_reports_moved_region_psnr_and_state_errors(tmp_path: Path, tin
     assert result["by_kind"]["expert"]["state_errors"] == errors and result["by_kind"]["random"] is None
     card = (out / "MODEL_CARD.md").read_text()
     assert "| constant (start state held) | hand |" in card and "Held-out episodes of kind random: none." in card
+    assert "| gwm | stale share |" in card and "| vae | stale share |" in card and "copy_last | stale" not in card
+    assert "Random actions of the data (random episodes and random segments): uniform in [-1, 1], " in card
+
+
+@pytest.mark.parametrize(("exploration", "driver", "words"), [
+    ({"seed": 0}, {"random_process": "uniform", "ou_theta": None}, "uniform in [-1, 1], independent per step"),
+    ({"random_process": "ou"}, {"random_process": "ou", "ou_theta": 0.15},
+     "Ornstein-Uhlenbeck with theta 0.15 (correlated over about 6.67 steps)"),
+    ({"random_process": "ou", "ou_theta": 0.5}, {"random_process": "ou", "ou_theta": 0.5},
+     "Ornstein-Uhlenbeck with theta 0.5 (correlated over about 2 steps)"),
+    ({"random_process": "mixed", "ou_theta": 0.5}, {"random_process": "mixed", "ou_theta": 0.5},
+     "each run of random steps Ornstein-Uhlenbeck with theta 0.5 (correlated over about 2 steps) or uniform"),
+])
+def test_random_driver_names_the_process_and_theta_of_a_manifest(exploration: dict, driver: dict, words: str) -> None:
+    """A manifest's exploration gives its random driver, a setting it lacks at its legacy value (uniform, theta
+    0.15), and the table names it in words."""
+    assert random_driver(exploration) == driver
+    moved_psnr = {"gwm": [None], "gwm_memory": [None], "copy_last": [None], "vae": [None], "pixels": [0]}
+    result = {"rollouts": 1, "report_horizons": [1], "per_horizon": {}, "chamfer_m": [0.0], "moved_horizons": [1],
+              "moved_psnr": moved_psnr, "stale_share": {m: [None] for m in STALE_METHODS}, "state_errors": None,
+              "state_horizons": [], "by_kind": {}, "driver": driver}
+    assert f"Random actions of the data (random episodes and random segments): {words}" in format_table(result)
 
 
 def test_evaluate_of_a_model_without_state_head_reports_no_state_errors(

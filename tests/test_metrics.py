@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr, psnr
+from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr, psnr, stale_pixels
 
 
 @pytest.mark.parametrize("err", [0.1, 0.01])
@@ -79,3 +79,29 @@ def test_pooled_psnr_pools_masked_errors_over_images() -> None:
     assert pooled_psnr(torch.zeros(1), torch.zeros(1, dtype=torch.long)).isnan().all()
     with pytest.raises(ValueError, match="mask of it without channels"):
         masked_squared_error(pred, target, mask[0])
+
+
+@pytest.mark.parametrize(("dream", "stale"), [("start", 4), ("real", 0), ("half", 2), ("near start", 4),
+                                              ("near real", 0), ("tie", 0)])
+def test_stale_pixels_counts_moved_pixels_the_dream_left_nearer_the_start(dream: str, stale: int) -> None:
+    """Of the 4 pixels the real frame moved (0 -> 0.5 in every channel), a dream showing the start is stale on all,
+    one showing the real frame on none, half of each on 2, and a nearer-start colour is stale where a tie is not;
+    pixels that did not move count for neither, so a frame without motion gives 0 of 0."""
+    start = torch.zeros(2, 2, 3)
+    real = torch.stack([torch.full((2, 2, 3), 0.5), start])  # frame 0 moved everywhere, frame 1 not at all
+    half = real.clone()
+    half[0, 0] = 0.0  # the top row shows the start
+    pred = {"start": torch.zeros(2, 2, 2, 3), "real": real, "half": half, "near start": torch.full((2, 2, 2, 3), 0.2),
+            "near real": torch.full((2, 2, 2, 3), 0.3), "tie": torch.full((2, 2, 2, 3), 0.25)}[dream]
+    counts = stale_pixels(pred, real, start)
+    assert counts[0].tolist() == [stale, 0] and counts[1].tolist() == [4, 0]
+    assert counts[0].sum() / counts[1].sum() == stale / 4
+
+
+def test_stale_pixels_refuses_shapes_that_do_not_fit() -> None:
+    """Prediction and real frames of other shapes, or a start frame that does not broadcast, are refused by shape."""
+    frames = torch.zeros(2, 4, 4, 3)
+    with pytest.raises(ValueError, match=r"pred and target shapes differ: \(2, 4, 4, 3\) vs \(2, 4, 5, 3\)"):
+        stale_pixels(frames, torch.zeros(2, 4, 5, 3), frames[0])
+    with pytest.raises(ValueError, match=r"start \(3, 4, 3\) does not broadcast to frames \(2, 4, 4, 3\)"):
+        stale_pixels(frames, frames, torch.zeros(3, 4, 3))

@@ -152,13 +152,14 @@ def test_resume_refuses_other_settings_and_unreadable_states(tmp_path: Path, tin
 
 def test_a_state_from_before_a_setting_existed_resumes_at_its_default(tmp_path: Path, tiny_model_path: Path,
                                                                       monkeypatch) -> None:
-    """A state written before settings were added (here without ``dit_heads``, ``preset`` and ``transition_gate``)
-    resumes under their defaults, and is refused under other values."""
+    """A state written before settings were added (here without ``dit_heads``, ``preset``, ``transition_gate`` and
+    the nested ``exploration.ou_theta``) resumes under their defaults, and is refused under other values."""
     out = tmp_path / "model"
     out.mkdir()
     state = torch.load(tiny_model_path / STATE_FILE, weights_only=True)
     for key in ("dit_heads", "preset", "transition_gate"):
         del state["config"][key]
+    del state["config"]["exploration"]["ou_theta"]
     torch.save(state, out / STATE_FILE)
     with pytest.raises(ValueError, match=r"  transition_gate: False vs True"):
         train(fixture_config(tiny_model_path, out, transition_gate=True))

@@ -15,10 +15,11 @@ from gwm_gym.data.episode import Behaviour
 
 RANDOM_PROCESSES = ("uniform", "ou", "mixed")
 OU_THETA = 0.15
-"""mean reversion per step of the Ornstein-Uhlenbeck random actions"""
+"""default mean reversion per step of the Ornstein-Uhlenbeck random actions (``ExplorationConfig.ou_theta``)"""
 OU_SIGMA = 0.3
-"""noise per step of the Ornstein-Uhlenbeck random actions (stationary std about 0.57 before clipping)"""
-LEGACY_EXPLORATION = {"random_process": "uniform"}
+"""noise per step of the Ornstein-Uhlenbeck random actions (stationary std ``OU_SIGMA / sqrt(theta (2 - theta))``
+before clipping: about 0.57 at theta 0.15, 0.35 at 0.5)"""
+LEGACY_EXPLORATION = {"random_process": "uniform", "ou_theta": OU_THETA}
 """what a dataset recorded before a setting existed used, by the setting's name"""
 
 
@@ -39,9 +40,10 @@ class ExplorationConfig:
 
     With ``random_process="ou"`` every run of consecutive random steps (a random episode, a random segment, or
     two adjacent random segments) follows an
-    Ornstein-Uhlenbeck process instead, started at 0: ``x <- x - OU_THETA x + OU_SIGMA N(0, 1)`` per step and
-    action dim. Its actions stay correlated for about 1 / OU_THETA steps, so the arm travels where uniform
-    actions only jitter it in place. With ``"mixed"`` each run is Ornstein-Uhlenbeck or uniform by a fair coin:
+    Ornstein-Uhlenbeck process instead, started at 0: ``x <- x - ou_theta x + OU_SIGMA N(0, 1)`` per step and
+    action dim. Its actions stay correlated for about 1 / ou_theta steps (lag-1 autocorrelation 1 - ou_theta), so
+    the arm travels where uniform actions only jitter it in place; a larger ``ou_theta`` drives faster-changing
+    actions, as an agent's exploration may. With ``"mixed"`` each run is Ornstein-Uhlenbeck or uniform by a fair coin:
     a model must follow both, since an agent's early exploration (SAC's, say) draws independent actions per step.
 
     Attributes:
@@ -53,6 +55,8 @@ class ExplorationConfig:
         perturb_std: std of the per-segment offset added to expert actions in perturbed segments, >= 0.
         random_process: ``"uniform"`` (independent per step), ``"ou"`` (Ornstein-Uhlenbeck) or ``"mixed"`` (each
             run of random steps one of the two) random actions.
+        ou_theta: mean reversion per step of the Ornstein-Uhlenbeck actions, in (0, 1] (1: independent Gaussian
+            draws per step).
     """
 
     expert_noise_std: float = 0.1
@@ -62,6 +66,7 @@ class ExplorationConfig:
     segment_random_share: float = 0.5
     perturb_std: float = 0.5
     random_process: Literal["uniform", "ou", "mixed"] = "uniform"
+    ou_theta: float = OU_THETA
 
     def __post_init__(self) -> None:
         if self.random_process not in RANDOM_PROCESSES:
@@ -75,6 +80,8 @@ class ExplorationConfig:
             value = getattr(self, name)
             if not (value >= 0.0 and math.isfinite(value)):
                 raise ValueError(f"ExplorationConfig.{name} must be finite and >= 0, got {value}")
+        if not 0.0 < self.ou_theta <= 1.0:
+            raise ValueError(f"ExplorationConfig.ou_theta must be in (0, 1], got {self.ou_theta}")
         if self.segment_steps < 1:
             raise ValueError(f"ExplorationConfig.segment_steps must be >= 1, got {self.segment_steps}")
 
@@ -160,7 +167,7 @@ def _with_ou(behaviour: np.ndarray, offset: np.ndarray, config: ExplorationConfi
         if config.random_process == "mixed" and (t == 0 or plan.behaviour[t - 1] != Behaviour.RANDOM):
             follow = bool(rng.random() < 0.5)
         if follow:
-            x = x - OU_THETA * x + OU_SIGMA * rng.normal(size=x.shape)
+            x = x - config.ou_theta * x + OU_SIGMA * rng.normal(size=x.shape)
             plan.offset[t], plan.ou[t] = x, True
     return plan
 
