@@ -34,8 +34,10 @@ Every ``eval_every`` real steps (and before the first) the agent plays ``eval_ep
 training (seeds ``eval_seed`` on, deterministic actions), a row goes to ``<out>/progress.csv``, and the run is
 checkpointed (agent, both buffers, the model, its optimisers and the loop's counters) into a fresh directory that
 ``<out>/latest.json`` then points to, so an interruption at any moment leaves the last whole checkpoint; a rerun
-with the same ``out`` and settings resumes there (a larger ``total_steps`` extends the run). The real episodes go
-to ``<out>/episodes`` as run files (:mod:`gwm_gym.data.runs`), the input of ``gwm-gym finetune``.
+with the same ``out`` and settings resumes there (a larger ``total_steps`` extends the run). A stop request (the
+command's SIGINT or SIGTERM, :mod:`gwm_gym.interrupts`) checkpoints the run at the next end of a real episode,
+without an evaluation, and stops it. The real episodes go to ``<out>/episodes`` as run files
+(:mod:`gwm_gym.data.runs`), the input of ``gwm-gym finetune``.
 """
 
 from __future__ import annotations
@@ -72,11 +74,13 @@ from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.finetune import ModelUpdater, UpdateConfig, check_updatable
+from gwm_gym.interrupts import StopRequest
 from gwm_gym.models.reward import RewardHead
 from gwm_gym.models.rollout import context_window
 from gwm_gym.models.transition import StateTransition
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import StateRun, action_histories
+from gwm_gym.train_state import load_state, save_state
 
 INITS = ("pretrained", "seed-data")
 RUN_FILE = "run.json"
@@ -319,6 +323,11 @@ class RealEpisodes(gym.Wrapper):
         self.seconds += time.perf_counter() - start
         return obs, info
 
+    @property
+    def mid_episode(self) -> bool:
+        """Whether the current episode has taken a step (its states are not in any run yet)."""
+        return bool(self._actions)
+
     def _record(self) -> None:
         """The current frame's state, and its latents and image where the twin captures."""
         real = self.env.unwrapped
@@ -361,11 +370,13 @@ class Loop(BaseCallback):
         config: the run.
         model: the world model, updated in place.
         state: a checkpoint's loop state to resume from, or None.
+        stop: once set, the run is checkpointed at the next end of a real episode and stopped.
     """
 
-    def __init__(self, config: MBPOConfig, model: GaussianWorldModel, state: dict[str, Any] | None) -> None:
+    def __init__(self, config: MBPOConfig, model: GaussianWorldModel, state: dict[str, Any] | None,
+                 stop: StopRequest | None = None) -> None:
         super().__init__()
-        self.config, self.world_model = config, model
+        self.config, self.world_model, self.stop = config, model, stop or StopRequest()
         self.out = config.run_dir
         self.runs: list[BehaviourRun] = []
         self.histories: list[np.ndarray] = []
@@ -381,9 +392,11 @@ class Loop(BaseCallback):
         self.wall_before = 0.0
         self.imagined_at = 0  # real episodes finished when the last imagination ran
         self.latent_peak = 0.0  # the largest latent magnitude of the captured real frames so far
+        self.saved_steps: int | None = None  # real steps of the checkpoint on disk
         if state is not None:
             self.rng.bit_generator.state = state["rng"]
             self.rows, self.seconds, self.seeded = state["rows"], state["seconds"], state["seeded"]
+            self.losses = state.get("losses", [])  # those since the last row (a stop's checkpoint holds some)
             self.imagined, self.cuts, self.wall_before = state["imagined"], state["cuts"], state["wall_s"]
             if self.updater is not None:
                 self.updater.load_state_dict(state["updater"])
@@ -428,6 +441,8 @@ class Loop(BaseCallback):
         self.imagined_at = self.real_env.episodes
         if steps % config.eval_every == 0 and steps > self.rows[-1]["real_steps"]:
             self.evaluate_and_save()
+        if self.stop.requested and not self.real_env.mid_episode:  # a real env cannot be saved mid-episode
+            raise self.stop.interrupted(self.save() if steps != self.saved_steps else self._directory(steps))
 
     # -------------------------------------------------------------------------------- model
 
@@ -572,11 +587,11 @@ class Loop(BaseCallback):
         write_csv(self.out / PROGRESS_FILE, self.rows)
         self.save()
 
-    def save(self) -> None:
+    def save(self) -> Path:
         """A whole checkpoint in a fresh directory, then ``latest.json`` pointing to it, then the older ones
-        removed."""
+        removed; returns the directory."""
         steps = int(self.model.num_timesteps)
-        directory = self.out / f"checkpoint-{steps:09d}"
+        directory = self._directory(steps)
         if directory.exists():
             shutil.rmtree(directory)
         write_atomic(directory / REPLAY_FILE, self.model.save_replay_buffer)
@@ -584,13 +599,19 @@ class Loop(BaseCallback):
         self.world_model.save(directory / MODEL_DIR)
         state = {"rng": self.rng.bit_generator.state, "rows": self.rows, "seconds": self.seconds,
                  "seeded": self.seeded, "imagined": self.imagined, "cuts": self.cuts, "episodes": len(self.runs),
-                 "wall_s": self.wall_before + time.perf_counter() - self.started,
+                 "wall_s": self.wall_before + time.perf_counter() - self.started, "losses": self.losses,
                  "updater": None if self.updater is None else self.updater.state_dict()}
-        write_atomic(directory / LOOP_FILE, lambda f: torch.save(state, f))
+        save_state(directory / LOOP_FILE, state)
         write_json_atomic(self.out / LATEST_FILE, {"checkpoint": directory.name, "real_steps": steps})
+        self.saved_steps = steps
         for old in self.out.glob("checkpoint-*"):
             if old != directory:
                 shutil.rmtree(old)
+        return directory
+
+    def _directory(self, steps: int) -> Path:
+        """The checkpoint directory of ``steps`` real steps."""
+        return self.out / f"checkpoint-{steps:09d}"
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -602,10 +623,12 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     write_text_atomic(path, text.getvalue())
 
 
-def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[str, Any]:
+def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None,
+             stop: StopRequest | None = None) -> dict[str, Any]:
     """Run (or resume, or extend) the loop to ``total_steps`` real steps; returns the report written to
     ``<out>/report.json``: the ``rows`` of ``progress.csv``, the final ``agent``'s and a random policy's scores on the
-    evaluation layouts, the ``method`` and the config.
+    evaluation layouts, the ``method`` and the config. Once ``stop`` is set, the run is checkpointed at the next end
+    of a real episode and raises :class:`~gwm_gym.interrupts.Interrupted`.
 
     Raises:
         ValueError: the model cannot dream in state (no transition or state reward head), the rollout horizon
@@ -627,8 +650,9 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
         raise ValueError(f"eval_every ({config.eval_every}) must be a multiple of the episode length ({horizon}), so "
                          "checkpoints fall between episodes")
     write_json_atomic(out / RUN_FILE, json_record(config), indent=1)
-    state = torch.load(checkpoint / LOOP_FILE, map_location="cpu", weights_only=True) if checkpoint else None
-    loop = Loop(config, model, state)
+    state = load_state(checkpoint / LOOP_FILE) if checkpoint else None
+    loop = Loop(config, model, state, stop)
+    loop.saved_steps = latest["real_steps"] if latest else None
     if state is not None:
         for index in range(state["episodes"]):  # the ones written after the checkpoint are played again
             loop.add_episode(load_run(run_path(out / EPISODES_DIR, config.task, index)), save=False)
@@ -649,12 +673,15 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None) -> dict[s
         if config.verbose and done:
             print(f"resuming {checkpoint} at {done} of {config.total_steps} real steps")
         loop.imagined_at = real.episodes
+        loop.model = agent  # BaseCallback.init_callback sets it within learn, which a finished run skips
         if not loop.rows:
-            loop.model = agent  # BaseCallback.init_callback sets it within learn
             loop.evaluate_and_save()
         if done < config.total_steps:
-            agent.learn(config.total_steps - done, callback=[loop, *([callback] if callback else [])],
-                        reset_num_timesteps=False, progress_bar=config.progress and _progress_bar_available())
+            with loop.stop.at_boundaries():
+                agent.learn(config.total_steps - done, callback=[loop, *([callback] if callback else [])],
+                            reset_num_timesteps=False, progress_bar=config.progress and _progress_bar_available())
+                if loop.stop.requested:  # asked during the last episode, which has ended: keep it
+                    raise loop.stop.interrupted(loop.save())
         if loop.rows[-1]["real_steps"] < agent.num_timesteps:  # the callback's last call came before the last step
             loop.evaluate_and_save()
     finally:

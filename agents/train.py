@@ -5,7 +5,8 @@ Dimensions: B dream envs.
 The story: load the world model once; B dreams advance in one batched model call per step behind
 :class:`~gwm_gym.agents.vec_env.DreamVecEnv`; SAC or PPO learns from the dream's predicted rewards (SAC with
 hindsight experience replay on the goal-conditioned Fetch dreams, ``her``), saving a checkpoint every
-``checkpoint_every`` dream steps; the agent then plays ``eval_episodes`` episodes of the real task through the
+``checkpoint_every`` dream steps (and at the next rollout on a stop request: the command's SIGINT or SIGTERM,
+:mod:`gwm_gym.interrupts`); the agent then plays ``eval_episodes`` episodes of the real task through the
 same observation pipeline, and a uniform random policy plays the same layouts (same seeds) as the floor.
 ``<out>`` receives ``run.json`` (the settings), ``report.json``, the agent (``agent.zip``,
 loadable with ``SAC.load`` / ``PPO.load``), SAC's ``replay_buffer.pkl`` and a GIF of the agent's first real
@@ -49,6 +50,7 @@ from gwm_gym.envs.dream import check_start
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import check_obs_mode, obs_modes
 from gwm_gym.envs.real import capture_needed
+from gwm_gym.interrupts import StopRequest
 
 ALGOS = {"sac": SAC, "ppo": PPO}
 WORLDS = ("dream", "real")
@@ -190,7 +192,8 @@ class AgentArgs:
     """SB3 log level: 0 quiet, 1 training statistics (time/fps: dream transitions per second)"""
 
 
-def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback | None = None) -> dict[str, Any]:
+def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback | None = None,
+                   stop: StopRequest | None = None) -> dict[str, Any]:
     """Train in the dream (resuming a run in ``out``), evaluate in the real twin, write ``<out>/report.json``.
 
     The agent (and SAC's buffer) is saved every ``checkpoint_every`` training steps and at the end; an interrupted
@@ -200,6 +203,8 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         config: the run.
         verbose: SB3 log level; from 1 on, a resume is announced.
         callback: an extra SB3 callback called during training.
+        stop: once set, training saves the agent at its next rollout and raises
+            :class:`~gwm_gym.interrupts.Interrupted`.
 
     Returns:
         The report: ``train`` (``timesteps`` in all, ``resumed_from`` (0 for a fresh run), seconds,
@@ -252,13 +257,16 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
             write_json_atomic(out / SESSIONS_FILE, sessions, indent=1)
             return sessions
 
-        progress = DreamProgress(checkpoint, config.checkpoint_every)
+        stop = stop or StopRequest()
+        progress = DreamProgress(checkpoint, config.checkpoint_every, stop, out / AGENT_FILE)
         start = time.perf_counter()
-        if resumed_from < config.total_timesteps:
-            agent.learn(config.total_timesteps - resumed_from, callback=[progress, *([callback] if callback else [])],
-                        reset_num_timesteps=False, progress_bar=config.progress and _progress_bar_available())
-        train_s = time.perf_counter() - start
-        sessions = checkpoint(train_s)
+        with stop.at_boundaries():  # its last save is the final one
+            if resumed_from < config.total_timesteps:
+                agent.learn(config.total_timesteps - resumed_from,
+                            callback=[progress, *([callback] if callback else [])], reset_num_timesteps=False,
+                            progress_bar=config.progress and _progress_bar_available())
+            train_s = time.perf_counter() - start
+            sessions = checkpoint(train_s)
     finally:
         dream.close()
 
@@ -305,16 +313,19 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
 
 
 class DreamProgress(BaseCallback):
-    """Records the return of every finished dream episode and checkpoints the run every ``every`` dream steps.
+    """Records the return of every finished dream episode and checkpoints the run every ``every`` dream steps, and at
+    the next rollout once ``stop`` is requested, then stops it.
 
     Args:
         save: writes the checkpoint.
         every: dream transitions (all envs together) between checkpoints.
+        stop: the run's stop request.
+        saved: where ``save`` writes the agent (named when the run stops).
     """
 
-    def __init__(self, save: Callable[[], None], every: int) -> None:
+    def __init__(self, save: Callable[[], Any], every: int, stop: StopRequest, saved: Path) -> None:
         super().__init__()
-        self.save, self.every = save, every
+        self.save, self.every, self.stop, self.saved = save, every, stop, saved
         self.returns: list[float] = []
         self.saved_at = 0
 
@@ -324,6 +335,9 @@ class DreamProgress(BaseCallback):
     def _on_rollout_start(self) -> None:
         # Between rollouts every counted transition is in SAC's buffer and PPO has trained on its rollout, so
         # the checkpoint holds what its step count says.
+        if self.stop.requested:
+            self.save()
+            raise self.stop.interrupted(self.saved)
         if self.model.num_timesteps - self.saved_at >= self.every:
             self.save()
             self.saved_at = self.model.num_timesteps
@@ -448,9 +462,9 @@ def run_real_episodes(
             "returns": returns, "successes": successes}
 
 
-def run(args: AgentArgs) -> dict[str, Any]:
+def run(args: AgentArgs, stop: StopRequest | None = None) -> dict[str, Any]:
     """The ``agent`` subcommand: train, evaluate, print the summary; returns the report."""
-    report = train_in_dream(args.config, verbose=args.verbose)
+    report = train_in_dream(args.config, verbose=args.verbose, stop=stop)
     train, agent, rand = report["train"], report["agent"], report["random"]
     resumed = f", resumed from step {train['resumed_from']}" if train["resumed_from"] else ""
     print(f"trained {train['timesteps']} {report['world']} steps{resumed}; this run {train['seconds']} s "

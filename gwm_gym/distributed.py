@@ -91,6 +91,14 @@ class Processes:
         devices = {"device_ids": [self.device.index]} if self.device.type == "cuda" else {}
         return DistributedDataParallel(module, **devices, **{no_sync: False})
 
+    def any(self, flag: bool) -> bool:
+        """Whether ``flag`` holds on any process (this process's own alone); every process must ask together."""
+        if self.world_size == 1:
+            return flag
+        held = torch.tensor([float(flag)], device=self.device)  # nccl: on the GPU
+        dist.all_reduce(held, op=dist.ReduceOp.MAX)
+        return bool(held.item())
+
     def mean(self, values: dict[str, float]) -> dict[str, float]:
         """``values`` averaged over the processes (each process's own alone)."""
         if self.world_size == 1 or not values:

@@ -16,7 +16,8 @@ seen.
 
 ``gwm-gym finetune --model M --data D`` does this offline on a dataset (the collection format's states, or the run
 files an MBPO run writes, :mod:`gwm_gym.data.runs`, whose frames, where they hold them, train the DiT), resumable
-from ``<out>/finetune_state.pt``, and writes the fine-tuned model in the checkpoint format to ``<out>``.
+from ``<out>/finetune_state.pt`` (saved every ``checkpoint_every`` steps, and at the next step on a stop request:
+the command's SIGINT or SIGTERM), and writes the fine-tuned model in the checkpoint format to ``<out>``.
 """
 
 from __future__ import annotations
@@ -32,7 +33,6 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 import gwm_gym
-from gwm_gym.atomic import write_atomic
 from gwm_gym.config_json import check_same_run, json_record, with_defaults
 from gwm_gym.data import episode_split, load_runs, open_dataset
 from gwm_gym.data.dataset import MANIFEST_NAME
@@ -40,6 +40,7 @@ from gwm_gym.data.episode import read_arrays
 from gwm_gym.data.runs import BehaviourRun
 from gwm_gym.device import resolve_device
 from gwm_gym.distributed import BatchDraw, Processes
+from gwm_gym.interrupts import StopRequest
 from gwm_gym.models.rollout import dynamics_windows
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import (
@@ -55,7 +56,7 @@ from gwm_gym.train import (
     state_source,
     transition_validation,
 )
-from gwm_gym.train_state import load_state
+from gwm_gym.train_state import load_state, save_state
 
 STATE_FILE = "finetune_state.pt"
 RESUME_FREE = ("out", "threads", "progress", "checkpoint_every", "steps", "device")
@@ -269,8 +270,13 @@ class FinetuneConfig:
                              f"checkpoint_every {self.checkpoint_every}, val_fraction {self.val_fraction}")
 
 
-def finetune(config: FinetuneConfig) -> dict[str, Any]:
+def finetune(config: FinetuneConfig, stop: StopRequest | None = None) -> dict[str, Any]:
     """Fine-tune ``config.model`` on ``config.data`` (resuming a run in ``out``) and save it to ``out``.
+
+    Args:
+        config: the run.
+        stop: once set, the run saves its state at the next step and raises
+            :class:`~gwm_gym.interrupts.Interrupted`.
 
     Returns:
         ``before`` and ``after`` (the :func:`validation` of the held-out episodes), ``history`` (every
@@ -309,21 +315,31 @@ def finetune(config: FinetuneConfig) -> dict[str, Any]:
         model.load_state_dict(state["model"])
         updater.load_state_dict(state["updater"])
         step, history, before = state["step"], state["history"], state["before"]
+    # the losses since the last history entry (an interrupted run saved them; a periodic save has none)
+    losses: list[dict[str, float]] = state.get("losses", []) if state is not None else []
+
+    def save() -> Path:
+        save_state(out / STATE_FILE, {"config": record, "step": step, "model": model.state_dict(),
+                                      "updater": updater.state_dict(), "history": history, "before": before,
+                                      "losses": losses})
+        return out / STATE_FILE
+
+    stop = stop or StopRequest()
     bar = tqdm(total=config.steps, initial=step, desc="finetune", disable=not config.progress)
-    losses: list[dict[str, float]] = []
-    while step < config.steps:
-        losses.append(updater.step())
-        step += 1
-        bar.update(1)
-        if step % config.checkpoint_every == 0 or step == config.steps:
-            mean = {k: sum(d[k] for d in losses) / len(losses) for k in losses[0]}
-            history.append({"step": step, **mean, **validation(model, *val)})
-            losses.clear()
-            bar.write(f"finetune step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in history[-1].items()
-                                                            if k != "step"))
-            state = {"config": record, "step": step, "model": model.state_dict(), "updater": updater.state_dict(),
-                     "history": history, "before": before}
-            write_atomic(out / STATE_FILE, lambda f, state=state: torch.save(state, f))
+    with stop.at_boundaries():
+        while step < config.steps:
+            if stop.requested:
+                raise stop.interrupted(save())
+            losses.append(updater.step())
+            step += 1
+            bar.update(1)
+            if step % config.checkpoint_every == 0 or step == config.steps:
+                mean = {k: sum(d[k] for d in losses) / len(losses) for k in losses[0]}
+                history.append({"step": step, **mean, **validation(model, *val)})
+                losses.clear()
+                bar.write(f"finetune step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in history[-1].items()
+                                                                if k != "step"))
+                save()
     bar.close()
     split_indices = {k: [i for i, *_ in v] for k, v in split.items()}
     result = {"before": before, "after": history[-1] if history else validation(model, *val), "history": history,

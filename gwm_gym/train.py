@@ -6,7 +6,8 @@ A action history, D action dimension, V cameras, H x W pixels.
 
 Stages run in order and each is resumable: every ``checkpoint_every`` steps the stage's weights, optimiser
 and generator state go to ``<out>/train_state.pt`` (written atomically, loaded with ``weights_only=True``),
-and a restarted run continues from there, ending with exactly the weights of an uninterrupted run. The state
+and a restarted run continues from there, ending with exactly the weights of an uninterrupted run; a stop request
+(:mod:`gwm_gym.interrupts`: the command's SIGINT or SIGTERM) saves the state at the next step and stops. The state
 records the run's settings and episodes (:mod:`gwm_gym.train_state`); a resume whose settings differ is refused
 with the list of differences, and so is a resume on other episodes (a dataset that gained agent episodes, say). The
 finished model is ``<out>`` as a checkpoint directory. Every stage's losses, learning rate, steps per second and
@@ -36,6 +37,7 @@ from gwm_gym.data.runs import BehaviourRun
 from gwm_gym.data.scenes import EpisodeScenes, SceneConfig, TaskScenes, build_task_scenes
 from gwm_gym.device import autocast, check_precision
 from gwm_gym.distributed import BatchDraw, Processes
+from gwm_gym.interrupts import StopRequest
 from gwm_gym.metrics import psnr
 from gwm_gym.models.dit import DiTConfig
 from gwm_gym.models.edm import EDMConfig, edm_loss
@@ -354,9 +356,15 @@ def episode_record(episodes: Sequence[EpisodeScenes], tasks: Sequence[str]) -> l
     return {task: [e.index for e in episodes if e.task == task] for task in tasks}
 
 
-def train(config: TrainConfig) -> GaussianWorldModel:
+def train(config: TrainConfig, stop: StopRequest | None = None) -> GaussianWorldModel:
     """Run every stage (resuming a previous run in ``config.out``) and save the model there; under torchrun, on
-    each of its processes (see :mod:`gwm_gym.distributed`)."""
+    each of its processes (see :mod:`gwm_gym.distributed`).
+
+    Args:
+        config: the run.
+        stop: once set, the current stage saves the state at its next step and raises
+            :class:`~gwm_gym.interrupts.Interrupted` (on every process at the same step).
+    """
     torch.set_num_threads(config.threads)
     processes = Processes.from_environment(config.device)
     device = processes.device
@@ -398,7 +406,7 @@ def train(config: TrainConfig) -> GaussianWorldModel:
     if state is not None and state.get("episodes") != episodes:
         raise ValueError(f"{path} was trained on other episodes of {config.data} (stored vs requested): "
                          f"{state.get('episodes')} vs {episodes}; {start_over(out)}")
-    checkpoint = Checkpoint(path, run_record(config), episodes, state, processes)
+    checkpoint = Checkpoint(path, run_record(config), episodes, state, processes, stop or StopRequest())
     timings["scenes_s"] = time.perf_counter() - start
 
     torch.manual_seed(config.seed)
@@ -426,14 +434,15 @@ def train(config: TrainConfig) -> GaussianWorldModel:
         "dynamics": lambda: _dynamics_stage(model, split, anchors, config, history, checkpoint),
         "reward": lambda: _reward_stage(model, split, anchors, runs(), config, history, checkpoint),
     }
-    for name in STAGES:
-        if name in history.get("done", []):
-            if name == "vae":  # the normaliser came with the weights (a resumed or an init run)
-                _encode_all(model, split, anchors, fit=False)
-            continue
-        stages[name]()
-        history.setdefault("done", []).append(name)
-        checkpoint.save(model, None, name, 0, None, history)
+    with checkpoint.stop.at_boundaries():
+        for name in STAGES:
+            if name in history.get("done", []):
+                if name == "vae":  # the normaliser came with the weights (a resumed or an init run)
+                    _encode_all(model, split, anchors, fit=False)
+                continue
+            stages[name]()
+            history.setdefault("done", []).append(name)
+            checkpoint.save(model, None, name, 0, None, history)
 
     final = GaussianWorldModel(model_config, camera, background,
                                bank_size=min(config.bank_size, len(split.train))).to(device)
@@ -696,9 +705,9 @@ def _run_stage(
     config: TrainConfig, history: dict, loss_fn: Callable[[BatchDraw], tuple[Tensor, dict]],
     validate: Callable[[], dict[str, float]], checkpoint: Checkpoint,
 ) -> None:
-    """The loop shared by all stages: AdamW, schedule, clipping, progress, validation, resumable saves; over several
-    processes (:mod:`gwm_gym.distributed`), each step's gradient is averaged over them and the main one alone
-    validates, logs and saves."""
+    """The loop shared by all stages: AdamW, schedule, clipping, progress, validation, resumable saves, a stop at a
+    step boundary on request; over several processes (:mod:`gwm_gym.distributed`), each step's gradient is averaged
+    over them, the main one alone validates, logs and saves, and all stop at the step that any was asked to."""
     processes = checkpoint.processes
     params = list(trained.parameters())
     optimizer = torch.optim.AdamW(params, lr=stage.lr, weight_decay=1e-4)
@@ -718,6 +727,10 @@ def _run_stage(
     writer = SummaryWriter(str(checkpoint.path.parent / TENSORBOARD_DIR)) if config.tensorboard and main else None
     since, last = step, time.perf_counter()
     while step < stage.steps:
+        if processes.any(checkpoint.stop.requested):  # a boundary: the last step is logged, nothing is pending
+            seconds[name] = before + time.perf_counter() - start
+            checkpoint.save(model, optimizer, name, step, generator, history)
+            raise checkpoint.stop.interrupted(checkpoint.path)
         _schedule(optimizer, stage, step)
         with autocast(processes.device, config.precision):
             loss, terms = stage_loss(BatchDraw(generator, processes, step))

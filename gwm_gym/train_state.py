@@ -4,26 +4,35 @@ The state holds the weights, the current stage's optimiser, generator and step, 
 (:func:`run_record`) and its training and validation episodes. A resume whose settings differ is refused with
 the list of differences, except for the settings that shape no weights (:data:`RESUME_FREE`) and the stage
 settings of a stage the state has not started yet (nothing trained so far depends on them).
+
+:func:`save_state` and :func:`load_state` write and read every run state of the package (this one,
+``finetune_state.pt``, and the ``loop.pt`` of an MBPO checkpoint), stamped with :data:`STATE_VERSION`: a state of a
+newer format is refused, naming both versions; one without a version (written before it was recorded) loads as
+version 1.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 
+from gwm_gym import __version__
 from gwm_gym.atomic import write_atomic
 from gwm_gym.config_json import setting_differences, with_defaults
 from gwm_gym.distributed import Processes
+from gwm_gym.interrupts import StopRequest
 
 if TYPE_CHECKING:
     from gwm_gym.models.world_model import GaussianWorldModel
     from gwm_gym.train import TrainConfig
 
 STATE_FILE = "train_state.pt"
+STATE_VERSION = 1
+"""format version of the run states this package writes and the newest it reads"""
 RESUME_FREE = ("out", "progress", "threads", "workers", "tensorboard", "device", "precision")
 """TrainConfig fields a resume may change: where the run lives and how fast it goes, not what it learns"""
 
@@ -38,6 +47,7 @@ class Checkpoint:
         episodes: indices of the training and validation episodes, ``{"train": [...], "val": [...]}``.
         loaded: the state the run started from (already checked against ``record`` and ``episodes``), or None.
         processes: the run's processes, of which the main one alone writes.
+        stop: asks the run to save at the next step of a stage and stop (:mod:`gwm_gym.interrupts`).
     """
 
     path: Path
@@ -45,6 +55,7 @@ class Checkpoint:
     episodes: dict[str, list[int]]
     loaded: dict | None
     processes: Processes = Processes()
+    stop: StopRequest = field(default_factory=StopRequest)
 
     def resume(self, stage: str) -> dict | None:
         """The loaded state if it stopped in the middle of ``stage`` (its optimiser, generator and step), else None."""
@@ -67,7 +78,7 @@ class Checkpoint:
             "generator": None if generator is None else generator.get_state(),
             "history": json.loads(json.dumps(history)),
         }
-        write_atomic(self.path, lambda f: torch.save(state, f))
+        save_state(self.path, state)
 
 
 def run_record(config: TrainConfig) -> dict[str, Any]:
@@ -106,15 +117,34 @@ def check_resume(state: dict, config: TrainConfig, path: Path, stages: tuple[str
                          + "\n  ".join(differ) + f"\nResume with the stored settings, or {start_over(path.parent)}.")
 
 
-def load_state(path: Path) -> dict | None:
-    """The state at ``path`` (None where there is none), loaded without pickle.
+def save_state(path: Path, state: dict[str, Any]) -> None:
+    """Write the run state ``state`` (tensors and JSON types) to ``path`` atomically, stamped with
+    :data:`STATE_VERSION`.
 
     Raises:
-        ValueError: the file is unreadable or not a training state.
+        OSError: the write failed (named, with the cause); the previous state at ``path`` is left as it was.
+    """
+    stamped = {"format_version": STATE_VERSION, **state}
+    write_atomic(path, lambda f: torch.save(stamped, f))
+
+
+def load_state(path: Path) -> dict | None:
+    """The run state at ``path`` (None where there is none), loaded without pickle.
+
+    Raises:
+        ValueError: the file is unreadable, not a run state, or of a newer format than :data:`STATE_VERSION` (the
+            message names both versions).
     """
     if not path.is_file():
         return None
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)  # a GPU run's state resumes anywhere
+        state = torch.load(path, map_location="cpu", weights_only=True)  # a GPU run's state resumes anywhere
     except Exception as exc:  # noqa: BLE001 - any unreadable state is reported the same way
         raise ValueError(f"{path} is corrupt ({exc!r}); delete it to train from scratch") from exc
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} is not a run state (it holds a {type(state).__name__}); delete it to start over")
+    version = state.get("format_version", 1)
+    if not isinstance(version, int) or version > STATE_VERSION:
+        raise ValueError(f"{path} is a run state of format version {version}; this gwm_gym ({__version__}) reads "
+                         f"versions up to {STATE_VERSION}: upgrade gwm-gym to resume it, or delete it to start over")
+    return state

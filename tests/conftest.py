@@ -1,15 +1,23 @@
-"""Shared fixtures: a tiny world model trained end to end on a few short real episodes."""
+"""Shared fixtures: a tiny world model trained end to end on a few short real episodes; a job stopped by a signal;
+a full disk."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import errno
+import io
+import os
+import subprocess
+import time
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+import gwm_gym.atomic as atomic_module
 import gwm_gym.train as train_module
 from gwm_gym.models.vae import GaussianVAEConfig
 from gwm_gym.train import STAGES, StageConfig, TrainConfig, train
@@ -76,6 +84,65 @@ def spy_steps(monkeypatch: pytest.MonkeyPatch, config: TrainConfig, stop: tuple[
     monkeypatch.setattr(train_module, "_schedule", schedule)
     return calls
 
+
+def signalled(command: Sequence[str], ready: Callable[[str], bool], signum: int, log: Path,
+              timeout: float = 300) -> tuple[int, str]:
+    """Run ``command`` (unbuffered), send it ``signum`` once ``ready(output so far)`` holds, and wait for it to end;
+    returns its exit code and its output (stdout and stderr)."""
+    with log.open("w") as out:
+        process = subprocess.Popen(list(command), stdout=out, stderr=subprocess.STDOUT,
+                                   env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        try:
+            deadline = time.monotonic() + timeout
+            while not ready(log.read_text()):
+                assert process.poll() is None, f"it ended ({process.returncode}) unready:\n{log.read_text()}"
+                assert time.monotonic() < deadline, f"not ready after {timeout} s:\n{log.read_text()}"
+                time.sleep(0.05)
+            process.send_signal(signum)
+            process.wait(timeout)
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    return process.returncode, log.read_text()
+
+
+class FullDisk:
+    """``os`` as :mod:`gwm_gym.atomic` sees it on a disk with ``room`` bytes left: a write past them writes what fits
+    and fails with ENOSPC. Set another of its functions (``fsync``, ``replace``) to make that one fail instead."""
+
+    def __init__(self, room: int) -> None:
+        self.room = room
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(os, name)
+
+    def fdopen(self, fd: int, mode: str) -> io.BufferedWriter:
+        return _FillingFile(io.FileIO(fd, "wb"), self)
+
+
+class _FillingFile(io.BufferedWriter):
+    """A file that takes up the room of its :class:`FullDisk`."""
+
+    def __init__(self, raw: io.FileIO, disk: FullDisk) -> None:
+        super().__init__(raw)
+        self.disk = disk
+
+    def write(self, data: Any) -> int:
+        size = memoryview(data).nbytes
+        if size > self.disk.room:
+            super().write(memoryview(data).cast("B")[: self.disk.room])
+            self.disk.room = 0
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.disk.room -= size
+        return super().write(data)
+
+
+def full_disk(monkeypatch: pytest.MonkeyPatch, room: int = 0) -> FullDisk:
+    """From now on, every file gwm-gym writes goes to a :class:`FullDisk` with ``room`` bytes left."""
+    disk = FullDisk(room)
+    monkeypatch.setattr(atomic_module, "os", disk)
+    return disk
 
 
 def tensorboard_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import signal
+import sys
 import warnings
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -13,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 import tyro
-from conftest import tensorboard_scalars
+from conftest import signalled, tensorboard_scalars
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.callbacks import BaseCallback
@@ -421,6 +423,37 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
     with pytest.raises(ValueError, match=r"has trained 24 steps, more than total_timesteps=16"):
         train_in_dream(config)
     assert SAC.load(tmp_path / AGENT_FILE, device="cpu").num_timesteps == 24  # the refused rerun lost nothing
+
+
+def test_a_signal_saves_the_agent_at_the_next_rollout_and_the_rerun_resumes_there(model_path: str,
+                                                                                  tmp_path: Path) -> None:
+    """SIGINT during `gwm-gym agent` saves the agent and its buffer at the next rollout, as an uninterrupted run of as
+    many steps holds them, names the agent file and exits 130; the rerun resumes there."""
+    settings = dict(model=model_path, algo="sac", start="bank", num_envs=2, checkpoint_every=4, learning_starts=4,
+                    batch_size=8, buffer_size=64, features_dim=16, eval_episodes=1, progress=False)
+    out = tmp_path / "cut"
+    argv = ["--model", model_path, "--start", "bank", "--num-envs", "2", "--checkpoint-every", "4", "--learning-starts",
+            "4", "--batch-size", "8", "--buffer-size", "64", "--features-dim", "16", "--eval-episodes", "1",
+            "--no-progress", "--total-timesteps", "100000", "--out", str(out), "--verbose", "0"]
+    assert tyro.cli(AgentArgs, args=argv).config == AgentConfig(**settings, total_timesteps=100_000, out=out)
+    code, output = signalled([sys.executable, "-m", "gwm_gym", "agent", *argv],
+                             lambda text: (out / SESSIONS_FILE).is_file(), signal.SIGINT, tmp_path / "log")
+    assert code == 130, output
+    assert f"gwm-gym: stopped by SIGINT: saved {out / AGENT_FILE}; rerun the same command to resume" in output
+    cut = SAC.load(out / AGENT_FILE, device="cpu")
+    cut.load_replay_buffer(out / REPLAY_FILE)
+    steps = cut.num_timesteps
+    assert steps >= 4 and steps % 2 == 0 and not (out / REPORT_FILE).exists()
+    assert json.loads((out / SESSIONS_FILE).read_text())[-1]["to"] == steps
+
+    train_in_dream(AgentConfig(**settings, total_timesteps=steps, out=tmp_path / "whole"))
+    whole = SAC.load(tmp_path / "whole" / AGENT_FILE, device="cpu")
+    whole.load_replay_buffer(tmp_path / "whole" / REPLAY_FILE)
+    for key, value in whole.policy.state_dict().items():
+        assert torch.equal(cut.policy.state_dict()[key], value), key
+    assert np.array_equal(cut.replay_buffer.observations, whole.replay_buffer.observations)
+    report = train_in_dream(AgentConfig(**settings, total_timesteps=steps + 4, out=out))
+    assert (report["train"]["resumed_from"], report["train"]["timesteps"]) == (steps, steps + 4)
 
 
 def test_latent_sac_with_normed_critics_trains_and_resumes(model_path: str, tmp_path: Path) -> None:

@@ -29,9 +29,10 @@ from gwm_gym.data import (
     open_dataset,
     plan_behaviour,
     save_episode,
+    verify_dataset,
 )
 from gwm_gym.data.collection import package_versions
-from gwm_gym.data.dataset import MANIFEST_NAME, append_agent_episode
+from gwm_gym.data.dataset import LOCK_NAME, MANIFEST_NAME, QUARANTINE_DIR, append_agent_episode
 from gwm_gym.data.episode import AGENT_INDEX_START, episode_path, write_arrays
 
 
@@ -93,6 +94,29 @@ def append_synthetic_agent_episodes(root: str, protocol: dict, versions: dict, w
             protocol,
             versions,
         )
+
+
+def damage_episode(root: Path, file: str, damage: str) -> None:
+    """Make a listed episode file ``"missing"``, ``"truncated"`` (its first half), ``"altered"`` (a valid file with
+    another first reward) or ``"unchecked"`` (its manifest entry loses its sha256, as manifests before checksums)."""
+    path = root / file
+    if damage == "missing":
+        path.unlink()
+    elif damage == "truncated":
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    elif damage == "altered":
+        episode = load_episode(path)
+        episode.reward[0] += 1.0
+        write_arrays(path, episode.to_arrays())
+    else:
+        stored = json.loads((root / MANIFEST_NAME).read_text())
+        del next(e for e in stored["episodes"] if e["file"] == file)["sha256"]
+        (root / MANIFEST_NAME).write_text(json.dumps(stored))
+
+
+def tree_state(root: Path) -> dict[str, tuple[int, int]]:
+    """(size, mtime in ns) of ``root`` and of every file and directory under it."""
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in [root, *root.rglob("*")]}
 
 
 def rewrite_member(path: Path, name: str, data: bytes) -> None:
@@ -241,6 +265,38 @@ def test_agent_episodes_take_their_own_indices(tmp_path: Path) -> None:
         Manifest.from_dict(stored)
 
 
+@pytest.mark.parametrize(
+    "index, damage, report",
+    [
+        (1, "missing", "episodes/reach-v3/000001.npz: missing: missing"),
+        (1, "truncated", "episodes/reach-v3/000001.npz: corrupt: truncated or corrupt (episode file"),
+        (1, "altered", "episodes/reach-v3/000001.npz: altered: checksum mismatch (sha256"),
+        (1, "unchecked", "episodes/reach-v3/000001.npz: unchecked: no checksum recorded yet"),
+        (AGENT_INDEX_START, "truncated", f"episodes/reach-v3/agent/{AGENT_INDEX_START}.npz: corrupt: truncated or"),
+    ],
+)
+def test_verify_names_each_damaged_episode_and_writes_nothing(
+    tmp_path: Path, index: int, damage: str, report: str, capsys: pytest.CaptureFixture
+) -> None:
+    """``gwm-gym collect --verify`` passes an intact dataset, then names a missing, truncated, altered, checksum-less
+    or damaged agent episode and why, exits 1, and leaves every file, directory and mtime as it was (no lock file)."""
+    from gwm_gym.cli import main
+
+    synthetic_dataset(tmp_path, ("reach-v3",), 3, 2)
+    append_synthetic_agent_episodes(str(tmp_path), {"width": 8}, {}, writer=1, count=1)
+    (tmp_path / LOCK_NAME).unlink()
+    main(["collect", "--root", str(tmp_path), "--verify"])
+    assert capsys.readouterr().out == f"{tmp_path}: 4 of 4 episodes intact\n"
+    damage_episode(tmp_path, episode_path("reach-v3", index), damage)
+    before = tree_state(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["collect", "--root", str(tmp_path), "--verify"])
+    assert exit_info.value.code == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(report) and lines[1] == f"{tmp_path}: 3 of 4 episodes intact", lines
+    assert tree_state(tmp_path) == before
+
+
 # ---------------------------------------------------------------- windows and split
 
 
@@ -377,7 +433,8 @@ def test_collect_resume_append_and_replay(tmp_path: Path) -> None:
     digests = file_digests(tmp_path)
     (tmp_path / manifest.episodes[0].file).unlink()  # lost file, still listed in the manifest
     (tmp_path / "episodes" / "reach-v3" / "000009.npz.tmp").write_bytes(b"interrupted")
-    resumed = collect(tmp_path, CollectConfig(tasks=("reach-v3",), episodes=2, workers=1, capture=protocol), False)
+    with pytest.warns(UserWarning, match=r"collecting 1 damaged episode\(s\) again .*000000.npz \(missing"):
+        resumed = collect(tmp_path, CollectConfig(tasks=("reach-v3",), episodes=2, workers=1, capture=protocol), False)
     assert resumed.episodes == manifest.episodes
     assert file_digests(tmp_path) == digests  # re-recorded with 1 worker, byte-identical to the 2-worker file
     assert not list(tmp_path.rglob("*.tmp"))
@@ -416,12 +473,85 @@ def test_concurrent_writers_lose_nothing_and_collection_skips_agent_episodes(tmp
 
     (tmp_path / dataset.records[1].file).unlink()
     agent_files = {k: v for k, v in file_digests(tmp_path).items() if "/agent/" in k}
-    with pytest.warns(UserWarning, match="agent episode files .*1000000.npz.* are missing"):
+    with pytest.warns(UserWarning, match=r"agent episodes cannot be collected again.*1000000.npz \(missing"):
         extended = collect(tmp_path, dataclasses.replace(config, episodes=2), progress=False)
     assert [(r.index, r.kind) for r in extended.episodes[:2]] == [(0, "expert"), (1, "expert")]
     assert extended.episodes[2:] == dataset.records[2:]
     assert {k: v for k, v in file_digests(tmp_path).items() if "/agent/" in k} == agent_files
     assert len(open_dataset(tmp_path)) == 7 and not list(tmp_path.rglob("*.tmp"))
+
+
+def test_collect_recollects_damaged_episodes_into_their_first_bytes(tmp_path: Path) -> None:
+    """A missing, truncated or altered collected episode, even one past the requested count, is collected again from
+    its recorded seed into the same bytes, named in a warning, and keeps its record (index, seed, checksum); a record
+    whose checksum the seed no longer gives takes the new one, with a warning naming the file."""
+    config = CollectConfig(tasks=("reach-v3",), episodes=4, capture=ProtocolConfig(max_episode_steps=2))
+    manifest = collect(tmp_path, config, progress=False)
+    digests = file_digests(tmp_path)
+    assert [r.sha256 for r in manifest.episodes] == [digests[r.file] for r in manifest.episodes]
+    for record, damage in zip(manifest.episodes, ("missing", "truncated", "altered")):
+        damage_episode(tmp_path, record.file, damage)
+    stored = json.loads((tmp_path / MANIFEST_NAME).read_text())
+    stored["episodes"][3]["sha256"] = "0" * 64
+    (tmp_path / MANIFEST_NAME).write_text(json.dumps(stored))
+    with pytest.warns(UserWarning) as caught:
+        repaired = collect(tmp_path, dataclasses.replace(config, episodes=1), progress=False)
+    named, differ = (str(w.message) for w in caught if w.category is UserWarning and str(tmp_path) in str(w.message))
+    assert "collecting 4 damaged episode(s) again from their recorded seeds" in named
+    for index, state in enumerate(("missing: missing", "corrupt: truncated", "altered: checksum", "altered: checksum")):
+        assert f"{episode_path('reach-v3', index)} ({state}" in named
+    assert "000003.npz was collected again from its seed but its bytes differ" in differ and "0" * 64 in differ
+    assert file_digests(tmp_path) == digests
+    assert repaired.episodes == manifest.episodes == Manifest.read(tmp_path).episodes
+    assert {c.state for c in verify_dataset(tmp_path)} == {"intact"}
+
+
+def test_manifest_without_checksums_loads_and_gets_them_on_the_next_collect(tmp_path: Path) -> None:
+    """A manifest written before checksums (no sha256 fields) still opens; its readable episodes are unchecked, and
+    the next collect records their checksums without rewriting them, and repairs a truncated one and one whose file
+    holds another episode."""
+    config = CollectConfig(tasks=("reach-v3",), episodes=3, capture=ProtocolConfig(max_episode_steps=1))
+    records = collect(tmp_path, config, progress=False).episodes
+    digests = file_digests(tmp_path)
+    for record in records:
+        damage_episode(tmp_path, record.file, "unchecked")
+    assert [r.sha256 for r in open_dataset(tmp_path).records] == [None] * 3
+    (tmp_path / records[0].file).write_bytes((tmp_path / records[1].file).read_bytes())
+    damage_episode(tmp_path, records[2].file, "truncated")
+    mtime = (tmp_path / records[1].file).stat().st_mtime_ns
+    checks = verify_dataset(tmp_path)
+    assert [c.state for c in checks] == ["altered", "unchecked", "corrupt"]
+    assert "contradicts its manifest entry (manifest vs file): index: 0 vs 1" in checks[0].reason
+    with pytest.warns(UserWarning, match=r"collecting 2 damaged episode\(s\) again.*000000.npz \(altered.*000002.npz"):
+        collected = collect(tmp_path, config, progress=False)
+    assert file_digests(tmp_path) == digests and (tmp_path / records[1].file).stat().st_mtime_ns == mtime
+    assert collected.episodes == records == Manifest.read(tmp_path).episodes
+    assert {c.state for c in verify_dataset(tmp_path)} == {"intact"}
+
+
+def test_collect_quarantines_damaged_agent_episodes(tmp_path: Path) -> None:
+    """A truncated or altered agent episode, which no seed reproduces, is dropped from the manifest with a warning
+    naming it, its file moved with its bytes to quarantine/; every other episode stays as it was."""
+    config = CollectConfig(tasks=("reach-v3",), episodes=1, capture=ProtocolConfig(max_episode_steps=1))
+    collect(tmp_path, config, progress=False)
+    append_synthetic_agent_episodes(str(tmp_path), config.protocol(), package_versions(), writer=1, count=3)
+    records = Manifest.read(tmp_path).episodes
+    damage_episode(tmp_path, records[1].file, "truncated")
+    damage_episode(tmp_path, records[2].file, "altered")
+    damaged = {
+        f"{QUARANTINE_DIR}/episodes/reach-v3/agent/{r.index}.{hashlib.sha256(data).hexdigest()[:12]}.npz": data
+        for r in records[1:3]
+        for data in [(tmp_path / r.file).read_bytes()]
+    }
+    kept = {r.file: file_digests(tmp_path)[r.file] for r in (records[0], records[3])}
+    with pytest.warns(UserWarning, match=rf"agent episodes cannot .*{AGENT_INDEX_START}.npz \(corrupt: .*moved to "
+                                         rf".*{AGENT_INDEX_START + 1}.npz \(altered: checksum mismatch"):
+        manifest = collect(tmp_path, config, progress=False)
+    assert manifest.episodes == [records[0], records[3]] == Manifest.read(tmp_path).episodes
+    quarantined = [p for p in (tmp_path / QUARANTINE_DIR).rglob("*") if p.is_file()]
+    assert {p.relative_to(tmp_path).as_posix(): p.read_bytes() for p in quarantined} == damaged
+    assert {k: v for k, v in file_digests(tmp_path).items() if k in kept} == kept
+    assert {c.state for c in verify_dataset(tmp_path)} == {"intact"}
 
 
 def test_collect_reports_a_failing_worker(tmp_path: Path) -> None:
@@ -493,6 +623,50 @@ def test_collect_workers_stop_when_the_collector_is_killed(tmp_path: Path) -> No
         for pid in workers:
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads child processes from Linux's /proc")
+def test_collector_killed_while_repairing_leaves_the_repair_to_the_next(tmp_path: Path) -> None:
+    """A collector killed outright while it collects a truncated episode again leaves that episode listed with its
+    first checksum, so the next collect repairs it into its first bytes."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    config = CollectConfig(tasks=("reach-v3",), episodes=2, capture=ProtocolConfig(max_episode_steps=2))
+    manifest = collect(tmp_path, config, progress=False)
+    digests = file_digests(tmp_path)
+    damage_episode(tmp_path, manifest.episodes[1].file, "truncated")
+    script = (
+        "from gwm_gym.data import CollectConfig, ProtocolConfig, collect; "
+        f"collect({str(tmp_path)!r}, CollectConfig(tasks=('reach-v3',), episodes=2, "
+        "capture=ProtocolConfig(max_episode_steps=2)), progress=False)"
+    )
+    collector = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.DEVNULL)
+    workers: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while len(workers) < 2 and time.monotonic() < deadline:  # the worker and the resource tracker
+            workers |= _children(collector.pid)
+            time.sleep(0.05)
+        assert len(workers) >= 2, f"the collector started {sorted(workers)} only"
+        collector.send_signal(signal.SIGKILL)
+        collector.wait()
+        deadline = time.monotonic() + 120
+        while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+    finally:
+        collector.kill()
+        for pid in workers:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    assert Manifest.read(tmp_path).episodes == manifest.episodes
+    assert file_digests(tmp_path) != digests, "the killed collector finished the repair; kill it sooner"
+    with pytest.warns(UserWarning, match=r"collecting 1 damaged episode\(s\) again.*000001.npz \(corrupt: truncated"):
+        collect(tmp_path, config, progress=False)
+    assert file_digests(tmp_path) == digests
+    assert Manifest.read(tmp_path).episodes == manifest.episodes
 
 
 # ---------------------------------------------------------------- Ornstein-Uhlenbeck random actions

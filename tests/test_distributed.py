@@ -4,6 +4,7 @@ processes match those of one process with the same global batches, and resuming 
 from __future__ import annotations
 
 import os
+import signal
 import socket
 from dataclasses import replace
 from pathlib import Path
@@ -15,6 +16,7 @@ from conftest import spy_steps, tiny_config
 
 import gwm_gym
 from gwm_gym.distributed import BatchDraw, Processes
+from gwm_gym.interrupts import Interrupted, StopRequest
 from gwm_gym.models.noise import normal
 from gwm_gym.models.vae import GaussianVAE
 from gwm_gym.train import STATE_FILE, TrainConfig, train
@@ -26,17 +28,23 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _process(rank: int, world_size: int, port: int, config: TrainConfig) -> None:
-    """One of the processes torchrun would start: its environment, then the training command's work."""
+def _process(rank: int, world_size: int, port: int, config: TrainConfig, stopped_rank: int | None) -> None:
+    """One of the processes torchrun would start: its environment, then the training command's work; process
+    ``stopped_rank`` alone has been asked to stop (as by a signal), and every one must stop at the same step."""
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    train(config)
+    try:
+        train(config, StopRequest(signal.SIGTERM if rank == stopped_rank else None))
+        assert stopped_rank is None, "a process was asked to stop, and this one trained on to the end"
+    except Interrupted as stopped:
+        assert stopped_rank is not None and stopped.saved == config.out / STATE_FILE
     torch.distributed.destroy_process_group()
 
 
-def train_on_processes(config: TrainConfig, world_size: int = 2) -> None:
-    mp.start_processes(_process, args=(world_size, _free_port(), config), nprocs=world_size, start_method="spawn")
+def train_on_processes(config: TrainConfig, world_size: int = 2, stopped_rank: int | None = None) -> None:
+    mp.start_processes(_process, args=(world_size, _free_port(), config, stopped_rank), nprocs=world_size,
+                       start_method="spawn")
 
 
 def test_batch_draws_partition_the_global_batch() -> None:
@@ -73,6 +81,17 @@ def test_two_processes_resume_a_run_of_one(tiny_model_path: Path, tmp_path: Path
     assert torch.load(tmp_path / "resumed" / STATE_FILE, weights_only=True)["step"] == 2
     train_on_processes(config)
     assert_same_weights(tmp_path / "resumed", tiny_model_path)
+
+
+def test_a_stop_asked_of_one_process_stops_all_at_the_same_step(tiny_model_path: Path, tmp_path: Path) -> None:
+    """A stop that reaches one process alone (a signal to one of them) stops both at its next step, the main one
+    saving the state there; the run then resumes on one process and ends at the uninterrupted run's weights."""
+    config = replace(tiny_config(tiny_model_path.parent), out=tmp_path / "stopped")
+    train_on_processes(config, stopped_rank=1)
+    state = torch.load(tmp_path / "stopped" / STATE_FILE, weights_only=True)
+    assert (state["stage"], state["step"]) == ("vae", 0) and not (tmp_path / "stopped" / "config.json").exists()
+    train(config)
+    assert_same_weights(tmp_path / "stopped", tiny_model_path)
 
 
 def assert_same_weights(path: Path, reference_path: Path) -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import json
+import signal
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,7 +14,8 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
-from conftest import tensorboard_scalars
+import tyro
+from conftest import signalled, tensorboard_scalars
 from stable_baselines3.common.callbacks import BaseCallback
 
 import gwm_gym
@@ -32,6 +35,7 @@ from gwm_gym.agents.mbpo import (
     AGENT_FILE,
     EPISODES_DIR,
     LATEST_FILE,
+    LOOP_FILE,
     PROGRESS_FILE,
     REPLAY_FILE,
     RUN_FILE,
@@ -52,6 +56,7 @@ from gwm_gym.finetune import STATE_FILE as FINETUNE_STATE
 from gwm_gym.finetune import FinetuneConfig, ModelUpdater, UpdateConfig, finetune, validation
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import StateRun
+from gwm_gym.train_state import STATE_VERSION, load_state
 
 HORIZON = 8  # steps per episode of the tiny model (tests/conftest.py)
 
@@ -246,6 +251,86 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
                                           until=16))
     assert whole_and_cut["mbpo-pretrained"]["last_step"] == [16, 16]
     assert (tmp_path / "cut" / PROGRESS_FILE).read_text().count("\n") == 5
+
+
+def test_a_signal_checkpoints_the_loop_at_the_next_episode_end_and_the_rerun_resumes_there(
+        tiny_model_path: Path, tmp_path: Path) -> None:
+    """SIGINT during `gwm-gym mbpo` checkpoints the loop at the next end of a real episode (without an evaluation), as
+    the uninterrupted run holds it there, names the checkpoint and exits 130; the rerun resumes from it."""
+    out = tmp_path / "cut"
+    config = tiny_run(tiny_model_path, out, total_steps=4800, eval_every=48)
+    argv = ["--task", "reach-v3", "--model", str(tiny_model_path), "--total-steps", "4800", "--seed-steps", "8",
+            "--rollouts", "4", "--rollout-horizon", "3", "--batch-size", "16", "--eval-every", "48",
+            "--eval-episodes", "2", "--out", str(out), "--no-progress", "--seed-model-steps", "4",
+            "--model-update.batch", "4", "--model-update.horizon", "2", "--model-update.window", "4", "--cut-margin",
+            "1000"]
+    assert tyro.cli(MBPOConfig, args=argv) == config
+
+    def two_episodes(text: str) -> bool:  # past the seed steps and an episode of the agent's
+        return len(list((out / EPISODES_DIR / "reach-v3").glob("*.npz"))) >= 2
+
+    code, output = signalled([sys.executable, "-m", "gwm_gym", "mbpo", *argv], two_episodes, signal.SIGINT,
+                             tmp_path / "log")
+    assert code == 130, output
+    steps = json.loads((out / LATEST_FILE).read_text())["real_steps"]
+    checkpoint = out / f"checkpoint-{steps:09d}"
+    assert f"gwm-gym: stopped by SIGINT: saved {checkpoint}; rerun the same command to resume" in output
+    assert 16 <= steps < 48 and steps % HORIZON == 0 and len(load_runs(out / EPISODES_DIR, "reach-v3")) == steps // 8
+    loop = load_state(checkpoint / LOOP_FILE)
+    assert [r["real_steps"] for r in loop["rows"]] == [0] and loop["format_version"] == STATE_VERSION
+
+    class Reference(BaseCallback):
+        """Keeps the agent and the world model of the uninterrupted run as they are at ``steps``, then stops it."""
+
+        def _on_rollout_start(self) -> None:
+            if self.model.num_timesteps == steps:
+                self.policy = copy.deepcopy(self.model.policy.state_dict())
+                self.buffer = self.model.replay_buffer.size(), self.model.replay_buffer.imagined.size()
+                self.world_model = self.model.get_env().envs[0].unwrapped.model.weights_sha256  # updated in place
+                raise KeyboardInterrupt
+
+        def _on_step(self) -> bool:
+            return True
+
+    reference = Reference()
+    with pytest.raises(KeyboardInterrupt):
+        run_mbpo(replace(config, out=tmp_path / "whole"), callback=reference)
+    agent = TimedSAC.load(checkpoint / AGENT_FILE, device="cpu")
+    agent.load_replay_buffer(checkpoint / REPLAY_FILE)
+    for key, value in reference.policy.items():
+        assert torch.equal(agent.policy.state_dict()[key], value), key
+    assert (agent.replay_buffer.size(), agent.replay_buffer.imagined.size()) == reference.buffer
+    assert gwm_gym.load(checkpoint / "model").weights_sha256 == reference.world_model
+
+    resumed = run_mbpo(replace(config, total_steps=48))
+    assert [r["real_steps"] for r in resumed["rows"]] == [0, 48]
+
+
+def test_a_signal_saves_finetuning_at_the_next_step_and_the_rerun_ends_as_an_uninterrupted_run(
+        tiny_model_path: Path, tmp_path: Path) -> None:
+    """SIGTERM during `gwm-gym finetune` saves its state at the next step, names it and exits 143; the rerun ends
+    with the weights and history (losses since the last entry included) of an uninterrupted run."""
+    for k, run in enumerate(real_runs(tiny_model_path, 6, seed=200)):
+        save_run(tmp_path / "data", "reach-v3", k, run)
+    settings = dict(model=str(tiny_model_path), data=tmp_path / "data", checkpoint_every=20, val_fraction=0.34,
+                    progress=False, update=UpdateConfig(batch=4, horizon=2, window=4))
+    out = tmp_path / "cut"
+    argv = ["--model", str(tiny_model_path), "--data", str(tmp_path / "data"), "--checkpoint-every", "20",
+            "--val-fraction", "0.34", "--no-progress", "--update.batch", "4", "--update.horizon", "2",
+            "--update.window", "4", "--steps", "100000", "--out", str(out)]
+    assert tyro.cli(FinetuneConfig, args=argv) == FinetuneConfig(**settings, steps=100_000, out=out)
+    code, output = signalled([sys.executable, "-m", "gwm_gym", "finetune", *argv],
+                             lambda text: (out / FINETUNE_STATE).is_file(), signal.SIGTERM, tmp_path / "log")
+    assert code == 143, output
+    assert f"gwm-gym: stopped by SIGTERM: saved {out / FINETUNE_STATE}; rerun the same command" in output
+    state = load_state(out / FINETUNE_STATE)
+    steps = state["step"]
+    assert steps >= 20 and state["format_version"] == STATE_VERSION
+
+    whole = finetune(FinetuneConfig(**settings, steps=steps + 25, out=tmp_path / "whole"))
+    resumed = finetune(FinetuneConfig(**settings, steps=steps + 25, out=out))
+    assert resumed["history"] == whole["history"]
+    assert gwm_gym.load(out).weights_sha256 == gwm_gym.load(tmp_path / "whole").weights_sha256
 
 
 def captured_runs(model: GaussianWorldModel, episodes: int, obs_mode: str = "latent") -> list[BehaviourRun]:

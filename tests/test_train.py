@@ -6,14 +6,18 @@ import json
 import math
 import re
 import shutil
-from dataclasses import asdict, replace
+import signal
+import sys
+from dataclasses import asdict, fields, is_dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import SCHEDULE, TINY_VAE, spy_steps, tensorboard_scalars, tiny_config
+import tyro
+from conftest import SCHEDULE, TINY_VAE, full_disk, signalled, spy_steps, tensorboard_scalars, tiny_config
 from torch import Tensor
 
 import gwm_gym
@@ -28,6 +32,7 @@ from gwm_gym.models.state import HAND, OBS_DIM
 from gwm_gym.models.transition import STATE_HALVES
 from gwm_gym.models.world_model import GaussianWorldModel, condition_dim
 from gwm_gym.train import MOMENT_STRIDE, STAGES, STATE_FILE, StageConfig, TrainConfig, train
+from gwm_gym.train_state import STATE_VERSION, load_state
 
 
 def fixture_config(tiny_model_path: Path, out: Path, **changes) -> TrainConfig:
@@ -39,6 +44,23 @@ def assert_same_weights(model: torch.nn.Module, reference: torch.nn.Module) -> N
     state = model.state_dict()
     for key, value in reference.state_dict().items():
         assert torch.equal(state[key], value), key
+
+
+def command_line(config: Any, defaults: Any, prefix: str = "") -> list[str]:
+    """The options that turn ``defaults`` into ``config`` (nested configs as ``--vae.width``)."""
+    argv = []
+    for f in fields(config):
+        value, default = getattr(config, f.name), getattr(defaults, f.name)
+        name = prefix + f.name.replace("_", "-")
+        if value == default:
+            continue
+        if is_dataclass(value):
+            argv += command_line(value, default, name + ".")
+        elif isinstance(value, bool):
+            argv.append(f"--{prefix}{'' if value else 'no-'}{f.name.replace('_', '-')}")
+        else:
+            argv += [f"--{name}", str(value)]
+    return argv
 
 
 def test_train_writes_checkpoint_with_history(tiny_model_path: Path) -> None:
@@ -120,6 +142,68 @@ def test_resume_mid_stage_continues_at_saved_step_and_matches_uninterrupted(
         assert history[stage] == reference[stage], stage
 
 
+def test_a_signal_saves_the_state_at_the_next_step_and_the_rerun_ends_as_an_uninterrupted_run(
+    tmp_path: Path, tiny_model_path: Path, monkeypatch
+) -> None:
+    """SIGTERM during `gwm-gym train` saves the state at the running stage's next step, names it and exits 143;
+    the rerun resumes at that step and ends with the weights and history of an uninterrupted run."""
+    longer = dict(dynamics_stage=StageConfig(300, 4, 1e-3), checkpoint_every=25)
+    whole = train(fixture_config(tiny_model_path, tmp_path / "whole", **longer))
+    config = fixture_config(tiny_model_path, tmp_path / "cut", **longer)
+    argv = command_line(config, TrainConfig())
+    assert tyro.cli(TrainConfig, args=argv) == config
+    code, output = signalled([sys.executable, "-m", "gwm_gym", "train", *argv],
+                             lambda text: "dynamics step 25:" in text, signal.SIGTERM, tmp_path / "log")
+    path = config.out / STATE_FILE
+    assert code == 143, output
+    assert f"gwm-gym: stopped by SIGTERM: saved {path}; rerun the same command to resume" in output
+    state = load_state(path)
+    assert state["stage"] == "dynamics" and 25 <= state["step"] < 300 and state["format_version"] == STATE_VERSION
+
+    steps = spy_steps(monkeypatch, config)
+    resumed = train(config)
+    assert steps == [("dynamics", s) for s in range(state["step"], 300)] + [("reward", s) for s in range(4)]
+    assert_same_weights(resumed, whole)
+    history = json.loads((config.out / "config.json").read_text())["training"]["history"]
+    reference = json.loads((tmp_path / "whole" / "config.json").read_text())["training"]["history"]
+    for stage in STAGES:
+        assert history[stage] == reference[stage], stage
+
+
+def test_a_full_disk_at_a_save_keeps_the_last_state_and_the_rerun_loses_nothing(
+    tmp_path: Path, tiny_model_path: Path, monkeypatch
+) -> None:
+    """Out of space at the save after dynamics step 4: the run stops naming the state file and the cause, the state
+    of step 2 stays readable, and the rerun ends with the weights of the uninterrupted run."""
+    config = fixture_config(tiny_model_path, tmp_path / "model")
+
+    def schedule(optimizer: torch.optim.Optimizer, stage: StageConfig, step: int) -> None:
+        if stage is config.dynamics_stage and step == 3:
+            full_disk(monkeypatch)
+        SCHEDULE(optimizer, stage, step)
+
+    monkeypatch.setattr(train_module, "_schedule", schedule)
+    path = config.out / STATE_FILE
+    with pytest.raises(OSError, match=f"could not write {re.escape(str(path))} \\(No space left on device\\)"):
+        train(config)
+    monkeypatch.undo()
+    state = load_state(path)
+    assert (state["stage"], state["step"]) == ("dynamics", 2)
+    assert_same_weights(train(config), gwm_gym.load(tiny_model_path))
+
+
+def test_a_state_of_a_newer_format_is_refused_naming_both_versions(tmp_path: Path, tiny_model_path: Path) -> None:
+    """A training state that a newer gwm-gym wrote is refused before any collection, naming its format version and
+    the newest read here."""
+    out = tmp_path / "model"
+    out.mkdir()
+    state = torch.load(tiny_model_path / STATE_FILE, weights_only=True)
+    assert state["format_version"] == STATE_VERSION == 1
+    torch.save({**state, "format_version": 2}, out / STATE_FILE)
+    with pytest.raises(ValueError, match=r"format version 2; this gwm_gym \(.*\) reads versions up to 1: upgrade"):
+        train(fixture_config(tiny_model_path, out))
+
+
 def test_resume_refuses_other_settings_and_unreadable_states(tmp_path: Path, tiny_model_path: Path) -> None:
     """A state whose weight-shaping settings differ (another task, more steps of a finished stage) is refused with
     each difference and how to start over; so are a state of other episodes, one without settings and a corrupt
@@ -153,10 +237,12 @@ def test_resume_refuses_other_settings_and_unreadable_states(tmp_path: Path, tin
 def test_a_state_from_before_a_setting_existed_resumes_at_its_default(tmp_path: Path, tiny_model_path: Path,
                                                                       monkeypatch) -> None:
     """A state written before settings were added (here without ``dit_heads``, ``preset``, ``transition_gate`` and
-    the nested ``exploration.ou_theta``) resumes under their defaults, and is refused under other values."""
+    the nested ``exploration.ou_theta``) and before states recorded their format version resumes under their
+    defaults, and is refused under other values."""
     out = tmp_path / "model"
     out.mkdir()
     state = torch.load(tiny_model_path / STATE_FILE, weights_only=True)
+    del state["format_version"]
     for key in ("dit_heads", "preset", "transition_gate"):
         del state["config"][key]
     del state["config"]["exploration"]["ou_theta"]

@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import full_disk
 from safetensors.torch import load_file, save_file
 
 import gwm_gym
@@ -137,6 +138,30 @@ def test_load_errors(tmp_path: Path) -> None:
     (path / WEIGHTS_FILE).unlink()
     with pytest.raises(FileNotFoundError, match="model.safetensors is missing"):
         GaussianWorldModel.load(path)
+
+
+def test_a_checkpoint_of_a_newer_format_is_refused_naming_both_versions(tmp_path: Path) -> None:
+    """A checkpoint a newer gwm-gym wrote (format version 2) is refused, naming its version and the one read here."""
+    path = tiny_model().save(tmp_path / "ckpt")
+    meta = json.loads((path / CONFIG_FILE).read_text())
+    (path / CONFIG_FILE).write_text(json.dumps({**meta, "format_version": 2}))
+    with pytest.raises(ValueError, match=r"format version 2 .* reads version 1; upgrade gwm-gym to load it"):
+        GaussianWorldModel.load(path)
+
+
+def test_a_checkpoint_save_on_a_full_disk_keeps_the_previous_checkpoint(tmp_path: Path, monkeypatch) -> None:
+    """A save over a checkpoint that runs out of space after the weights, at the config, names the config and the
+    cause and leaves the previous checkpoint whole: its weights and config still match and load."""
+    model = tiny_model()
+    path = model.save(tmp_path / "ckpt")
+    before = GaussianWorldModel.load(path).weights_sha256
+    with torch.no_grad():
+        next(model.parameters()).add_(1.0)
+    full_disk(monkeypatch, room=(path / WEIGHTS_FILE).stat().st_size + 10)  # room for the new weights alone
+    with pytest.raises(OSError, match=f"could not write {path / CONFIG_FILE} \\(No space left on device\\)"):
+        model.save(path)
+    assert GaussianWorldModel.load(path).weights_sha256 == before != model.weights_sha256
+    assert not list(path.glob(f"*{TEMP_SUFFIX}"))
 
 
 def test_config_must_share_the_vae_tokens() -> None:

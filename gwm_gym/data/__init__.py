@@ -6,7 +6,15 @@ MuJoCo capture stack on first use.
 
 from typing import Any
 
-from gwm_gym.data.dataset import Dataset, Manifest, append_agent_episode, open_dataset
+from gwm_gym.data.dataset import (
+    Dataset,
+    EpisodeCheck,
+    Manifest,
+    append_agent_episode,
+    check_episode,
+    open_dataset,
+    verify_dataset,
+)
 from gwm_gym.data.episode import (
     AGENT_INDEX_START,
     FORMAT_VERSION,
@@ -30,11 +38,13 @@ __all__ = [
     "Behaviour",
     "Dataset",
     "Episode",
+    "EpisodeCheck",
     "EpisodeRecord",
     "ExplorationConfig",
     "Manifest",
     "SequenceDataset",
     "append_agent_episode",
+    "check_episode",
     "episode_split",
     "load_episode",
     "load_run",
@@ -43,6 +53,7 @@ __all__ = [
     "plan_behaviour",
     "save_episode",
     "save_run",
+    "verify_dataset",
     *_COLLECTION_NAMES,
 ]
 

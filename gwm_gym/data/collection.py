@@ -12,7 +12,7 @@ import traceback
 import warnings
 import zlib
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -23,14 +23,14 @@ from tqdm.auto import tqdm
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.capture import CaptureConfig, CapturedTask, all_tasks, family_of, one_family
 from gwm_gym.config_json import setting_differences
-from gwm_gym.data.dataset import MANIFEST_NAME, Manifest, dataset_lock
+from gwm_gym.data.dataset import MANIFEST_NAME, Manifest, check_episode, dataset_lock, quarantine_episode
 from gwm_gym.data.episode import (
     AGENT_INDEX_START,
     Episode,
     EpisodeRecord,
     episode_path,
-    read_arrays,
-    read_meta,
+    file_sha256,
+    load_episode,
     save_episode,
 )
 from gwm_gym.data.exploration import LEGACY_EXPLORATION, ExplorationConfig, choose_action, plan_behaviour
@@ -277,31 +277,60 @@ def package_versions() -> dict[str, str]:
 
 
 def _record_from_file(root: Path, config: CollectConfig, task: str, index: int) -> EpisodeRecord | None:
-    """The record of an episode file that is on disk but not in the manifest, or None if it is unusable."""
+    """The record of an episode file that is on disk but not in the manifest (written before an interruption),
+    or None if it is missing, unreadable or not this collection's episode."""
     path = root / episode_path(task, index)
     try:
-        meta = read_meta(path)
-        arrays = read_arrays(path, ["behaviour", "success"])
+        episode = load_episode(path)
     except (FileNotFoundError, ValueError):
         return None
-    if (meta["task"], meta["index"], meta["seed"]) != (task, index, episode_seeds(config.seed, task, index)[0]):
+    if (episode.task, episode.index, episode.seed) != (task, index, episode_seeds(config.seed, task, index)[0]):
         return None
-    return EpisodeRecord(
-        task=task,
-        index=index,
-        seed=meta["seed"],
-        file=episode_path(task, index),
-        steps=int(meta["steps"]),
-        kind=meta["kind"],
-        off_expert_steps=int((arrays["behaviour"] != 0).sum()),
-        success=bool(arrays["success"].any()),
-    )
+    return EpisodeRecord.of(episode, file_sha256(path))
 
 
-def _prepare(root: Path, config: CollectConfig) -> tuple[Manifest, list[tuple[str, int]]]:
-    """Load or start the manifest, reconcile it with the files on disk, and list the episodes to record.
+def _check_listed(root: Path, manifest: Manifest) -> list[EpisodeRecord]:
+    """Check every listed episode file (:func:`check_episode`) and return the damaged collected ones, which the
+    caller records again from their seeds; the manifest is updated in place.
+
+    A readable file without a checksum gets its bytes' checksum. A damaged collected episode keeps its record and
+    checksum until its new file is in, so an interrupted repair is redone. A damaged agent episode cannot be
+    recorded again: its record is dropped and its file, if any, moved to ``quarantine/``. Each is named in a warning.
+    """
+    kept, repairs, lost = [], [], []
+    for check in (check_episode(root, record) for record in manifest.episodes):
+        if not check.damaged:
+            kept.append(replace(check.record, sha256=check.sha256))
+        elif check.record.kind == "agent":
+            moved = "" if check.state == "missing" else f"; moved to {quarantine_episode(root, check)}"
+            lost.append(f"{check.record.file} ({check.state}: {check.reason}{moved})")
+        else:
+            kept.append(check.record)
+            repairs.append(check)
+    if lost:
+        warnings.warn(
+            f"{root}: agent episodes cannot be collected again, so these damaged ones were dropped from the "
+            "manifest: " + "; ".join(lost),
+            stacklevel=4,
+        )
+    if repairs:
+        warnings.warn(
+            f"{root}: collecting {len(repairs)} damaged episode(s) again from their recorded seeds: "
+            + "; ".join(f"{c.record.file} ({c.state}: {c.reason})" for c in repairs),
+            stacklevel=4,
+        )
+    manifest.episodes = kept
+    return [c.record for c in repairs]
+
+
+def _prepare(root: Path, config: CollectConfig) -> tuple[Manifest, list[EpisodeRecord], list[tuple[str, int]]]:
+    """Load or start the manifest, check it against the files on disk, and list the episodes to record.
 
     The caller holds the exclusive :func:`dataset_lock`, so every temporary file is a dead writer's.
+
+    Returns:
+        The manifest to write, the records of the damaged collected episodes, and the (task, index) of every
+        episode to record: those damaged ones first, then the requested ones that are neither listed nor on disk.
     """
     if (root / MANIFEST_NAME).exists():
         manifest = Manifest.read(root)
@@ -325,29 +354,30 @@ def _prepare(root: Path, config: CollectConfig) -> tuple[Manifest, list[tuple[st
         manifest = Manifest(config.protocol(), config.exploration_settings(), package_versions())
     for temp in root.rglob("*" + TEMP_SUFFIX):
         temp.unlink()  # an interrupted write; its episode is recorded again
-    lost_agent = [r.file for r in manifest.episodes if r.kind == "agent" and not (root / r.file).is_file()]
-    if lost_agent:
-        warnings.warn(f"{root}: agent episode files {lost_agent} are missing; dropped from the manifest", stacklevel=3)
-    records = {(r.task, r.index): r for r in manifest.episodes if (root / r.file).is_file()}
-    todo = []
+    repairs = _check_listed(root, manifest)
+    todo = [(r.task, r.index) for r in repairs]
+    listed = {(r.task, r.index) for r in manifest.episodes}
     for task in config.tasks:
         for index in range(config.episodes):
-            if (task, index) in records:
+            if (task, index) in listed:
                 continue
             record = _record_from_file(root, config, task, index)
             if record is None:
                 todo.append((task, index))
             else:
-                records[task, index] = record
-    manifest.episodes = sorted(records.values(), key=lambda r: (r.task, r.index))
-    return manifest, todo
+                manifest.add([record])
+    return manifest, repairs, todo
 
 
 def collect(root: str | Path, config: CollectConfig, progress: bool = True, stall_timeout_s: float = 300.0) -> Manifest:
     """Collect (or resume, or extend) the dataset at ``root``.
 
-    Episodes already on disk are kept; an episode file written before an interruption but not yet in the
-    manifest is adopted as is; missing episodes and interrupted writes are recorded again. A root that
+    Every listed episode file is checked against its manifest record (:func:`check_episode`): one that
+    matches is kept (one without a checksum, from an older manifest, gets it); a missing, truncated or altered
+    collected episode is recorded again from its seed, the same bytes as the first time (a warning names it,
+    and another if the new bytes differ); a damaged agent episode is dropped from the manifest and its file moved
+    to ``quarantine/`` (a warning names it). An episode file written before an interruption but not yet in the
+    manifest is adopted if it loads; missing episodes and interrupted writes are recorded again. A root that
     already holds a dataset must have the same protocol and exploration settings (a dataset of agent
     episodes alone has no exploration yet and takes this collection's). Agent episodes are kept and never
     counted. Other collectors and recorders may write the same root meanwhile (see
@@ -371,8 +401,9 @@ def collect(root: str | Path, config: CollectConfig, progress: bool = True, stal
         raise ValueError(f"stall_timeout_s must be > 0, got {stall_timeout_s}")
     root = Path(root)
     with dataset_lock(root):
-        manifest, todo = _prepare(root, config)
+        manifest, repairs, todo = _prepare(root, config)
         manifest.write(root)
+    first_sha256 = {(r.task, r.index): r.sha256 for r in repairs}
     if not todo:
         return manifest
     frames_per_episode = config.capture.for_task(config.tasks[0]).max_episode_steps + 1
@@ -413,9 +444,20 @@ def collect(root: str | Path, config: CollectConfig, progress: bool = True, stal
                 frames += 1
                 bar.update(1)
             else:
+                record = EpisodeRecord(**payload)
+                first = first_sha256.get((record.task, record.index))
+                if first is not None and first != record.sha256:
+                    versions = package_versions()
+                    warnings.warn(
+                        f"{root}: {record.file} was collected again from its seed but its bytes differ from the first "
+                        f"recording's (sha256 {record.sha256}, was {first}), "
+                        + ("under the dataset's package versions" if versions == manifest.versions else
+                           f"under {versions} where the dataset was collected with {manifest.versions}"),
+                        stacklevel=2,
+                    )
                 with dataset_lock(root):  # merge into the manifest as it is now: other writers may have added
                     manifest = Manifest.read(root)
-                    manifest.add([EpisodeRecord(**payload)])
+                    manifest.add([record])
                     manifest.write(root)
                 remaining -= 1
                 bar.set_postfix(episodes=len(todo) - remaining, fps=f"{frames / (time.perf_counter() - start):.1f}")

@@ -20,7 +20,13 @@ split is deterministic and recording more agent episodes moves no episode betwee
 ``manifest.json`` holds ``format_version``, the
 capture ``protocol``, the ``exploration`` settings (empty while the dataset holds only agent episodes: the
 first collection fills them in), package ``versions`` and the ``episodes`` list of :class:`EpisodeRecord`,
-whose ``file`` must be the path above (never a path outside the dataset).
+whose ``file`` must be the path above (never a path outside the dataset) and whose ``sha256`` is the checksum
+of the file's bytes as written (null in manifests written before checksums).
+
+:func:`check_episode` compares a listed file with its record; :func:`verify_dataset` checks them all and
+writes nothing (``gwm-gym collect --verify``). :func:`gwm_gym.data.collect` checks them when it resumes or
+extends: it records a damaged collected episode again from its seed (the same bytes), and moves a damaged
+agent episode, which no seed reproduces, to ``quarantine/`` (:func:`quarantine_episode`) and off the manifest.
 
 Every file is written through :func:`gwm_gym.atomic.write_atomic` (a unique temporary name, then
 ``os.replace``). Several processes may write one dataset at once (collectors, recorders): each manifest
@@ -34,6 +40,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import os
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -47,12 +54,16 @@ from gwm_gym.data.episode import (
     FORMAT_VERSION,
     Episode,
     EpisodeRecord,
+    file_sha256,
     load_episode,
     save_episode,
 )
 
 MANIFEST_NAME = "manifest.json"
 LOCK_NAME = ".lock"
+QUARANTINE_DIR = "quarantine"
+"""Where :func:`quarantine_episode` keeps the bytes of damaged episodes that cannot be recorded again."""
+EPISODE_STATES = ("intact", "unchecked", "missing", "corrupt", "altered")
 
 
 @dataclass
@@ -192,6 +203,90 @@ def append_agent_episode(
         manifest.add([record])
         manifest.write(root)
     return record
+
+
+@dataclass(frozen=True)
+class EpisodeCheck:
+    """What :func:`check_episode` found of one listed episode file.
+
+    Attributes:
+        record: the episode's manifest record.
+        state: one of :data:`EPISODE_STATES`: ``"intact"`` (its bytes hash to the recorded checksum),
+            ``"unchecked"`` (readable and matching its record, but the manifest records no checksum yet),
+            ``"missing"``, ``"corrupt"`` (truncated or otherwise unreadable) or ``"altered"`` (readable, but
+            other bytes than the checksum, or contents that contradict the record).
+        reason: the state in words, naming what differs.
+        sha256: the file's checksum now; None when it is missing.
+    """
+
+    record: EpisodeRecord
+    state: str
+    reason: str
+    sha256: str | None
+
+    def __post_init__(self) -> None:
+        if self.state not in EPISODE_STATES:
+            raise ValueError(f"EpisodeCheck.state must be one of {EPISODE_STATES}, got {self.state!r}")
+
+    @property
+    def damaged(self) -> bool:
+        """Whether the file no longer holds the recorded episode (missing, corrupt or altered)."""
+        return self.state in ("missing", "corrupt", "altered")
+
+
+def check_episode(root: str | Path, record: EpisodeRecord) -> EpisodeCheck:
+    """Compare the file of ``record`` under ``root`` with the record; reads it, writes nothing.
+
+    A file whose bytes hash to ``record.sha256`` is intact without being parsed (it is the file as written);
+    any other is loaded whole, so truncation and damage inside the zip are found.
+    """
+    path = Path(root) / record.file
+    if not path.is_file():
+        return EpisodeCheck(record, "missing", "missing", None)
+    sha256 = file_sha256(path)
+    if sha256 == record.sha256:
+        return EpisodeCheck(record, "intact", "intact", sha256)
+    try:
+        episode = load_episode(path)
+    except ValueError as exc:
+        return EpisodeCheck(record, "corrupt", f"truncated or corrupt ({exc})", sha256)
+    if record.sha256 is not None:
+        return EpisodeCheck(
+            record, "altered", f"checksum mismatch (sha256 {sha256}, the manifest records {record.sha256})", sha256
+        )
+    differences = setting_differences(asdict(record), asdict(EpisodeRecord.of(episode)), ignore=("file", "sha256"))
+    if differences:
+        return EpisodeCheck(
+            record, "altered", "the file contradicts its manifest entry (manifest vs file): " + "; ".join(differences),
+            sha256,
+        )
+    return EpisodeCheck(record, "unchecked", "no checksum recorded yet (the file is readable)", sha256)
+
+
+def verify_dataset(root: str | Path) -> list[EpisodeCheck]:
+    """Check every episode the manifest at ``root`` lists (:func:`check_episode`), writing nothing.
+
+    Raises:
+        FileNotFoundError: the root or its manifest does not exist.
+        ValueError: the manifest is corrupt or of another format version.
+    """
+    root = Path(root)
+    return [check_episode(root, record) for record in Manifest.read(root).episodes]
+
+
+def quarantine_episode(root: str | Path, check: EpisodeCheck) -> Path:
+    """Move the file of a damaged (corrupt or altered) episode out of the dataset, keeping it, to its path
+    under ``root/quarantine/`` with its checksum's first 12 digits (``.../<index>.<sha256[:12]>.npz``); the
+    caller holds the exclusive :func:`dataset_lock` and drops the record from the manifest.
+
+    Returns:
+        The quarantined file's path.
+    """
+    root = Path(root)
+    target = root / QUARANTINE_DIR / Path(check.record.file).with_suffix(f".{check.sha256[:12]}.npz")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(root / check.record.file, target)
+    return target
 
 
 @dataclass

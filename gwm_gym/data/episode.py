@@ -31,8 +31,10 @@ episode collected twice gives byte-identical files.
 from __future__ import annotations
 
 import enum
+import hashlib
 import io
 import json
+import re
 import zipfile
 import zlib
 from collections.abc import Iterable
@@ -53,6 +55,7 @@ AGENT_INDEX_START = 1_000_000
 """First index of a task's agent episodes; collected episodes stay below it (see the module docstring)."""
 STATE_PREFIX = "state."
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+_SHA256 = re.compile("[0-9a-f]{64}")
 _READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError, ValueError)
 
 
@@ -192,10 +195,13 @@ class EpisodeRecord:
         kind: ``"expert"``, ``"random"`` or ``"agent"``.
         off_expert_steps: how many actions were not the expert's (all of an agent episode's).
         success: whether ``info["success"]`` was true at any step.
+        sha256: hex SHA-256 of the file's bytes as written; None in manifests written before checksums (the
+            next :func:`gwm_gym.data.collect` records it).
 
     Raises:
-        ValueError: the kind is unknown or its index out of its range, or ``file`` is not the format's path
-            (such as ``../outside.npz`` or an absolute path: a manifest never points outside its dataset).
+        ValueError: the kind is unknown or its index out of its range, ``file`` is not the format's path
+            (such as ``../outside.npz`` or an absolute path: a manifest never points outside its dataset), or
+            ``sha256`` is not 64 lowercase hex digits.
     """
 
     task: str
@@ -206,6 +212,7 @@ class EpisodeRecord:
     kind: str
     off_expert_steps: int
     success: bool
+    sha256: str | None = None
 
     def __post_init__(self) -> None:
         what = f"manifest entry of {self.task} episode {self.index}"
@@ -215,9 +222,12 @@ class EpisodeRecord:
                 f"{what}: file {self.file!r} is not {episode_path(self.task, self.index)!r}; refusing a path that "
                 "may lead outside the dataset"
             )
+        if self.sha256 is not None and not (isinstance(self.sha256, str) and _SHA256.fullmatch(self.sha256)):
+            raise ValueError(f"{what}: sha256 must be 64 lowercase hex digits or null, got {self.sha256!r}")
 
     @classmethod
-    def of(cls, episode: Episode) -> EpisodeRecord:
+    def of(cls, episode: Episode, sha256: str | None = None) -> EpisodeRecord:
+        """The record of ``episode``, whose file has the checksum ``sha256`` (see :func:`file_sha256`)."""
         return cls(
             task=episode.task,
             index=episode.index,
@@ -227,7 +237,17 @@ class EpisodeRecord:
             kind=episode.kind,
             off_expert_steps=int((episode.behaviour != Behaviour.EXPERT).sum()),
             success=bool(episode.success.any()),
+            sha256=sha256,
         )
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes, read in 1 MiB chunks (``hashlib.file_digest`` needs Python 3.11)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def write_arrays(path: str | Path, arrays: dict[str, np.ndarray], compresslevel: int = 6) -> None:
@@ -264,8 +284,8 @@ def read_arrays(path: str | Path, keys: Iterable[str] | None = None) -> dict[str
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"episode file {path} is missing")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
+    try:  # np.load leaves a file it opened itself open when the zip is unreadable
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as npz:
             return {key: npz[key] for key in (npz.files if keys is None else keys)}
     except _READ_ERRORS as exc:
         raise ValueError(f"episode file {path} is corrupt or incomplete: {exc!r}") from exc
@@ -293,11 +313,12 @@ def read_meta(path: str | Path) -> dict[str, Any]:
 
 
 def save_episode(root: str | Path, episode: Episode) -> EpisodeRecord:
-    """Write an episode file under ``root`` atomically and return its manifest record (the manifest is left
-    as it is); the caller holds :func:`dataset_lock` where other writers may run."""
-    record = EpisodeRecord.of(episode)
-    write_arrays(Path(root) / record.file, episode.to_arrays())
-    return record
+    """Write an episode file under ``root`` atomically and return its manifest record with the checksum of
+    the bytes on disk (the manifest is left as it is); the caller holds :func:`dataset_lock` where other
+    writers may run."""
+    path = Path(root) / episode_path(episode.task, episode.index)
+    write_arrays(path, episode.to_arrays())
+    return EpisodeRecord.of(episode, sha256=file_sha256(path))
 
 
 def load_episode(path: str | Path) -> Episode:

@@ -30,7 +30,7 @@ from safetensors.torch import save as safetensors_bytes
 from torch import Tensor, nn
 
 from gwm_gym import __version__
-from gwm_gym.atomic import write_bytes_atomic, write_text_atomic
+from gwm_gym.atomic import write_all_atomic
 from gwm_gym.camera import Camera
 from gwm_gym.capture.protocol import StateLayout, family_of
 from gwm_gym.config_json import check_json, from_json
@@ -615,7 +615,8 @@ class GaussianWorldModel(nn.Module):
 
     def save(self, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
         """Write ``path/model.safetensors`` and ``path/config.json`` atomically, the config recording the
-        weights' :attr:`weights_sha256` and the model's :attr:`heads`.
+        weights' :attr:`weights_sha256` and the model's :attr:`heads`; both are written before either replaces the
+        checkpoint already there, so a failed save (a full disk) leaves that one whole.
 
         Args:
             path: the checkpoint directory (created if needed).
@@ -623,6 +624,9 @@ class GaussianWorldModel(nn.Module):
 
         Returns:
             ``path`` as a Path.
+
+        Raises:
+            OSError: a file could not be written (named, with the cause); the previous checkpoint is left as it was.
         """
         path = Path(path)
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
@@ -638,8 +642,9 @@ class GaussianWorldModel(nn.Module):
             "weights_sha256": sha256,
         }
         weights = safetensors_bytes(tensors, metadata={"format_version": str(FORMAT_VERSION)})
-        write_bytes_atomic(path / WEIGHTS_FILE, weights)
-        write_text_atomic(path / CONFIG_FILE, json.dumps(meta, indent=1, default=_jsonable))
+        config = json.dumps(meta, indent=1, default=_jsonable).encode()
+        write_all_atomic({path / WEIGHTS_FILE: lambda f: f.write(weights),
+                          path / CONFIG_FILE: lambda f: f.write(config)})
         self._sha256_cache = (self._fingerprint(), sha256)
         return path
 
@@ -666,9 +671,11 @@ class GaussianWorldModel(nn.Module):
         except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
             raise ValueError(f"{path / CONFIG_FILE} is corrupt: {exc!r}") from exc
         if version != FORMAT_VERSION:
+            newer = isinstance(version, int) and version > FORMAT_VERSION
             raise ValueError(
                 f"{path} is a checkpoint of format version {version} (package {meta.get('package_version')}); "
                 f"this gwm_gym ({__version__}) reads version {FORMAT_VERSION}"
+                + ("; upgrade gwm-gym to load it" if newer else "")
             )
         try:
             config = WorldModelConfig.from_dict(meta.get("config"))
