@@ -8,6 +8,10 @@ through a shared MLP; the max and the mean over the set make a permutation-invar
 head maps to the features. ``rgb`` uses SB3's ``NatureCNN`` (a 64x64 image leaves a 4x4 map after its
 three convolutions). ``state`` (MetaWorld's 39-dim vector) is flattened, and a ``Dict`` of modes gets each
 key's own extractor, their features concatenated (:class:`ModesExtractor`).
+
+:class:`GWMFeaturesExtractor` is the GWM paper's policy input instead: the world model's DiT features after the
+first denoising step (:mod:`gwm_gym.models.features`), read from a real twin's moment
+(:class:`~gwm_gym.wrappers.moment.MomentObservation`), frozen or fine-tuned with the policy.
 """
 
 from __future__ import annotations
@@ -19,7 +23,10 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN
 from torch import Tensor, nn
 
+import gwm_gym
+from gwm_gym.models.features import GWMFeatures
 from gwm_gym.splats import PACKED_DIM, PACKED_LAYOUT
+from gwm_gym.wrappers.moment import moment_space
 
 OPACITY = PACKED_LAYOUT.index("opacity")
 MIN_OPACITY = 1 / 255
@@ -100,6 +107,49 @@ class LatentExtractor(BaseFeaturesExtractor):
         """``[B, M, C]`` latents -> ``[B, features_dim]``."""
         h = self.token_mlp(observations)  # [B, M, H]
         return self.head(torch.cat([h.amax(dim=1), h.mean(dim=1)], dim=-1))  # every token counts: no mask
+
+
+class GWMFeaturesExtractor(BaseFeaturesExtractor):
+    """The world model's DiT features after the first denoising step (:class:`~gwm_gym.models.features.GWMFeatures`)
+    of a :class:`~gwm_gym.wrappers.moment.MomentObservation`: ``{"context", "anchors", "past_actions"[, "obs"]}``
+    -> ``[B, F]``, the current action taken as zeros and the noisy target as zeros (the same frames give the same
+    features). F = 2 W (``"max_mean"``; 256 for the shipped reach-v3 model) or W.
+
+    Args:
+        observation_space: :func:`~gwm_gym.wrappers.moment.moment_space` of ``model``.
+        model: shipped name or checkpoint path of the world model the twin encodes its frames with; each extractor
+            loads its own copy (SAC gives its actor, critic and target critic one each, so a fine-tuned DiT trains
+            per network, as SB3's own extractors do), and the policy's state dict holds it.
+        frozen: keep the DiT fixed (no gradients, eval mode); False trains it with the policy.
+        pool: ``"max_mean"``, ``"mean"`` or ``"max"`` over the tokens.
+        sigma: the noise level of the step; None: the sampler's first (``sigma_max``).
+        task: the task of a model of several tasks; None for a single-task model.
+
+    Raises:
+        ValueError: ``observation_space`` is not the moment space of ``model``; an unknown ``pool``.
+
+    Example:
+        >>> env = MomentObservation(gym.make("GWMReal-MetaWorld-v0", obs_mode="rgb"))                # doctest: +SKIP
+        >>> SAC("MultiInputPolicy", env, policy_kwargs={"features_extractor_class": GWMFeaturesExtractor,
+        ...     "features_extractor_kwargs": {"model": "reach-v3"}})                                 # doctest: +SKIP
+    """
+
+    def __init__(self, observation_space: gym.spaces.Dict, model: str, frozen: bool = True, pool: str = "max_mean",
+                 sigma: float | None = None, task: str | None = None) -> None:
+        world_model = gwm_gym.load(model)
+        expected = moment_space(world_model)
+        if observation_space != expected:
+            raise ValueError(f"GWMFeaturesExtractor needs the MomentObservation space of {model!r}, {expected}; got "
+                             f"{observation_space}")
+        features = GWMFeatures(world_model, pool=pool, sigma=sigma, frozen=frozen, task=task)
+        super().__init__(observation_space, features.features_dim)
+        self.features = features
+
+    def forward(self, observations: dict[str, Tensor]) -> Tensor:
+        """``{"context": [B, T, M, C], "anchors": [B, M, 3], "past_actions": [B, A - 1, D], "obs": [B, S]}`` ->
+        ``[B, F]``."""
+        return self.features(observations["context"], observations["anchors"], observations["past_actions"],
+                             observations.get("obs"))
 
 
 EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {

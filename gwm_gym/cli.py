@@ -24,6 +24,7 @@ from gwm_gym.demo import DemoArgs
 from gwm_gym.evaluate import EvaluateConfig
 from gwm_gym.finetune import FinetuneConfig
 from gwm_gym.interrupts import Interrupted, StopRequest, stop_on_signals
+from gwm_gym.minari_export import MinariExportConfig
 from gwm_gym.train import TrainConfig
 
 
@@ -61,6 +62,15 @@ def collect(args: CollectArgs) -> None:
     manifest = run_collect(args.root, args.config, progress=args.progress)
     successes = sum(r.success for r in manifest.episodes)
     print(f"{args.root}: {len(manifest.episodes)} episodes, {successes} successful")
+
+
+def export_minari(args: MinariExportConfig) -> None:
+    """Export a dataset's episodes as a Minari dataset (Farama's offline-RL format), lossless."""
+    from gwm_gym.minari_export import export_minari as run_export
+
+    dataset = run_export(args)
+    print(f"wrote {dataset.total_episodes} episodes ({dataset.total_steps} steps) to {args.target}; open it with "
+          f"MINARI_DATASETS_PATH={args.out} and minari.load_dataset({args.dataset_id!r})")
 
 
 def demo(args: DemoArgs) -> None:
@@ -149,7 +159,8 @@ def run_stoppable(job: Callable[[Any, StopRequest], None], args: Any) -> None:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``gwm-gym`` console script."""
-    jobs = {"collect": (CollectArgs, collect), "demo": (DemoArgs, demo), "train": (TrainConfig, train),
+    jobs = {"collect": (CollectArgs, collect), "export-minari": (MinariExportConfig, export_minari),
+            "demo": (DemoArgs, demo), "train": (TrainConfig, train),
             "evaluate": (EvaluateConfig, evaluate), "agent": (AgentArgs, agent), "mbpo": (MBPOConfig, mbpo),
             "curves": (CurvesArgs, curves), "finetune": (FinetuneConfig, finetune)}
     args = tyro.extras.subcommand_cli_from_dict(

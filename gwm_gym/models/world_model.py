@@ -440,17 +440,25 @@ class GaussianWorldModel(nn.Module):
         a model with a state transition also needs the DiT's ``states`` (:meth:`dynamics_states`), and one whose
         DiT has point inputs its ``points`` (:meth:`dynamics_points`). ``edm`` replaces the model's sampler
         settings (e.g. fewer steps)."""
-        cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
-        if self.config.dit.num_tasks:
-            cond["task"] = task
-        if states is not None:
-            cond["states"] = states.to(context)
-        if points is not None:
-            cond["points"] = points.to(context)
+        cond = self.dit_condition(anchors, task, states, points)
         sampled = sample(self.denoiser, tuple(context[:, 0].shape), edm or self.config.edm, generator,
                          device=context.device, dtype=context.dtype, context=self.dynamics_context(context),
                          actions=history, **cond)
         return self.to_frame(sampled, context[:, -1])
+
+    def dit_condition(self, anchors: Tensor, task: Tensor | None = None, states: Tensor | None = None,
+                      points: Tensor | None = None) -> dict[str, Tensor]:
+        """The DiT's keyword conditioning besides context and actions: the token ``anchors [B, M, 3]`` where its
+        positions are xyz, the ``task [B]`` of a model of several, and ``states`` (:meth:`dynamics_states`) and
+        ``points`` (:meth:`dynamics_points`) where given, on the anchors' device and dtype."""
+        cond = {"positions": anchors} if self.config.dit.positions == "xyz" else {}
+        if self.config.dit.num_tasks:
+            cond["task"] = task
+        if states is not None:
+            cond["states"] = states.to(anchors)
+        if points is not None:
+            cond["points"] = points.to(anchors)
+        return cond
 
     def dynamics_states(self, obs: Tensor, next_obs: Tensor) -> Tensor:
         """The DiT's state input ``[B, 2 c]``: the layout's ``condition`` dims (c of them) of the states
