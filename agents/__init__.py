@@ -6,7 +6,7 @@ dream above all), :func:`policy_kwargs_for` picks the features extractor of an o
 world model in the loop (MBPO) or without it, and :mod:`gwm_gym.agents.curves` draws their success curves.
 """
 
-from gwm_gym.agents.extractors import LatentExtractor, SplatExtractor, policy_kwargs_for
+from gwm_gym.agents.extractors import GWMFeaturesExtractor, LatentExtractor, SplatExtractor, policy_kwargs_for
 from gwm_gym.agents.mbpo import MBPOConfig, run_mbpo
 from gwm_gym.agents.train import AgentArgs, AgentConfig, run_real_episodes, train_in_dream
 from gwm_gym.agents.vec_env import DreamVecEnv, unbatch_info
@@ -15,6 +15,7 @@ __all__ = [
     "AgentArgs",
     "AgentConfig",
     "DreamVecEnv",
+    "GWMFeaturesExtractor",
     "LatentExtractor",
     "MBPOConfig",
     "SplatExtractor",
