@@ -3,15 +3,17 @@
 Dimensions: R imagined rollouts, H rollout horizon, A action history, D action dims.
 
 The story: SB3's SAC acts in the real task, one env whose episode n resets with a seed drawn from (run seed, n),
-so a resumed run meets the same layouts. After ``seed_steps`` uniform random steps, at the end of every real
-episode R dreams branch from real moments drawn from the episodes so far (the dream vector env's
+so a resumed run meets the same layouts. The loop keeps the newest real episodes that fit in ``buffer_size`` real
+steps (as many as SAC's buffer of real transitions holds, so a long run's memory stops growing once both are full).
+After ``seed_steps`` uniform random steps, at the end of every real episode R dreams branch from real moments
+drawn from the episodes kept (the dream vector env's
 ``reset(options={"from_moments": ...})``; one batched model call per step serves all R) and the current policy's
 sampled actions run them H steps; their predicted rewards, plus ``success_bonus`` where the model predicts success
 (as the real rewards get it where the task reports success), fill a buffer of imagined transitions. SAC's batches
 are ``real_ratio`` real and the rest imagined (:class:`MixedReplayBuffer`), ``updates_per_step`` per real step
 (with ``critic_norm``, on critics with normalised hidden layers, :mod:`gwm_gym.agents.critics`).
 Every ``model_update_every`` real steps the world model's state transition and reward head take one gradient step
-on windows of the real episodes (:class:`~gwm_gym.finetune.ModelUpdater`). In ``obs_mode="state"`` the real task
+on windows of the real episodes kept (:class:`~gwm_gym.finetune.ModelUpdater`). In ``obs_mode="state"`` the real task
 runs uncaptured and the dreams draw no frames. In a frame mode (latent, splat, rgb) every real frame is captured
 and encoded: the episodes keep their latents and images, the moments carry their context, the dreams draw frames
 with the DiT, and the DiT takes a gradient step on the episodes' windows with each model update. The VAE and the
@@ -68,7 +70,7 @@ from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
 from gwm_gym.config_json import check_same_run, json_record, with_defaults
 from gwm_gym.data.episode import Behaviour
 from gwm_gym.data.runs import BehaviourRun, load_run, run_path, save_run
-from gwm_gym.device import resolve_device
+from gwm_gym.device import resolve_device, rss_mb
 from gwm_gym.envs import DREAM_ID
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.moments import Moments
@@ -98,7 +100,7 @@ CALIBRATION_STEPS = 2048
 CALIBRATION_MOMENTS = 128
 """real moments that the DiT's sample-spread limit is set on at each imagination (frame modes)"""
 COLUMNS = ("real_steps", "success_rate", "mean_return", "transition_loss", "reward_loss", "dynamics_loss", "imagined",
-           "cut_rollouts", "wall_s", *(f"{p}_s" for p in PARTS))
+           "cut_rollouts", "rss_mb", "wall_s", *(f"{p}_s" for p in PARTS))
 RESUME_FREE = ("out", "threads", "progress", "verbose", "total_steps", "tensorboard_log", "device")
 """settings a resume may change (a larger ``total_steps`` extends the run)"""
 
@@ -166,7 +168,8 @@ class MBPOConfig:
     imagined_buffer_size: int = 20_000
     """imagined transitions kept (the newest)"""
     buffer_size: int = 100_000
-    """real transitions kept"""
+    """real transitions kept: by SAC's buffer, and as whole real episodes (the newest that fit), by the loop for its
+    dreams' moments and the model updates"""
     learning_rate: float = 3e-4
     """SAC's Adam learning rate"""
     gamma: float = 0.99
@@ -378,8 +381,9 @@ class Loop(BaseCallback):
         super().__init__()
         self.config, self.world_model, self.stop = config, model, stop or StopRequest()
         self.out = config.run_dir
-        self.runs: list[BehaviourRun] = []
+        self.runs: list[BehaviourRun] = []  # the newest real episodes, up to buffer_size steps in all
         self.histories: list[np.ndarray] = []
+        self.episodes = 0  # real episodes finished, kept or not
         self.updater = ModelUpdater(model, config.model_update, config.seed) if config.imagination else None
         self.rng = np.random.default_rng([config.seed, 0x1A6])
         self.rows: list[dict[str, Any]] = []
@@ -398,6 +402,7 @@ class Loop(BaseCallback):
             self.rows, self.seconds, self.seeded = state["rows"], state["seconds"], state["seeded"]
             self.losses = state.get("losses", [])  # those since the last row (a stop's checkpoint holds some)
             self.imagined, self.cuts, self.wall_before = state["imagined"], state["cuts"], state["wall_s"]
+            self.latent_peak = state.get("latent_peak", 0.0)  # also of the episodes no longer kept
             if self.updater is not None:
                 self.updater.load_state_dict(state["updater"])
         self.started = time.perf_counter()
@@ -405,8 +410,10 @@ class Loop(BaseCallback):
     # -------------------------------------------------------------------------------- real episodes in
 
     def add_episode(self, run: BehaviourRun, save: bool = True) -> None:
-        """A finished real episode: kept for moments, written to ``<out>/episodes``, and given to the model."""
-        index = len(self.runs)
+        """A finished real episode: kept for moments, written to ``<out>/episodes``, and given to the model, in place
+        of the oldest ones kept where the episodes kept would exceed ``buffer_size`` steps."""
+        index = self.episodes
+        self.episodes += 1
         self.runs.append(run)
         if run.captured:
             self.latent_peak = max(self.latent_peak, float(np.abs(run.latents).max()))
@@ -418,6 +425,25 @@ class Loop(BaseCallback):
             self.updater.add([StateRun.of(run)])
             if run.captured:
                 self.updater.add_frames([run])
+        steps, oldest = sum(len(r.action) for r in self.runs), 0
+        while oldest < len(self.runs) - 1 and steps > self.config.buffer_size:
+            steps -= len(self.runs[oldest].action)
+            oldest += 1
+        del self.runs[:oldest], self.histories[:oldest]
+        if self.updater is not None and oldest:
+            self.updater.forget(oldest)
+
+    def load_episodes(self, count: int) -> None:
+        """Of the first ``count`` episodes in ``<out>/episodes``, those the loop kept (a resumed run's)."""
+        runs: list[BehaviourRun] = []
+        for index in reversed(range(count)):
+            run = load_run(run_path(self.out / EPISODES_DIR, self.config.task, index))
+            if runs and sum(len(r.action) for r in runs) + len(run.action) > self.config.buffer_size:
+                break
+            runs.append(run)
+        self.episodes = count - len(runs)
+        for run in reversed(runs):
+            self.add_episode(run, save=False)
 
     # -------------------------------------------------------------------------------- SB3 hooks
 
@@ -469,15 +495,14 @@ class Loop(BaseCallback):
     # -------------------------------------------------------------------------------- imagination
 
     def _draw(self, count: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(episode, t)`` of ``count`` real steps drawn uniformly over those of the episodes so far."""
+        """``(episode, t)`` of ``count`` real steps drawn uniformly over those of the episodes kept."""
         lengths = np.array([len(r.action) for r in self.runs])
         flat = self.rng.integers(lengths.sum(), size=count)
         episode = np.searchsorted(np.cumsum(lengths), flat, side="right")
         return episode, flat - np.concatenate([[0], np.cumsum(lengths)[:-1]])[episode]
 
     def moments(self, count: int) -> Moments:
-        """``count`` real moments drawn uniformly over the frames of the episodes so far that a real step
-        followed."""
+        """``count`` real moments drawn uniformly over the frames of the episodes kept that a real step followed."""
         return self._moments(*self._draw(count))
 
     def _moments(self, episode: np.ndarray, t: np.ndarray) -> Moments:
@@ -559,9 +584,9 @@ class Loop(BaseCallback):
     # -------------------------------------------------------------------------------- evaluation, checkpoints
 
     def evaluate(self) -> dict[str, Any]:
-        """A CSV row: the agent on the held-out real layouts, the model's losses since the last row, counts and
-        times."""
-        start = time.perf_counter()
+        """A CSV row: the agent on the held-out real layouts, the model's losses since the last row, counts, the
+        process's resident memory (MiB, before the evaluation's real env holds any) and times."""
+        start, memory = time.perf_counter(), rss_mb()
         env = RealEnv(self.config.task, obs_mode=self.config.obs_mode, model=self.world_model,
                       capture=self.config.captured)
         seeds = [self.config.eval_seed + k for k in range(self.config.eval_episodes)]
@@ -578,7 +603,7 @@ class Loop(BaseCallback):
         return {"real_steps": int(self.model.num_timesteps), "success_rate": result["success_rate"],
                 "mean_return": result["mean_return"], "transition_loss": losses["transition"],
                 "reward_loss": losses["reward"], "dynamics_loss": losses["dynamics"], "imagined": self.imagined,
-                "cut_rollouts": self.cuts,
+                "cut_rollouts": self.cuts, "rss_mb": round(memory, 1),
                 "wall_s": round(self.wall_before + time.perf_counter() - self.started, 2),
                 **{f"{p}_s": round(s, 2) for p, s in self.seconds.items()}}
 
@@ -598,8 +623,9 @@ class Loop(BaseCallback):
         write_atomic(directory / AGENT_FILE, self.model.save)
         self.world_model.save(directory / MODEL_DIR)
         state = {"rng": self.rng.bit_generator.state, "rows": self.rows, "seconds": self.seconds,
-                 "seeded": self.seeded, "imagined": self.imagined, "cuts": self.cuts, "episodes": len(self.runs),
+                 "seeded": self.seeded, "imagined": self.imagined, "cuts": self.cuts, "episodes": self.episodes,
                  "wall_s": self.wall_before + time.perf_counter() - self.started, "losses": self.losses,
+                 "latent_peak": self.latent_peak,
                  "updater": None if self.updater is None else self.updater.state_dict()}
         save_state(directory / LOOP_FILE, state)
         write_json_atomic(self.out / LATEST_FILE, {"checkpoint": directory.name, "real_steps": steps})
@@ -615,9 +641,9 @@ class Loop(BaseCallback):
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    """The progress rows as CSV (atomically)."""
+    """The progress rows as CSV (atomically); a column a row predates is NaN."""
     text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=COLUMNS)
+    writer = csv.DictWriter(text, fieldnames=COLUMNS, restval="nan")
     writer.writeheader()
     writer.writerows(rows)
     write_text_atomic(path, text.getvalue())
@@ -653,11 +679,10 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None,
     state = load_state(checkpoint / LOOP_FILE) if checkpoint else None
     loop = Loop(config, model, state, stop)
     loop.saved_steps = latest["real_steps"] if latest else None
-    if state is not None:
-        for index in range(state["episodes"]):  # the ones written after the checkpoint are played again
-            loop.add_episode(load_run(run_path(out / EPISODES_DIR, config.task, index)), save=False)
+    if state is not None:  # the episodes written after the checkpoint are played again
+        loop.load_episodes(state["episodes"])
     real = RealEpisodes(RealEnv(config.task, obs_mode=config.obs_mode, model=model, capture=config.captured),
-                        config.seed, config.success_bonus, loop.add_episode, episodes=len(loop.runs))
+                        config.seed, config.success_bonus, loop.add_episode, episodes=loop.episodes)
     loop.real_env = real
     if state is not None:
         real.seconds = state["seconds"]["real"]

@@ -43,7 +43,7 @@ from gwm_gym.agents.vec_env import DreamVecEnv
 from gwm_gym.atomic import write_atomic, write_json_atomic
 from gwm_gym.capture import goal_conditioned
 from gwm_gym.config_json import check_same_run, json_record
-from gwm_gym.device import resolve_device
+from gwm_gym.device import resolve_device, rss_mb
 from gwm_gym.envs import env_ids
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import check_start
@@ -211,7 +211,8 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         ``steps_per_s`` (None when nothing was left to train) and ``mean_return`` and ``episodes``, of the training
         episodes (in the dream, or the real twin with ``world="real"``) finished in this call, and ``sessions``:
         ``from``, ``to`` and ``seconds`` of every call that trained this run, an interrupted one up to its last
-        checkpoint, also in ``sessions.json``), ``agent`` and
+        checkpoint, and its ``checkpoints``: the ``steps`` and the process's resident memory ``rss_mb`` (MiB) at each
+        save, also in ``sessions.json``), ``agent`` and
         ``random`` (real-twin ``success_rate``, ``mean_return``, per-episode ``returns`` and ``successes``),
         ``world``, ``eval_seeds``, ``out``, the written ``files`` and the config.
 
@@ -245,6 +246,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         if resume and verbose:
             print(f"resuming {out / AGENT_FILE} at {resumed_from} of {config.total_timesteps} {config.world} steps")
         earlier = _earlier_sessions(out) if resume else []
+        saves: list[dict[str, Any]] = []
 
         def checkpoint(seconds: float | None = None) -> list[dict[str, Any]]:
             """Save the agent, then the training calls up to this save (so an interrupted call's is on record)."""
@@ -252,8 +254,9 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
             sessions = list(earlier)
             if agent.num_timesteps > resumed_from:
                 seconds = time.perf_counter() - start if seconds is None else seconds
+                saves.append({"steps": int(agent.num_timesteps), "rss_mb": round(rss_mb(), 1)})
                 sessions.append({"from": int(resumed_from), "to": int(agent.num_timesteps),
-                                 "seconds": round(seconds, 2)})
+                                 "seconds": round(seconds, 2), "checkpoints": list(saves)})
             write_json_atomic(out / SESSIONS_FILE, sessions, indent=1)
             return sessions
 

@@ -10,7 +10,6 @@ per 1000 batched steps. Flat memory shows as a growth near zero, whatever the mo
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 
@@ -20,6 +19,7 @@ import torch
 import tyro
 
 import gwm_gym  # noqa: F401 - registers the IDs
+from gwm_gym.device import rss_mb
 
 
 @dataclass
@@ -38,12 +38,6 @@ class Args:
     """untimed branches / steps before the baseline is read"""
     threads: int = 2
     """torch threads"""
-
-
-def rss_mb() -> float:
-    """Resident set size of this process, MiB (Linux)."""
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def main(args: Args) -> None:

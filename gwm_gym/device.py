@@ -1,9 +1,11 @@
 """Where the tensors live and in what precision the matrix products run: the ``device`` and ``precision`` options
-of training, evaluation, agents and the dream envs."""
+of training, evaluation, agents and the dream envs; and how much memory the process holds, which long runs record."""
 
 from __future__ import annotations
 
 import contextlib
+import os
+from pathlib import Path
 
 import torch
 
@@ -49,3 +51,13 @@ def autocast(device: torch.device, precision: str) -> contextlib.AbstractContext
     if check_precision(precision) == "fp32":
         return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def rss_mb() -> float:
+    """This process's resident memory now (not its peak), MiB, from ``/proc/self/statm``; NaN on a system without
+    it (not Linux)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except FileNotFoundError:
+        return float("nan")
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20

@@ -142,6 +142,13 @@ class ModelUpdater:
         if self.config.dynamics_batch:
             self.windows += [frame_windows(self.model, run) for run in runs]
 
+    def forget(self, count: int) -> None:
+        """Train no more on the ``count`` oldest runs given to :meth:`add`, nor on the ``count`` oldest given to
+        :meth:`add_frames` (a loop that keeps its newest episodes alone)."""
+        self.batches = TransitionBatches(self.batches.runs[count:], self.model.config.dit.action_history,
+                                         self.config.horizon)
+        del self.sources[:count], self.windows[:count]
+
     def step(self) -> dict[str, float]:
         """One gradient step of each module on windows of the runs added so far; returns their losses
         (``transition``: the scaled rollout MSE, ``reward``: symlog MSE plus success BCE, and once captured runs are

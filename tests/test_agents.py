@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import resource
 import signal
 import sys
 import warnings
@@ -340,8 +341,8 @@ def test_cli_args_fill_the_config_and_its_default_out() -> None:
 
 
 def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Path, capsys) -> None:
-    """A tiny PPO run reports exactly its budget, seeds and dream episodes, and real per-episode results that the
-    saved agent and the random policy reproduce when rerun on the same seeds."""
+    """A tiny PPO run reports exactly its budget, seeds and dream episodes, its memory at each save, and real
+    per-episode results that the saved agent and the random policy reproduce when rerun on the same seeds."""
     config = AgentConfig(model=model_path, algo="ppo", obs_mode="latent", start="bank", num_envs=4,
                          total_timesteps=128, seed=3,
                          eval_episodes=2, n_steps=16, batch_size=32, checkpoint_every=64, out=tmp_path, progress=False,
@@ -355,8 +356,12 @@ def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Pat
     assert train["episodes"] == 128 // HORIZON and np.isfinite(train["mean_return"])
     assert report["eval_seeds"] == [3, 4] and report["config"] == asdict(config) and report["out"] == str(tmp_path)
     assert report["files"] == {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE, "sessions": SESSIONS_FILE}
-    assert json.loads((tmp_path / SESSIONS_FILE).read_text()) == train["sessions"] == [
+    sessions = json.loads((tmp_path / SESSIONS_FILE).read_text())
+    assert sessions == train["sessions"] and [{k: s[k] for k in ("from", "to", "seconds")} for s in sessions] == [
         {"from": 0, "to": 128, "seconds": train["seconds"]}]
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux; it trained in this process
+    assert [c["steps"] for c in sessions[0]["checkpoints"]] == [64, 128]  # every 64 steps, and the last
+    assert all(100 < c["rss_mb"] <= peak_mb for c in sessions[0]["checkpoints"])
     assert json.loads((tmp_path / RUN_FILE).read_text()) == json.loads(json.dumps(asdict(config), default=str))
     agent = PPO.load(tmp_path / AGENT_FILE, device="cpu")
     assert agent.num_timesteps == 128
@@ -402,6 +407,7 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
     assert not list(tmp_path.glob(f"*{TEMP_SUFFIX}")) and not (tmp_path / REPORT_FILE).exists()
     interrupted = json.loads((tmp_path / SESSIONS_FILE).read_text())  # its training, up to the last checkpoint
     assert [(c["from"], c["to"]) for c in interrupted] == [(0, 8)] and interrupted[0]["seconds"] > 0
+    assert [c["steps"] for c in interrupted[0]["checkpoints"]] == [4, 8]  # its memory at each save, kept
 
     with pytest.raises(ValueError, match=r"other settings.*learning_rate: 0.0003 vs 0.001"):
         train_in_dream(replace(config, learning_rate=1e-3))

@@ -21,6 +21,7 @@ from gymnasium.utils.env_checker import check_env
 
 import gwm_gym
 from gwm_gym.capture import CaptureConfig, MetaWorldTask
+from gwm_gym.device import rss_mb
 from gwm_gym.envs.dream import STARTS, DreamVectorEnv, side_by_side
 from gwm_gym.envs.dream_batch import DreamBatch
 from gwm_gym.envs.moments import Moments
@@ -31,11 +32,6 @@ from gwm_gym.models.state import GOAL, HAND, OBS_DIM
 
 MODES = ["rgb", "splat", "latent"]
 DREAM, REAL = "GWMDream-MetaWorld-v0", "GWMReal-MetaWorld-v0"
-
-
-def rss_mb() -> float:
-    """This process's resident memory now, MiB (not the peak: earlier tests must not hide growth)."""
-    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def assert_no_autograd(batch: DreamBatch) -> None:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import copy
+import csv
 import json
+import resource
 import signal
 import sys
 from dataclasses import replace
@@ -20,16 +22,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 import gwm_gym
 from gwm_gym.agents.critics import NormedCriticPolicy
-from gwm_gym.agents.curves import (
-    Curve,
-    CurvesArgs,
-    cut_curves,
-    format_summary,
-    label_curves,
-    load_curve,
-    steps_to,
-    summary,
-)
+from gwm_gym.agents.curves import CurvesArgs, load_curve
 from gwm_gym.agents.curves import run as run_curves
 from gwm_gym.agents.mbpo import (
     AGENT_FILE,
@@ -46,6 +39,7 @@ from gwm_gym.agents.mbpo import (
     TimedSAC,
     episode_seed,
     run_mbpo,
+    write_csv,
 )
 from gwm_gym.cli import main
 from gwm_gym.data import BehaviourRun, load_run, load_runs, save_run
@@ -53,7 +47,7 @@ from gwm_gym.data.runs import run_path
 from gwm_gym.envs import DREAM_ID
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.finetune import STATE_FILE as FINETUNE_STATE
-from gwm_gym.finetune import FinetuneConfig, ModelUpdater, UpdateConfig, finetune, validation
+from gwm_gym.finetune import FinetuneConfig, ModelUpdater, UpdateConfig, finetune, frame_windows, validation
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import StateRun
 from gwm_gym.train_state import STATE_VERSION, load_state
@@ -189,6 +183,8 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
     scalars = tensorboard_scalars(tmp_path / "tensorboard" / "SAC_0")  # SB3 logs every 4 episodes of 8 steps
     assert scalars["rollout/ep_len_mean"] == [(32, HORIZON)] and "train/actor_loss" in scalars
     assert whole["rows"][-1]["imagined"] == 3 * 4 * 3  # 3 episodes ended after the seed steps, 4 x 3 each
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux; the loop ran in this process
+    assert all(100 < r["rss_mb"] <= peak_mb for r in whole["rows"])
 
     class Interrupt(BaseCallback):
         def _on_step(self) -> bool:
@@ -201,9 +197,9 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
         run_mbpo(config, callback=Interrupt())
     assert json.loads((tmp_path / "cut" / LATEST_FILE).read_text())["real_steps"] == 16
     resumed = run_mbpo(config)
-    timing = ("wall_s", "real_s", "agent_s", "imagination_s", "model_s", "eval_s")
-    rows = [{k: v for k, v in r.items() if k not in timing} for r in resumed["rows"]]
-    np.testing.assert_equal(rows[:2], [{k: v for k, v in r.items() if k not in timing} for r in whole["rows"][:2]])
+    varying = ("rss_mb", "wall_s", "real_s", "agent_s", "imagination_s", "model_s", "eval_s")  # process to process
+    rows = [{k: v for k, v in r.items() if k not in varying} for r in resumed["rows"]]
+    np.testing.assert_equal(rows[:2], [{k: v for k, v in r.items() if k not in varying} for r in whole["rows"][:2]])
     assert [r["real_steps"] for r in rows] == [0, 16, 32] and rows[-1]["imagined"] == 36
     checkpoint = tmp_path / "cut" / json.loads((tmp_path / "cut" / LATEST_FILE).read_text())["checkpoint"]
     agent = TimedSAC.load(checkpoint / AGENT_FILE, device="cpu")
@@ -229,28 +225,26 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
     assert len(run_mbpo(replace(config, total_steps=48))["rows"]) == 4
     with pytest.raises(ValueError, match="model_update.lr"):
         run_mbpo(replace(config, total_steps=48, model_update=replace(config.model_update, lr=1e-3)))
-    # the curves of both runs, one method
+    # the curves of both runs, one method, as the loop wrote them (the statistics: tests/test_curves.py)
     table = run_curves(CurvesArgs(runs=(tmp_path / "whole", tmp_path / "cut"), out=tmp_path / "curves.png"))
     assert table["mbpo-pretrained"]["seeds"] == [0, 0] and table["mbpo-pretrained"]["last_step"] == [32, 48]
+    assert table["mbpo-pretrained"]["final"]["step"] == 32  # the last step both runs evaluated
     assert iio.imread(tmp_path / "curves.png").ndim == 3
-    curve = load_curve(tmp_path / "cut")
-    curve.success = np.array([0.0, 0.5, 0.9, 1.0])
-    assert steps_to(curve, 0.5) == 16 and steps_to(curve, 0.8) == 32
-    assert summary([curve])["mbpo-pretrained"]["recent_success"] == pytest.approx(0.6)  # the last 5 (all 4) rows
-    curve.success = np.array([0.0, 0.5, 0.6, 0.7])
-    recent_return = np.mean([r["mean_return"] for r in curve.rows])
-    assert steps_to(curve, 0.8) is None and format_summary(summary([curve])).endswith(
-        f"| 48 | 0.70 (48) | 0.70 | 0.45 | {recent_return:.0f} | 16 | never |")
-    # at a common budget: the evaluations after it are dropped, from the table and its steps-to columns alike
-    early = cut_curves([curve], 16)[0]
-    assert list(early.steps) == [0, 16] and len(early.rows) == 2 and steps_to(early, 0.5) == 16
-    assert summary([early])["mbpo-pretrained"]["best_success"] == [(0.5, 16)]
-    with pytest.raises(ValueError, match="no evaluation by -1 real steps"):
-        cut_curves([curve], -1)
+    assert load_curve(tmp_path / "cut").rows[-1]["real_steps"] == 48
+    # at a common budget: the evaluations after it are dropped
     whole_and_cut = run_curves(CurvesArgs(runs=(tmp_path / "whole", tmp_path / "cut"), out=tmp_path / "early.png",
                                           until=16))
     assert whole_and_cut["mbpo-pretrained"]["last_step"] == [16, 16]
+    assert (tmp_path / "early.csv").read_text().count("\n") == 3  # the header and steps 0 and 16
     assert (tmp_path / "cut" / PROGRESS_FILE).read_text().count("\n") == 5
+    assert all(r["rss_mb"] > 100 for r in load_curve(tmp_path / "cut").rows)
+
+
+def test_a_progress_row_from_before_a_column_reads_nan_there(tmp_path: Path) -> None:
+    """A row written before a column existed (a resumed older run's) gets NaN in it, as the curves read floats."""
+    write_csv(tmp_path / PROGRESS_FILE, [{"real_steps": 0, "success_rate": 0.5}])
+    row = next(csv.DictReader((tmp_path / PROGRESS_FILE).open()))
+    assert row["real_steps"] == "0" and np.isnan(float(row["rss_mb"])) and np.isnan(float(row["wall_s"]))
 
 
 def test_a_signal_checkpoints_the_loop_at_the_next_episode_end_and_the_rerun_resumes_there(
@@ -404,6 +398,32 @@ def test_captured_episodes_record_the_real_frames_and_dreams_branch_from_them(ti
         env.close()
 
 
+@pytest.mark.parametrize("buffer_size", [2 * HORIZON + 3, 1])
+def test_the_loop_keeps_the_newest_episodes_that_fit_in_the_real_buffer(buffer_size: int, tiny_model_path: Path,
+                                                                        tmp_path: Path) -> None:
+    """With room for two 8-step episodes (or less than one) the loop keeps the newest two (or one), and its model
+    updates train on those alone, while every episode goes to disk; a resumed loop keeps the same ones."""
+    model = gwm_gym.load(tiny_model_path)
+    runs = captured_runs(model, 5)
+    config = tiny_run(tiny_model_path, tmp_path / "run", obs_mode="latent", buffer_size=buffer_size)
+    kept = runs[-2:] if buffer_size > 2 * HORIZON else runs[-1:]
+    loop = Loop(config, model, None)
+    for run in runs:
+        loop.add_episode(run)
+    assert len(load_runs(tmp_path / "run" / EPISODES_DIR, "reach-v3")) == 5
+    assert loop.latent_peak == pytest.approx(max(np.abs(r.latents).max() for r in runs))  # of every episode
+    resumed = Loop(config, model, None)
+    resumed.load_episodes(5)
+    for each in (loop, resumed):
+        assert each.episodes == 5 and [r.seed for r in each.runs] == [r.seed for r in kept]
+        np.testing.assert_array_equal(np.stack(each.histories)[:, 0, -1], np.stack([r.action[0] for r in kept]))
+        updater = each.updater
+        assert len(updater.batches.runs) == len(updater.sources) == len(updater.windows) == len(kept)
+        np.testing.assert_array_equal(updater.batches.runs[0].obs.numpy(), kept[0].obs.astype(np.float32))
+        np.testing.assert_array_equal(updater.windows[-1][0].numpy(), frame_windows(model, kept[-1])[0].numpy())
+        assert np.isfinite(updater.step()["dynamics"])
+
+
 def test_rollouts_are_cut_where_the_dits_draws_spread_beyond_those_from_real_moments(tiny_model_path: Path,
                                                                                      tmp_path: Path) -> None:
     """A latent loop with ``spread_draws``: its limit is ``cut_spread`` times the spread's 95th percentile one step
@@ -481,7 +501,10 @@ def test_a_frame_run_trains_on_captured_real_and_dreamed_frames(obs_mode: str, t
     assert real.observations.shape[1:] == shape[obs_mode] == imagined.observations.shape[1:]
     if obs_mode == "rgb":
         assert imagined.observations.dtype == np.uint8 and imagined.observations[:36].std() > 0
-    assert all(r.captured for _, r in load_runs(tmp_path / obs_mode / EPISODES_DIR, "reach-v3"))
+    episodes = [r for _, r in load_runs(tmp_path / obs_mode / EPISODES_DIR, "reach-v3")]
+    assert all(r.captured for r in episodes)
+    peak = load_state(checkpoint / LOOP_FILE)["latent_peak"]  # a resumed loop's, whichever episodes it keeps
+    assert peak == pytest.approx(max(np.abs(r.latents).max() for r in episodes))
 
 
 def test_model_free_baseline_and_seed_data_start(tiny_model_path: Path, tmp_path: Path, capsys) -> None:
@@ -600,23 +623,3 @@ def test_finetune_resumes_to_the_weights_of_an_uninterrupted_run(tiny_model_path
           str(tmp_path / "cli"), "--no-progress"])
     assert "wrote the model to" in capsys.readouterr().out
     assert gwm_gym.load(tmp_path / "cli").config == gwm_gym.load(tiny_model_path).config
-
-
-def test_curves_group_runs_by_the_settings_that_set_them_apart() -> None:
-    """Runs of one method that differ in a setting are separate lines, labelled with their non-default values;
-    seeds, lengths and output folders never split a group; several tasks are labelled with their task."""
-    def curve(method: str, seed: int, task: str = "button-press-topdown-v3", **settings) -> Curve:
-        flat = {"task": task, "seed": seed, "out": f"runs/{seed}", "total_steps": 1000 * (seed + 1),
-                "real_ratio": 0.5, "model_update.lr": 1e-4, **settings}
-        return Curve(method, seed, task, np.array([0, 1000]), np.array([0.0, 0.1 * seed]), [], flat)
-
-    curves = label_curves([curve("mbpo-pretrained", 0), curve("mbpo-pretrained", 1),
-                           curve("mbpo-pretrained", 0, real_ratio=0.8), curve("mbpo-pretrained", 1, real_ratio=0.8),
-                           curve("mbpo-pretrained", 2, **{"model_update.lr": 1e-5}), curve("sac", 0), curve("sac", 1)])
-    assert [c.label for c in curves] == ["mbpo-pretrained"] * 2 + ["mbpo-pretrained, real_ratio 0.8"] * 2 + [
-        "mbpo-pretrained, model_update.lr 1e-05", "sac", "sac"]
-    table = summary(curves)
-    assert table["mbpo-pretrained, real_ratio 0.8"]["seeds"] == [0, 1] and table["sac"]["seeds"] == [0, 1]
-    assert table["mbpo-pretrained"]["final_success"] == pytest.approx(0.05)
-    tasks = label_curves([curve("sac", 0), curve("sac", 0, task="door-lock-v3")])
-    assert [c.label for c in tasks] == ["button-press-topdown-v3, sac", "door-lock-v3, sac"]
