@@ -590,34 +590,28 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads child processes from Linux's /proc")
-def test_collect_workers_stop_when_the_collector_is_killed(tmp_path: Path) -> None:
-    """A collector killed outright (no cleanup of its own runs) leaves no worker recording on: each stops at
-    its next frame."""
+def kill_collector(script: str, children: int, poll: float) -> list[int]:
+    """Run ``script`` (a collect) in a subprocess, SIGKILL it once ``children`` child processes run, wait up to
+    120 s for them to end, and return those still alive (then killed)."""
     import signal
     import subprocess
     import sys
     import time
 
-    script = (
-        "from gwm_gym.data import CollectConfig, ProtocolConfig, collect; "
-        f"collect({str(tmp_path)!r}, CollectConfig(tasks=('reach-v3',), episodes=40, workers=2, "
-        "capture=ProtocolConfig(max_episode_steps=50)), progress=False)"
-    )
-    collector = subprocess.Popen([sys.executable, "-c", script])
+    collector = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.DEVNULL)
     workers: set[int] = set()
     try:
         deadline = time.monotonic() + 120
-        while len(workers) < 3 and time.monotonic() < deadline:  # two workers and the resource tracker
+        while len(workers) < children and time.monotonic() < deadline:
             workers |= _children(collector.pid)
-            time.sleep(0.2)
-        assert len(workers) >= 3, f"the collector started {sorted(workers)} only"
+            time.sleep(poll)
+        assert len(workers) >= children, f"the collector started {sorted(workers)} only"
         collector.send_signal(signal.SIGKILL)
         collector.wait()
         deadline = time.monotonic() + 120
         while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
             time.sleep(0.2)
-        assert not [pid for pid in workers if _alive(pid)], "workers went on recording after the collector died"
+        return [pid for pid in workers if _alive(pid)]
     finally:
         collector.kill()
         for pid in workers:
@@ -626,14 +620,22 @@ def test_collect_workers_stop_when_the_collector_is_killed(tmp_path: Path) -> No
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads child processes from Linux's /proc")
+def test_collect_workers_stop_when_the_collector_is_killed(tmp_path: Path) -> None:
+    """A collector killed outright (no cleanup of its own runs) leaves no worker recording on: each stops at
+    its next frame."""
+    script = (
+        "from gwm_gym.data import CollectConfig, ProtocolConfig, collect; "
+        f"collect({str(tmp_path)!r}, CollectConfig(tasks=('reach-v3',), episodes=40, workers=2, "
+        "capture=ProtocolConfig(max_episode_steps=50)), progress=False)"
+    )
+    left = kill_collector(script, children=3, poll=0.2)  # two workers and the resource tracker
+    assert not left, "workers went on recording after the collector died"
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads child processes from Linux's /proc")
 def test_collector_killed_while_repairing_leaves_the_repair_to_the_next(tmp_path: Path) -> None:
     """A collector killed outright while it collects a truncated episode again leaves that episode listed with its
     first checksum, so the next collect repairs it into its first bytes."""
-    import signal
-    import subprocess
-    import sys
-    import time
-
     config = CollectConfig(tasks=("reach-v3",), episodes=2, capture=ProtocolConfig(max_episode_steps=2))
     manifest = collect(tmp_path, config, progress=False)
     digests = file_digests(tmp_path)
@@ -643,24 +645,7 @@ def test_collector_killed_while_repairing_leaves_the_repair_to_the_next(tmp_path
         f"collect({str(tmp_path)!r}, CollectConfig(tasks=('reach-v3',), episodes=2, "
         "capture=ProtocolConfig(max_episode_steps=2)), progress=False)"
     )
-    collector = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.DEVNULL)
-    workers: set[int] = set()
-    try:
-        deadline = time.monotonic() + 120
-        while len(workers) < 2 and time.monotonic() < deadline:  # the worker and the resource tracker
-            workers |= _children(collector.pid)
-            time.sleep(0.05)
-        assert len(workers) >= 2, f"the collector started {sorted(workers)} only"
-        collector.send_signal(signal.SIGKILL)
-        collector.wait()
-        deadline = time.monotonic() + 120
-        while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
-            time.sleep(0.2)
-    finally:
-        collector.kill()
-        for pid in workers:
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
+    kill_collector(script, children=2, poll=0.05)  # the worker and the resource tracker
     assert Manifest.read(tmp_path).episodes == manifest.episodes
     assert file_digests(tmp_path) != digests, "the killed collector finished the repair; kill it sooner"
     with pytest.warns(UserWarning, match=r"collecting 1 damaged episode\(s\) again.*000001.npz \(corrupt: truncated"):
