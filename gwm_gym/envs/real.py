@@ -138,7 +138,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         return self._observation(), reward, terminated, truncated, info
 
     def render(self) -> np.ndarray | None:
-        """The real policy-camera frame (the one the last capture saw)."""
+        """The real policy-camera frame of the current state (rendered once per frame, when first asked for)."""
         if self.render_mode is None:
             return None
         return self._frames.policy_rgb()
