@@ -40,10 +40,9 @@ class Args:
     """torch threads"""
 
 
-def own_env(task: str) -> tuple[object, int, int]:
-    """The family's simulator env of ``task`` as the shipped model's protocol sets it up, reset; its action repeat
-    and its episode length in simulator steps."""
-    protocol = gwm_gym.load(task).config.protocol
+def own_env(task: str, protocol: dict) -> tuple[object, int, int]:
+    """The family's simulator env of ``task`` as the model's capture ``protocol`` sets it up, reset; its action
+    repeat and its episode length in simulator steps."""
     camera_task = family_of(task).make(CaptureConfig(task=task, **protocol))
     camera_task.reset(seed=0)
     config = camera_task.config
@@ -92,7 +91,8 @@ def main(args: Args) -> None:
     print("| task | obs_mode | own env steps/s | twin steps/s | twin / own env | twin / own env x repeat |\n"
           "|---|---|---|---|---|---|")
     for task in args.tasks:
-        (raw, repeat, horizon), (raw2, _, _) = own_env(task), own_env(task)
+        protocol = gwm_gym.load(task).config.protocol
+        (raw, repeat, horizon), (raw2, _, _) = own_env(task, protocol), own_env(task, protocol)
         envs = {"own": OwnEnv(raw, 1, horizon), "repeat": OwnEnv(raw2, repeat, horizon)}
         for mode in args.obs_modes:
             envs["twin"] = Twin(gym.make(env_ids(task)[1], task=task, obs_mode=mode))
