@@ -661,7 +661,6 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None,
             exceeds the model's episode, ``eval_every`` is not a multiple of the episode length, ``out`` holds a run
             with other settings (named), or its checkpoint has trained more steps than ``total_steps``.
     """
-    torch.set_num_threads(config.threads)
     out = config.run_dir
     latest = _resumable(config, out)
     checkpoint = out / latest["checkpoint"] if latest else None

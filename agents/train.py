@@ -221,7 +221,6 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
             them), or an agent without its ``run.json``.
         FileNotFoundError: a SAC run to resume lacks its replay buffer.
     """
-    torch.set_num_threads(config.threads)
     out = config.run_dir
     resume = _resumable(config, out)
     model_free = config.world == "real" and config.model is None and set(obs_modes(config.obs_mode)) <= {"state", "rgb"}

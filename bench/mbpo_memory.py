@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 import tyro
 
 from gwm_gym.agents.mbpo import MBPOConfig, run_mbpo
@@ -48,6 +49,7 @@ def main(args: Args) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         loop = args.loop if args.loop.out is not None else replace(args.loop, out=Path(tmp) / "run")
         start = time.perf_counter()
+        torch.set_num_threads(loop.threads)
         rows = run_mbpo(loop)["rows"]
         seconds = time.perf_counter() - start
     steps = np.array([r["real_steps"] for r in rows], float)

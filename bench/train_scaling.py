@@ -50,6 +50,7 @@ def _free_port() -> int:
 def _process(rank: int, world_size: int, port: int, config: TrainConfig, memory: Path) -> None:
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
+    torch.set_num_threads(config.threads)
     train(config)
     (memory / f"{rank}.json").write_text(json.dumps(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
     if torch.distributed.is_initialized():

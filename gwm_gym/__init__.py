@@ -11,7 +11,7 @@ __version__ = "0.1.0"
 
 CHECKPOINTS = Path(__file__).parent / "checkpoints"
 
-from gwm_gym import envs as envs  # noqa: E402 - registers the Gymnasium IDs
+from gwm_gym import envs as envs  # noqa: E402 - registers the Gymnasium IDs, without importing gymnasium
 
 if TYPE_CHECKING:
     from gwm_gym.models.world_model import GaussianWorldModel

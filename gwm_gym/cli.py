@@ -1,5 +1,10 @@
 """The ``gwm-gym`` command: one subcommand per job, each configured by typed dataclasses (see ``--help``).
 
+``gwm-gym`` and ``gwm-gym --help`` list the commands of :data:`COMMANDS`, a static table, and import none of them
+(nor torch, gymnasium or MuJoCo); ``gwm-gym <command> ...`` imports that command's config alone and parses it with
+tyro. A job whose config has ``threads`` runs on that many torch CPU threads: the command sets them before the job
+starts (the library functions never do).
+
 The long jobs (``train``, ``finetune``, ``agent``, ``mbpo``) run under :func:`~gwm_gym.interrupts.stop_on_signals`:
 the first SIGINT or SIGTERM saves them at their next step boundary, says where, and exits with 128 + the signal's
 number (130, 143); a second one ends the process at once.
@@ -8,24 +13,39 @@ number (130, 143); a second one ends the process at once.
 from __future__ import annotations
 
 import json
+import shutil
 import sys
+import textwrap
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from importlib import import_module
+from operator import attrgetter
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
-import tyro
-
-from gwm_gym.agents.curves import CurvesArgs
-from gwm_gym.agents.mbpo import MBPOConfig
-from gwm_gym.agents.train import AgentArgs
-from gwm_gym.data import CollectConfig
-from gwm_gym.demo import DemoArgs
-from gwm_gym.evaluate import EvaluateConfig
-from gwm_gym.finetune import FinetuneConfig
 from gwm_gym.interrupts import Interrupted, StopRequest, stop_on_signals
-from gwm_gym.minari_export import MinariExportConfig
-from gwm_gym.train import TrainConfig
+
+if TYPE_CHECKING:  # each command imports its own config when it runs (see COMMANDS)
+    import tyro
+
+    from gwm_gym.agents.bc import BCConfig
+    from gwm_gym.agents.curves import CurvesArgs
+    from gwm_gym.agents.mbpo import MBPOConfig
+    from gwm_gym.agents.train import AgentArgs
+    from gwm_gym.data import CollectConfig
+    from gwm_gym.demo import DemoArgs
+    from gwm_gym.evaluate import EvaluateConfig
+    from gwm_gym.finetune import FinetuneConfig
+    from gwm_gym.minari_export import MinariExportConfig
+    from gwm_gym.train import TrainConfig
+
+DESCRIPTION = "Gaussian World Model dream environments for Gymnasium."
+
+
+def _collect_config() -> CollectConfig:
+    from gwm_gym.data import CollectConfig
+
+    return CollectConfig()
 
 
 @dataclass
@@ -34,7 +54,7 @@ class CollectArgs:
 
     root: Path = Path("runs/dataset")
     """dataset directory; an existing dataset there is resumed or extended"""
-    config: tyro.conf.OmitArgPrefixes[CollectConfig] = field(default_factory=CollectConfig)
+    config: tyro.conf.OmitArgPrefixes[CollectConfig] = field(default_factory=_collect_config)
     """tasks, episodes, workers, capture protocol and exploration"""
     progress: bool = True
     """show a progress bar"""
@@ -142,6 +162,17 @@ def finetune(args: FinetuneConfig, stop: StopRequest) -> None:
     print(f"wrote the model to {result['out']}")
 
 
+def bc(args: BCConfig, stop: StopRequest) -> None:
+    """Behaviour cloning on demonstrations, scored with a random policy in the real twin (results.json)."""
+    from gwm_gym.agents.bc import bc as run_bc
+
+    result = run_bc(args, stop)
+    policy, rand = result["policy"], result["random"]
+    print(f"{args.task}, {args.encoder} encoder, {args.demos} demos: real success {policy['success_rate']:.2f} "
+          f"(return {policy['mean_return']:.0f}); random {rand['success_rate']:.2f} ({rand['mean_return']:.0f}); "
+          f"wrote {args.out}")
+
+
 def run_stoppable(job: Callable[[Any, StopRequest], None], args: Any) -> None:
     """Run a long job with its stop request set by the first SIGINT or SIGTERM; once it stops, say where it saved
     and exit with its signal's code.
@@ -157,23 +188,115 @@ def run_stoppable(job: Callable[[Any, StopRequest], None], args: Any) -> None:
             raise SystemExit(exc.exit_code) from None
 
 
+class Command(NamedTuple):
+    """One ``gwm-gym`` subcommand: where its config is, what it does and the job that runs it."""
+
+    module: str
+    """the module defining the config class, imported only when the command runs"""
+    config: str
+    """the config class's name (tyro parses the command's flags from it)"""
+    description: str
+    """one line for ``gwm-gym --help``: the config's docstring summary, as the command's own ``--help`` shows it"""
+    job: Callable[..., None]
+    """runs the parsed config (with a :class:`~gwm_gym.interrupts.StopRequest` where ``stoppable``)"""
+    stoppable: bool = False
+    """a long job that saves and stops at the first SIGINT or SIGTERM (:func:`run_stoppable`)"""
+    threads: str | None = None
+    """where the config holds the job's torch CPU thread count (``threads``, ``config.threads``), which the command
+    sets before the job starts; None: the config has none"""
+
+
+COMMANDS: dict[str, Command] = {
+    "collect": Command("gwm_gym.cli", "CollectArgs",
+                       "Collect, resume or extend an episode dataset from the real MetaWorld tasks.", collect),
+    "export-minari": Command("gwm_gym.minari_export", "MinariExportConfig",
+                             "Export a dataset's episodes as a Minari dataset (Farama's offline-RL format), lossless.",
+                             export_minari),
+    "demo": Command("gwm_gym.demo", "DemoArgs", "Run the main job: a dream rollout beside the real one, and a real "
+                    "frame as splats (video, picture, .ply).", demo),
+    "train": Command("gwm_gym.train", "TrainConfig", "Train a task's world model: collect data if needed, then the "
+                     "VAE, state head, dynamics and reward head (resumable).", train, stoppable=True,
+                     threads="threads"),
+    "evaluate": Command("gwm_gym.evaluate", "EvaluateConfig",
+                        "Evaluate a trained world model on its held-out episodes.", evaluate, threads="threads"),
+    "agent": Command("gwm_gym.agents.train", "AgentArgs", "Train an SB3 agent in the dream, then evaluate it against "
+                     "a random policy in the real twin.", agent, stoppable=True, threads="config.threads"),
+    "mbpo": Command("gwm_gym.agents.mbpo", "MBPOConfig", "A model-based (or, without imagination, model-free) SAC run "
+                    "in the real task; defaults after iVideoGPT's open MBPO on Meta-World, which GWM follows.", mbpo,
+                    stoppable=True, threads="threads"),
+    "curves": Command("gwm_gym.agents.curves", "CurvesArgs", "Draw the success curves of mbpo runs (one line per "
+                      "method and settings: the IQM over seeds with its 95 % bootstrap interval) and print their "
+                      "table.", curves),
+    "bc": Command("gwm_gym.agents.bc", "BCConfig", "Behaviour cloning of a MetaWorld task's scripted expert on one "
+                  "encoder, scored in the real twin.", bc, stoppable=True, threads="threads"),
+    "finetune": Command("gwm_gym.finetune", "FinetuneConfig", "Fine-tune a model's state transition and state reward "
+                        "head on a dataset's real episodes, and its DiT on those captured with their frames "
+                        "(resumable).", finetune, stoppable=True, threads="threads"),
+}
+"""every subcommand, in the order ``--help`` lists them"""
+
+
+def config_class(name: str) -> type:
+    """The config class of command ``name``, importing its module (and what its job needs: torch, ...)."""
+    command = COMMANDS[name]
+    if command.module == "gwm_gym.cli":  # CollectArgs, here: bind the names its annotations use for tyro to resolve
+        global tyro, CollectConfig
+        import tyro
+
+        from gwm_gym.data import CollectConfig
+
+        return globals()[command.config]
+    return getattr(import_module(command.module), command.config)
+
+
+def usage() -> str:
+    """The command's usage line."""
+    return f"usage: gwm-gym [-h] {{{','.join(COMMANDS)}}}"
+
+
+def command_list() -> str:
+    """``gwm-gym --help``: the usage, and every command with its description, wrapped to the terminal."""
+    width = max(40, min(shutil.get_terminal_size().columns, 120))
+    pad = max(len(name) for name in COMMANDS) + 4
+    lines = [usage(), "", DESCRIPTION, "", "commands:"]
+    for name, command in COMMANDS.items():
+        lines += textwrap.wrap(command.description, width, initial_indent=f"  {name:<{pad - 2}}",
+                               subsequent_indent=" " * pad, break_on_hyphens=False)
+    lines += ["", "options:", f"  {'-h, --help':<{pad - 2}}show this help message and exit", "",
+              "`gwm-gym <command> --help` shows a command's options."]
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    """Entry point of the ``gwm-gym`` console script."""
-    jobs = {"collect": (CollectArgs, collect), "export-minari": (MinariExportConfig, export_minari),
-            "demo": (DemoArgs, demo), "train": (TrainConfig, train),
-            "evaluate": (EvaluateConfig, evaluate), "agent": (AgentArgs, agent), "mbpo": (MBPOConfig, mbpo),
-            "curves": (CurvesArgs, curves), "finetune": (FinetuneConfig, finetune)}
-    args = tyro.extras.subcommand_cli_from_dict(
-        {name: kind for name, (kind, _) in jobs.items()},
-        prog="gwm-gym",
-        description="Gaussian World Model dream environments for Gymnasium.",
-        args=argv,
-    )
-    job = next(run for kind, run in jobs.values() if isinstance(args, kind))
-    if job in (train, finetune, agent, mbpo):
-        run_stoppable(job, args)
+    """Entry point of the ``gwm-gym`` console script.
+
+    Raises:
+        SystemExit: 0 after ``--help``; 2 for no command or an unknown one (and for flags tyro refuses); the job's
+            own exits (an interrupted long job's 128 + the signal's number).
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] in (["-h"], ["--help"]):
+        print(command_list())
+        raise SystemExit(0)
+    if not argv or argv[0] not in COMMANDS:
+        problem = "a command is missing" if not argv else f"unknown command {argv[0]!r}"
+        print(f"{usage()}\ngwm-gym: {problem}; expected one of {', '.join(COMMANDS)} (`gwm-gym --help` lists "
+              "them)", file=sys.stderr)
+        raise SystemExit(2)
+    import tyro
+
+    name = argv[0]
+    command = COMMANDS[name]
+    args = tyro.extras.subcommand_cli_from_dict({name: config_class(name)}, prog="gwm-gym", description=DESCRIPTION,
+                                                args=argv)
+    if command.threads is not None:  # the job's torch CPU threads: set here, never by the library functions
+        import torch
+
+        torch.set_num_threads(attrgetter(command.threads)(args))
+    if command.stoppable:
+        run_stoppable(command.job, args)
     else:
-        job(args)
+        command.job(args)
 
 
 if __name__ == "__main__":

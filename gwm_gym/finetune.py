@@ -294,7 +294,6 @@ def finetune(config: FinetuneConfig, stop: StopRequest | None = None) -> dict[st
             or the data have no held-out or no training episode.
         FileNotFoundError: the data hold no episodes of the model's task.
     """
-    torch.set_num_threads(config.threads)
     model = gwm_gym.load(config.model, device=resolve_device(config.device))
     check_updatable(model, repr(config.model))
     task = model.config.task

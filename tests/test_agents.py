@@ -66,6 +66,7 @@ def dream_vec(model_path: str, num_envs: int = 3, obs_mode: str = "latent") -> D
 
 
 @pytest.mark.parametrize("obs_mode", ["rgb", "splat", "latent", "state", ("rgb", "state"), ("latent", "state")])
+@pytest.mark.slow
 def test_sb3_check_env_dream_and_real(model_path: str, obs_mode) -> None:
     """SB3's check_env passes on the dream env and its real twin, which share their spaces (Dict ones too)."""
     dream = gym.make(DREAM_ID, obs_mode=obs_mode, model=model_path, start="bank")
@@ -292,6 +293,7 @@ def test_invalid_settings_are_named(make, message: str) -> None:
         make()
 
 
+@pytest.mark.slow
 def test_latent_dream_demonstrations_act_on_the_dreams_state(model_path: str) -> None:
     """In a latent dream the expert acts on the dream's ``info["state"]``: its noiseless actions are those it takes
     in the state dream of the same seeds (the state transition reads no latents), stored through SB3's storage as
@@ -340,6 +342,7 @@ def test_cli_args_fill_the_config_and_its_default_out() -> None:
     assert args.config.world == "real" and args.config.run_dir == Path("runs/agents/reach-v3-sac-state-real")
 
 
+@pytest.mark.slow
 def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Path, capsys) -> None:
     """A tiny PPO run reports exactly its budget, seeds and dream episodes, its memory at each save, and real
     per-episode results that the saved agent and the random policy reproduce when rerun on the same seeds."""
@@ -391,6 +394,7 @@ class Interrupt(BaseCallback):
         return True
 
 
+@pytest.mark.slow
 def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, tmp_path: Path, capsys) -> None:
     """An interrupted SAC run leaves its last checkpoint (loadable agent and buffer) and closed envs; a rerun
     continues from it and says so, and a rerun with other settings is refused."""
@@ -431,6 +435,7 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
     assert SAC.load(tmp_path / AGENT_FILE, device="cpu").num_timesteps == 24  # the refused rerun lost nothing
 
 
+@pytest.mark.slow
 def test_a_signal_saves_the_agent_at_the_next_rollout_and_the_rerun_resumes_there(model_path: str,
                                                                                   tmp_path: Path) -> None:
     """SIGINT during `gwm-gym agent` saves the agent and its buffer at the next rollout, as an uninterrupted run of as
@@ -462,6 +467,7 @@ def test_a_signal_saves_the_agent_at_the_next_rollout_and_the_rerun_resumes_ther
     assert (report["train"]["resumed_from"], report["train"]["timesteps"]) == (steps, steps + 4)
 
 
+@pytest.mark.slow
 def test_latent_sac_with_normed_critics_trains_and_resumes(model_path: str, tmp_path: Path) -> None:
     """critic_norm on a latent dream: the saved agent's critics (and their targets) put a LayerNorm after each
     hidden layer behind the latent set extractor, they have trained, and a rerun with a larger budget resumes them."""

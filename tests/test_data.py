@@ -408,6 +408,7 @@ def test_collect_config_errors(kwargs: dict, message: str) -> None:
 # ---------------------------------------------------------------- real collection
 
 
+@pytest.mark.slow
 def test_collect_resume_append_and_replay(tmp_path: Path) -> None:
     """Real episodes replay from their recorded states; resume and append lose nothing and redo only what is missing."""
     from gwm_gym.capture import MetaWorldTask, SimState
@@ -447,6 +448,7 @@ def test_collect_resume_append_and_replay(tmp_path: Path) -> None:
         collect(tmp_path, CollectConfig(tasks=("reach-v3",), episodes=3, capture=ProtocolConfig(max_episode_steps=7)))
 
 
+@pytest.mark.slow
 def test_concurrent_writers_lose_nothing_and_collection_skips_agent_episodes(tmp_path: Path) -> None:
     """Two recorder processes and a collector writing one dataset at once keep every record under distinct
     indices; extending the collection neither counts nor overwrites agent episodes, and drops lost ones."""
@@ -481,6 +483,7 @@ def test_concurrent_writers_lose_nothing_and_collection_skips_agent_episodes(tmp
     assert len(open_dataset(tmp_path)) == 7 and not list(tmp_path.rglob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_collect_recollects_damaged_episodes_into_their_first_bytes(tmp_path: Path) -> None:
     """A missing, truncated or altered collected episode, even one past the requested count, is collected again from
     its recorded seed into the same bytes, named in a warning, and keeps its record (index, seed, checksum); a record
@@ -506,6 +509,7 @@ def test_collect_recollects_damaged_episodes_into_their_first_bytes(tmp_path: Pa
     assert {c.state for c in verify_dataset(tmp_path)} == {"intact"}
 
 
+@pytest.mark.slow
 def test_manifest_without_checksums_loads_and_gets_them_on_the_next_collect(tmp_path: Path) -> None:
     """A manifest written before checksums (no sha256 fields) still opens; its readable episodes are unchecked, and
     the next collect records their checksums without rewriting them, and repairs a truncated one and one whose file
@@ -529,6 +533,7 @@ def test_manifest_without_checksums_loads_and_gets_them_on_the_next_collect(tmp_
     assert {c.state for c in verify_dataset(tmp_path)} == {"intact"}
 
 
+@pytest.mark.slow
 def test_collect_quarantines_damaged_agent_episodes(tmp_path: Path) -> None:
     """A truncated or altered agent episode, which no seed reproduces, is dropped from the manifest with a warning
     naming it, its file moved with its bytes to quarantine/; every other episode stays as it was."""
@@ -554,6 +559,7 @@ def test_collect_quarantines_damaged_agent_episodes(tmp_path: Path) -> None:
     assert {c.state for c in verify_dataset(tmp_path)} == {"intact"}
 
 
+@pytest.mark.slow
 def test_collect_reports_a_failing_worker(tmp_path: Path) -> None:
     """A worker that fails (a file stands where its task's episode directory goes) raises RuntimeError with
     the worker's traceback."""
@@ -620,6 +626,7 @@ def kill_collector(script: str, children: int, poll: float) -> list[int]:
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads child processes from Linux's /proc")
+@pytest.mark.slow
 def test_collect_workers_stop_when_the_collector_is_killed(tmp_path: Path) -> None:
     """A collector killed outright (no cleanup of its own runs) leaves no worker recording on: each stops at
     its next frame."""
@@ -633,6 +640,7 @@ def test_collect_workers_stop_when_the_collector_is_killed(tmp_path: Path) -> No
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads child processes from Linux's /proc")
+@pytest.mark.slow
 def test_collector_killed_while_repairing_leaves_the_repair_to_the_next(tmp_path: Path) -> None:
     """A collector killed outright while it collects a truncated episode again leaves that episode listed with its
     first checksum, so the next collect repairs it into its first bytes."""
@@ -824,6 +832,7 @@ def test_unknown_random_process_is_refused() -> None:
         ExplorationConfig(random_process="brownian")  # type: ignore[arg-type]
 
 
+@pytest.mark.slow
 def test_dataset_without_random_process_extends_as_uniform_only(tmp_path: Path) -> None:
     """A dataset recorded before ``random_process`` and ``ou_theta`` existed (its manifest's exploration lacks the
     keys) is extended by a default collection, keeping its episode; extending it with ``"ou"`` or another

@@ -47,6 +47,7 @@ def test_bf16_autocast_runs_matrix_products_in_bfloat16() -> None:
     torch.testing.assert_close(out.float(), layer(x), atol=0.05, rtol=0.02)
 
 
+@pytest.mark.slow
 def test_bf16_training_takes_nearby_but_other_steps(tiny_model_path: Path, tmp_path: Path) -> None:
     """The same run in bf16 ends near the fp32 run's weights (same start, a few steps) but not on them, and its
     checkpoint loads; a resume may change the precision (it is not a setting that shapes the weights)."""
@@ -78,7 +79,7 @@ def _drive(env: gym.Env, steps: int) -> list[np.ndarray]:
     return seen
 
 
-@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=CUDA)])
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=[CUDA, pytest.mark.cuda])])
 def test_a_dream_on_a_device_follows_the_cpu_dream(tiny_fetch_model_path: Path, device: str) -> None:
     """A state dream (deterministic: the transition alone) on ``device`` gives the CPU dream's observations, as
     numpy float64, from the same start and actions; its state tensors live there."""
@@ -91,6 +92,7 @@ def test_a_dream_on_a_device_follows_the_cpu_dream(tiny_fetch_model_path: Path, 
 
 
 @CUDA
+@pytest.mark.cuda
 def test_frames_dream_on_cuda_gives_numpy_frames(tiny_fetch_model_path: Path) -> None:
     env = gym.make_vec("GWMDream-Fetch-v0", num_envs=3, model=str(tiny_fetch_model_path), obs_mode="rgb",
                        start="bank", device="cuda")
@@ -100,6 +102,7 @@ def test_frames_dream_on_cuda_gives_numpy_frames(tiny_fetch_model_path: Path) ->
 
 
 @CUDA
+@pytest.mark.cuda
 def test_cuda_training_writes_a_checkpoint_that_loads_on_the_cpu(tiny_model_path: Path, tmp_path: Path) -> None:
     config = replace(tiny_config(tiny_model_path.parent), out=tmp_path / "cuda", device="cuda", precision="bf16")
     assert train(config).device.type == "cuda"

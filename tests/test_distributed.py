@@ -61,6 +61,7 @@ def test_batch_draws_partition_the_global_batch() -> None:
         normal((3, 4), [torch.Generator(), torch.Generator()])
 
 
+@pytest.mark.slow
 def test_two_processes_train_the_weights_of_one(tiny_model_path: Path, tmp_path: Path) -> None:
     """Every stage on two gloo processes, each on half of each batch, ends at the single-process run's weights;
     only the main process writes, and the finished run's checkpoint loads."""
@@ -70,6 +71,7 @@ def test_two_processes_train_the_weights_of_one(tiny_model_path: Path, tmp_path:
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == sorted(p.name for p in tiny_model_path.iterdir())
 
 
+@pytest.mark.slow
 def test_two_processes_resume_a_run_of_one(tiny_model_path: Path, tmp_path: Path, monkeypatch) -> None:
     """A run interrupted in its dynamics stage on one process resumes on two and ends at the weights of the
     uninterrupted single-process run."""
@@ -83,6 +85,7 @@ def test_two_processes_resume_a_run_of_one(tiny_model_path: Path, tmp_path: Path
     assert_same_weights(tmp_path / "resumed", tiny_model_path)
 
 
+@pytest.mark.slow
 def test_a_stop_asked_of_one_process_stops_all_at_the_same_step(tiny_model_path: Path, tmp_path: Path) -> None:
     """A stop that reaches one process alone (a signal to one of them) stops both at its next step, the main one
     saving the state there; the run then resumes on one process and ends at the uninterrupted run's weights."""

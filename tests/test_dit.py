@@ -281,6 +281,7 @@ def test_rollout_rejects_mismatched_actions() -> None:
 
 
 @pytest.mark.parametrize("stacked", [True, False], ids=["stacked", "cross-attention-only"])
+@pytest.mark.slow
 def test_tiny_dit_learns_toy_latent_dynamics(stacked: bool) -> None:
     """A tiny DiT trained with the EDM loss predicts the toy dynamics with the 3-step Euler sampler, one step
     and in a 3-step autoregressive rollout, well below the error of copying the last frame, whether the

@@ -43,6 +43,7 @@ def assert_no_autograd(batch: DreamBatch) -> None:
 
 
 @pytest.mark.parametrize("obs_mode", MODES)
+@pytest.mark.slow
 def test_dream_and_real_share_spaces_and_pass_the_checker(tiny_model_path: Path, obs_mode: str) -> None:
     """Dream and real twin have identical spaces and both pass Gymnasium's env checker in every mode."""
     kw = {"task": "reach-v3", "obs_mode": obs_mode, "model": str(tiny_model_path)}
@@ -66,6 +67,7 @@ def test_module_id_form_and_unknown_task(tiny_model_path: Path) -> None:
         gym.make("GWMDream-MetaWorld-v0", obs_mode="depth", model=str(tiny_model_path))
 
 
+@pytest.mark.slow
 def test_same_seed_same_dream_and_truncation(tiny_model_path: Path) -> None:
     """The same seed and actions give the same rollout, another seed another; episodes truncate at the horizon."""
 
@@ -196,6 +198,7 @@ def test_spread_draws_report_the_frames_spread_and_leave_the_dream_as_it_is(tiny
 
 
 
+@pytest.mark.slow
 def test_compile_dreams_as_the_plain_model_and_keeps_its_weights(tiny_model_path: Path) -> None:
     """``compile=True`` compiles the shared model's DiT in place: the dream's latents match the uncompiled model's
     to float rounding, and the state_dict (keys and weights hash) is unchanged."""
@@ -283,6 +286,7 @@ def test_branch_from_real_render_and_comparison(tiny_model_path: Path) -> None:
     real.close()
 
 
+@pytest.mark.slow
 def test_envs_pickle_with_their_state(tiny_model_path: Path) -> None:
     """A stepped env survives pickling with its state: the copy steps as the original does."""
     for env_id in (DREAM, REAL):
@@ -328,6 +332,7 @@ if __name__ == "__main__":
 
 
 @pytest.mark.parametrize("context", ["default", "spawn"])
+@pytest.mark.slow
 def test_both_ids_run_in_async_vector_env_workers_after_torch_used_threads(
     tiny_model_path: Path, tmp_path: Path, context: str
 ) -> None:
@@ -385,6 +390,7 @@ def test_long_dream_run_with_autoresets_keeps_bounded_memory(tiny_model_path: Pa
     assert rss_mb() - before < 16
 
 
+@pytest.mark.slow
 def test_vector_env_seeds_each_env_as_a_single_env(tiny_model_path: Path) -> None:
     """Env i of a batch reset with seed s_i dreams what a single env reset with s_i dreams (observations and
     rewards, through an autoreset); ``seed=s`` means seeds s + i; another seed of one env changes only it."""
@@ -534,6 +540,7 @@ def test_dream_steps_are_the_models_rollout_and_reward(tiny_model_path: Path) ->
     real.close()
 
 
+@pytest.mark.slow
 def test_state_dream_that_nobody_renders_draws_no_frames_and_steps_the_same(tiny_model_path: Path) -> None:
     """A state dream of a model whose transition and reward head read no frame skips drawing frames unless it
     renders: its observations, rewards, successes and truncations are exactly those of the same dream drawing them;
@@ -560,6 +567,7 @@ def test_state_dream_that_nobody_renders_draws_no_frames_and_steps_the_same(tiny
 
 
 @pytest.mark.parametrize("obs_mode", ["state", ("rgb", "state"), ["latent", "state"]])
+@pytest.mark.slow
 def test_state_and_dict_observations_share_spaces_and_pass_the_checker(tiny_model_path: Path, obs_mode) -> None:
     """``state`` is Box(39,) float64 in dream and real twin alike, a tuple of modes a Dict with one key per mode;
     both envs pass Gymnasium's checker, and the state observation is the twin's MetaWorld one at a branch."""
@@ -734,6 +742,7 @@ def count_renders(twin: gym.Env) -> list[int]:
     return calls
 
 
+@pytest.mark.slow
 def test_real_twin_renders_only_what_is_asked_and_branches_as_from_every_steps_captures(
         tiny_model_path: Path) -> None:
     """A state twin renders nothing while it steps; asked for a branch it captures its context frames and its first
@@ -881,6 +890,7 @@ def test_real_env_without_capture_branches_only_dreams_that_draw_no_frames(tiny_
         env.close()
 
 
+@pytest.mark.slow
 def test_vector_env_branches_from_recorded_moments(tiny_model_path: Path) -> None:
     """``from_moments`` starts the chosen envs from recorded real moments: a twin's moment recorded earlier gives
     what ``from_real`` gave (latents and state, a drawing dream), and a state dream that draws no frames starts

@@ -34,6 +34,7 @@ def tree(root: Path) -> dict[str, bytes | None]:
     return {str(p.relative_to(root)): p.read_bytes() if p.is_file() else None for p in sorted(root.rglob("*"))}
 
 
+@pytest.mark.slow
 def test_evaluate_writes_report_and_card_to_out_only(tmp_path: Path, tiny_model_path: Path, capsys) -> None:
     """Evaluation reports every method at every horizon and writes metrics, plot, video and a complete model card to
     ``--out``, leaving the model directory byte-identical; a card is refused without a training record or a metric."""
@@ -86,6 +87,7 @@ def test_evaluate_default_out_is_outside_the_model(tiny_model_path: Path, capsys
     assert "evaluation never writes into a model" in " ".join(capsys.readouterr().err.replace("│", " ").split())
 
 
+@pytest.mark.slow
 def test_evaluate_reports_moved_region_psnr_and_state_errors(tmp_path: Path, tiny_model_path: Path,
                                                              monkeypatch) -> None:
     """The moved-region PSNR of copy_last pools the squared errors of every rollout's moved pixels as a hand
@@ -227,6 +229,7 @@ def test_evaluate_of_a_transition_model_reports_the_dreams_own_and_the_shown_sta
     assert "- The state transition also trained on 2 capture-free state episodes (exploration" in card
 
 
+@pytest.mark.slow
 def test_evaluate_with_guidance_steps_guides_the_dream_and_records_it(tmp_path: Path, tiny_model_path: Path) -> None:
     """``guidance_steps`` and ``guidance_step_size`` evaluate the dream with that state guidance (its frames move,
     its states do not); the metrics and the card record the guidance."""

@@ -155,6 +155,7 @@ def test_extractor_refuses_another_space(model_path: str) -> None:
 
 @pytest.mark.parametrize("algo", [SAC, PPO])
 @pytest.mark.parametrize("frozen", [True, False])
+@pytest.mark.slow
 def test_extractor_learns_in_sb3_on_the_real_twins_rgb(model_path: str, algo: type, frozen: bool) -> None:
     """SAC and PPO learn a few steps on the wrapped rgb twin with the extractor; a frozen DiT is unchanged after
     learning (PPO's orthogonal re-initialisation of its extractor included), a fine-tuned one moved; the features are

@@ -87,6 +87,7 @@ def test_state_restore_is_exact(task: FetchTask) -> None:
 
 
 @pytest.mark.parametrize("name", TASKS)
+@pytest.mark.shipped
 def test_compute_reward_matches_the_real_env(name: str) -> None:
     """The env's compute_reward is gymnasium-robotics' own, on random batches and on every step's goals."""
     env = gym.make("GWMReal-Fetch-v0", task=name, obs_mode="state")
@@ -106,6 +107,7 @@ def test_compute_reward_matches_the_real_env(name: str) -> None:
 
 
 @pytest.mark.parametrize(("name", "least"), [("FetchReach-v4", 10), ("FetchPush-v4", 8), ("FetchPickAndPlace-v4", 8)])
+@pytest.mark.shipped
 def test_scripted_experts_succeed(name: str, least: int) -> None:
     """The family's expert ends at the goal in most of 10 fresh layouts (Reach in all)."""
     env = gym.make("GWMReal-Fetch-v0", task=name, obs_mode="state")
@@ -124,6 +126,7 @@ def test_scripted_experts_succeed(name: str, least: int) -> None:
 
 
 @pytest.mark.parametrize("obs_mode", ["state", "rgb", ("rgb", "state")])
+@pytest.mark.shipped
 def test_checkers_pass_on_the_real_fetch_env(obs_mode: str | tuple) -> None:
     """Gymnasium's and SB3's env checkers pass; the observation is a goal Dict whose state is Fetch's own."""
     env = gym.make("GWMReal-Fetch-v0", task="FetchPush-v4", obs_mode=obs_mode)
@@ -151,6 +154,7 @@ def test_ids_name_their_family_and_need_a_model_only_to_branch() -> None:
     env.close()
 
 
+@pytest.mark.shipped
 def test_the_shipped_fetch_reach_model_runs_the_default_dream() -> None:
     """``gym.make("GWMDream-Fetch-v0")`` runs the shipped FetchReach-v4 model: from a real start its predicted
     gripper follows an action towards the goal, and the reward is the task's own of the predicted gripper."""
@@ -166,6 +170,7 @@ def test_the_shipped_fetch_reach_model_runs_the_default_dream() -> None:
     env.close()
 
 
+@pytest.mark.shipped
 def test_the_shipped_fetch_push_model_dreams_the_experts_pushes() -> None:
     """``GWMDream-Fetch-v0`` with ``task="FetchPush-v4"`` runs the shipped FetchPush model: the scripted push expert,
     acting on the dream's own predicted state from real starts, pushes the predicted block to the goal, and the
@@ -186,6 +191,7 @@ def test_the_shipped_fetch_push_model_dreams_the_experts_pushes() -> None:
     env.close()
 
 
+@pytest.mark.slow
 def test_her_trains_in_the_real_fetch_env() -> None:
     """SB3's SAC with HerReplayBuffer runs on the goal env (compute_reward reached through the vec env)."""
     env = gym.make("GWMReal-Fetch-v0", task="FetchReach-v4", obs_mode="state")
@@ -196,6 +202,7 @@ def test_her_trains_in_the_real_fetch_env() -> None:
     env.close()
 
 
+@pytest.mark.slow
 def test_collect_a_fetch_dataset(tmp_path: Path) -> None:
     """gwm-gym's collection writes Fetch episodes under Fetch's protocol; a stored state restores its frame."""
     config = CollectConfig(tasks=("FetchPush-v4",), episodes=2, capture=ProtocolConfig(max_episode_steps=6))
@@ -213,6 +220,8 @@ def test_collect_a_fetch_dataset(tmp_path: Path) -> None:
         env.close()
 
 
+@pytest.mark.slow
+@pytest.mark.shipped
 def test_real_fetch_env_runs_in_async_vector_env_with_the_default_start_method() -> None:
     """Forked AsyncVectorEnv workers (Gymnasium's default) run the Fetch twin, RGB capture included, and give the
     goal Dict batched, with rewards that are the envs' own compute_reward."""

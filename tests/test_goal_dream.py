@@ -84,6 +84,7 @@ def test_vector_dream_matches_goal_semantics_through_autoreset(tiny_fetch_model_
 
 
 @pytest.mark.parametrize("vector", [False, True])
+@pytest.mark.slow
 def test_her_trains_in_the_dream(tiny_fetch_model_path: Path, vector: bool) -> None:
     """SB3's SAC with HerReplayBuffer trains on the single dream and on the batched one (its compute_reward
     reached through DreamVecEnv.env_method)."""
@@ -107,6 +108,7 @@ def test_ids_refuse_the_other_familys_tasks(tiny_fetch_model_path: Path) -> None
         gym.make("GWMDream-Fetch-v0", task="reach-v3")
 
 
+@pytest.mark.slow
 def test_agent_trains_sac_her_in_the_fetch_dream_and_scores_it_in_the_real_twin(tiny_fetch_model_path: Path,
                                                                                  tmp_path: Path) -> None:
     """``gwm-gym agent --her`` trains SAC+HER in the batched Fetch dream and scores it and a random policy on
@@ -127,6 +129,7 @@ def test_agent_trains_sac_her_in_the_fetch_dream_and_scores_it_in_the_real_twin(
         AgentConfig(task="reach-v3", her=True)
 
 
+@pytest.mark.slow
 def test_a_real_reference_needs_no_world_model(tmp_path: Path) -> None:
     """``--world real`` with state observations trains and scores SAC+HER on the real twin of a task that has no
     world model at all, as the reference for a dream-trained agent."""
@@ -176,6 +179,7 @@ def test_evaluate_scores_a_fetch_model_with_its_layout(tiny_fetch_model_path: Pa
 
 
 @pytest.mark.parametrize("world", ["dream", "real"])
+@pytest.mark.slow
 def test_expert_demonstrations_fill_the_her_buffer_before_learning(tiny_fetch_model_path: Path, world: str) -> None:
     """``add_demonstrations`` plays whole expert episodes into the agent's HER buffer through SB3's own storage:
     every stored action is the expert's on the stored observation (no noise), episodes end where the env's do, the

@@ -44,6 +44,7 @@ def test_hub_ids_are_told_from_names_and_paths() -> None:
     assert hub_reference("reach-v3") is None and hub_reference("runs/models/reach-v3") is None
 
 
+@pytest.mark.slow
 def test_a_hub_id_loads_from_the_cache_as_its_directory(tiny_model_path: Path, offline_cache: Path) -> None:
     """``org/name`` (its default branch) and ``org/name@commit`` load the cached snapshot, the same weights as the
     checkpoint directory; the dream env takes the id as model=."""

@@ -176,6 +176,7 @@ def test_imagined_transitions_carry_the_dreams_predictions(tiny_model_path: Path
         env.close()
 
 
+@pytest.mark.slow
 def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_run(
         tiny_model_path: Path, tmp_path: Path) -> None:
     whole = run_mbpo(tiny_run(tiny_model_path, tmp_path / "whole", tensorboard_log=str(tmp_path / "tensorboard")))
@@ -247,6 +248,7 @@ def test_a_progress_row_from_before_a_column_reads_nan_there(tmp_path: Path) -> 
     assert row["real_steps"] == "0" and np.isnan(float(row["rss_mb"])) and np.isnan(float(row["wall_s"]))
 
 
+@pytest.mark.slow
 def test_a_signal_checkpoints_the_loop_at_the_next_episode_end_and_the_rerun_resumes_there(
         tiny_model_path: Path, tmp_path: Path) -> None:
     """SIGINT during `gwm-gym mbpo` checkpoints the loop at the next end of a real episode (without an evaluation), as
@@ -300,6 +302,7 @@ def test_a_signal_checkpoints_the_loop_at_the_next_episode_end_and_the_rerun_res
     assert [r["real_steps"] for r in resumed["rows"]] == [0, 48]
 
 
+@pytest.mark.slow
 def test_a_signal_saves_finetuning_at_the_next_step_and_the_rerun_ends_as_an_uninterrupted_run(
         tiny_model_path: Path, tmp_path: Path) -> None:
     """SIGTERM during `gwm-gym finetune` saves its state at the next step, names it and exits 143; the rerun ends
@@ -342,6 +345,7 @@ def captured_runs(model: GaussianWorldModel, episodes: int, obs_mode: str = "lat
     return runs
 
 
+@pytest.mark.slow
 def test_captured_episodes_record_the_real_frames_and_dreams_branch_from_them(tiny_model_path: Path,
                                                                                tmp_path: Path) -> None:
     model = gwm_gym.load(tiny_model_path)
@@ -399,6 +403,7 @@ def test_captured_episodes_record_the_real_frames_and_dreams_branch_from_them(ti
 
 
 @pytest.mark.parametrize("buffer_size", [2 * HORIZON + 3, 1])
+@pytest.mark.slow
 def test_the_loop_keeps_the_newest_episodes_that_fit_in_the_real_buffer(buffer_size: int, tiny_model_path: Path,
                                                                         tmp_path: Path) -> None:
     """With room for two 8-step episodes (or less than one) the loop keeps the newest two (or one), and its model
@@ -424,6 +429,7 @@ def test_the_loop_keeps_the_newest_episodes_that_fit_in_the_real_buffer(buffer_s
         assert np.isfinite(updater.step()["dynamics"])
 
 
+@pytest.mark.slow
 def test_rollouts_are_cut_where_the_dits_draws_spread_beyond_those_from_real_moments(tiny_model_path: Path,
                                                                                      tmp_path: Path) -> None:
     """A latent loop with ``spread_draws``: its limit is ``cut_spread`` times the spread's 95th percentile one step
@@ -454,6 +460,7 @@ def test_rollouts_are_cut_where_the_dits_draws_spread_beyond_those_from_real_mom
     real.close()
 
 
+@pytest.mark.slow
 def test_dit_updates_lower_its_error_on_captured_real_frames(tiny_model_path: Path, tmp_path: Path) -> None:
     model = gwm_gym.load(tiny_model_path)
     runs = captured_runs(model, 4)
@@ -486,6 +493,7 @@ def test_dit_updates_lower_its_error_on_captured_real_frames(tiny_model_path: Pa
 
 
 @pytest.mark.parametrize("obs_mode", ["latent", "rgb"])
+@pytest.mark.slow
 def test_a_frame_run_trains_on_captured_real_and_dreamed_frames(obs_mode: str, tiny_model_path: Path,
                                                                 tmp_path: Path) -> None:
     report = run_mbpo(tiny_run(tiny_model_path, tmp_path / obs_mode, obs_mode=obs_mode, features_dim=8))
@@ -507,6 +515,7 @@ def test_a_frame_run_trains_on_captured_real_and_dreamed_frames(obs_mode: str, t
     assert peak == pytest.approx(max(np.abs(r.latents).max() for r in episodes))
 
 
+@pytest.mark.slow
 def test_model_free_baseline_and_seed_data_start(tiny_model_path: Path, tmp_path: Path, capsys) -> None:
     # the baseline through the command line, with the settings of tiny_run
     main(["mbpo", "--task", "reach-v3", "--model", str(tiny_model_path), "--no-imagination", "--total-steps", "32",
@@ -526,6 +535,7 @@ def test_model_free_baseline_and_seed_data_start(tiny_model_path: Path, tmp_path
     np.testing.assert_allclose(trained.transition.mean[:3].numpy(), seed_obs[:-1, :3].mean(0), atol=1e-4)
 
 
+@pytest.mark.slow
 def test_normed_critics_train_and_resume(tiny_model_path: Path, tmp_path: Path) -> None:
     """critic_norm: both Q networks of the critic and its target put a LayerNorm after each hidden layer (the
     linear layers as SB3's own critic's), their weights move off the target's, and a run stopped at its first
@@ -551,6 +561,7 @@ def test_normed_critics_train_and_resume(tiny_model_path: Path, tmp_path: Path) 
     assert isinstance(TimedSAC.load(last / AGENT_FILE, device="cpu").policy, NormedCriticPolicy)
 
 
+@pytest.mark.slow
 def test_an_ensemble_transition_cuts_rollouts_where_its_members_disagree(tiny_model_path: Path,
                                                                          tmp_path: Path) -> None:
     """Seed-data runs with a 3-member transition: with no room for disagreement every rollout is cut at its first
@@ -595,6 +606,7 @@ def test_runs_that_cannot_work_are_refused(tiny_model_path: Path, stateless_mode
         run_mbpo(tiny_run(stateless_model_path, tmp_path / "c"))
 
 
+@pytest.mark.slow
 def test_finetune_resumes_to_the_weights_of_an_uninterrupted_run(tiny_model_path: Path, tmp_path: Path,
                                                                   capsys) -> None:
     for k, run in enumerate(real_runs(tiny_model_path, 6, seed=200)):

@@ -78,6 +78,7 @@ def test_episodes_match_the_source_bit_for_bit(dataset_root: Path, minari_root: 
     assert [r.kind for r in source.records] == ["expert", "random"]
 
 
+@pytest.mark.shipped
 def test_spaces_are_the_real_twins(dataset_root: Path, minari_root: Path) -> None:
     """The spaces are those of GWMReal-<family>-v0 with obs_mode=("rgb", "state"); the metadata names the twin."""
     task = open_dataset(dataset_root).tasks[0]

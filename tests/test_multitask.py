@@ -133,6 +133,7 @@ def test_dreams_of_each_task_start_from_that_task_and_branch_from_its_twin(two_t
         gym.make("GWMDream-MetaWorld-v0", task="door-lock-v3", model=model)
 
 
+@pytest.mark.slow
 def test_evaluate_scores_one_task_of_a_two_task_model(two_task_model_path: Path, tmp_path: Path) -> None:
     """Evaluation of a model of several tasks needs --task; it then rolls out that task's held-out episodes, and the
     card names the task and the run's tasks."""
@@ -152,6 +153,7 @@ def test_evaluate_scores_one_task_of_a_two_task_model(two_task_model_path: Path,
     assert "--tasks reach-v3 button-press-topdown-v3" in card and "one model of 2 tasks" in card
 
 
+@pytest.mark.slow
 def test_a_scene_only_model_trains_and_dreams_without_task_inputs(two_task_model_path: Path, tmp_path: Path) -> None:
     """With task_input "scene" no network reads the task, so the reward head reads the latents; the model trains on
     the same data and dreams either task."""
@@ -199,6 +201,7 @@ def test_a_run_of_tasks_of_two_families_is_refused_before_collecting(tmp_path: P
     assert not (tmp_path / "data").exists()
 
 
+@pytest.mark.shipped
 def test_old_single_task_checkpoints_load_as_models_of_their_task() -> None:
     """A shipped checkpoint written before several tasks existed covers its one task, with the buffers it had."""
     model = gwm_gym.load("reach-v3")
@@ -207,6 +210,7 @@ def test_old_single_task_checkpoints_load_as_models_of_their_task() -> None:
     assert model.bank_starts("reach-v3").tolist() == list(range(model.bank_latents.shape[0]))
 
 
+@pytest.mark.shipped
 def test_model_none_takes_the_shipped_checkpoint_that_covers_the_task(
         two_task_model_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """With ``model=None`` a task without a checkpoint of its own name dreams on a shipped model of several tasks
@@ -236,6 +240,8 @@ def test_model_none_takes_the_shipped_checkpoint_that_covers_the_task(
         gwm_gym.shipped_tasks()
 
 
+@pytest.mark.slow
+@pytest.mark.shipped
 def test_the_shipped_six_task_model_dreams_each_tasks_expert_motion() -> None:
     """``model=None`` runs the shipped model of iVideoGPT's six MetaWorld tasks for each of them: branched from a
     real layout and given the actions the scripted expert takes in the real twin, the dream's own hand is, after 25

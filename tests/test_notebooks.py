@@ -10,6 +10,8 @@ from nbclient import NotebookClient
 
 import gwm_gym
 
+pytestmark = [pytest.mark.slow, pytest.mark.notebook, pytest.mark.shipped]
+
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 

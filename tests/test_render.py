@@ -117,6 +117,7 @@ def test_tile_size_and_depth_chunk_do_not_change_result(tile_size: int, depth_ch
     assert_outputs_close(rasterize(g, camera, config=config), rasterize_reference(g, camera), rtol=1e-9, atol=1e-11)
 
 
+@pytest.mark.slow
 def test_gradcheck_tiled() -> None:
     """Analytic gradients of the tiled path over a background match finite differences for all parameters."""
     camera = Camera(Camera.intrinsics(60, 10, 8), torch.eye(4, dtype=torch.float64), 10, 8)
@@ -280,6 +281,7 @@ def test_render_config_validation(kwargs: dict, match: str) -> None:
         RenderConfig(**kwargs)
 
 
+@pytest.mark.cuda
 @pytest.mark.skipif(
     not torch.cuda.is_available() or importlib.util.find_spec("gsplat") is None, reason="needs CUDA and gsplat"
 )

@@ -74,6 +74,7 @@ def test_observation_input_is_used_and_required() -> None:
         RewardHead(RewardHeadConfig(token_dim=4, width=16))(x, a, prev, anchors, observation=obs)
 
 
+@pytest.mark.slow
 def test_learns_hand_to_goal_reward_from_the_observation() -> None:
     """A reach-style reward (a function of the hand-to-goal distance, invisible in the latents) is learned from the
     observation input far better than the constant baseline."""

@@ -110,6 +110,7 @@ def test_rerun_of_finished_run_trains_nothing(tmp_path: Path, tiny_model_path: P
     assert steps == []
 
 
+@pytest.mark.slow
 def test_resume_mid_stage_continues_at_saved_step_and_matches_uninterrupted(
     tmp_path: Path, tiny_model_path: Path, monkeypatch
 ) -> None:
@@ -142,6 +143,7 @@ def test_resume_mid_stage_continues_at_saved_step_and_matches_uninterrupted(
         assert history[stage] == reference[stage], stage
 
 
+@pytest.mark.slow
 def test_a_signal_saves_the_state_at_the_next_step_and_the_rerun_ends_as_an_uninterrupted_run(
     tmp_path: Path, tiny_model_path: Path, monkeypatch
 ) -> None:
@@ -170,6 +172,7 @@ def test_a_signal_saves_the_state_at_the_next_step_and_the_rerun_ends_as_an_unin
         assert history[stage] == reference[stage], stage
 
 
+@pytest.mark.slow
 def test_a_full_disk_at_a_save_keeps_the_last_state_and_the_rerun_loses_nothing(
     tmp_path: Path, tiny_model_path: Path, monkeypatch
 ) -> None:
@@ -268,6 +271,7 @@ def test_bank_holds_the_real_start_observations(tiny_model_path: Path) -> None:
     assert not model.bank_rewards.any() and not model.bank_actions.any()
 
 
+@pytest.mark.slow
 def test_exploration_sets_how_the_dataset_is_collected_and_must_match_a_dataset_it_extends(tmp_path: Path) -> None:
     """``exploration`` is the behaviour policy of the episodes a run collects (here every one random, each an
     Ornstein-Uhlenbeck process); the model records it, and a run that would extend that dataset with other settings
@@ -412,6 +416,7 @@ def test_init_stages_take_those_stages_and_train_only_the_rest(
     assert loaded.meta["training"]["history"]["init"]["stages"] == ["vae", "state", "dynamics", "reward"]
 
 
+@pytest.mark.slow
 def test_init_continue_trains_on_from_the_taken_vae(tmp_path: Path, tiny_model_path: Path, monkeypatch) -> None:
     """``init_continue`` starts the VAE stage from the checkpoint's VAE (not from scratch) and runs its steps; the
     latent normaliser is refitted on the new latents, the taken transition is copied exactly, and the record says
@@ -444,6 +449,7 @@ def test_init_continue_trains_on_from_the_taken_vae(tmp_path: Path, tiny_model_p
     assert [h["step"] for h in history["vae"]][-1] == 4
 
 
+@pytest.mark.slow
 def test_vae_temporal_trains_on_frames_and_their_successors(tmp_path: Path, tiny_model_path: Path,
                                                            monkeypatch) -> None:
     """With ``vae_temporal`` every VAE batch is training frames followed by their successors in the same episode
@@ -481,6 +487,7 @@ def test_vae_temporal_trains_on_frames_and_their_successors(tmp_path: Path, tiny
         replace(config, vae_stage=StageConfig(4, 1, 1e-3))
 
 
+@pytest.mark.slow
 def test_point_inputs_retrain_the_dynamics_placed_relative_to_the_hand_and_object(
     tmp_path: Path, tiny_model_path: Path, monkeypatch
 ) -> None:
@@ -517,6 +524,7 @@ def test_point_inputs_retrain_the_dynamics_placed_relative_to_the_hand_and_objec
         envs.close()
 
 
+@pytest.mark.slow
 def test_context_frames_train_a_dit_that_dreams_from_the_last_three_real_frames(
     tmp_path: Path, tiny_model_path: Path
 ) -> None:

@@ -338,6 +338,7 @@ def test_change_scale_divides_each_error_by_the_spread_of_its_change() -> None:
         TransitionConfig(loss_scale="value")
 
 
+@pytest.mark.slow
 def test_still_gate_keeps_an_untouched_object_still() -> None:
     """Trained alike on a system whose object moves only when pushed, the transition with a still gate moves the
     object far less in the steps nothing pushes it than the one without, and follows the pushes as well."""
@@ -382,6 +383,7 @@ def test_an_ensemble_steps_by_its_members_mean_and_trains_each_through_its_own_r
     assert torch.equal(small().disagreement(obs, histories[:, 0]), torch.zeros(16))
 
 
+@pytest.mark.slow
 def test_trained_members_agree_on_the_data_and_disagree_off_it() -> None:
     """Trained on the synthetic system with actions in [-1, 1], five members agree closely there, and disagree
     many times more under actions far outside it (where a policy exploiting the model would go)."""

@@ -224,6 +224,7 @@ def test_loss_with_precomputed_target_renders_is_the_same() -> None:
     torch.testing.assert_close(with_target.total, vae_loss(vae, scenes, cams, None, cfg).total)
 
 
+@pytest.mark.slow
 def test_tiny_vae_overfits_a_few_scenes() -> None:
     """A tiny VAE trained for 150 steps on 3 scenes reconstructs them: the Chamfer distance of its centres and
     the PSNR of its renders beat both an untrained model and the best constant guesses by wide margins."""
@@ -285,6 +286,7 @@ def test_temporal_term_is_the_scaled_change_of_paired_means() -> None:
         VAELossConfig(temporal_weight=-1.0)
 
 
+@pytest.mark.slow
 def test_temporal_term_keeps_codes_still_between_frames_that_barely_differ() -> None:
     """Two frames whose box moved 1 cm, trained as a pair: with the temporal term the posterior means change far
     less between them than a VAE trained the same way without it, and both still reconstruct the frames."""

@@ -365,6 +365,7 @@ def test_weights_sha256_follows_the_weights(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("name", ["reach-v3", "button-press-topdown-v3"])
+@pytest.mark.shipped
 def test_shipped_models_load_with_their_recorded_hash(name: str) -> None:
     """Each shipped checkpoint records weights_sha256, and its weights match it."""
     meta = json.loads((gwm_gym.CHECKPOINTS / name / CONFIG_FILE).read_text())
@@ -454,6 +455,7 @@ def test_heads_that_do_not_match_the_config_are_refused(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("task", ["button-press-topdown-v3", "reach-v3"])
+@pytest.mark.shipped
 def test_shipped_state_dream_follows_the_scripted_expert(task: str) -> None:
     """The shipped button-press-topdown-v3 and reach-v3 models have every head; in their state dream (bank starts,
     no simulator) MetaWorld's scripted expert, reading the dream's own observation, solves the task: success

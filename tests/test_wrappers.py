@@ -15,6 +15,7 @@ from gwm_gym.data import open_dataset
 from gwm_gym.wrappers import LatentObservation, RealDreamSwitch, RewardHead, SplatObservation
 
 
+@pytest.mark.slow
 def test_observation_wrappers_match_the_real_twin(tiny_model_path: Path) -> None:
     """Wrapping a plain MetaWorld task gives exactly the real twin's splat and latent observations."""
     for wrapper, mode in ((SplatObservation, "splat"), (LatentObservation, "latent")):
@@ -34,6 +35,7 @@ def test_observation_wrappers_match_the_real_twin(tiny_model_path: Path) -> None
         wrapped.close()
 
 
+@pytest.mark.slow
 def test_reward_head_is_the_heads_prediction_and_keeps_the_env_values(tiny_model_path: Path) -> None:
     """Step by step the wrapper returns the head's reward and success on the twin's latents, clipped actions and its
     own previous reward, with the LSTM state carried (one call over the whole episode gives the same), and the
@@ -67,6 +69,7 @@ def test_reward_head_is_the_heads_prediction_and_keeps_the_env_values(tiny_model
     plain.close()
 
 
+@pytest.mark.slow
 def test_switch_runs_both_worlds_and_records_real_episodes(tiny_model_path: Path, tmp_path: Path) -> None:
     """Forced and ratio-chosen worlds; dream episodes start from the real scene; real ones are recorded as
     agent episodes that ``gwm-gym train`` then collects beside and trains on."""

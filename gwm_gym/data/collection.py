@@ -237,7 +237,7 @@ def _worker(root: str, config: CollectConfig, jobs: mp.Queue, results: mp.Queue)
     It stops at its next frame once the collecting process is gone, so that no orphan records on."""
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # this spawned process's own setup, no library call: the workers share the cores
     parent = mp.parent_process()
 
     def report_frame() -> None:
