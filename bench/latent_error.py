@@ -81,8 +81,8 @@ def main(args: Args) -> None:
     # and of the guided sample
     guidance = replace(model.config.guidance, steps=args.guidance_steps)
     for episode in episodes:
-        anchors = model.episode_anchors(episode.foreground)
-        episode.latents = model.encode_frames(episode.foreground, anchors)
+        anchors = model.episode_anchors(episode.foreground, episode.obs.float())
+        episode.latents = model.encode_frames(episode.foreground, anchors, obs=episode.obs.float())
         context, history, target = padded_windows(model, episode)
         obs = episode.obs.float()
         positions = anchors.expand(len(context), -1, -1)

@@ -56,8 +56,8 @@ def main(args: Args) -> None:
     task = torch.tensor([model.task_index(model.config.task)])
     pooled: dict[tuple[str, str], list[torch.Tensor]] = {}  # (kind, method) -> [summed squared error, pixels]
     for episode in (e for e in episodes if e.index < AGENT_INDEX_START):
-        anchors = model.episode_anchors(episode.foreground)
-        latents = model.normalizer.normalize(model.encode_frames(episode.foreground, anchors))
+        anchors = model.episode_anchors(episode.foreground, episode.obs.float())
+        latents = model.normalizer.normalize(model.encode_frames(episode.foreground, anchors, obs=episode.obs.float()))
         obs = episode.obs.float()
 
         def predict(window: torch.Tensor, history: torch.Tensor, t: int, anchors: torch.Tensor = anchors,
@@ -74,9 +74,10 @@ def main(args: Args) -> None:
                                                             cfg.action_history))
             actions = episode.action[t0 : t0 + H][None]
             step = iter(range(t0, t0 + H))
+            dream, dream_obs = model.rollout(context, actions, past, anchors[None], generator, obs=obs[t0 : t0 + 1],
+                                             task=task)
             frames = {
-                "dream": model.rollout(context, actions, past, anchors[None], generator, obs=obs[t0 : t0 + 1],
-                                       task=task)[0][0],
+                "dream": dream[0],
                 "real_states": autoregressive_rollout(lambda w, h, step=step: predict(w, h, next(step)), context,
                                                       actions, past)[0],
                 "vae": latents[t0 + 1 : t0 + H + 1],
@@ -87,7 +88,11 @@ def main(args: Args) -> None:
                 history = torch.cat([earlier, episode.action[t : t + 1]])[None]
                 one_step.append(predict(window[None], history, t)[0])
             frames["one_step"] = torch.stack(one_step)
-            images = {m: model.render(model.decode(f), views=[0]).rgb[:, 0].clamp(0, 1) for m, f in frames.items()}
+            # hand tokens decode at the dream's own states in the dream, at the real ones elsewhere
+            states = {m: dream_obs[0] if m == "dream" and dream_obs is not None else obs[t0 + 1 : t0 + H + 1]
+                      for m in frames}
+            images = {m: model.render(model.decode(f, anchors, states[m]), views=[0]).rgb[:, 0].clamp(0, 1)
+                      for m, f in frames.items()}
             images["start"] = real[:1].expand(H, -1, -1, -1)
             mask = moved_mask(real[1:], real[0])
             for method, image in images.items():

@@ -135,7 +135,6 @@ def evaluate(config: EvaluateConfig) -> dict:
             horizon, or the model was not made by ``gwm-gym train`` (see :func:`model_card`); nothing is
             written then.
     """
-    torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
     model = GaussianWorldModel.load(config.model, device=device)
     if config.sampling_steps is not None:
@@ -186,8 +185,9 @@ def evaluate(config: EvaluateConfig) -> dict:
         real = episode.rgb[t0 : t0 + H + 1, 0].float() / 255  # [H+1, h, w, 3] policy camera
         real_depth = episode.depth[t0 : t0 + H + 1, 0]
         if episode.index not in encoded:  # every start of an episode shares one encoding of all its frames
-            anchors = model.episode_anchors(episode.foreground)
-            latents = model.normalizer.normalize(model.encode_frames(episode.foreground, anchors))
+            anchors = model.episode_anchors(episode.foreground, episode.obs.float())
+            latents = model.normalizer.normalize(model.encode_frames(episode.foreground, anchors,
+                                                                     obs=episode.obs.float()))
             encoded[episode.index] = latents, anchors
         latents, anchors = encoded[episode.index]
         context, past = context_window(latents, episode.action, t0, model.config.dit.context_frames,
@@ -199,12 +199,13 @@ def evaluate(config: EvaluateConfig) -> dict:
                                              task=task_id)
         predicted = predicted[0]
 
-        decoded = model.decode(predicted)  # H scenes
+        decoded = model.decode(predicted, anchors, None if dream_obs is None else dream_obs[0])  # H scenes
         tasks = task_id.expand(H)
         render = model.render(decoded, views=[0], task=tasks)  # the policy camera, the one scored
-        truth = model.decode(latents[t0 + 1 : t0 + H + 1])
+        truth = model.decode(latents[t0 + 1 : t0 + H + 1], anchors, episode.obs[t0 + 1 : t0 + H + 1].float())
         vae_render = model.render(truth, views=[0], task=tasks)
-        start_render = model.render(model.decode(latents[t0 : t0 + 1]), views=[0], task=task_id).rgb[:, 0].clamp(0, 1)
+        start = model.decode(latents[t0 : t0 + 1], anchors, episode.obs[t0 : t0 + 1].float())
+        start_render = model.render(start, views=[0], task=task_id).rgb[:, 0].clamp(0, 1)
         memory = memory_composite(render.rgb[:, 0].clamp(0, 1), start_render, real[:1])
         images = {"gwm": render.rgb[:, 0], "gwm_memory": memory, "vae": vae_render.rgb[:, 0],
                   "copy_last": real[:1].expand(H, -1, -1, -1)}

@@ -365,7 +365,6 @@ def train(config: TrainConfig, stop: StopRequest | None = None) -> GaussianWorld
         stop: once set, the current stage saves the state at its next step and raises
             :class:`~gwm_gym.interrupts.Interrupted` (on every process at the same step).
     """
-    torch.set_num_threads(config.threads)
     processes = Processes.from_environment(config.device)
     device = processes.device
     if not processes.main:  # the main process alone shows progress
@@ -417,7 +416,7 @@ def train(config: TrainConfig, stop: StopRequest | None = None) -> GaussianWorld
             model.load_state_dict(state["model"])
         except RuntimeError as exc:  # same settings, other code: the weights no longer fit the model
             raise ValueError(f"{path} does not fit this model ({exc}); {start_over(out)}") from exc
-    anchors = {(e.task, e.index): model.episode_anchors(e.foreground) for e in split.train + split.val}
+    anchors = {(e.task, e.index): model.episode_anchors(e.foreground, e.obs) for e in split.train + split.val}
 
     history: dict[str, Any] = state["history"] if state else {}
     if source is not None:
@@ -780,7 +779,8 @@ def _vae_stage(model: GaussianWorldModel, scenes: list[TaskScenes], split: Split
 
     def batch(items: list[tuple[EpisodeScenes, int]]) -> tuple[Gaussians, Tensor, Tensor, RenderOutput]:
         g = Gaussians.unpack(torch.stack([e.foreground[t] for e, t in items]))
-        a = torch.stack([anchors[e.task, e.index] for e, _ in items])
+        # with hand tokens, their anchors at each frame's hand
+        a = torch.stack([model.frame_anchors(anchors[e.task, e.index], e.obs[t].float()) for e, t in items])
         rgb = torch.stack([e.rgb[t] for e, t in items]).float() / 255
         depth = torch.stack([e.depth[t] for e, t in items])
         bg = torch.stack([background[e.task] for e, _ in items])
@@ -820,7 +820,8 @@ def _encode_all(model: GaussianWorldModel, split: Split, anchors: dict, fit: boo
     (``fit``)."""
     model.eval()
     for episode in split.train + split.val:
-        episode.latents = model.encode_frames(episode.foreground, anchors[episode.task, episode.index])
+        episode.latents = model.encode_frames(episode.foreground, anchors[episode.task, episode.index],
+                                              obs=episode.obs.float())
     if fit:
         model.normalizer.fit(torch.cat([e.latents for e in split.train]))
     model.train()

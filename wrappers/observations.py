@@ -51,13 +51,14 @@ class LatentObservation(gym.Wrapper):
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
         _, info = self.env.reset(**kwargs)
         foreground = self.pipeline.foreground(current_frame(self.env))
-        self.anchors = self.pipeline.anchors(foreground)
-        return self.pipeline.latents([foreground], self.anchors)[0].cpu().numpy(), info
+        self.anchors = self.pipeline.anchors(foreground, info.get("state"))
+        return self.pipeline.latents([foreground], self.anchors, [info.get("state")])[0].cpu().numpy(), info
 
     def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict]:
         _, reward, terminated, truncated, info = self.env.step(action)
         foreground = self.pipeline.foreground(current_frame(self.env))
-        return self.pipeline.latents([foreground], self.anchors)[0].cpu().numpy(), reward, terminated, truncated, info
+        latents = self.pipeline.latents([foreground], self.anchors, [info.get("state")])[0]
+        return latents.cpu().numpy(), reward, terminated, truncated, info
 
 
 def task_of(env: gym.Env) -> str:

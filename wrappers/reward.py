@@ -44,8 +44,8 @@ class RewardHead(gym.Wrapper):
         """
         obs, info = self.env.reset(**kwargs)
         foreground = self.pipeline.foreground(current_frame(self.env))
-        self._anchors = self.pipeline.anchors(foreground)
-        self._latents = self.pipeline.latents([foreground], self._anchors)
+        self._anchors = self.pipeline.anchors(foreground, info.get("state"))
+        self._latents = self.pipeline.latents([foreground], self._anchors, [info.get("state")])
         self._state, self._previous = None, torch.zeros(1, 1, device=self.model.device)
         if self.model.config.reward.state_dim:
             if "state" not in info:
@@ -59,7 +59,8 @@ class RewardHead(gym.Wrapper):
     @torch.no_grad()
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
         obs, reward, terminated, truncated, info = self.env.step(action)
-        nxt = self.pipeline.latents([self.pipeline.foreground(current_frame(self.env))], self._anchors)
+        nxt = self.pipeline.latents([self.pipeline.foreground(current_frame(self.env))], self._anchors,
+                                    [info.get("state")])
         act = torch.as_tensor(np.clip(np.asarray(action, np.float32), -1, 1), device=self.model.device)[None, None]
         pair = torch.stack([self._latents[0], nxt[0]])[None]  # [1, 2, M, C]: this transition's two frames
         observation = None

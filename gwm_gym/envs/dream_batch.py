@@ -32,6 +32,7 @@ from gwm_gym.envs.real import GoalRealEnv, RealEnv
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import rollout_step
 from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.splats import Gaussians
 
 GENERATORS = ("generators", "spread_generators")
 """a DreamBatch's lists of generators, pickled as their states"""
@@ -152,7 +153,7 @@ class DreamBatch:
             self.anchors[envs] = moments.anchors.to(self.anchors)
             self.memory[envs] = moments.rgb.to(self.memory) / 255
             if self.appearance_memory:
-                self.memory_render[envs] = self._render(self.context[envs, -1], self.task_ids[envs])
+                self.memory_render[envs] = self._render(envs)
         self.lstm[0][:, envs] = 0
         self.lstm[1][:, envs] = 0
         self.steps[envs] = 0
@@ -207,7 +208,7 @@ class DreamBatch:
             elif mode == "state":
                 parts[mode] = self.state(envs)
             else:
-                parts[mode] = observe(mode, self.model.decode(latents) if mode == "splat" else None, latents)
+                parts[mode] = observe(mode, self._decode(envs) if mode == "splat" else None, latents)
         return combine(self.obs_mode, parts)
 
     def state(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
@@ -255,14 +256,20 @@ class DreamBatch:
         if not self.draw_frames:
             raise RuntimeError("these dreams draw no frames (state observations and no render_mode); make the env "
                                "with render_mode='rgb_array' to see them")
-        rgb = self._render(self.context[envs, -1], self.task_ids[envs])
+        rgb = self._render(envs)
         if self.appearance_memory:
             rgb = memory_composite(rgb, self.memory_render[envs], self.memory[envs])
         return (rgb * 255).round().to(torch.uint8).cpu().numpy()
 
-    def _render(self, latents: Tensor, task: Tensor) -> Tensor:
-        """``[B, H, W, 3]`` float renders of the policy camera of decoded latents of tasks ``task [B]``."""
-        return self.model.render(self.model.decode(latents), views=[0], task=task).rgb[:, 0].clamp(0, 1)
+    def _render(self, envs: np.ndarray | slice) -> Tensor:
+        """``[b, H, W, 3]`` float renders of the policy camera of the current frames of ``envs``."""
+        return self.model.render(self._decode(envs), views=[0], task=self.task_ids[envs]).rgb[:, 0].clamp(0, 1)
+
+    def _decode(self, envs: np.ndarray | slice) -> Gaussians:
+        """The current frames of ``envs`` as foreground Gaussians (a VAE with hand tokens decodes them around
+        the hand of the dream's state)."""
+        obs = None if self.obs is None else self.obs[envs]
+        return self.model.decode(self.context[envs, -1], self.anchors[envs], obs)
 
 
 def real_twin(env: Any, model: GaussianWorldModel, frames: bool = True, task: str | None = None) -> RealEnv:

@@ -207,15 +207,25 @@ class FramePipeline:
         return self._splat_recon(frame.rgb, frame.depth, frame.camera).foreground.pack()[0].float().numpy()
 
     @torch.no_grad()
-    def anchors(self, foreground: Gaussians) -> Tensor:
-        """``[1, M, 3]`` token anchors of an episode's first foreground."""
-        return self.model.vae.anchors(foreground)
+    def anchors(self, foreground: Gaussians, state: np.ndarray | None = None) -> Tensor:
+        """``[1, M, 3]`` token anchors of an episode's first foreground (and its flat ``state [S]``, which a VAE with
+        hand tokens needs)."""
+        return self.model.vae.anchors(foreground, hand=self.model.hand(self._states([state])))
 
     @torch.no_grad()
-    def latents(self, foregrounds: list[Gaussians], anchors: Tensor) -> Tensor:
-        """``[L, M, C]`` normalised latents of L foregrounds with the episode's anchors."""
+    def latents(self, foregrounds: list[Gaussians], anchors: Tensor,
+                states: list[np.ndarray | None] | None = None) -> Tensor:
+        """``[L, M, C]`` normalised latents of L foregrounds with the episode's anchors (and their flat ``states``,
+        which a VAE with hand tokens needs)."""
         frames = Gaussians.cat(foregrounds, dim=0)
-        return self.model.encode(frames, anchors.expand(len(foregrounds), -1, -1))[0]
+        obs = self._states(states or [None] * len(foregrounds))
+        return self.model.encode(frames, anchors.expand(len(foregrounds), -1, -1), obs)[0]
+
+    def _states(self, states: list[np.ndarray | None]) -> Tensor | None:
+        """``[L, S]`` float32 states on the model's device, or None where any is missing."""
+        if any(s is None for s in states):
+            return None
+        return torch.as_tensor(np.stack(states), dtype=torch.float32, device=self.model.device)
 
 
 def current_frame(env: gym.Env) -> Frame:

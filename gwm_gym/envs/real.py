@@ -123,7 +123,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self._actions.clear()
         self._latents = self._anchors = None
         if self._frames is not None:
-            self._frames.start()
+            self._frames.start(self.last_state)
         self.last_reward = 0.0
         return self._observation(), info
 
@@ -132,7 +132,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self.last_state = info["state"]
         self._latents = None
         if self._frames is not None:
-            self._frames.record()
+            self._frames.record(self.last_state)
         self._actions.append(np.clip(np.asarray(action, np.float32), -1, 1))
         self.last_reward = float(reward)
         return self._observation(), reward, terminated, truncated, info
@@ -157,21 +157,24 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         if self.pipeline is None or self._frames is None or self.last_state is None:
             return None
         if self._anchors is None:
-            self._anchors = self.pipeline.anchors(self._foreground(0))
+            self._anchors = self.pipeline.anchors(self._foreground(0), self._frames.state(0))
         return self._anchors
 
     def context_latents(self) -> Tensor:
         """``[1, T, M, C]`` normalised latents of the dream context at the current frame, encoded with the
         episode's anchors (start padded: frame 0 repeated; see :func:`~gwm_gym.models.rollout.context_window`)."""
         frame_index, _ = self._context()
-        return self.pipeline.latents([self._foreground(i) for i in frame_index.tolist()], self.anchors)[None]
+        index = frame_index.tolist()
+        return self.pipeline.latents([self._foreground(i) for i in index], self.anchors,
+                                     [self._frames.state(i) for i in index])[None]
 
     def frame_latents(self) -> Tensor:
         """``[M, C]`` normalised latents of the current frame with the episode's anchors (encoded once per frame; the
         latent observation)."""
         self._context()  # raises where there is no model, no capture or no reset
         if self._latents is None:
-            self._latents = self.pipeline.latents([self._foreground(len(self._actions))], self.anchors)[0]
+            t = len(self._actions)
+            self._latents = self.pipeline.latents([self._foreground(t)], self.anchors, [self._frames.state(t)])[0]
         return self._latents
 
     def past_actions(self) -> Tensor:

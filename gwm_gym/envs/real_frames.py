@@ -35,22 +35,29 @@ class RealFrames:
         self._frames: dict[int, Frame] = {}
         self._policy: dict[int, np.ndarray] = {}  # policy-camera images of frames captured for it alone
         self._foregrounds: dict[int, Gaussians] = {}
+        self._states: dict[int, np.ndarray | None] = {}
 
-    def start(self) -> None:
-        """Forget the last episode; the task's current pose is frame 0."""
-        for store in (self._poses, self._frames, self._policy, self._foregrounds):
+    def start(self, state: np.ndarray | None = None) -> None:
+        """Forget the last episode; the task's current pose (and flat ``state``) is frame 0."""
+        for store in (self._poses, self._frames, self._policy, self._foregrounds, self._states):
             store.clear()
         self.index = -1
-        self.record()
+        self.record(state)
 
-    def record(self) -> None:
-        """The task's current pose is the next frame; frames older than ``keep`` (but frame 0) are dropped."""
+    def record(self, state: np.ndarray | None = None) -> None:
+        """The task's current pose (and flat ``state``) is the next frame; frames older than ``keep`` (but frame 0)
+        are dropped."""
         self.index += 1
         self._poses[self.index] = self.task.pose()
+        self._states[self.index] = state
         old = self.index - self.keep
         if old > 0:
-            for store in (self._poses, self._frames, self._policy, self._foregrounds):
+            for store in (self._poses, self._frames, self._policy, self._foregrounds, self._states):
                 store.pop(old, None)
+
+    def state(self, index: int | None = None) -> np.ndarray | None:
+        """The flat state recorded with frame ``index`` (default: the current one), None if none was given."""
+        return self._states[self._check(index)]
 
     def frame(self, index: int | None = None) -> Frame:
         """The capture of every camera of frame ``index`` (default: the current one)."""

@@ -33,6 +33,18 @@ from gwm_gym.models.world_model import GaussianWorldModel
 POOLS = ("max_mean", "mean", "max")
 
 
+def pool_tokens(tokens: Tensor, pool: str) -> Tensor:
+    """``tokens [B, M, W]`` pooled over M: ``[B, 2 W]`` (``"max_mean"``: max, then mean), ``[B, W]`` (``"mean"``,
+    ``"max"``) or ``[B, M W]`` (``"flatten"``)."""
+    if pool == "flatten":
+        return tokens.flatten(1)
+    if pool == "mean":
+        return tokens.mean(dim=1)
+    if pool == "max":
+        return tokens.amax(dim=1)
+    return torch.cat([tokens.amax(dim=1), tokens.mean(dim=1)], dim=-1)
+
+
 class GWMFeatures(nn.Module):
     """The DiT's features after the first denoising step: hidden tokens ``[B, M, W]`` pooled to ``[B, F]``.
 
@@ -113,12 +125,7 @@ class GWMFeatures(nn.Module):
     def forward(self, context: Tensor, anchors: Tensor, past_actions: Tensor, obs: Tensor | None = None,
                 action: Tensor | None = None, generator: Generators | None = None) -> Tensor:
         """:meth:`tokens` pooled over the M tokens: ``[B, F]``."""
-        h = self.tokens(context, anchors, past_actions, obs, action, generator)  # [B, M, W]
-        if self.pool == "mean":
-            return h.mean(dim=1)
-        if self.pool == "max":
-            return h.amax(dim=1)
-        return torch.cat([h.amax(dim=1), h.mean(dim=1)], dim=-1)  # [B, 2 W]
+        return pool_tokens(self.tokens(context, anchors, past_actions, obs, action, generator), self.pool)
 
     def _tokens(self, context: Tensor, anchors: Tensor, past_actions: Tensor, obs: Tensor | None,
                 action: Tensor | None, generator: Generators | None) -> Tensor:

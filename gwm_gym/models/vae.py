@@ -6,8 +6,14 @@ C latent channels, D model width, F Fourier frequencies, V cameras, H x W pixels
 
 The queries are built from anchor positions only: by default the farthest point sample of the scene's own
 centres (the paper), or anchors the caller fixes once per episode so that token i stays at one place (DESIGN
-section 3). The decoder sees the latent tokens alone, never the anchors or the input points, so it cannot
-copy them and every Gaussian it emits is carried by the latent code.
+section 3). By default the decoder sees the latent tokens alone, never the anchors or the input points, so it
+cannot copy them and every Gaussian it emits is carried by the latent code.
+
+With ``hand_tokens`` K > 0, the last K tokens follow the robot's hand: their anchors are the hand's position in
+that frame plus fixed offsets (:func:`hand_offsets`), and every token decodes its Gaussians as offsets from its
+own anchor, which the decoder then also sees. The gripper's thin parts, which a token anchored where the hand
+was at the start must reach for, are then near-constant codes placed wherever the hand is; in a dream the hand
+comes from the predicted state, so the decoded arm goes where the state goes.
 """
 
 from __future__ import annotations
@@ -48,6 +54,9 @@ class GaussianVAEConfig:
         fourier_frequencies: F, centres are embedded as xyz and sin/cos(2^j pi xyz) for j < F.
         scale_min: smallest decoded scale, metres, > 0.
         scale_max: largest decoded scale, metres, > scale_min (large translucent splats are slow to render).
+        hand_tokens: K, the last K tokens follow the hand and every token decodes around its anchor (see the
+            module docstring); 0: FPS anchors only, decoded from the latents alone.
+        hand_radius: radius of the hand tokens' offsets from the hand, metres (about the gripper's size).
     """
 
     num_tokens: int = 64
@@ -61,6 +70,8 @@ class GaussianVAEConfig:
     fourier_frequencies: int = 8
     scale_min: float = 1e-3
     scale_max: float = 0.05
+    hand_tokens: int = 0
+    hand_radius: float = 0.05
 
     def __post_init__(self) -> None:
         for name in ("num_tokens", "gaussians_per_token", "latent_dim", "width", "heads", "encoder_layers",
@@ -75,6 +86,10 @@ class GaussianVAEConfig:
             raise ValueError(f"fourier_frequencies must be >= 0, got {self.fourier_frequencies}")
         if not 0 < self.scale_min < self.scale_max:
             raise ValueError(f"need 0 < scale_min < scale_max, got {self.scale_min} and {self.scale_max}")
+        if not 0 <= self.hand_tokens < self.num_tokens:
+            raise ValueError(f"hand_tokens must be in [0, num_tokens={self.num_tokens}), got {self.hand_tokens}")
+        if self.hand_radius <= 0:
+            raise ValueError(f"hand_radius must be > 0, got {self.hand_radius}")
 
     @property
     def position_dim(self) -> int:
@@ -160,6 +175,18 @@ def fourier_embedding(xyz: Tensor, num_frequencies: int) -> Tensor:
     return torch.cat([xyz, angles.sin(), angles.cos()], dim=-1)
 
 
+def hand_offsets(count: int, radius: float) -> Tensor:
+    """``[count, 3]`` float32 offsets of the hand tokens' anchors from the hand: a Fibonacci lattice on the sphere
+    of ``radius`` metres (one point, the hand itself, when ``count`` is 1)."""
+    if count == 1:
+        return torch.zeros(1, 3)
+    i = torch.arange(count, dtype=torch.float64) + 0.5
+    z = 1 - 2 * i / count
+    ring = (1 - z.square()).sqrt()
+    angle = math.pi * (1 + 5**0.5) * i
+    return (radius * torch.stack([ring * angle.cos(), ring * angle.sin(), z], dim=-1)).float()
+
+
 def valid_mask(gaussians: Gaussians, mask: Tensor | None = None, min_valid: int = 1) -> Tensor:
     """The ``[B, N]`` bool mask of Gaussians to use: ``mask`` checked, or by default those with opacity
     >= :data:`PADDING_OPACITY` (reconstruction pads with transparent copies).
@@ -243,6 +270,11 @@ class GaussianVAE(nn.Module):
         self.latent_in = nn.Linear(C, D)
         self.decoder = nn.ModuleList(_Block(config, cross=False) for _ in range(config.decoder_layers))
         self.head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, config.gaussians_per_token * PACKED_DIM))
+        if config.hand_tokens:
+            self.anchor_in = nn.Linear(config.position_dim, D)  # the decoder's view of each token's anchor
+            self.hand_role = nn.Parameter(torch.empty(config.hand_tokens, D))  # tells a hand token from the rest
+            self.register_buffer("hand_offsets", hand_offsets(config.hand_tokens, config.hand_radius),
+                                 persistent=False)
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -252,6 +284,13 @@ class GaussianVAE(nn.Module):
                 nn.init.xavier_uniform_(module.weight)
                 nn.init.zeros_(module.bias)
         nn.init.normal_(self.head[1].weight, std=0.02)
+        if self.config.hand_tokens:
+            nn.init.normal_(self.hand_role, std=0.02)
+
+    def _with_role(self, x: Tensor) -> Tensor:
+        """``x [B, M, D]`` with the hand tokens' role added to its last K rows."""
+        K = self.config.hand_tokens
+        return torch.cat([x[:, :-K], x[:, -K:] + self.hand_role], dim=1) if K else x
 
     def _features(self, gaussians: Gaussians) -> Tensor:
         """Per-Gaussian input features ``[B, N, 3 + 6 F + 11]``: position embedding, then the attributes."""
@@ -262,20 +301,46 @@ class GaussianVAE(nn.Module):
         return torch.cat([fourier_embedding(gaussians.means, cfg.fourier_frequencies), scale, quats,
                           gaussians.opacities[..., None], gaussians.colors], dim=-1)
 
-    def anchors(self, gaussians: Gaussians, mask: Tensor | None = None) -> Tensor:
-        """Farthest point sample of the valid centres, from the first valid one: ``[B, M, 3]`` metres.
+    def anchors(self, gaussians: Gaussians, mask: Tensor | None = None, hand: Tensor | None = None) -> Tensor:
+        """Farthest point sample of the valid centres, from the first valid one, then the hand tokens' anchors
+        around ``hand``: ``[B, M, 3]`` metres.
 
         Call it on an episode's first frame and pass the result to :meth:`encode` for every frame to keep
-        token i at one place through the episode.
+        token i at one place through the episode (with hand tokens, moved by :meth:`follow_hand` to each
+        frame's hand).
 
         Args:
             gaussians: B scenes of N Gaussians.
             mask: optional ``[B, N]`` bool of valid Gaussians; None keeps those with opacity >= 1/255.
+            hand: ``[B, 3]`` hand positions, metres; needed with hand tokens, ignored without.
+
+        Raises:
+            ValueError: hand tokens and no ``hand``.
         """
-        mask = valid_mask(gaussians, mask, self.config.num_tokens)
+        M, K = self.config.num_tokens, self.config.hand_tokens
+        mask = valid_mask(gaussians, mask, M)
         first_valid = mask.to(torch.uint8).argmax(dim=1)  # [B]
-        index = farthest_point_sample(gaussians.means, self.config.num_tokens, start=first_valid, mask=mask)
-        return gaussians.means.gather(1, index[..., None].expand(-1, -1, 3)).detach()
+        index = farthest_point_sample(gaussians.means, M - K, start=first_valid, mask=mask)
+        fps = gaussians.means.gather(1, index[..., None].expand(-1, -1, 3)).detach()
+        if not K:
+            return fps
+        return self.follow_hand(torch.cat([fps, fps.new_zeros(fps.shape[0], K, 3)], dim=1), hand)
+
+    def follow_hand(self, anchors: Tensor, hand: Tensor | None) -> Tensor:
+        """``anchors [..., M, 3]`` with the hand tokens' anchors at ``hand [..., 3]`` plus their offsets (the
+        anchors themselves without hand tokens).
+
+        Raises:
+            ValueError: hand tokens and no ``hand``, or a ``hand`` whose shape does not match.
+        """
+        K = self.config.hand_tokens
+        if not K:
+            return anchors
+        if hand is None or hand.shape != (*anchors.shape[:-2], 3):
+            raise ValueError(f"a VAE with {K} hand tokens needs the hand position [..., 3] of every scene "
+                             f"(anchors {list(anchors.shape)}), got {None if hand is None else list(hand.shape)}")
+        around = hand[..., None, :].to(anchors) + self.hand_offsets.to(anchors)  # [..., K, 3]
+        return torch.cat([anchors[..., :-K, :], around], dim=-2)
 
     def encode(
         self,
@@ -311,7 +376,7 @@ class GaussianVAE(nn.Module):
         anchors = anchors.to(gaussians.means)
 
         memory = self.point_in(self._features(gaussians))  # [B, N, D]
-        x = self.query_in(fourier_embedding(anchors, cfg.fourier_frequencies))  # [B, M, D]
+        x = self._with_role(self.query_in(fourier_embedding(anchors, cfg.fourier_frequencies)))  # [B, M, D]
         for block in self.encoder:
             x = block(x, memory, mask)
         mean, logvar = self.to_posterior(x).chunk(2, dim=-1)  # [B, M, C] each
@@ -322,26 +387,39 @@ class GaussianVAE(nn.Module):
             latents = mean + (0.5 * logvar).exp() * noise.to(mean.device)
         return VAEEncoding(mean=mean, logvar=logvar, latents=latents, anchors=anchors)
 
-    def decode(self, latents: Tensor) -> Gaussians:
-        """Gaussians from latent tokens alone.
+    def decode(self, latents: Tensor, anchors: Tensor | None = None) -> Gaussians:
+        """Gaussians from latent tokens (and, with hand tokens, around the anchors they were encoded at).
 
         Args:
             latents: ``[B, M, C]``.
+            anchors: ``[B, M, 3]`` the anchors of :meth:`encode` (hand tokens at the hand of this frame); needed
+                with hand tokens, ignored without.
 
         Returns:
             Gaussians with M k splats per scene, token-major (token i's Gaussians are ``i k .. i k + k - 1``):
             scales in [scale_min, scale_max], opacities and colours in (0, 1) by sigmoids, unit quaternions.
+
+        Raises:
+            ValueError: latents or anchors of the wrong shape, or hand tokens and no anchors.
         """
         cfg = self.config
         if latents.ndim != 3 or latents.shape[1:] != (cfg.num_tokens, cfg.latent_dim):
             raise ValueError(f"latents must be [B, M={cfg.num_tokens}, C={cfg.latent_dim}], got {list(latents.shape)}")
         B, M, _ = latents.shape
         x = self.latent_in(latents)  # [B, M, D]
+        if cfg.hand_tokens:
+            if anchors is None or anchors.shape != (B, M, 3):
+                raise ValueError(f"a VAE with hand tokens decodes around anchors [B, M, 3] = {[B, M, 3]}, got "
+                                 f"{None if anchors is None else list(anchors.shape)}")
+            anchors = anchors.to(x)
+            x = self._with_role(x + self.anchor_in(fourier_embedding(anchors, cfg.fourier_frequencies)))
         for block in self.decoder:
             x = block(x)
         # float32 Gaussians under a bf16 autocast too: unit quaternions and scales do not survive bfloat16
         raw = self.head(x).float().view(B, M * cfg.gaussians_per_token, PACKED_DIM)  # [B, M k, 14]
         means, raw_scale, raw_quat, raw_opacity, raw_color = raw.split([3, 3, 4, 1, 3], dim=-1)
+        if cfg.hand_tokens:
+            means = means + anchors.float().repeat_interleave(cfg.gaussians_per_token, dim=1)
         log_lo, log_hi = math.log(cfg.scale_min), math.log(cfg.scale_max)
         scales = (log_lo + (log_hi - log_lo) * torch.sigmoid(raw_scale)).exp()
         # Offset by the identity rotation so a zero output is a valid quaternion, not a 0/0.
@@ -393,7 +471,7 @@ def vae_loss(
     """
     mask = valid_mask(gaussians, mask, vae.config.num_tokens)
     encoding = vae.encode(gaussians, mask=mask, anchors=anchors, generator=generator)
-    decoded = vae.decode(encoding.latents)
+    decoded = vae.decode(encoding.latents, encoding.anchors)
     if target is None:
         with torch.no_grad():
             target = rasterize(gaussians.detach(), camera, background, config.render)

@@ -67,7 +67,8 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.task_input": "embedding", "config.dit.num_tasks": 0,
                                    "config.reward.num_tasks": 0, "config.transition.num_tasks": 0,
                                    "config.dit.point_inputs": 0, "config.transition.ensemble": 1,
-                                   "config.guidance": GuidanceConfig()}
+                                   "config.guidance": GuidanceConfig(), "config.vae.hand_tokens": 0,
+                                   "config.vae.hand_radius": 0.05}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 
@@ -183,6 +184,9 @@ class WorldModelConfig:
         if self.dit.state_dim not in (0, condition) or bool(self.dit.state_dim) != (self.transition is not None):
             raise ValueError(f"dit.state_dim must be {condition} with a transition and 0 without, got "
                              f"{self.dit.state_dim} (transition {self.transition})")
+        if self.vae.hand_tokens and self.transition is None:
+            raise ValueError("a VAE with hand tokens decodes around the hand of each frame: the dream needs a state "
+                             "transition to say where the hand goes")
         if self.guidance.steps and self.transition is None:
             raise ValueError("guidance pulls the frames to the state transition's hand: it needs a state transition")
         if self.dit.point_inputs not in (0, point_count(layout)) or (self.dit.point_inputs and not self.transition):
@@ -369,29 +373,60 @@ class GaussianWorldModel(nn.Module):
             return torch.arange(self.bank_latents.shape[0])
         return (self.bank_tasks == index).nonzero()[:, 0].cpu()
 
-    def encode(self, foreground: Gaussians, anchors: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def encode(self, foreground: Gaussians, anchors: Tensor | None = None,
+               obs: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Foreground Gaussians -> ``(normalised latents [B, M, C], anchors [B, M, 3])`` (posterior means).
 
-        Pass the anchors of an episode's first frame for every later frame of it, so token i stays in place.
+        Pass the anchors of an episode's first frame for every later frame of it, so token i stays in place, and
+        with hand tokens the frames' states ``obs [B, S]``, which move the hand tokens' anchors to each frame.
         """
+        if anchors is not None and self.vae.config.hand_tokens:
+            anchors = self.frame_anchors(anchors, obs)
         encoding = self.vae.encode(foreground, anchors=anchors)
         return self.normalizer.normalize(encoding.mean), encoding.anchors
 
-    def episode_anchors(self, foreground: Tensor) -> Tensor:
-        """``[M, 3]`` FPS anchors of the first of an episode's packed foregrounds ``[F, N, 14]``, used for every
-        frame of the episode (see :meth:`encode_frames`)."""
-        return self.vae.anchors(Gaussians.unpack(foreground[:1]))[0]
+    def hand(self, obs: Tensor | None) -> Tensor | None:
+        """The hand positions ``[..., 3]`` of flat states ``obs [..., S]`` when the VAE has hand tokens, else None
+        (what :meth:`encode_frames`, :meth:`frame_anchors` and :meth:`decode` take as ``hand``)."""
+        if not self.vae.config.hand_tokens or obs is None:
+            return None
+        return obs[..., self.layout.hand].to(self.device, torch.float32)
+
+    def episode_anchors(self, foreground: Tensor, obs: Tensor | None = None) -> Tensor:
+        """``[M, 3]`` anchors of the first of an episode's packed foregrounds ``[F, N, 14]``, used for every
+        frame of the episode (see :meth:`encode_frames`): its FPS anchors, then with hand tokens those around the
+        hand of its first state ``obs[0]`` (``obs [F, S]`` or ``[S]``; needed then)."""
+        hand = self.hand(None if obs is None else obs.reshape(-1, obs.shape[-1])[:1])
+        return self.vae.anchors(Gaussians.unpack(foreground[:1]), hand=hand)[0]
+
+    def frame_anchors(self, anchors: Tensor, obs: Tensor | None) -> Tensor:
+        """Episode ``anchors [..., M, 3]`` moved to the frames of states ``obs [..., S]``: the hand tokens' anchors
+        follow the hand (the anchors unchanged without hand tokens).
+
+        Raises:
+            ValueError: hand tokens and no ``obs``.
+        """
+        return self.vae.follow_hand(anchors, self.hand(obs))
 
     @torch.no_grad()
-    def encode_frames(self, foreground: Tensor, anchors: Tensor, chunk: int = 64) -> Tensor:
+    def encode_frames(self, foreground: Tensor, anchors: Tensor, chunk: int = 64, obs: Tensor | None = None) -> Tensor:
         """Raw (unnormalised) posterior means ``[F, M, C]`` of one episode's packed foregrounds ``[F, N, 14]``,
-        all encoded with the episode's ``anchors [M, 3]``, ``chunk`` frames at a time."""
-        return torch.cat([self.vae.encode(Gaussians.unpack(part), anchors=anchors.expand(len(part), -1, -1)).mean
-                          for part in foreground.split(chunk)])
+        all encoded with the episode's ``anchors [M, 3]`` (with hand tokens moved to each frame's state of
+        ``obs [F, S]``), ``chunk`` frames at a time."""
+        frame_anchors = anchors.expand(len(foreground), -1, -1)
+        if self.vae.config.hand_tokens:
+            frame_anchors = self.frame_anchors(frame_anchors, obs)
+        return torch.cat([self.vae.encode(Gaussians.unpack(part), anchors=a).mean
+                          for part, a in zip(foreground.split(chunk), frame_anchors.split(chunk))])
 
-    def decode(self, latents: Tensor) -> Gaussians:
-        """Normalised latents ``[B, M, C]`` -> foreground Gaussians."""
-        return self.vae.decode(self.normalizer.denormalize(latents))
+    def decode(self, latents: Tensor, anchors: Tensor | None = None, obs: Tensor | None = None) -> Gaussians:
+        """Normalised latents ``[B, M, C]`` -> foreground Gaussians; with hand tokens around the episode
+        ``anchors [B, M, 3]`` moved to the states ``obs [B, S]`` of these frames (both needed then)."""
+        if self.vae.config.hand_tokens:
+            if anchors is None:
+                raise ValueError("this model's VAE has hand tokens: decode needs the episode anchors and the states")
+            anchors = self.frame_anchors(anchors.expand(len(latents), -1, -1), obs)
+        return self.vae.decode(self.normalizer.denormalize(latents), anchors)
 
     def render(self, foreground: Gaussians, views: list[int] | None = None, task: Tensor | None = None) -> RenderOutput:
         """The full frame of the capture cameras ``views`` (indices; default all, view 0 the policy camera): the
