@@ -18,14 +18,17 @@ import csv
 import io
 import json
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from functools import reduce
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gwm_gym.agents.mbpo import PROGRESS_FILE, RUN_FILE, MBPOConfig
+from gwm_gym.agents.mbpo import MBPOConfig
+from gwm_gym.agents.mbpo_evaluation import PROGRESS_FILE
+from gwm_gym.agents.mbpo_state import RUN_FILE
+from gwm_gym.agents.sac_config import flat_record
 from gwm_gym.atomic import write_all_atomic, write_json_atomic
 
 LEVELS = (0.5, 0.8)
@@ -86,7 +89,7 @@ def label_curves(curves: Sequence[Curve]) -> list[Curve]:
     values of those settings where they differ from the defaults (e.g. ``mbpo-pretrained, real_ratio 0.8``), so
     that only runs of the same settings are averaged as seeds of one line; runs of several tasks are also labelled
     with their task."""
-    defaults, tasks = _flat(asdict(MBPOConfig())), dict.fromkeys(c.task for c in curves)
+    defaults, tasks = _flat(flat_record(MBPOConfig())), dict.fromkeys(c.task for c in curves)
     for curve in curves:
         peers = [c for c in curves if (c.method, c.task) == (curve.method, curve.task)]
         varying = [k for k in curve.settings if k not in UNLABELLED and

@@ -1,7 +1,7 @@
 """Expert demonstrations in an off-policy agent's replay buffer: the task's scripted expert, with Gaussian noise,
 plays whole episodes in the agent's own training world (the dream, or the real twin) before learning starts.
-Where the observation holds no state (latent, splat or rgb observations of a MetaWorld task), the expert acts on
-the env's ``info["state"]``: in a dream its own predicted state, so the demonstration is dreamed end to end.
+Where the observation holds no state (latent, splat or rgb observations), the expert acts on the env's
+``info["state"]``: in a dream its own predicted state, so the demonstration is dreamed end to end.
 
 Dimensions: B envs, S flat state dims.
 

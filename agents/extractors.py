@@ -6,8 +6,8 @@ Both set modes are pooled, not flattened: the splats of a frame come in no meani
 tokens are anchored per episode, so token i sits at a different place in another episode. Each element goes
 through a shared MLP; the max and the mean over the set make a permutation-invariant summary that a linear
 head maps to the features. ``rgb`` uses SB3's ``NatureCNN`` (a 64x64 image leaves a 4x4 map after its
-three convolutions). ``state`` (MetaWorld's 39-dim vector) is flattened, and a ``Dict`` of modes gets each
-key's own extractor, their features concatenated (:class:`ModesExtractor`).
+three convolutions). ``state`` (the task's flat state, e.g. MetaWorld's 39 dims) is flattened, and a ``Dict`` of
+modes gets each key's own extractor, their features concatenated (:class:`ModesExtractor`).
 
 :class:`GWMFeaturesExtractor` is the GWM paper's policy input instead: the world model's DiT features after the
 first denoising step (:mod:`gwm_gym.models.features`), read from a real twin's moment

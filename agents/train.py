@@ -22,9 +22,9 @@ import importlib.util
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import gymnasium as gym
 import numpy as np
@@ -39,10 +39,11 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from gwm_gym.agents.critics import NormedCriticPolicy
 from gwm_gym.agents.demos import add_demonstrations
 from gwm_gym.agents.extractors import policy_for, policy_kwargs_for
+from gwm_gym.agents.sac_config import SACConfig, flat_record, flat_settings
 from gwm_gym.agents.vec_env import DreamVecEnv
 from gwm_gym.atomic import write_atomic, write_json_atomic
 from gwm_gym.capture import goal_conditioned
-from gwm_gym.config_json import check_same_run, json_record
+from gwm_gym.config_json import check_same_run
 from gwm_gym.device import resolve_device, rss_mb
 from gwm_gym.envs import env_ids
 from gwm_gym.envs.compare import write_video
@@ -51,6 +52,7 @@ from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import check_obs_mode, obs_modes
 from gwm_gym.envs.real import capture_needed
 from gwm_gym.interrupts import StopRequest
+from gwm_gym.resume import resume_free, resume_free_fields
 
 ALGOS = {"sac": SAC, "ppo": PPO}
 WORLDS = ("dream", "real")
@@ -60,12 +62,12 @@ RUN_FILE = "run.json"
 AGENT_FILE = "agent.zip"
 REPLAY_FILE = "replay_buffer.pkl"
 VIDEO_FILE = "real_episode.gif"
-RESUME_FREE = ("out", "device", "threads", "progress", "eval_episodes", "eval_seed", "checkpoint_every",
-               "total_timesteps", "tensorboard_log")
-"""Settings a resume may change: they do not change what the agent learns (a larger ``total_timesteps`` extends
-the run; its learning rate is constant, so SB3's schedules do not depend on it)."""
 
 
+# a resume may change these: they do not change what the agent learns (a larger ``total_timesteps`` extends the
+# run; its learning rate is constant, so SB3's schedules do not depend on it)
+@resume_free("out", "device", "threads", "progress", "eval_episodes", "eval_seed", "checkpoint_every",
+             "total_timesteps", "tensorboard_log")
 @dataclass
 class AgentConfig:
     """An agent trained in a task's dream and evaluated in its real twin."""
@@ -101,18 +103,11 @@ class AgentConfig:
     """where the agent and the world model run: auto, cpu, cuda or cuda:N (observations cross as numpy)"""
     threads: int = 1
     """torch CPU threads"""
-    learning_rate: float = 3e-4
-    """Adam learning rate"""
-    batch_size: int = 256
-    """minibatch size"""
-    gamma: float = 0.99
-    """discount factor"""
-    features_dim: int = 128
-    """width of the features extractor's output"""
+    sac: Annotated[SACConfig, tyro.conf.arg(name="")] = field(default_factory=SACConfig)
+    """the agent's hyper-parameters (their flags unprefixed: ``--batch-size``); PPO takes the learning rate, batch,
+    discount and extractor width"""
     n_steps: int = 64
     """PPO: steps per env between updates (a rollout is n_steps x num_envs transitions)"""
-    buffer_size: int = 100_000
-    """SAC: replay buffer transitions"""
     learning_starts: int = 1_000
     """SAC: transitions collected before the first update"""
     gradient_steps: int = 1
@@ -133,8 +128,6 @@ class AgentConfig:
     counted in total_timesteps"""
     demo_noise_std: float = 0.1
     """std of the Gaussian noise on the demonstrating expert's actions"""
-    critic_norm: bool = False
-    """SAC: a LayerNorm after every hidden layer of the critics (:class:`~gwm_gym.agents.critics.NormedCriticPolicy`)"""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -148,9 +141,7 @@ class AgentConfig:
             raise ValueError(f"world must be one of {WORLDS}, got {self.world!r}")
         counts = {
             "num_envs": self.num_envs, "total_timesteps": self.total_timesteps, "threads": self.threads,
-            "eval_episodes": self.eval_episodes, "batch_size": self.batch_size, "n_steps": self.n_steps,
-            "features_dim": self.features_dim, "buffer_size": self.buffer_size,
-            "checkpoint_every": self.checkpoint_every,
+            "eval_episodes": self.eval_episodes, "n_steps": self.n_steps, "checkpoint_every": self.checkpoint_every,
         }
         small = {k: v for k, v in counts.items() if v < 1}
         if small:
@@ -160,14 +151,12 @@ class AgentConfig:
                 f"learning_starts must be >= 0 and gradient_steps >= 1 or -1, got {self.learning_starts}, "
                 f"{self.gradient_steps}"
             )
-        if self.critic_norm and self.algo != "sac":
+        if self.sac.critic_norm and self.algo != "sac":
             raise ValueError(f"critic_norm needs algo 'sac' (its twin Q critics), got {self.algo!r}")
         if self.demos and self.algo != "sac":
             raise ValueError(f"demos need algo 'sac' (an off-policy replay buffer), got {self.algo!r}")
         if self.demos < 0 or self.demo_noise_std < 0:
             raise ValueError(f"need demos >= 0 and demo_noise_std >= 0, got {self.demos} and {self.demo_noise_std}")
-        if not self.learning_rate > 0 or not 0 < self.gamma <= 1:
-            raise ValueError(f"need learning_rate > 0 and 0 < gamma <= 1, got {self.learning_rate}, {self.gamma}")
 
     @property
     def run_dir(self) -> Path:
@@ -217,7 +206,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         ``world``, ``eval_seeds``, ``out``, the written ``files`` and the config.
 
     Raises:
-        ValueError: ``out`` holds a run with other settings (those outside :data:`RESUME_FREE`; the message names
+        ValueError: ``out`` holds a run with other settings (those outside its resume-free fields; the message names
             them), or an agent without its ``run.json``.
         FileNotFoundError: a SAC run to resume lacks its replay buffer.
     """
@@ -227,7 +216,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     device = resolve_device(config.device)
     # the real twin needs none
     world_model = None if model_free else resolve_model(config.task, config.model, device)
-    write_json_atomic(out / RUN_FILE, json_record(config), indent=1)
+    write_json_atomic(out / RUN_FILE, flat_record(config), indent=1)
 
     dream = VecMonitor(DreamVecEnv(_training_envs(config, world_model)))
     try:
@@ -266,7 +255,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
             if resumed_from < config.total_timesteps:
                 agent.learn(config.total_timesteps - resumed_from,
                             callback=[progress, *([callback] if callback else [])], reset_num_timesteps=False,
-                            progress_bar=config.progress and _progress_bar_available())
+                            progress_bar=config.progress and progress_bar_available())
             train_s = time.perf_counter() - start
             sessions = checkpoint(train_s)
     finally:
@@ -308,7 +297,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         "out": str(out),
         "files": {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE, "sessions": SESSIONS_FILE,
                   **({"replay_buffer": REPLAY_FILE} if config.algo == "sac" else {})},
-        "config": asdict(config),
+        "config": flat_settings(config),
     }
     write_json_atomic(out / REPORT_FILE, report, indent=1, default=str)
     return report
@@ -373,19 +362,20 @@ def _earlier_sessions(out: Path) -> list[dict[str, Any]]:
 
 
 def _new_agent(config: AgentConfig, dream: VecEnv, device: torch.device, verbose: int) -> BaseAlgorithm:
+    sac = config.sac
     if goal_conditioned(config.task):  # a Dict of the mode's observation and the goals: SB3's combined extractor
         policy, policy_kwargs = "MultiInputPolicy", {"features_extractor_class": CombinedExtractor}
     else:
-        policy, policy_kwargs = policy_for(config.obs_mode), policy_kwargs_for(config.obs_mode, config.features_dim)
-    if config.critic_norm:  # every extractor is named in policy_kwargs, so the plain SACPolicy base serves any space
+        policy, policy_kwargs = policy_for(config.obs_mode), policy_kwargs_for(config.obs_mode, sac.features_dim)
+    if sac.critic_norm:  # every extractor is named in policy_kwargs, so the plain SACPolicy base serves any space
         policy = NormedCriticPolicy
-    common = dict(learning_rate=config.learning_rate, batch_size=config.batch_size, gamma=config.gamma,
+    common = dict(learning_rate=sac.learning_rate, batch_size=sac.batch_size, gamma=sac.gamma,
                   policy_kwargs=policy_kwargs, seed=config.seed, device=device, verbose=verbose,
                   tensorboard_log=config.tensorboard_log)
     if config.algo == "sac":
         her = {"replay_buffer_class": HerReplayBuffer,
                "replay_buffer_kwargs": {"n_sampled_goal": 4, "goal_selection_strategy": "future"}} if config.her else {}
-        return SAC(policy, dream, buffer_size=config.buffer_size, learning_starts=config.learning_starts,
+        return SAC(policy, dream, buffer_size=sac.buffer_size, learning_starts=config.learning_starts,
                    gradient_steps=config.gradient_steps, **her, **common)
     return PPO(policy, dream, n_steps=config.n_steps, **common)
 
@@ -418,8 +408,8 @@ def _resumable(config: AgentConfig, out: Path) -> bool:
             raise ValueError(f"{out} holds {AGENT_FILE} but no {RUN_FILE} with its settings; use another out")
         return False
     # a setting added after the run was written was at its default then
-    stored = {**json_record(AgentConfig(task=config.task)), **json.loads((out / RUN_FILE).read_text())}
-    check_same_run(stored, json_record(config), RESUME_FREE, out)
+    stored = {**flat_record(AgentConfig(task=config.task)), **json.loads((out / RUN_FILE).read_text())}
+    check_same_run(stored, flat_record(config), resume_free_fields(config), out)
     if not (out / AGENT_FILE).is_file():
         return False  # interrupted before its first checkpoint
     if config.algo == "sac" and not (out / REPLAY_FILE).is_file():
@@ -478,5 +468,6 @@ def run(args: AgentArgs, stop: StopRequest | None = None) -> dict[str, Any]:
     return report
 
 
-def _progress_bar_available() -> bool:
+def progress_bar_available() -> bool:
+    """Whether SB3 can show its progress bar (it needs rich and tqdm)."""
     return all(importlib.util.find_spec(name) is not None for name in ("rich", "tqdm"))

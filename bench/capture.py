@@ -65,7 +65,7 @@ def main(args: Args) -> None:
     for name, config in [("pixel-aligned, all foreground", ReconstructConfig()),
                          ("pixel-aligned + FPS to 2048", ReconstructConfig(num_gaussians=2048)),
                          ("pixel-aligned + FPS to 1024", ReconstructConfig(num_gaussians=1024))]:
-        recon = PixelAlignedReconstructor(config)
+        recon = PixelAlignedReconstructor(config.for_task(args.task))
         times = []
         for _ in range(args.repeats):
             start = time.perf_counter()

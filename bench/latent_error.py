@@ -29,7 +29,7 @@ from gwm_gym.data import open_dataset
 from gwm_gym.data.scenes import EpisodeScenes, build_task_scenes
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.splats.gaussians import Gaussians
-from gwm_gym.train import dynamics_condition, padded_windows
+from gwm_gym.training.batches import dynamics_condition, padded_windows
 
 
 @dataclass

@@ -27,15 +27,17 @@ import torch
 import tyro
 
 from gwm_gym.agents.mbpo import MBPOConfig, run_mbpo
+from gwm_gym.agents.sac_config import SACConfig
 from gwm_gym.finetune import UpdateConfig
 
 
 def small_loop() -> MBPOConfig:
     """A latent loop on reach-v3's shipped model whose stores fill within its first 1000 real steps."""
-    return MBPOConfig(task="reach-v3", obs_mode="latent", total_steps=5000, seed_steps=200, buffer_size=500,
-                      imagined_buffer_size=64, rollouts=4, rollout_horizon=2, updates_per_step=1, batch_size=64,
-                      model_update_every=20, model_update=UpdateConfig(batch=8, dynamics_batch=4), features_dim=32,
-                      eval_every=200, eval_episodes=1, progress=False)
+    return MBPOConfig(task="reach-v3", obs_mode="latent", total_steps=5000, seed_steps=200,
+                      imagined_buffer_size=64, rollouts=4, rollout_horizon=2, updates_per_step=1,
+                      model_update_every=20, model_update=UpdateConfig(batch=8, dynamics_batch=4),
+                      sac=SACConfig(buffer_size=500, batch_size=64, features_dim=32), eval_every=200, eval_episodes=1,
+                      progress=False)
 
 
 @dataclass
@@ -54,7 +56,7 @@ def main(args: Args) -> None:
         seconds = time.perf_counter() - start
     steps = np.array([r["real_steps"] for r in rows], float)
     rss = np.array([r["rss_mb"] for r in rows], float)
-    full = [r["real_steps"] >= loop.buffer_size and r["imagined"] >= loop.imagined_buffer_size for r in rows]
+    full = [r["real_steps"] >= loop.sac.buffer_size and r["imagined"] >= loop.imagined_buffer_size for r in rows]
     if not any(full[:-2]):
         raise SystemExit(f"the stores fill too late for a slope: raise --loop.total-steps above {steps[-1]:.0f}")
     first = full.index(True)
@@ -64,7 +66,7 @@ def main(args: Args) -> None:
 
     print(f"{loop.task}, obs_mode {loop.obs_mode}, model {loop.model or 'shipped'}, torch threads {loop.threads}, "
           f"{os.cpu_count()} CPUs ({platform.processor() or platform.machine()}), {seconds:.0f} s\n")
-    print(f"stores: real buffer and kept episodes {loop.buffer_size} real steps, imagined buffer "
+    print(f"stores: real buffer and kept episodes {loop.sac.buffer_size} real steps, imagined buffer "
           f"{loop.imagined_buffer_size}; all full at {after_steps[0]:.0f} real steps\n")
     print("| real steps | " + " | ".join(f"{s:.0f}" for s in steps) + " |\n|---|" + "---|" * len(steps))
     print("| RSS (MiB) | " + " | ".join(f"{m:.0f}" for m in rss) + " |\n")

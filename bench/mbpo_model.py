@@ -31,7 +31,8 @@ from gwm_gym.data import BehaviourRun, load_runs
 from gwm_gym.finetune import captured_windows, validation
 from gwm_gym.models.guidance import GuidanceConfig
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.train import StateRun, action_histories, dynamics_errors, reward_windows, state_source
+from gwm_gym.training.batches import StateRun, action_histories, reward_windows, state_source
+from gwm_gym.training.validation import dynamics_errors
 
 
 @dataclass

@@ -25,7 +25,7 @@ from gwm_gym.camera import Camera
 from gwm_gym.data import ProtocolConfig
 from gwm_gym.device import resolve_device
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.train import PRESETS, TrainConfig, world_model_config
+from gwm_gym.training.config import PRESETS, TrainConfig, world_model_config
 
 
 @dataclass

@@ -26,7 +26,7 @@ from latent_error import scored_episodes
 from gwm_gym.data import AGENT_INDEX_START
 from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr
 from gwm_gym.models.rollout import autoregressive_rollout, context_window
-from gwm_gym.train import dynamics_condition
+from gwm_gym.training.batches import dynamics_condition
 
 METHODS = ("dream", "real_states", "one_step", "vae", "start")
 

@@ -25,7 +25,7 @@ import tyro
 
 from gwm_gym.data import open_dataset
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.train import action_histories
+from gwm_gym.training.batches import action_histories
 
 
 @dataclass

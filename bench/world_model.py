@@ -27,7 +27,7 @@ from gwm_gym.models.vae import VAELossConfig, vae_loss
 from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig
 from gwm_gym.render import RenderOutput
 from gwm_gym.splats import Gaussians
-from gwm_gym.train import TrainConfig
+from gwm_gym.training.config import TrainConfig
 
 
 @dataclass

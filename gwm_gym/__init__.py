@@ -31,7 +31,7 @@ def shipped_tasks() -> dict[str, str]:
     Raises:
         ValueError: a shipped ``config.json`` that is not a checkpoint's config (the message names the file).
     """
-    from gwm_gym.models.world_model import CONFIG_FILE, stored_tasks
+    from gwm_gym.models.checkpoint import CONFIG_FILE, stored_tasks
 
     covered: dict[str, str] = {}
     for name in available_models():

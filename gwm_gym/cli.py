@@ -50,7 +50,7 @@ def _collect_config() -> CollectConfig:
 
 @dataclass
 class CollectArgs:
-    """Collect, resume or extend an episode dataset from the real MetaWorld tasks."""
+    """Collect, resume or extend an episode dataset from the real tasks of one family."""
 
     root: Path = Path("runs/dataset")
     """dataset directory; an existing dataset there is resumed or extended"""
@@ -64,7 +64,7 @@ class CollectArgs:
 
 
 def collect(args: CollectArgs) -> None:
-    """Collect (or resume, or extend) an episode dataset from the real MetaWorld tasks, or verify one."""
+    """Collect (or resume, or extend) an episode dataset from the real tasks of one family, or verify one."""
     from gwm_gym.data import collect as run_collect
     from gwm_gym.data import verify_dataset
 
@@ -120,7 +120,7 @@ def train(args: TrainConfig, stop: StopRequest) -> None:
 def evaluate(args: EvaluateConfig) -> None:
     """Open-loop rollouts of a trained model on its held-out episodes, with baselines, a plot and a video."""
     from gwm_gym.evaluate import evaluate as run_evaluate
-    from gwm_gym.evaluate import format_table
+    from gwm_gym.model_card import format_table
 
     result = run_evaluate(args)
     print(format_table(result))
@@ -208,7 +208,7 @@ class Command(NamedTuple):
 
 COMMANDS: dict[str, Command] = {
     "collect": Command("gwm_gym.cli", "CollectArgs",
-                       "Collect, resume or extend an episode dataset from the real MetaWorld tasks.", collect),
+                       "Collect, resume or extend an episode dataset from the real tasks of one family.", collect),
     "export-minari": Command("gwm_gym.minari_export", "MinariExportConfig",
                              "Export a dataset's episodes as a Minari dataset (Farama's offline-RL format), lossless.",
                              export_minari),

@@ -47,7 +47,7 @@ def run(args: DemoArgs) -> dict[str, float]:
     """Run the demo; returns the metrics it writes to ``metrics.json``."""
     from gwm_gym.capture import MetaWorldTask, SimState
     from gwm_gym.metrics import psnr
-    from gwm_gym.reconstruct import PixelAlignedReconstructor
+    from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
     from gwm_gym.render import RenderConfig, rasterize
     from gwm_gym.splats import save_ply
 
@@ -64,7 +64,8 @@ def run(args: DemoArgs) -> dict[str, float]:
     novel = env.capture(cameras=(NOVEL_VIEW,))
     env.close()
 
-    scene = PixelAlignedReconstructor()(episode.rgb[t], episode.depth[t], episode.camera)
+    recon = PixelAlignedReconstructor(ReconstructConfig().for_task(record.task))
+    scene = recon(episode.rgb[t], episode.depth[t], episode.camera)
     views = [*args.collect.capture.for_task(record.task).cameras, NOVEL_VIEW]
     camera = Camera.cat([episode.camera, novel.camera]).to(dtype=torch.float32)
     out = rasterize(scene.scene(), camera, scene.background, RenderConfig(eps2d=0.0))

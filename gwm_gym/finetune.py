@@ -43,24 +43,15 @@ from gwm_gym.distributed import BatchDraw, Processes
 from gwm_gym.interrupts import StopRequest
 from gwm_gym.models.rollout import dynamics_windows
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.train import (
-    StateRun,
-    TrainConfig,
-    TransitionBatches,
-    dynamics_loss,
-    dynamics_validation,
-    episode_windows,
-    optimizer_step,
-    reward_batch_loss,
-    reward_validation,
-    state_source,
-    transition_validation,
-)
+from gwm_gym.resume import resume_free, resume_free_fields
 from gwm_gym.train_state import load_state, save_state
+from gwm_gym.training.batches import StateRun, TransitionBatches, episode_windows, state_source
+from gwm_gym.training.config import TrainConfig
+from gwm_gym.training.loop import optimizer_step
+from gwm_gym.training.losses import dynamics_loss, reward_batch_loss
+from gwm_gym.training.validation import dynamics_validation, reward_validation, transition_validation
 
 STATE_FILE = "finetune_state.pt"
-RESUME_FREE = ("out", "threads", "progress", "checkpoint_every", "steps", "device")
-"""settings a resume may change (a larger ``steps`` extends the run)"""
 
 
 @dataclass
@@ -190,8 +181,8 @@ class ModelUpdater:
 
 @torch.no_grad()
 def frame_windows(model: GaussianWorldModel, run: BehaviourRun) -> tuple[Tensor, ...]:
-    """The DiT's training windows (:func:`~gwm_gym.train.episode_windows`) of a captured episode of the model's task,
-    on the model's device.
+    """The DiT's training windows (:func:`~gwm_gym.training.batches.episode_windows`) of a captured episode of the
+    model's task, on the model's device.
 
     Raises:
         ValueError: the run holds no frames.
@@ -244,6 +235,8 @@ def task_runs(data: Path, task: str) -> list[tuple[int, StateRun, BehaviourRun |
     return [(index, StateRun.of(run), run if run.captured else None) for index, run in load_runs(data, task)]
 
 
+# a resume may change these (a larger ``steps`` extends the run)
+@resume_free("out", "threads", "progress", "checkpoint_every", "steps", "device")
 @dataclass
 class FinetuneConfig:
     """Fine-tune a model's state transition and state reward head on a dataset's real episodes, and its DiT on those
@@ -315,8 +308,8 @@ def finetune(config: FinetuneConfig, stop: StopRequest | None = None) -> dict[st
     state = load_state(out / STATE_FILE)  # tensors on the CPU, copied into the model and optimisers where they are
     if state is not None:
         # a setting added after the state was written was at its default then
-        check_same_run(with_defaults(state["config"], json_record(FinetuneConfig())), record, RESUME_FREE,
-                       out / STATE_FILE)
+        check_same_run(with_defaults(state["config"], json_record(FinetuneConfig())), record,
+                       resume_free_fields(config), out / STATE_FILE)
     if state is not None:
         model.load_state_dict(state["model"])
         updater.load_state_dict(state["updater"])

@@ -9,7 +9,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from gwm_gym.models.world_model import CONFIG_FILE, WEIGHTS_FILE
+from gwm_gym.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE
 
 CARD_FILE = "MODEL_CARD.md"
 HUB_FILES = (CONFIG_FILE, WEIGHTS_FILE, CARD_FILE)

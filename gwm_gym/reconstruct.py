@@ -12,7 +12,7 @@ neighbours and the capture view drops from 33 to 27 dB (measured on push-v3, tes
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -20,7 +20,6 @@ import torch
 from torch import Tensor
 
 from gwm_gym.camera import Camera
-from gwm_gym.capture.metaworld import FAMILY as METAWORLD
 from gwm_gym.capture.protocol import family_of
 from gwm_gym.splats import Gaussians
 from gwm_gym.splats.fps import farthest_point_sample
@@ -30,26 +29,53 @@ from gwm_gym.splats.fps import farthest_point_sample
 class Workspace:
     """An axis-aligned box in world coordinates (metres) holding everything that can move.
 
-    The default is MetaWorld's (:attr:`~gwm_gym.capture.metaworld.MetaWorldFamily.workspace`): its table top above
-    the surface (z = 0) between the side walls, reaching back over the robot's base so that the whole arm is inside;
-    the table surface, walls and floor fall outside. :meth:`of_task` gives any task family's.
+    A bound left None is the task family's (:attr:`~gwm_gym.capture.protocol.TaskFamily.workspace`), filled in by
+    :meth:`for_task` where the task is known (a config of any family leaves the box to it); :meth:`of_task` is a
+    task's box itself.
+
+    Attributes:
+        low: the box's lowest corner xyz, or None (the family's).
+        high: its highest corner xyz, or None (the family's).
     """
 
-    low: tuple[float, float, float] = METAWORLD.workspace[0]
-    high: tuple[float, float, float] = METAWORLD.workspace[1]
+    low: tuple[float, float, float] | None = None
+    high: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        if len(self.low) != 3 or len(self.high) != 3 or any(lo >= hi for lo, hi in zip(self.low, self.high)):
+        bounds = [b for b in (self.low, self.high) if b is not None]
+        if any(len(b) != 3 for b in bounds) or (self.resolved and any(lo >= hi for lo, hi in zip(self.low, self.high))):
             raise ValueError(f"Workspace needs 3-D low < high, got low={self.low}, high={self.high}")
+
+    @property
+    def resolved(self) -> bool:
+        """Whether both bounds are set (a box :meth:`contains` can test against)."""
+        return self.low is not None and self.high is not None
+
+    def for_task(self, task: str) -> Workspace:
+        """This box with each bound left None set to ``task``'s family's.
+
+        Raises:
+            ValueError: an unknown task, or the bounds then make no box (low >= high somewhere).
+        """
+        if self.resolved:
+            return self
+        low, high = family_of(task).workspace
+        return Workspace(tuple(low) if self.low is None else self.low, tuple(high) if self.high is None else self.high)
 
     @classmethod
     def of_task(cls, task: str) -> Workspace:
         """The workspace of ``task``'s family."""
-        low, high = family_of(task).workspace
-        return cls(tuple(low), tuple(high))
+        return cls().for_task(task)
 
     def contains(self, points: Tensor) -> Tensor:
-        """``[..., 3]`` points -> ``[...]`` bool, True inside the box."""
+        """``[..., 3]`` points -> ``[...]`` bool, True inside the box.
+
+        Raises:
+            ValueError: a bound is left to the family (see :meth:`for_task`).
+        """
+        if not self.resolved:
+            raise ValueError(f"the workspace {self} leaves a bound to the task family: fill it with "
+                             "Workspace.for_task(task)")
         low = torch.tensor(self.low, dtype=points.dtype, device=points.device)
         high = torch.tensor(self.high, dtype=points.dtype, device=points.device)
         return ((points >= low) & (points <= high)).all(dim=-1)
@@ -60,7 +86,8 @@ class ReconstructConfig:
     """Settings of the pixel-aligned reconstructor.
 
     Attributes:
-        workspace: the box whose Gaussians form the foreground.
+        workspace: the box whose Gaussians form the foreground; a bound left None is the task family's (filled by
+            :meth:`for_task`).
         scale_px: splat standard deviation in pixels of its source view (the world scale is
             ``scale_px * depth / focal``).
         opacity: opacity of every splat, in (0, 1).
@@ -84,6 +111,10 @@ class ReconstructConfig:
             raise ValueError(f"max_depth must be > 0, got {self.max_depth}")
         if self.num_gaussians is not None and self.num_gaussians <= 0:
             raise ValueError(f"num_gaussians must be positive or None, got {self.num_gaussians}")
+
+    def for_task(self, task: str) -> ReconstructConfig:
+        """This config with the workspace's bounds left to the family set to ``task``'s family's."""
+        return replace(self, workspace=self.workspace.for_task(task))
 
 
 @dataclass
@@ -157,14 +188,23 @@ def pixel_gaussians(
 class PixelAlignedReconstructor:
     """The default :class:`Reconstructor`: back-projected pixels, cropped to the workspace.
 
+    Args:
+        config: the reconstruction, its workspace resolved (:meth:`ReconstructConfig.for_task`).
+
+    Raises:
+        ValueError: the workspace leaves a bound to the task family.
+
     Example:
-        >>> recon = PixelAlignedReconstructor(ReconstructConfig(num_gaussians=2048))
+        >>> recon = PixelAlignedReconstructor(ReconstructConfig(num_gaussians=2048).for_task("reach-v3"))
         >>> scene = recon(frame.rgb, frame.depth, frame.camera)      # doctest: +SKIP
         >>> scene.foreground.num_splats
         2048
     """
 
-    def __init__(self, config: ReconstructConfig = ReconstructConfig()) -> None:
+    def __init__(self, config: ReconstructConfig) -> None:
+        if not config.workspace.resolved:
+            raise ValueError(f"the reconstructor needs the workspace's bounds, got {config.workspace}: "
+                             "ReconstructConfig.for_task(task) sets those left None to the task family's")
         self.config = config
 
     def __call__(self, rgb: np.ndarray | Tensor, depth: np.ndarray | Tensor, camera: Camera) -> Reconstruction:

@@ -2,8 +2,9 @@
 
 The state holds the weights, the current stage's optimiser, generator and step, the history, the run's settings
 (:func:`run_record`) and its training and validation episodes. A resume whose settings differ is refused with
-the list of differences, except for the settings that shape no weights (:data:`RESUME_FREE`) and the stage
-settings of a stage the state has not started yet (nothing trained so far depends on them).
+the list of differences, except for the settings that shape no weights (the fields ``TrainConfig`` declares with
+:func:`~gwm_gym.resume.resume_free`) and the stage settings of a stage the state has not started yet (nothing
+trained so far depends on them).
 
 :func:`save_state` and :func:`load_state` write and read every run state of the package (this one,
 ``finetune_state.pt``, and the ``loop.pt`` of an MBPO checkpoint), stamped with :data:`STATE_VERSION`: a state of a
@@ -25,16 +26,15 @@ from gwm_gym.atomic import write_atomic
 from gwm_gym.config_json import setting_differences, with_defaults
 from gwm_gym.distributed import Processes
 from gwm_gym.interrupts import StopRequest
+from gwm_gym.resume import resume_free_fields
 
 if TYPE_CHECKING:
     from gwm_gym.models.world_model import GaussianWorldModel
-    from gwm_gym.train import TrainConfig
+    from gwm_gym.training.config import TrainConfig
 
 STATE_FILE = "train_state.pt"
 STATE_VERSION = 1
 """format version of the run states this package writes and the newest it reads"""
-RESUME_FREE = ("out", "progress", "threads", "workers", "tensorboard", "device", "precision")
-"""TrainConfig fields a resume may change: where the run lives and how fast it goes, not what it learns"""
 
 
 @dataclass
@@ -84,10 +84,12 @@ class Checkpoint:
 def run_record(config: TrainConfig) -> dict[str, Any]:
     """The settings of a run that shape its weights, as stored in ``train_state.pt`` (JSON types only).
 
-    Every TrainConfig field but :data:`RESUME_FREE`, nested configs included; the dataset root is absolute,
-    so a resume from another working directory reads the same record.
+    Every TrainConfig field but those it declares resume-free (:func:`~gwm_gym.resume.resume_free_fields`), nested
+    configs included; the dataset root is absolute, so a resume from another working directory reads the same
+    record.
     """
-    record = {k: v for k, v in asdict(config).items() if k not in RESUME_FREE}
+    free = resume_free_fields(config)
+    record = {k: v for k, v in asdict(config).items() if k not in free}
     record["data"] = Path(config.data).resolve()
     return json.loads(json.dumps(record, default=str))
 

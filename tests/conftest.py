@@ -18,7 +18,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import gwm_gym.atomic as atomic_module
-import gwm_gym.train as train_module
+import gwm_gym.training.loop as loop_module
 from gwm_gym.models.vae import GaussianVAEConfig
 from gwm_gym.train import STAGES, StageConfig, TrainConfig, train
 
@@ -65,7 +65,7 @@ def stateless_model_path(tiny_model_path: Path, tmp_path_factory: pytest.TempPat
     return out
 
 
-SCHEDULE = train_module._schedule
+SCHEDULE = loop_module._schedule
 """the learning-rate schedule, which :func:`spy_steps` wraps"""
 
 
@@ -81,7 +81,7 @@ def spy_steps(monkeypatch: pytest.MonkeyPatch, config: TrainConfig, stop: tuple[
             raise KeyboardInterrupt
         SCHEDULE(optimizer, stage, step)
 
-    monkeypatch.setattr(train_module, "_schedule", schedule)
+    monkeypatch.setattr(loop_module, "_schedule", schedule)
     return calls
 
 

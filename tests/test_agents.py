@@ -36,6 +36,7 @@ from gwm_gym.agents import (
 )
 from gwm_gym.agents.critics import NormedCriticPolicy
 from gwm_gym.agents.extractors import OPACITY, policy_for
+from gwm_gym.agents.sac_config import SACConfig, flat_record, flat_settings
 from gwm_gym.agents.train import (
     AGENT_FILE,
     REPLAY_FILE,
@@ -279,12 +280,14 @@ def test_splat_extractor_ignores_transparent_padding() -> None:
         (lambda: AgentConfig(obs_mode="pixels"), "obs_mode must be one of"),
         (lambda: AgentConfig(num_envs=0), "num_envs"),
         (lambda: AgentConfig(gradient_steps=0), "gradient_steps"),
-        (lambda: AgentConfig(gamma=1.5), "gamma"),
+        (lambda: AgentConfig(sac=SACConfig(gamma=1.5)), "gamma"),
+        (lambda: AgentConfig(sac=SACConfig(batch_size=0)), "batch_size"),
         (lambda: AgentConfig(checkpoint_every=0), "checkpoint_every"),
         (lambda: AgentConfig(world="moon"), r"world must be one of \('dream', 'real'\), got 'moon'"),
         (lambda: AgentConfig(algo="ppo", obs_mode="latent", demos=2), r"demos need algo 'sac' .*, got 'ppo'"),
         (lambda: AgentConfig(obs_mode="state", demos=-1), "need demos >= 0"),
-        (lambda: AgentConfig(algo="ppo", critic_norm=True), r"critic_norm needs algo 'sac' .*, got 'ppo'"),
+        (lambda: AgentConfig(algo="ppo", sac=SACConfig(critic_norm=True)),
+         r"critic_norm needs algo 'sac' .*, got 'ppo'"),
     ],
 )
 def test_invalid_settings_are_named(make, message: str) -> None:
@@ -348,7 +351,8 @@ def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Pat
     per-episode results that the saved agent and the random policy reproduce when rerun on the same seeds."""
     config = AgentConfig(model=model_path, algo="ppo", obs_mode="latent", start="bank", num_envs=4,
                          total_timesteps=128, seed=3,
-                         eval_episodes=2, n_steps=16, batch_size=32, checkpoint_every=64, out=tmp_path, progress=False,
+                         eval_episodes=2, n_steps=16, sac=SACConfig(batch_size=32), checkpoint_every=64, out=tmp_path,
+                         progress=False,
                          tensorboard_log=str(tmp_path / "tensorboard"))
     report = run(AgentArgs(config=config, verbose=0))
     scalars = tensorboard_scalars(tmp_path / "tensorboard" / "PPO_0")  # SB3's scalars, logged after each rollout
@@ -357,7 +361,8 @@ def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Pat
     train = report["train"]
     assert (train["timesteps"], train["resumed_from"]) == (128, 0)  # two rollouts of 16 steps x 4 envs
     assert train["episodes"] == 128 // HORIZON and np.isfinite(train["mean_return"])
-    assert report["eval_seeds"] == [3, 4] and report["config"] == asdict(config) and report["out"] == str(tmp_path)
+    assert report["eval_seeds"] == [3, 4] and report["out"] == str(tmp_path)
+    assert report["config"] == flat_settings(config) and "sac" not in report["config"]
     assert report["files"] == {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE, "sessions": SESSIONS_FILE}
     sessions = json.loads((tmp_path / SESSIONS_FILE).read_text())
     assert sessions == train["sessions"] and [{k: s[k] for k in ("from", "to", "seconds")} for s in sessions] == [
@@ -365,7 +370,10 @@ def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Pat
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux; it trained in this process
     assert [c["steps"] for c in sessions[0]["checkpoints"]] == [64, 128]  # every 64 steps, and the last
     assert all(100 < c["rss_mb"] <= peak_mb for c in sessions[0]["checkpoints"])
-    assert json.loads((tmp_path / RUN_FILE).read_text()) == json.loads(json.dumps(asdict(config), default=str))
+    # the run's settings with the SAC ones at the top level, as the records of runs before SACConfig hold them
+    record = json.loads(json.dumps({k: v for k, v in asdict(config).items() if k != "sac"} | asdict(config.sac),
+                                   default=str))
+    assert json.loads((tmp_path / RUN_FILE).read_text()) == record == flat_record(config)
     agent = PPO.load(tmp_path / AGENT_FILE, device="cpu")
     assert agent.num_timesteps == 128
     real = gym.make(REAL_ID, obs_mode="latent", model=model_path)
@@ -399,8 +407,8 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
     """An interrupted SAC run leaves its last checkpoint (loadable agent and buffer) and closed envs; a rerun
     continues from it and says so, and a rerun with other settings is refused."""
     config = AgentConfig(model=model_path, algo="sac", start="bank", num_envs=2, total_timesteps=16, checkpoint_every=4,
-                         learning_starts=4, batch_size=8, buffer_size=64, features_dim=16, eval_episodes=1,
-                         out=tmp_path, progress=False)
+                         learning_starts=4, sac=SACConfig(batch_size=8, buffer_size=64, features_dim=16),
+                         eval_episodes=1, out=tmp_path, progress=False)
     interrupt = Interrupt(after=10)
     with pytest.raises(KeyboardInterrupt):
         train_in_dream(config, callback=interrupt)
@@ -414,7 +422,7 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
     assert [c["steps"] for c in interrupted[0]["checkpoints"]] == [4, 8]  # its memory at each save, kept
 
     with pytest.raises(ValueError, match=r"other settings.*learning_rate: 0.0003 vs 0.001"):
-        train_in_dream(replace(config, learning_rate=1e-3))
+        train_in_dream(replace(config, sac=replace(config.sac, learning_rate=1e-3)))
     report = train_in_dream(replace(config, checkpoint_every=100), verbose=1)  # may change: it learns the same
     assert f"resuming {tmp_path / AGENT_FILE} at 8 of 16 dream steps" in capsys.readouterr().out
     assert (report["train"]["resumed_from"], report["train"]["timesteps"]) == (8, 16)
@@ -441,7 +449,7 @@ def test_a_signal_saves_the_agent_at_the_next_rollout_and_the_rerun_resumes_ther
     """SIGINT during `gwm-gym agent` saves the agent and its buffer at the next rollout, as an uninterrupted run of as
     many steps holds them, names the agent file and exits 130; the rerun resumes there."""
     settings = dict(model=model_path, algo="sac", start="bank", num_envs=2, checkpoint_every=4, learning_starts=4,
-                    batch_size=8, buffer_size=64, features_dim=16, eval_episodes=1, progress=False)
+                    sac=SACConfig(batch_size=8, buffer_size=64, features_dim=16), eval_episodes=1, progress=False)
     out = tmp_path / "cut"
     argv = ["--model", model_path, "--start", "bank", "--num-envs", "2", "--checkpoint-every", "4", "--learning-starts",
             "4", "--batch-size", "8", "--buffer-size", "64", "--features-dim", "16", "--eval-episodes", "1",
@@ -472,8 +480,8 @@ def test_latent_sac_with_normed_critics_trains_and_resumes(model_path: str, tmp_
     """critic_norm on a latent dream: the saved agent's critics (and their targets) put a LayerNorm after each
     hidden layer behind the latent set extractor, they have trained, and a rerun with a larger budget resumes them."""
     config = AgentConfig(model=model_path, obs_mode="latent", start="bank", num_envs=2, total_timesteps=12,
-                         checkpoint_every=4, learning_starts=4, batch_size=8, buffer_size=64, features_dim=16,
-                         eval_episodes=1, critic_norm=True, out=tmp_path, progress=False)
+                         checkpoint_every=4, learning_starts=4, eval_episodes=1, out=tmp_path, progress=False,
+                         sac=SACConfig(batch_size=8, buffer_size=64, features_dim=16, critic_norm=True))
     train_in_dream(config)
     agent = SAC.load(tmp_path / AGENT_FILE, device="cpu")
     assert isinstance(agent.policy, NormedCriticPolicy)
@@ -527,7 +535,8 @@ def test_agent_trains_in_the_real_twin_itself(model_path: str, tmp_path: Path) -
     the training envs are capture-free real envs, every real episode ends at the horizon, and the report says
     "real"."""
     config = AgentConfig(model=model_path, algo="ppo", obs_mode="state", world="real", num_envs=4,
-                         total_timesteps=256, n_steps=32, batch_size=64, eval_episodes=1, checkpoint_every=128,
+                         total_timesteps=256, n_steps=32, sac=SACConfig(batch_size=64), eval_episodes=1,
+                         checkpoint_every=128,
                          out=tmp_path, progress=False)
     seen = Interrupt(after=10**9)  # never interrupts; keeps the vector env it trained on
     report = train_in_dream(config, callback=seen)

@@ -10,7 +10,22 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 from gwm_gym.capture import CaptureConfig, MetaWorldTask, Pose, SimState, family_of, list_tasks
-from gwm_gym.capture.metaworld import METAWORLD_PRIVATE, METAWORLD_TESTED
+from gwm_gym.capture.metaworld import (
+    CURRENT,
+    GOAL,
+    GRIPPER,
+    HAND,
+    METAWORLD_PRIVATE,
+    METAWORLD_STATE,
+    METAWORLD_TESTED,
+    OBJECT1_POS,
+    OBJECT1_QUAT,
+    OBJECT2_POS,
+    OBJECT2_QUAT,
+    OBS_DIM,
+    PREVIOUS,
+    STATE_DIM,
+)
 
 
 @pytest.fixture(scope="module")
@@ -18,6 +33,22 @@ def reach() -> MetaWorldTask:
     env = MetaWorldTask(CaptureConfig(task="reach-v3", max_episode_steps=40), render_mode="rgb_array")
     yield env
     env.close()
+
+
+def test_state_layout_names_metaworld_observation() -> None:
+    """The named parts tile the 18 state dims in MetaWorld's order, and the family's layout puts the current state,
+    the previous frame's and the goal at CURRENT, PREVIOUS and GOAL of the 39 dims."""
+    parts = [HAND, slice(GRIPPER, GRIPPER + 1), OBJECT1_POS, OBJECT1_QUAT, OBJECT2_POS, OBJECT2_QUAT]
+    assert [i for part in parts for i in range(STATE_DIM)[part]] == list(range(STATE_DIM))
+    assert family_of("push-v3").state_layout("push-v3") is METAWORLD_STATE
+    current, previous, goal = torch.rand(2, 5, 18), torch.rand(2, 5, 18), torch.rand(2, 5, 3)
+    obs = METAWORLD_STATE.assemble(current, previous, goal)
+    assert obs.shape == (2, 5, OBS_DIM)
+    assert torch.equal(obs[..., CURRENT], current) and torch.equal(obs[..., PREVIOUS], previous)
+    assert torch.equal(obs[..., GOAL], goal)
+    message = r"need current \[\.\.\., 18\].*39 dims, got \[\[2, 5, 18\], \[2, 5, 18\], \[2, 3\]\]"
+    with pytest.raises(ValueError, match=message):
+        METAWORLD_STATE.assemble(current, previous, goal[:, 0])
 
 
 def test_list_tasks_is_mt1() -> None:

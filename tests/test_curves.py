@@ -24,10 +24,12 @@ from gwm_gym.agents.curves import (
     steps_to,
     summary,
 )
-from gwm_gym.agents.mbpo import COLUMNS, PROGRESS_FILE, RUN_FILE, MBPOConfig, write_csv
+from gwm_gym.agents.mbpo import MBPOConfig
+from gwm_gym.agents.mbpo_evaluation import COLUMNS, PROGRESS_FILE, write_csv
+from gwm_gym.agents.mbpo_state import RUN_FILE
+from gwm_gym.agents.sac_config import flat_record
 from gwm_gym.atomic import write_json_atomic
 from gwm_gym.cli import main
-from gwm_gym.config_json import json_record
 
 
 def curve(method: str, seed: int, success: list[float], every: int = 1000, returns: list[float] | None = None,
@@ -43,7 +45,7 @@ def write_run(folder: Path, config: MBPOConfig, success: list[float], returns: l
     """A run folder as `gwm-gym mbpo` leaves it: run.json and progress.csv, evaluations every eval_every steps."""
     rows = [{**dict.fromkeys(COLUMNS, 0.0), "real_steps": k * config.eval_every, "success_rate": r, "mean_return": g}
             for k, (r, g) in enumerate(zip(success, returns))]
-    write_json_atomic(folder / RUN_FILE, json_record(config), indent=1)
+    write_json_atomic(folder / RUN_FILE, flat_record(config), indent=1)
     write_csv(folder / PROGRESS_FILE, rows)
     return folder
 

@@ -21,6 +21,7 @@ from gymnasium.utils.env_checker import check_env
 
 import gwm_gym
 from gwm_gym.capture import CaptureConfig, MetaWorldTask
+from gwm_gym.capture.metaworld import GOAL, HAND, OBS_DIM
 from gwm_gym.device import rss_mb
 from gwm_gym.envs.dream import STARTS, DreamVectorEnv, side_by_side
 from gwm_gym.envs.dream_batch import DreamBatch
@@ -28,7 +29,6 @@ from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.observations import FramePipeline
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.models.rollout import context_window
-from gwm_gym.models.state import GOAL, HAND, OBS_DIM
 
 MODES = ["rgb", "splat", "latent"]
 DREAM, REAL = "GWMDream-MetaWorld-v0", "GWMReal-MetaWorld-v0"

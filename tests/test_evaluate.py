@@ -14,19 +14,13 @@ from conftest import tiny_config
 import gwm_gym
 from gwm_gym import evaluate as evaluate_module
 from gwm_gym.atomic import TEMP_SUFFIX
+from gwm_gym.capture.metaworld import HAND, OBJECT1_POS
 from gwm_gym.cli import main
 from gwm_gym.data import open_dataset
-from gwm_gym.evaluate import (
-    STALE_METHODS,
-    STATE_ROWS,
-    EvaluateConfig,
-    evaluate,
-    format_table,
-    model_card,
-    random_driver,
-)
+from gwm_gym.eval_summary import STALE_METHODS, STATE_ROWS, random_driver
+from gwm_gym.evaluate import EvaluateConfig, evaluate
 from gwm_gym.metrics import stale_pixels
-from gwm_gym.models.state import HAND, OBJECT1_POS
+from gwm_gym.model_card import format_table, model_card
 
 
 def tree(root: Path) -> dict[str, bytes | None]:

@@ -114,11 +114,12 @@ def test_agent_trains_sac_her_in_the_fetch_dream_and_scores_it_in_the_real_twin(
     """``gwm-gym agent --her`` trains SAC+HER in the batched Fetch dream and scores it and a random policy on
     real layouts, success counted at an episode's last step; a rerun with another eval_seed resumes the agent and
     its HER buffer and scores it on other layouts; ``her`` is refused where it does not apply."""
+    from gwm_gym.agents.sac_config import SACConfig
     from gwm_gym.agents.train import AgentConfig, train_in_dream
 
     config = AgentConfig(task="FetchReach-v4", model=str(tiny_fetch_model_path), obs_mode="state", her=True,
-                         num_envs=2, total_timesteps=64, learning_starts=32, batch_size=16, eval_episodes=2,
-                         out=tmp_path / "agent", progress=False)
+                         num_envs=2, total_timesteps=64, learning_starts=32, sac=SACConfig(batch_size=16),
+                         eval_episodes=2, out=tmp_path / "agent", progress=False)
     report = train_in_dream(config)
     assert report["train"]["timesteps"] == 64 and report["eval_seeds"] == [0, 1]
     for policy in ("agent", "random"):
@@ -133,11 +134,12 @@ def test_agent_trains_sac_her_in_the_fetch_dream_and_scores_it_in_the_real_twin(
 def test_a_real_reference_needs_no_world_model(tmp_path: Path) -> None:
     """``--world real`` with state observations trains and scores SAC+HER on the real twin of a task that has no
     world model at all, as the reference for a dream-trained agent."""
+    from gwm_gym.agents.sac_config import SACConfig
     from gwm_gym.agents.train import AgentConfig, train_in_dream
 
     assert "FetchSlide-v4" not in gwm_gym.available_models()
     config = AgentConfig(task="FetchSlide-v4", obs_mode="state", her=True, world="real", num_envs=2,
-                         total_timesteps=128, learning_starts=110, batch_size=16, eval_episodes=1,
+                         total_timesteps=128, learning_starts=110, sac=SACConfig(batch_size=16), eval_episodes=1,
                          out=tmp_path / "real", progress=False)
     report = train_in_dream(config)
     assert report["world"] == "real" and report["train"]["timesteps"] == 128

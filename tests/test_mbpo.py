@@ -8,7 +8,7 @@ import json
 import resource
 import signal
 import sys
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -24,23 +24,12 @@ import gwm_gym
 from gwm_gym.agents.critics import NormedCriticPolicy
 from gwm_gym.agents.curves import CurvesArgs, load_curve
 from gwm_gym.agents.curves import run as run_curves
-from gwm_gym.agents.mbpo import (
-    AGENT_FILE,
-    EPISODES_DIR,
-    LATEST_FILE,
-    LOOP_FILE,
-    PROGRESS_FILE,
-    REPLAY_FILE,
-    RUN_FILE,
-    Loop,
-    MBPOConfig,
-    MixedReplayBuffer,
-    RealEpisodes,
-    TimedSAC,
-    episode_seed,
-    run_mbpo,
-    write_csv,
-)
+from gwm_gym.agents.imagination import MixedReplayBuffer
+from gwm_gym.agents.mbpo import Loop, MBPOConfig, TimedSAC, run_mbpo
+from gwm_gym.agents.mbpo_evaluation import PROGRESS_FILE, write_csv
+from gwm_gym.agents.mbpo_state import AGENT_FILE, EPISODES_DIR, LATEST_FILE, LOOP_FILE, REPLAY_FILE, RUN_FILE
+from gwm_gym.agents.real_episodes import RealEpisodes, episode_seed
+from gwm_gym.agents.sac_config import SACConfig
 from gwm_gym.cli import main
 from gwm_gym.data import BehaviourRun, load_run, load_runs, save_run
 from gwm_gym.data.runs import run_path
@@ -49,18 +38,20 @@ from gwm_gym.envs.real import RealEnv
 from gwm_gym.finetune import STATE_FILE as FINETUNE_STATE
 from gwm_gym.finetune import FinetuneConfig, ModelUpdater, UpdateConfig, finetune, frame_windows, validation
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.train import StateRun
 from gwm_gym.train_state import STATE_VERSION, load_state
+from gwm_gym.training.batches import StateRun
 
 HORIZON = 8  # steps per episode of the tiny model (tests/conftest.py)
 
 
 def tiny_run(model: Path, out: Path, **kw) -> MBPOConfig:
-    """A loop of a few seconds: 8-step episodes, 4 rollouts of 3 steps, evaluations every 2 episodes."""
+    """A loop of a few seconds: 8-step episodes, 4 rollouts of 3 steps, evaluations every 2 episodes; ``kw`` may name
+    SAC settings (``batch_size``, ...) too."""
+    sac = {f.name: kw.pop(f.name) for f in fields(SACConfig) if f.name in kw}
     settings = dict(task="reach-v3", model=str(model), total_steps=32, seed_steps=8, rollouts=4, rollout_horizon=3,
-                    batch_size=16, eval_every=16, eval_episodes=2, out=out, progress=False, seed_model_steps=4,
+                    eval_every=16, eval_episodes=2, out=out, progress=False, seed_model_steps=4,
                     model_update=UpdateConfig(batch=4, horizon=2, window=4), cut_margin=1e3)
-    return MBPOConfig(**{**settings, **kw})
+    return MBPOConfig(**{**settings, **kw}, sac=SACConfig(**{"batch_size": 16, **sac}))
 
 
 def real_runs(model: Path, episodes: int, seed: int = 0) -> list[BehaviourRun]:
@@ -149,18 +140,19 @@ def test_imagined_transitions_carry_the_dreams_predictions(tiny_model_path: Path
     assert sorted(p.name for p in (tmp_path / "run" / EPISODES_DIR / "reach-v3").iterdir()) == [
         "000000.npz", "000001.npz", "000002.npz"]
     real = RealEnv("reach-v3", obs_mode="state", model=model, capture=False)
-    loop.model = TimedSAC("MlpPolicy", real, replay_buffer_class=MixedReplayBuffer, device="cpu", seed=0)
-    loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task="reach-v3", obs_mode="state", model=model,
-                              start="bank")
-    rng_state = loop.rng.bit_generator.state
-    loop.imagine()
-    buffer = loop.model.replay_buffer.imagined
+    agent = TimedSAC("MlpPolicy", real, replay_buffer_class=MixedReplayBuffer, device="cpu", seed=0)
+    imagination = loop.imagination
+    imagination.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task="reach-v3", obs_mode="state",
+                                     model=model, start="bank")
+    rng_state = imagination.rng.bit_generator.state
+    imagination.imagine(agent)
+    buffer = agent.replay_buffer.imagined
     R, H = config.rollouts, config.rollout_horizon
-    assert buffer.size() == R * H == loop.imagined and loop.cuts == 0
+    assert buffer.size() == R * H == imagination.imagined and imagination.cuts == 0
     # replay: the same moments and the buffer's actions through a fresh dream give the buffer's rewards and states
-    loop.rng.bit_generator.state = rng_state
-    seeds = [int(s) for s in loop.rng.integers(2**31, size=R)]
-    moments = loop.moments(R)
+    imagination.rng.bit_generator.state = rng_state
+    seeds = [int(s) for s in imagination.rng.integers(2**31, size=R)]
+    moments = imagination.moments(R)
     assert moments.obs.shape == (R, 39) and moments.past_actions.shape == (R, 1, 4)
     dream = gym.make_vec(DREAM_ID, num_envs=R, task="reach-v3", obs_mode="state", model=model, start="bank")
     obs, _ = dream.reset(seed=seeds, options={"from_moments": moments})
@@ -172,7 +164,7 @@ def test_imagined_transitions_carry_the_dreams_predictions(tiny_model_path: Path
         np.testing.assert_allclose(buffer.rewards[rows, 0], reward + config.success_bonus * info["success"],
                                    rtol=1e-5, atol=1e-5)
         assert not buffer.dones[rows].any()
-    for env in (dream, loop.dream, real):
+    for env in (dream, imagination.dream, real):
         env.close()
 
 
@@ -221,6 +213,7 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
     assert [r["real_steps"] for r in longer["rows"]] == [0, 16, 32, 48]
     # a run.json written before some settings existed (top level and nested) resumes with them at their defaults
     saved = json.loads((tmp_path / "cut" / RUN_FILE).read_text())
+    assert saved["batch_size"] == 16 and "sac" not in saved  # SAC's settings at the top level, as runs always had them
     del saved["ensemble"], saved["model_update"]["dynamics_batch"]
     (tmp_path / "cut" / RUN_FILE).write_text(json.dumps(saved))
     assert len(run_mbpo(replace(config, total_steps=48))["rows"]) == 4
@@ -239,6 +232,22 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
     assert (tmp_path / "early.csv").read_text().count("\n") == 3  # the header and steps 0 and 16
     assert (tmp_path / "cut" / PROGRESS_FILE).read_text().count("\n") == 5
     assert all(r["rss_mb"] > 100 for r in load_curve(tmp_path / "cut").rows)
+
+
+@pytest.mark.slow
+def test_a_checkpoint_whose_pickles_name_the_buffer_in_the_mbpo_module_resumes(tiny_model_path: Path, tmp_path: Path,
+                                                                               monkeypatch) -> None:
+    """The agent and replay buffer of checkpoints written before MixedReplayBuffer moved out of
+    ``gwm_gym.agents.mbpo`` name it there; such a run resumes to the end."""
+    config = tiny_run(tiny_model_path, tmp_path / "run", total_steps=16)
+    with monkeypatch.context() as patch:
+        patch.setattr(MixedReplayBuffer, "__module__", "gwm_gym.agents.mbpo")  # how pickle names the class
+        run_mbpo(config)
+    checkpoint = tmp_path / "run" / json.loads((tmp_path / "run" / LATEST_FILE).read_text())["checkpoint"]
+    assert b"gwm_gym.agents.mbpo" in (checkpoint / REPLAY_FILE).read_bytes()
+    resumed = run_mbpo(replace(config, total_steps=32))
+    assert [r["real_steps"] for r in resumed["rows"]] == [0, 16, 32]
+    assert resumed["rows"][2]["imagined"] > resumed["rows"][1]["imagined"]  # the resumed run dreams on
 
 
 def test_a_progress_row_from_before_a_column_reads_nan_there(tmp_path: Path) -> None:
@@ -376,29 +385,30 @@ def test_captured_episodes_record_the_real_frames_and_dreams_branch_from_them(ti
     loop = Loop(config, model, None)
     for r in runs:
         loop.add_episode(r)
-    state = loop.rng.bit_generator.state
-    loop.rng.integers(2**31, size=config.rollouts)  # imagine() draws the dreams' seeds first
-    episode, t = loop._draw(config.rollouts)
-    loop.rng.bit_generator.state = state
+    imagination, rng = loop.imagination, loop.imagination.rng
+    state = rng.bit_generator.state
+    rng.integers(2**31, size=config.rollouts)  # imagine() draws the dreams' seeds first
+    episode, t = loop.store.draw(rng, config.rollouts)
+    rng.bit_generator.state = state
     real = RealEnv("reach-v3", obs_mode="latent", model=model)
-    loop.model = TimedSAC("MlpPolicy", real, policy_kwargs={"net_arch": [8]}, replay_buffer_class=MixedReplayBuffer,
-                          device="cpu", seed=0)
-    loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task="reach-v3", obs_mode="latent", model=model,
-                              start="bank")
-    loop.imagine()
-    buffer = loop.model.replay_buffer.imagined
+    agent = TimedSAC("MlpPolicy", real, policy_kwargs={"net_arch": [8]}, replay_buffer_class=MixedReplayBuffer,
+                     device="cpu", seed=0)
+    imagination.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task="reach-v3", obs_mode="latent",
+                                     model=model, start="bank")
+    imagination.imagine(agent)
+    buffer = agent.replay_buffer.imagined
     assert buffer.size() == config.rollouts * config.rollout_horizon
     starts = np.stack([runs[e].latents[k] for e, k in zip(episode, t)])
     np.testing.assert_allclose(buffer.observations[: config.rollouts, 0], starts, atol=1e-6)
     assert not np.allclose(buffer.next_observations[: config.rollouts, 0], starts, atol=1e-4)  # the DiT moved them
-    assert loop.cuts == 0 and loop.latent_peak == pytest.approx(max(np.abs(r.latents).max() for r in runs))
+    assert imagination.cuts == 0 and loop.store.latent_peak == pytest.approx(max(np.abs(r.latents).max() for r in runs))
     # a dream frame's latent peak, as the dream reports it; rollouts whose peak leaves the real range are cut
-    obs, info = loop.dream.reset(seed=0, options={"from_moments": loop.moments(config.rollouts)})
+    obs, info = imagination.dream.reset(seed=0, options={"from_moments": imagination.moments(config.rollouts)})
     np.testing.assert_allclose(info["latent_peak"], np.abs(obs).max(axis=(1, 2)), rtol=1e-6)
-    loop.latent_peak = 1e-6
-    loop.imagine()
-    assert loop.cuts == config.rollouts and buffer.size() == config.rollouts * config.rollout_horizon
-    for env in (real, loop.dream):
+    loop.store.latent_peak = 1e-6
+    imagination.imagine(agent)
+    assert imagination.cuts == config.rollouts and buffer.size() == config.rollouts * config.rollout_horizon
+    for env in (real, imagination.dream):
         env.close()
 
 
@@ -416,13 +426,13 @@ def test_the_loop_keeps_the_newest_episodes_that_fit_in_the_real_buffer(buffer_s
     for run in runs:
         loop.add_episode(run)
     assert len(load_runs(tmp_path / "run" / EPISODES_DIR, "reach-v3")) == 5
-    assert loop.latent_peak == pytest.approx(max(np.abs(r.latents).max() for r in runs))  # of every episode
+    assert loop.store.latent_peak == pytest.approx(max(np.abs(r.latents).max() for r in runs))  # of every episode
     resumed = Loop(config, model, None)
     resumed.load_episodes(5)
     for each in (loop, resumed):
-        assert each.episodes == 5 and [r.seed for r in each.runs] == [r.seed for r in kept]
-        np.testing.assert_array_equal(np.stack(each.histories)[:, 0, -1], np.stack([r.action[0] for r in kept]))
-        updater = each.updater
+        assert each.store.episodes == 5 and [r.seed for r in each.store.runs] == [r.seed for r in kept]
+        np.testing.assert_array_equal(np.stack(each.store.histories)[:, 0, -1], np.stack([r.action[0] for r in kept]))
+        updater = each.updates.updater
         assert len(updater.batches.runs) == len(updater.sources) == len(updater.windows) == len(kept)
         np.testing.assert_array_equal(updater.batches.runs[0].obs.numpy(), kept[0].obs.astype(np.float32))
         np.testing.assert_array_equal(updater.windows[-1][0].numpy(), frame_windows(model, kept[-1])[0].numpy())
@@ -444,19 +454,20 @@ def test_rollouts_are_cut_where_the_dits_draws_spread_beyond_those_from_real_mom
         loop = Loop(config, model, None)
         for r in runs:
             loop.add_episode(r)
-        loop.model = TimedSAC("MlpPolicy", real, policy_kwargs={"net_arch": [8]},
-                              replay_buffer_class=MixedReplayBuffer, device="cpu", seed=0)
-        loop.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task="reach-v3", obs_mode="latent",
-                                  model=model, start="bank", spread_draws=draws)
-        limit = loop.spread_limit()
+        agent = TimedSAC("MlpPolicy", real, policy_kwargs={"net_arch": [8]},
+                         replay_buffer_class=MixedReplayBuffer, device="cpu", seed=0)
+        imagination = loop.imagination
+        imagination.dream = gym.make_vec(DREAM_ID, num_envs=config.rollouts, task="reach-v3", obs_mode="latent",
+                                         model=model, start="bank", spread_draws=draws)
+        limit = imagination.spread_limit()
         if not draws:
             assert limit == float("inf")
         else:
             assert limit == 0.0 if not cut else 0 < limit < float("inf")
-        loop.imagine()
-        assert loop.cuts == cuts
-        assert loop.model.replay_buffer.imagined.size() == (config.rollouts - cuts) * config.rollout_horizon
-        loop.dream.close()
+        imagination.imagine(agent)
+        assert imagination.cuts == cuts
+        assert agent.replay_buffer.imagined.size() == (config.rollouts - cuts) * config.rollout_horizon
+        imagination.dream.close()
     real.close()
 
 

@@ -186,7 +186,7 @@ def test_model_configs_of_several_tasks_are_checked() -> None:
                                                               state_dim=condition_dim(METAWORLD_STATE)))
     with pytest.raises(ValueError, match="needs a reward head over the latents"):
         WorldModelConfig(**base, tasks=TASKS, task_input="scene",
-                         reward=RewardHeadConfig(token_dim=C, state_dim=39, latent_input=False))
+                         reward=RewardHeadConfig(token_dim=C, action_dim=4, state_dim=39, latent_input=False))
     single = WorldModelConfig(**base)
     assert single.tasks == ("reach-v3",) and single.num_tasks == 0 and single.dit.num_tasks == 0
     with pytest.raises(ValueError, match="task_input must be one of"):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -14,6 +16,7 @@ from gwm_gym.render import RenderConfig, rasterize
 
 RENDER = RenderConfig(eps2d=0.0)  # pixel colours are already filtered samples (see gwm_gym.reconstruct)
 VIEWS = ("corner", "corner2", "corner3")  # the first two are captured, corner3 is the novel view
+METAWORLD = ReconstructConfig().for_task("reach-v3")  # the frames' tasks are MetaWorld's, which share one workspace
 
 
 def capture(task: str, seed: int = 1, steps: int = 15) -> Frame:
@@ -64,9 +67,16 @@ def test_pixel_gaussians_reject_bad_input(rgb_shape: tuple, depth: torch.Tensor,
 
 
 def test_config_errors() -> None:
-    """Invalid workspace boxes and reconstructor settings are refused."""
+    """Invalid workspace boxes and reconstructor settings are refused, and so is a reconstructor whose workspace
+    leaves a bound to the task family."""
     with pytest.raises(ValueError, match="low < high"):
         Workspace(low=(0, 0, 1), high=(1, 1, 0))
+    with pytest.raises(ValueError, match="low < high"):
+        Workspace(low=(0, 0, 2)).for_task("reach-v3")  # above MetaWorld's top
+    with pytest.raises(ValueError, match=r"needs the workspace's bounds.*ReconstructConfig.for_task\(task\)"):
+        PixelAlignedReconstructor(ReconstructConfig())
+    with pytest.raises(ValueError, match=r"leaves a bound to the task family"):
+        Workspace(high=(1.0, 1.0, 1.0)).contains(torch.zeros(2, 3))
     bad = [({"scale_px": 0}, "scale_px"), ({"opacity": 1.0}, "opacity"), ({"num_gaussians": 0}, "num")]
     for kwargs, message in bad:
         with pytest.raises(ValueError, match=message):
@@ -75,7 +85,7 @@ def test_config_errors() -> None:
 
 def test_workspace_split_and_background(frame: Frame) -> None:
     """Every valid pixel lands in exactly one part; the foreground is inside the box; the sky is the background."""
-    recon = PixelAlignedReconstructor()
+    recon = PixelAlignedReconstructor(METAWORLD)
     scene = recon(frame.rgb[:2], frame.depth[:2], frame.camera[0:2])
     box = recon.config.workspace
     assert box.contains(scene.foreground.means[0]).all()
@@ -89,7 +99,7 @@ def test_workspace_split_and_background(frame: Frame) -> None:
 
 def test_rerender_reproduces_the_capture(frame: Frame) -> None:
     """Rendering the reconstruction from its capture cameras gives >= 30 dB and < 1 cm foreground depth error."""
-    recon = PixelAlignedReconstructor()
+    recon = PixelAlignedReconstructor(METAWORLD)
     scene = recon(frame.rgb[:2], frame.depth[:2], frame.camera[0:2])
     out = rasterize(scene.scene(), frame.camera.to(dtype=torch.float32), scene.background, RENDER)
     target = torch.from_numpy(frame.rgb).float() / 255
@@ -109,9 +119,9 @@ def test_rerender_reproduces_the_capture(frame: Frame) -> None:
 
 def test_resample_to_fixed_count(frame: Frame) -> None:
     """num_gaussians gives exactly N foreground splats by FPS, or pads with transparent copies when short."""
-    full = PixelAlignedReconstructor()(frame.rgb[:2], frame.depth[:2], frame.camera[0:2]).foreground
+    full = PixelAlignedReconstructor(METAWORLD)(frame.rgb[:2], frame.depth[:2], frame.camera[0:2]).foreground
     for n in (512, full.num_splats + 100):
-        fg = PixelAlignedReconstructor(ReconstructConfig(num_gaussians=n))(
+        fg = PixelAlignedReconstructor(replace(METAWORLD, num_gaussians=n))(
             frame.rgb[:2], frame.depth[:2], frame.camera[0:2]
         ).foreground
         assert fg.num_splats == n

@@ -5,8 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
+from gwm_gym.capture.metaworld import GOAL, HAND, METAWORLD_STATE, OBS_DIM
 from gwm_gym.models.reward import RewardHead, RewardHeadConfig, symexp, symlog
-from gwm_gym.models.state import GOAL, HAND, OBS_DIM
+
+
+def reward_head(**options: object) -> RewardHead:
+    """A reward head of 4-channel tokens and 4-dim actions over MetaWorld's layout."""
+    return RewardHead(RewardHeadConfig(token_dim=4, action_dim=4, **options), METAWORLD_STATE)
 
 
 def test_symlog_inverts() -> None:
@@ -20,7 +25,7 @@ def test_symlog_inverts() -> None:
 def test_state_carries_across_calls() -> None:
     """Predicting a sequence in two calls with the carried LSTM state equals predicting it in one."""
     torch.manual_seed(0)
-    head = RewardHead(RewardHeadConfig(token_dim=4, width=16))
+    head = reward_head(width=16)
     x, a, prev, anchors = torch.randn(2, 7, 5, 4), torch.randn(2, 6, 4), torch.rand(2, 6), torch.rand(2, 5, 3)
     full = head(x, a, prev, anchors)
     first = head(x[:, :4], a[:, :3], prev[:, :3], anchors)
@@ -33,7 +38,7 @@ def test_learns_reward_and_success_from_latents() -> None:
     """A reward that depends on the next frame's tokens is learned far better than the constant baseline."""
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
-    head = RewardHead(RewardHeadConfig(token_dim=4, width=32))
+    head = reward_head(width=32)
     opt = torch.optim.Adam(head.parameters(), 3e-3)
 
     def batch(n: int) -> tuple[torch.Tensor, ...]:
@@ -59,7 +64,7 @@ def test_observation_input_is_used_and_required() -> None:
     """A head with ``state_dim > 0`` changes its prediction with the goal in the observation, and refuses a missing
     or misshaped observation; a head without one refuses an observation rather than ignore it."""
     torch.manual_seed(0)
-    head = RewardHead(RewardHeadConfig(token_dim=4, width=16, state_dim=OBS_DIM))
+    head = reward_head(width=16, state_dim=OBS_DIM)
     x, a, prev, anchors = torch.randn(2, 4, 5, 4), torch.randn(2, 3, 4), torch.rand(2, 3), torch.rand(2, 5, 3)
     obs = torch.rand(2, 4, OBS_DIM)
     moved = obs.clone()
@@ -71,7 +76,7 @@ def test_observation_input_is_used_and_required() -> None:
     with pytest.raises(ValueError, match=r"= \[2, 4, 39\], got \[2, 3, 39\]"):
         head(x, a, prev, anchors, observation=obs[:, 1:])
     with pytest.raises(ValueError, match="takes no observation"):
-        RewardHead(RewardHeadConfig(token_dim=4, width=16))(x, a, prev, anchors, observation=obs)
+        reward_head(width=16)(x, a, prev, anchors, observation=obs)
 
 
 @pytest.mark.slow
@@ -80,7 +85,7 @@ def test_learns_hand_to_goal_reward_from_the_observation() -> None:
     observation input far better than the constant baseline."""
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
-    head = RewardHead(RewardHeadConfig(token_dim=4, width=32, state_dim=OBS_DIM))
+    head = reward_head(width=32, state_dim=OBS_DIM)
     opt = torch.optim.Adam(head.parameters(), 3e-3)
 
     def batch(n: int) -> tuple[torch.Tensor, ...]:
@@ -107,7 +112,7 @@ def test_state_only_head_ignores_latents_and_previous_reward() -> None:
     """A head without ``latent_input`` gives the same prediction whatever the latents, anchors and previous rewards
     (and without them), changes with the observation, has no token MLP, and needs a state observation."""
     torch.manual_seed(0)
-    head = RewardHead(RewardHeadConfig(token_dim=4, width=16, state_dim=OBS_DIM, latent_input=False))
+    head = reward_head(width=16, state_dim=OBS_DIM, latent_input=False)
     assert head.token_mlp is None
     x, a, prev, anchors = torch.randn(2, 4, 5, 4), torch.randn(2, 3, 4), torch.rand(2, 3), torch.rand(2, 5, 3)
     obs = torch.rand(2, 4, OBS_DIM)
@@ -120,6 +125,6 @@ def test_state_only_head_ignores_latents_and_previous_reward() -> None:
     with pytest.raises(ValueError, match="needs observation"):
         head(None, a, None, None)
     with pytest.raises(ValueError, match="reads the latents, the previous reward and the anchors; got None"):
-        RewardHead(RewardHeadConfig(token_dim=4, width=16, state_dim=OBS_DIM))(None, a, None, None, observation=obs)
+        reward_head(width=16, state_dim=OBS_DIM)(None, a, None, None, observation=obs)
     with pytest.raises(ValueError, match="without latent_input reads the state observation: state_dim must be"):
-        RewardHeadConfig(token_dim=4, latent_input=False)
+        RewardHeadConfig(token_dim=4, action_dim=4, latent_input=False)

@@ -1,4 +1,4 @@
-"""Tests for gwm_gym.models.state: the observation layout, the state head and its training on a tiny model."""
+"""Tests for gwm_gym.models.state: the state head, its position errors and its training on a tiny model."""
 
 from __future__ import annotations
 
@@ -8,40 +8,10 @@ import pytest
 import torch
 
 import gwm_gym
+from gwm_gym.capture.metaworld import CURRENT, HAND, METAWORLD_STATE, OBJECT1_POS, OBJECT2_POS, STATE_DIM
 from gwm_gym.data import open_dataset
 from gwm_gym.data.scenes import build_task_scenes
-from gwm_gym.models.state import (
-    CURRENT,
-    GOAL,
-    GRIPPER,
-    HAND,
-    OBJECT1_POS,
-    OBJECT1_QUAT,
-    OBJECT2_POS,
-    OBJECT2_QUAT,
-    OBS_DIM,
-    PREVIOUS,
-    STATE_DIM,
-    StateHead,
-    StateHeadConfig,
-    position_errors,
-    state_observation,
-)
-
-
-def test_state_observation_follows_metaworld_layout() -> None:
-    """The named parts tile the 18 state dims in MetaWorld's order, and ``state_observation`` puts the current
-    state, the previous frame's and the goal at CURRENT, PREVIOUS and GOAL of the 39 dims."""
-    parts = [HAND, slice(GRIPPER, GRIPPER + 1), OBJECT1_POS, OBJECT1_QUAT, OBJECT2_POS, OBJECT2_QUAT]
-    assert [i for part in parts for i in range(STATE_DIM)[part]] == list(range(STATE_DIM))
-    current, previous, goal = torch.rand(2, 5, 18), torch.rand(2, 5, 18), torch.rand(2, 5, 3)
-    obs = state_observation(current, previous, goal)
-    assert obs.shape == (2, 5, OBS_DIM)
-    assert torch.equal(obs[..., CURRENT], current) and torch.equal(obs[..., PREVIOUS], previous)
-    assert torch.equal(obs[..., GOAL], goal)
-    message = r"need current \[\.\.\., 18\].*39 dims, got \[\[2, 5, 18\], \[2, 5, 18\], \[2, 3\]\]"
-    with pytest.raises(ValueError, match=message):
-        state_observation(current, previous, goal[:, 0])
+from gwm_gym.models.state import StateHead, StateHeadConfig, position_errors
 
 
 @pytest.mark.parametrize(
@@ -52,14 +22,14 @@ def test_state_observation_follows_metaworld_layout() -> None:
 def test_state_head_config_is_validated(kwargs: dict, message: str) -> None:
     """A state head config with a non-positive size is refused (a world model checks it against its task's)."""
     with pytest.raises(ValueError, match=message):
-        StateHeadConfig(token_dim=4, **kwargs)
+        StateHeadConfig(token_dim=4, **{"state_dim": STATE_DIM, **kwargs})
 
 
 def test_state_head_is_order_free_and_in_dataset_units() -> None:
     """Shuffling the tokens (with their anchors) leaves the prediction unchanged; a network that predicts 0 in
     normalised units returns the fitted dataset mean; mismatched shapes are refused."""
     torch.manual_seed(0)
-    head = StateHead(StateHeadConfig(token_dim=4, width=16))
+    head = StateHead(StateHeadConfig(token_dim=4, width=16, state_dim=STATE_DIM))
     states = torch.rand(50, STATE_DIM) * 0.3 + torch.linspace(-1, 1, STATE_DIM)
     head.fit(states)
     latents, anchors = torch.randn(3, 10, 4), torch.rand(3, 10, 3)
@@ -80,7 +50,7 @@ def test_position_errors_are_centimetres_of_hand_and_first_object() -> None:
     predicted[:, HAND] = torch.tensor([0.03, 0.04, 0.0])
     predicted[:, OBJECT1_POS.start] = 0.1
     predicted[:, OBJECT2_POS] = 5.0
-    hand, obj = position_errors(predicted, real)
+    hand, obj = position_errors(predicted, real, METAWORLD_STATE)
     torch.testing.assert_close(hand, torch.full((2,), 5.0))
     torch.testing.assert_close(obj, torch.full((2,), 10.0))
 
@@ -112,6 +82,6 @@ def test_state_head_learns_hand_position_on_held_out_frames(tiny_model_path: Pat
         loss.backward()
         optimizer.step()
     with torch.no_grad():
-        hand, _ = position_errors(head(x[held_out], pos[held_out]), s[held_out])
-    constant, _ = position_errors(head.mean.expand(int(held_out.sum()), -1), s[held_out])
+        hand, _ = position_errors(head(x[held_out], pos[held_out]), s[held_out], model.layout)
+    constant, _ = position_errors(head.mean.expand(int(held_out.sum()), -1), s[held_out], model.layout)
     assert hand.mean() < 0.5 * constant.mean(), f"hand error {hand.mean():.2f} cm vs constant {constant.mean():.2f}"

@@ -22,17 +22,19 @@ from torch import Tensor
 
 import gwm_gym
 import gwm_gym.train as train_module
-from gwm_gym.capture.metaworld import METAWORLD_STATE
+import gwm_gym.training.loop as loop_module
+import gwm_gym.training.losses as losses_module
+import gwm_gym.training.stages as stages_module
+from gwm_gym.capture.metaworld import HAND, METAWORLD_STATE, OBS_DIM
 from gwm_gym.data import ProtocolConfig, open_dataset
 from gwm_gym.data.exploration import ExplorationConfig
 from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.distributed import BatchDraw
 from gwm_gym.models.rollout import context_window
-from gwm_gym.models.state import HAND, OBS_DIM
-from gwm_gym.models.transition import STATE_HALVES
 from gwm_gym.models.world_model import GaussianWorldModel, condition_dim
-from gwm_gym.train import MOMENT_STRIDE, STAGES, STATE_FILE, StageConfig, TrainConfig, train
+from gwm_gym.train import STAGES, STATE_FILE, StageConfig, TrainConfig, train
 from gwm_gym.train_state import STATE_VERSION, load_state
+from gwm_gym.training.validation import MOMENT_STRIDE
 
 
 def fixture_config(tiny_model_path: Path, out: Path, **changes) -> TrainConfig:
@@ -185,7 +187,7 @@ def test_a_full_disk_at_a_save_keeps_the_last_state_and_the_rerun_loses_nothing(
             full_disk(monkeypatch)
         SCHEDULE(optimizer, stage, step)
 
-    monkeypatch.setattr(train_module, "_schedule", schedule)
+    monkeypatch.setattr(loop_module, "_schedule", schedule)
     path = config.out / STATE_FILE
     with pytest.raises(OSError, match=f"could not write {re.escape(str(path))} \\(No space left on device\\)"):
         train(config)
@@ -425,14 +427,14 @@ def test_init_continue_trains_on_from_the_taken_vae(tmp_path: Path, tiny_model_p
                             init_stages=("vae", "transition"), init_continue=("vae",))
     init = gwm_gym.load(tiny_model_path)
     started: list[bool] = []
-    real_vae_loss = train_module.vae_loss
+    real_vae_loss = stages_module.vae_loss
 
     def vae_loss(vae, *args, **kw):
         if not started:  # the weights the stage starts from
             started.append(all(torch.equal(v, init.vae.state_dict()[k]) for k, v in vae.state_dict().items()))
         return real_vae_loss(vae, *args, **kw)
 
-    monkeypatch.setattr(train_module, "vae_loss", vae_loss)
+    monkeypatch.setattr(stages_module, "vae_loss", vae_loss)
     steps = spy_steps(monkeypatch, config)
     train(config)
     counts = {"vae": 4, "state": 4, "dynamics": 6, "reward": 4}
@@ -458,13 +460,13 @@ def test_vae_temporal_trains_on_frames_and_their_successors(tmp_path: Path, tiny
     config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, init_stages=("vae",),
                             init_continue=("vae",), vae_temporal=1.0, vae_stage=StageConfig(4, 4, 1e-3))
     calls: list[tuple[Tensor, Tensor, Tensor | None]] = []
-    real_vae_loss = train_module.vae_loss
+    real_vae_loss = stages_module.vae_loss
 
     def vae_loss(vae, gaussians, *args, anchors=None, pairs=None, **kw):
         calls.append((gaussians.pack(), anchors, pairs))
         return real_vae_loss(vae, gaussians, *args, anchors=anchors, pairs=pairs, **kw)
 
-    monkeypatch.setattr(train_module, "vae_loss", vae_loss)
+    monkeypatch.setattr(stages_module, "vae_loss", vae_loss)
     model = train(config)
     scenes = build_task_scenes(open_dataset(config.data), "reach-v3", model.config.scenes, progress=False)
     frame_of = {}
@@ -485,6 +487,28 @@ def test_vae_temporal_trains_on_frames_and_their_successors(tmp_path: Path, tiny
         replace(config, vae_temporal=-0.5)
     with pytest.raises(ValueError, match=r"needs vae_stage.batch >= 2 .* got 1.0 and 1"):
         replace(config, vae_stage=StageConfig(4, 1, 1e-3))
+
+
+@pytest.mark.slow
+def test_vae_foreground_weighs_the_vae_render_loss(tmp_path: Path, tiny_model_path: Path, monkeypatch) -> None:
+    """``vae_foreground`` reaches the VAE loss as its foreground weight, with each frame's task background, so the
+    loss weighs the pixels that are not the backdrop; a negative weight is refused."""
+    config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, init_stages=("vae",),
+                            init_continue=("vae",), vae_foreground=3.0, vae_stage=StageConfig(2, 2, 1e-3))
+    seen: list[tuple[float, Tensor | None]] = []
+    real_vae_loss = stages_module.vae_loss
+
+    def vae_loss(vae, gaussians, camera, generator, loss_config, **kw):
+        seen.append((loss_config.foreground_weight, kw.get("background")))
+        return real_vae_loss(vae, gaussians, camera, generator, loss_config, **kw)
+
+    monkeypatch.setattr(stages_module, "vae_loss", vae_loss)
+    model = train(config)
+    assert seen and all(weight == 3.0 for weight, _ in seen)
+    background = model.background  # [V, H, W, 3]: the task's backdrop render, a single-task model
+    assert all(torch.equal(bg[0], background) for _, bg in seen)
+    with pytest.raises(ValueError, match="vae_foreground must be >= 0"):
+        replace(config, vae_foreground=-1.0)
 
 
 @pytest.mark.slow
@@ -578,8 +602,8 @@ def test_dynamics_rollout_trains_half_the_batch_from_the_dits_own_context(
     config = fixture_config(tiny_model_path, tmp_path / "model", init=tiny_model_path, dynamics_rollout=2,
                             init_stages=("vae", "state", "transition", "reward"))
     windows, picks, predicted, losses = [], [], [], []
-    real_windows, real_indices = train_module.padded_windows, BatchDraw.indices
-    real_predict, real_loss = GaussianWorldModel.predict, train_module.edm_loss
+    real_windows, real_indices = stages_module.padded_windows, BatchDraw.indices
+    real_predict, real_loss = GaussianWorldModel.predict, losses_module.edm_loss
 
     def padded_windows(model, episode):
         windows.append(real_windows(model, episode))
@@ -597,8 +621,8 @@ def test_dynamics_rollout_trains_half_the_batch_from_the_dits_own_context(
         losses.append((x0, cond["context"], len(predicted)))
         return real_loss(denoiser, x0, generators, edm, **cond)
 
-    for owner, name, spy in ((train_module, "padded_windows", padded_windows), (BatchDraw, "indices", indices),
-                             (GaussianWorldModel, "predict", predict), (train_module, "edm_loss", loss)):
+    for owner, name, spy in ((stages_module, "padded_windows", padded_windows), (BatchDraw, "indices", indices),
+                             (GaussianWorldModel, "predict", predict), (losses_module, "edm_loss", loss)):
         monkeypatch.setattr(owner, name, spy)
     train(config)
     model = gwm_gym.load(tmp_path / "model")
@@ -673,7 +697,7 @@ def test_transition_trains_on_the_state_episodes_too(tmp_path: Path, tiny_model_
                                                     exploration=config.state_exploration), progress=False)
     assert [r.obs.shape for r in runs] == [(9, OBS_DIM)] * 3 and [r.action.shape for r in runs] == [(8, 4)] * 3
     model = train(config)
-    observed = torch.cat([torch.from_numpy(r.obs).float() for r in runs])[:, STATE_HALVES]
+    observed = torch.cat([torch.from_numpy(r.obs).float() for r in runs])[:, METAWORLD_STATE.advanced]
     assert (model.transition.low <= observed.min(0).values).all()
     assert (model.transition.high >= observed.max(0).values).all()
     dataset = open_dataset(tiny_model_path.parent / "data")

@@ -9,10 +9,22 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from gwm_gym.models.state import CURRENT, GOAL, GRIPPER, HAND, OBJECT1_POS, OBJECT1_QUAT, OBS_DIM, PREVIOUS
-from gwm_gym.models.transition import LOSS_SCALE_MIN, STATE_HALVES, StateTransition, TransitionConfig
+from gwm_gym.capture.metaworld import (
+    CURRENT,
+    GOAL,
+    GRIPPER,
+    HAND,
+    METAWORLD_STATE,
+    OBJECT1_POS,
+    OBJECT1_QUAT,
+    OBS_DIM,
+    PREVIOUS,
+)
+from gwm_gym.models.transition import LOSS_SCALE_MIN, StateTransition, TransitionConfig
 
 A, D = 2, 4  # action history, action size
+STATE_HALVES = slice(CURRENT.start, PREVIOUS.stop)
+"""the current and previous halves of MetaWorld's observation, which its transition advances"""
 HAND_SCALE = 0.02
 """metres the hand moves per unit of action in the synthetic system"""
 
@@ -56,8 +68,15 @@ def episodes(n: int, K: int, gen: torch.Generator) -> tuple[Tensor, Tensor, Tens
     return obs, histories, torch.stack(truth, dim=1)
 
 
+def transition(**options: object) -> StateTransition:
+    """A transition over MetaWorld's layout with the test's action sizes and, unless ``options`` say otherwise, the
+    velocity input."""
+    config = TransitionConfig(**{"action_dim": D, "action_history": A, "velocity_input": True, **options})
+    return StateTransition(config, METAWORLD_STATE)
+
+
 def small(width: int = 64, depth: int = 2) -> StateTransition:
-    return StateTransition(TransitionConfig(action_dim=D, action_history=A, width=width, depth=depth))
+    return transition(width=width, depth=depth)
 
 
 def randomized_last_layer(model: StateTransition, std: float = 0.1) -> StateTransition:
@@ -92,7 +111,7 @@ def fitted(model: StateTransition, seed: int = 0) -> StateTransition:
 def test_config_rejects_sizes_below_one(kwargs: dict) -> None:
     """Each size of the config must be at least 1."""
     with pytest.raises(ValueError, match=">= 1"):
-        TransitionConfig(**kwargs)
+        TransitionConfig(**{"action_dim": D, "velocity_input": True, **kwargs})
 
 
 def test_fit_sets_the_statistics_of_both_halves_and_of_the_change() -> None:
@@ -291,8 +310,7 @@ def test_velocity_input_learns_momentum_that_the_halves_alone_do_not() -> None:
     errors = {}
     for velocity_input in (True, False):
         torch.manual_seed(0)
-        model = StateTransition(TransitionConfig(action_dim=D, action_history=A, width=64, depth=2,
-                                                 velocity_input=velocity_input))
+        model = transition(width=64, depth=2, velocity_input=velocity_input)
         obs, _, truth = lagged_transitions(512, torch.Generator().manual_seed(1))
         model.fit(obs, truth)
         opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
@@ -329,13 +347,13 @@ def pushing_episodes(n: int, K: int, gen: torch.Generator) -> tuple[Tensor, Tens
 
 def test_change_scale_divides_each_error_by_the_spread_of_its_change() -> None:
     """loss_scale="change": the rollout loss is the error in units of each dim's one-step change spread."""
-    model = StateTransition(TransitionConfig(action_dim=D, action_history=A, width=64, depth=2, loss_scale="change"))
+    model = transition(width=64, depth=2, loss_scale="change")
     model = randomized_last_layer(fitted(model))
     obs, histories, truth = episodes(8, 3, torch.Generator().manual_seed(4))
     expected = ((model.rollout(obs, histories)[..., :36] - truth[..., :36]) / model.delta_std).square().mean()
     torch.testing.assert_close(model.rollout_loss(obs, histories, truth), expected)
     with pytest.raises(ValueError, match=r"loss_scale must be one of \('state', 'change'\), got 'value'"):
-        TransitionConfig(loss_scale="value")
+        TransitionConfig(action_dim=D, velocity_input=True, loss_scale="value")
 
 
 @pytest.mark.slow
@@ -345,8 +363,7 @@ def test_still_gate_keeps_an_untouched_object_still() -> None:
     results = {}
     for gate in (False, True):
         torch.manual_seed(0)
-        model = StateTransition(TransitionConfig(action_dim=D, action_history=A, width=64, depth=2,
-                                                 still_gate=gate, loss_scale="change"))
+        model = transition(width=64, depth=2, still_gate=gate, loss_scale="change")
         obs, histories, truth = pushing_episodes(512, 1, torch.Generator().manual_seed(0))
         model.fit(obs, truth[:, 0])
         trained(model, partial(pushing_episodes, 64, 3, torch.Generator().manual_seed(10)), 600)
@@ -365,7 +382,7 @@ def test_an_ensemble_steps_by_its_members_mean_and_trains_each_through_its_own_r
     """Three members: the step is the mean of the members' unclamped changes, the loss the mean of each member's
     own rollout loss, the disagreement the largest per-dim std of their changes; one member reports zeros."""
     torch.manual_seed(0)
-    model = fitted(StateTransition(TransitionConfig(action_dim=D, action_history=A, width=32, depth=2, ensemble=3)))
+    model = fitted(transition(width=32, depth=2, ensemble=3))
     assert sum(p.numel() for p in model.parameters()) == 3 * sum(p.numel() for p in small(32).parameters())
     obs, histories, truth = episodes(16, 3, torch.Generator().manual_seed(1))
     model.low.fill_(-torch.inf)
@@ -388,7 +405,7 @@ def test_trained_members_agree_on_the_data_and_disagree_off_it() -> None:
     """Trained on the synthetic system with actions in [-1, 1], five members agree closely there, and disagree
     many times more under actions far outside it (where a policy exploiting the model would go)."""
     torch.manual_seed(0)
-    model = fitted(StateTransition(TransitionConfig(action_dim=D, action_history=A, width=64, depth=2, ensemble=5)))
+    model = fitted(transition(width=64, depth=2, ensemble=5))
     trained(model, partial(episodes, 64, 2, torch.Generator().manual_seed(10)), 200)
     obs, histories, _ = episodes(256, 1, torch.Generator().manual_seed(99))
     with torch.no_grad():

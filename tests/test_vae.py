@@ -321,3 +321,22 @@ def test_temporal_term_keeps_codes_still_between_frames_that_barely_differ() -> 
     still_change, still_psnr = train(1.0)
     assert still_change < 0.1 * free_change
     assert free_psnr > 22 and still_psnr > 22
+
+
+def test_foreground_weight_weighs_the_pixels_that_are_not_the_background() -> None:
+    """With ``foreground_weight`` w the rgb term is the mean error over pixels weighted 1 + w where the target
+    differs from the background (by more than the moved threshold), 1 elsewhere; 0 leaves it the plain mean."""
+    torch.manual_seed(0)
+    vae = GaussianVAE(TINY)
+    scenes, cams = toy_scenes(2), capture_cameras()
+    background = torch.full((3,), 0.5)
+    target = rasterize(scenes, cams, background, TORCH_RENDER)
+    plain = vae_loss(vae, scenes, cams, None, VAELossConfig(render=TORCH_RENDER), background=background, target=target)
+    weighted = vae_loss(vae, scenes, cams, None, VAELossConfig(foreground_weight=4.0, render=TORCH_RENDER),
+                        background=background, target=target)
+    error = (plain.prediction.rgb - target.rgb).abs().detach()
+    weight = 1 + 4.0 * ((target.rgb - background).abs().amax(dim=-1) > 0.1).float()
+    assert 0 < (weight > 1).float().mean() < 1  # some pixels show the scene, some the background
+    torch.testing.assert_close(plain.render, error.mean())
+    torch.testing.assert_close(weighted.render, (error * weight[..., None]).sum() / (3 * weight.sum()))
+    assert weighted.render > plain.render  # the toy VAE errs most where the scene is

@@ -19,14 +19,14 @@ from safetensors.torch import load_file, save_file
 import gwm_gym
 from gwm_gym.atomic import TEMP_SUFFIX
 from gwm_gym.camera import Camera
-from gwm_gym.capture.metaworld import METAWORLD_STATE
+from gwm_gym.capture.metaworld import CURRENT, GOAL, METAWORLD_STATE, OBS_DIM, PREVIOUS, STATE_DIM
 from gwm_gym.data.collection import ProtocolConfig
 from gwm_gym.envs.compare import expert_policy
 from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser
 from gwm_gym.models.guidance import GuidanceConfig
 from gwm_gym.models.reward import RewardHeadConfig
-from gwm_gym.models.state import CURRENT, GOAL, OBS_DIM, PREVIOUS, StateHeadConfig
+from gwm_gym.models.state import StateHeadConfig
 from gwm_gym.models.transition import TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig
 from gwm_gym.models.world_model import (
@@ -41,6 +41,11 @@ from gwm_gym.models.world_model import (
 from gwm_gym.splats import Gaussians
 
 M, C, N = 8, 4, 64
+
+
+def metaworld_transition(**options: object) -> TransitionConfig:
+    """A state transition config fitting MetaWorld's layout (4-dim actions, the velocity input), with ``options``."""
+    return TransitionConfig(**{"action_dim": 4, "velocity_input": True, **options})
 
 
 def tiny_model(bank: int = 3, state: bool = True, transition: bool = False, points: bool = False,
@@ -58,7 +63,7 @@ def tiny_model(bank: int = 3, state: bool = True, transition: bool = False, poin
                       state_dim=condition_dim(METAWORLD_STATE) if transition else 0,
                       point_inputs=point_count(METAWORLD_STATE) if points else 0),
         **({} if state else {"state": None}),
-        **({"transition": TransitionConfig(width=16, depth=1, **transition_options)} if transition else {}),
+        **({"transition": metaworld_transition(width=16, depth=1, **transition_options)} if transition else {}),
     )
     camera = Camera.cat([Camera.look_at([1.0, -1.0, 1.0], [0.0, 0.0, 0.0], 45.0, 16, 12),
                          Camera.look_at([-1.0, -1.0, 1.0], [0.0, 0.0, 0.0], 45.0, 16, 12)])
@@ -435,13 +440,16 @@ def test_state_and_reward_configs_must_fit_together() -> None:
     vae = GaussianVAEConfig(num_tokens=8, latent_dim=4)
     with pytest.raises(ValueError, match="reward.state_dim 39 needs a state head"):
         WorldModelConfig(task="reach-v3", protocol={}, vae=vae, state=None,
-                         reward=RewardHeadConfig(token_dim=4, state_dim=OBS_DIM))
+                         reward=RewardHeadConfig(token_dim=4, action_dim=4, state_dim=OBS_DIM))
     with pytest.raises(ValueError, match="reward.state_dim must be 0 or 39, the state of reach-v3, got 7"):
-        WorldModelConfig(task="reach-v3", protocol={}, vae=vae, reward=RewardHeadConfig(token_dim=4, state_dim=7))
+        WorldModelConfig(task="reach-v3", protocol={}, vae=vae,
+                         reward=RewardHeadConfig(token_dim=4, action_dim=4, state_dim=7))
     with pytest.raises(ValueError, match="state.state_dim must be 10, the current state of FetchReach-v4, got 18"):
-        WorldModelConfig(task="FetchReach-v4", protocol={}, vae=vae, state=StateHeadConfig(token_dim=4))
+        WorldModelConfig(task="FetchReach-v4", protocol={}, vae=vae,
+                         state=StateHeadConfig(token_dim=4, state_dim=STATE_DIM))
     with pytest.raises(ValueError, match="must use the VAE's tokens"):
-        WorldModelConfig(task="reach-v3", protocol={}, vae=vae, state=StateHeadConfig(token_dim=16))
+        WorldModelConfig(task="reach-v3", protocol={}, vae=vae, state=StateHeadConfig(token_dim=16,
+                                                                                      state_dim=STATE_DIM))
 
 
 def test_heads_that_do_not_match_the_config_are_refused(tmp_path: Path) -> None:
@@ -527,7 +535,7 @@ def test_config_has_a_transition_by_default_with_a_state_head() -> None:
     assert default.heads == ["dynamics", "reward", "state", "transition"]
     assert condition_dim(METAWORLD_STATE) == 2 * 7 and default.dit.state_dim == condition_dim(METAWORLD_STATE)
     assert default.transition == TransitionConfig(action_dim=default.dit.action_dim,
-                                                  action_history=default.dit.action_history)
+                                                  action_history=default.dit.action_history, velocity_input=True)
     plain = WorldModelConfig(task="reach-v3", protocol={}, vae=vae, dit=DiTConfig(token_dim=C, num_tokens=M))
     assert plain.transition is None and plain.heads == ["dynamics", "reward", "state"]
     stateless = WorldModelConfig(task="reach-v3", protocol={}, vae=vae, state=None)
@@ -536,24 +544,24 @@ def test_config_has_a_transition_by_default_with_a_state_head() -> None:
     assert not default.reward.latent_input and plain.reward.latent_input and stateless.reward.latent_input
     dit = DiTConfig(token_dim=C, num_tokens=M, action_history=3, state_dim=condition_dim(METAWORLD_STATE))
     history3 = WorldModelConfig(task="reach-v3", protocol={}, vae=vae, dit=dit)
-    assert history3.transition == TransitionConfig(action_dim=4, action_history=3)
+    assert history3.transition == metaworld_transition(action_history=3)
 
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"transition": TransitionConfig(), "dit": DiTConfig(token_dim=C, num_tokens=M)},
+        ({"transition": metaworld_transition(), "dit": DiTConfig(token_dim=C, num_tokens=M)},
          r"dit.state_dim must be 14 with a transition and 0 without, got 0"),
         ({"transition": None, "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=condition_dim(METAWORLD_STATE))},
          r"dit.state_dim must be 14 with a transition and 0 without, got 14 \(transition None\)"),
-        ({"transition": TransitionConfig(), "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=7)},
+        ({"transition": metaworld_transition(), "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=7)},
          r"dit.state_dim must be 14 .*got 7"),
         ({"state": None, "dit": DiTConfig(token_dim=C, num_tokens=M, state_dim=condition_dim(METAWORLD_STATE))},
          r"dit.state_dim must be 14 with a transition and 0 without, got 14"),
-        ({"state": None, "transition": TransitionConfig()}, r"a state transition needs a state head"),
-        ({"transition": TransitionConfig(action_history=3)}, r"transition must see the DiT's actions \(A=2, D=4\)"),
-        ({"transition": TransitionConfig(action_dim=3)}, r"transition must see the DiT's actions \(A=2, D=4\)"),
-        ({"transition": TransitionConfig(), "dit": DiTConfig(token_dim=C, num_tokens=M, positions="xyz",
+        ({"state": None, "transition": metaworld_transition()}, r"a state transition needs a state head"),
+        ({"transition": metaworld_transition(action_history=3)}, r"transition must see the DiT's actions \(A=2, D=4\)"),
+        ({"transition": metaworld_transition(action_dim=3)}, r"transition must see the DiT's actions \(A=2, D=4\)"),
+        ({"transition": metaworld_transition(), "dit": DiTConfig(token_dim=C, num_tokens=M, positions="xyz",
                                                              state_dim=14, point_inputs=2)},
          r"dit.point_inputs must be 0, or 4 \(the hand and object of reach-v3, at two frames\) .*got 2"),
         ({"transition": None, "dit": DiTConfig(token_dim=C, num_tokens=M, positions="xyz", point_inputs=4)},

@@ -16,7 +16,7 @@ class SplatObservation(gym.ObservationWrapper):
     """Observations become the reconstructed foreground splats ``[N, 14]`` (xyz, scale, quat wxyz, opacity, rgb).
 
     Args:
-        env: an env that captures RGB-D (``GWMReal-MetaWorld-v0`` or a :class:`gwm_gym.capture.MetaWorldTask`).
+        env: an env that captures RGB-D (a real twin, ``GWMReal-<family>-v0``, or a task of :mod:`gwm_gym.capture`).
         model: the world model whose scene settings fix N and the reconstruction; default the task's model.
 
     Example:
@@ -62,9 +62,9 @@ class LatentObservation(gym.Wrapper):
 
 
 def task_of(env: gym.Env) -> str:
-    """The MetaWorld task an env runs."""
+    """The task an env runs (of any family)."""
     inner = env.unwrapped
     task = getattr(inner, "task", None) or getattr(getattr(inner, "config", None), "task", None)
     if task is None:
-        raise TypeError(f"cannot tell which MetaWorld task {type(inner).__name__} runs")
+        raise TypeError(f"cannot tell which task {type(inner).__name__} runs")
     return task

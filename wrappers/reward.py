@@ -1,4 +1,7 @@
-"""A wrapper that replaces an env's reward and success by the world model's learned reward head."""
+"""A wrapper that replaces an env's reward and success by the world model's learned reward head.
+
+Dimensions: M tokens, C latent channels, S the task's flat state dims.
+"""
 
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ class RewardHead(gym.Wrapper):
     the captured frames with the episode's real goal (from ``info["state"]`` at reset).
 
     Args:
-        env: an env that captures RGB-D (``GWMReal-MetaWorld-v0`` or a MetaWorld task).
+        env: an env that captures RGB-D (a real twin, ``GWMReal-<family>-v0``, or a task of :mod:`gwm_gym.capture`).
         model: the world model; default the task's model.
     """
 
@@ -33,7 +36,7 @@ class RewardHead(gym.Wrapper):
         self.pipeline = FramePipeline(self.model)
         self._latents = self._anchors = self._state = None
         self._previous = torch.zeros(1, 1, device=self.model.device)
-        self._goal = self._observation = None  # [1, 3] and [1, 39]: only for a state-conditioned head
+        self._goal = self._observation = None  # [1, 3] and [1, S]: only for a state-conditioned head
 
     @torch.no_grad()
     def reset(self, **kwargs: Any) -> tuple[Any, dict]:
@@ -74,9 +77,10 @@ class RewardHead(gym.Wrapper):
         return obs, float(out.reward[0, 0]), terminated, truncated, info
 
     def _observation_of(self, latents: torch.Tensor, info: dict, previous: torch.Tensor | None = None) -> torch.Tensor:
-        """``[1, 39]`` the head's state input for the frame of ``latents [1, M, C]`` and its step's ``info``."""
+        """``[1, S]`` the head's state input for the frame of ``latents [1, M, C]`` and its step's ``info``."""
         if self.model.transition is None:
             return self.model.observations(latents[None], self._anchors, self._goal, previous)[:, 0]
         if "state" not in info:
-            raise ValueError("this reward head reads the env's info['state'] (39 dims) every step, which is missing")
+            raise ValueError(f"this reward head reads the env's info['state'] ({self.model.layout.dim} dims) every "
+                             "step, which is missing")
         return torch.as_tensor(np.asarray(info["state"]), dtype=torch.float32, device=self.model.device)[None]

@@ -302,6 +302,7 @@ class FetchFamily:
     cameras: tuple[str, ...] = ("external_camera_0", "side")
     action_repeat: int = 1
     max_episode_steps: int = 50
+    action_dim: int = ACTION_DIM
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = ((0.6, 0.3, 0.405), (1.6, 1.2, 1.2))
     """above the table's top (z = 0.4) and around it, reaching back over the arm to the robot's torso"""
 

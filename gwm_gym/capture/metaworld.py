@@ -217,11 +217,33 @@ def check_metaworld_env(raw: Any) -> None:
         )
 
 
+STATE_DIM = 18
+"""one frame's state, the current (or previous) part of the observation"""
+HAND = slice(0, 3)
+"""hand (end effector) xyz within a frame's state, metres"""
+GRIPPER = 3
+"""gripper opening within a frame's state (normalised distance between the fingers, 0 closed .. 1 open)"""
+OBJECT1_POS = slice(4, 7)
+"""first object's xyz within a frame's state, metres (zeros where the task has none)"""
+OBJECT1_QUAT = slice(7, 11)
+"""first object's orientation quaternion (wxyz) within a frame's state"""
+OBJECT2_POS = slice(11, 14)
+"""second object's xyz within a frame's state, metres (zeros where the task has none)"""
+OBJECT2_QUAT = slice(14, 18)
+"""second object's orientation quaternion (wxyz) within a frame's state"""
+CURRENT = slice(0, STATE_DIM)
+"""the current frame's state within the observation"""
+PREVIOUS = slice(STATE_DIM, 2 * STATE_DIM)
+"""the previous frame's state within the observation (the current one after a reset)"""
+GOAL = slice(2 * STATE_DIM, OBS_DIM)
+"""the goal xyz within the observation, metres"""
 
-METAWORLD_STATE = StateLayout(dim=OBS_DIM, current=slice(0, 18), previous=slice(18, 36), goal=slice(36, 39),
-                              hand=slice(0, 3), gripper=slice(3, 4), object=slice(4, 7), condition=tuple(range(7)))
+METAWORLD_STATE = StateLayout(dim=OBS_DIM, current=CURRENT, previous=PREVIOUS, goal=GOAL, hand=HAND,
+                              gripper=slice(GRIPPER, GRIPPER + 1), object=OBJECT1_POS,
+                              condition=tuple(range(OBJECT1_POS.stop)))
 """MetaWorld's observation: ``[current 18 | previous frame 18 | goal 3]``, each 18 the hand xyz, the gripper
-opening, then two objects' xyz and wxyz quaternion (zeros where the task has fewer); every task has the same."""
+opening, then two objects' xyz and wxyz quaternion (zeros where the task has fewer); every task has the same. The
+constants above name its parts; the generic code reads them from the layout."""
 
 
 @dataclass(frozen=True)
@@ -235,6 +257,7 @@ class MetaWorldFamily:
     cameras: tuple[str, ...] = ("corner", "corner2")
     action_repeat: int = 2
     max_episode_steps: int = 100
+    action_dim: int = ACTION_DIM
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = (
         (-0.68, -0.35, 0.004), (0.68, 0.98, 1.2))
     """the table top above its surface (z = 0) between the side walls, reaching back over the robot's base so that

@@ -4,8 +4,9 @@ Dimensions: C cameras, H x W pixels, S state dims, D action dims.
 
 A family (MetaWorld, Fetch, ...) is one object satisfying :class:`TaskFamily`, registered under its name with
 :func:`register_family`. Everything downstream asks :func:`family_of` for a task's family and never names a
-family itself: the task list, the capture defaults (cameras, action repeat, episode length), the real env
-factory with RGB-D capture and state save/restore, the flat state vector's layout and the scripted experts.
+family itself: the task list, the capture defaults (cameras, action repeat, episode length), the action size,
+the reconstruction's workspace, the real env factory with RGB-D capture and state save/restore, the flat state
+vector's layout (which the state head, state transition and reward head read) and the scripted experts.
 The built-in families are registered on first use, so importing this module loads neither MetaWorld nor
 gymnasium-robotics.
 """
@@ -132,6 +133,7 @@ class TaskFamily(Protocol):
         cameras: the default capture cameras, the policy camera first.
         action_repeat: the default simulator steps per agent step.
         max_episode_steps: the default agent steps per episode.
+        action_dim: D, the size of its tasks' actions (each task's ``action_space`` is ``Box(-1, 1, (D,))``).
         workspace: ``(low xyz, high xyz)`` metres, the box that holds everything that moves (the reconstruction's
             foreground), above the table's surface.
     """
@@ -141,6 +143,7 @@ class TaskFamily(Protocol):
     cameras: tuple[str, ...]
     action_repeat: int
     max_episode_steps: int
+    action_dim: int
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]]
 
     def tasks(self) -> tuple[str, ...]:

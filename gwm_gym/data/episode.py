@@ -93,7 +93,7 @@ class Episode:
     """One recorded episode; see the module docstring for the meaning of each array.
 
     Attributes:
-        task: MetaWorld task name, e.g. ``"reach-v3"``.
+        task: task name of any family, e.g. ``"reach-v3"``.
         index: episode number within its task, below ``AGENT_INDEX_START`` exactly when ``kind`` is not
             ``"agent"``.
         seed: the seed the task was reset with.

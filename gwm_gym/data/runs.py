@@ -34,7 +34,7 @@ class BehaviourRun:
 
     Attributes:
         seed: the task's reset seed. layout: the layout vector after the reset.
-        obs: ``[T + 1, S]`` float64 flat states (MetaWorld's 39-dim observation). action: ``[T, A]`` float32.
+        obs: ``[T + 1, S]`` float64 flat states (MetaWorld's: S = 39). action: ``[T, A]`` float32.
         reward: ``[T]`` float32. success: ``[T]`` bool. behaviour: ``[T]`` int8 who acted
             (:class:`~gwm_gym.data.episode.Behaviour`).
         latents: ``[T + 1, M, C]`` float32 normalised latents of every frame, encoded with ``anchors``

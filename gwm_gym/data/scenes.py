@@ -1,7 +1,7 @@
 """A dataset's frames as reconstructed splat scenes: fixed-size foregrounds per frame, one static backdrop per task.
 
 Dimensions: E episodes, F frames per episode, T = F - 1 steps, N foreground Gaussians per frame, C cameras,
-H x W pixels, A action dims.
+H x W pixels, A action dims, S state dims.
 
 Everything outside the workspace (table, walls, floor, the robot's pedestal) is static within a task, so
 the backdrops of frames spread over the dataset are merged into one (each frame's backdrop misses what the
@@ -11,7 +11,7 @@ that image is the full frame; its rasterization cost is the foreground's alone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import torch
@@ -32,7 +32,8 @@ class SceneConfig:
 
     Attributes:
         num_gaussians: N, foreground Gaussians per frame (farthest point sampled, or padded transparent).
-        reconstruct: the pixel-aligned reconstructor (its own ``num_gaussians`` is replaced by N).
+        reconstruct: the pixel-aligned reconstructor (its own ``num_gaussians`` is replaced by N, and a workspace
+            bound it leaves None is the task's family's).
         backdrop_frames: frames spread evenly over the task's episodes whose backdrops are merged.
         backdrop_voxel: merged backdrop keeps one Gaussian per cube of this edge, metres.
         render: rasterizer options for every render of these scenes (no eps2d: see gwm_gym.reconstruct).
@@ -63,7 +64,8 @@ class EpisodeScenes:
         rgb: ``[F, C, H, W, 3]`` uint8 real frames.
         depth: ``[F, C, H, W]`` float32 real depth, metres.
         action: ``[T, A]`` float32. reward: ``[T]`` float32. success: ``[T]`` bool.
-        obs: ``[F, 39]`` float32 the task's state observation with the goal (``gwm_gym.models.state`` layout).
+        obs: ``[F, S]`` float32 the task's flat state with the goal (laid out by its family's
+            :class:`~gwm_gym.capture.StateLayout`).
     """
 
     task: str
@@ -147,9 +149,7 @@ def build_task_scenes(
     ]
     if not indices:
         raise ValueError(f"the dataset has no episode of {task!r}; it holds {dataset.tasks}")
-    recon = PixelAlignedReconstructor(
-        ReconstructConfig(**{**config.reconstruct.__dict__, "num_gaussians": config.num_gaussians})
-    )
+    recon = PixelAlignedReconstructor(replace(config.reconstruct.for_task(task), num_gaussians=config.num_gaussians))
     total_frames = sum(dataset.records[i].steps + 1 for i in indices)
     backdrop_at = set(np.linspace(0, total_frames - 1, config.backdrop_frames).round().astype(int).tolist())
     episodes, backdrops, skies, camera, frame_number = [], [], [], None, 0

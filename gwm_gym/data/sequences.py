@@ -1,6 +1,6 @@
 """Fixed-length training windows over the episodes of a dataset, split by episode.
 
-Dimensions: L = context + horizon frames per window, C cameras, H x W pixels, A action dims.
+Dimensions: L = context + horizon frames per window, C cameras, H x W pixels, A action dims, S state dims.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ class SequenceDataset(torch.utils.data.Dataset):
     Item ``i`` is a dict of tensors for frames ``start .. start + L - 1`` of one episode:
 
     - ``rgb`` ``[L, C, H, W, 3]`` uint8, ``depth`` ``[L, C, H, W]`` float32 metres,
-      ``obs`` ``[L, 39]`` float32 state with goal;
+      ``obs`` ``[L, S]`` float32 the task's flat state with goal;
     - ``action`` ``[L - 1, A]`` float32: action ``k`` leads from frame ``k`` to frame ``k + 1``;
     - ``reward`` ``[L - 1]`` float32, ``success`` ``[L - 1]`` bool of those transitions;
     - ``episode`` (position in the manifest) and ``start`` (first frame), int64 scalars.

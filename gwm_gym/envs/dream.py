@@ -1,4 +1,5 @@
-"""``GWMDream-MetaWorld-v0``: the world model as a simulator, one env or natively batched.
+"""``GWMDream-MetaWorld-v0`` (and the base of every family's dream ID): the world model as a simulator, one env or
+natively batched.
 
 Dimensions: B envs, T context frames, A action history, D action dims, M tokens, C latent channels.
 
@@ -9,10 +10,11 @@ and seeds its own torch generator, which draws that env's sampling noise alone. 
 actions give the same dream, and env i of a batch reset with seed s dreams what a single env reset with seed s
 dreams (up to float rounding of the batched maths).
 
-For a model with a state head the dream also tracks MetaWorld's 39-dim observation: the real one at the start
-(goal included), then per step the state head's prediction of the new frame as the current half, the last
-current half as the previous one, and the goal carried unchanged. It is the ``state`` observation, is in
-``info["state"]``, and is what a state-conditioned reward head sees.
+For a model with a state head the dream also tracks the task's flat state (its family's layout, e.g. MetaWorld's 39
+dims): the real one at the start (goal included), then per step the state head's prediction of the new frame as the
+current part, the last current part as the previous one (where the layout has one), and the goal carried
+unchanged. It is the ``state`` observation, is in ``info["state"]``, and is what a state-conditioned reward head
+sees.
 """
 
 from __future__ import annotations
@@ -105,10 +107,11 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
     """One dream of a task.
 
     Args:
-        task: MetaWorld task with a model; default ``"reach-v3"``.
+        task: a task with a model, of a family that is not goal-conditioned (``family``'s, if given); default
+            ``"reach-v3"``.
         obs_mode: ``"rgb"`` (the splat render of the policy camera), ``"splat"``, ``"latent"``, ``"state"``
-            (MetaWorld's 39-dim observation as the dream predicts it; models with a state head), or a tuple of
-            them (a ``Dict`` observation, one key per mode).
+            (the task's flat state as the dream predicts it, e.g. MetaWorld's 39 dims; models with a state head), or
+            a tuple of them (a ``Dict`` observation, one key per mode).
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model that covers ``task`` (one model may cover several
             tasks, ``model.config.tasks``); default the task's shipped model.
@@ -134,7 +137,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
             to the state transition's); None: the model's (``config.guidance``), 0: none. Frames only: a dream in
             the state mode draws none.
 
-    ``reset(options={"from_real": real_env})`` branches from a ``GWMReal-MetaWorld-v0`` env of the same model
+    ``reset(options={"from_real": real_env})`` branches from a real twin (``GWMReal-<family>-v0``) of the same model
     (its current frames, past actions and observation), and ``reset(options={"from_moments": moments})`` from a
     recorded real moment (a :class:`~gwm_gym.envs.moments.Moments` of one), whatever ``start`` says; no other
     option is taken.
@@ -143,7 +146,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
     actions and observation, so it also branches from a twin made with ``capture=False``, and its hidden twin
     captures nothing.
     ``info["success"]`` is the predicted success and the reward the predicted reward; with a state head
-    ``info["state"]`` is the dream's 39-dim observation, and with an ensemble state transition
+    ``info["state"]`` is the dream's flat state, and with an ensemble state transition
     ``info["disagreement"]`` how far its members disagreed on the step (0 at a reset; see
     :meth:`~gwm_gym.models.transition.StateTransition.disagreement`); a dream that draws frames reports in
     ``info["latent_peak"]`` the largest magnitude among its frame's normalised latents, and with ``spread_draws``
@@ -247,7 +250,7 @@ class DreamVectorEnv(VectorEnv):
     - ``"envs"``: indices of the envs to reset; the others keep their dreams as they are (the model-based loop
       branches some dreams from new real moments while others go on). ``seed`` still holds one seed per env
       (or an int spread over all), of which only the chosen envs' are used. The first reset resets all envs.
-    - ``"from_real"``: branch the reset envs from a ``GWMReal-MetaWorld-v0`` twin of the same model (its current
+    - ``"from_real"``: branch the reset envs from a real twin (``GWMReal-<family>-v0``) of the same model (its current
       frames, past actions and observation), one twin for all of them or a list with one per reset env (in the
       order of ``"envs"``).
     - ``"from_moments"``: branch the reset envs from recorded real moments, a

@@ -4,7 +4,7 @@ Dimensions: B envs, T context frames, A action history, D action dims, M tokens,
 
 :class:`DreamBatch` holds everything a batch of dreams carries between steps (context latents, anchors, past
 actions, previous rewards, the reward head's LSTM state, the appearance memory and, with a state head, the
-39-dim observation) and advances all B with one model call; it has no Gymnasium API of its own
+task's flat state) and advances all B with one model call; it has no Gymnasium API of its own
 (:mod:`gwm_gym.envs.dream` wraps it). Every write to that state runs without autograd, so branching a dream
 any number of times keeps memory flat.
 """

@@ -7,8 +7,9 @@ Both envs hold their scene as foreground Gaussians and produce every mode from t
 ``rgb`` is the policy camera's frame (the real twin's capture; the dream's render over the task's static
 background), ``splat`` packs the Gaussians, and ``latent`` encodes them with the episode's anchors. The real
 twin's Gaussians come from its own capture (reconstruction resampled to N), the dream's from the VAE decoder, so
-a policy moves between them as is. ``state`` is MetaWorld's 39-dim observation (goal included): the real twin's
-own, the dream's from its state head (see :mod:`gwm_gym.models.state`). A tuple of modes gives a ``Dict``
+a policy moves between them as is. ``state`` is the task's flat state, goal included (its family's
+:class:`~gwm_gym.capture.StateLayout`, e.g. MetaWorld's 39 dims): the real twin's own, the dream's from its state
+head and state transition (see :mod:`gwm_gym.models.state`). A tuple of modes gives a ``Dict``
 observation with one key per mode.
 """
 
@@ -187,7 +188,7 @@ class FramePipeline:
     def __init__(self, model: GaussianWorldModel) -> None:
         self.model = model
         scenes, vae = model.config.scenes, model.config.vae
-        base = scenes.reconstruct.__dict__
+        base = scenes.reconstruct.for_task(model.config.task).__dict__
         self._encode_recon = PixelAlignedReconstructor(
             ReconstructConfig(**{**base, "num_gaussians": scenes.num_gaussians})
         )
@@ -229,7 +230,7 @@ class FramePipeline:
 
 
 def current_frame(env: gym.Env) -> Frame:
-    """The RGB-D capture of an env's current state: a real twin's last capture, or a MetaWorld task's.
+    """The RGB-D capture of an env's current state: a real twin's last capture, or a captured task's (any family's).
 
     Raises:
         TypeError: the env cannot capture RGB-D.

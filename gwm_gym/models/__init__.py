@@ -6,7 +6,7 @@ from gwm_gym.models.dit import DiT, DiTConfig
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, edm_loss, karras_sigmas, preconditioning, sample
 from gwm_gym.models.guidance import GuidanceConfig, guide
 from gwm_gym.models.rollout import autoregressive_rollout, dynamics_windows
-from gwm_gym.models.state import StateHead, StateHeadConfig, position_errors, state_observation
+from gwm_gym.models.state import StateHead, StateHeadConfig, position_errors
 from gwm_gym.models.vae import (
     GaussianVAE,
     GaussianVAEConfig,
@@ -42,7 +42,6 @@ __all__ = [
     "position_errors",
     "preconditioning",
     "sample",
-    "state_observation",
     "vae_loss",
     "valid_mask",
 ]

@@ -18,13 +18,16 @@ the hand the state vector names is at it or across the table.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gwm_gym.models.task_input import check_task
+
+if TYPE_CHECKING:
+    from gwm_gym.capture.protocol import StateLayout
 
 POSITION_MODES = ("index", "xyz")
 _ROPE_INDEX_BASE = 10000.0
@@ -43,7 +46,8 @@ class DiTConfig:
         token_dim: C, channels of a latent token.
         num_tokens: M, latent tokens per frame.
         context_frames: T, past frames seen as conditioning tokens.
-        action_dim: D, size of one action.
+        action_dim: D, size of one action: the task family's (:attr:`~gwm_gym.capture.protocol.TaskFamily.action_dim`);
+            the default 4 is the MetaWorld family's, the first built-in (Fetch's is 4 too).
         action_history: A, past actions seen (the last one is the action taken at the last context frame);
             ``None`` means ``context_frames``.
         width: W, the model width; a multiple of ``heads``.
@@ -122,6 +126,20 @@ class DiTConfig:
     @property
     def head_dim(self) -> int:
         return self.width // self.heads
+
+
+def condition_dim(layout: StateLayout) -> int:
+    """``state_dim`` of the DiT of a model with a state transition: the ``condition`` dims of the task's state
+    ``layout``, of the last context frame's state and of the target frame's (see
+    :meth:`gwm_gym.models.world_model.GaussianWorldModel.dynamics_states`)."""
+    return 2 * len(layout.condition)
+
+
+def point_count(layout: StateLayout) -> int:
+    """``point_inputs`` of a DiT that places its tokens relative to tracked points: the hand and, in a task with
+    objects, the first object, each at the last context frame and at the target frame (see
+    :meth:`gwm_gym.models.world_model.GaussianWorldModel.dynamics_points`)."""
+    return 2 * (1 + (layout.object is not None))
 
 
 def point_features(anchors: Tensor, points: Tensor) -> Tensor:

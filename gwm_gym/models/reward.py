@@ -7,14 +7,14 @@ Fourier embedding of its anchor), because anchors differ from episode to episode
 is an input too: goals are hidden in the images, and the rewards of the context transitions are what tells
 the head how far from the goal the scene is. A head with ``state_dim > 0`` also takes each frame's state
 observation (the task's flat state, goal included, e.g. MetaWorld's 39 dims: in the dream the state transition's
-or state head's predictions and the episode's real goal), through a per-frame MLP over it and the hand, object and
-goal offsets of
-:func:`~gwm_gym.models.state.relation_features`, so rewards that are functions of the hand-to-goal distance
-(reach-v3's) become predictable; ``state_dim`` 0 is the head of checkpoints trained before state heads
-existed. A head with ``latent_input`` False reads the state observations alone (and no previous reward: the goal
-is in the observation): MetaWorld's rewards are functions of the simulator state, and a head that also reads the
-latents pays for whatever a frame looks like, which an agent trained in the dream finds and exploits (measured on
-reach-v3, see the README). Rewards are regressed in symlog space (DreamerV3).
+or state head's predictions and the episode's real goal), through a per-frame MLP over it and the offsets its
+family's layout relates (:meth:`~gwm_gym.capture.StateLayout.relations`: hand to goal and, with an object, object to
+goal and hand to object; :func:`~gwm_gym.models.state.relation_features`), so rewards that are functions of the
+hand-to-goal distance (reach-v3's) become predictable; ``state_dim`` 0 is the head of checkpoints trained before
+state heads existed. A head with ``latent_input`` False reads the state observations alone (and no previous reward:
+the goal is in the observation): MetaWorld's rewards are functions of the simulator state, and a head that also
+reads the latents pays for whatever a frame looks like, which an agent trained in the dream finds and exploits
+(measured on reach-v3, see the README). Rewards are regressed in symlog space (DreamerV3).
 """
 
 from __future__ import annotations
@@ -25,10 +25,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.capture.protocol import StateLayout
 from gwm_gym.models.state import relation_dim, relation_features
-from gwm_gym.models.task_input import task_one_hot
+from gwm_gym.models.task_input import task_one_hot, task_told
 from gwm_gym.models.vae import fourier_embedding
 
 
@@ -47,13 +46,14 @@ class RewardHeadConfig:
     """Size of the reward head.
 
     Attributes:
-        token_dim: C. action_dim: D.
+        token_dim: C. action_dim: D, the task family's (:attr:`~gwm_gym.capture.protocol.TaskFamily.action_dim`),
+            always given.
         width: W, per-token MLP and LSTM width.
         fourier_frequencies: of the anchor embedding.
         success_weight: weight of the success cross-entropy against the symlog reward MSE.
-        state_dim: S, dims of the per-frame observation input: 0 (none) or the task's flat state (MetaWorld's
-            39), which the head extends by the hand, object and goal offsets of
-            :func:`~gwm_gym.models.state.relation_features`.
+        state_dim: S, dims of the per-frame observation input: 0 (none) or the task's flat state (its layout's
+            ``dim``; MetaWorld's 39), which the head extends by the layout's relation offsets
+            (:func:`~gwm_gym.models.state.relation_features`).
         latent_input: read the frames' latents and the previous reward; False (``state_dim`` S needed): the state
             observations and the action alone.
         num_tasks: K, the tasks told apart by a one-hot input to every step (0: none; see
@@ -61,7 +61,7 @@ class RewardHeadConfig:
     """
 
     token_dim: int
-    action_dim: int = 4
+    action_dim: int
     width: int = 128
     fourier_frequencies: int = 4
     success_weight: float = 1.0
@@ -82,6 +82,16 @@ class RewardHeadConfig:
             raise ValueError(f"success_weight must be >= 0, got {self.success_weight}")
 
 
+def reward_reads_latents(asked: bool, *, transition: bool, state: bool, tasks: tuple[str, ...],
+                         task_input: str) -> bool:
+    """Whether a world model's reward head reads the frames' latents (``RewardHeadConfig.latent_input``): when asked
+    to, and wherever the state observation alone cannot stand in for them: in a model without a state transition
+    (``transition``) or without a state input (``state``), or in a model of several ``tasks`` whose ``task_input``
+    does not tell them apart (only the scene shows which task pays; see
+    :func:`~gwm_gym.models.task_input.task_told`)."""
+    return asked or not transition or not state or not task_told(tasks, task_input)
+
+
 @dataclass
 class RewardOutput:
     """Predictions for L transitions: ``reward [B, L]`` (task units), ``success_logit [B, L]``, LSTM ``state``."""
@@ -96,13 +106,14 @@ class RewardHead(nn.Module):
 
     Args:
         config: the head's size and inputs.
-        layout: the layout of the state observation it reads (default MetaWorld's).
+        layout: the task family's state layout (:meth:`~gwm_gym.capture.protocol.TaskFamily.state_layout`): the
+            state observation it reads and the relations it adds to it.
 
     Raises:
         ValueError: ``state_dim`` is neither 0 nor the layout's.
     """
 
-    def __init__(self, config: RewardHeadConfig, layout: StateLayout = METAWORLD_STATE) -> None:
+    def __init__(self, config: RewardHeadConfig, layout: StateLayout) -> None:
         super().__init__()
         if config.state_dim not in (0, layout.dim):
             raise ValueError(f"state_dim must be 0 or the layout's {layout.dim}, got {config.state_dim}")

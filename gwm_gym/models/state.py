@@ -3,9 +3,10 @@
 Dimensions: B batch, M tokens, C latent channels, W width, Q pooling queries, S state dims predicted.
 
 A task's flat state is laid out by its family's :class:`~gwm_gym.capture.StateLayout` (MetaWorld's 39-dim
-observation is ``[current 18 | previous frame 18 | goal 3]``; the index constants below name its parts). The head
-predicts the current part of one frame; :meth:`~gwm_gym.capture.StateLayout.assemble` builds the full state from
-it, the previous frame's and the goal (which the images do not show).
+observation is ``[current 18 | previous frame 18 | goal 3]``; Fetch's is its observation, then its goal), which the
+functions here take as an argument (a model's is :attr:`~gwm_gym.models.world_model.WorldModelConfig.layout`). The
+head predicts the current part of one frame; :meth:`~gwm_gym.capture.StateLayout.assemble` builds the full state
+from it, the previous frame's and the goal (which the images do not show).
 
 Tokens are pooled without regard to their order, because anchors differ from episode to episode: a per-token
 MLP over the token and the Fourier embedding of its anchor, then attention pooling with Q learned queries (a
@@ -16,50 +17,16 @@ quaternions raw, not renormalised).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor, nn
 
-from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.capture.protocol import StateLayout
 from gwm_gym.models.vae import fourier_embedding
 
-OBS_DIM = METAWORLD_STATE.dim
-"""MetaWorld's observation: current state, previous frame's state, goal"""
-STATE_DIM = METAWORLD_STATE.current_dim
-"""one frame's state, the current (or previous) half of MetaWorld's observation"""
-HAND = METAWORLD_STATE.hand
-"""hand (end effector) xyz, metres"""
-GRIPPER = 3
-"""gripper opening (normalised distance between the fingers, 0 closed .. 1 open)"""
-OBJECT1_POS = METAWORLD_STATE.object
-"""first object's xyz, metres (zeros where the task has none)"""
-OBJECT1_QUAT = slice(7, 11)
-"""first object's orientation quaternion (wxyz)"""
-OBJECT2_POS = slice(11, 14)
-"""second object's xyz, metres (zeros where the task has none)"""
-OBJECT2_QUAT = slice(14, 18)
-"""second object's orientation quaternion (wxyz)"""
-CURRENT = METAWORLD_STATE.current
-"""the current frame's state within the observation"""
-PREVIOUS = METAWORLD_STATE.previous
-"""the previous frame's state within the observation (the current one after a reset)"""
-GOAL = METAWORLD_STATE.goal
-"""the goal xyz within the observation, metres"""
 
-
-def state_observation(current: Tensor, previous: Tensor, goal: Tensor) -> Tensor:
-    """MetaWorld's observation ``[..., 39]`` from ``current [..., 18]``, ``previous [..., 18]`` and ``goal [..., 3]``
-    (:meth:`~gwm_gym.capture.StateLayout.assemble` of its layout).
-
-    Raises:
-        ValueError: the last dimensions are not 18, 18 and 3, or the leading ones differ.
-    """
-    return METAWORLD_STATE.assemble(current, previous, goal)
-
-
-def position_errors(predicted: Tensor, real: Tensor, layout: StateLayout = METAWORLD_STATE) -> tuple[Tensor, Tensor]:
+def position_errors(predicted: Tensor, real: Tensor, layout: StateLayout) -> tuple[Tensor, Tensor]:
     """Hand and first-object position errors, centimetres, ``([...], [...])``, of states (the current part, or
     full flat states) against the real ones; the object's is zeros for a task without objects."""
     hand = (predicted[..., layout.hand] - real[..., layout.hand]).norm(dim=-1) * 100
@@ -73,7 +40,7 @@ def relation_dim(layout: StateLayout) -> int:
     return 4 * len(layout.relations())
 
 
-def relation_features(obs: Tensor, layout: StateLayout = METAWORLD_STATE) -> Tensor:
+def relation_features(obs: Tensor, layout: StateLayout) -> Tensor:
     """``obs [..., S]`` followed by each of the layout's relation offsets (``a - b``, metres; see
     :meth:`~gwm_gym.capture.StateLayout.relations`) and its length: ``[..., S + relation_dim]``. A network would
     need many samples to learn a distance from raw coordinates."""
@@ -94,7 +61,8 @@ class StateHeadConfig:
         depth: layers of the per-token MLP.
         fourier_frequencies: of the anchor embedding.
         queries: Q, learned queries of the attention pooling.
-        state_dim: S, the state dims predicted (the task's current state: MetaWorld's current half, 18).
+        state_dim: S, the state dims predicted: the current part of the task's layout
+            (:attr:`~gwm_gym.capture.StateLayout.current_dim`; MetaWorld's 18), always given.
     """
 
     token_dim: int
@@ -102,7 +70,7 @@ class StateHeadConfig:
     depth: int = 2
     fourier_frequencies: int = 4
     queries: int = 4
-    state_dim: int = STATE_DIM
+    state_dim: int = field(kw_only=True)
 
     def __post_init__(self) -> None:
         if min(self.token_dim, self.width, self.depth, self.queries) < 1 or self.fourier_frequencies < 0:

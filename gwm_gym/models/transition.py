@@ -29,19 +29,15 @@ would exploit it (the model-based loop cuts imagined rollouts there).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.capture.protocol import StateLayout
-from gwm_gym.models.state import STATE_DIM
 from gwm_gym.models.task_input import task_one_hot
 
-STATE_HALVES = slice(0, 2 * STATE_DIM)
-"""the current and previous halves of MetaWorld's observation, which its transition advances"""
 VELOCITY_SCALE_MIN = 1e-3
 """floor of the per-dim scale of the velocity input (metres, or gripper units per half step)"""
 LOSS_SCALE_MIN = 0.01
@@ -58,13 +54,14 @@ class TransitionConfig:
     """Size of the state transition.
 
     Attributes:
-        action_dim: D.
+        action_dim: D, the task family's (:attr:`~gwm_gym.capture.protocol.TaskFamily.action_dim`), always given.
         action_history: A, the actions seen (the last one is taken at the current frame), as the DiT's.
         width: hidden width of the MLP.
         depth: hidden layers.
-        velocity_input: also feed the current half minus the previous half, in units of its change's spread (the
+        velocity_input: also feed the current part minus the previous part, in units of its change's spread (the
             arm's motion within the last step, which tells where its mocap target leads it); only for a layout with
-            a previous part; False in checkpoints written before the field.
+            a previous part (``layout.previous is not None``: MetaWorld's, not Fetch's), so always given; False in
+            checkpoints written before the field.
         still_gate: a second MLP of the same inputs gives each advanced dim's probability that it changes at all in
             the step, and the predicted change is scaled by it, so that what nothing touches stays put (Fetch's
             block: without it, the change the MLP predicted for a block at rest, 4 of every 5 steps of the data,
@@ -79,11 +76,11 @@ class TransitionConfig:
         ensemble: E, members of the change network (1: a single MLP, as in checkpoints written before the field).
     """
 
-    action_dim: int = 4
+    action_dim: int
     action_history: int = 2
     width: int = 256
     depth: int = 3
-    velocity_input: bool = True
+    velocity_input: bool = field(kw_only=True)
     still_gate: bool = False
     loss_scale: str = "state"
     num_tasks: int = 0
@@ -105,13 +102,13 @@ class StateTransition(nn.Module):
 
     Args:
         config: the network's size.
-        layout: the task family's state layout (default MetaWorld's).
+        layout: the task family's state layout (:meth:`~gwm_gym.capture.protocol.TaskFamily.state_layout`).
 
     Raises:
         ValueError: ``velocity_input`` with a layout that has no previous part.
     """
 
-    def __init__(self, config: TransitionConfig, layout: StateLayout = METAWORLD_STATE) -> None:
+    def __init__(self, config: TransitionConfig, layout: StateLayout) -> None:
         super().__init__()
         if config.velocity_input and layout.previous is None:
             raise ValueError("velocity_input needs a state layout with a previous part (MetaWorld's); this one has "

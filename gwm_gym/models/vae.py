@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gwm_gym.camera import Camera
+from gwm_gym.metrics import moved_mask
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.noise import Generators, normal
 from gwm_gym.render import RenderConfig, RenderOutput, rasterize
@@ -107,6 +108,10 @@ class VAELossConfig:
         depth_weight: weight of the L1 error of the rendered depth (metres) where the target is opaque, >= 0.
         kl_weight: weight of the KL divergence to N(0, I), per latent element, >= 0 (0 allowed).
         temporal_weight: weight of the temporal term (see :func:`vae_loss`'s ``pairs``), >= 0; 0 leaves it out.
+        foreground_weight: extra weight, >= 0, of the render error on the pixels where the target is not the
+            static background (``gwm_gym.metrics.moved_mask`` of target and background: the arm, the objects), which
+            cover a small part of a frame; the rgb term is then the weighted mean (with :func:`vae_loss`'s
+            ``background`` given). 0: every pixel alike.
         render: rasterizer options for both renders.
     """
 
@@ -115,10 +120,12 @@ class VAELossConfig:
     depth_weight: float = 0.0
     kl_weight: float = 1e-4
     temporal_weight: float = 0.0
+    foreground_weight: float = 0.0
     render: RenderConfig = field(default_factory=RenderConfig)
 
     def __post_init__(self) -> None:
-        for name in ("chamfer_weight", "render_weight", "depth_weight", "kl_weight", "temporal_weight"):
+        for name in ("chamfer_weight", "render_weight", "depth_weight", "kl_weight", "temporal_weight",
+                     "foreground_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -478,7 +485,12 @@ def vae_loss(
     prediction = rasterize(decoded, camera, background, config.render)
 
     chamfer = chamfer_distance(decoded.means, gaussians.means, target_mask=mask).mean()
-    render = (prediction.rgb - target.rgb).abs().mean()
+    error = (prediction.rgb - target.rgb).abs()
+    if config.foreground_weight > 0 and background is not None:
+        weight = 1 + config.foreground_weight * moved_mask(target.rgb, background.expand_as(target.rgb)).float()
+        render = (error * weight[..., None]).sum() / (weight.sum() * error.shape[-1])
+    else:
+        render = error.mean()
     depth = render.new_zeros(())
     if config.depth_weight > 0:
         opaque = target.alpha > 0.5  # [B, V, H, W]

@@ -1,45 +1,35 @@
-"""The composed Gaussian World Model and its checkpoints (safetensors weights + a JSON config).
+"""The composed Gaussian World Model: its config, its networks, and how it encodes, dreams, scores and renders.
 
 Dimensions: B batch, N Gaussians, M tokens, C latent channels, T context frames, A action history,
 D action dimension, K start contexts in the bank, V cameras, H x W pixels.
 
 Latents outside this module's :meth:`GaussianWorldModel.encode` / :meth:`decode` pair are always the
-normalised ones the dynamics works in.
-
-A checkpoint's ``config.json`` records ``weights_sha256``, the hash of its weights in a canonical form (see
-:func:`state_dict_sha256`); loading refuses weights that do not match it, NaN or inf weights, and malformed configs.
-It also records ``heads``, the model's heads besides the VAE (``["dynamics", "reward", "state", "transition"]``;
-checkpoints trained before state heads existed have neither of the last two and no ``heads`` entry, those trained
-before the state transition existed have no ``"transition"``).
+normalised ones the dynamics works in. Checkpoints are :mod:`gwm_gym.models.checkpoint`'s.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
-from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file
-from safetensors.torch import save as safetensors_bytes
 from torch import Tensor, nn
 
-from gwm_gym import __version__
-from gwm_gym.atomic import write_all_atomic
 from gwm_gym.camera import Camera
 from gwm_gym.capture.protocol import StateLayout, family_of
-from gwm_gym.config_json import check_json, from_json
 from gwm_gym.data.scenes import SceneConfig
-from gwm_gym.models.dit import DiT, DiTConfig
+from gwm_gym.models.checkpoint import CONFIG_FILE as CONFIG_FILE  # re-exported: imported from here before the move
+from gwm_gym.models.checkpoint import WEIGHTS_FILE as WEIGHTS_FILE
+from gwm_gym.models.checkpoint import HashCache, config_from_dict, load_checkpoint, save_checkpoint
+from gwm_gym.models.checkpoint import state_dict_sha256 as state_dict_sha256
+from gwm_gym.models.dit import DiT, DiTConfig, condition_dim, point_count
 from gwm_gym.models.edm import Denoiser, EDMConfig, LatentNormalizer, sample
 from gwm_gym.models.guidance import GuidanceConfig, guide
 from gwm_gym.models.noise import Generators
-from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput
+from gwm_gym.models.reward import RewardHead, RewardHeadConfig, RewardOutput, reward_reads_latents
 from gwm_gym.models.rollout import autoregressive_rollout
 from gwm_gym.models.state import StateHead, StateHeadConfig
 from gwm_gym.models.task_input import TASK_INPUTS, task_count, task_told
@@ -47,44 +37,6 @@ from gwm_gym.models.transition import StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig
 from gwm_gym.render import RenderOutput, rasterize
 from gwm_gym.splats import Gaussians
-
-FORMAT_VERSION = 1
-WEIGHTS_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
-
-
-def stored_tasks(config: Mapping[str, Any]) -> list[str]:
-    """The tasks a checkpoint's stored ``config`` record covers: its ``tasks``, or the one ``task`` of a checkpoint
-    written before models of several tasks (as :class:`WorldModelConfig` fills them)."""
-    return list(config.get("tasks") or [config["task"]])
-
-LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.stack_context": False,
-                                   "config.dit.stack_actions": False, "config.state": None,
-                                   "config.reward.state_dim": 0, "config.transition": None,
-                                   "config.dit.state_dim": 0, "config.reward.latent_input": True,
-                                   "config.transition.velocity_input": False, "config.transition.still_gate": False,
-                                   "config.transition.loss_scale": "state", "config.tasks": (),
-                                   "config.task_input": "embedding", "config.dit.num_tasks": 0,
-                                   "config.reward.num_tasks": 0, "config.transition.num_tasks": 0,
-                                   "config.dit.point_inputs": 0, "config.transition.ensemble": 1,
-                                   "config.guidance": GuidanceConfig(), "config.vae.hand_tokens": 0,
-                                   "config.vae.hand_radius": 0.05}
-"""What a config field lacking from a checkpoint written before the field existed means, by its path in
-``config.json``; every other field must be present (a field added later gets its entry here)."""
-
-
-def condition_dim(layout: StateLayout) -> int:
-    """``dit.state_dim`` of a model with a state transition: the ``condition`` dims of the layout, of the last
-    context frame's state and of the target frame's (see :meth:`GaussianWorldModel.dynamics_states`)."""
-    return 2 * len(layout.condition)
-
-
-def point_count(layout: StateLayout) -> int:
-    """``dit.point_inputs`` of a model whose DiT places its tokens relative to tracked points: the hand and, in a
-    task with objects, the first object, each at the last context frame and at the target frame (see
-    :meth:`GaussianWorldModel.dynamics_points`)."""
-    return 2 * (1 + (layout.object is not None))
-
 
 _DEFAULT_HEAD: Any = object()
 """Default of ``WorldModelConfig.state`` and ``.transition``, replaced by a head sized from the other configs (None
@@ -147,15 +99,15 @@ class WorldModelConfig:
         self._check_tasks()
         layout = self.layout
         condition = condition_dim(layout)
-        K = self.num_tasks
+        K, actions = self.num_tasks, family_of(self.task).action_dim
         if self.transition is _DEFAULT_HEAD:  # with a state head, unless a DiT without state input is given
-            dit = self.dit or DiTConfig(token_dim=C, num_tokens=M, state_dim=condition)
+            dit = self.dit or DiTConfig(token_dim=C, num_tokens=M, state_dim=condition, action_dim=actions)
             wanted = self.state is not None and dit.state_dim > 0
             object.__setattr__(self, "transition", TransitionConfig(
                 dit.action_dim, dit.action_history, velocity_input=layout.previous is not None, num_tasks=K)
                 if wanted else None)
         if self.dit is None:
-            object.__setattr__(self, "dit", DiTConfig(token_dim=C, num_tokens=M,
+            object.__setattr__(self, "dit", DiTConfig(token_dim=C, num_tokens=M, action_dim=actions,
                                                       state_dim=condition if self.transition else 0, num_tasks=K))
         if self.state is _DEFAULT_HEAD:
             width, frequencies = (self.reward.width, self.reward.fourier_frequencies) if self.reward else (128, 4)
@@ -163,7 +115,8 @@ class WorldModelConfig:
                                                               state_dim=layout.current_dim))
         if self.reward is None:  # with a state transition the state alone, else the latents too
             state_dim = 0 if self.state is None else layout.dim
-            latent_input = self.transition is None or not state_dim or not task_told(self.tasks, self.task_input)
+            latent_input = reward_reads_latents(False, transition=self.transition is not None, state=bool(state_dim),
+                                                tasks=self.tasks, task_input=self.task_input)
             object.__setattr__(self, "reward", RewardHeadConfig(token_dim=C, action_dim=self.dit.action_dim,
                                                                 state_dim=state_dim, latent_input=latent_input,
                                                                 num_tasks=K))
@@ -244,22 +197,8 @@ class WorldModelConfig:
 
     @classmethod
     def from_dict(cls, d: Any) -> WorldModelConfig:
-        """Inverse of :meth:`to_dict`: nested configs rebuilt, tuples restored, every field checked against its
-        annotated type and its config's own validation, and ``protocol`` against ``gwm_gym.data.ProtocolConfig``.
-        Configs written before ``delta_context`` and the DiT's ``stack_context`` and ``stack_actions`` existed
-        lack them and mean off; those written before state heads lack ``state`` and ``reward.state_dim`` and mean
-        no state head and a reward head without the observation input; those written before the state transition
-        lack ``transition`` and ``dit.state_dim`` and mean none (:data:`LEGACY_DEFAULTS`).
-
-        Raises:
-            ValueError: a field is missing, unknown, of the wrong type or out of range; the message names it
-                by its path (``config.dit.width``).
-        """
-        # The capture stack this imports (about a second, once) is loaded by the envs that read the protocol anyway.
-        from gwm_gym.data.collection import ProtocolConfig
-
-        config = from_json(cls, d, "config", LEGACY_DEFAULTS)
-        return replace(config, protocol=asdict(from_json(ProtocolConfig, config.protocol, "config.protocol")))
+        """Inverse of :meth:`to_dict`, checked field by field (:func:`~gwm_gym.models.checkpoint.config_from_dict`)."""
+        return config_from_dict(cls, d)
 
 
 class GaussianWorldModel(nn.Module):
@@ -280,6 +219,8 @@ class GaussianWorldModel(nn.Module):
             with a state head also ``bank_obs [K, S]``, the real flat state of the start frame (goal included);
             with several tasks also ``bank_tasks [K]``, the task of each start.
     """
+
+    config_class: ClassVar[type[WorldModelConfig]] = WorldModelConfig  # what load rebuilds the config as
 
     def __init__(self, config: WorldModelConfig, camera: Camera, background: Tensor, bank_size: int = 0) -> None:
         super().__init__()
@@ -325,24 +266,13 @@ class GaussianWorldModel(nn.Module):
             self.register_buffer("bank_tasks", torch.zeros(bank_size, dtype=torch.long))
         width, height = camera.width, camera.height
         self.register_buffer("bank_rgb", torch.zeros(bank_size, height, width, 3, dtype=torch.uint8))  # policy view
-        self._sha256_cache: tuple[tuple, str] | None = None  # (tensor fingerprint, hash), see weights_sha256
+        self.hash_cache = HashCache()  # the weights' hash, known from a save or a load until a tensor changes
 
     @property
     def weights_sha256(self) -> str:
-        """SHA-256 of the current weights (:func:`state_dict_sha256`); equal hashes mean the same checkpoint.
-
-        The hash known from :meth:`load` or :meth:`save` is reused while no tensor has been replaced, moved or
-        changed in place (torch's version counters; a write through ``Tensor.data`` bypasses them).
-        """
-        fingerprint = self._fingerprint()
-        if self._sha256_cache is None or self._sha256_cache[0] != fingerprint:
-            self._sha256_cache = (fingerprint, state_dict_sha256(self.state_dict()))
-        return self._sha256_cache[1]
-
-    def _fingerprint(self) -> tuple:
-        """Identity and version of every tensor: it changes when one is replaced, moved or written in place."""
-        return tuple((name, id(t), t.data_ptr(), t._version, t.dtype, t.device)
-                     for name, t in self.state_dict(keep_vars=True).items())
+        """SHA-256 of the current weights (:func:`state_dict_sha256`): equal hashes mean the same checkpoint (the
+        hash known from :meth:`load` or :meth:`save` is reused while no tensor changes, see :class:`HashCache`)."""
+        return self.hash_cache.sha256(self)
 
     @property
     def device(self) -> torch.device:
@@ -657,133 +587,10 @@ class GaussianWorldModel(nn.Module):
         return self.config.heads
 
     def save(self, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
-        """Write ``path/model.safetensors`` and ``path/config.json`` atomically, the config recording the
-        weights' :attr:`weights_sha256` and the model's :attr:`heads`; both are written before either replaces the
-        checkpoint already there, so a failed save (a full disk) leaves that one whole.
-
-        Args:
-            path: the checkpoint directory (created if needed).
-            extra: further JSON-ready entries of ``config.json`` (dataclasses and paths are converted).
-
-        Returns:
-            ``path`` as a Path.
-
-        Raises:
-            OSError: a file could not be written (named, with the cause); the previous checkpoint is left as it was.
-        """
-        path = Path(path)
-        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        sha256 = state_dict_sha256(tensors)
-        meta = {
-            "format_version": FORMAT_VERSION,
-            "package_version": __version__,
-            "config": self.config.to_dict(),
-            "image_size": list(self.image_size),
-            "bank_size": int(self.bank_latents.shape[0]),
-            "heads": self.heads,
-            **(extra or {}),
-            "weights_sha256": sha256,
-        }
-        weights = safetensors_bytes(tensors, metadata={"format_version": str(FORMAT_VERSION)})
-        config = json.dumps(meta, indent=1, default=_jsonable).encode()
-        write_all_atomic({path / WEIGHTS_FILE: lambda f: f.write(weights),
-                          path / CONFIG_FILE: lambda f: f.write(config)})
-        self._sha256_cache = (self._fingerprint(), sha256)
-        return path
+        """Write the checkpoint ``path`` (:func:`~gwm_gym.models.checkpoint.save_checkpoint`); returns ``path``."""
+        return save_checkpoint(self, path, extra)
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> GaussianWorldModel:
-        """Rebuild a model from a checkpoint directory written by :meth:`save`.
-
-        Checkpoints written before ``weights_sha256`` was recorded load without the hash check.
-
-        Raises:
-            FileNotFoundError: the directory or one of its two files is missing.
-            ValueError: the config is corrupt, of another format version or has a malformed field (named by its
-                path); the weights file is corrupt, has tensors missing, unexpected or of the wrong shape, or NaN
-                or inf values (the message names the tensors), or does not match the ``weights_sha256`` of its
-                config (changed or corrupted).
-        """
-        path = Path(path)
-        for name in (CONFIG_FILE, WEIGHTS_FILE):
-            if not (path / name).is_file():
-                raise FileNotFoundError(f"{path} is not a gwm-gym checkpoint: {name} is missing")
-        try:
-            meta = json.loads((path / CONFIG_FILE).read_text())
-            version = meta["format_version"]
-        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
-            raise ValueError(f"{path / CONFIG_FILE} is corrupt: {exc!r}") from exc
-        if version != FORMAT_VERSION:
-            newer = isinstance(version, int) and version > FORMAT_VERSION
-            raise ValueError(
-                f"{path} is a checkpoint of format version {version} (package {meta.get('package_version')}); "
-                f"this gwm_gym ({__version__}) reads version {FORMAT_VERSION}"
-                + ("; upgrade gwm-gym to load it" if newer else "")
-            )
-        try:
-            config = WorldModelConfig.from_dict(meta.get("config"))
-            width, height = check_json(tuple[int, int], meta.get("image_size"), "image_size")
-            bank_size = check_json(int, meta.get("bank_size"), "bank_size")
-            recorded_sha256 = check_json(str | None, meta.get("weights_sha256"), "weights_sha256")
-            heads = check_json(tuple[str, ...] | None, meta.get("heads"), "heads")  # None: written before heads were
-            if min(width, height) < 1 or bank_size < 0:
-                raise ValueError(f"need image_size >= 1 and bank_size >= 0, got {[width, height]}, {bank_size}")
-            if heads is not None and list(heads) != config.heads:
-                raise ValueError(f"heads {list(heads)} do not match the config's {config.heads}")
-        except ValueError as exc:
-            raise ValueError(f"{path / CONFIG_FILE} is malformed: {exc}") from exc
-        try:
-            tensors = load_file(path / WEIGHTS_FILE)
-        except (SafetensorError, OSError, ValueError) as exc:
-            raise ValueError(f"{path / WEIGHTS_FILE} is corrupt: {exc}") from exc
-        try:
-            camera = Camera(tensors["camera_K"], tensors["camera_world_to_cam"], width, height)
-            model = cls(config, camera, tensors["background"], bank_size=bank_size)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{path} has an unusable config or misses core tensors: {exc!r}") from exc
-        expected = model.state_dict()
-        missing = sorted(set(expected) - set(tensors))
-        unexpected = sorted(set(tensors) - set(expected))
-        wrong = sorted(k for k in set(expected) & set(tensors) if expected[k].shape != tensors[k].shape)
-        if missing or unexpected or wrong:
-            raise ValueError(
-                f"{path / WEIGHTS_FILE} does not match its config: missing {missing}, unexpected {unexpected}, "
-                f"wrong shape {wrong}"
-            )
-        # A NaN or inf weight would load and then silently turn every dream into NaN observations.
-        nonfinite = sorted(k for k, t in tensors.items() if t.is_floating_point() and not torch.isfinite(t).all())
-        if nonfinite:
-            raise ValueError(f"{path / WEIGHTS_FILE} holds NaN or inf values in {nonfinite}")
-        model.load_state_dict(tensors)
-        sha256 = state_dict_sha256(model.state_dict())
-        if recorded_sha256 is not None and sha256 != recorded_sha256:
-            raise ValueError(
-                f"{path / WEIGHTS_FILE} does not match its config (changed or corrupted): its weights hash to "
-                f"{sha256}, {CONFIG_FILE} records weights_sha256 {recorded_sha256}"
-            )
-        model.meta = meta
-        model = model.to(device).eval()
-        model._sha256_cache = (model._fingerprint(), sha256)
-        return model
-
-
-def state_dict_sha256(tensors: Mapping[str, Tensor]) -> str:
-    """SHA-256 (hex) of a state dict in a canonical form, independent of the file format and its metadata: for
-    each tensor in name order, the JSON ``[name, dtype, shape]`` then its raw bytes (C order, little-endian as
-    on every platform torch runs on), each part preceded by its 8-byte length."""
-    digest = hashlib.sha256()
-    for name in sorted(tensors):
-        tensor = tensors[name].detach().cpu().contiguous()
-        header = json.dumps([name, str(tensor.dtype).removeprefix("torch."), list(tensor.shape)]).encode()
-        data = tensor.reshape(-1).view(torch.uint8).numpy()
-        for part in (header, data):
-            digest.update(len(part).to_bytes(8, "little"))
-            digest.update(part)
-    return digest.hexdigest()
-
-
-def _jsonable(value: Any) -> Any:
-    """JSON fallback for dataclasses and paths inside ``extra``."""
-    if is_dataclass(value):
-        return {f.name: getattr(value, f.name) for f in fields(value)}
-    return str(value)
+        """The model of the checkpoint ``path`` (:func:`~gwm_gym.models.checkpoint.load_checkpoint`)."""
+        return load_checkpoint(cls, path, device)
