@@ -218,6 +218,42 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     world_model = None if model_free else resolve_model(config.task, config.model, device)
     write_json_atomic(out / RUN_FILE, flat_record(config), indent=1)
 
+    agent, resumed_from, train_s, sessions, progress = _train(config, world_model, resume, device, verbose,
+                                                                callback, stop)
+
+    agent_result, random_result, seeds = _score_in_real(config, agent, world_model, out / VIDEO_FILE)
+    trained = agent.num_timesteps - resumed_from
+    report = {
+        "task": config.task,
+        "algo": config.algo,
+        "obs_mode": config.obs_mode,
+        "world": config.world,
+        "train": {
+            "timesteps": int(agent.num_timesteps),
+            "resumed_from": int(resumed_from),
+            "seconds": round(train_s, 2),
+            "steps_per_s": round(trained / train_s, 1) if trained else None,
+            "mean_return": float(np.mean(progress.returns)) if progress.returns else None,
+            "episodes": len(progress.returns),
+            "sessions": sessions,
+        },
+        "agent": agent_result,
+        "random": random_result,
+        "eval_seeds": seeds,
+        "out": str(out),
+        "files": {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE, "sessions": SESSIONS_FILE,
+                  **({"replay_buffer": REPLAY_FILE} if config.algo == "sac" else {})},
+        "config": flat_settings(config),
+    }
+    write_json_atomic(out / REPORT_FILE, report, indent=1, default=str)
+    return report
+
+
+def _train(config: AgentConfig, world_model: Any, resume: bool, device: Any, verbose: int,
+           callback: BaseCallback | None, stop: StopRequest | None) -> tuple[Any, int, float, list, DreamProgress]:
+    """Train (or resume) the agent in its training envs up to ``total_timesteps``, saving as it goes. Returns the
+    agent, the step it resumed from, the seconds trained, the sessions on record and the progress callback."""
+    out = config.run_dir
     dream = VecMonitor(DreamVecEnv(_training_envs(config, world_model)))
     try:
         agent = _load_agent(config, out, dream, device, verbose) if resume else _new_agent(config, dream, device,
@@ -260,8 +296,12 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
             sessions = checkpoint(train_s)
     finally:
         dream.close()
+    return agent, resumed_from, train_s, sessions, progress
 
-    # Evaluate in the real twin: the agent, then a random policy on the same layouts.
+
+def _score_in_real(config: AgentConfig, agent: Any, world_model: Any, video: Path) -> tuple[dict, dict, list[int]]:
+    """The agent, then a random policy, on the same held-out layouts of the real twin; the agent's episodes go to
+    ``video``. Returns both results and the layouts' seeds."""
     real = gym.make(env_ids(config.task)[1], task=config.task, obs_mode=config.obs_mode, model=world_model,
                     render_mode="rgb_array")
     first = config.seed if config.eval_seed is None else config.eval_seed
@@ -274,33 +314,8 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         fps = int(real.metadata["render_fps"])
     finally:
         real.close()
-    write_video(np.stack(frames), out / VIDEO_FILE, fps=fps, scale=1)
-
-    trained = agent.num_timesteps - resumed_from
-    report = {
-        "task": config.task,
-        "algo": config.algo,
-        "obs_mode": config.obs_mode,
-        "world": config.world,
-        "train": {
-            "timesteps": int(agent.num_timesteps),
-            "resumed_from": int(resumed_from),
-            "seconds": round(train_s, 2),
-            "steps_per_s": round(trained / train_s, 1) if trained else None,
-            "mean_return": float(np.mean(progress.returns)) if progress.returns else None,
-            "episodes": len(progress.returns),
-            "sessions": sessions,
-        },
-        "agent": agent_result,
-        "random": random_result,
-        "eval_seeds": seeds,
-        "out": str(out),
-        "files": {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE, "sessions": SESSIONS_FILE,
-                  **({"replay_buffer": REPLAY_FILE} if config.algo == "sac" else {})},
-        "config": flat_settings(config),
-    }
-    write_json_atomic(out / REPORT_FILE, report, indent=1, default=str)
-    return report
+    write_video(np.stack(frames), video, fps=fps, scale=1)
+    return agent_result, random_result, seeds
 
 
 class DreamProgress(BaseCallback):

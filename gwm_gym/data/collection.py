@@ -369,6 +369,41 @@ def _prepare(root: Path, config: CollectConfig) -> tuple[Manifest, list[EpisodeR
     return manifest, repairs, todo
 
 
+def _workers(root: Path, config: CollectConfig, todo: list) -> tuple[list, Any, Any]:
+    """Spawned (not yet started) worker processes, each taking jobs of ``todo`` until a None, with their jobs and
+    results queues (the caller holds the jobs queue until the workers have started: they unpickle it then)."""
+    context = mp.get_context("spawn")
+    jobs, results = context.Queue(), context.Queue()
+    num_workers = min(config.workers, len(todo))
+    for job in todo:
+        jobs.put(job)
+    for _ in range(num_workers):
+        jobs.put(None)
+    workers = [context.Process(target=_worker, args=(str(root), config, jobs, results), daemon=True)
+               for _ in range(num_workers)]
+    return workers, jobs, results
+
+
+def _record_episode(root: Path, record: EpisodeRecord, first_sha256: dict, versions: dict) -> Manifest:
+    """Merge a finished episode into the manifest as it is now (other writers may have added to it), warning when
+    an episode collected again from its seed differs from its first recording; returns the manifest written."""
+    first = first_sha256.get((record.task, record.index))
+    if first is not None and first != record.sha256:
+        now = package_versions()
+        warnings.warn(
+            f"{root}: {record.file} was collected again from its seed but its bytes differ from the first "
+            f"recording's (sha256 {record.sha256}, was {first}), "
+            + ("under the dataset's package versions" if now == versions else
+               f"under {now} where the dataset was collected with {versions}"),
+            stacklevel=3,
+        )
+    with dataset_lock(root):
+        manifest = Manifest.read(root)
+        manifest.add([record])
+        manifest.write(root)
+    return manifest
+
+
 def collect(root: str | Path, config: CollectConfig, progress: bool = True, stall_timeout_s: float = 300.0) -> Manifest:
     """Collect (or resume, or extend) the dataset at ``root``.
 
@@ -407,17 +442,7 @@ def collect(root: str | Path, config: CollectConfig, progress: bool = True, stal
     if not todo:
         return manifest
     frames_per_episode = config.capture.for_task(config.tasks[0]).max_episode_steps + 1
-    context = mp.get_context("spawn")
-    jobs, results = context.Queue(), context.Queue()
-    num_workers = min(config.workers, len(todo))
-    for job in todo:
-        jobs.put(job)
-    for _ in range(num_workers):
-        jobs.put(None)
-    workers = [
-        context.Process(target=_worker, args=(str(root), config, jobs, results), daemon=True)
-        for _ in range(num_workers)
-    ]
+    workers, jobs, results = _workers(root, config, todo)
     bar = tqdm(total=len(todo) * frames_per_episode, unit="frame", disable=not progress, desc=f"collect {root.name}")
     start, frames, remaining = time.perf_counter(), 0, len(todo)
     try:
@@ -444,21 +469,7 @@ def collect(root: str | Path, config: CollectConfig, progress: bool = True, stal
                 frames += 1
                 bar.update(1)
             else:
-                record = EpisodeRecord(**payload)
-                first = first_sha256.get((record.task, record.index))
-                if first is not None and first != record.sha256:
-                    versions = package_versions()
-                    warnings.warn(
-                        f"{root}: {record.file} was collected again from its seed but its bytes differ from the first "
-                        f"recording's (sha256 {record.sha256}, was {first}), "
-                        + ("under the dataset's package versions" if versions == manifest.versions else
-                           f"under {versions} where the dataset was collected with {manifest.versions}"),
-                        stacklevel=2,
-                    )
-                with dataset_lock(root):  # merge into the manifest as it is now: other writers may have added
-                    manifest = Manifest.read(root)
-                    manifest.add([record])
-                    manifest.write(root)
+                manifest = _record_episode(root, EpisodeRecord(**payload), first_sha256, manifest.versions)
                 remaining -= 1
                 bar.set_postfix(episodes=len(todo) - remaining, fps=f"{frames / (time.perf_counter() - start):.1f}")
         for worker in workers:
