@@ -3,6 +3,8 @@
 
     python bench/bc.py --tasks reach-v3 --demos 10 --seeds 1 --encoders gwm     # one cell
     python bench/bc.py                                                            # the whole grid
+    python bench/bc.py --done-only --out runs/bench/bc                            # table and picture of what ran
+    python bench/bc.py --from-table docs/results/<page>/table.csv                 # redraw a landed picture
 
 A cell runs into ``<out>/<task>/<encoder>-<head>/demos<N>-seed<k>/`` and is skipped when its ``results.json`` is
 there. The cells of one task and seed share one dataset, ``<out>/<task>/demos-seed<k>``: a cell of N demonstrations
@@ -53,6 +55,10 @@ class Args:
     """what every cell shares (its task, demos, seed, encoder, head, out and data are the cell's)"""
     out: Path = Path("runs/bench/bc")
     """where the cells, the table and the picture go"""
+    done_only: bool = False
+    """skip the cells without a results.json instead of running them: the table and picture of a partial grid"""
+    from_table: Path | None = None
+    """run nothing: redraw the picture from this table.csv (e.g. one landed under docs/results/) beside it"""
 
 
 def cell_config(args: Args, task: str, encoder: str, head: str, demos: int, seed: int) -> BCConfig:
@@ -99,7 +105,19 @@ def plot(rows: list[dict], path: Path) -> None:
     plt.close(figure)
 
 
+def read_table(path: Path) -> list[dict]:
+    """The rows of a ``table.csv`` this script wrote, numbers as numbers."""
+    with path.open(newline="") as f:
+        return [{k: v if k in ("task", "encoder", "head") else float(v) for k, v in r.items()}
+                for r in csv.DictReader(f)]
+
+
 def main(args: Args) -> None:
+    if args.from_table is not None:
+        picture = args.from_table.with_name("success.png")
+        plot(read_table(args.from_table), picture)
+        print(f"wrote {picture}")
+        return
     torch.set_num_threads(args.bc.threads)
     rows = []
     for task in args.tasks:
@@ -111,6 +129,8 @@ def main(args: Args) -> None:
                         results = config.out / RESULTS_FILE
                         if results.is_file():
                             report = json.loads(results.read_text())
+                        elif args.done_only:
+                            continue
                         else:
                             print(f"cell {config.out}")
                             report = bc(config)

@@ -31,8 +31,8 @@ class Args:
     obs_mode: str = "rgb"
     """observation mode of both envs"""
     start: str = "bank"
-    """dream starts: "bank" (the checkpoint's, as the README's figures) or "real" (the env default: each
-    autoreset also resets a hidden real twin)"""
+    """dream starts: "bank" (the checkpoint's, as the figures of docs/results/benchmarks.md) or "real" (the env
+    default: each autoreset also resets a hidden real twin)"""
     num_envs: tuple[int, ...] = (1, 8, 32, 64)
     """dream batch sizes"""
     steps: int = 20

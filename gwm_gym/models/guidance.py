@@ -3,12 +3,12 @@
 Dimensions: B batch, M latent tokens, C latent channels.
 
 Fed its own frames, the DiT lets the arm fall behind the robot state, and it does not read the state to catch up
-(README, "Why the dream drifts"); the state transition's hand, meanwhile, stays close to the real one. After the
-DiT samples a frame, a few gradient steps on its latents lower the distance between the hand the state head reads
-in the frame and the transition's hand, the way reconstruction guidance steers a diffusion sample towards an
-observation through a differentiable measurement (Chung et al. 2023). Each step has a fixed size, the root mean
-square change over the frame's latents, so the latents move only as far as the steps allow, and a frame whose
-hand is already within ``tolerance`` of the state is left as it is.
+("Why the dream drifts" in docs/results/2026-12-23-context-and-drift.md); the state transition's hand, meanwhile,
+stays close to the real one. After the DiT samples a frame, a few gradient steps on its latents lower the distance
+between the hand the state head reads in the frame and the transition's hand, the way reconstruction guidance
+steers a diffusion sample towards an observation through a differentiable measurement (Chung et al. 2023). Each step
+has a fixed size, the root mean square change over the frame's latents, so the latents move only as far as the
+steps allow, and a frame whose hand is already within ``tolerance`` of the state is left as it is.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ hand-to-goal distance (reach-v3's) become predictable; ``state_dim`` 0 is the he
 state heads existed. A head with ``latent_input`` False reads the state observations alone (and no previous reward:
 the goal is in the observation): MetaWorld's rewards are functions of the simulator state, and a head that also
 reads the latents pays for whatever a frame looks like, which an agent trained in the dream finds and exploits
-(measured on reach-v3, see the README). Rewards are regressed in symlog space (DreamerV3).
+(measured on reach-v3: docs/results/2026-12-16-state-dream.md). Rewards are regressed in symlog space (DreamerV3).
 """
 
 from __future__ import annotations
