@@ -145,6 +145,18 @@ def test_a_model_with_hand_tokens_trains_dreams_and_branches_from_the_real_twin(
         frame, *_ = dream.step(dream.action_space.sample())
     assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
 
+    def make() -> gym.Env:
+        return gym.make("GWMDream-MetaWorld-v0", model=str(config.out), obs_mode="rgb", start="bank")
+
+    workers = gym.vector.AsyncVectorEnv([make] * 2)  # Gymnasium's default start method
+    try:
+        frames, _ = workers.reset(seed=4)
+        for _ in range(2):
+            frames, *_ = workers.step(np.zeros((2, 4), np.float32))
+        assert frames.shape == (2, 64, 64, 3) and frames.std() > 0
+    finally:
+        workers.close()
+
     result = evaluate(EvaluateConfig(model=config.out, data=config.data, out=tmp_path / "eval", horizon=4, starts=(0,),
                                      report_horizons=(1, 4), state_horizons=(1, 4), progress=False))
     assert all(np.isfinite(result["per_horizon"][m]["psnr"]).all() for m in ("gwm", "gwm_memory", "vae"))
