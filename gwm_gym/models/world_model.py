@@ -310,7 +310,7 @@ class GaussianWorldModel(nn.Module):
         Pass the anchors of an episode's first frame for every later frame of it, so token i stays in place, and
         with hand tokens the frames' states ``obs [B, S]``, which move the hand tokens' anchors to each frame.
         """
-        if anchors is not None and self.vae.config.hand_tokens:
+        if anchors is not None:
             anchors = self.frame_anchors(anchors, obs)
         encoding = self.vae.encode(foreground, anchors=anchors)
         return self.normalizer.normalize(encoding.mean), encoding.anchors
@@ -343,18 +343,15 @@ class GaussianWorldModel(nn.Module):
         """Raw (unnormalised) posterior means ``[F, M, C]`` of one episode's packed foregrounds ``[F, N, 14]``,
         all encoded with the episode's ``anchors [M, 3]`` (with hand tokens moved to each frame's state of
         ``obs [F, S]``), ``chunk`` frames at a time."""
-        frame_anchors = anchors.expand(len(foreground), -1, -1)
-        if self.vae.config.hand_tokens:
-            frame_anchors = self.frame_anchors(frame_anchors, obs)
+        frame_anchors = self.frame_anchors(anchors.expand(len(foreground), -1, -1), obs)
         return torch.cat([self.vae.encode(Gaussians.unpack(part), anchors=a).mean
                           for part, a in zip(foreground.split(chunk), frame_anchors.split(chunk))])
 
     def decode(self, latents: Tensor, anchors: Tensor | None = None, obs: Tensor | None = None) -> Gaussians:
         """Normalised latents ``[B, M, C]`` -> foreground Gaussians; with hand tokens around the episode
-        ``anchors [B, M, 3]`` moved to the states ``obs [B, S]`` of these frames (both needed then)."""
-        if self.vae.config.hand_tokens:
-            if anchors is None:
-                raise ValueError("this model's VAE has hand tokens: decode needs the episode anchors and the states")
+        ``anchors [B, M, 3]`` moved to the states ``obs [B, S]`` of these frames (both needed then; the VAE
+        refuses their absence)."""
+        if anchors is not None:
             anchors = self.frame_anchors(anchors.expand(len(latents), -1, -1), obs)
         return self.vae.decode(self.normalizer.denormalize(latents), anchors)
 
