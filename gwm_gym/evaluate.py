@@ -93,6 +93,9 @@ class EvaluateConfig:
     """state-guidance steps per dream step (``GuidanceConfig.steps``; 0: none); default the model's own"""
     guidance_step_size: float | None = None
     """the size of a state-guidance step (``GuidanceConfig.step_size``); default the model's own"""
+    carry_hand: float | None = None
+    """radius (metres) of the start frame's Gaussians around the hand that the dream carries with its predicted
+    hand (``WorldModelConfig.carry_hand``; 0: none); default the model's own"""
     threads: int = 2
     """torch CPU threads"""
     device: str = "auto"
@@ -144,6 +147,7 @@ def evaluate(config: EvaluateConfig) -> dict:
     result["driver"] = random_driver(dataset.manifest.exploration)
     result["sampling_steps"] = model.config.edm.num_steps
     result["guidance"] = asdict(model.config.guidance)
+    result["carry_hand"] = model.config.carry_hand
     card = model_card(model.meta, result, task)  # whole, or an error before anything is written
     _write_report(Path(config.out), result, card, gif_frames, task)
     return result
@@ -165,6 +169,8 @@ def _load_model(config: EvaluateConfig, device: torch.device) -> GaussianWorldMo
     guidance = {k: v for k, v in guidance.items() if v is not None}
     if guidance:
         model.config = replace(model.config, guidance=replace(model.config.guidance, **guidance))
+    if config.carry_hand is not None:
+        model.config = replace(model.config, carry_hand=config.carry_hand)
     if "val_episodes" not in model.meta.get("training", {}):
         raise ValueError(f"{config.model} records no held-out episodes; only a model made by `gwm-gym train` "
                          "can be evaluated")
@@ -246,12 +252,14 @@ def _frame_scores(model: GaussianWorldModel, episode: EpisodeScenes, t0: int, H:
     """
     real = episode.rgb[t0 : t0 + H + 1, 0].float() / 255  # [H+1, h, w, 3] policy camera
     real_depth = episode.depth[t0 : t0 + H + 1, 0]
-    decoded = model.decode(predicted, anchors, None if dream_obs is None else dream_obs[0])  # H scenes
+    obs = episode.obs.float()
+    carried = None if dream_obs is None else model.carried_splats(episode.foreground[t0 : t0 + 1], obs[t0 : t0 + 1])
+    decoded = model.decode(predicted, anchors, None if dream_obs is None else dream_obs[0], carried)  # H scenes
     tasks = task_id.expand(H)
     render = model.render(decoded, views=[0], task=tasks)  # the policy camera, the one scored
-    truth = model.decode(latents[t0 + 1 : t0 + H + 1], anchors, episode.obs[t0 + 1 : t0 + H + 1].float())
+    truth = model.decode(latents[t0 + 1 : t0 + H + 1], anchors, obs[t0 + 1 : t0 + H + 1], carried)
     vae_render = model.render(truth, views=[0], task=tasks)
-    start = model.decode(latents[t0 : t0 + 1], anchors, episode.obs[t0 : t0 + 1].float())
+    start = model.decode(latents[t0 : t0 + 1], anchors, obs[t0 : t0 + 1], carried)
     start_render = model.render(start, views=[0], task=task_id).rgb[:, 0].clamp(0, 1)
     memory = memory_composite(render.rgb[:, 0].clamp(0, 1), start_render, real[:1])
     images = {"gwm": render.rgb[:, 0], "gwm_memory": memory, "vae": vae_render.rgb[:, 0],
@@ -268,11 +276,12 @@ def _frame_scores(model: GaussianWorldModel, episode: EpisodeScenes, t0: int, H:
                      "depth_error": torch.stack([e[f].median() if f.any() else e.new_tensor(0.0)
                                                  for e, f in zip(error, foreground)])}
     mask = moved_mask(real[1:], real[0])
+    own = decoded.num_splats - (0 if carried is None else carried.shape[1])  # the decoded ones, not the carried
     target = Gaussians.unpack(episode.foreground[t0 + 1 : t0 + H + 1])
     return {"images": scores,
             "moved": {m: masked_squared_error(images[m].clamp(0, 1), real[1:], mask) for m in MOVED_METHODS},
             "stale": {m: stale_pixels(images[m].clamp(0, 1), real[1:], real[0]) for m in STALE_METHODS},
-            "chamfer": chamfer_distance(decoded.means, target.means, target_mask=target.opacities > 0),
+            "chamfer": chamfer_distance(decoded.means[:, :own], target.means, target_mask=target.opacities > 0),
             }, (real[1:], render.rgb[:, 0].clamp(0, 1))
 
 

@@ -29,10 +29,11 @@ from gwm_gym.envs.observations import (
     observe,
 )
 from gwm_gym.envs.real import GoalRealEnv, RealEnv
+from gwm_gym.models.carry import CARRIED
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import rollout_step
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.splats import Gaussians
+from gwm_gym.splats import PACKED_DIM, Gaussians
 
 GENERATORS = ("generators", "spread_generators")
 """a DreamBatch's lists of generators, pickled as their states"""
@@ -100,6 +101,8 @@ class DreamBatch:
         # real policy-camera frame at the dream's start, and the model's render of it
         self.memory = torch.zeros(num_envs, height, width, 3, device=device)
         self.memory_render = torch.zeros(num_envs, height, width, 3, device=device)
+        # [B, K, 14] each start's Gaussians carried with the hand (config.carry_hand), None where none are carried
+        self.carried = torch.zeros(num_envs, CARRIED, PACKED_DIM, device=device) if model.config.carry_hand else None
         self.appearance_memory = appearance_memory
         self.draw_frames = render or not frames_optional(model, obs_mode)
         self.horizon = int(model.config.protocol["max_episode_steps"])
@@ -152,6 +155,8 @@ class DreamBatch:
             self.context[envs] = moments.context.to(self.context)
             self.anchors[envs] = moments.anchors.to(self.anchors)
             self.memory[envs] = moments.rgb.to(self.memory) / 255
+            if self.carried is not None:
+                self.carried[envs] = moments.carried.to(self.carried)
             if self.appearance_memory:
                 self.memory_render[envs] = self._render(envs)
         self.lstm[0][:, envs] = 0
@@ -208,7 +213,7 @@ class DreamBatch:
             elif mode == "state":
                 parts[mode] = self.state(envs)
             else:
-                parts[mode] = observe(mode, self._decode(envs) if mode == "splat" else None, latents)
+                parts[mode] = observe(mode, self._decode(envs, carry=False) if mode == "splat" else None, latents)
         return combine(self.obs_mode, parts)
 
     def state(self, envs: np.ndarray | slice = slice(None)) -> np.ndarray:
@@ -265,11 +270,13 @@ class DreamBatch:
         """``[b, H, W, 3]`` float renders of the policy camera of the current frames of ``envs``."""
         return self.model.render(self._decode(envs), views=[0], task=self.task_ids[envs]).rgb[:, 0].clamp(0, 1)
 
-    def _decode(self, envs: np.ndarray | slice) -> Gaussians:
+    def _decode(self, envs: np.ndarray | slice, carry: bool = True) -> Gaussians:
         """The current frames of ``envs`` as foreground Gaussians (a VAE with hand tokens decodes them around
-        the hand of the dream's state)."""
+        the hand of the dream's state), with ``carry`` and a model that carries them also the start's carried
+        Gaussians at that hand (not in the splat observation, which keeps the size of the real twin's)."""
         obs = None if self.obs is None else self.obs[envs]
-        return self.model.decode(self.context[envs, -1], self.anchors[envs], obs)
+        carried = None if self.carried is None or not carry else self.carried[envs]
+        return self.model.decode(self.context[envs, -1], self.anchors[envs], obs, carried)
 
 
 def real_twin(env: Any, model: GaussianWorldModel, frames: bool = True, task: str | None = None) -> RealEnv:

@@ -19,7 +19,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gwm_gym.models.carry import CARRIED
 from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.splats import PACKED_DIM
 
 FRAME_FIELDS = ("context", "anchors", "rgb")
 """what only dreams that draw frames read"""
@@ -38,6 +40,8 @@ class Moments:
             :meth:`~gwm_gym.envs.real.RealEnv.context_latents` gives them).
         anchors: ``[k, M, 3]`` the episode's token anchors.
         rgb: ``[k, H, W, 3]`` uint8 real policy-camera frame (the appearance memory's start frame).
+        carried: ``[k, K, 14]`` the moment's Gaussians a dream carries with its hand (needed by dreams that draw
+            frames of a model with ``config.carry_hand``; :meth:`GaussianWorldModel.carried_splats`).
     """
 
     past_actions: Tensor
@@ -46,6 +50,7 @@ class Moments:
     context: Tensor | None = None
     anchors: Tensor | None = None
     rgb: Tensor | None = None
+    carried: Tensor | None = None
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -60,17 +65,19 @@ class Moments:
     def of_twins(cls, twins: Sequence[Any], frames: bool = True) -> Moments:
         """The current moment of each real twin (a reset ``RealEnv``), its frames encoded once per twin where
         ``frames``."""
-        encoded: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
+        encoded: dict[int, tuple[Tensor | None, ...]] = {}
         if frames:
             for twin in twins:
                 if id(twin) not in encoded:
+                    carried = twin.carried_splats()
                     encoded[id(twin)] = (twin.context_latents()[0], twin.anchors[0],
-                                         torch.from_numpy(twin.last_frame.rgb[0]))
-        columns = [torch.stack([encoded[id(t)][j] for t in twins]) if frames else None for j in range(3)]
+                                         torch.from_numpy(twin.last_frame.rgb[0]), None if carried is None else carried[0])
+        columns = [torch.stack([encoded[id(t)][j] for t in twins])
+                   if frames and encoded[id(twins[0])][j] is not None else None for j in range(4)]
         return cls(past_actions=torch.cat([t.past_actions() for t in twins]),
                    previous_reward=torch.tensor([t.last_reward for t in twins], dtype=torch.float32),
                    obs=torch.from_numpy(np.stack([t.last_state for t in twins])), context=columns[0],
-                   anchors=columns[1], rgb=columns[2])
+                   anchors=columns[1], rgb=columns[2], carried=columns[3])
 
     @classmethod
     def of_bank(cls, model: GaussianWorldModel, index: Sequence[int]) -> Moments:
@@ -78,7 +85,8 @@ class Moments:
         index = torch.as_tensor(list(index), dtype=torch.long)
         return cls(past_actions=model.bank_actions[index], previous_reward=model.bank_rewards[index],
                    obs=model.bank_obs[index].double() if model.state_head is not None else None,
-                   context=model.bank_latents[index], anchors=model.bank_anchors[index], rgb=model.bank_rgb[index])
+                   context=model.bank_latents[index], anchors=model.bank_anchors[index], rgb=model.bank_rgb[index],
+                   carried=model.bank_carried[index] if model.config.carry_hand else None)
 
     def check(self, model: GaussianWorldModel, frames: bool, count: int) -> None:
         """Raise a ValueError naming the field where these are not ``count`` moments that dreams of ``model``
@@ -88,13 +96,15 @@ class Moments:
         T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
         width, height = model.image_size
         shapes = {"past_actions": (count, A - 1, D), "previous_reward": (count,), "obs": (count, model.layout.dim),
-                  "context": (count, T, M, C), "anchors": (count, M, 3), "rgb": (count, height, width, 3)}
+                  "context": (count, T, M, C), "anchors": (count, M, 3), "rgb": (count, height, width, 3),
+                  "carried": (count, CARRIED, PACKED_DIM)}
         needed = ["past_actions", "previous_reward"] + (["obs"] if model.state_head is not None else [])
-        needed += list(FRAME_FIELDS) if frames else []
+        needed += list(FRAME_FIELDS) + (["carried"] if model.config.carry_hand else []) if frames else []
         for name in needed:
             value = getattr(self, name)
             if value is None:
-                why = "these dreams draw frames" if name in FRAME_FIELDS else "the model has a state head"
+                why = ("the model carries the hand's splats (config.carry_hand)" if name == "carried" else
+                       "these dreams draw frames" if name in FRAME_FIELDS else "the model has a state head")
                 raise ValueError(f"moments need {name} {list(shapes[name])}: {why}")
             if tuple(value.shape) != shapes[name]:
                 raise ValueError(f"moments' {name} has shape {list(value.shape)}; need {list(shapes[name])} "

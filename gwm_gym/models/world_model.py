@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from gwm_gym.camera import Camera
 from gwm_gym.capture.protocol import StateLayout, family_of
 from gwm_gym.data.scenes import SceneConfig
+from gwm_gym.models.carry import CARRIED, hand_splats, place
 from gwm_gym.models.checkpoint import CONFIG_FILE as CONFIG_FILE  # re-exported: imported from here before the move
 from gwm_gym.models.checkpoint import WEIGHTS_FILE as WEIGHTS_FILE
 from gwm_gym.models.checkpoint import HashCache, config_from_dict, load_checkpoint, save_checkpoint
@@ -36,7 +37,7 @@ from gwm_gym.models.task_input import TASK_INPUTS, task_count, task_told
 from gwm_gym.models.transition import StateTransition, TransitionConfig
 from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig
 from gwm_gym.render import RenderOutput, rasterize
-from gwm_gym.splats import Gaussians
+from gwm_gym.splats import PACKED_DIM, Gaussians
 
 _DEFAULT_HEAD: Any = object()
 """Default of ``WorldModelConfig.state`` and ``.transition``, replaced by a head sized from the other configs (None
@@ -77,6 +78,8 @@ class WorldModelConfig:
         guidance: state guidance of the dream's frames (:mod:`gwm_gym.models.guidance`): after each DiT sample,
             gradient steps pull the hand the state head reads in the frame to the transition's; needs a state
             transition; off by default.
+        carry_hand: the dream carries the start frame's own Gaussians within this radius of the hand (metres) with
+            its predicted hand (:mod:`gwm_gym.models.carry`); needs a state transition; 0 (the default): off.
     """
 
     task: str
@@ -93,6 +96,7 @@ class WorldModelConfig:
     state: StateHeadConfig | None = _DEFAULT_HEAD
     transition: TransitionConfig | None = _DEFAULT_HEAD
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    carry_hand: float = 0.0
 
     def __post_init__(self) -> None:
         C, M = self.vae.latent_dim, self.vae.num_tokens
@@ -142,6 +146,9 @@ class WorldModelConfig:
                              "transition to say where the hand goes")
         if self.guidance.steps and self.transition is None:
             raise ValueError("guidance pulls the frames to the state transition's hand: it needs a state transition")
+        if self.carry_hand < 0 or (self.carry_hand and self.transition is None):
+            raise ValueError(f"carry_hand must be >= 0 metres and needs a state transition (it carries splats with "
+                             f"the predicted hand), got {self.carry_hand} (transition {self.transition})")
         if self.dit.point_inputs not in (0, point_count(layout)) or (self.dit.point_inputs and not self.transition):
             raise ValueError(f"dit.point_inputs must be 0, or {point_count(layout)} (the hand and object of "
                              f"{self.task}, at two frames) with a state transition, got {self.dit.point_inputs}")
@@ -217,7 +224,8 @@ class GaussianWorldModel(nn.Module):
         bank_size: K, start contexts held (filled by training, stored in the checkpoint): latents, anchors,
             past actions, previous reward, and the real policy-camera frame (the dream's appearance memory);
             with a state head also ``bank_obs [K, S]``, the real flat state of the start frame (goal included);
-            with several tasks also ``bank_tasks [K]``, the task of each start.
+            with several tasks also ``bank_tasks [K]``, the task of each start; with ``config.carry_hand`` also
+            ``bank_carried [K, 256, 14]``, the Gaussians each start carries with the hand.
     """
 
     config_class: ClassVar[type[WorldModelConfig]] = WorldModelConfig  # what load rebuilds the config as
@@ -264,6 +272,8 @@ class GaussianWorldModel(nn.Module):
             self.register_buffer("bank_obs", torch.zeros(bank_size, self.layout.dim))
         if tasks > 1:
             self.register_buffer("bank_tasks", torch.zeros(bank_size, dtype=torch.long))
+        if config.carry_hand:  # each start's Gaussians around the hand (:meth:`carried_splats`)
+            self.register_buffer("bank_carried", torch.zeros(bank_size, CARRIED, PACKED_DIM))
         width, height = camera.width, camera.height
         self.register_buffer("bank_rgb", torch.zeros(bank_size, height, width, 3, dtype=torch.uint8))  # policy view
         self.hash_cache = HashCache()  # the weights' hash, known from a save or a load until a tensor changes
@@ -347,13 +357,35 @@ class GaussianWorldModel(nn.Module):
         return torch.cat([self.vae.encode(Gaussians.unpack(part), anchors=a).mean
                           for part, a in zip(foreground.split(chunk), frame_anchors.split(chunk))])
 
-    def decode(self, latents: Tensor, anchors: Tensor | None = None, obs: Tensor | None = None) -> Gaussians:
+    def decode(self, latents: Tensor, anchors: Tensor | None = None, obs: Tensor | None = None,
+               carried: Tensor | None = None) -> Gaussians:
         """Normalised latents ``[B, M, C]`` -> foreground Gaussians; with hand tokens around the episode
         ``anchors [B, M, 3]`` moved to the states ``obs [B, S]`` of these frames (both needed then; the VAE
-        refuses their absence)."""
+        refuses their absence); with ``carried [B, K, 14]`` (:meth:`carried_splats`) those Gaussians added at the
+        hands of ``obs`` (needed then).
+
+        Raises:
+            ValueError: ``carried`` without ``obs``.
+        """
         if anchors is not None:
             anchors = self.frame_anchors(anchors.expand(len(latents), -1, -1), obs)
-        return self.vae.decode(self.normalizer.denormalize(latents), anchors)
+        decoded = self.vae.decode(self.normalizer.denormalize(latents), anchors)
+        if carried is None:
+            return decoded
+        if obs is None:
+            raise ValueError("carried splats are drawn at the frames' hands: pass the frames' states obs")
+        hand = obs[..., self.layout.hand].to(self.device, torch.float32)
+        return Gaussians.cat([decoded, place(carried.expand(len(latents), -1, -1), hand)])
+
+    def carried_splats(self, foreground: Tensor, obs: Tensor, radius: float | None = None) -> Tensor | None:
+        """``[B, K, 14]`` the Gaussians of the packed start foregrounds ``[B, N, 14]`` within ``radius`` (default
+        ``config.carry_hand``) of the hands of their states ``obs [B, S]``, which :meth:`decode` draws at later
+        hands (:mod:`gwm_gym.models.carry`); None when the radius is 0."""
+        radius = self.config.carry_hand if radius is None else radius
+        if not radius:
+            return None
+        hand = obs[..., self.layout.hand].to(foreground.device, torch.float32)
+        return hand_splats(foreground.float(), hand, radius)
 
     def render(self, foreground: Gaussians, views: list[int] | None = None, task: Tensor | None = None) -> RenderOutput:
         """The full frame of the capture cameras ``views`` (indices; default all, view 0 the policy camera): the

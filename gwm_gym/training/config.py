@@ -155,6 +155,9 @@ class TrainConfig:
     transition_ensemble: int = TransitionConfig.ensemble
     """members of the state transition (``TransitionConfig.ensemble``): the dream steps by their mean and reports
     their disagreement"""
+    carry_hand: float = 0.0
+    """the dream carries each start frame's own Gaussians within this radius (metres) of the hand with its predicted
+    hand (``WorldModelConfig.carry_hand``; needs a state transition; 0: off); the bank keeps them per start"""
     state_episodes: int = 200
     """capture-free episodes of the task (the simulator's states and actions, no frames: about a minute for 200 here)
     that the state transition trains on besides the dataset's; their layouts and actions come from a seed stream
@@ -310,4 +313,5 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
         reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
                                 state_dim=layout.dim if with_state else 0,
                                 latent_input=config.reward_latent_input, num_tasks=K),
+        carry_hand=config.carry_hand,
     )

@@ -288,3 +288,5 @@ def fill_bank(model: GaussianWorldModel, episodes: list[EpisodeScenes], anchors:
             model.bank_obs[k] = episode.obs[0]
         if len(model.config.tasks) > 1:
             model.bank_tasks[k] = model.task_index(episode.task)
+        if model.config.carry_hand:
+            model.bank_carried[k] = model.carried_splats(episode.foreground[:1], episode.obs[:1].float())[0]
