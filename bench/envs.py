@@ -5,6 +5,7 @@
     python bench/envs.py --obs-mode state --model runs/models/reach-v3-r --no-real-capture   # frame-free dream
     python bench/envs.py --obs-mode state --model runs/models/reach-v3-r --no-real-capture --dream-render
     python bench/envs.py --obs-mode latent --device cuda --num-envs 32 256 1024   # the dreams on a GPU
+    python bench/envs.py --obs-mode latent --num-envs 32 --compile --guidance-steps 0   # the dream's speed levers
 """
 
 from __future__ import annotations
@@ -48,6 +49,13 @@ class Args:
     dream_render: bool = False
     """make the dreams with render_mode "rgb_array", so that they draw every frame even where the observation and
     the reward need none (a state dream of a model with a transition and a reward head over the state)"""
+    sampling_steps: int | None = None
+    """the dreams' EDM sampler steps (``gym.make(..., sampling_steps=)``); default the model's"""
+    guidance_steps: int | None = None
+    """the dreams' state-guidance steps (``gym.make(..., guidance_steps=)``); default the model's"""
+    compile: bool = False
+    """the dreams' DiT compiled by ``torch.compile`` (``gym.make(..., compile=True)``; its compilation is paid in the
+    untimed warm-up steps)"""
 
 
 def steps_per_second(env: gym.Env | gym.vector.VectorEnv, n: int, steps: int, repeats: int) -> float:
@@ -74,12 +82,13 @@ def main(args: Args) -> None:
     real = gym.make("GWMReal-MetaWorld-v0", capture=args.real_capture, **kw)
     real_rate = steps_per_second(real, 1, args.steps, args.repeats)
     real.close()
+    dream = {"sampling_steps": args.sampling_steps, "guidance_steps": args.guidance_steps, "compile": args.compile}
     print(f"{args.task}, obs_mode={args.obs_mode}, real capture {args.real_capture}, dream render "
-          f"{args.dream_render}, torch threads {torch.get_num_threads()}, device {model.device}\n")
+          f"{args.dream_render}, dreams {dream}, torch threads {torch.get_num_threads()}, device {model.device}\n")
     print(f"| env | envs | steps/s | ratio to real |\n|---|---|---|---|\n| real twin | 1 | {real_rate:.1f} | 1.00 |")
     for n in args.num_envs:
         envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=n, start=args.start,
-                            render_mode="rgb_array" if args.dream_render else None, **kw)
+                            render_mode="rgb_array" if args.dream_render else None, **dream, **kw)
         rate = steps_per_second(envs, n, args.steps, args.repeats)
         print(f"| dream (batched) | {n} | {rate:.1f} | {rate / real_rate:.2f} |")
         envs.close()

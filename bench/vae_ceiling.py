@@ -5,9 +5,12 @@ policy camera over the model's background, (1) the reconstructed foreground Gaus
 (the scene ceiling: no latent model can beat it) and (2) their VAE reconstruction (encoded with the episode's
 first-frame anchors, as the dream does), and scores both against the real frame: whole-frame PSNR, PSNR on the
 pixels that moved since the episode's first frame and on the rest, and the moved pixels' stale share
-(:func:`gwm_gym.metrics.stale_pixels`). Medians of per-frame PSNR, pooled errors for the regions.
+(:func:`gwm_gym.metrics.stale_pixels`). Medians of per-frame PSNR, pooled errors for the regions. With ``--carry R
+...`` also (3) the VAE reconstruction with the episode's first-frame Gaussians within R metres of the hand drawn at
+each frame's real hand (:mod:`gwm_gym.models.carry`; the best a carried gripper can add), one row per radius.
 
     python bench/vae_ceiling.py --model reach-v3 --data runs/eval_data runs/eval_data_uniform
+    python bench/vae_ceiling.py --model reach-v3 --data runs/data_mixed --episode-every 6 --carry 0.05 0.1 0.13 0.2
 """
 
 from __future__ import annotations
@@ -23,16 +26,19 @@ import gwm_gym
 from gwm_gym.data.dataset import open_dataset
 from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr, psnr, stale_pixels
+from gwm_gym.models.carry import place
 from gwm_gym.splats import Gaussians
 
 
 @torch.no_grad()
-def score(model, data: Path, every: int) -> dict:
-    """The two renders' scores on every ``every``-th frame of ``data``'s episodes of the model's task."""
+def score(model, data: Path, every: int, episode_every: int = 1, carry: tuple[float, ...] = ()) -> dict:
+    """The renders' scores on every ``every``-th frame of every ``episode_every``-th of ``data``'s episodes of the
+    model's task."""
     task = model.config.tasks[0]
     scenes = build_task_scenes(open_dataset(data), task, model.config.scenes, progress=False)
-    rows = {k: {"psnr": [], "moved": [0.0, 0], "still": [0.0, 0], "stale": [0, 0]} for k in ("scene", "vae")}
-    for episode in scenes.episodes:
+    names = ("scene", "vae") + tuple(f"vae+carry{r:g}" for r in carry)
+    rows = {k: {"psnr": [], "moved": [0.0, 0], "still": [0.0, 0], "stale": [0, 0]} for k in names}
+    for episode in scenes.episodes[::episode_every]:
         frames = list(range(every, episode.foreground.shape[0], every))
         real = episode.rgb[:, 0].float() / 255
         start, target = real[0], real[frames]
@@ -44,6 +50,11 @@ def score(model, data: Path, every: int) -> dict:
         decoded = model.vae.decode(latents, model.frame_anchors(anchors.expand(len(frames), -1, -1), obs[frames]))
         renders = {"scene": model.render(foreground, views=[0]).rgb[:, 0].clamp(0, 1),
                    "vae": model.render(decoded, views=[0]).rgb[:, 0].clamp(0, 1)}
+        hand = obs[frames][:, model.layout.hand]
+        for radius in carry:
+            carried = model.carried_splats(episode.foreground[:1], obs[:1], radius)
+            both = Gaussians.cat([decoded, place(carried.expand(len(frames), -1, -1), hand)])
+            renders[f"vae+carry{radius:g}"] = model.render(both, views=[0]).rgb[:, 0].clamp(0, 1)
         for name, image in renders.items():
             row = rows[name]
             row["psnr"] += psnr(image, target).tolist()
@@ -68,6 +79,8 @@ def main() -> None:
     parser.add_argument("--model", nargs="+", required=True, help="shipped model names or checkpoint directories")
     parser.add_argument("--data", nargs="+", type=Path, required=True, help="held-out datasets of the model's task")
     parser.add_argument("--every", type=int, default=5, help="score every n-th frame of each episode")
+    parser.add_argument("--episode-every", type=int, default=1, help="score every n-th episode of each dataset")
+    parser.add_argument("--carry", type=float, nargs="*", default=[], help="radii (m) of carried hand splats to score")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--json", type=Path, help="also write the scores here")
     args = parser.parse_args()
@@ -77,10 +90,10 @@ def main() -> None:
         model = gwm_gym.load(name)
         for data in args.data:
             began = time.perf_counter()
-            scores = score(model, data, args.every)
+            scores = score(model, data, args.every, args.episode_every, tuple(args.carry))
             result[f"{name} | {data}"] = scores
             for kind, s in scores.items():
-                print(f"{name:>28} {str(data):>26} {kind:>5}: whole {s['psnr_median']:.2f} dB, moved "
+                print(f"{name:>28} {str(data):>26} {kind:>12}: whole {s['psnr_median']:.2f} dB, moved "
                       f"{s['moved_psnr']:.2f}, still {s['still_psnr']:.2f}, stale {s['stale_share']:.3f} "
                       f"({s['frames']} frames, {time.perf_counter() - began:.0f} s)", flush=True)
     if args.json:

@@ -39,6 +39,9 @@ class DemoArgs:
     """world model for the dream rollout: shipped name or checkpoint; default the task's shipped model"""
     rollout_steps: int = 100
     """agent steps of the dream-vs-real rollout"""
+    carry_hand: float | None = None
+    """radius (m) of the start frame's Gaussians the dream carries with its hand (``gym.make(..., carry_hand=)``);
+    default the model's own (0 in the shipped models)"""
     progress: bool = True
     """show progress bars"""
 
@@ -94,7 +97,8 @@ def _dream_vs_real(args: DemoArgs, task: str) -> dict[str, float]:
         print(f"no world model for {task} (tasks with a shipped model: {list(shipped)}); skipping the dream rollout")
         return {}
     kw = {"task": task, "model": args.model, "render_mode": "rgb_array"}
-    real, dream = gym.make("GWMReal-MetaWorld-v0", **kw), gym.make("GWMDream-MetaWorld-v0", **kw)
+    real = gym.make("GWMReal-MetaWorld-v0", **kw)
+    dream = gym.make("GWMDream-MetaWorld-v0", **kw, carry_hand=args.carry_hand)
     result = compare_rollout(real, dream, expert_policy(task), args.rollout_steps, seed=args.collect.seed)
     real.close()
     write_video(result.frames, args.out / "dream_vs_real.gif", fps=real.metadata["render_fps"] // 4)

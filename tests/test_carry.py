@@ -26,8 +26,9 @@ def cloud(n: int = 40, seed: int = 0) -> torch.Tensor:
     """``[1, n, 14]`` packed Gaussians spread over a 40 cm cube, every third one invalid (opacity 0)."""
     gen = torch.Generator().manual_seed(seed)
     means = torch.rand(1, n, 3, generator=gen) * 0.4 - 0.2
+    opacities = torch.where(torch.arange(n) % 3 == 0, 0.0, 0.8)[None]
     g = Gaussians(means=means, scales=torch.full((1, n, 3), 0.01), quats=torch.tensor([1.0, 0, 0, 0]).expand(1, n, 4),
-                  opacities=torch.where(torch.arange(n) % 3 == 0, 0.0, 0.8)[None], colors=torch.rand(1, n, 3, generator=gen))
+                  opacities=opacities, colors=torch.rand(1, n, 3, generator=gen))
     return g.pack()
 
 
@@ -95,7 +96,7 @@ def test_a_carrying_model_keeps_each_bank_start_s_splats_and_dreams_them_at_its_
 
     moments = Moments.of_bank(model, [0])
     moments.carried = None
-    with pytest.raises(ValueError, match=r"moments need carried \[1, 256, 14\]: the model carries"):
+    with pytest.raises(ValueError, match=r"moments need carried \[1, 256, 14\]: these dreams carry"):
         moments.check(model, True, 1)
     moments.check(model, False, 1)  # a state dream draws nothing and needs none
 
@@ -125,3 +126,31 @@ def test_evaluate_scores_the_dream_with_and_without_carried_splats(tiny_model_pa
     for method in ("gwm", "vae"):  # the carried gripper changes what the dream and the decoder draw
         assert not np.allclose(on["per_horizon"][method]["psnr"], off["per_horizon"][method]["psnr"])
     assert on["chamfer_m"] == off["chamfer_m"]  # Chamfer scores the decoded scene alone
+
+
+def test_a_shipped_style_model_carries_in_real_started_dreams_when_asked(tiny_model_path: Path) -> None:
+    model = gwm_gym.load(tiny_model_path)  # trained without carrying: its bank keeps no carried Gaussians
+    assert model.config.carry_hand == 0
+    real = gym.make("GWMReal-MetaWorld-v0", task="reach-v3", model=model, obs_mode="state", max_episode_steps=8)
+    real.reset(seed=2)
+    dream = gym.make("GWMDream-MetaWorld-v0", model=model, obs_mode="rgb", carry_hand=0.15, max_episode_steps=8)
+    dream.reset(seed=1, options={"from_real": real})
+    batch = dream.unwrapped._batch
+    torch.testing.assert_close(batch.carried, real.unwrapped.carried_splats(0.15))
+    frame_carried, *_ = dream.step(np.zeros(4, np.float32))
+    plain = gym.make("GWMDream-MetaWorld-v0", model=model, obs_mode="rgb", max_episode_steps=8)
+    plain.reset(seed=1, options={"from_real": real})
+    assert plain.unwrapped._batch.carried is None
+    frame_plain, *_ = plain.step(np.zeros(4, np.float32))
+    assert not np.array_equal(frame_carried, frame_plain)  # the carried gripper is drawn
+
+    vector = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=2, model=model, obs_mode="rgb", carry_hand=0.15)
+    frames, _ = vector.reset(seed=0)  # start="real": a hidden twin gives each env its carried Gaussians
+    assert (vector.unwrapped._batch.carried[..., 10] > 0).any(dim=1).all()
+    vector.close()
+
+    banked = gym.make("GWMDream-MetaWorld-v0", model=model, obs_mode="rgb", start="bank", carry_hand=0.15)
+    with pytest.raises(ValueError, match=r"bank keeps no carried Gaussians, not of 0.15 m: start these dreams from"):
+        banked.reset(seed=0)
+    with pytest.raises(ValueError, match="carry_hand must be >= 0 metres"):
+        gym.make("GWMDream-MetaWorld-v0", model=model, obs_mode="rgb", carry_hand=-1.0)

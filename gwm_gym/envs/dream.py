@@ -55,10 +55,11 @@ checkpoint's bank"""
 
 
 def branch_moments(options: dict[str, Any], count: int | None, model: GaussianWorldModel,
-                   frames: bool, task: str | None = None) -> Moments | None:
+                   frames: bool, task: str | None = None, carry: float | None = None) -> Moments | None:
     """The moments the ``from_real`` or ``from_moments`` reset option gives ``count`` reset envs of a vector env
     (None: a single env, whose ``from_real`` is one twin), checked against ``model`` (dreams drawing ``frames``
-    or not); None without either option.
+    or not, carrying the Gaussians within ``carry`` metres of the hand: default the model's ``carry_hand``); None
+    without either option.
 
     Raises:
         ValueError: both options, a ``from_real`` list of another length than ``count``, a twin that cannot be
@@ -71,7 +72,7 @@ def branch_moments(options: dict[str, Any], count: int | None, model: GaussianWo
     if moments is not None:
         if not isinstance(moments, Moments):
             raise ValueError(f"from_moments must be a gwm_gym.envs.moments.Moments, got {type(moments).__name__}")
-        moments.check(model, frames, count)
+        moments.check(model, frames, count, carry)
         return moments
     if real is None:
         return None
@@ -81,7 +82,7 @@ def branch_moments(options: dict[str, Any], count: int | None, model: GaussianWo
         twins = [real_twin(r, model, frames, task) for r in real]
     else:
         twins = [real_twin(real, model, frames, task)] * count
-    return Moments.of_twins(twins, frames)
+    return Moments.of_twins(twins, frames, carry)
 
 
 def check_start(start: str) -> str:
@@ -136,6 +137,10 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         guidance_steps: state-guidance steps per dream step (:mod:`gwm_gym.models.guidance`: the frame's hand pulled
             to the state transition's); None: the model's (``config.guidance``), 0: none. Frames only: a dream in
             the state mode draws none.
+        carry_hand: the dream draws the start frame's Gaussians within this radius (metres) of the hand at the hand
+            its state predicts (:mod:`gwm_gym.models.carry`: the real gripper, fingers included); None: the model's
+            (``config.carry_hand``), 0: none. A radius other than the model's needs real starts (the bank keeps
+            the model's own).
 
     ``reset(options={"from_real": real_env})`` branches from a real twin (``GWMReal-<family>-v0``) of the same model
     (its current frames, past actions and observation), and ``reset(options={"from_moments": moments})`` from a
@@ -180,6 +185,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         compile: bool = False,
         spread_draws: int = 0,
         guidance_steps: int | None = None,
+        carry_hand: float | None = None,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self.start = check_start(start)
@@ -193,16 +199,17 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None, sampling_steps=sampling_steps,
                                  compile=compile, task=task, spread_draws=spread_draws,
-                                 guidance_steps=guidance_steps)
+                                 guidance_steps=guidance_steps, carry_hand=carry_hand)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._needs_reset = True
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         moments = branch_moments(check_reset_options(options, RESET_OPTIONS), None, self.model,
-                                 self._batch.draw_frames, self.task)
+                                 self._batch.draw_frames, self.task, self._batch.carry_hand)
         super().reset(seed=seed)
         if moments is None and self.start == "real":
-            moments = Moments.of_twins([self._starts.draw(self.np_random)], self._batch.draw_frames)
+            moments = Moments.of_twins([self._starts.draw(self.np_random)], self._batch.draw_frames,
+                                       self._batch.carry_hand)
         self._batch.reset(np.array([0]), [self.np_random], moments)
         self._needs_reset = False
         return obs_at(self._batch.observe(), 0), {"success": False, **_first(self._batch.infos())}
@@ -281,6 +288,7 @@ class DreamVectorEnv(VectorEnv):
         compile: bool = False,
         spread_draws: int = 0,
         guidance_steps: int | None = None,
+        carry_hand: float | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -299,7 +307,7 @@ class DreamVectorEnv(VectorEnv):
         self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None, sampling_steps=sampling_steps,
                                  compile=compile, task=task, spread_draws=spread_draws,
-                                 guidance_steps=guidance_steps)
+                                 guidance_steps=guidance_steps, carry_hand=carry_hand)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._rngs: list[np.random.Generator] | None = None  # env i's np_random
         self._needs_reset = True
@@ -317,7 +325,8 @@ class DreamVectorEnv(VectorEnv):
         """
         options = check_reset_options(options, VECTOR_RESET_OPTIONS)
         envs = self._chosen(options.get("envs"))
-        moments = branch_moments(options, len(envs), self.model, self._batch.draw_frames, self.task)
+        moments = branch_moments(options, len(envs), self.model, self._batch.draw_frames, self.task,
+                                 self._batch.carry_hand)
         seeds = self._seeds(seed)
         rngs = list(self._rngs) if self._rngs is not None else [None] * self.num_envs
         for i in envs:
@@ -360,7 +369,8 @@ class DreamVectorEnv(VectorEnv):
         if moments is None and self.start == "real":
             for i in envs:
                 twin = self._starts.draw(self._rngs[i])
-                self._batch.reset(np.array([i]), [self._rngs[i]], Moments.of_twins([twin], self._batch.draw_frames))
+                self._batch.reset(np.array([i]), [self._rngs[i]],
+                                  Moments.of_twins([twin], self._batch.draw_frames, self._batch.carry_hand))
             return
         self._batch.reset(envs, [self._rngs[i] for i in envs], moments)
 

@@ -61,7 +61,7 @@ class DreamBatch:
     def __init__(
         self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True,
         render: bool = True, sampling_steps: int | None = None, compile: bool = False, task: str | None = None,
-        spread_draws: int = 0, guidance_steps: int | None = None,
+        spread_draws: int = 0, guidance_steps: int | None = None, carry_hand: float | None = None,
     ) -> None:
         if model.bank_latents.shape[0] == 0:
             raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
@@ -79,6 +79,11 @@ class DreamBatch:
         if self.guidance is not None and self.guidance.steps and model.transition is None:
             raise ValueError("guidance_steps pull the frames to the state transition's hand: this model has no "
                              "state transition")
+        # the radius of the hand's carried Gaussians (metres, 0: none); the model's own unless given
+        self.carry_hand = model.config.carry_hand if carry_hand is None else float(carry_hand)
+        if self.carry_hand < 0 or (self.carry_hand and model.transition is None):
+            raise ValueError(f"carry_hand must be >= 0 metres, and the carried Gaussians follow the state "
+                             f"transition's hand: got {carry_hand} for a model with transition {model.transition}")
         self.model, self.num_envs, self.obs_mode = model, num_envs, obs_mode
         cfg = model.config.dit
         T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
@@ -102,7 +107,7 @@ class DreamBatch:
         self.memory = torch.zeros(num_envs, height, width, 3, device=device)
         self.memory_render = torch.zeros(num_envs, height, width, 3, device=device)
         # [B, K, 14] each start's Gaussians carried with the hand (config.carry_hand), None where none are carried
-        self.carried = torch.zeros(num_envs, CARRIED, PACKED_DIM, device=device) if model.config.carry_hand else None
+        self.carried = torch.zeros(num_envs, CARRIED, PACKED_DIM, device=device) if self.carry_hand else None
         self.appearance_memory = appearance_memory
         self.draw_frames = render or not frames_optional(model, obs_mode)
         self.horizon = int(model.config.protocol["max_episode_steps"])
@@ -145,8 +150,8 @@ class DreamBatch:
             if moments is None:
                 drawn.append(int(self.bank_starts[rngs[k].integers(len(self.bank_starts))]))
         if moments is None:
-            moments = Moments.of_bank(self.model, drawn)
-        moments.check(self.model, self.draw_frames, len(envs))
+            moments = Moments.of_bank(self.model, drawn, self.carry_hand)
+        moments.check(self.model, self.draw_frames, len(envs), self.carry_hand)
         self.past_actions[envs] = moments.past_actions.to(self.past_actions)
         self.previous_reward[envs] = moments.previous_reward.to(self.previous_reward)
         if self.obs is not None:

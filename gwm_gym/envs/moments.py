@@ -62,16 +62,18 @@ class Moments:
         return int(self.past_actions.shape[0])
 
     @classmethod
-    def of_twins(cls, twins: Sequence[Any], frames: bool = True) -> Moments:
+    def of_twins(cls, twins: Sequence[Any], frames: bool = True, carry: float | None = None) -> Moments:
         """The current moment of each real twin (a reset ``RealEnv``), its frames encoded once per twin where
-        ``frames``."""
+        ``frames``, with the Gaussians within ``carry`` metres of its hand (default the model's ``carry_hand``; 0:
+        none)."""
         encoded: dict[int, tuple[Tensor | None, ...]] = {}
         if frames:
             for twin in twins:
                 if id(twin) not in encoded:
-                    carried = twin.carried_splats()
+                    carried = twin.carried_splats(carry)
                     encoded[id(twin)] = (twin.context_latents()[0], twin.anchors[0],
-                                         torch.from_numpy(twin.last_frame.rgb[0]), None if carried is None else carried[0])
+                                         torch.from_numpy(twin.last_frame.rgb[0]),
+                                         None if carried is None else carried[0])
         columns = [torch.stack([encoded[id(t)][j] for t in twins])
                    if frames and encoded[id(twins[0])][j] is not None else None for j in range(4)]
         return cls(past_actions=torch.cat([t.past_actions() for t in twins]),
@@ -80,18 +82,31 @@ class Moments:
                    anchors=columns[1], rgb=columns[2], carried=columns[3])
 
     @classmethod
-    def of_bank(cls, model: GaussianWorldModel, index: Sequence[int]) -> Moments:
-        """The checkpoint's stored starts ``index``."""
+    def of_bank(cls, model: GaussianWorldModel, index: Sequence[int], carry: float | None = None) -> Moments:
+        """The checkpoint's stored starts ``index`` (with their carried Gaussians where ``carry``, default the
+        model's ``carry_hand``, is not 0).
+
+        Raises:
+            ValueError: ``carry`` is not the radius the bank's carried Gaussians were kept with.
+        """
+        carry = model.config.carry_hand if carry is None else carry
+        if carry and carry != model.config.carry_hand:
+            kept = f"of radius {model.config.carry_hand} m" if model.config.carry_hand else "no carried Gaussians"
+            raise ValueError(f"this checkpoint's bank keeps {kept}, not of {carry} m: start these dreams from real "
+                             "twins (start='real', or reset options from_real), whose frames give them, or train the "
+                             f"model with --carry-hand {carry}")
         index = torch.as_tensor(list(index), dtype=torch.long)
         return cls(past_actions=model.bank_actions[index], previous_reward=model.bank_rewards[index],
                    obs=model.bank_obs[index].double() if model.state_head is not None else None,
                    context=model.bank_latents[index], anchors=model.bank_anchors[index], rgb=model.bank_rgb[index],
-                   carried=model.bank_carried[index] if model.config.carry_hand else None)
+                   carried=model.bank_carried[index] if carry else None)
 
-    def check(self, model: GaussianWorldModel, frames: bool, count: int) -> None:
+    def check(self, model: GaussianWorldModel, frames: bool, count: int, carry: float | None = None) -> None:
         """Raise a ValueError naming the field where these are not ``count`` moments that dreams of ``model``
-        (drawing ``frames`` or not) can start from: a missing field they read, a shape that does not fit the
-        model, or a value that is not finite."""
+        (drawing ``frames`` or not, carrying the hand's Gaussians where ``carry``, default the model's
+        ``carry_hand``, is not 0) can start from: a missing field they read, a shape that does not fit the model,
+        or a value that is not finite."""
+        carry = model.config.carry_hand if carry is None else carry
         cfg = model.config.dit
         T, A, D, M, C = cfg.context_frames, cfg.action_history, cfg.action_dim, cfg.num_tokens, cfg.token_dim
         width, height = model.image_size
@@ -99,11 +114,11 @@ class Moments:
                   "context": (count, T, M, C), "anchors": (count, M, 3), "rgb": (count, height, width, 3),
                   "carried": (count, CARRIED, PACKED_DIM)}
         needed = ["past_actions", "previous_reward"] + (["obs"] if model.state_head is not None else [])
-        needed += list(FRAME_FIELDS) + (["carried"] if model.config.carry_hand else []) if frames else []
+        needed += list(FRAME_FIELDS) + (["carried"] if carry else []) if frames else []
         for name in needed:
             value = getattr(self, name)
             if value is None:
-                why = ("the model carries the hand's splats (config.carry_hand)" if name == "carried" else
+                why = ("these dreams carry the hand's Gaussians (carry_hand)" if name == "carried" else
                        "these dreams draw frames" if name in FRAME_FIELDS else "the model has a state head")
                 raise ValueError(f"moments need {name} {list(shapes[name])}: {why}")
             if tuple(value.shape) != shapes[name]:

@@ -177,15 +177,17 @@ class RealEnv(gym.Env[Any, np.ndarray]):
             self._latents = self.pipeline.latents([self._foreground(t)], self.anchors, [self._frames.state(t)])[0]
         return self._latents
 
-    def carried_splats(self) -> Tensor | None:
-        """``[1, K, 14]`` the current frame's Gaussians that a dream branched here carries with its hand
-        (:meth:`~gwm_gym.models.world_model.GaussianWorldModel.carried_splats`); None where the model carries none."""
+    def carried_splats(self, radius: float | None = None) -> Tensor | None:
+        """``[1, K, 14]`` the current frame's Gaussians within ``radius`` metres of the hand (default the model's
+        ``carry_hand``), which a dream branched here carries with its hand
+        (:meth:`~gwm_gym.models.world_model.GaussianWorldModel.carried_splats`); None for a radius of 0."""
         self._context()  # raises where there is no model, no capture or no reset
-        if not self.model.config.carry_hand:
+        radius = self.model.config.carry_hand if radius is None else radius
+        if not radius:
             return None
         t = len(self._actions)
         state = torch.from_numpy(np.asarray(self._frames.state(t), dtype=np.float32))[None]
-        return self.model.carried_splats(self._foreground(t).pack().to(self.model.device), state)
+        return self.model.carried_splats(self._foreground(t).pack().to(self.model.device), state, radius)
 
     def past_actions(self) -> Tensor:
         """``[1, A - 1, D]`` float32 actions before the current frame, oldest first (zeros before the start); also
