@@ -2,8 +2,10 @@
 not draw (``memory_composite(reach=...)``), beside the real frames, through ``gym.make`` as a user sees them.
 
     python bench/appearance_memory.py --out docs/appearance_memory.png
+    python bench/appearance_memory.py --reaches 0 --carry 0.13 --out docs/results/2026-12-24-carried-hand/frames.png
 
-Rows are horizons; columns the real frame, then the dream at each ``reach``. The scripted expert drives the real
+Rows are horizons; columns the real frame, then the dream at each ``reach``, then with the memory's own reach the
+dream carrying the start frame's Gaussians within each ``carry`` radius of the hand (``gym.make(..., carry_hand=)``). The scripted expert drives the real
 twin and the dream branched from it with the same actions (the thin fingers of the start frame are what a memory
 without reach leaves behind).
 """
@@ -37,18 +39,21 @@ class Args:
     """steps after the branch shown, one row each"""
     reaches: tuple[int, ...] = (0, 4)
     """the memory's reach of each dream column"""
+    carry: tuple[float, ...] = ()
+    """radii (m) of the carried hand Gaussians of the further dream columns"""
     scale: int = 4
     """pixel repetition of the saved picture"""
     out: Path = Path("runs/appearance_memory.png")
     """the picture"""
 
 
-def rollout(task: str, seed: int, horizons: tuple[int, ...]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def rollout(task: str, seed: int, horizons: tuple[int, ...],
+            carry_hand: float | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Real and dream policy-camera frames at ``horizons`` of one expert episode, the dream branched at reset."""
     real_id, dream_id = env_ids(task)[1], env_ids(task)[0]
     expert = family_of(task).expert(task)
     real = gym.make(real_id, task=task, obs_mode=("rgb", "state"))
-    dream = gym.make(dream_id, task=task, obs_mode="rgb")
+    dream = gym.make(dream_id, task=task, obs_mode="rgb", carry_hand=carry_hand)
     obs, _ = real.reset(seed=seed)
     dream.reset(seed=0, options={"from_real": real})
     reals, dreams = [], []
@@ -71,11 +76,14 @@ def main(args: Args) -> None:
         with patch.object(dream_batch, "memory_composite", functools.partial(memory_composite, reach=reach)):
             reals, dreams = rollout(args.task, args.seed, args.horizons)
         columns.append(dreams)
+    for radius in args.carry:
+        columns.append(rollout(args.task, args.seed, args.horizons, radius)[1])
     rows = [np.concatenate([reals[k]] + [c[k] for c in columns], axis=1) for k in range(len(args.horizons))]
     picture = np.kron(np.concatenate(rows, axis=0), np.ones((args.scale, args.scale, 1), np.uint8))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     iio.imwrite(args.out, picture)
-    print(f"{args.out}: rows h={list(args.horizons)}; columns real, then reach {list(args.reaches)}")
+    print(f"{args.out}: rows h={list(args.horizons)}; columns real, then reach {list(args.reaches)}, then carried "
+          f"{list(args.carry)}")
 
 
 if __name__ == "__main__":

@@ -126,6 +126,9 @@ def test_evaluate_scores_the_dream_with_and_without_carried_splats(tiny_model_pa
     for method in ("gwm", "vae"):  # the carried gripper changes what the dream and the decoder draw
         assert not np.allclose(on["per_horizon"][method]["psnr"], off["per_horizon"][method]["psnr"])
     assert on["chamfer_m"] == off["chamfer_m"]  # Chamfer scores the decoded scene alone
+    card = (tmp_path / "on" / "MODEL_CARD.md").read_text()
+    assert "the hand's Gaussians carried within 0.15 m)" in card
+    assert "carried" not in (tmp_path / "off" / "MODEL_CARD.md").read_text()
 
 
 def test_a_shipped_style_model_carries_in_real_started_dreams_when_asked(tiny_model_path: Path) -> None:
