@@ -2,12 +2,13 @@
 not draw (``memory_composite(reach=...)``), beside the real frames, through ``gym.make`` as a user sees them.
 
     python bench/appearance_memory.py --out docs/appearance_memory.png
-    python bench/appearance_memory.py --reaches 0 --carry 0.13 --out docs/results/2026-12-24-carried-hand/frames.png
+    python bench/appearance_memory.py --carry 0.13 --horizons 1 10 40 \
+        --out docs/results/2026-12-24-carried-hand/frames.png
 
 Rows are horizons; columns the real frame, then the dream at each ``reach``, then with the memory's own reach the
-dream carrying the start frame's Gaussians within each ``carry`` radius of the hand (``gym.make(..., carry_hand=)``). The scripted expert drives the real
-twin and the dream branched from it with the same actions (the thin fingers of the start frame are what a memory
-without reach leaves behind).
+dream carrying the start frame's Gaussians within each ``carry`` radius of the hand (``gym.make(...,
+carry_hand=)``). The scripted expert drives the real twin and the dream branched from it with the same actions
+(the thin fingers of the start frame are what a memory without reach leaves behind).
 """
 
 from __future__ import annotations
