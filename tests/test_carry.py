@@ -157,3 +157,22 @@ def test_a_shipped_style_model_carries_in_real_started_dreams_when_asked(tiny_mo
         banked.reset(seed=0)
     with pytest.raises(ValueError, match="carry_hand must be >= 0 metres"):
         gym.make("GWMDream-MetaWorld-v0", model=model, obs_mode="rgb", carry_hand=-1.0)
+
+
+@pytest.mark.slow
+def test_carrying_dreams_run_in_async_vector_env_workers(carrying_model: Path, tiny_model_path: Path) -> None:
+    def banked() -> gym.Env:
+        return gym.make("GWMDream-MetaWorld-v0", model=str(carrying_model), obs_mode="rgb", start="bank")
+
+    def real_started() -> gym.Env:
+        return gym.make("GWMDream-MetaWorld-v0", model=str(tiny_model_path), obs_mode="rgb", carry_hand=0.15)
+
+    for make in (banked, real_started):
+        workers = gym.vector.AsyncVectorEnv([make] * 2)  # Gymnasium's default start method
+        try:
+            frames, _ = workers.reset(seed=4)
+            for _ in range(2):
+                frames, *_ = workers.step(np.zeros((2, 4), np.float32))
+            assert frames.shape == (2, 64, 64, 3) and frames.std() > 0
+        finally:
+            workers.close()
