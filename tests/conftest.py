@@ -39,6 +39,22 @@ def tiny_config(root: Path, **kw) -> TrainConfig:
     )
 
 
+def step_async_dreams(make: Callable[[], Any], steps: int = 2) -> Any:
+    """The rgb frames ``[2, H, W, 3]`` of two dreams made by ``make`` in AsyncVectorEnv workers (Gymnasium's default
+    start method) after a seeded reset and ``steps`` zero-action steps; the workers are closed either way."""
+    import gymnasium as gym
+    import numpy as np
+
+    workers = gym.vector.AsyncVectorEnv([make] * 2)
+    try:
+        frames, _ = workers.reset(seed=4)
+        for _ in range(steps):
+            frames, *_ = workers.step(np.zeros((2, *workers.single_action_space.shape), np.float32))
+        return frames
+    finally:
+        workers.close()
+
+
 @pytest.fixture(scope="session")
 def tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Checkpoint directory of a tiny reach-v3 model (episodes of 8 steps), trained once per test process."""

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_config
+from conftest import step_async_dreams, tiny_config
 
 import gwm_gym
 from gwm_gym.data.collection import ProtocolConfig
@@ -168,11 +168,5 @@ def test_carrying_dreams_run_in_async_vector_env_workers(carrying_model: Path, t
         return gym.make("GWMDream-MetaWorld-v0", model=str(tiny_model_path), obs_mode="rgb", carry_hand=0.15)
 
     for make in (banked, real_started):
-        workers = gym.vector.AsyncVectorEnv([make] * 2)  # Gymnasium's default start method
-        try:
-            frames, _ = workers.reset(seed=4)
-            for _ in range(2):
-                frames, *_ = workers.step(np.zeros((2, 4), np.float32))
-            assert frames.shape == (2, 64, 64, 3) and frames.std() > 0
-        finally:
-            workers.close()
+        frames = step_async_dreams(make)
+        assert frames.shape == (2, 64, 64, 3) and frames.std() > 0

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_VAE, tiny_config
+from conftest import TINY_VAE, step_async_dreams, tiny_config
 
 import gwm_gym
 from gwm_gym.data.collection import ProtocolConfig
@@ -148,14 +148,8 @@ def test_a_model_with_hand_tokens_trains_dreams_and_branches_from_the_real_twin(
     def make() -> gym.Env:
         return gym.make("GWMDream-MetaWorld-v0", model=str(config.out), obs_mode="rgb", start="bank")
 
-    workers = gym.vector.AsyncVectorEnv([make] * 2)  # Gymnasium's default start method
-    try:
-        frames, _ = workers.reset(seed=4)
-        for _ in range(2):
-            frames, *_ = workers.step(np.zeros((2, 4), np.float32))
-        assert frames.shape == (2, 64, 64, 3) and frames.std() > 0
-    finally:
-        workers.close()
+    frames = step_async_dreams(make)
+    assert frames.shape == (2, 64, 64, 3) and frames.std() > 0
 
     result = evaluate(EvaluateConfig(model=config.out, data=config.data, out=tmp_path / "eval", horizon=4, starts=(0,),
                                      report_horizons=(1, 4), state_horizons=(1, 4), progress=False))
