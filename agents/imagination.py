@@ -104,7 +104,9 @@ class Imagination:
         obs = torch.from_numpy(np.stack([store.runs[e].obs[k] for e, k in zip(episode, t)])).to(device)
         history = torch.from_numpy(np.stack([store.histories[e][k] for e, k in zip(episode, t)])).to(device)
         task = torch.full((len(obs),), self.model.task_index(self.config.task), device=device)
-        spread = transition.disagreement(obs, history, task)
+        target = (torch.from_numpy(np.stack([store.runs[e].target[k] for e, k in zip(episode, t)])).to(device)
+                  if self.model.hand_target else None)
+        spread = transition.disagreement(obs, history, task, target)
         return self.config.cut_disagreement * float(torch.quantile(spread.double(), 0.95))
 
     def spread_limit(self) -> float:

@@ -51,6 +51,7 @@ class RealEpisodes(gym.Wrapper):
         self._successes: list[bool] = []
         self._latents: list[np.ndarray] = []
         self._rgb: list[np.ndarray] = []
+        self._targets: list[np.ndarray | None] = []  # the hand's target at each frame (None: the family has none)
         self._anchors: np.ndarray | None = None
         self._seed = 0
 
@@ -59,6 +60,7 @@ class RealEpisodes(gym.Wrapper):
         self._seed = episode_seed(self.seed, self.episodes)
         obs, info = self.env.reset(seed=self._seed, options=options)
         self._obs, self._actions, self._rewards, self._successes, self._latents, self._rgb = [], [], [], [], [], []
+        self._targets.clear()
         real = self.env.unwrapped
         self._anchors = real.anchors[0].cpu().numpy() if real.capture else None
         self._record()
@@ -74,6 +76,7 @@ class RealEpisodes(gym.Wrapper):
         """The current frame's state, and its latents and image where the twin captures."""
         real = self.env.unwrapped
         self._obs.append(np.asarray(real.last_state, np.float64))
+        self._targets.append(real.hand_target())
         if real.capture:
             self._latents.append(real.frame_latents().cpu().numpy())
             self._rgb.append(real.last_frame.rgb[0].copy())
@@ -92,7 +95,8 @@ class RealEpisodes(gym.Wrapper):
                                np.asarray(self._rewards, np.float32), np.asarray(self._successes),
                                np.full(len(self._actions), Behaviour.AGENT, np.int8),
                                *((np.stack(self._latents), self._anchors, np.stack(self._rgb))
-                                 if self._anchors is not None else ()))
+                                 if self._anchors is not None else (None, None, None)),
+                               target=None if self._targets[0] is None else np.stack(self._targets))
             self.episodes += 1
             self.on_episode(run)
         return obs, float(reward) + self.bonus * success, terminated, truncated, info
@@ -176,6 +180,7 @@ class EpisodeStore:
                                            for r, k in zip(runs, t)]),
                       "anchors": np.stack([r.anchors for r in runs]),
                       "rgb": np.stack([r.rgb[k] for r, k in zip(runs, t)])}
+        target = None if runs[0].target is None else np.stack([r.target[k] for r, k in zip(runs, t)])
         return Moments(past_actions=np.stack([self.histories[e][k][:-1] for e, k in zip(episode, t)]),
                        previous_reward=np.array([r.reward[k - 1] if k else 0.0 for r, k in zip(runs, t)], np.float32),
-                       obs=np.stack([r.obs[k] for r, k in zip(runs, t)]), **frames)
+                       obs=np.stack([r.obs[k] for r, k in zip(runs, t)]), target=target, **frames)

@@ -24,6 +24,7 @@ import tyro
 from latent_error import scored_episodes
 
 from gwm_gym.data import AGENT_INDEX_START
+from gwm_gym.evaluate import episode_start_target
 from gwm_gym.metrics import masked_squared_error, moved_mask, pooled_psnr
 from gwm_gym.models.rollout import autoregressive_rollout, context_window
 from gwm_gym.training.batches import dynamics_condition
@@ -75,7 +76,7 @@ def main(args: Args) -> None:
             actions = episode.action[t0 : t0 + H][None]
             step = iter(range(t0, t0 + H))
             dream, dream_obs = model.rollout(context, actions, past, anchors[None], generator, obs=obs[t0 : t0 + 1],
-                                             task=task)
+                                             task=task, target=episode_start_target(model, episode, t0))
             frames = {
                 "dream": dream[0],
                 "real_states": autoregressive_rollout(lambda w, h, step=step: predict(w, h, next(step)), context,

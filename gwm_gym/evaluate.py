@@ -239,9 +239,24 @@ def _dream(model: GaussianWorldModel, episode: EpisodeScenes, t0: int, H: int, l
                                    model.config.dit.action_history)
     actions = episode.action[t0 : t0 + H][None]
     start_obs = episode.obs[t0 : t0 + 1].float() if model.state_head is not None else None
+    target = episode_start_target(model, episode, t0)
     predicted, dream_obs = model.rollout(context[None], actions, past[None], anchors[None], generator, obs=start_obs,
-                                         task=task_id)
+                                         task=task_id, target=target)
     return predicted[0], dream_obs
+
+
+def episode_start_target(model: GaussianWorldModel, episode: EpisodeScenes, t0: int) -> Tensor | None:
+    """``[1, 3]`` the hand's target at frame ``t0`` of ``episode`` for a model that tracks it (None otherwise).
+
+    Raises:
+        ValueError: the model tracks it and the episode was recorded without it.
+    """
+    if not model.hand_target:
+        return None
+    if episode.target is None:
+        raise ValueError(f"episode {episode.index} of {episode.task} holds no hand targets, which this model's state "
+                         "transition tracks: collect the data again with this gwm_gym")
+    return episode.target[t0 : t0 + 1].to(model.device)
 
 
 def _frame_scores(model: GaussianWorldModel, episode: EpisodeScenes, t0: int, H: int, latents: Tensor,

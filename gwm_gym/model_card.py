@@ -97,6 +97,8 @@ def _model_lines(meta: dict, task: str) -> list[str]:
            "and the next frame, the next one from the state transition)" if dit.get("state_dim") else "")
         + ("; the state transition also reads the arm's motion within the last step"
            if (cfg.get("transition") or {}).get("velocity_input") else "")
+        + ("; it tracks the point the hand is driven to (the hand's target, from each real start)"
+           if (cfg.get("transition") or {}).get("hand_target") else "")
         + ("; the reward head reads the state observations alone" if cfg["reward"].get("latent_input") is False
            else "") + ".",
         "",

@@ -64,6 +64,12 @@ class ToyFamily:
     def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> Any:
         raise NotImplementedError("the toy family has no simulator")
 
+    def hand_target(self, task: str, action_repeat: int) -> None:
+        return None
+
+    def target_of(self, arrays: dict[str, np.ndarray]) -> None:
+        return None
+
 
 @pytest.fixture
 def toy() -> Iterator[ToyFamily]:

@@ -328,6 +328,14 @@ class FetchFamily:
     def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> FetchState:
         return FetchState.from_arrays(arrays)
 
+    def hand_target(self, task: str, action_repeat: int) -> None:
+        """None: each Fetch step sets the mocap to the gripper's own position plus the action's move, so no target
+        is held between steps."""
+        return None
+
+    def target_of(self, arrays: dict[str, np.ndarray]) -> None:
+        return None
+
     def is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         """``[...]`` bool: goals ``[..., 3]`` within :data:`DISTANCE_THRESHOLD` of each other."""
         from gymnasium_robotics.envs.fetch.fetch_env import goal_distance

@@ -16,7 +16,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from gwm_gym.capture.protocol import CaptureConfig, StateLayout, StoredState
+from gwm_gym.capture.protocol import CaptureConfig, HandTarget, StateLayout, StoredState
 from gwm_gym.capture.rgbd import HIDDEN_SITE_GROUP, RGBDRenderer, camera_id
 from gwm_gym.capture.task import CameraTask
 
@@ -282,6 +282,25 @@ class MetaWorldFamily:
 
     def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> SimState:
         return SimState.from_arrays(arrays)
+
+    def hand_target(self, task: str, action_repeat: int) -> HandTarget:
+        """The mocap target: each simulator step moves it by ``action_scale`` per unit of action (MetaWorld's
+        ``set_xyz_action``), clipped to the task's mocap bounds after each (one clip per agent step is the same, as
+        the steps of one agent step share the action)."""
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        if task not in list_tasks():
+            raise ValueError(f"{task!r} is not a MetaWorld task")
+        raw = ALL_V3_ENVIRONMENTS[task]()
+        try:
+            return HandTarget(step=float(raw.action_scale) * action_repeat,
+                              low=tuple(float(v) for v in raw.mocap_low), high=tuple(float(v) for v in raw.mocap_high))
+        finally:
+            raw.close()
+
+    def target_of(self, arrays: dict[str, np.ndarray]) -> np.ndarray | None:
+        """The mocap position (None where ``arrays`` hold no simulator state, e.g. a run recorded without it)."""
+        return None if "mocap_pos" not in arrays else np.asarray(arrays["mocap_pos"], dtype=np.float64)[..., 0, :]
 
 
 FAMILY = MetaWorldFamily()

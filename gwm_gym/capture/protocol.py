@@ -124,6 +124,23 @@ class CapturedTask(Protocol):
     def dt(self) -> float: ...
 
 
+@dataclass(frozen=True)
+class HandTarget:
+    """A hand driven to a target point that each action moves (MetaWorld's mocap weld): after an agent step the
+    target is ``clip(target + step * action[:3], low, high)``, and the hand follows it with a lag. The target is
+    simulator state the flat observation does not hold; a state transition that tracks it knows where the hand is
+    pulled (see :class:`~gwm_gym.models.transition.TransitionConfig`'s ``hand_target``).
+
+    Attributes:
+        step: metres per unit of action per agent step (over all its simulator steps).
+        low, high: the target's bounds, metres.
+    """
+
+    step: float
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+
+
 class TaskFamily(Protocol):
     """What a task family provides (one implementation per family, found through :func:`family_of`).
 
@@ -164,6 +181,14 @@ class TaskFamily(Protocol):
 
     def state_from_arrays(self, arrays: dict[str, np.ndarray]) -> Any:
         """The simulation state that ``get_state().to_arrays()`` stored."""
+
+    def hand_target(self, task: str, action_repeat: int) -> HandTarget | None:
+        """How ``task``'s actions move the point its hand is driven to, with ``action_repeat`` simulator steps per
+        agent step; None where the family's hand has no such target of its own (it follows each action directly)."""
+
+    def target_of(self, arrays: dict[str, np.ndarray]) -> np.ndarray | None:
+        """``[..., 3]`` the hand's target in states that ``get_state().to_arrays()`` stored (stacked over frames
+        or not); None for a family without a :meth:`hand_target`."""
 
 
 class GoalFamily(TaskFamily, Protocol):

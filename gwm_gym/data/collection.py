@@ -152,12 +152,14 @@ def run_behaviour(
     """Run episode ``index`` of ``task`` with the behaviour policy of ``config`` (seeded by
     :func:`episode_seeds`), calling ``on_state`` after the reset and after every step (T + 1 times)."""
     seed, rng = episode_seeds(config.seed, task, index, stream)
-    expert = family_of(task).expert(task)
+    family = family_of(task)
+    expert = family.expert(task)
     _, info = env.reset(seed=seed)
     layout = np.asarray(env.layout, dtype=np.float64)
     steps = config.capture.for_task(task).max_episode_steps
     plan = plan_behaviour(config.exploration, index, steps, env.action_space.shape[0], rng)
     obs = [np.asarray(info["state"])]
+    targets = [family.target_of(env.get_state().to_arrays())]
     on_state()
     actions, rewards, successes = [], [], []
     for t in range(steps):
@@ -167,12 +169,13 @@ def run_behaviour(
         rewards.append(reward)
         successes.append(bool(info["success"]))
         obs.append(np.asarray(info["state"]))
+        targets.append(family.target_of(env.get_state().to_arrays()))
         on_state()
         if terminated or truncated:
             break
     return BehaviourRun(seed, layout, np.stack(obs).astype(np.float64), np.stack(actions),
                         np.asarray(rewards, dtype=np.float32), np.asarray(successes, dtype=bool),
-                        plan.behaviour[: len(actions)])
+                        plan.behaviour[: len(actions)], target=None if targets[0] is None else np.stack(targets))
 
 
 def state_episodes(task: str, config: CollectConfig, progress: bool = True) -> list[BehaviourRun]:

@@ -270,6 +270,22 @@ def write_arrays(path: str | Path, arrays: dict[str, np.ndarray], compresslevel:
     write_atomic(path, write)
 
 
+def read_state(path: str | Path) -> dict[str, np.ndarray]:
+    """The simulator state arrays of an episode file (``state.<name>``, keyed ``<name>``), nothing else decompressed.
+
+    Raises:
+        FileNotFoundError, ValueError: as :func:`read_arrays`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"episode file {path} is missing")
+    try:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as npz:
+            return {k[len(STATE_PREFIX) :]: npz[k] for k in npz.files if k.startswith(STATE_PREFIX)}
+    except _READ_ERRORS as exc:
+        raise ValueError(f"episode file {path} is corrupt or incomplete: {exc!r}") from exc
+
+
 def read_arrays(path: str | Path, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
     """Read some or all arrays of an episode file, decompressing only those asked for.
 

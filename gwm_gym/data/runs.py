@@ -7,7 +7,8 @@ policy camera.
 They are what a state dream learns from: ``gwm-gym train``'s state episodes (drawn afresh by each run) and the
 real episodes of a model-based run (``gwm-gym mbpo``), which it writes one by one for ``gwm-gym finetune`` to read,
 as ``<root>/<task>/<index:06d>.npz`` (written atomically; arrays ``obs`` [T + 1, S] float64, ``action`` [T, A]
-float32, ``reward`` [T] float32, ``success`` [T] bool, ``behaviour`` [T] int8, ``layout`` [D] float64, and ``meta``,
+float32, ``reward`` [T] float32, ``success`` [T] bool, ``behaviour`` [T] int8, ``layout`` [D] float64, where the
+family has one ``target`` [T + 1, 3] float64 (the hand's target, :class:`~gwm_gym.capture.HandTarget`), and ``meta``,
 JSON of ``format_version``, ``task``, ``index``, ``seed`` and ``steps``; a captured episode adds :data:`FRAME_KEYS`:
 ``latents`` [T + 1, M, C] float32, ``anchors`` [M, 3] float32 and ``rgb`` [T + 1, H, W, 3] uint8).
 """
@@ -24,6 +25,8 @@ from gwm_gym.data.episode import read_arrays, write_arrays
 
 RUN_FORMAT_VERSION = 1
 RUN_KEYS = ("obs", "action", "reward", "success", "behaviour", "layout")
+OPTIONAL_KEYS = ("target",)
+"""arrays a run file holds where the run has them"""
 FRAME_KEYS = ("latents", "anchors", "rgb")
 """the arrays of a captured episode (all or none)"""
 
@@ -40,6 +43,8 @@ class BehaviourRun:
         latents: ``[T + 1, M, C]`` float32 normalised latents of every frame, encoded with ``anchors``
             ``[M, 3]``, the episode's token anchors; rgb: ``[T + 1, H, W, 3]`` uint8 policy-camera frames. All
             three or none (None: a capture-free episode).
+        target: ``[T + 1, 3]`` float64 the hand's target at each frame (:class:`~gwm_gym.capture.HandTarget`),
+            None for a family without one (or a run recorded before it was kept).
 
     Raises:
         ValueError: the arrays do not fit each other (the message names the first that does not).
@@ -55,11 +60,14 @@ class BehaviourRun:
     latents: np.ndarray | None = None
     anchors: np.ndarray | None = None
     rgb: np.ndarray | None = None
+    target: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         T = self.action.shape[0]
         S = self.obs.shape[-1] if self.obs.ndim == 2 else 0
         expected = {"obs": (T + 1, max(S, 1)), "reward": (T,), "success": (T,), "behaviour": (T,)}
+        if self.target is not None:
+            expected["target"] = (T + 1, 3)
         for name, shape in expected.items():
             if getattr(self, name).shape != shape:
                 raise ValueError(f"BehaviourRun.{name} must have shape {shape} for {T} actions, got "
@@ -99,6 +107,8 @@ def save_run(root: str | Path, task: str, index: int, run: BehaviourRun) -> Path
     if run.captured:
         arrays.update(latents=run.latents.astype(np.float32), anchors=run.anchors.astype(np.float32),
                       rgb=run.rgb.astype(np.uint8))
+    if run.target is not None:
+        arrays["target"] = run.target.astype(np.float64)
     write_arrays(path, {**arrays, "meta": np.array(json.dumps(meta, sort_keys=True))})
     return path
 
@@ -115,7 +125,8 @@ def load_run(path: str | Path) -> BehaviourRun:
         meta = json.loads(str(arrays.pop("meta")))
         if meta.get("format_version") != RUN_FORMAT_VERSION:
             raise ValueError(f"format version {meta.get('format_version')}; this gwm_gym reads {RUN_FORMAT_VERSION}")
-        return BehaviourRun(seed=int(meta["seed"]), **{k: arrays[k] for k in (*RUN_KEYS, *FRAME_KEYS) if k in arrays})
+        return BehaviourRun(seed=int(meta["seed"]), **{k: arrays[k] for k in (*RUN_KEYS, *FRAME_KEYS, *OPTIONAL_KEYS)
+                                                         if k in arrays})
     except (json.JSONDecodeError, AttributeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"run file {path} is corrupt or unreadable: {exc}") from exc
 

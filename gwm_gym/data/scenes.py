@@ -19,6 +19,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from gwm_gym.camera import Camera
+from gwm_gym.capture import family_of
 from gwm_gym.data.dataset import Dataset
 from gwm_gym.data.episode import Episode
 from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
@@ -66,6 +67,8 @@ class EpisodeScenes:
         action: ``[T, A]`` float32. reward: ``[T]`` float32. success: ``[T]`` bool.
         obs: ``[F, S]`` float32 the task's flat state with the goal (laid out by its family's
             :class:`~gwm_gym.capture.StateLayout`).
+        target: ``[F, 3]`` float32 the hand's target at each frame (the family's
+            :class:`~gwm_gym.capture.HandTarget`), None for a family without one.
     """
 
     task: str
@@ -77,10 +80,12 @@ class EpisodeScenes:
     reward: Tensor
     success: Tensor
     obs: Tensor
+    target: Tensor | None = None
 
     def to(self, device: torch.device | str) -> EpisodeScenes:
         """The episode with every tensor on ``device``."""
-        return EpisodeScenes(self.task, self.index, *(getattr(self, f.name).to(device) for f in fields(self)[2:]))
+        return EpisodeScenes(self.task, self.index, *(None if getattr(self, f.name) is None
+                                                      else getattr(self, f.name).to(device) for f in fields(self)[2:]))
 
 
 @dataclass
@@ -118,6 +123,12 @@ def merge_backdrops(backdrops: list[Gaussians], voxel: float) -> Gaussians:
     first = torch.full((int(inverse.max()) + 1,), merged.num_splats, dtype=torch.long)
     first.scatter_reduce_(0, inverse, torch.arange(merged.num_splats), reduce="amin")
     return merged.select(first.sort().values[None])
+
+
+def episode_target(episode: Episode) -> Tensor | None:
+    """``[F, 3]`` float32 the hand's target at each frame of ``episode`` (None for a family without one)."""
+    target = family_of(episode.task).target_of(episode.state)
+    return None if target is None else torch.from_numpy(target).float()
 
 
 def build_task_scenes(
@@ -180,6 +191,7 @@ def build_task_scenes(
                 reward=torch.from_numpy(episode.reward).float(),
                 success=torch.from_numpy(episode.success),
                 obs=torch.from_numpy(episode.obs).float(),
+                target=episode_target(episode),
             )
         )
     bar.close()

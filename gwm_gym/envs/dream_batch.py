@@ -3,10 +3,10 @@
 Dimensions: B envs, T context frames, A action history, D action dims, M tokens, C latent channels.
 
 :class:`DreamBatch` holds everything a batch of dreams carries between steps (context latents, anchors, past
-actions, previous rewards, the reward head's LSTM state, the appearance memory and, with a state head, the
-task's flat state) and advances all B with one model call; it has no Gymnasium API of its own
-(:mod:`gwm_gym.envs.dream` wraps it). Every write to that state runs without autograd, so branching a dream
-any number of times keeps memory flat.
+actions, previous rewards, the reward head's LSTM state, the appearance memory, with a state head the task's flat
+state, and with a transition that tracks it the hand's target) and advances all B with one model call; it has no
+Gymnasium API of its own (:mod:`gwm_gym.envs.dream` wraps it). Every write to that state runs without autograd, so
+branching a dream any number of times keeps memory flat.
 """
 
 from __future__ import annotations
@@ -97,6 +97,8 @@ class DreamBatch:
         # [B, S] float64 (the tasks' dtype, so a real start's goal is kept exactly); None without a state head
         self.obs = None if model.state_head is None else torch.zeros(num_envs, model.layout.dim, dtype=torch.float64,
                                                                      device=device)
+        # [B, 3] float64 the point each dream's hand is driven to (None: the transition tracks none)
+        self.target = torch.zeros(num_envs, 3, dtype=torch.float64, device=device) if model.hand_target else None
         # [B] the ensemble transition's disagreement on each dream's last step (0 after a reset; see ensembled)
         self.disagreement = torch.zeros(num_envs, dtype=torch.float64, device=device)
         width = model.config.reward.width
@@ -156,6 +158,8 @@ class DreamBatch:
         self.previous_reward[envs] = moments.previous_reward.to(self.previous_reward)
         if self.obs is not None:
             self.obs[envs] = moments.obs.to(self.obs)
+        if self.target is not None:
+            self.target[envs] = moments.target.to(self.target)
         if self.draw_frames:
             self.context[envs] = moments.context.to(self.context)
             self.anchors[envs] = moments.anchors.to(self.anchors)
@@ -178,12 +182,13 @@ class DreamBatch:
 
         def predict(window: Tensor, history: Tensor) -> Tensor:
             if self.ensembled:
-                self.disagreement = self.model.transition.disagreement(self.obs, history, self.task_ids).double()
+                self.disagreement = self.model.transition.disagreement(self.obs, history, self.task_ids,
+                                                                       self.target).double()
             if not self.draw_frames:  # the state alone; the context keeps the start frame
-                observed.append(self.model.transition(self.obs, history, self.task_ids))
+                observed.append(self.model.transition(self.obs, history, self.task_ids, self.target))
                 return window[:, -1]
             frame, next_obs = self.model.dream_step(window, history, self.anchors, self.generators, self.obs, self.edm,
-                                                    self.task_ids, self.guidance)
+                                                    self.task_ids, self.guidance, self.target)
             if self.spread_draws:
                 self.spread = self.model.sample_spread(frame, window, history, self.anchors, self.spread_generators,
                                                        self.spread_draws, self.obs, next_obs, self.edm,
@@ -199,6 +204,8 @@ class DreamBatch:
             if self.model.config.reward.state_dim:
                 observation = torch.stack([self.obs, observed[0]], dim=1).float()  # the transition's two frames
             self.obs = observed[0]
+        if self.target is not None:
+            self.target = self.model.transition.next_target(self.target, actions, self.task_ids)
         out = self.model.reward(frames, actions[:, None], self.previous_reward[:, None], self.anchors, self.lstm,
                                 observation=observation, task=self.task_ids)
         self.lstm = out.state

@@ -42,6 +42,8 @@ class Moments:
         rgb: ``[k, H, W, 3]`` uint8 real policy-camera frame (the appearance memory's start frame).
         carried: ``[k, K, 14]`` the moment's Gaussians a dream carries with its hand (needed by dreams that draw
             frames of a model with ``config.carry_hand``; :meth:`GaussianWorldModel.carried_splats`).
+        target: ``[k, 3]`` the point the hand is driven to at the moment (needed by a model whose transition tracks
+            it, :attr:`GaussianWorldModel.hand_target`; e.g. :meth:`~gwm_gym.envs.real.RealEnv.hand_target`).
     """
 
     past_actions: Tensor
@@ -51,6 +53,7 @@ class Moments:
     anchors: Tensor | None = None
     rgb: Tensor | None = None
     carried: Tensor | None = None
+    target: Tensor | None = None
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -76,10 +79,12 @@ class Moments:
                                          None if carried is None else carried[0])
         columns = [torch.stack([encoded[id(t)][j] for t in twins])
                    if frames and encoded[id(twins[0])][j] is not None else None for j in range(4)]
+        targets = [t.hand_target() for t in twins]
         return cls(past_actions=torch.cat([t.past_actions() for t in twins]),
                    previous_reward=torch.tensor([t.last_reward for t in twins], dtype=torch.float32),
                    obs=torch.from_numpy(np.stack([t.last_state for t in twins])), context=columns[0],
-                   anchors=columns[1], rgb=columns[2], carried=columns[3])
+                   anchors=columns[1], rgb=columns[2], carried=columns[3],
+                   target=None if targets[0] is None else torch.from_numpy(np.stack(targets)))
 
     @classmethod
     def of_bank(cls, model: GaussianWorldModel, index: Sequence[int], carry: float | None = None) -> Moments:
@@ -99,7 +104,8 @@ class Moments:
         return cls(past_actions=model.bank_actions[index], previous_reward=model.bank_rewards[index],
                    obs=model.bank_obs[index].double() if model.state_head is not None else None,
                    context=model.bank_latents[index], anchors=model.bank_anchors[index], rgb=model.bank_rgb[index],
-                   carried=model.bank_carried[index] if carry else None)
+                   carried=model.bank_carried[index] if carry else None,
+                   target=model.bank_targets[index].double() if model.hand_target else None)
 
     def check(self, model: GaussianWorldModel, frames: bool, count: int, carry: float | None = None) -> None:
         """Raise a ValueError naming the field where these are not ``count`` moments that dreams of ``model``
@@ -112,13 +118,15 @@ class Moments:
         width, height = model.image_size
         shapes = {"past_actions": (count, A - 1, D), "previous_reward": (count,), "obs": (count, model.layout.dim),
                   "context": (count, T, M, C), "anchors": (count, M, 3), "rgb": (count, height, width, 3),
-                  "carried": (count, CARRIED, PACKED_DIM)}
+                  "carried": (count, CARRIED, PACKED_DIM), "target": (count, 3)}
         needed = ["past_actions", "previous_reward"] + (["obs"] if model.state_head is not None else [])
+        needed += ["target"] if model.hand_target else []
         needed += list(FRAME_FIELDS) + (["carried"] if carry else []) if frames else []
         for name in needed:
             value = getattr(self, name)
             if value is None:
                 why = ("these dreams carry the hand's Gaussians (carry_hand)" if name == "carried" else
+                       "the model's state transition tracks the hand's target" if name == "target" else
                        "these dreams draw frames" if name in FRAME_FIELDS else "the model has a state head")
                 raise ValueError(f"moments need {name} {list(shapes[name])}: {why}")
             if tuple(value.shape) != shapes[name]:

@@ -189,6 +189,17 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         state = torch.from_numpy(np.asarray(self._frames.state(t), dtype=np.float32))[None]
         return self.model.carried_splats(self._foreground(t).pack().to(self.model.device), state, radius)
 
+    def hand_target(self) -> np.ndarray | None:
+        """``[3]`` float64 the point the hand is driven to now (the family's :class:`~gwm_gym.capture.HandTarget`,
+        which a dream branched here starts from where its model tracks it); None for a family without one.
+
+        Raises:
+            RuntimeError: the env has not been reset.
+        """
+        if self.last_state is None:
+            raise RuntimeError("the real env has not been reset; call reset() first")
+        return self.family.target_of(self.real.get_state().to_arrays())
+
     def past_actions(self) -> Tensor:
         """``[1, A - 1, D]`` float32 actions before the current frame, oldest first (zeros before the start); also
         without capture."""

@@ -51,7 +51,8 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.reward.num_tasks": 0, "config.transition.num_tasks": 0,
                                    "config.dit.point_inputs": 0, "config.transition.ensemble": 1,
                                    "config.guidance": GuidanceConfig(), "config.vae.hand_tokens": 0,
-                                   "config.vae.hand_radius": 0.05, "config.carry_hand": 0.0}
+                                   "config.vae.hand_radius": 0.05, "config.carry_hand": 0.0,
+                                   "config.transition.hand_target": False}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 

@@ -59,7 +59,9 @@ class GWMFeatures(nn.Module):
         task: the task of every row, for a model of several tasks; None for a single-task model.
 
     Raises:
-        ValueError: an unknown ``pool``, a ``sigma`` not > 0, or a task the model does not cover.
+        ValueError: an unknown ``pool``, a ``sigma`` not > 0, a task the model does not cover, or a model whose
+            transition tracks the hand's target (:attr:`GaussianWorldModel.hand_target`: the policy's observations do
+            not hold it).
 
     Example:
         >>> features = GWMFeatures(gwm_gym.load("reach-v3"))                       # doctest: +SKIP
@@ -72,6 +74,9 @@ class GWMFeatures(nn.Module):
         super().__init__()
         if pool not in POOLS:
             raise ValueError(f"pool must be one of {POOLS}, got {pool!r}")
+        if model.hand_target:
+            raise ValueError("this model's state transition tracks the hand's target, which the policy's observations "
+                             "do not hold: use a model trained without --transition-hand-target for GWM features")
         sigma = model.config.edm.sigma_max if sigma is None else float(sigma)
         if not sigma > 0:
             raise ValueError(f"sigma must be > 0, got {sigma}")

@@ -225,7 +225,8 @@ class GaussianWorldModel(nn.Module):
             past actions, previous reward, and the real policy-camera frame (the dream's appearance memory);
             with a state head also ``bank_obs [K, S]``, the real flat state of the start frame (goal included);
             with several tasks also ``bank_tasks [K]``, the task of each start; with ``config.carry_hand`` also
-            ``bank_carried [K, 256, 14]``, the Gaussians each start carries with the hand.
+            ``bank_carried [K, 256, 14]``, the Gaussians each start carries with the hand; with a transition that
+            tracks the hand's target (:attr:`hand_target`) also ``bank_targets [K, 3]``, that target at each start.
     """
 
     config_class: ClassVar[type[WorldModelConfig]] = WorldModelConfig  # what load rebuilds the config as
@@ -274,9 +275,17 @@ class GaussianWorldModel(nn.Module):
             self.register_buffer("bank_tasks", torch.zeros(bank_size, dtype=torch.long))
         if config.carry_hand:  # each start's Gaussians around the hand (:meth:`carried_splats`)
             self.register_buffer("bank_carried", torch.zeros(bank_size, CARRIED, PACKED_DIM))
+        if self.hand_target:
+            self.register_buffer("bank_targets", torch.zeros(bank_size, 3))
         width, height = camera.width, camera.height
         self.register_buffer("bank_rgb", torch.zeros(bank_size, height, width, 3, dtype=torch.uint8))  # policy view
         self.hash_cache = HashCache()  # the weights' hash, known from a save or a load until a tensor changes
+
+    @property
+    def hand_target(self) -> bool:
+        """Whether the model's state transition tracks the hand's target (``TransitionConfig.hand_target``): its
+        dreams then hold that target beside the state, from each real start."""
+        return self.config.transition is not None and self.config.transition.hand_target
 
     @property
     def weights_sha256(self) -> str:
@@ -487,9 +496,12 @@ class GaussianWorldModel(nn.Module):
     def dream_step(
         self, context: Tensor, history: Tensor, anchors: Tensor, generator: torch.Generator, obs: Tensor | None,
         edm: EDMConfig | None = None, task: Tensor | None = None, guidance: GuidanceConfig | None = None,
+        target: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """One dream transition: ``(next latents [B, M, C], next state [B, S] or None)``; ``edm`` as
-        :meth:`predict`'s, ``guidance`` replaces the model's (``config.guidance``).
+        :meth:`predict`'s, ``guidance`` replaces the model's (``config.guidance``), ``target [B, 3]`` the hand's
+        target at ``obs`` for a model that tracks it (:attr:`hand_target`; the caller advances its own copy with
+        ``transition.next_target``).
 
         With a state transition the state ``obs [B, S]`` is advanced first and the next frame is drawn
         conditioned on both states, then guided to the new state's hand (:mod:`gwm_gym.models.guidance`); without
@@ -504,7 +516,7 @@ class GaussianWorldModel(nn.Module):
             if obs is None:
                 raise ValueError("this model's dynamics are conditioned on the robot state: pass obs, the "
                                  "observation of the last context frame")
-            next_obs = self.transition(obs, history, task)
+            next_obs = self.transition(obs, history, task, target)
             states, points = self.dynamics_states(obs, next_obs), self.dynamics_points(obs, next_obs)
             frame = self.predict(context, history, anchors, generator, states, edm, task, points)
             return self.guided(frame, anchors, next_obs, guidance or self.config.guidance), next_obs
@@ -544,11 +556,12 @@ class GaussianWorldModel(nn.Module):
 
     def rollout(
         self, context: Tensor, actions: Tensor, past_actions: Tensor, anchors: Tensor, generator: torch.Generator,
-        obs: Tensor | None = None, task: Tensor | None = None,
+        obs: Tensor | None = None, task: Tensor | None = None, target: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """Open loop from ``context [B, T, M, C]``, future ``actions [B, H, D]``, ``past_actions [B, A - 1, D]``
-        and the state ``obs [B, S]`` of the last context frame (needed by a model with a state transition):
-        :meth:`dream_step` stepped by :func:`~gwm_gym.models.rollout.autoregressive_rollout`.
+        and the state ``obs [B, S]`` of the last context frame (needed by a model with a state transition), with the
+        hand's ``target [B, 3]`` there for a model that tracks it (:attr:`hand_target`): :meth:`dream_step` stepped
+        by :func:`~gwm_gym.models.rollout.autoregressive_rollout`.
 
         Returns:
             ``(latents [B, H, M, C], states [B, H, S] or None)`` of the H predicted frames.
@@ -557,12 +570,15 @@ class GaussianWorldModel(nn.Module):
             ValueError: a model with a state transition is given no ``obs``.
         """
         observed: list[Tensor] = []
+        targets = [target]
 
         def step(window: Tensor, history: Tensor) -> Tensor:
             frame, next_obs = self.dream_step(window, history, anchors, generator, observed[-1] if observed else obs,
-                                              task=task)
+                                              task=task, target=targets[-1])
             if next_obs is not None:
                 observed.append(next_obs)
+            if targets[-1] is not None:
+                targets.append(self.transition.next_target(targets[-1], history[:, -1], task))
             return frame
 
         frames = autoregressive_rollout(step, context, actions, past_actions)

@@ -26,23 +26,26 @@ from gwm_gym.models.world_model import GaussianWorldModel
 @dataclass
 class StateRun:
     """One capture-free state episode as tensors: ``obs [T + 1, S]`` float32, ``action [T, D]``, ``reward [T]``,
-    ``success [T]`` bool, and ``task``, the index of its task among the model's."""
+    ``success [T]`` bool, ``task``, the index of its task among the model's, and ``target [T + 1, 3]`` float32, the
+    hand's target at each frame (:class:`~gwm_gym.capture.HandTarget`; None where the run has none)."""
 
     obs: Tensor
     action: Tensor
     reward: Tensor
     success: Tensor
     task: int = 0
+    target: Tensor | None = None
 
     @classmethod
     def of(cls, run: BehaviourRun, task: int = 0) -> StateRun:
         """``run``'s arrays as tensors (of the model's task ``task``)."""
         return cls(*(torch.from_numpy(a) for a in (run.obs.astype("float32"), run.action, run.reward, run.success)),
-                   task=task)
+                   task=task, target=None if run.target is None else torch.from_numpy(run.target).float())
 
     def to(self, device: torch.device | str) -> StateRun:
         """The episode on ``device``."""
-        return StateRun(*(t.to(device) for t in (self.obs, self.action, self.reward, self.success)), task=self.task)
+        return StateRun(*(t.to(device) for t in (self.obs, self.action, self.reward, self.success)), task=self.task,
+                        target=None if self.target is None else self.target.to(device))
 
 
 def action_histories(action: Tensor, action_history: int) -> Tensor:
@@ -87,7 +90,7 @@ class TransitionBatches:
         if not self.windows:
             raise ValueError(f"no training episode has transition_horizon={K} steps; lower --transition-horizon")
         pick = draw.indices(len(self.windows), batch).tolist()
-        obs, histories, targets, tasks = [], [], [], []
+        obs, histories, targets, tasks, hand_targets = [], [], [], [], []
         for i in pick:
             index, t = self.windows[i]
             o = self.runs[index].obs
@@ -95,8 +98,21 @@ class TransitionBatches:
             histories.append(self.histories[index][t : t + K])
             targets.append(o[t + 1 : t + K + 1])
             tasks.append(self.runs[index].task)
+            if transition.config.hand_target:
+                hand_targets.append(run_target(self.runs[index])[t])
         task = torch.tensor(tasks, device=obs[0].device)
-        return transition.rollout_loss(torch.stack(obs), torch.stack(histories), torch.stack(targets), task)
+        return transition.rollout_loss(torch.stack(obs), torch.stack(histories), torch.stack(targets), task,
+                                       torch.stack(hand_targets) if hand_targets else None)
+
+
+def run_target(run: StateRun) -> Tensor:
+    """``run``'s hand targets, refused where it has none (a run recorded before they were, or of a family without
+    them) and a transition that tracks them needs them."""
+    if run.target is None:
+        raise ValueError("this state transition tracks the hand's target (hand_target), and a training or held-out "
+                         "episode has none recorded: collect its data again with this gwm_gym, or train without "
+                         "--transition-hand-target")
+    return run.target
 
 
 RewardSource = tuple[Tensor | None, Tensor | None, Tensor | None, Tensor, Tensor, Tensor, int]

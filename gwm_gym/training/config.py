@@ -155,6 +155,9 @@ class TrainConfig:
     transition_ensemble: int = TransitionConfig.ensemble
     """members of the state transition (``TransitionConfig.ensemble``): the dream steps by their mean and reports
     their disagreement"""
+    transition_hand_target: bool = TransitionConfig.hand_target
+    """the state transition also tracks the point the hand is driven to (``TransitionConfig.hand_target``; the
+    family's :class:`~gwm_gym.capture.HandTarget`, MetaWorld's mocap target), which the flat state lacks"""
     carry_hand: float = 0.0
     """the dream carries each start frame's own Gaussians within this radius (metres) of the hand with its predicted
     hand (``WorldModelConfig.carry_hand``; needs a state transition; 0: off); the bank keeps them per start"""
@@ -250,6 +253,9 @@ class TrainConfig:
             raise ValueError(f"transition_loss_scale must be one of {LOSS_SCALES}, got {self.transition_loss_scale!r}")
         if self.state_episodes < 0:
             raise ValueError(f"state_episodes must be >= 0, got {self.state_episodes}")
+        if self.transition_hand_target and family_of(self.task).hand_target(self.task, 1) is None:
+            raise ValueError(f"transition_hand_target: {family_of(self.task).name} tasks drive their hand to no "
+                             "target of their own (each action moves it directly); train without it")
         if self.transition_ensemble < 1:
             raise ValueError(f"transition_ensemble must be >= 1, got {self.transition_ensemble}")
         steps = ProtocolConfig(max_episode_steps=self.max_episode_steps).resolved(self.task).max_episode_steps
@@ -308,7 +314,8 @@ def world_model_config(config: TrainConfig, protocol: ProtocolConfig) -> WorldMo
         state=StateHeadConfig(token_dim=config.vae.latent_dim, state_dim=layout.current_dim) if with_state else None,
         transition=TransitionConfig(dit.action_dim, dit.action_history, velocity_input=layout.previous is not None,
                                     still_gate=config.transition_gate, loss_scale=config.transition_loss_scale,
-                                    num_tasks=K, ensemble=config.transition_ensemble)
+                                    num_tasks=K, ensemble=config.transition_ensemble,
+                                    hand_target=config.transition_hand_target)
         if with_transition else None,
         reward=RewardHeadConfig(token_dim=config.vae.latent_dim, action_dim=dit.action_dim,
                                 state_dim=layout.dim if with_state else 0,

@@ -16,6 +16,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from gwm_gym.capture import family_of
 from gwm_gym.data.scenes import EpisodeScenes, TaskScenes
 from gwm_gym.distributed import BatchDraw
 from gwm_gym.metrics import psnr
@@ -162,7 +163,10 @@ def transition_stage(model: GaussianWorldModel, split: Split, runs: list[StateRu
     if transition is None:  # transition_stage.steps == 0
         return
     A, K = model.config.dit.action_history, config.transition_horizon
-    training = [StateRun(e.obs.float(), e.action, e.reward, e.success, model.task_index(e.task))
+    if transition.config.hand_target:
+        repeat = int(model.config.protocol["action_repeat"])
+        transition.set_hand_target([family_of(task).hand_target(task, repeat) for task in model.config.tasks])
+    training = [StateRun(e.obs.float(), e.action, e.reward, e.success, model.task_index(e.task), e.target)
                 for e in split.train] + list(runs)
     transition.fit(torch.cat([r.obs[:-1] for r in training]), torch.cat([r.obs[1:] for r in training]))
     batches = TransitionBatches(training, A, K)
@@ -171,7 +175,8 @@ def transition_stage(model: GaussianWorldModel, split: Split, runs: list[StateRu
         loss = batches.loss(transition, config.transition_stage.batch, draw)
         return loss, {"rollout_mse": loss.item()}
 
-    val = [StateRun(e.obs.float(), e.action, e.reward, e.success, model.task_index(e.task)) for e in split.val]
+    val = [StateRun(e.obs.float(), e.action, e.reward, e.success, model.task_index(e.task), e.target)
+           for e in split.val]
 
     def validate() -> dict[str, float]:
         return transition_validation(transition, val, A)
@@ -290,3 +295,5 @@ def fill_bank(model: GaussianWorldModel, episodes: list[EpisodeScenes], anchors:
             model.bank_tasks[k] = model.task_index(episode.task)
         if model.config.carry_hand:
             model.bank_carried[k] = model.carried_splats(episode.foreground[:1], episode.obs[:1].float())[0]
+        if model.hand_target:
+            model.bank_targets[k] = episode.target[0]

@@ -15,7 +15,14 @@ from torch import Tensor
 from gwm_gym.models.state import position_errors
 from gwm_gym.models.transition import StateTransition
 from gwm_gym.models.world_model import GaussianWorldModel
-from gwm_gym.training.batches import RewardSource, StateRun, action_histories, dynamics_condition, reward_windows
+from gwm_gym.training.batches import (
+    RewardSource,
+    StateRun,
+    action_histories,
+    dynamics_condition,
+    reward_windows,
+    run_target,
+)
 
 MOMENT_STRIDE = 5
 """steps between the moments of a held-out episode that :func:`transition_validation` also rolls out from"""
@@ -47,7 +54,9 @@ def _open_loop_errors(transition: StateTransition, starts: Sequence[tuple[StateR
     ``<prefix>const_*``."""
     obs = torch.stack([r.obs[t] for r, _, t in starts])
     histories = torch.stack([h[t : t + horizon] for _, h, t in starts])
-    predicted = transition.rollout(obs, histories, torch.tensor([r.task for r, _, _ in starts], device=obs.device))
+    target = torch.stack([run_target(r)[t] for r, _, t in starts]) if transition.config.hand_target else None
+    predicted = transition.rollout(obs, histories, torch.tensor([r.task for r, _, _ in starts], device=obs.device),
+                                   target)
     real = torch.stack([r.obs[t + 1 : t + horizon + 1] for r, _, t in starts])
     hand, obj = position_errors(predicted, real, transition.layout)
     const_hand, const_obj = position_errors(obs[:, None].expand_as(real), real, transition.layout)
