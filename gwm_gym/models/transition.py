@@ -36,13 +36,14 @@ would exploit it (the model-based loop cuts imagined rollouts there).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gwm_gym.capture.protocol import StateLayout
+from gwm_gym.capture.protocol import HandTarget, StateLayout
 from gwm_gym.models.task_input import task_one_hot
 
 VELOCITY_SCALE_MIN = 1e-3
@@ -157,7 +158,7 @@ class StateTransition(nn.Module):
             self.register_buffer("target_high", torch.full((K, 3), torch.nan))
 
     @torch.no_grad()
-    def set_hand_target(self, targets: list) -> None:
+    def set_hand_target(self, targets: Sequence[HandTarget]) -> None:
         """Set each task's :class:`~gwm_gym.capture.HandTarget` (one per task of the model, in its order).
 
         Raises:
