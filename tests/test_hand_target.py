@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_config
+from conftest import step_async_dreams, tiny_config
 
 import gwm_gym
 from gwm_gym.capture import CaptureConfig, HandTarget, family_of
@@ -210,3 +210,21 @@ def test_tracking_the_target_beats_the_flat_state_under_slowly_varying_random_ac
                     error.append(float((predicted[0, -1, :3] - run.obs[t0 + 25, :3]).norm()))
         errors[hand_target] = float(np.mean(error))
     assert errors[True] < 0.6 * errors[False], errors
+
+
+def test_hand_target_dreams_run_in_async_vector_env_workers(target_model: Path) -> None:
+    """Real-started dreams in workers (Gymnasium's default start method) match the same dreams in this process."""
+
+    def make() -> gym.Env:
+        return gym.make("GWMDream-MetaWorld-v0", model=str(target_model), obs_mode="state", max_episode_steps=8)
+
+    states = step_async_dreams(make)
+    here = gym.vector.SyncVectorEnv([make] * 2)
+    try:
+        expected, _ = here.reset(seed=4)
+        for _ in range(2):
+            expected, *_ = here.step(np.zeros((2, 4), np.float32))
+    finally:
+        here.close()
+    assert states.shape == (2, 39)
+    np.testing.assert_allclose(states, expected, rtol=1e-6, atol=1e-9)
