@@ -37,7 +37,7 @@ from gwm_gym.capture import family_of
 from gwm_gym.config_json import check_same_run, json_record, with_defaults
 from gwm_gym.data import episode_split, load_runs, open_dataset
 from gwm_gym.data.dataset import MANIFEST_NAME
-from gwm_gym.data.episode import read_arrays, read_state
+from gwm_gym.data.episode import read_arrays, state_arrays
 from gwm_gym.data.runs import BehaviourRun
 from gwm_gym.device import resolve_device
 from gwm_gym.distributed import BatchDraw, Processes
@@ -226,8 +226,8 @@ def task_runs(data: Path, task: str) -> list[tuple[int, StateRun, BehaviourRun |
         out = []
         for i, record in enumerate(dataset.records):
             if record.task == task:
-                a = read_arrays(dataset.path(i), ("obs", "action", "reward", "success"))
-                target = family_of(task).target_of(read_state(dataset.path(i)))
+                a = read_arrays(dataset.path(i), ("obs", "action", "reward", "success"), state=True)
+                target = family_of(task).target_of(state_arrays(a))
                 out.append((record.index, StateRun(torch.from_numpy(a["obs"]).float(),
                                                    *(torch.from_numpy(a[k]) for k in ("action", "reward", "success")),
                                                    target=None if target is None else torch.from_numpy(target).float()),

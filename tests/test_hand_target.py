@@ -151,6 +151,19 @@ def test_model_based_real_episodes_record_the_target_and_their_moments_hand_it_o
     assert load_run(run_path(tmp_path, "reach-v3", 0)).target is not None
 
 
+def test_finetune_reads_each_dataset_episode_s_target_with_its_states(target_model: Path) -> None:
+    from gwm_gym.finetune import task_runs
+
+    dataset = open_dataset(target_model.parent / "data")
+    runs = task_runs(target_model.parent / "data", "reach-v3")
+    assert len(runs) == len(dataset)
+    for (index, run, captured), i in zip(runs, range(len(dataset))):
+        episode = dataset[i]
+        assert index == episode.index and captured is None
+        np.testing.assert_array_equal(run.obs.numpy(), episode.obs.astype(np.float32))
+        np.testing.assert_array_equal(run.target.numpy(), episode.state["mocap_pos"][:, 0].astype(np.float32))
+
+
 def test_evaluate_rolls_a_hand_target_model_out_from_each_start_s_recorded_target(target_model: Path,
                                                                                     tmp_path: Path) -> None:
     config = EvaluateConfig(model=target_model, data=target_model.parent / "data", horizon=4, starts=(0,),

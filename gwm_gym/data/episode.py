@@ -270,28 +270,13 @@ def write_arrays(path: str | Path, arrays: dict[str, np.ndarray], compresslevel:
     write_atomic(path, write)
 
 
-def read_state(path: str | Path) -> dict[str, np.ndarray]:
-    """The simulator state arrays of an episode file (``state.<name>``, keyed ``<name>``), nothing else decompressed.
-
-    Raises:
-        FileNotFoundError, ValueError: as :func:`read_arrays`.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"episode file {path} is missing")
-    try:
-        with open(path, "rb") as f, np.load(f, allow_pickle=False) as npz:
-            return {k[len(STATE_PREFIX) :]: npz[k] for k in npz.files if k.startswith(STATE_PREFIX)}
-    except _READ_ERRORS as exc:
-        raise ValueError(f"episode file {path} is corrupt or incomplete: {exc!r}") from exc
-
-
-def read_arrays(path: str | Path, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+def read_arrays(path: str | Path, keys: Iterable[str] | None = None, state: bool = False) -> dict[str, np.ndarray]:
     """Read some or all arrays of an episode file, decompressing only those asked for.
 
     Args:
         path: an episode ``.npz``.
         keys: file keys to read (see the module docstring); None reads all.
+        state: also read every simulator state array (``state.<name>``; see :func:`state_arrays`).
 
     Raises:
         FileNotFoundError: the file does not exist.
@@ -302,9 +287,16 @@ def read_arrays(path: str | Path, keys: Iterable[str] | None = None) -> dict[str
         raise FileNotFoundError(f"episode file {path} is missing")
     try:  # np.load leaves a file it opened itself open when the zip is unreadable
         with open(path, "rb") as f, np.load(f, allow_pickle=False) as npz:
-            return {key: npz[key] for key in (npz.files if keys is None else keys)}
+            wanted = list(npz.files if keys is None else keys)
+            wanted += [k for k in npz.files if state and k.startswith(STATE_PREFIX) and k not in wanted]
+            return {key: npz[key] for key in wanted}
     except _READ_ERRORS as exc:
         raise ValueError(f"episode file {path} is corrupt or incomplete: {exc!r}") from exc
+
+
+def state_arrays(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The simulator state arrays among an episode file's ``arrays``, keyed by their names without ``state.``."""
+    return {k[len(STATE_PREFIX) :]: v for k, v in arrays.items() if k.startswith(STATE_PREFIX)}
 
 
 def read_meta(path: str | Path) -> dict[str, Any]:
@@ -354,7 +346,7 @@ def load_episode(path: str | Path) -> Episode:
             kind=meta["kind"],
             layout=np.asarray(meta["layout"], dtype=np.float64),
             camera=Camera.from_dict(meta["camera"]),
-            state={k[len(STATE_PREFIX) :]: v for k, v in arrays.items() if k.startswith(STATE_PREFIX)},
+            state=state_arrays(arrays),
             **{k: arrays[k] for k in ("rgb", "depth", "action", "reward", "success", "obs", "behaviour")},
         )
     except (KeyError, TypeError, ValueError) as exc:
