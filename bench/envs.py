@@ -6,6 +6,7 @@
     python bench/envs.py --obs-mode state --model runs/models/reach-v3-r --no-real-capture --dream-render
     python bench/envs.py --obs-mode latent --device cuda --num-envs 32 256 1024   # the dreams on a GPU
     python bench/envs.py --obs-mode latent --num-envs 32 --compile --guidance-steps 0   # the dream's speed levers
+    python bench/envs.py --obs-mode latent --num-envs 32 --sampling-steps 1 --sampling-precision bfloat16
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ class Args:
     the reward need none (a state dream of a model with a transition and a reward head over the state)"""
     sampling_steps: int | None = None
     """the dreams' EDM sampler steps (``gym.make(..., sampling_steps=)``); default the model's"""
+    sampling_precision: str | None = None
+    """the DiT calls' arithmetic, "float32" or "bfloat16" (``gym.make(..., sampling_precision=)``); default the
+    model's"""
     guidance_steps: int | None = None
     """the dreams' state-guidance steps (``gym.make(..., guidance_steps=)``); default the model's"""
     compile: bool = False
@@ -82,7 +86,8 @@ def main(args: Args) -> None:
     real = gym.make("GWMReal-MetaWorld-v0", capture=args.real_capture, **kw)
     real_rate = steps_per_second(real, 1, args.steps, args.repeats)
     real.close()
-    dream = {"sampling_steps": args.sampling_steps, "guidance_steps": args.guidance_steps, "compile": args.compile}
+    dream = {"sampling_steps": args.sampling_steps, "sampling_precision": args.sampling_precision,
+             "guidance_steps": args.guidance_steps, "compile": args.compile}
     print(f"{args.task}, obs_mode={args.obs_mode}, real capture {args.real_capture}, dream render "
           f"{args.dream_render}, dreams {dream}, torch threads {torch.get_num_threads()}, device {model.device}\n")
     print(f"| env | envs | steps/s | ratio to real |\n|---|---|---|---|\n| real twin | 1 | {real_rate:.1f} | 1.00 |")

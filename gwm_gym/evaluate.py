@@ -88,7 +88,9 @@ class EvaluateConfig:
     seed: int = 0
     """sampler seed"""
     sampling_steps: int | None = None
-    """EDM sampler steps; default the model's own (3)"""
+    """EDM sampler steps; default the model's own"""
+    sampling_precision: str | None = None
+    """the DiT calls' arithmetic, "float32" or "bfloat16" (``EDMConfig.precision``); default the model's own"""
     guidance_steps: int | None = None
     """state-guidance steps per dream step (``GuidanceConfig.steps``; 0: none); default the model's own"""
     guidance_step_size: float | None = None
@@ -146,6 +148,7 @@ def evaluate(config: EvaluateConfig) -> dict:
     result = summarise(rollouts, config.horizon, config.report_horizons, config.state_horizons)
     result["driver"] = random_driver(dataset.manifest.exploration)
     result["sampling_steps"] = model.config.edm.num_steps
+    result["sampling_precision"] = model.config.edm.precision
     result["guidance"] = asdict(model.config.guidance)
     result["carry_hand"] = model.config.carry_hand
     card = model_card(model.meta, result, task)  # whole, or an error before anything is written
@@ -163,8 +166,10 @@ def _load_model(config: EvaluateConfig, device: torch.device) -> GaussianWorldMo
             and ``config.task`` is unset.
     """
     model = GaussianWorldModel.load(config.model, device=device)
-    if config.sampling_steps is not None:
-        model.config = replace(model.config, edm=replace(model.config.edm, num_steps=config.sampling_steps))
+    sampler = {"num_steps": config.sampling_steps, "precision": config.sampling_precision}
+    sampler = {k: v for k, v in sampler.items() if v is not None}
+    if sampler:
+        model.config = replace(model.config, edm=replace(model.config.edm, **sampler))
     guidance = {"steps": config.guidance_steps, "step_size": config.guidance_step_size}
     guidance = {k: v for k, v in guidance.items() if v is not None}
     if guidance:

@@ -134,6 +134,7 @@ def _evaluation_lines(result: dict) -> list[str]:
     return [
         f"## Evaluation ({result['rollouts']} open-loop rollouts on held-out episodes, policy camera, "
         f"{result['sampling_steps']} sampling steps"
+        + (" in bfloat16" if result.get("sampling_precision") == "bfloat16" else "")
         + (", {steps} state-guidance steps of {step_size:g}".format(**result["guidance"])
            if (result.get("guidance") or {}).get("steps") else "")
         + (f", the hand's Gaussians carried within {result['carry_hand']:g} m" if result.get("carry_hand") else "")

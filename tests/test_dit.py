@@ -95,6 +95,25 @@ def test_adaln_zero_init_makes_the_network_output_zero(positions: str) -> None:
     assert (out == 0).all()
 
 
+@pytest.mark.parametrize("positions", ["index", "xyz"])
+def test_a_precomputed_context_memory_gives_the_same_output_at_every_noise_level(positions: str) -> None:
+    cfg = DiTConfig(token_dim=C, num_tokens=M, action_dim=D, context_frames=3, width=24, depth=2, heads=2,
+                    positions=positions)
+    net = randomized(DiT(cfg)).eval()
+    inputs = dit_inputs(cfg)
+    memory = net.context_memory(inputs["context"], inputs.get("positions"))
+    assert len(memory) == cfg.depth
+    assert [tuple(t.shape) for t in memory[0]] == [(3, cfg.heads, 3 * M, cfg.head_dim)] * 2
+    for c_noise in (-1.0, 0.0, 0.4):
+        inputs["c_noise"] = torch.full((3,), c_noise)
+        torch.testing.assert_close(net(**inputs, context_memory=memory), net(**inputs), rtol=0, atol=0)
+    other = dit_inputs(cfg, seed=1)  # another context's memory changes the output: the cache is read
+    stale = net.context_memory(other["context"], inputs.get("positions"))
+    assert (net(**inputs, context_memory=stale) - net(**inputs)).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="one entry per block"):
+        net(**inputs, context_memory=memory[:1])
+
+
 @pytest.mark.parametrize("name", ["x", "c_noise", "context", "actions", "positions"])
 def test_wrong_input_shapes_name_the_input(name: str) -> None:
     """A mis-shaped input raises a ValueError naming it, instead of a broadcasting error deep inside."""

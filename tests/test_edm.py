@@ -64,6 +64,7 @@ def gaussian_denoiser(mean: Tensor, std: Tensor):
         ({"rho": 0.0}, "rho"),
         ({"num_steps": 0}, "num_steps"),
         ({"sampler": "ddim"}, "euler"),
+        ({"precision": "float16"}, "precision must be one of"),
     ],
 )
 def test_config_rejects_bad_values(kwargs: dict, message: str) -> None:

@@ -116,6 +116,22 @@ def test_sampling_steps_set_the_dreams_sampler(tiny_model_path: Path) -> None:
         gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, sampling_steps=0)
 
 
+def test_sampling_precision_runs_the_dit_in_bfloat16(tiny_model_path: Path) -> None:
+    """``sampling_precision="bfloat16"`` dreams as the model would with ``EDMConfig.precision`` bfloat16: float32
+    observations near the float32 dream's but not equal to them (the DiT's calls did run in bfloat16); an unknown
+    precision is refused by name."""
+    model = gwm_gym.load(tiny_model_path)
+    bf16 = gwm_gym.load(tiny_model_path)
+    bf16.config = replace(bf16.config, edm=replace(bf16.config.edm, precision="bfloat16"))
+    low, full = latent_rollout(model, sampling_precision="bfloat16"), latent_rollout(model)
+    np.testing.assert_array_equal(low, latent_rollout(bf16))
+    assert low.dtype == full.dtype == np.float32 and model.config.edm.precision == "float32"
+    assert not np.array_equal(low, full)
+    np.testing.assert_allclose(low, full, atol=0.05 * np.abs(full).max())
+    with pytest.raises(ValueError, match="sampling_precision must be one of"):
+        gym.make("GWMDream-MetaWorld-v0", obs_mode="latent", model=model, sampling_precision="float16")
+
+
 def test_guidance_steps_set_the_dreams_state_guidance(tiny_model_path: Path, stateless_model_path: Path) -> None:
     """``guidance_steps`` dreams as the model would with that guidance (the shared model untouched), single, batched
     and in an AsyncVectorEnv worker; a model without a state transition refuses it."""

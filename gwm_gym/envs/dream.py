@@ -123,9 +123,9 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
             layouts and goals; ``"bank"``: the checkpoint's recorded starts, no simulator.
         family: the task family the env ID names; None accepts any (goal-conditioned tasks are
             :class:`~gwm_gym.envs.goal_dream.GoalDreamEnv`'s).
-        sampling_steps: EDM sampler steps per dream step; None: the model's (3). One step draws the next frame
-            with a single DiT call, 2.8x the steps per second of one latent dream (``bench/world_model.py``);
-            what it costs in fidelity, ``gwm-gym evaluate --sampling-steps 1`` measures.
+        sampling_steps: EDM sampler steps per dream step; None: the model's (``config.edm.num_steps``). One step
+            draws the next frame with a single DiT call (``bench/dream_step.py``); what it costs in fidelity,
+            ``gwm-gym evaluate --sampling-steps 1`` measures.
         device: where the model, the dream's state and its sampling noise live (``auto``, ``cpu``, ``cuda``,
             ``cuda:N``); None: a given model's device, the CPU for a named one. Observations, rewards and infos
             come back as numpy whatever the device; a given model is moved there in place.
@@ -141,6 +141,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
             its state predicts (:mod:`gwm_gym.models.carry`: the real gripper, fingers included); None: the model's
             (``config.carry_hand``), 0: none. A radius other than the model's needs real starts (the bank keeps
             the model's own).
+        sampling_precision: ``"float32"`` or ``"bfloat16"``: the arithmetic of the DiT calls (``EDMConfig.precision``;
+            bfloat16 under ``torch.autocast``, faster on CPUs with bfloat16 units and on GPUs); None: the model's.
 
     ``reset(options={"from_real": real_env})`` branches from a real twin (``GWMReal-<family>-v0``) of the same model
     (its current frames, past actions and observation), and ``reset(options={"from_moments": moments})`` from a
@@ -186,6 +188,7 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         spread_draws: int = 0,
         guidance_steps: int | None = None,
         carry_hand: float | None = None,
+        sampling_precision: str | None = None,
     ) -> None:
         self.render_mode = check_render_mode(render_mode)
         self.start = check_start(start)
@@ -199,7 +202,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         self._batch = DreamBatch(self.model, 1, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None, sampling_steps=sampling_steps,
                                  compile=compile, task=task, spread_draws=spread_draws,
-                                 guidance_steps=guidance_steps, carry_hand=carry_hand)
+                                 guidance_steps=guidance_steps, carry_hand=carry_hand,
+                                 sampling_precision=sampling_precision)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._needs_reset = True
 
@@ -289,6 +293,7 @@ class DreamVectorEnv(VectorEnv):
         spread_draws: int = 0,
         guidance_steps: int | None = None,
         carry_hand: float | None = None,
+        sampling_precision: str | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -307,7 +312,8 @@ class DreamVectorEnv(VectorEnv):
         self._batch = DreamBatch(self.model, num_envs, self.obs_mode, appearance_memory,
                                  render=self.render_mode is not None, sampling_steps=sampling_steps,
                                  compile=compile, task=task, spread_draws=spread_draws,
-                                 guidance_steps=guidance_steps, carry_hand=carry_hand)
+                                 guidance_steps=guidance_steps, carry_hand=carry_hand,
+                                 sampling_precision=sampling_precision)
         self._starts = RealStarts(task, self.model, capture=self._batch.draw_frames)
         self._rngs: list[np.random.Generator] | None = None  # env i's np_random
         self._needs_reset = True

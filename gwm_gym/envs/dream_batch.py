@@ -30,6 +30,7 @@ from gwm_gym.envs.observations import (
 )
 from gwm_gym.envs.real import GoalRealEnv, RealEnv
 from gwm_gym.models.carry import CARRIED
+from gwm_gym.models.edm import PRECISIONS
 from gwm_gym.models.memory import memory_composite
 from gwm_gym.models.rollout import rollout_step
 from gwm_gym.models.world_model import GaussianWorldModel
@@ -62,6 +63,7 @@ class DreamBatch:
         self, model: GaussianWorldModel, num_envs: int, obs_mode: ObsMode, appearance_memory: bool = True,
         render: bool = True, sampling_steps: int | None = None, compile: bool = False, task: str | None = None,
         spread_draws: int = 0, guidance_steps: int | None = None, carry_hand: float | None = None,
+        sampling_precision: str | None = None,
     ) -> None:
         if model.bank_latents.shape[0] == 0:
             raise ValueError("the model holds no start contexts (bank_size 0); train it with `gwm-gym train`")
@@ -71,10 +73,16 @@ class DreamBatch:
             raise ValueError(f"the model's bank holds no start of {task!r}")
         if sampling_steps is not None and sampling_steps < 1:
             raise ValueError(f"sampling_steps must be >= 1 (or None: the model's), got {sampling_steps}")
+        if sampling_precision is not None and sampling_precision not in PRECISIONS:
+            raise ValueError(f"sampling_precision must be one of {PRECISIONS} (or None: the model's), got "
+                             f"{sampling_precision!r}")
         if spread_draws < 0:
             raise ValueError(f"spread_draws must be >= 0, got {spread_draws}")
-        # the sampler's settings with another step count, or None for the model's own; the same for the guidance
-        self.edm = None if sampling_steps is None else replace(model.config.edm, num_steps=sampling_steps)
+        # the sampler's settings with another step count or precision, or None for the model's own; the same for
+        # the guidance
+        sampler = {"num_steps": sampling_steps, "precision": sampling_precision}
+        sampler = {k: v for k, v in sampler.items() if v is not None}
+        self.edm = replace(model.config.edm, **sampler) if sampler else None
         self.guidance = None if guidance_steps is None else replace(model.config.guidance, steps=guidance_steps)
         if self.guidance is not None and self.guidance.steps and model.transition is None:
             raise ValueError("guidance_steps pull the frames to the state transition's hand: this model has no "

@@ -69,9 +69,10 @@ class GoalDreamEnv(DreamEnv):
                  model: str | GaussianWorldModel | None = None, appearance_memory: bool = True,
                  start: str = "real", family: str | None = None, sampling_steps: int | None = None,
                  device: str | None = None, compile: bool = False, spread_draws: int = 0,
-                 guidance_steps: int | None = None, carry_hand: float | None = None) -> None:
+                 guidance_steps: int | None = None, carry_hand: float | None = None,
+                 sampling_precision: str | None = None) -> None:
         super().__init__(task, obs_mode, render_mode, model, appearance_memory, start, family, sampling_steps,
-                         device, compile, spread_draws, guidance_steps, carry_hand)
+                         device, compile, spread_draws, guidance_steps, carry_hand, sampling_precision)
         self._goal = _GoalTerms(task, self.model, self.obs_mode)
         self.observation_space = self._goal.space
 
@@ -102,9 +103,11 @@ class GoalDreamVectorEnv(DreamVectorEnv):
                  render_mode: str | None = None, model: str | GaussianWorldModel | None = None,
                  appearance_memory: bool = True, start: str = "real", family: str | None = None,
                  sampling_steps: int | None = None, device: str | None = None, compile: bool = False,
-                 spread_draws: int = 0, guidance_steps: int | None = None, carry_hand: float | None = None) -> None:
+                 spread_draws: int = 0, guidance_steps: int | None = None, carry_hand: float | None = None,
+                 sampling_precision: str | None = None) -> None:
         super().__init__(num_envs, task, obs_mode, render_mode, model, appearance_memory, start, family,
-                         sampling_steps, device, compile, spread_draws, guidance_steps, carry_hand)
+                         sampling_steps, device, compile, spread_draws, guidance_steps, carry_hand,
+                         sampling_precision)
         self._goal = _GoalTerms(task, self.model, self.obs_mode)
         self.single_observation_space = self._goal.space
         self.observation_space = batch_space(self._goal.space, num_envs)

@@ -52,7 +52,7 @@ LEGACY_DEFAULTS: dict[str, Any] = {"config.delta_context": False, "config.dit.st
                                    "config.dit.point_inputs": 0, "config.transition.ensemble": 1,
                                    "config.guidance": GuidanceConfig(), "config.vae.hand_tokens": 0,
                                    "config.vae.hand_radius": 0.05, "config.carry_hand": 0.0,
-                                   "config.transition.hand_target": False}
+                                   "config.transition.hand_target": False, "config.edm.precision": "float32"}
 """What a config field lacking from a checkpoint written before the field existed means, by its path in
 ``config.json``; every other field must be present (a field added later gets its entry here)."""
 

@@ -36,6 +36,7 @@ POINT_SCALE = 0.1  # metres per unit of a point's offset from a token's anchor
 POINT_RADII = (0.05, 0.15)  # metres: the widths of the proximity kernels exp(-d^2 / 2 r^2)
 
 Rope = tuple[Tensor, Tensor]  # (cos, sin), each [B, 1, L, R] for R rotated pairs of a head
+KeysValues = tuple[Tensor, Tensor]  # an attention's keys (normed and rotated) and values, each [B, h, S, d]
 
 
 @dataclass(frozen=True)
@@ -187,17 +188,22 @@ class Attention(nn.Module):
         self.key_norm = nn.RMSNorm(config.head_dim)
         self.proj = nn.Linear(config.width, config.width)
 
-    def forward(self, x: Tensor, memory: Tensor, rope_q: Rope | None = None, rope_k: Rope | None = None) -> Tensor:
-        """``x [B, L, W]`` attends to ``memory [B, S, W]``; returns ``[B, L, W]``."""
-        B, L, W = x.shape
-        S = memory.shape[1]
-        q = self.query_norm(self.query(x).view(B, L, self.heads, -1).transpose(1, 2))  # [B, h, L, d]
+    def keys_values(self, memory: Tensor, rope_k: Rope | None = None) -> KeysValues:
+        """The normed, rotated keys and the values of ``memory [B, S, W]``: ``[B, h, S, d]`` each."""
+        B, S, _ = memory.shape
         k, v = self.key_value(memory).view(B, S, 2, self.heads, -1).permute(2, 0, 3, 1, 4)  # [B, h, S, d] each
         k = self.key_norm(k)
+        return (k if rope_k is None else apply_rope(k, rope_k)), v
+
+    def forward(self, x: Tensor, memory: Tensor | KeysValues, rope_q: Rope | None = None,
+                rope_k: Rope | None = None) -> Tensor:
+        """``x [B, L, W]`` attends to ``memory [B, S, W]`` (or to its :meth:`keys_values`, ``rope_k`` then
+        unused); returns ``[B, L, W]``."""
+        B, L, W = x.shape
+        q = self.query_norm(self.query(x).view(B, L, self.heads, -1).transpose(1, 2))  # [B, h, L, d]
+        k, v = memory if isinstance(memory, tuple) else self.keys_values(memory, rope_k)
         if rope_q is not None:
             q = apply_rope(q, rope_q)
-        if rope_k is not None:
-            k = apply_rope(k, rope_k)
         out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
         return self.proj(out.transpose(1, 2).reshape(B, L, W))
 
@@ -230,8 +236,10 @@ class Block(nn.Module):
         self.mlp = MLP(config)
         self.modulation = nn.Linear(config.width, 3 * self.SUBLAYERS * config.width)  # shift, scale, gate each
 
-    def forward(self, x: Tensor, noise: Tensor, context: Tensor, actions: Tensor, rope_x: Rope, rope_c: Rope) -> Tensor:
-        """``x [B, M, W]``, ``noise [B, W]``, ``context [B, T M, W]``, ``actions [B, A, W]`` -> ``[B, M, W]``."""
+    def forward(self, x: Tensor, noise: Tensor, context: Tensor | KeysValues, actions: Tensor, rope_x: Rope,
+                rope_c: Rope | None) -> Tensor:
+        """``x [B, M, W]``, ``noise [B, W]``, ``context [B, T M, W]`` (or its keys and values for
+        ``context_attn``), ``actions [B, A, W]`` -> ``[B, M, W]``."""
         mods = self.modulation(F.silu(noise))[:, None].chunk(3 * self.SUBLAYERS, dim=-1)  # each [B, 1, W]
 
         def modulated(i: int, h: Tensor) -> Tensor:
@@ -333,9 +341,27 @@ class DiT(nn.Module):
                 raise ValueError(f"{name} must be {list(shape)} (B, M, C, T, A, D = {B}, {M}, {C}, {T}, {A}, {D}), "
                                  f"got {list(value.shape)}")
 
+    def _positions(self, positions: Tensor | None, like: Tensor) -> Tensor:
+        """The tokens' RoPE positions: ``positions`` for ``"xyz"``, else the token index ``[B, M, 1]``."""
+        if positions is not None:
+            return positions
+        B, M = like.shape[0], self.config.num_tokens
+        return torch.arange(M, device=like.device, dtype=like.dtype)[None, :, None].expand(B, M, 1)
+
+    def context_memory(self, context: Tensor, positions: Tensor | None = None) -> list[KeysValues]:
+        """Per block, the keys and values its context attention reads from the clean past frames ``context
+        [B, T, M, C]`` (``positions`` as :meth:`forward`'s): the same at every noise level, so a sampler computes them
+        once per frame and passes them to every call as ``context_memory``."""
+        T = context.shape[1]
+        rope_c = tuple(t.repeat(1, 1, T, 1) for t in rope(self._positions(positions, context), self.rope_freqs))
+        ctx = self.context_in(context) + self.frame_embedding[:, None]  # [B, T, M, W]
+        ctx = self.context_norm(ctx.flatten(1, 2))  # [B, T M, W], frame-major like rope_c
+        return [block.context_attn.keys_values(ctx, rope_c) for block in self.blocks]
+
     def forward(
         self, x: Tensor, c_noise: Tensor, context: Tensor, actions: Tensor, positions: Tensor | None = None,
         states: Tensor | None = None, task: Tensor | None = None, points: Tensor | None = None,
+        context_memory: list[KeysValues] | None = None,
     ) -> Tensor:
         """Network output F for the noisy next frame.
 
@@ -348,6 +374,8 @@ class DiT(nn.Module):
             states: ``[B, S]`` the normalised robot-state vector when ``state_dim`` > 0, else None.
             task: ``[B]`` task indices when ``num_tasks`` > 0 (not read otherwise).
             points: ``[B, P, 3]`` tracked points (metres) when ``point_inputs`` > 0, else None.
+            context_memory: :meth:`context_memory` of ``context`` and ``positions``, computed once for all the
+                sampler's calls on one frame (None: computed here).
 
         Returns:
             ``[B, M, C]``.
@@ -358,18 +386,18 @@ class DiT(nn.Module):
         self._check_inputs(x, c_noise, context, actions, positions, states, points)
         B, M, _ = x.shape
         task = check_task(task, self.config.num_tasks, B)
-        T = self.config.context_frames
-        if positions is None:
-            positions = torch.arange(M, device=x.device, dtype=x.dtype)[None, :, None].expand(B, M, 1)
+        if context_memory is None:
+            context_memory = self.context_memory(context, positions)
+        elif len(context_memory) != len(self.blocks):
+            raise ValueError(f"context_memory must hold one entry per block ({len(self.blocks)}), got "
+                             f"{len(context_memory)}")
+        positions = self._positions(positions, x)
         rope_x = rope(positions, self.rope_freqs)  # cos, sin [B, 1, M, R]
-        rope_c = tuple(t.repeat(1, 1, T, 1) for t in rope_x)  # [B, 1, T M, R], frame-major like the context
 
         angles = c_noise[:, None] * self.noise_freqs  # [B, W / 2]
         noise = self.noise_mlp(torch.cat([angles.cos(), angles.sin()], dim=-1))  # [B, W]
         if task is not None:
             noise = noise + self.task_embedding(task)
-        ctx = self.context_in(context) + self.frame_embedding[:, None]  # [B, T, M, W]
-        ctx = self.context_norm(ctx.flatten(1, 2))  # [B, T M, W]
         act = self.action_norm(self.action_in(actions) + self.action_time_embedding)  # [B, A, W]
         if states is not None:
             act = torch.cat([act, self.state_in(states)[:, None]], dim=1)  # [B, A + 1, W]
@@ -382,7 +410,7 @@ class DiT(nn.Module):
         if points is not None:
             stacked.append(point_features(positions, points))
         h = self.token_in(torch.cat(stacked, dim=-1))  # [B, M, W]
-        for block in self.blocks:
-            h = block(h, noise, ctx, act, rope_x, rope_c)
+        for block, memory in zip(self.blocks, context_memory):
+            h = block(h, noise, memory, act, rope_x, None)
         shift, scale = self.out_modulation(F.silu(noise))[:, None].chunk(2, dim=-1)  # [B, 1, W] each
         return self.token_out(self.out_norm(h) * (1 + scale) + shift)

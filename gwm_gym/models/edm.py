@@ -16,6 +16,7 @@ from torch import Tensor, nn
 from gwm_gym.models.noise import Generators, normal
 
 SAMPLERS = ("euler", "heun")
+PRECISIONS = ("float32", "bfloat16")
 
 DenoiserFn = Callable[..., Tensor]  # (x [B, ...], sigma [B], **cond) -> denoised x [B, ...]
 Callback = Callable[[int, float, Tensor], None]  # (step, sigma of the step, x after the step)
@@ -34,6 +35,9 @@ class EDMConfig:
         rho: curvature of the Karras schedule, > 0.
         num_steps: sampler steps, >= 1 (Euler calls the denoiser once a step, Heun twice except the last).
         sampler: ``"euler"`` or ``"heun"``.
+        precision: the arithmetic of the sampler's network calls: ``"float32"``, or ``"bfloat16"`` (under
+            ``torch.autocast``; the sample itself stays float32), which CPUs with bfloat16 matrix units and GPUs
+            run faster.
     """
 
     sigma_data: float = 0.5
@@ -44,6 +48,7 @@ class EDMConfig:
     rho: float = 7.0
     num_steps: int = 3
     sampler: Literal["euler", "heun"] = "euler"
+    precision: Literal["float32", "bfloat16"] = "float32"
 
     def __post_init__(self) -> None:
         if self.sigma_data <= 0:
@@ -58,6 +63,8 @@ class EDMConfig:
             raise ValueError(f"num_steps must be >= 1, got {self.num_steps}")
         if self.sampler not in SAMPLERS:
             raise ValueError(f"sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 def preconditioning(sigma: Tensor, sigma_data: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:

@@ -10,6 +10,7 @@ normalised ones the dynamics works in. Checkpoints are :mod:`gwm_gym.models.chec
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -442,12 +443,17 @@ class GaussianWorldModel(nn.Module):
         ``generator`` is one, or one per row (see :func:`~gwm_gym.models.edm.sample`);
         a model with a state transition also needs the DiT's ``states`` (:meth:`dynamics_states`), and one whose
         DiT has point inputs its ``points`` (:meth:`dynamics_points`). ``edm`` replaces the model's sampler
-        settings (e.g. fewer steps)."""
+        settings (e.g. fewer steps, bfloat16 calls)."""
+        edm = edm or self.config.edm
         cond = self.dit_condition(anchors, task, states, points)
-        sampled = sample(self.denoiser, tuple(context[:, 0].shape), edm or self.config.edm, generator,
-                         device=context.device, dtype=context.dtype, context=self.dynamics_context(context),
-                         actions=history, **cond)
-        return self.to_frame(sampled, context[:, -1])
+        frames = self.dynamics_context(context)
+        with torch.autocast(context.device.type, torch.bfloat16, enabled=edm.precision == "bfloat16"), \
+                warnings.catch_warnings():  # RMSNorm of bfloat16 inputs runs unfused, as it should here
+            warnings.filterwarnings("ignore", "Mismatch dtype between input and weight", UserWarning)
+            memory = self.denoiser.network.context_memory(frames, cond.get("positions"))  # once for every call
+            sampled = sample(self.denoiser, tuple(context[:, 0].shape), edm, generator, device=context.device,
+                             dtype=context.dtype, context=frames, actions=history, context_memory=memory, **cond)
+        return self.to_frame(sampled.to(context.dtype), context[:, -1])
 
     def dit_condition(self, anchors: Tensor, task: Tensor | None = None, states: Tensor | None = None,
                       points: Tensor | None = None) -> dict[str, Tensor]:
