@@ -157,13 +157,15 @@ EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {
     "splat": SplatExtractor,
     "latent": LatentExtractor,
 }
-MODES = (*EXTRACTORS, "state")
-"""the observation modes with an extractor (``state`` is flattened)"""
+FLAT_MODES = ("state", "proprio")
+"""the vector modes, which SB3's own flattening takes"""
+MODES = (*EXTRACTORS, *FLAT_MODES)
+"""the observation modes with an extractor (the vectors of :data:`FLAT_MODES` are flattened)"""
 
 
 class ModesExtractor(BaseFeaturesExtractor):
     """A ``Dict`` observation of several modes (keys of :data:`MODES`): each key through its mode's extractor
-    (``state`` flattened), the features concatenated in key order.
+    (``state`` and ``proprio`` flattened), the features concatenated in key order.
 
     Args:
         observation_space: ``Dict`` whose keys are mode names.
@@ -177,7 +179,7 @@ class ModesExtractor(BaseFeaturesExtractor):
         unknown = sorted(set(observation_space.spaces) - set(MODES))
         if unknown:
             raise ValueError(f"ModesExtractor takes the keys {MODES}, got {unknown}")
-        extractors = {key: FlattenExtractor(space) if key == "state" else EXTRACTORS[key](space, features_dim)
+        extractors = {key: FlattenExtractor(space) if key in FLAT_MODES else EXTRACTORS[key](space, features_dim)
                       for key, space in observation_space.spaces.items()}
         super().__init__(observation_space, sum(e.features_dim for e in extractors.values()))
         self.extractors = nn.ModuleDict(extractors)
@@ -210,8 +212,8 @@ def policy_kwargs_for(obs_mode: str | tuple[str, ...], features_dim: int = 128) 
     """SB3 ``policy_kwargs`` that give a policy the extractor of ``obs_mode``.
 
     Args:
-        obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"state"`` (SB3's own flattening: no kwargs) or a
-            tuple of them (:class:`ModesExtractor`).
+        obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"state"`` or ``"proprio"`` (SB3's own flattening: no
+            kwargs) or a tuple of them (:class:`ModesExtractor`).
         features_dim: width of the extracted features (of each mode's, for a tuple).
 
     Raises:
@@ -221,7 +223,7 @@ def policy_kwargs_for(obs_mode: str | tuple[str, ...], features_dim: int = 128) 
         >>> PPO("MlpPolicy", venv, policy_kwargs=policy_kwargs_for("latent"))   # doctest: +SKIP
     """
     _check_modes(obs_mode)
-    if obs_mode == "state":
+    if obs_mode in FLAT_MODES:
         return {}
     return {
         "features_extractor_class": ModesExtractor if not isinstance(obs_mode, str) else EXTRACTORS[obs_mode],

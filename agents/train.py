@@ -80,7 +80,8 @@ class AgentConfig:
     """SB3 algorithm: "sac" or "ppo\""""
     obs_mode: str | tuple[str, ...] = "latent"
     """observation: "rgb" (NatureCNN), "splat" or "latent" (pooled set extractors), "state" (MetaWorld's 39 dims,
-    a model with a state head), or several (e.g. --obs-mode rgb state: a Dict, SB3's MultiInputPolicy)"""
+    a model with a state head), "proprio" (the hand xyz and gripper alone), or several (e.g. --obs-mode latent
+    proprio: a Dict, SB3's MultiInputPolicy)"""
     start: str = "real"
     """where dream episodes start (world "dream"): "real" (a fresh real layout per reset) or "bank" (the checkpoint's
     starts)"""
@@ -89,6 +90,11 @@ class AgentConfig:
     measured against; with obs_mode "state" it runs the bare simulator, see ``capture`` of the real env)"""
     num_envs: int = 16
     """dream envs stepped as one batch"""
+    sampling_steps: int | None = None
+    """the dreams' EDM sampler steps (``gym.make(..., sampling_steps=)``); default the model's"""
+    sampling_precision: str | None = None
+    """the dreams' DiT arithmetic, "float32" or "bfloat16" (``gym.make(..., sampling_precision=)``); default the
+    model's"""
     total_timesteps: int = 50_000
     """dream transitions to train on (all envs together)"""
     eval_episodes: int = 10
@@ -151,6 +157,9 @@ class AgentConfig:
                 f"learning_starts must be >= 0 and gradient_steps >= 1 or -1, got {self.learning_starts}, "
                 f"{self.gradient_steps}"
             )
+        sampler = {"sampling_steps": self.sampling_steps, "sampling_precision": self.sampling_precision}
+        if self.world == "real" and any(v is not None for v in sampler.values()):
+            raise ValueError(f"the sampler settings {sampler} set the dream's; world 'real' has none")
         if self.sac.critic_norm and self.algo != "sac":
             raise ValueError(f"critic_norm needs algo 'sac' (its twin Q critics), got {self.algo!r}")
         if self.demos and self.algo != "sac":
@@ -212,7 +221,8 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     """
     out = config.run_dir
     resume = _resumable(config, out)
-    model_free = config.world == "real" and config.model is None and set(obs_modes(config.obs_mode)) <= {"state", "rgb"}
+    model_free = (config.world == "real" and config.model is None
+                  and set(obs_modes(config.obs_mode)) <= {"state", "proprio", "rgb"})
     device = resolve_device(config.device)
     # the real twin needs none
     world_model = None if model_free else resolve_model(config.task, config.model, device)
@@ -410,7 +420,8 @@ def _training_envs(config: AgentConfig, world_model: Any) -> gym.vector.VectorEn
     dream_id, real_id = env_ids(config.task)
     if config.world == "dream":
         return gym.make_vec(dream_id, num_envs=config.num_envs, task=config.task, obs_mode=config.obs_mode,
-                            model=world_model, start=config.start)
+                            model=world_model, start=config.start, sampling_steps=config.sampling_steps,
+                            sampling_precision=config.sampling_precision)
     return gym.make_vec(real_id, num_envs=config.num_envs, vectorization_mode="sync",
                         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}, task=config.task,
                         obs_mode=config.obs_mode, model=world_model, capture=capture_needed(config.obs_mode))

@@ -38,9 +38,9 @@ class Args:
     num_envs: tuple[int, ...] = (1, 8, 32, 64)
     """dream batch sizes"""
     steps: int = 20
-    """timed steps per size (after 2 warm-up steps)"""
+    """timed steps per env and round (after 2 warm-up steps)"""
     repeats: int = 3
-    """timed repeats (median reported)"""
+    """rounds, each timing the real twin then every dream size (medians reported)"""
     threads: int = 2
     """torch threads"""
     device: str = "cpu"
@@ -62,41 +62,51 @@ class Args:
     untimed warm-up steps)"""
 
 
-def steps_per_second(env: gym.Env | gym.vector.VectorEnv, n: int, steps: int, repeats: int) -> float:
+def warmed(env: gym.Env | gym.vector.VectorEnv) -> gym.Env | gym.vector.VectorEnv:
+    """``env`` reset and stepped twice (a compiled DiT compiles there)."""
     rng = np.random.default_rng(0)
-    shape = env.action_space.shape
     env.reset(seed=0)
     for _ in range(2):
-        env.step(rng.uniform(-1, 1, shape).astype(np.float32))
-    rates = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(steps):
-            _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, shape).astype(np.float32))
-            if n == 1 and (terminated or truncated):
-                env.reset()
-        rates.append(n * steps / (time.perf_counter() - start))
-    return statistics.median(rates)
+        env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+    return env
+
+
+def steps_per_second(env: gym.Env | gym.vector.VectorEnv, n: int, steps: int, rng: np.random.Generator) -> float:
+    """Env steps per second (all ``n`` envs together) over ``steps`` random steps; one env is reset when done."""
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        if n == 1 and (terminated or truncated):
+            env.reset()
+    return n * steps / (time.perf_counter() - start)
 
 
 def main(args: Args) -> None:
     torch.set_num_threads(args.threads)
     model = gwm_gym.load(args.model or args.task, device=resolve_device(args.device))
     kw = {"task": args.task, "obs_mode": args.obs_mode, "model": model}
-    real = gym.make("GWMReal-MetaWorld-v0", capture=args.real_capture, **kw)
-    real_rate = steps_per_second(real, 1, args.steps, args.repeats)
-    real.close()
     dream = {"sampling_steps": args.sampling_steps, "sampling_precision": args.sampling_precision,
              "guidance_steps": args.guidance_steps, "compile": args.compile}
+    envs = {1: warmed(gym.make("GWMReal-MetaWorld-v0", capture=args.real_capture, **kw))}  # key 1: the real twin
+    dreams = {n: warmed(gym.make_vec("GWMDream-MetaWorld-v0", num_envs=n, start=args.start,
+                                     render_mode="rgb_array" if args.dream_render else None, **dream, **kw))
+              for n in args.num_envs}
+    rates: dict[str, list[float]] = {"real": [], **{str(n): [] for n in dreams}}
+    rng = np.random.default_rng(0)
+    for _ in range(args.repeats):  # the real twin and each dream size in turn, so a neighbour's load falls on all
+        rates["real"].append(steps_per_second(envs[1], 1, args.steps, rng))
+        for n, env in dreams.items():
+            rates[str(n)].append(steps_per_second(env, n, args.steps, rng))
+    for env in [*envs.values(), *dreams.values()]:
+        env.close()
+    real_rate = statistics.median(rates["real"])
     print(f"{args.task}, obs_mode={args.obs_mode}, real capture {args.real_capture}, dream render "
-          f"{args.dream_render}, dreams {dream}, torch threads {torch.get_num_threads()}, device {model.device}\n")
+          f"{args.dream_render}, dreams {dream}, torch threads {torch.get_num_threads()}, device {model.device}; "
+          f"medians of {args.repeats} interleaved rounds of {args.steps} steps\n")
     print(f"| env | envs | steps/s | ratio to real |\n|---|---|---|---|\n| real twin | 1 | {real_rate:.1f} | 1.00 |")
-    for n in args.num_envs:
-        envs = gym.make_vec("GWMDream-MetaWorld-v0", num_envs=n, start=args.start,
-                            render_mode="rgb_array" if args.dream_render else None, **dream, **kw)
-        rate = steps_per_second(envs, n, args.steps, args.repeats)
+    for n in dreams:
+        rate = statistics.median(rates[str(n)])
         print(f"| dream (batched) | {n} | {rate:.1f} | {rate / real_rate:.2f} |")
-        envs.close()
 
 
 if __name__ == "__main__":

@@ -268,6 +268,15 @@ def test_splat_extractor_ignores_transparent_padding() -> None:
     assert torch.isfinite(large(torch.zeros(1, 64, PACKED_DIM))).all()  # a fully transparent frame
 
 
+def test_the_sampler_settings_reach_the_training_dreams(model_path: str) -> None:
+    config = AgentConfig(model=model_path, obs_mode=("latent", "proprio"), start="bank", num_envs=2,
+                         sampling_steps=1, sampling_precision="bfloat16")
+    envs = _training_envs(config, gwm_gym.load(model_path))
+    assert (envs.unwrapped._batch.edm.num_steps, envs.unwrapped._batch.edm.precision) == (1, "bfloat16")
+    assert set(envs.single_observation_space.spaces) == {"latent", "proprio"}
+    envs.close()
+
+
 @pytest.mark.parametrize(
     "make, message",
     [
@@ -288,6 +297,7 @@ def test_splat_extractor_ignores_transparent_padding() -> None:
         (lambda: AgentConfig(obs_mode="state", demos=-1), "need demos >= 0"),
         (lambda: AgentConfig(algo="ppo", sac=SACConfig(critic_norm=True)),
          r"critic_norm needs algo 'sac' .*, got 'ppo'"),
+        (lambda: AgentConfig(world="real", sampling_steps=1), r"set the dream's; world 'real' has none"),
     ],
 )
 def test_invalid_settings_are_named(make, message: str) -> None:

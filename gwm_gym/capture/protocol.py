@@ -63,6 +63,11 @@ class StateLayout:
         return self.achieved is not None
 
     @property
+    def proprio(self) -> list[int]:
+        """The robot's own dims, hand then gripper: what the ``proprio`` observation holds (no object, no goal)."""
+        return [*range(self.hand.start, self.hand.stop), *range(self.gripper.start, self.gripper.stop)]
+
+    @property
     def current_dim(self) -> int:
         """The dims of ``current`` (and of ``previous``)."""
         return self.current.stop - self.current.start

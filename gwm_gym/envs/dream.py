@@ -111,8 +111,9 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         task: a task with a model, of a family that is not goal-conditioned (``family``'s, if given); default
             ``"reach-v3"``.
         obs_mode: ``"rgb"`` (the splat render of the policy camera), ``"splat"``, ``"latent"``, ``"state"``
-            (the task's flat state as the dream predicts it, e.g. MetaWorld's 39 dims; models with a state head), or
-            a tuple of them (a ``Dict`` observation, one key per mode).
+            (the task's flat state as the dream predicts it, e.g. MetaWorld's 39 dims; models with a state head),
+            ``"proprio"`` (the hand xyz and gripper of that state: the robot's own, no object or goal), or a tuple
+            of them (a ``Dict`` observation, one key per mode).
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model that covers ``task`` (one model may cover several
             tasks, ``model.config.tasks``); default the task's shipped model.

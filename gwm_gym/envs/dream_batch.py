@@ -23,6 +23,7 @@ from torch import Tensor
 from gwm_gym.envs import env_ids
 from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.observations import (
+    STATE_MODES,
     ObsMode,
     combine,
     obs_modes,
@@ -41,9 +42,10 @@ GENERATORS = ("generators", "spread_generators")
 
 
 def frames_optional(model: GaussianWorldModel, obs_mode: ObsMode) -> bool:
-    """Whether dreams of ``model`` in ``obs_mode`` may skip drawing frames: the observation is the state alone, the
-    model advances it with its transition and its reward head reads nothing else."""
-    return (obs_modes(obs_mode) == ("state",) and model.transition is not None
+    """Whether dreams of ``model`` in ``obs_mode`` may skip drawing frames: the observation is read off the state
+    alone (``state``, ``proprio``), the model advances it with its transition and its reward head reads nothing
+    else."""
+    return (set(obs_modes(obs_mode)) <= set(STATE_MODES) and model.transition is not None
             and not model.config.reward.latent_input)
 
 
@@ -232,6 +234,8 @@ class DreamBatch:
                 parts[mode] = self.frames(envs)
             elif mode == "state":
                 parts[mode] = self.state(envs)
+            elif mode == "proprio":
+                parts[mode] = self.state(envs)[:, self.model.layout.proprio]
             else:
                 parts[mode] = observe(mode, self._decode(envs, carry=False) if mode == "splat" else None, latents)
         return combine(self.obs_mode, parts)

@@ -28,7 +28,9 @@ from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
 from gwm_gym.splats import PACKED_DIM, Gaussians
 
-OBS_MODES = ("rgb", "splat", "latent", "state")
+OBS_MODES = ("rgb", "splat", "latent", "state", "proprio")
+STATE_MODES = ("state", "proprio")
+"""the modes read off the flat state (``proprio``: the robot's hand and gripper alone), not off the frames"""
 RENDER_MODES = (None, "rgb_array")
 
 ObsMode = str | tuple[str, ...]
@@ -63,13 +65,15 @@ def obs_modes(obs_mode: ObsMode) -> tuple[str, ...]:
 
 
 def check_state_head(model: GaussianWorldModel, obs_mode: ObsMode, name: str) -> None:
-    """Refuse ``state`` observations of a dream whose model has no state head.
+    """Refuse ``state`` and ``proprio`` observations of a dream whose model has no state head.
 
     Raises:
-        ValueError: ``obs_mode`` holds ``"state"`` and ``model`` (called ``name``) has no state head.
+        ValueError: ``obs_mode`` holds ``"state"`` or ``"proprio"`` and ``model`` (called ``name``) has no state
+            head.
     """
-    if "state" in obs_modes(obs_mode) and model.state_head is None:
-        raise ValueError(f"obs_mode 'state' needs a state head, and the model {name} has no state head "
+    wanted = [m for m in obs_modes(obs_mode) if m in STATE_MODES]
+    if wanted and model.state_head is None:
+        raise ValueError(f"obs_mode {wanted[0]!r} needs a state head, and the model {name} has no state head "
                          "(trained before state heads existed, or with --state-stage.steps 0); retrain it with "
                          "`gwm-gym train`")
 
@@ -131,15 +135,18 @@ def check_reset_options(options: dict[str, Any] | None, known: Collection[str]) 
 
 def observation_space(
     model: GaussianWorldModel | None, obs_mode: ObsMode, state_dim: int | None = None,
-    image_size: tuple[int, int] | None = None,
+    image_size: tuple[int, int] | None = None, layout: StateLayout | None = None,
 ) -> gym.spaces.Box | gym.spaces.Dict:
     """The single-env observation space of ``obs_mode`` for ``model``: a ``Box``, or a ``Dict`` of them for a
     tuple of modes. ``state`` is ``Box(-inf, inf, (state_dim,), float64)``, the dtype of the tasks' own states
-    (default the model's flat state, e.g. MetaWorld's 39); ``rgb`` frames are ``image_size`` (W, H; default the
-    model's). ``splat`` and ``latent`` need the model."""
+    (default the model's flat state, e.g. MetaWorld's 39), ``proprio`` the same of the ``layout``'s
+    :attr:`~gwm_gym.capture.protocol.StateLayout.proprio` dims (default the model's layout); ``rgb`` frames are
+    ``image_size`` (W, H; default the model's). ``splat`` and ``latent`` need the model."""
     obs_mode = check_obs_mode(obs_mode)
     if not isinstance(obs_mode, str):
-        return gym.spaces.Dict({m: observation_space(model, m, state_dim, image_size) for m in obs_mode})
+        return gym.spaces.Dict({m: observation_space(model, m, state_dim, image_size, layout) for m in obs_mode})
+    if obs_mode == "proprio":
+        return gym.spaces.Box(-np.inf, np.inf, (len((layout or model.layout).proprio),), dtype=np.float64)
     if obs_mode == "state":
         dim = model.layout.dim if state_dim is None else state_dim
         return gym.spaces.Box(-np.inf, np.inf, (dim,), dtype=np.float64)

@@ -17,6 +17,7 @@ import gwm_gym
 from gwm_gym.capture import CaptureConfig, Frame, family_of
 from gwm_gym.envs.models import resolve_model
 from gwm_gym.envs.observations import (
+    STATE_MODES,
     FramePipeline,
     ObsMode,
     check_env_task,
@@ -36,8 +37,9 @@ from gwm_gym.splats import Gaussians
 
 
 def capture_needed(obs_mode: ObsMode, render_mode: str | None = None) -> bool:
-    """Whether a real env with ``obs_mode`` and ``render_mode`` needs its frames (all but a bare ``state`` one)."""
-    return obs_modes(obs_mode) != ("state",) or render_mode is not None
+    """Whether a real env with ``obs_mode`` and ``render_mode`` needs its frames (all but one that observes only
+    ``state`` or ``proprio`` and renders nothing)."""
+    return not set(obs_modes(obs_mode)) <= set(STATE_MODES) or render_mode is not None
 
 
 class RealEnv(gym.Env[Any, np.ndarray]):
@@ -50,8 +52,9 @@ class RealEnv(gym.Env[Any, np.ndarray]):
     Args:
         task: task name of any family (see :func:`gwm_gym.capture.all_tasks`).
         obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"state"`` (the task's own flat state: MetaWorld's
-            39-dim observation, goal included; any model, or none) or a tuple of them (a ``Dict`` observation,
-            one key per mode).
+            39-dim observation, goal included; any model, or none), ``"proprio"`` (the robot's hand xyz and
+            gripper from that state, no object or goal) or a tuple of them (a ``Dict`` observation, one key per
+            mode).
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
         capture: keep the frames on demand (image, splat and latent observations, rendering and dreams that draw
@@ -92,7 +95,8 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         else:
             self.model = None  # rgb and state observations need none; dreams cannot branch from this twin
         if not capture and capture_needed(self.obs_mode, self.render_mode):
-            raise ValueError(f"capture=False needs obs_mode 'state' and no render_mode (obs_mode {self.obs_mode!r}, "
+            raise ValueError(f"capture=False needs obs_mode 'state' or 'proprio' and no render_mode (obs_mode "
+                             f"{self.obs_mode!r}, "
                              f"render_mode {self.render_mode!r} need the frames)")
         self.capture = capture
         self.task = task
@@ -102,7 +106,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self.layout = self.family.state_layout(task)
         self._state_dim = self.layout.goal.start if self.goal_env else self.layout.dim  # the state mode's
         self.observation_space = observation_space(self.model, obs_mode, self._state_dim,
-                                                   (self.real.config.width, self.real.config.height))
+                                                   (self.real.config.width, self.real.config.height), self.layout)
         if self.goal_env:
             self.observation_space = goal_space(self.layout, self.obs_mode, self.observation_space)
         self.action_space = self.real.action_space
@@ -234,6 +238,8 @@ class RealEnv(gym.Env[Any, np.ndarray]):
     def _mode_observation(self, mode: str) -> np.ndarray:
         if mode == "state":
             return self.last_state[: self._state_dim].copy()
+        if mode == "proprio":
+            return self.last_state[self.layout.proprio]
         if mode == "rgb":
             return self._frames.policy_rgb().copy()
         if mode == "splat":
