@@ -236,10 +236,9 @@ class Block(nn.Module):
         self.mlp = MLP(config)
         self.modulation = nn.Linear(config.width, 3 * self.SUBLAYERS * config.width)  # shift, scale, gate each
 
-    def forward(self, x: Tensor, noise: Tensor, context: Tensor | KeysValues, actions: Tensor, rope_x: Rope,
-                rope_c: Rope | None) -> Tensor:
-        """``x [B, M, W]``, ``noise [B, W]``, ``context [B, T M, W]`` (or its keys and values for
-        ``context_attn``), ``actions [B, A, W]`` -> ``[B, M, W]``."""
+    def forward(self, x: Tensor, noise: Tensor, context: KeysValues, actions: Tensor, rope_x: Rope) -> Tensor:
+        """``x [B, M, W]``, ``noise [B, W]``, the context's keys and values for ``context_attn``
+        (:meth:`DiT.context_memory`), ``actions [B, A, W]`` -> ``[B, M, W]``."""
         mods = self.modulation(F.silu(noise))[:, None].chunk(3 * self.SUBLAYERS, dim=-1)  # each [B, 1, W]
 
         def modulated(i: int, h: Tensor) -> Tensor:
@@ -247,7 +246,7 @@ class Block(nn.Module):
 
         h = modulated(0, x)
         x = x + mods[2] * self.self_attn(h, h, rope_x, rope_x)
-        x = x + mods[5] * self.context_attn(modulated(1, x), context, rope_x, rope_c)
+        x = x + mods[5] * self.context_attn(modulated(1, x), context, rope_x)
         x = x + mods[8] * self.action_attn(modulated(2, x), actions)
         return x + mods[11] * self.mlp(modulated(3, x))
 
@@ -411,6 +410,6 @@ class DiT(nn.Module):
             stacked.append(point_features(positions, points))
         h = self.token_in(torch.cat(stacked, dim=-1))  # [B, M, W]
         for block, memory in zip(self.blocks, context_memory):
-            h = block(h, noise, memory, act, rope_x, None)
+            h = block(h, noise, memory, act, rope_x)
         shift, scale = self.out_modulation(F.silu(noise))[:, None].chunk(2, dim=-1)  # [B, 1, W] each
         return self.token_out(self.out_norm(h) * (1 + scale) + shift)
