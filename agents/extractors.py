@@ -24,6 +24,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Flatten
 from torch import Tensor, nn
 
 import gwm_gym
+from gwm_gym.envs.observations import STATE_MODES
 from gwm_gym.models.features import GWMFeatures
 from gwm_gym.splats import PACKED_DIM, PACKED_LAYOUT
 from gwm_gym.wrappers.moment import moment_space
@@ -157,10 +158,8 @@ EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {
     "splat": SplatExtractor,
     "latent": LatentExtractor,
 }
-FLAT_MODES = ("state", "proprio")
-"""the vector modes, which SB3's own flattening takes"""
-MODES = (*EXTRACTORS, *FLAT_MODES)
-"""the observation modes with an extractor (the vectors of :data:`FLAT_MODES` are flattened)"""
+MODES = (*EXTRACTORS, *STATE_MODES)
+"""the observation modes with an extractor (the vectors of ``STATE_MODES`` are flattened)"""
 
 
 class ModesExtractor(BaseFeaturesExtractor):
@@ -179,7 +178,7 @@ class ModesExtractor(BaseFeaturesExtractor):
         unknown = sorted(set(observation_space.spaces) - set(MODES))
         if unknown:
             raise ValueError(f"ModesExtractor takes the keys {MODES}, got {unknown}")
-        extractors = {key: FlattenExtractor(space) if key in FLAT_MODES else EXTRACTORS[key](space, features_dim)
+        extractors = {key: FlattenExtractor(space) if key in STATE_MODES else EXTRACTORS[key](space, features_dim)
                       for key, space in observation_space.spaces.items()}
         super().__init__(observation_space, sum(e.features_dim for e in extractors.values()))
         self.extractors = nn.ModuleDict(extractors)
@@ -223,7 +222,7 @@ def policy_kwargs_for(obs_mode: str | tuple[str, ...], features_dim: int = 128) 
         >>> PPO("MlpPolicy", venv, policy_kwargs=policy_kwargs_for("latent"))   # doctest: +SKIP
     """
     _check_modes(obs_mode)
-    if obs_mode in FLAT_MODES:
+    if obs_mode in STATE_MODES:
         return {}
     return {
         "features_extractor_class": ModesExtractor if not isinstance(obs_mode, str) else EXTRACTORS[obs_mode],

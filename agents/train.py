@@ -49,7 +49,7 @@ from gwm_gym.envs import env_ids
 from gwm_gym.envs.compare import write_video
 from gwm_gym.envs.dream import check_start
 from gwm_gym.envs.models import resolve_model
-from gwm_gym.envs.observations import check_obs_mode, obs_modes
+from gwm_gym.envs.observations import STATE_MODES, check_obs_mode, obs_modes
 from gwm_gym.envs.real import capture_needed
 from gwm_gym.interrupts import StopRequest
 from gwm_gym.resume import resume_free, resume_free_fields
@@ -222,7 +222,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
     out = config.run_dir
     resume = _resumable(config, out)
     model_free = (config.world == "real" and config.model is None
-                  and set(obs_modes(config.obs_mode)) <= {"state", "proprio", "rgb"})
+                  and set(obs_modes(config.obs_mode)) <= {*STATE_MODES, "rgb"})
     device = resolve_device(config.device)
     # the real twin needs none
     world_model = None if model_free else resolve_model(config.task, config.model, device)

@@ -12,9 +12,16 @@ import json
 import math
 import typing
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, fields, is_dataclass
+from dataclasses import asdict, fields, is_dataclass, replace
 from types import NoneType, UnionType
 from typing import Any
+
+
+def with_given(config: Any, **values: Any) -> Any:
+    """``config`` (a dataclass) with the fields of ``values`` that are not None replaced; ``config`` itself when
+    every value is None (an option left unset keeps the config's own setting)."""
+    given = {name: value for name, value in values.items() if value is not None}
+    return replace(config, **given) if given else config
 
 
 def from_json(cls: type, value: Any, where: str, legacy: Mapping[str, Any] | None = None) -> Any:

@@ -27,7 +27,7 @@ directory, never into the model it reads: a shipped model's card is a copy of th
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +38,7 @@ from tqdm.auto import tqdm
 
 from gwm_gym import CHECKPOINTS
 from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
+from gwm_gym.config_json import with_given
 from gwm_gym.data import AGENT_INDEX_START, Dataset, open_dataset
 from gwm_gym.data.scenes import EpisodeScenes, TaskScenes, build_task_scenes
 from gwm_gym.device import resolve_device
@@ -166,16 +167,9 @@ def _load_model(config: EvaluateConfig, device: torch.device) -> GaussianWorldMo
             and ``config.task`` is unset.
     """
     model = GaussianWorldModel.load(config.model, device=device)
-    sampler = {"num_steps": config.sampling_steps, "precision": config.sampling_precision}
-    sampler = {k: v for k, v in sampler.items() if v is not None}
-    if sampler:
-        model.config = replace(model.config, edm=replace(model.config.edm, **sampler))
-    guidance = {"steps": config.guidance_steps, "step_size": config.guidance_step_size}
-    guidance = {k: v for k, v in guidance.items() if v is not None}
-    if guidance:
-        model.config = replace(model.config, guidance=replace(model.config.guidance, **guidance))
-    if config.carry_hand is not None:
-        model.config = replace(model.config, carry_hand=config.carry_hand)
+    edm = with_given(model.config.edm, num_steps=config.sampling_steps, precision=config.sampling_precision)
+    guidance = with_given(model.config.guidance, steps=config.guidance_steps, step_size=config.guidance_step_size)
+    model.config = with_given(model.config, edm=edm, guidance=guidance, carry_hand=config.carry_hand)
     if "val_episodes" not in model.meta.get("training", {}):
         raise ValueError(f"{config.model} records no held-out episodes; only a model made by `gwm-gym train` "
                          "can be evaluated")

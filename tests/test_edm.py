@@ -266,3 +266,14 @@ def test_latent_normalizer_rejects_a_channel_mismatch() -> None:
     """Fitting statistics of latents with another channel count is refused."""
     with pytest.raises(ValueError, match="C=4"):
         LatentNormalizer(4).fit(torch.zeros(10, 3))
+
+
+def test_with_given_replaces_only_the_fields_given_a_value() -> None:
+    """``with_given`` keeps a config whose options are all unset, and replaces (and validates) the ones set."""
+    from gwm_gym.config_json import with_given
+
+    config = EDMConfig()
+    assert with_given(config, num_steps=None, precision=None) is config
+    assert with_given(config, num_steps=1, precision=None) == EDMConfig(num_steps=1)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        with_given(config, precision="float16")

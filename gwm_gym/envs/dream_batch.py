@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gwm_gym.config_json import with_given
 from gwm_gym.envs import env_ids
 from gwm_gym.envs.moments import Moments
 from gwm_gym.envs.observations import (
@@ -82,9 +83,8 @@ class DreamBatch:
             raise ValueError(f"spread_draws must be >= 0, got {spread_draws}")
         # the sampler's settings with another step count or precision, or None for the model's own; the same for
         # the guidance
-        sampler = {"num_steps": sampling_steps, "precision": sampling_precision}
-        sampler = {k: v for k, v in sampler.items() if v is not None}
-        self.edm = replace(model.config.edm, **sampler) if sampler else None
+        edm = with_given(model.config.edm, num_steps=sampling_steps, precision=sampling_precision)
+        self.edm = None if edm is model.config.edm else edm
         self.guidance = None if guidance_steps is None else replace(model.config.guidance, steps=guidance_steps)
         if self.guidance is not None and self.guidance.steps and model.transition is None:
             raise ValueError("guidance_steps pull the frames to the state transition's hand: this model has no "
