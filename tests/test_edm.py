@@ -8,6 +8,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
+from gwm_gym.config_json import with_given
 from gwm_gym.models.edm import (
     Denoiser,
     EDMConfig,
@@ -270,8 +271,6 @@ def test_latent_normalizer_rejects_a_channel_mismatch() -> None:
 
 def test_with_given_replaces_only_the_fields_given_a_value() -> None:
     """``with_given`` keeps a config whose options are all unset, and replaces (and validates) the ones set."""
-    from gwm_gym.config_json import with_given
-
     config = EDMConfig()
     assert with_given(config, num_steps=None, precision=None) is config
     assert with_given(config, num_steps=1, precision=None) == EDMConfig(num_steps=1)
