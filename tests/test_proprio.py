@@ -78,3 +78,22 @@ def test_sb3_takes_latents_and_proprio_through_the_modes_extractor(tiny_model_pa
         features = extractor({k: torch.as_tensor(v[None]).float() for k, v in obs.items()})
     np.testing.assert_allclose(features[0, -4:].numpy(), obs["proprio"], rtol=1e-6)  # the proprio flattened as is
     env.close()
+
+
+@pytest.mark.slow
+def test_proprio_dreams_in_bfloat16_run_in_async_vector_env_workers(tiny_model_path: Path) -> None:
+    """Gymnasium's default start method pickles the env maker: latents and proprio from real starts, one bfloat16
+    DiT call per frame, in two worker processes."""
+    def make() -> gym.Env:
+        return gym.make(DREAM, model=str(tiny_model_path), obs_mode=("latent", "proprio"), sampling_steps=1,
+                        sampling_precision="bfloat16")
+
+    workers = gym.vector.AsyncVectorEnv([make] * 2)
+    try:
+        obs, info = workers.reset(seed=4)
+        for _ in range(2):
+            obs, _, _, _, info = workers.step(np.zeros((2, 4), np.float32))
+        assert obs["latent"].dtype == np.float32 and np.isfinite(obs["latent"]).all()
+        np.testing.assert_array_equal(obs["proprio"], info["state"][:, :4])
+    finally:
+        workers.close()
