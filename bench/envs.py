@@ -87,17 +87,17 @@ def main(args: Args) -> None:
     kw = {"task": args.task, "obs_mode": args.obs_mode, "model": model}
     dream = {"sampling_steps": args.sampling_steps, "sampling_precision": args.sampling_precision,
              "guidance_steps": args.guidance_steps, "compile": args.compile}
-    envs = {1: warmed(gym.make("GWMReal-MetaWorld-v0", capture=args.real_capture, **kw))}  # key 1: the real twin
+    real = warmed(gym.make("GWMReal-MetaWorld-v0", capture=args.real_capture, **kw))
     dreams = {n: warmed(gym.make_vec("GWMDream-MetaWorld-v0", num_envs=n, start=args.start,
                                      render_mode="rgb_array" if args.dream_render else None, **dream, **kw))
               for n in args.num_envs}
     rates: dict[str, list[float]] = {"real": [], **{str(n): [] for n in dreams}}
     rng = np.random.default_rng(0)
     for _ in range(args.repeats):  # the real twin and each dream size in turn, so a neighbour's load falls on all
-        rates["real"].append(steps_per_second(envs[1], 1, args.steps, rng))
+        rates["real"].append(steps_per_second(real, 1, args.steps, rng))
         for n, env in dreams.items():
             rates[str(n)].append(steps_per_second(env, n, args.steps, rng))
-    for env in [*envs.values(), *dreams.values()]:
+    for env in [real, *dreams.values()]:
         env.close()
     real_rate = statistics.median(rates["real"])
     print(f"{args.task}, obs_mode={args.obs_mode}, real capture {args.real_capture}, dream render "
