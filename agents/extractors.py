@@ -5,9 +5,12 @@ Dimensions: B batch, N splats, M latent tokens, C latent channels, F features pe
 Both set modes are pooled, not flattened: the splats of a frame come in no meaningful order, and latent
 tokens are anchored per episode, so token i sits at a different place in another episode. Each element goes
 through a shared MLP; the max and the mean over the set make a permutation-invariant summary that a linear
-head maps to the features. ``rgb`` uses SB3's ``NatureCNN`` (a 64x64 image leaves a 4x4 map after its
-three convolutions). ``state`` (the task's flat state, e.g. MetaWorld's 39 dims) is flattened, and a ``Dict`` of
-modes gets each key's own extractor, their features concatenated (:class:`ModesExtractor`).
+head maps to the features. ``anchors`` (where the latent tokens sit) are a set too: each anchor's Fourier
+embedding through the same kind of MLP; beside ``latent`` in a ``Dict``, each token's channels and its anchor's
+embedding go through one MLP together, so the policy knows where each token's content is. ``rgb`` uses SB3's
+``NatureCNN`` (a 64x64 image leaves a 4x4 map after its three convolutions). ``state`` (the task's flat state,
+e.g. MetaWorld's 39 dims) is flattened, and a ``Dict`` of modes gets each key's own extractor, their features
+concatenated (:class:`ModesExtractor`).
 
 :class:`GWMFeaturesExtractor` is the GWM paper's policy input instead: the world model's DiT features after the
 first denoising step (:mod:`gwm_gym.models.features`), read from a real twin's moment
@@ -19,6 +22,7 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN
 from torch import Tensor, nn
@@ -26,6 +30,7 @@ from torch import Tensor, nn
 import gwm_gym
 from gwm_gym.envs.observations import STATE_MODES
 from gwm_gym.models.features import GWMFeatures
+from gwm_gym.models.vae import fourier_embedding
 from gwm_gym.splats import PACKED_DIM, PACKED_LAYOUT
 from gwm_gym.wrappers.moment import moment_space
 
@@ -110,6 +115,39 @@ class LatentExtractor(BaseFeaturesExtractor):
         return self.head(torch.cat([h.amax(dim=1), h.mean(dim=1)], dim=-1))  # every token counts: no mask
 
 
+ANCHOR_FREQUENCIES = 6
+"""sin/cos of 2^j pi xyz for j < 6 beside xyz: wavelengths from 2 m down to 6 cm"""
+ANCHOR_FEATURES = 3 + 6 * ANCHOR_FREQUENCIES
+
+
+def anchor_features(anchors: Tensor) -> Tensor:
+    """``[B, M, 3]`` anchors in metres -> ``[B, M, ANCHOR_FEATURES]`` (:func:`~gwm_gym.models.vae.fourier_embedding`).
+    """
+    return fourier_embedding(anchors, ANCHOR_FREQUENCIES)
+
+
+class AnchorExtractor(LatentExtractor):
+    """The latent tokens' anchors ``[B, M, 3]`` alone: each anchor's Fourier embedding through the per-token MLP,
+    pooled as :class:`LatentExtractor` pools (``Dict`` observations with ``latent`` pair the two instead, see
+    :class:`ModesExtractor`).
+
+    Args:
+        observation_space: ``Box`` of shape ``(M, 3)``.
+        features_dim: output width.
+        hidden: width H of the per-token MLP.
+    """
+
+    def __init__(self, observation_space: gym.spaces.Box, features_dim: int = 128, hidden: int = 64) -> None:
+        tokens, xyz = _check_set_space(observation_space, "AnchorExtractor")
+        if xyz != 3:
+            raise ValueError(f"AnchorExtractor needs anchors of 3 coordinates, got {xyz}")
+        super().__init__(gym.spaces.Box(-np.inf, np.inf, (tokens, ANCHOR_FEATURES), np.float32), features_dim, hidden)
+
+    def forward(self, observations: Tensor) -> Tensor:
+        """``[B, M, 3]`` anchors -> ``[B, features_dim]``."""
+        return super().forward(anchor_features(observations))
+
+
 class GWMFeaturesExtractor(BaseFeaturesExtractor):
     """The world model's DiT features after the first denoising step (:class:`~gwm_gym.models.features.GWMFeatures`)
     of a :class:`~gwm_gym.wrappers.moment.MomentObservation`: ``{"context", "anchors", "past_actions"[, "obs"]}``
@@ -157,6 +195,7 @@ EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {
     "rgb": NatureCNN,
     "splat": SplatExtractor,
     "latent": LatentExtractor,
+    "anchors": AnchorExtractor,
 }
 MODES = (*EXTRACTORS, *STATE_MODES)
 """the observation modes with an extractor (the vectors of ``STATE_MODES`` are flattened)"""
@@ -164,7 +203,8 @@ MODES = (*EXTRACTORS, *STATE_MODES)
 
 class ModesExtractor(BaseFeaturesExtractor):
     """A ``Dict`` observation of several modes (keys of :data:`MODES`): each key through its mode's extractor
-    (``state`` and ``proprio`` flattened), the features concatenated in key order.
+    (``state`` and ``proprio`` flattened), the features concatenated in key order. ``latent`` and ``anchors``
+    together are one :class:`LatentExtractor` over each token's channels beside its anchor's embedding.
 
     Args:
         observation_space: ``Dict`` whose keys are mode names.
@@ -178,14 +218,30 @@ class ModesExtractor(BaseFeaturesExtractor):
         unknown = sorted(set(observation_space.spaces) - set(MODES))
         if unknown:
             raise ValueError(f"ModesExtractor takes the keys {MODES}, got {unknown}")
+        spaces = dict(observation_space.spaces)
+        paired = "latent" in spaces and "anchors" in spaces
+        if paired:
+            anchors, xyz = _check_set_space(spaces.pop("anchors"), "ModesExtractor's anchors")
+            tokens, channels = _check_set_space(spaces["latent"], "ModesExtractor's latent")
+            if (anchors, xyz) != (tokens, 3):
+                raise ValueError(f"latent and anchors need one xyz anchor per token: got {tokens} tokens and anchors "
+                                 f"of shape {(anchors, xyz)}")
+            spaces["latent"] = gym.spaces.Box(-np.inf, np.inf, (tokens, channels + ANCHOR_FEATURES), np.float32)
         extractors = {key: FlattenExtractor(space) if key in STATE_MODES else EXTRACTORS[key](space, features_dim)
-                      for key, space in observation_space.spaces.items()}
+                      for key, space in spaces.items()}
         super().__init__(observation_space, sum(e.features_dim for e in extractors.values()))
         self.extractors = nn.ModuleDict(extractors)
+        self.paired = paired
 
     def forward(self, observations: dict[str, Tensor]) -> Tensor:
         """``{mode: [B, ...]}`` -> ``[B, features_dim]``."""
-        return torch.cat([extractor(observations[key]) for key, extractor in self.extractors.items()], dim=1)
+        return torch.cat([extractor(self._input(observations, key)) for key, extractor in self.extractors.items()],
+                         dim=1)
+
+    def _input(self, observations: dict[str, Tensor], key: str) -> Tensor:
+        if key == "latent" and self.paired:
+            return torch.cat([observations["latent"], anchor_features(observations["anchors"])], dim=-1)
+        return observations[key]
 
 
 def _check_modes(obs_mode: str | tuple[str, ...]) -> None:

@@ -139,6 +139,22 @@ def test_a_model_with_hand_tokens_trains_dreams_and_branches_from_the_real_twin(
     other = twin.pipeline.latents([foreground], twin.anchors, [info["state"] + 0.1])[0]
     assert not torch.equal(other, expected)  # the hand's place enters the encoding
 
+    # the anchors observation: the hand tokens at the real hand in the twin, at the predicted hand in the dream
+    placed = gym.make("GWMReal-MetaWorld-v0", task="reach-v3", model=model, obs_mode=("latent", "anchors"))
+    obs, info = placed.reset(seed=5)
+    for _ in range(2):
+        obs, _, _, _, info = placed.step(np.array([1.0, 0.5, 0.0, 0.0], np.float32))
+    hand = torch.as_tensor(info["state"][:3], dtype=torch.float32)
+    torch.testing.assert_close(torch.as_tensor(obs["anchors"][-4:]), hand + model.vae.hand_offsets)
+    np.testing.assert_array_equal(obs["anchors"][:-4], placed.unwrapped.anchors[0, :-4].numpy())
+    branched = gym.make("GWMDream-MetaWorld-v0", model=model, obs_mode=("latent", "anchors"))
+    dreamed, _ = branched.reset(options={"from_real": placed.unwrapped})
+    np.testing.assert_array_equal(dreamed["anchors"], obs["anchors"])
+    dreamed, _, _, _, dream_info = branched.step(np.array([-1.0, 0.0, 1.0, 0.0], np.float32))
+    hand = torch.as_tensor(dream_info["state"][:3], dtype=torch.float32)
+    torch.testing.assert_close(torch.as_tensor(dreamed["anchors"][-4:]), hand + model.vae.hand_offsets)
+    assert not np.allclose(dreamed["anchors"][-4:], obs["anchors"][-4:])
+
     dream = gym.make("GWMDream-MetaWorld-v0", model=model, obs_mode="rgb", start="real", max_episode_steps=8)
     frame, _ = dream.reset(seed=5)
     for _ in range(3):

@@ -110,7 +110,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
     Args:
         task: a task with a model, of a family that is not goal-conditioned (``family``'s, if given); default
             ``"reach-v3"``.
-        obs_mode: ``"rgb"`` (the splat render of the policy camera), ``"splat"``, ``"latent"``, ``"state"``
+        obs_mode: ``"rgb"`` (the splat render of the policy camera), ``"splat"``, ``"latent"``, ``"anchors"`` (the
+            latent tokens' places in metres: the start frame's, the hand tokens' at the dream's hand), ``"state"``
             (the task's flat state as the dream predicts it, e.g. MetaWorld's 39 dims; models with a state head),
             ``"proprio"`` (the hand xyz and gripper of that state: the robot's own, no object or goal), or a tuple
             of them (a ``Dict`` observation, one key per mode).

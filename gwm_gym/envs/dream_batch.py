@@ -29,6 +29,7 @@ from gwm_gym.envs.observations import (
     combine,
     obs_modes,
     observe,
+    observe_anchors,
 )
 from gwm_gym.envs.real import GoalRealEnv, RealEnv
 from gwm_gym.models.carry import CARRIED
@@ -236,6 +237,9 @@ class DreamBatch:
                 parts[mode] = self.state(envs)
             elif mode == "proprio":
                 parts[mode] = self.state(envs)[:, self.model.layout.proprio]
+            elif mode == "anchors":
+                states = None if self.obs is None else self.obs[envs]
+                parts[mode] = observe_anchors(self.model, self.anchors[envs], states)
             else:
                 parts[mode] = observe(mode, self._decode(envs, carry=False) if mode == "splat" else None, latents)
         return combine(self.obs_mode, parts)

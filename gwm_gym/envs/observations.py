@@ -5,7 +5,9 @@ Dimensions: B envs, N splats (the model's decoded count M k), M tokens, C latent
 
 Both envs hold their scene as foreground Gaussians and produce every mode from them in the same way:
 ``rgb`` is the policy camera's frame (the real twin's capture; the dream's render over the task's static
-background), ``splat`` packs the Gaussians, and ``latent`` encodes them with the episode's anchors. The real
+background), ``splat`` packs the Gaussians, ``latent`` encodes them with the episode's anchors, and ``anchors`` gives
+those anchors (where each latent token sits, in metres; a VAE with hand tokens encodes its tokens relative to them,
+so its latents alone do not say where anything is). The real
 twin's Gaussians come from its own capture (reconstruction resampled to N), the dream's from the VAE decoder, so
 a policy moves between them as is. ``state`` is the task's flat state, goal included (its family's
 :class:`~gwm_gym.capture.StateLayout`, e.g. MetaWorld's 39 dims): the real twin's own, the dream's from its state
@@ -28,7 +30,7 @@ from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
 from gwm_gym.splats import PACKED_DIM, Gaussians
 
-OBS_MODES = ("rgb", "splat", "latent", "state", "proprio")
+OBS_MODES = ("rgb", "splat", "latent", "anchors", "state", "proprio")
 STATE_MODES = ("state", "proprio")
 """the modes read off the flat state (``proprio``: the robot's hand and gripper alone), not off the frames"""
 RENDER_MODES = (None, "rgb_array")
@@ -138,10 +140,11 @@ def observation_space(
     image_size: tuple[int, int] | None = None, layout: StateLayout | None = None,
 ) -> gym.spaces.Box | gym.spaces.Dict:
     """The single-env observation space of ``obs_mode`` for ``model``: a ``Box``, or a ``Dict`` of them for a
-    tuple of modes. ``state`` is ``Box(-inf, inf, (state_dim,), float64)``, the dtype of the tasks' own states
-    (default the model's flat state, e.g. MetaWorld's 39), ``proprio`` the same of the ``layout``'s
+    tuple of modes. ``anchors`` is ``Box(-inf, inf, (M, 3), float32)``, the latent tokens' places. ``state`` is
+    ``Box(-inf, inf, (state_dim,), float64)``, the dtype of the tasks' own states (default the model's flat state,
+    e.g. MetaWorld's 39), ``proprio`` the same of the ``layout``'s
     :attr:`~gwm_gym.capture.protocol.StateLayout.proprio` dims (default the model's layout); ``rgb`` frames are
-    ``image_size`` (W, H; default the model's). ``splat`` and ``latent`` need the model."""
+    ``image_size`` (W, H; default the model's). ``splat``, ``latent`` and ``anchors`` need the model."""
     obs_mode = check_obs_mode(obs_mode)
     if not isinstance(obs_mode, str):
         return gym.spaces.Dict({m: observation_space(model, m, state_dim, image_size, layout) for m in obs_mode})
@@ -156,6 +159,8 @@ def observation_space(
     if obs_mode == "splat":
         n = model.config.vae.num_tokens * model.config.vae.gaussians_per_token
         return gym.spaces.Box(-np.inf, np.inf, (n, PACKED_DIM), dtype=np.float32)
+    if obs_mode == "anchors":
+        return gym.spaces.Box(-np.inf, np.inf, (model.config.vae.num_tokens, 3), np.float32)
     return gym.spaces.Box(-np.inf, np.inf, (model.config.vae.num_tokens, model.config.vae.latent_dim), np.float32)
 
 
@@ -174,6 +179,14 @@ def goal_observation(layout: StateLayout, obs_mode: ObsMode, observation: Any, s
     parts = {"observation": observation} if isinstance(obs_mode, str) else dict(observation)
     goals = {"achieved_goal": state[..., layout.achieved].copy(), "desired_goal": state[..., layout.goal].copy()}
     return {**parts, **goals}
+
+
+@torch.no_grad()
+def observe_anchors(model: GaussianWorldModel, anchors: Tensor, states: Tensor | None) -> np.ndarray:
+    """``anchors`` observations ``[B, M, 3]`` float32: the episodes' ``anchors [B, M, 3]`` at the frames of flat
+    ``states [B, S]`` (the hand tokens' at each frame's hand; :meth:`~gwm_gym.models.world_model.GaussianWorldModel.
+    frame_anchors`)."""
+    return model.frame_anchors(anchors, states).float().cpu().numpy().copy()
 
 
 @torch.no_grad()

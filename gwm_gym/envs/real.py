@@ -29,6 +29,7 @@ from gwm_gym.envs.observations import (
     goal_space,
     obs_modes,
     observation_space,
+    observe_anchors,
 )
 from gwm_gym.envs.real_frames import RealFrames
 from gwm_gym.models.rollout import context_window
@@ -51,7 +52,8 @@ class RealEnv(gym.Env[Any, np.ndarray]):
 
     Args:
         task: task name of any family (see :func:`gwm_gym.capture.all_tasks`).
-        obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"state"`` (the task's own flat state: MetaWorld's
+        obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"anchors"`` (the latent tokens' places in metres),
+            ``"state"`` (the task's own flat state: MetaWorld's
             39-dim observation, goal included; any model, or none), ``"proprio"`` (the robot's hand xyz and
             gripper from that state, no object or goal) or a tuple of them (a ``Dict`` observation, one key per
             mode).
@@ -89,7 +91,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         self.obs_mode = check_obs_mode(obs_mode)
         check_env_task(task, family, self.goal_env, "Real")
         self.family = family_of(task)
-        needs_model = bool({"splat", "latent"} & set(obs_modes(self.obs_mode)))
+        needs_model = bool({"splat", "latent", "anchors"} & set(obs_modes(self.obs_mode)))
         if model is not None or needs_model or task in gwm_gym.shipped_tasks():
             self.model = resolve_model(task, model, device)
         else:
@@ -244,6 +246,9 @@ class RealEnv(gym.Env[Any, np.ndarray]):
             return self._frames.policy_rgb().copy()
         if mode == "splat":
             return self.pipeline.splats(self._frames.frame())
+        if mode == "anchors":
+            state = torch.as_tensor(self._frames.state(len(self._actions)), dtype=torch.float32)[None]
+            return observe_anchors(self.model, self.anchors, state)[0]
         return self.frame_latents().cpu().numpy()
 
 
