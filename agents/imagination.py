@@ -22,8 +22,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3 import SAC
-from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples, ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecTransposeImage
 
 from gwm_gym.agents.real_episodes import EpisodeStore
@@ -39,7 +39,41 @@ CALIBRATION_MOMENTS = 128
 """real moments that the DiT's sample-spread limit is set on at each imagination (frame modes)"""
 
 
-class MixedReplayBuffer(ReplayBuffer):
+class _Mixed:
+    """The batches of :class:`MixedReplayBuffer` and :class:`MixedDictReplayBuffer`: ``real_ratio`` real, the rest
+    from :attr:`imagined`, a buffer of the same kind holding ``imagined_size`` transitions (the newest)."""
+
+    imagined_kind: type[ReplayBuffer | DictReplayBuffer]
+
+    def __init__(self, buffer_size: int, observation_space: gym.spaces.Space, action_space: gym.spaces.Space,
+                 device: torch.device | str = "auto", n_envs: int = 1, optimize_memory_usage: bool = False,
+                 handle_timeout_termination: bool = True, real_ratio: float = 0.5, imagined_size: int = 20_000):
+        super().__init__(buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage,
+                         handle_timeout_termination)
+        self.real_ratio = real_ratio
+        self.imagined = self.imagined_kind(imagined_size, observation_space, action_space, device, n_envs=1,
+                             handle_timeout_termination=False)
+
+    def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples | DictReplayBufferSamples:
+        real = round(batch_size * self.real_ratio) if self.imagined.size() else batch_size
+        if real == batch_size:
+            return super().sample(batch_size, env)
+        if real == 0:
+            return self.imagined.sample(batch_size, env)
+        first, second = super().sample(real, env), self.imagined.sample(batch_size - real, env)
+        return type(first)(*(_cat(a, b) for a, b in zip(first, second)))
+
+
+def _cat(a: Any, b: Any) -> Any:
+    """Two batches' field joined: tensors, dicts of tensors (Dict observations) or None."""
+    if a is None:
+        return None
+    if isinstance(a, dict):
+        return {k: torch.cat([a[k], b[k]]) for k in a}
+    return torch.cat([a, b])
+
+
+class MixedReplayBuffer(_Mixed, ReplayBuffer):
     """SAC's buffer of real transitions, whose batches are ``real_ratio`` real and the rest drawn from
     :attr:`imagined` (an ordinary buffer of ``imagined_size`` transitions) once that holds any.
 
@@ -49,23 +83,13 @@ class MixedReplayBuffer(ReplayBuffer):
         The others are ``ReplayBuffer``'s.
     """
 
-    def __init__(self, buffer_size: int, observation_space: gym.spaces.Space, action_space: gym.spaces.Space,
-                 device: torch.device | str = "auto", n_envs: int = 1, optimize_memory_usage: bool = False,
-                 handle_timeout_termination: bool = True, real_ratio: float = 0.5, imagined_size: int = 20_000):
-        super().__init__(buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage,
-                         handle_timeout_termination)
-        self.real_ratio = real_ratio
-        self.imagined = ReplayBuffer(imagined_size, observation_space, action_space, device, n_envs=1,
-                                     handle_timeout_termination=False)
+    imagined_kind = ReplayBuffer
 
-    def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
-        real = round(batch_size * self.real_ratio) if self.imagined.size() else batch_size
-        if real == batch_size:
-            return super().sample(batch_size, env)
-        if real == 0:
-            return self.imagined.sample(batch_size, env)
-        parts = zip(super().sample(real, env), self.imagined.sample(batch_size - real, env))
-        return ReplayBufferSamples(*(None if a is None else torch.cat([a, b]) for a, b in parts))
+
+class MixedDictReplayBuffer(_Mixed, DictReplayBuffer):
+    """:class:`MixedReplayBuffer` for ``Dict`` observations (SB3's ``DictReplayBuffer``, both parts)."""
+
+    imagined_kind = DictReplayBuffer
 
 
 class Imagination:
@@ -135,22 +159,29 @@ class Imagination:
         obs, _ = self.dream.reset(seed=[int(s) for s in self.rng.integers(2**31, size=config.rollouts)],
                                   options={"from_moments": self.moments(config.rollouts)})
         alive = np.ones(config.rollouts, bool)
-        # SB3 stores images channel first (VecTransposeImage); its predict takes them either way
-        transposed = isinstance(agent.get_env(), VecTransposeImage)
-        stored = VecTransposeImage.transpose_image if transposed else np.asarray
+        # SB3 stores images channel first (VecTransposeImage, also an rgb key of a Dict); its predict takes them
+        # either way
+        env = agent.get_env()
+        stored = env.transpose_observations if isinstance(env, VecTransposeImage) else lambda o: o
         for _ in range(config.rollout_horizon):
             action, _ = agent.predict(obs, deterministic=False)
             next_obs, reward, _, _, info = self.dream.step(action)
-            bad = ~np.isfinite(next_obs.reshape(len(next_obs), -1)).all(axis=1) | ~np.isfinite(reward) | (
-                reward < low - margin) | (
-                reward > high + margin) | (info.get("disagreement", 0.0) > limit) | (
-                info.get("latent_peak", 0.0) > latent_limit) | (info.get("sample_spread", 0.0) > spread_limit)
+            parts = next_obs.values() if isinstance(next_obs, dict) else [next_obs]
+            finite = np.logical_and.reduce([np.isfinite(p.reshape(len(p), -1)).all(axis=1) for p in parts])
+            bad = ~finite | ~np.isfinite(reward) | (reward < low - margin) | (reward > high + margin) | (
+                info.get("disagreement", 0.0) > limit) | (info.get("latent_peak", 0.0) > latent_limit) | (
+                info.get("sample_spread", 0.0) > spread_limit)
             self.cuts += int((alive & bad).sum())
             alive &= ~bad
             bonus = reward + config.success_bonus * info["success"]
             before, after = stored(obs), stored(next_obs)
             for i in np.flatnonzero(alive):
-                buffer.add(before[i : i + 1], after[i : i + 1], action[i : i + 1], bonus[i : i + 1],
+                buffer.add(_rows(before, i), _rows(after, i), action[i : i + 1], bonus[i : i + 1],
                            np.zeros(1, bool), [{}])
             self.imagined += int(alive.sum())
             obs = next_obs
+
+
+def _rows(obs: Any, i: int) -> Any:
+    """Env ``i``'s observation of a batch, kept as a batch of one (an array, or a dict of them)."""
+    return {k: v[i : i + 1] for k, v in obs.items()} if isinstance(obs, dict) else obs[i : i + 1]

@@ -14,7 +14,8 @@ where the task reports success), fill a buffer of imagined transitions, rollouts
 on critics with normalised hidden layers, :mod:`gwm_gym.agents.critics`). Every ``model_update_every`` real steps the
 world model's state transition and reward head take one gradient step on windows of the real episodes kept
 (:mod:`gwm_gym.agents.model_updates`). In ``obs_mode="state"`` the real task runs uncaptured and the dreams draw no
-frames. In a frame mode (latent, splat, rgb) every real frame is captured and encoded: the episodes keep their
+frames. In a frame mode (latent, splat, rgb, anchors, alone or in a ``Dict`` of modes beside ``proprio``, the robot's
+hand and gripper) every real frame is captured and encoded: the episodes keep their
 latents and images, the moments carry their context, the dreams draw frames with the DiT, and the DiT takes a
 gradient step on the episodes' windows with each model update. The VAE and the state head stay as they are (see
 :mod:`gwm_gym.finetune`).
@@ -51,7 +52,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from gwm_gym.agents.critics import NormedCriticPolicy
 from gwm_gym.agents.extractors import MODES, policy_for, policy_kwargs_for
-from gwm_gym.agents.imagination import Imagination, MixedReplayBuffer  # checkpoints saved before the move name it here
+from gwm_gym.agents.imagination import (  # checkpoints saved before the move name MixedReplayBuffer here
+    Imagination,
+    MixedDictReplayBuffer,
+    MixedReplayBuffer,
+)
 from gwm_gym.agents.mbpo_evaluation import PARTS, PROGRESS_FILE, held_out_scores, progress_row, random_scores, write_csv
 from gwm_gym.agents.mbpo_state import (
     AGENT_FILE,
@@ -75,9 +80,11 @@ from gwm_gym.data.runs import BehaviourRun
 from gwm_gym.device import resolve_device, rss_mb
 from gwm_gym.envs import DREAM_ID
 from gwm_gym.envs.models import resolve_model
+from gwm_gym.envs.observations import STATE_MODES, check_obs_mode, obs_modes
 from gwm_gym.envs.real import RealEnv
 from gwm_gym.finetune import UpdateConfig, check_updatable
 from gwm_gym.interrupts import StopRequest
+from gwm_gym.models.edm import PRECISIONS
 from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.resume import resume_free, resume_free_fields
 from gwm_gym.train_state import load_state
@@ -102,10 +109,16 @@ class MBPOConfig:
     seed episodes alone"""
     imagination: bool = True
     """False: the model-free baseline (no dreams, no model updates)"""
-    obs_mode: str = "state"
-    """the agent's observation, one mode the real and dream envs share: "state" (MetaWorld's 39 dims; the dreams draw
-    no frames and the real task runs uncaptured), or "latent", "splat" or "rgb" (every real frame is captured and
-    encoded, and the dreams draw frames with the DiT)"""
+    obs_mode: str | tuple[str, ...] = "state"
+    """the agent's observation, which the real and dream envs share: "state" (MetaWorld's 39 dims; the dreams draw
+    no frames and the real task runs uncaptured), or frames, "latent", "splat" or "rgb" (every real frame is captured
+    and encoded, and the dreams draw frames with the DiT), or several modes (a Dict; e.g. --obs-mode latent anchors
+    proprio: the frames and the robot's own hand and gripper, never the objects or the goal)"""
+    sampling_steps: int | None = None
+    """the dreams' EDM sampler steps (``gym.make(..., sampling_steps=)``); default the model's"""
+    sampling_precision: str | None = None
+    """the dreams' DiT arithmetic, "float32" or "bfloat16" (``gym.make(..., sampling_precision=)``); default the
+    model's"""
     total_steps: int = 30_000
     """real environment steps"""
     seed_steps: int = 2_000
@@ -174,9 +187,18 @@ class MBPOConfig:
     def __post_init__(self) -> None:
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
-        if self.obs_mode not in MODES:
-            raise ValueError(f"obs_mode must be one of {MODES}, got {self.obs_mode!r} (the loop's buffers hold one "
-                             "mode's observations, not a Dict of several)")
+        self.obs_mode = check_obs_mode(self.obs_mode)
+        unknown = [m for m in obs_modes(self.obs_mode) if m not in MODES]
+        if unknown:
+            raise ValueError(f"obs_mode must be one of {MODES} or a tuple of them, got {self.obs_mode!r}")
+        if self.sampling_steps is not None and self.sampling_steps < 1:
+            raise ValueError(f"sampling_steps must be >= 1 (or None: the model's), got {self.sampling_steps}")
+        if self.sampling_precision not in (None, *PRECISIONS):
+            raise ValueError(f"sampling_precision must be one of {PRECISIONS} (or None: the model's), got "
+                             f"{self.sampling_precision!r}")
+        if not self.imagination and (self.sampling_steps, self.sampling_precision) != (None, None):
+            raise ValueError("sampling_steps and sampling_precision set the dreams' sampler; the model-free baseline "
+                             "(imagination False) has none")
         counts = {"total_steps": self.total_steps, "rollouts": self.rollouts, "rollout_horizon": self.rollout_horizon,
                   "updates_per_step": self.updates_per_step, "model_update_every": self.model_update_every,
                   "imagined_buffer_size": self.imagined_buffer_size, "eval_every": self.eval_every,
@@ -190,7 +212,7 @@ class MBPOConfig:
         negative = {k: v for k, v in limits.items() if v < 0}
         if negative:
             raise ValueError(f"these must be >= 0: {negative}")
-        if self.spread_draws and self.obs_mode == "state":
+        if self.spread_draws and not self.captured:
             raise ValueError(f"spread_draws ({self.spread_draws}) needs a frame obs_mode (latent, splat, rgb): a state "
                              "loop's dreams draw no frames")
         if self.ensemble is not None and (self.ensemble < 1 or self.init != "seed-data"):
@@ -205,8 +227,8 @@ class MBPOConfig:
 
     @property
     def captured(self) -> bool:
-        """Whether the real task is captured and the dreams draw frames (every mode but "state")."""
-        return self.obs_mode != "state"
+        """Whether the real task is captured and the dreams draw frames (any mode but "state" and "proprio")."""
+        return not set(obs_modes(self.obs_mode)) <= set(STATE_MODES)
 
     @property
     def method(self) -> str:
@@ -266,6 +288,8 @@ class Loop(BaseCallback):
             self.updates.losses = state.get("losses", [])  # those since the last row (a stop's checkpoint holds some)
             self.imagination.imagined, self.imagination.cuts = state["imagined"], state["cuts"]
             self.wall_before = state["wall_s"]
+            # a finished run's last episode was not imagined from yet; checkpoints before the key had imagined all
+            self.imagined_at = state.get("imagined_at", state["episodes"])
             self.store.latent_peak = state.get("latent_peak", 0.0)  # also of the episodes no longer kept
             self.updates.load_state_dict(state["updater"])
         self.started = time.perf_counter()
@@ -277,7 +301,7 @@ class Loop(BaseCallback):
                 "seeded": self.updates.seeded, "imagined": imagination.imagined, "cuts": imagination.cuts,
                 "episodes": self.store.episodes, "wall_s": self.wall_before + time.perf_counter() - self.started,
                 "losses": self.updates.losses, "latent_peak": self.store.latent_peak,
-                "updater": self.updates.state_dict()}
+                "updater": self.updates.state_dict(), "imagined_at": self.imagined_at}
 
     # -------------------------------------------------------------------------------- real episodes in
 
@@ -385,7 +409,8 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None,
         real.seconds = state["seconds"]["real"]
     dream = loop.imagination.dream = gym.make_vec(
         DREAM_ID, num_envs=config.rollouts, task=config.task, obs_mode=config.obs_mode, model=model, start="bank",
-        spread_draws=config.spread_draws) if config.imagination else None
+        spread_draws=config.spread_draws, sampling_steps=config.sampling_steps,
+        sampling_precision=config.sampling_precision) if config.imagination else None
     try:
         agent = _agent(config, real, checkpoint, device, config.verbose)
         done = agent.num_timesteps
@@ -394,7 +419,6 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None,
                              f"ask for at least {done}, or use another out")
         if config.verbose and done:
             print(f"resuming {checkpoint} at {done} of {config.total_steps} real steps")
-        loop.imagined_at = real.episodes
         loop.model = agent  # BaseCallback.init_callback sets it within learn, which a finished run skips
         if not loop.rows:
             loop.evaluate_and_save()
@@ -429,7 +453,9 @@ def _agent(config: MBPOConfig, env: gym.Env, checkpoint: Path | None, device: to
     return TimedSAC(policy, env, policy_kwargs=policy_kwargs_for(config.obs_mode, sac.features_dim),
                     learning_rate=sac.learning_rate, buffer_size=sac.buffer_size,
                     learning_starts=config.seed_steps, batch_size=sac.batch_size, gamma=sac.gamma,
-                    train_freq=1, gradient_steps=config.updates_per_step, replay_buffer_class=MixedReplayBuffer,
+                    train_freq=1, gradient_steps=config.updates_per_step,
+                    replay_buffer_class=MixedDictReplayBuffer if isinstance(env.observation_space, gym.spaces.Dict)
+                    else MixedReplayBuffer,
                     replay_buffer_kwargs={"real_ratio": config.real_ratio if config.imagination else 1.0,
                                           "imagined_size": config.imagined_buffer_size},
                     seed=config.seed, device=device, verbose=verbose, tensorboard_log=config.tensorboard_log)

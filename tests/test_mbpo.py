@@ -18,13 +18,14 @@ import pytest
 import torch
 import tyro
 from conftest import signalled, tensorboard_scalars
+from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 
 import gwm_gym
 from gwm_gym.agents.critics import NormedCriticPolicy
 from gwm_gym.agents.curves import CurvesArgs, load_curve
 from gwm_gym.agents.curves import run as run_curves
-from gwm_gym.agents.imagination import MixedReplayBuffer
+from gwm_gym.agents.imagination import MixedDictReplayBuffer, MixedReplayBuffer
 from gwm_gym.agents.mbpo import Loop, MBPOConfig, TimedSAC, run_mbpo
 from gwm_gym.agents.mbpo_evaluation import PROGRESS_FILE, write_csv
 from gwm_gym.agents.mbpo_state import AGENT_FILE, EPISODES_DIR, LATEST_FILE, LOOP_FILE, REPLAY_FILE, RUN_FILE
@@ -91,6 +92,25 @@ def test_mixed_buffer_batches_hold_the_real_share() -> None:
     assert (buffer.sample(16).rewards == 1).all()
     buffer.real_ratio = 0.0
     assert (buffer.sample(16).rewards == -1).all()
+
+
+def test_mixed_dict_buffer_batches_join_each_key() -> None:
+    space = gym.spaces.Dict({"latent": gym.spaces.Box(-np.inf, np.inf, (2, 3), np.float32),
+                             "proprio": gym.spaces.Box(-np.inf, np.inf, (4,), np.float64)})
+    actions = gym.spaces.Box(-1, 1, (2,), np.float32)
+    buffer = MixedDictReplayBuffer(100, space, actions, device="cpu", real_ratio=0.25, imagined_size=50)
+    assert isinstance(buffer.imagined, DictReplayBuffer)
+
+    def obs(value: float) -> dict:
+        return {"latent": np.full((1, 2, 3), value, np.float32), "proprio": np.full((1, 4), value)}
+
+    for _ in range(20):
+        buffer.add(obs(1), obs(1), np.zeros((1, 2)), np.ones(1), np.zeros(1), [{}])
+        buffer.imagined.add(obs(-1), obs(-1), np.zeros((1, 2)), -np.ones(1), np.zeros(1), [{}])
+    batch = buffer.sample(40)
+    assert batch.observations["latent"].shape == (40, 2, 3) and batch.next_observations["proprio"].shape == (40, 4)
+    assert int((batch.observations["proprio"][:, 0] == 1).sum()) == 10 == int((batch.rewards == 1).sum())
+    torch.testing.assert_close(batch.observations["latent"][:, 0, 0].double(), batch.observations["proprio"][:, 0])
 
 
 def test_run_files_round_trip_and_name_what_is_wrong(tmp_path: Path) -> None:
@@ -211,6 +231,7 @@ def test_a_tiny_run_fills_both_buffers_writes_its_curve_and_resumes_as_the_same_
     # extending: a larger total continues from the last checkpoint
     longer = run_mbpo(replace(config, total_steps=48))
     assert [r["real_steps"] for r in longer["rows"]] == [0, 16, 32, 48]
+    assert longer["rows"][-1]["imagined"] == 5 * 4 * 3  # as a run of 48 from the start: the episode ending at 32 too
     # a run.json written before some settings existed (top level and nested) resumes with them at their defaults
     saved = json.loads((tmp_path / "cut" / RUN_FILE).read_text())
     assert saved["batch_size"] == 16 and "sac" not in saved  # SAC's settings at the top level, as runs always had them
@@ -527,6 +548,36 @@ def test_a_frame_run_trains_on_captured_real_and_dreamed_frames(obs_mode: str, t
 
 
 @pytest.mark.slow
+def test_a_run_on_frames_and_proprio_keeps_dict_observations_in_both_buffers(tiny_model_path: Path,
+                                                                             tmp_path: Path) -> None:
+    """The frames (rgb, the latent tokens and their anchors) and the robot's own hand and gripper, never the objects
+    or the goal: both buffers hold each key (images channel first), the dreams draw with one bfloat16 DiT call, and
+    a longer run resumes the same one."""
+    modes = ("rgb", "latent", "anchors", "proprio")
+    config = tiny_run(tiny_model_path, tmp_path / "run", obs_mode=modes, features_dim=8, sampling_steps=1,
+                      sampling_precision="bfloat16", total_steps=16)
+    report = run_mbpo(config)
+    assert report["config"]["obs_mode"] == list(modes) and report["rows"][-1]["imagined"] == 12
+    report = run_mbpo(replace(config, total_steps=32))
+    assert [r["real_steps"] for r in report["rows"]] == [0, 16, 32] and report["rows"][-1]["imagined"] == 36
+    checkpoint = tmp_path / "run" / json.loads((tmp_path / "run" / LATEST_FILE).read_text())["checkpoint"]
+    agent = TimedSAC.load(checkpoint / AGENT_FILE, device="cpu")
+    agent.load_replay_buffer(checkpoint / REPLAY_FILE)
+    model = gwm_gym.load(tiny_model_path)
+    width, height = model.image_size
+    M, C = model.config.vae.num_tokens, model.config.vae.latent_dim
+    shapes = {"rgb": (1, 3, height, width), "latent": (1, M, C), "anchors": (1, M, 3), "proprio": (1, 4)}
+    real, imagined = agent.replay_buffer, agent.replay_buffer.imagined
+    assert isinstance(real, MixedDictReplayBuffer) and imagined.size() == 36
+    for key, shape in shapes.items():
+        assert real.observations[key].shape[1:] == shape == imagined.observations[key].shape[1:]
+    assert imagined.observations["rgb"].dtype == np.uint8 and imagined.observations["rgb"][:36].std() > 0
+    assert np.abs(np.diff(imagined.observations["proprio"][:36, 0], axis=0)).max() > 0  # the dreamed hand moves
+    batch = real.sample(8)
+    assert set(batch.observations) == set(modes) and batch.observations["latent"].shape == (8, M, C)
+
+
+@pytest.mark.slow
 def test_model_free_baseline_and_seed_data_start(tiny_model_path: Path, tmp_path: Path, capsys) -> None:
     # the baseline through the command line, with the settings of tiny_run
     main(["mbpo", "--task", "reach-v3", "--model", str(tiny_model_path), "--no-imagination", "--total-steps", "32",
@@ -594,7 +645,10 @@ def test_an_ensemble_transition_cuts_rollouts_where_its_members_disagree(tiny_mo
 
 
 @pytest.mark.parametrize("settings, message", [
-    ({"obs_mode": ("rgb", "state")}, "one mode's observations"),
+    ({"obs_mode": ("rgb", "pixels")}, "obs_mode must be one of"),
+    ({"sampling_steps": 0}, "sampling_steps must be >= 1"),
+    ({"sampling_precision": "float16"}, "sampling_precision must be one of"),
+    ({"imagination": False, "sampling_steps": 1}, "the model-free baseline"),
     ({"ensemble": 3}, "needs init 'seed-data'"),
     ({"total_steps": 30}, "multiple of eval_every"),
     ({"init": "scratch"}, "init must be one of"),
