@@ -24,7 +24,8 @@ from gwm_gym.device import resolve_device
 from gwm_gym.envs.dream_batch import DreamBatch
 from gwm_gym.models.edm import edm_loss
 from gwm_gym.models.vae import VAELossConfig, vae_loss
-from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig
+from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.models.world_model_config import WorldModelConfig
 from gwm_gym.render import RenderOutput
 from gwm_gym.splats import Gaussians
 from gwm_gym.training.config import TrainConfig

@@ -37,7 +37,8 @@ from gwm_gym.data.collection import state_episodes
 from gwm_gym.data.scenes import EpisodeScenes, TaskScenes, build_task_scenes
 from gwm_gym.distributed import Processes
 from gwm_gym.interrupts import StopRequest
-from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig
+from gwm_gym.models.world_model import GaussianWorldModel
+from gwm_gym.models.world_model_config import WorldModelConfig
 from gwm_gym.train_state import STATE_FILE, Checkpoint, check_resume, load_state, run_record, start_over
 from gwm_gym.training.batches import StateRun
 from gwm_gym.training.config import PRESETS, STAGES, SizePreset, StageConfig, TrainConfig, world_model_config

@@ -17,7 +17,7 @@ from gwm_gym.data.collection import ProtocolConfig
 from gwm_gym.envs.moments import Moments
 from gwm_gym.evaluate import EvaluateConfig, evaluate
 from gwm_gym.models.carry import CARRIED, hand_splats, place
-from gwm_gym.models.world_model import WorldModelConfig
+from gwm_gym.models.world_model_config import WorldModelConfig
 from gwm_gym.splats import Gaussians
 from gwm_gym.train import train
 

@@ -17,7 +17,7 @@ from gwm_gym.data.collection import ProtocolConfig
 from gwm_gym.evaluate import EvaluateConfig, evaluate
 from gwm_gym.models.chamfer import chamfer_distance
 from gwm_gym.models.vae import GaussianVAE, GaussianVAEConfig, hand_offsets
-from gwm_gym.models.world_model import WorldModelConfig
+from gwm_gym.models.world_model_config import WorldModelConfig
 from gwm_gym.splats import Gaussians
 from gwm_gym.train import StageConfig, train
 

@@ -18,9 +18,9 @@ from gwm_gym.capture.metaworld import METAWORLD_STATE
 from gwm_gym.cli import main
 from gwm_gym.data import ProtocolConfig, episode_split, open_dataset
 from gwm_gym.data.scenes import build_task_scenes
-from gwm_gym.models.dit import DiTConfig
+from gwm_gym.models.dit import DiTConfig, condition_dim
 from gwm_gym.models.reward import RewardHeadConfig
-from gwm_gym.models.world_model import WorldModelConfig, condition_dim
+from gwm_gym.models.world_model_config import WorldModelConfig
 from gwm_gym.train import train
 
 TASKS = ("reach-v3", "button-press-topdown-v3")

@@ -30,8 +30,9 @@ from gwm_gym.data import ProtocolConfig, open_dataset
 from gwm_gym.data.exploration import ExplorationConfig
 from gwm_gym.data.scenes import build_task_scenes
 from gwm_gym.distributed import BatchDraw
+from gwm_gym.models.dit import condition_dim
 from gwm_gym.models.rollout import context_window
-from gwm_gym.models.world_model import GaussianWorldModel, condition_dim
+from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.train import STAGES, STATE_FILE, StageConfig, TrainConfig, train
 from gwm_gym.train_state import STATE_VERSION, load_state
 from gwm_gym.training.validation import MOMENT_STRIDE

@@ -22,22 +22,15 @@ from gwm_gym.camera import Camera
 from gwm_gym.capture.metaworld import CURRENT, GOAL, METAWORLD_STATE, OBS_DIM, PREVIOUS, STATE_DIM
 from gwm_gym.data.collection import ProtocolConfig
 from gwm_gym.envs.compare import expert_policy
-from gwm_gym.models.dit import DiT, DiTConfig
+from gwm_gym.models.dit import DiT, DiTConfig, condition_dim, point_count
 from gwm_gym.models.edm import Denoiser
 from gwm_gym.models.guidance import GuidanceConfig
 from gwm_gym.models.reward import RewardHeadConfig
 from gwm_gym.models.state import StateHeadConfig
 from gwm_gym.models.transition import TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig
-from gwm_gym.models.world_model import (
-    CONFIG_FILE,
-    WEIGHTS_FILE,
-    GaussianWorldModel,
-    WorldModelConfig,
-    condition_dim,
-    point_count,
-    state_dict_sha256,
-)
+from gwm_gym.models.world_model import CONFIG_FILE, WEIGHTS_FILE, GaussianWorldModel, state_dict_sha256
+from gwm_gym.models.world_model_config import WorldModelConfig
 from gwm_gym.splats import Gaussians
 
 M, C, N = 8, 4, 64

@@ -35,7 +35,8 @@ from gwm_gym.config_json import check_json, from_json
 from gwm_gym.models.guidance import GuidanceConfig
 
 if TYPE_CHECKING:
-    from gwm_gym.models.world_model import GaussianWorldModel, WorldModelConfig
+    from gwm_gym.models.world_model import GaussianWorldModel
+    from gwm_gym.models.world_model_config import WorldModelConfig
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"

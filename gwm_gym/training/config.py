@@ -15,14 +15,14 @@ from gwm_gym.capture import family_of
 from gwm_gym.data import ExplorationConfig, ProtocolConfig
 from gwm_gym.data.scenes import SceneConfig
 from gwm_gym.device import check_precision
-from gwm_gym.models.dit import DiTConfig
+from gwm_gym.models.dit import DiTConfig, condition_dim, point_count
 from gwm_gym.models.edm import EDMConfig
 from gwm_gym.models.reward import RewardHeadConfig, reward_reads_latents
 from gwm_gym.models.state import StateHeadConfig
 from gwm_gym.models.task_input import TASK_INPUTS, task_count
 from gwm_gym.models.transition import LOSS_SCALES, TransitionConfig
 from gwm_gym.models.vae import GaussianVAEConfig, VAELossConfig
-from gwm_gym.models.world_model import WorldModelConfig, condition_dim, point_count
+from gwm_gym.models.world_model_config import WorldModelConfig
 from gwm_gym.resume import resume_free
 
 STAGES = ("vae", "state", "transition", "dynamics", "reward")
