@@ -32,6 +32,7 @@ if TYPE_CHECKING:  # each command imports its own config when it runs (see COMMA
     from gwm_gym.agents.curves import CurvesArgs
     from gwm_gym.agents.mbpo import MBPOConfig
     from gwm_gym.agents.train import AgentArgs
+    from gwm_gym.catalog import ModelsArgs
     from gwm_gym.data import CollectConfig
     from gwm_gym.demo import DemoArgs
     from gwm_gym.evaluate import EvaluateConfig
@@ -173,6 +174,21 @@ def bc(args: BCConfig, stop: StopRequest) -> None:
           f"wrote {args.out}")
 
 
+def models(args: ModelsArgs) -> None:
+    """The world models on this machine, the tasks each covers and its card's headline figures."""
+    from dataclasses import asdict
+
+    from gwm_gym.catalog import catalog, format_catalog
+
+    found = catalog()
+    if args.json:
+        print(json.dumps([asdict(m) for m in found], indent=1, default=str))
+        return
+    print(format_catalog(found))
+    print("A dream of another task: train its model with `gwm-gym train --task <task>` (docs/training.md), then pass "
+          "gym.make(..., model=<its out directory>).")
+
+
 def run_stoppable(job: Callable[[Any, StopRequest], None], args: Any) -> None:
     """Run a long job with its stop request set by the first SIGINT or SIGTERM; once it stops, say where it saved
     and exit with its signal's code.
@@ -229,6 +245,9 @@ COMMANDS: dict[str, Command] = {
                       "table.", curves),
     "bc": Command("gwm_gym.agents.bc", "BCConfig", "Behaviour cloning of a MetaWorld task's scripted expert on one "
                   "encoder, scored in the real twin.", bc, stoppable=True, threads="threads"),
+    "models": Command("gwm_gym.catalog", "ModelsArgs", "List the world models on this machine (shipped, and fetched "
+                      "into the hub cache), the tasks each covers and the headline figures of its model card.",
+                      models),
     "finetune": Command("gwm_gym.finetune", "FinetuneConfig", "Fine-tune a model's state transition and state reward "
                         "head on a dataset's real episodes, and its DiT on those captured with their frames "
                         "(resumable).", finetune, stoppable=True, threads="threads"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import errno
 import io
 import os
+import shutil
 import subprocess
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -15,10 +16,12 @@ from typing import Any
 
 import pytest
 import torch
+from huggingface_hub import constants
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import gwm_gym.atomic as atomic_module
 import gwm_gym.training.loop as loop_module
+from gwm_gym.hub import HUB_FILES
 from gwm_gym.models.vae import GaussianVAEConfig
 from gwm_gym.train import STAGES, StageConfig, TrainConfig, train
 
@@ -37,6 +40,30 @@ def tiny_config(root: Path, **kw) -> TrainConfig:
         dynamics_stage=StageConfig(6, 4, 1e-3), reward_stage=StageConfig(4, 2, 1e-3), reward_window=4,
         checkpoint_every=2, progress=False, **{"task": "reach-v3", "threads": 1, "device": "cpu", **kw},
     )
+
+
+COMMIT = "0123456789abcdef0123456789abcdef01234567"
+
+
+def cached_repo(cache: Path, repo_id: str, model: Path) -> Path:
+    """``model``'s files as the snapshot of ``repo_id`` at COMMIT, its ``main`` branch, in a hub cache."""
+    repo = cache / f"models--{repo_id.replace('/', '--')}"
+    snapshot = repo / "snapshots" / COMMIT
+    snapshot.mkdir(parents=True)
+    for name in HUB_FILES:
+        if (model / name).is_file():
+            shutil.copy(model / name, snapshot / name)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(COMMIT)
+    return snapshot
+
+
+@pytest.fixture
+def offline_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    cache = tmp_path / "hub"
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(cache))
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    return cache
 
 
 def step_async_dreams(make: Callable[[], Any], steps: int = 2) -> Any:

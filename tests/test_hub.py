@@ -3,39 +3,15 @@ huggingface_hub lays it out, to the same model as its directory."""
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import gymnasium as gym
 import pytest
 import torch
-from huggingface_hub import constants
+from conftest import COMMIT, cached_repo
 
 import gwm_gym
-from gwm_gym.hub import HUB_FILES, hub_reference
-
-COMMIT = "0123456789abcdef0123456789abcdef01234567"
-
-
-def cached_repo(cache: Path, repo_id: str, model: Path) -> Path:
-    """``model``'s files as the snapshot of ``repo_id`` at COMMIT, its ``main`` branch, in a hub cache."""
-    repo = cache / f"models--{repo_id.replace('/', '--')}"
-    snapshot = repo / "snapshots" / COMMIT
-    snapshot.mkdir(parents=True)
-    for name in HUB_FILES:
-        if (model / name).is_file():
-            shutil.copy(model / name, snapshot / name)
-    (repo / "refs").mkdir()
-    (repo / "refs" / "main").write_text(COMMIT)
-    return snapshot
-
-
-@pytest.fixture
-def offline_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    cache = tmp_path / "hub"
-    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(cache))
-    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
-    return cache
+from gwm_gym.hub import hub_reference
 
 
 def test_hub_ids_are_told_from_names_and_paths() -> None:

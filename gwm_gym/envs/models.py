@@ -27,8 +27,9 @@ def resolve_model(task: str, model: str | Path | GaussianWorldModel | None,
         shipped = gwm_gym.shipped_tasks()
         if task not in shipped:
             raise ValueError(
-                f"no shipped model for {task!r}; tasks with a model: {list(shipped)} "
-                "(or pass model= a checkpoint trained with `gwm-gym train`)"
+                f"no shipped model for {task!r}; tasks with a model: {list(shipped)}. Make one with `gwm-gym train "
+                f"--task {task} --out runs/models/{task}` and pass model='runs/models/{task}' (`gwm-gym models` lists "
+                "the models on this machine, those fetched from the hub too)"
             )
         model = shipped[task]
     if not isinstance(model, GaussianWorldModel):
