@@ -390,6 +390,11 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None,
     model = resolve_model(config.task, str(checkpoint / MODEL_DIR) if checkpoint else config.model, device)
     if config.imagination:
         check_updatable(model, repr(config.model or config.task))
+    drawn = sorted({"rgb", "splat"} & set(obs_modes(config.obs_mode)))
+    if config.imagination and drawn and model.config.carry_hand:
+        raise ValueError(f"the model {config.model or config.task!r} draws its frames with the hand's Gaussians "
+                         f"carried (carry_hand {model.config.carry_hand:g}), which the loop's real episodes do not "
+                         f"record for its dreams' moments; observe {drawn} of a model without carry_hand, or latents")
     horizon = int(model.config.protocol["max_episode_steps"])
     if config.imagination and config.rollout_horizon > horizon:
         raise ValueError(f"rollout_horizon {config.rollout_horizon} exceeds the model's episode of {horizon} steps")
@@ -410,7 +415,8 @@ def run_mbpo(config: MBPOConfig, callback: BaseCallback | None = None,
     dream = loop.imagination.dream = gym.make_vec(
         DREAM_ID, num_envs=config.rollouts, task=config.task, obs_mode=config.obs_mode, model=model, start="bank",
         spread_draws=config.spread_draws, sampling_steps=config.sampling_steps,
-        sampling_precision=config.sampling_precision) if config.imagination else None
+        sampling_precision=config.sampling_precision, carry_hand=0.0) if config.imagination else None
+    # carried Gaussians only change drawn frames (refused above), never latents, states or rewards
     try:
         agent = _agent(config, real, checkpoint, device, config.verbose)
         done = agent.num_timesteps
