@@ -170,3 +170,27 @@ def test_carrying_dreams_run_in_async_vector_env_workers(carrying_model: Path, t
     for make in (banked, real_started):
         frames = step_async_dreams(make)
         assert frames.shape == (2, 64, 64, 3) and frames.std() > 0
+
+
+@pytest.mark.slow
+def test_mbpo_on_a_carrying_model_runs_on_latents_and_refuses_drawn_frames(carrying_model: Path,
+                                                                           tmp_path: Path) -> None:
+    """The loop's real episodes keep latents and images, not the hand's Gaussians: on latents the dreams run
+    without carrying them (which changes no latent, state or reward); rgb and splat loops are refused by name."""
+    from gwm_gym.agents.mbpo import MBPOConfig, run_mbpo
+    from gwm_gym.agents.sac_config import SACConfig
+    from gwm_gym.finetune import UpdateConfig
+
+    def loop(obs_mode: str, out: Path) -> MBPOConfig:
+        return MBPOConfig(task="reach-v3", model=str(carrying_model), obs_mode=obs_mode, total_steps=16,
+                          seed_steps=8, rollouts=2, rollout_horizon=2, eval_every=16, eval_episodes=1, out=out,
+                          cut_margin=1e3,
+                          progress=False, model_update=UpdateConfig(batch=4, horizon=2, window=4, dynamics_batch=2),
+                          sac=SACConfig(batch_size=8, features_dim=8))
+
+    report = run_mbpo(loop("latent", tmp_path / "latent"))
+    assert report["rows"][-1]["imagined"] == 2 * 2  # one episode ended after the seed steps, 2 rollouts x 2 steps
+    for obs_mode in ("rgb", "splat"):
+        with pytest.raises(ValueError, match=r"carried \(carry_hand 0.15\), which the loop's real episodes do not "
+                                             rf"record.*\['{obs_mode}'\]"):
+            run_mbpo(loop(obs_mode, tmp_path / obs_mode))
