@@ -80,9 +80,9 @@ class AgentConfig:
     """SB3 algorithm: "sac" or "ppo\""""
     obs_mode: str | tuple[str, ...] = "latent"
     """observation: "rgb" (NatureCNN), "splat" or "latent" (pooled set extractors), "anchors" (the latent tokens'
-    places), "state" (MetaWorld's 39 dims, a model with a state head), "proprio" (the hand xyz and gripper alone), or
-    several (e.g. --obs-mode latent anchors proprio: a Dict, SB3's MultiInputPolicy; latent and anchors are read
-    together, token by token)"""
+    places), "state" (MetaWorld's 39 dims, a model with a state head), "proprio" (the hand xyz and gripper alone),
+    "goal" (the task's goal, which the frames hide), or several (e.g. --obs-mode latent anchors proprio: a Dict, SB3's
+    MultiInputPolicy; latent and anchors are read together, token by token)"""
     start: str = "real"
     """where dream episodes start (world "dream"): "real" (a fresh real layout per reset) or "bank" (the checkpoint's
     starts)"""

@@ -44,7 +44,7 @@ def test_the_twin_and_a_dream_branched_from_it_observe_the_episodes_anchors(tiny
 
 
 def test_the_anchors_need_a_model_and_are_refused_without_capture() -> None:
-    with pytest.raises(ValueError, match="capture=False needs obs_mode 'state' or 'proprio'"):
+    with pytest.raises(ValueError, match=r"capture=False needs obs_modes of \('state', 'proprio', 'goal'\)"):
         gym.make(REAL, task="reach-v3", obs_mode=("anchors", "proprio"), capture=False)
     with pytest.raises(ValueError, match="obs_mode must be one of .*'anchors'"):
         gym.make(REAL, task="reach-v3", obs_mode="anchor")

@@ -865,7 +865,7 @@ def test_real_env_without_capture_steps_exactly_as_a_capturing_one(tiny_model_pa
 )
 def test_real_env_without_capture_refuses_frame_observations_and_rendering(tiny_model_path: Path, kw: dict) -> None:
     """``capture=False`` with an observation or render mode that needs the frames raises a ValueError."""
-    with pytest.raises(ValueError, match="capture=False needs obs_mode 'state' or 'proprio' and no render_mode"):
+    with pytest.raises(ValueError, match="capture=False needs obs_modes of .* and no render_mode"):
         RealEnv(model=str(tiny_model_path), capture=False, **kw)
 
 

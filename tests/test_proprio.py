@@ -97,3 +97,36 @@ def test_proprio_dreams_in_bfloat16_run_in_async_vector_env_workers(tiny_model_p
         np.testing.assert_array_equal(obs["proprio"], info["state"][:, :4])
     finally:
         workers.close()
+
+
+def test_the_goal_observation_is_the_layouts_goal_in_the_twin_and_the_dream_branched_from_it(
+        tiny_model_path: Path) -> None:
+    """reach-v3's frames hide its goal (the capture protocol's ``hide_goal``): ``goal`` gives a policy the goal of
+    the layout, the real one in the twin and the same carried through a dream branched from it."""
+    real = gym.make(REAL, task="reach-v3", obs_mode=("proprio", "goal"), capture=False)
+    assert real.observation_space["goal"] == gym.spaces.Box(-np.inf, np.inf, (3,), np.float64)
+    obs, info = real.reset(seed=5)
+    np.testing.assert_array_equal(obs["goal"], info["state"][36:39])
+    goal = obs["goal"].copy()
+    obs, _, _, _, info = real.step(np.array([1.0, 0.0, 0.0, 0.0], np.float32))
+    np.testing.assert_array_equal(obs["goal"], goal)
+    real.close()
+
+    twin = gym.make(REAL, task="reach-v3", obs_mode="state", model=str(tiny_model_path))
+    _, info = twin.reset(seed=5)
+    dream = gym.make(DREAM, model=str(tiny_model_path), obs_mode=("latent", "goal"))
+    obs, _ = dream.reset(options={"from_real": twin.unwrapped})
+    np.testing.assert_array_equal(obs["goal"], info["state"][36:39])
+    for _ in range(2):
+        obs, _, _, _, dreamed = dream.step(np.array([0.0, 1.0, 0.0, 0.0], np.float32))
+    np.testing.assert_array_equal(obs["goal"], info["state"][36:39])
+    np.testing.assert_array_equal(obs["goal"], dreamed["state"][36:39])
+    assert policy_kwargs_for(("latent", "goal"))["features_extractor_class"] is ModesExtractor
+    for env in (twin, dream):
+        env.close()
+
+
+def test_a_goal_env_refuses_the_goal_observation_it_holds_as_desired_goal(tiny_fetch_model_path: Path) -> None:
+    for env_id in ("GWMReal-Fetch-v0", "GWMDream-Fetch-v0"):
+        with pytest.raises(ValueError, match="a goal env's observation holds the goal already, as desired_goal"):
+            gym.make(env_id, task="FetchReach-v4", obs_mode=("proprio", "goal"), model=str(tiny_fetch_model_path))

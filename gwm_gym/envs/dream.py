@@ -113,7 +113,8 @@ class DreamEnv(gym.Env[Any, np.ndarray]):
         obs_mode: ``"rgb"`` (the splat render of the policy camera), ``"splat"``, ``"latent"``, ``"anchors"`` (the
             latent tokens' places in metres: the start frame's, the hand tokens' at the dream's hand), ``"state"``
             (the task's flat state as the dream predicts it, e.g. MetaWorld's 39 dims; models with a state head),
-            ``"proprio"`` (the hand xyz and gripper of that state: the robot's own, no object or goal), or a tuple
+            ``"proprio"`` (the hand xyz and gripper of that state: the robot's own, no object or goal), ``"goal"``
+            (its goal, the real layout's carried through the episode), or a tuple
             of them (a ``Dict`` observation, one key per mode).
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model that covers ``task`` (one model may cover several

@@ -45,8 +45,8 @@ GENERATORS = ("generators", "spread_generators")
 
 def frames_optional(model: GaussianWorldModel, obs_mode: ObsMode) -> bool:
     """Whether dreams of ``model`` in ``obs_mode`` may skip drawing frames: the observation is read off the state
-    alone (``state``, ``proprio``), the model advances it with its transition and its reward head reads nothing
-    else."""
+    alone (:data:`~gwm_gym.envs.observations.STATE_MODES`), the model advances it with its transition and its reward
+    head reads nothing else."""
     return (set(obs_modes(obs_mode)) <= set(STATE_MODES) and model.transition is not None
             and not model.config.reward.latent_input)
 
@@ -235,8 +235,8 @@ class DreamBatch:
                 parts[mode] = self.frames(envs)
             elif mode == "state":
                 parts[mode] = self.state(envs)
-            elif mode == "proprio":
-                parts[mode] = self.state(envs)[:, self.model.layout.proprio]
+            elif mode in ("proprio", "goal"):
+                parts[mode] = self.state(envs)[:, getattr(self.model.layout, mode)]
             elif mode == "anchors":
                 states = None if self.obs is None else self.obs[envs]
                 parts[mode] = observe_anchors(self.model, self.anchors[envs], states)

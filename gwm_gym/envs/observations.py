@@ -30,9 +30,10 @@ from gwm_gym.models.world_model import GaussianWorldModel
 from gwm_gym.reconstruct import PixelAlignedReconstructor, ReconstructConfig
 from gwm_gym.splats import PACKED_DIM, Gaussians
 
-OBS_MODES = ("rgb", "splat", "latent", "anchors", "state", "proprio")
-STATE_MODES = ("state", "proprio")
-"""the modes read off the flat state (``proprio``: the robot's hand and gripper alone), not off the frames"""
+OBS_MODES = ("rgb", "splat", "latent", "anchors", "state", "proprio", "goal")
+STATE_MODES = ("state", "proprio", "goal")
+"""the modes read off the flat state (``proprio``: the robot's hand and gripper alone; ``goal``: the task's goal,
+which the frames do not show where the capture protocol hides it), not off the frames"""
 RENDER_MODES = (None, "rgb_array")
 
 ObsMode = str | tuple[str, ...]
@@ -67,11 +68,10 @@ def obs_modes(obs_mode: ObsMode) -> tuple[str, ...]:
 
 
 def check_state_head(model: GaussianWorldModel, obs_mode: ObsMode, name: str) -> None:
-    """Refuse ``state`` and ``proprio`` observations of a dream whose model has no state head.
+    """Refuse observations of :data:`STATE_MODES` of a dream whose model has no state head.
 
     Raises:
-        ValueError: ``obs_mode`` holds ``"state"`` or ``"proprio"`` and ``model`` (called ``name``) has no state
-            head.
+        ValueError: ``obs_mode`` holds one of :data:`STATE_MODES` and ``model`` (called ``name``) has no state head.
     """
     wanted = [m for m in obs_modes(obs_mode) if m in STATE_MODES]
     if wanted and model.state_head is None:
@@ -142,14 +142,16 @@ def observation_space(
     """The single-env observation space of ``obs_mode`` for ``model``: a ``Box``, or a ``Dict`` of them for a
     tuple of modes. ``anchors`` is ``Box(-inf, inf, (M, 3), float32)``, the latent tokens' places. ``state`` is
     ``Box(-inf, inf, (state_dim,), float64)``, the dtype of the tasks' own states (default the model's flat state,
-    e.g. MetaWorld's 39), ``proprio`` the same of the ``layout``'s
-    :attr:`~gwm_gym.capture.protocol.StateLayout.proprio` dims (default the model's layout); ``rgb`` frames are
+    e.g. MetaWorld's 39), ``proprio`` and ``goal`` the same of the ``layout``'s
+    :attr:`~gwm_gym.capture.protocol.StateLayout.proprio` and ``goal`` dims (default the model's layout); ``rgb``
+    frames are
     ``image_size`` (W, H; default the model's). ``splat``, ``latent`` and ``anchors`` need the model."""
     obs_mode = check_obs_mode(obs_mode)
     if not isinstance(obs_mode, str):
         return gym.spaces.Dict({m: observation_space(model, m, state_dim, image_size, layout) for m in obs_mode})
-    if obs_mode == "proprio":
-        return gym.spaces.Box(-np.inf, np.inf, (len((layout or model.layout).proprio),), dtype=np.float64)
+    if obs_mode in ("proprio", "goal"):
+        dims = np.arange((layout or model.layout).dim)[getattr(layout or model.layout, obs_mode)]
+        return gym.spaces.Box(-np.inf, np.inf, (len(dims),), dtype=np.float64)
     if obs_mode == "state":
         dim = model.layout.dim if state_dim is None else state_dim
         return gym.spaces.Box(-np.inf, np.inf, (dim,), dtype=np.float64)
@@ -168,6 +170,9 @@ def goal_space(layout: StateLayout, obs_mode: ObsMode, inner: gym.Space) -> gym.
     """The goal-conditioned ``Dict`` space around ``inner``, the space of ``obs_mode`` (its ``state`` the flat state
     without the goal): ``observation`` (one mode) or one key per mode, then ``achieved_goal`` and
     ``desired_goal`` (float64 xyz), as gymnasium-robotics' goal envs and SB3's HER expect."""
+    if "goal" in obs_modes(obs_mode):
+        raise ValueError("obs_mode 'goal' is for tasks that are not goal-conditioned: a goal env's observation holds "
+                         "the goal already, as desired_goal")
     goal = gym.spaces.Box(-np.inf, np.inf, (layout.goal.stop - layout.goal.start,), dtype=np.float64)
     parts = {"observation": inner} if isinstance(obs_mode, str) else dict(inner.spaces)
     return gym.spaces.Dict({**parts, "achieved_goal": goal, "desired_goal": goal})

@@ -55,7 +55,8 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"anchors"`` (the latent tokens' places in metres),
             ``"state"`` (the task's own flat state: MetaWorld's
             39-dim observation, goal included; any model, or none), ``"proprio"`` (the robot's hand xyz and
-            gripper from that state, no object or goal) or a tuple of them (a ``Dict`` observation, one key per
+            gripper from that state, no object or goal), ``"goal"`` (the goal of that state; not in goal envs,
+            whose ``desired_goal`` it is) or a tuple of them (a ``Dict`` observation, one key per
             mode).
         render_mode: ``"rgb_array"`` or None.
         model: shipped name, checkpoint path or a loaded model; default the task's shipped model.
@@ -97,7 +98,7 @@ class RealEnv(gym.Env[Any, np.ndarray]):
         else:
             self.model = None  # rgb and state observations need none; dreams cannot branch from this twin
         if not capture and capture_needed(self.obs_mode, self.render_mode):
-            raise ValueError(f"capture=False needs obs_mode 'state' or 'proprio' and no render_mode (obs_mode "
+            raise ValueError(f"capture=False needs obs_modes of {STATE_MODES} and no render_mode (obs_mode "
                              f"{self.obs_mode!r}, "
                              f"render_mode {self.render_mode!r} need the frames)")
         self.capture = capture
@@ -240,8 +241,8 @@ class RealEnv(gym.Env[Any, np.ndarray]):
     def _mode_observation(self, mode: str) -> np.ndarray:
         if mode == "state":
             return self.last_state[: self._state_dim].copy()
-        if mode == "proprio":
-            return self.last_state[self.layout.proprio]
+        if mode in ("proprio", "goal"):
+            return self.last_state[getattr(self.layout, mode)].copy()
         if mode == "rgb":
             return self._frames.policy_rgb().copy()
         if mode == "splat":
