@@ -9,7 +9,8 @@ hindsight experience replay on the goal-conditioned Fetch dreams, ``her``), savi
 :mod:`gwm_gym.interrupts`); the agent then plays ``eval_episodes`` episodes of the real task through the
 same observation pipeline, and a uniform random policy plays the same layouts (same seeds) as the floor.
 ``<out>`` receives ``run.json`` (the settings), ``report.json``, the agent (``agent.zip``,
-loadable with ``SAC.load`` / ``PPO.load``), SAC's ``replay_buffer.pkl`` and a GIF of the agent's first real
+loadable with ``SAC.load`` / ``PPO.load``), SAC's ``replay_buffer.pkl``, the training calls and their checkpoints
+(``sessions.json``; the dream curve of those checkpoints as ``dream_curve.csv``) and a GIF of the agent's first real
 episode. A rerun with the same ``out`` and settings continues from the saved agent (and buffer).
 
 ``world="real"`` trains the same agent in B real twins instead (in one process; a state observation runs the bare
@@ -41,7 +42,7 @@ from gwm_gym.agents.demos import add_demonstrations
 from gwm_gym.agents.extractors import policy_for, policy_kwargs_for
 from gwm_gym.agents.sac_config import SACConfig, flat_record, flat_settings
 from gwm_gym.agents.vec_env import DreamVecEnv
-from gwm_gym.atomic import write_atomic, write_json_atomic
+from gwm_gym.atomic import write_atomic, write_json_atomic, write_text_atomic
 from gwm_gym.capture import goal_conditioned
 from gwm_gym.config_json import check_same_run
 from gwm_gym.device import resolve_device, rss_mb
@@ -58,6 +59,10 @@ ALGOS = {"sac": SAC, "ppo": PPO}
 WORLDS = ("dream", "real")
 REPORT_FILE = "report.json"
 SESSIONS_FILE = "sessions.json"
+CURVE_FILE = "dream_curve.csv"
+"""every checkpoint's dream steps, SB3's mean return and success rate over the last 100 training episodes, memory and
+the seconds of its session (the checkpoints of ``sessions.json`` as a table)"""
+CURVE_COLUMNS = ("steps", "dream_return", "dream_success", "rss_mb", "session_seconds")
 RUN_FILE = "run.json"
 AGENT_FILE = "agent.zip"
 REPLAY_FILE = "replay_buffer.pkl"
@@ -253,6 +258,7 @@ def train_in_dream(config: AgentConfig, verbose: int = 0, callback: BaseCallback
         "eval_seeds": seeds,
         "out": str(out),
         "files": {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE, "sessions": SESSIONS_FILE,
+                  "curve": CURVE_FILE,
                   **({"replay_buffer": REPLAY_FILE} if config.algo == "sac" else {})},
         "config": flat_settings(config),
     }
@@ -289,10 +295,12 @@ def _train(config: AgentConfig, world_model: Any, resume: bool, device: Any, ver
             sessions = list(earlier)
             if agent.num_timesteps > resumed_from:
                 seconds = time.perf_counter() - start if seconds is None else seconds
-                saves.append({"steps": int(agent.num_timesteps), "rss_mb": round(rss_mb(), 1)})
+                saves.append({"steps": int(agent.num_timesteps), "rss_mb": round(rss_mb(), 1),
+                              "session_seconds": round(seconds, 2), **recent_episodes(agent)})
                 sessions.append({"from": int(resumed_from), "to": int(agent.num_timesteps),
                                  "seconds": round(seconds, 2), "checkpoints": list(saves)})
             write_json_atomic(out / SESSIONS_FILE, sessions, indent=1)
+            write_text_atomic(out / CURVE_FILE, curve_csv(sessions))
             return sessions
 
         stop = stop or StopRequest()
@@ -362,6 +370,25 @@ class DreamProgress(BaseCallback):
     def _on_step(self) -> bool:
         self.returns.extend(float(info["episode"]["r"]) for info in self.locals["infos"] if "episode" in info)
         return True
+
+
+def recent_episodes(agent: BaseAlgorithm) -> dict[str, float | None]:
+    """SB3's mean return and success rate over its last (up to 100) training episodes (None before any, and the
+    success rate None where the envs report no ``is_success``), as its ``rollout/`` log shows them."""
+    returns = [float(e["r"]) for e in agent.ep_info_buffer or []]
+    successes = list(agent.ep_success_buffer or [])
+    return {"dream_return": round(float(np.mean(returns)), 3) if returns else None,
+            "dream_success": round(float(np.mean(successes)), 3) if successes else None}
+
+
+def curve_csv(sessions: list[dict[str, Any]]) -> str:
+    """:data:`CURVE_FILE`'s text: one row per checkpoint of ``sessions`` (those recorded before the curve's
+    columns existed leave them empty)."""
+    rows = [",".join(CURVE_COLUMNS)]
+    for session in sessions:
+        for saved in session.get("checkpoints", []):
+            rows.append(",".join("" if saved.get(k) is None else str(saved[k]) for k in CURVE_COLUMNS))
+    return "\n".join(rows) + "\n"
 
 
 def save_checkpoint(agent: BaseAlgorithm, out: Path) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import resource
 import signal
@@ -39,6 +40,7 @@ from gwm_gym.agents.extractors import OPACITY, policy_for
 from gwm_gym.agents.sac_config import SACConfig, flat_record, flat_settings
 from gwm_gym.agents.train import (
     AGENT_FILE,
+    CURVE_FILE,
     REPLAY_FILE,
     REPORT_FILE,
     RUN_FILE,
@@ -373,13 +375,18 @@ def test_agent_job_report_follows_from_the_config(model_path: str, tmp_path: Pat
     assert train["episodes"] == 128 // HORIZON and np.isfinite(train["mean_return"])
     assert report["eval_seeds"] == [3, 4] and report["out"] == str(tmp_path)
     assert report["config"] == flat_settings(config) and "sac" not in report["config"]
-    assert report["files"] == {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE, "sessions": SESSIONS_FILE}
+    assert report["files"] == {"run": RUN_FILE, "agent": AGENT_FILE, "video": VIDEO_FILE, "sessions": SESSIONS_FILE,
+                               "curve": CURVE_FILE}
     sessions = json.loads((tmp_path / SESSIONS_FILE).read_text())
     assert sessions == train["sessions"] and [{k: s[k] for k in ("from", "to", "seconds")} for s in sessions] == [
         {"from": 0, "to": 128, "seconds": train["seconds"]}]
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux; it trained in this process
     assert [c["steps"] for c in sessions[0]["checkpoints"]] == [64, 128]  # every 64 steps, and the last
     assert all(100 < c["rss_mb"] <= peak_mb for c in sessions[0]["checkpoints"])
+    with open(tmp_path / CURVE_FILE, newline="") as f:  # the checkpoints as the dream curve, SB3's own means
+        curve = list(csv.DictReader(f))
+    assert [int(r["steps"]) for r in curve] == [64, 128] and 0 <= float(curve[-1]["dream_success"]) <= 1
+    assert float(curve[-1]["dream_return"]) == pytest.approx(train["mean_return"], abs=1e-3)  # all 16 episodes
     # the run's settings with the SAC ones at the top level, as the records of runs before SACConfig hold them
     record = json.loads(json.dumps({k: v for k, v in asdict(config).items() if k != "sac"} | asdict(config.sac),
                                    default=str))
@@ -445,6 +452,10 @@ def test_interrupted_sac_run_keeps_its_checkpoint_and_resumes(model_path: str, t
     assert [(c["from"], c["to"]) for c in extended["train"]["sessions"]] == [(0, 8), (8, 16), (16, 24)]
     assert extended["train"]["sessions"][:2] == interrupted + report["train"]["sessions"][1:]
     assert extended["train"]["sessions"][2]["seconds"] == extended["train"]["seconds"]
+    with open(tmp_path / CURVE_FILE, newline="") as f:  # every session's checkpoints, in order, once
+        curve = list(csv.DictReader(f))
+    assert [int(r["steps"]) for r in curve] == [4, 8, 16, 20, 24]
+    assert all(0 <= float(r["dream_success"]) <= 1 for r in curve if r["dream_success"])
     evaluated = train_in_dream(replace(config, total_timesteps=24, eval_episodes=2))  # nothing left to train
     assert evaluated["train"]["sessions"] == extended["train"]["sessions"] and len(evaluated["agent"]["returns"]) == 2
     assert json.loads((tmp_path / RUN_FILE).read_text())["total_timesteps"] == 24
