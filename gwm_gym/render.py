@@ -35,7 +35,9 @@ class RenderConfig:
 
     Attributes:
         tile_size: tile edge in pixels for binning (torch path) and gsplat's tiles.
-        depth_chunk: Gaussians composited per step of the torch path, front to back.
+        depth_chunk: Gaussians composited per step of the torch path, front to back. Both only schedule the same
+            maths (the frames agree to float rounding); 4 and 16 drew a dream's 64x64 frames fastest of the
+            settings ``bench/render_tiles.py`` compares, forward and backward.
         min_transmittance: a pixel stops before the splat that would take its transmittance below this.
         eps2d: low-pass dilation added to the screen covariance, pixels^2.
         near: Gaussians with camera z below this are culled, metres.
@@ -45,8 +47,8 @@ class RenderConfig:
             ``"gsplat"``.
     """
 
-    tile_size: int = 8
-    depth_chunk: int = 32
+    tile_size: int = 4
+    depth_chunk: int = 16
     min_transmittance: float = 1e-4
     eps2d: float = 0.3
     near: float = 0.01
