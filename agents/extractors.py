@@ -203,7 +203,7 @@ MODES = (*EXTRACTORS, *STATE_MODES)
 
 class ModesExtractor(BaseFeaturesExtractor):
     """A ``Dict`` observation of several modes (keys of :data:`MODES`): each key through its mode's extractor
-    (``state`` and ``proprio`` flattened), the features concatenated in key order. ``latent`` and ``anchors``
+    (those of ``STATE_MODES`` flattened), the features concatenated in key order. ``latent`` and ``anchors``
     together are one :class:`LatentExtractor` over each token's channels beside its anchor's embedding.
 
     Args:
@@ -267,8 +267,8 @@ def policy_kwargs_for(obs_mode: str | tuple[str, ...], features_dim: int = 128) 
     """SB3 ``policy_kwargs`` that give a policy the extractor of ``obs_mode``.
 
     Args:
-        obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"state"`` or ``"proprio"`` (SB3's own flattening: no
-            kwargs) or a tuple of them (:class:`ModesExtractor`).
+        obs_mode: ``"rgb"``, ``"splat"``, ``"latent"``, ``"anchors"``, or one of ``STATE_MODES`` (SB3's own
+            flattening: no kwargs) or a tuple of them (:class:`ModesExtractor`).
         features_dim: width of the extracted features (of each mode's, for a tuple).
 
     Raises:
