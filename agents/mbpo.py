@@ -50,7 +50,7 @@ import tyro
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
-from gwm_gym.agents.critics import NormedCriticPolicy
+from gwm_gym.agents.critics import check_privileged, sac_policy
 from gwm_gym.agents.extractors import MODES, policy_for, policy_kwargs_for
 from gwm_gym.agents.imagination import (  # checkpoints saved before the move name MixedReplayBuffer here
     Imagination,
@@ -191,6 +191,8 @@ class MBPOConfig:
         unknown = [m for m in obs_modes(self.obs_mode) if m not in MODES]
         if unknown:
             raise ValueError(f"obs_mode must be one of {MODES} or a tuple of them, got {self.obs_mode!r}")
+        if self.sac.privileged_critic:
+            check_privileged(self.obs_mode)
         if self.sampling_steps is not None and self.sampling_steps < 1:
             raise ValueError(f"sampling_steps must be >= 1 (or None: the model's), got {self.sampling_steps}")
         if self.sampling_precision not in (None, *PRECISIONS):
@@ -455,7 +457,7 @@ def _agent(config: MBPOConfig, env: gym.Env, checkpoint: Path | None, device: to
         agent.set_random_seed(config.seed + agent.num_timesteps)  # a fresh stream per resume point, reproducibly
         return agent
     sac = config.sac
-    policy = NormedCriticPolicy if sac.critic_norm else policy_for(config.obs_mode)
+    policy = sac_policy(policy_for(config.obs_mode), sac.critic_norm, sac.privileged_critic)
     return TimedSAC(policy, env, policy_kwargs=policy_kwargs_for(config.obs_mode, sac.features_dim),
                     learning_rate=sac.learning_rate, buffer_size=sac.buffer_size,
                     learning_starts=config.seed_steps, batch_size=sac.batch_size, gamma=sac.gamma,

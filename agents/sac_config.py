@@ -33,6 +33,9 @@ class SACConfig:
     """width of the features extractor's output (the splat, latent and rgb extractors, ``gwm_gym.agents.extractors``)"""
     critic_norm: bool = False
     """SAC: a LayerNorm after every hidden layer of the critics (:class:`~gwm_gym.agents.critics.NormedCriticPolicy`)"""
+    privileged_critic: bool = False
+    """SAC: the critics also read the observation's ``state``, which the actor never reads (asymmetric actor-critic,
+    :class:`~gwm_gym.agents.critics.PrivilegedCriticPolicy`; obs_mode must hold ``state`` beside the actor's modes)"""
 
     def __post_init__(self) -> None:
         small = {k: v for k, v in {"batch_size": self.batch_size, "buffer_size": self.buffer_size,

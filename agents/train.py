@@ -37,7 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.torch_layers import CombinedExtractor
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
-from gwm_gym.agents.critics import NormedCriticPolicy
+from gwm_gym.agents.critics import check_privileged, sac_policy
 from gwm_gym.agents.demos import add_demonstrations
 from gwm_gym.agents.extractors import policy_for, policy_kwargs_for
 from gwm_gym.agents.sac_config import SACConfig, flat_record, flat_settings
@@ -166,8 +166,13 @@ class AgentConfig:
         sampler = {"sampling_steps": self.sampling_steps, "sampling_precision": self.sampling_precision}
         if self.world == "real" and any(v is not None for v in sampler.values()):
             raise ValueError(f"the sampler settings {sampler} set the dream's; world 'real' has none")
-        if self.sac.critic_norm and self.algo != "sac":
-            raise ValueError(f"critic_norm needs algo 'sac' (its twin Q critics), got {self.algo!r}")
+        if (self.sac.critic_norm or self.sac.privileged_critic) and self.algo != "sac":
+            raise ValueError(f"critic_norm and privileged_critic need algo 'sac' (its twin Q critics), got "
+                             f"{self.algo!r}")
+        if self.sac.privileged_critic:
+            check_privileged(self.obs_mode)
+            if goal_conditioned(self.task):
+                raise ValueError(f"privileged_critic is for tasks that are not goal-conditioned, got {self.task!r}")
         if self.demos and self.algo != "sac":
             raise ValueError(f"demos need algo 'sac' (an off-policy replay buffer), got {self.algo!r}")
         if self.demos < 0 or self.demo_noise_std < 0:
@@ -420,8 +425,7 @@ def _new_agent(config: AgentConfig, dream: VecEnv, device: torch.device, verbose
         policy, policy_kwargs = "MultiInputPolicy", {"features_extractor_class": CombinedExtractor}
     else:
         policy, policy_kwargs = policy_for(config.obs_mode), policy_kwargs_for(config.obs_mode, sac.features_dim)
-    if sac.critic_norm:  # every extractor is named in policy_kwargs, so the plain SACPolicy base serves any space
-        policy = NormedCriticPolicy
+    policy = sac_policy(policy, sac.critic_norm, sac.privileged_critic)
     common = dict(learning_rate=sac.learning_rate, batch_size=sac.batch_size, gamma=sac.gamma,
                   policy_kwargs=policy_kwargs, seed=config.seed, device=device, verbose=verbose,
                   tensorboard_log=config.tensorboard_log)

@@ -35,8 +35,13 @@ from gwm_gym.agents import (
     policy_kwargs_for,
     run_real_episodes,
 )
-from gwm_gym.agents.critics import NormedCriticPolicy
-from gwm_gym.agents.extractors import OPACITY, policy_for
+from gwm_gym.agents.critics import (
+    NormedCritic,
+    NormedCriticPolicy,
+    NormedPrivilegedCriticPolicy,
+    PrivilegedCriticPolicy,
+)
+from gwm_gym.agents.extractors import OPACITY, ModesExtractor, policy_for
 from gwm_gym.agents.sac_config import SACConfig, flat_record, flat_settings
 from gwm_gym.agents.train import (
     AGENT_FILE,
@@ -298,7 +303,11 @@ def test_the_sampler_settings_reach_the_training_dreams(model_path: str) -> None
         (lambda: AgentConfig(algo="ppo", obs_mode="latent", demos=2), r"demos need algo 'sac' .*, got 'ppo'"),
         (lambda: AgentConfig(obs_mode="state", demos=-1), "need demos >= 0"),
         (lambda: AgentConfig(algo="ppo", sac=SACConfig(critic_norm=True)),
-         r"critic_norm needs algo 'sac' .*, got 'ppo'"),
+         r"critic_norm and privileged_critic need algo 'sac' .*, got 'ppo'"),
+        (lambda: AgentConfig(obs_mode=("latent", "proprio"), sac=SACConfig(privileged_critic=True)),
+         r"privileged_critic needs obs_mode with 'state' .*got \('latent', 'proprio'\)"),
+        (lambda: AgentConfig(task="FetchReach-v4", obs_mode=("latent", "state"), sac=SACConfig(privileged_critic=True)),
+         r"privileged_critic is for tasks that are not goal-conditioned, got 'FetchReach-v4'"),
         (lambda: AgentConfig(world="real", sampling_steps=1), r"set the dream's; world 'real' has none"),
     ],
 )
@@ -515,6 +524,42 @@ def test_latent_sac_with_normed_critics_trains_and_resumes(model_path: str, tmp_
     extended = train_in_dream(replace(config, total_timesteps=16))
     assert (extended["train"]["resumed_from"], extended["train"]["timesteps"]) == (12, 16)
     assert isinstance(SAC.load(tmp_path / AGENT_FILE, device="cpu").policy, NormedCriticPolicy)
+
+
+def test_a_privileged_critic_reads_the_state_and_its_actor_does_not() -> None:
+    """The actor's extractor is built over the keys but ``state``: its actions do not move when the state does, the
+    critics' values do; with critic_norm the critics are also normed."""
+    space = gym.spaces.Dict({"latent": gym.spaces.Box(-np.inf, np.inf, (6, 4), np.float32),
+                             "proprio": gym.spaces.Box(-np.inf, np.inf, (4,), np.float64),
+                             "state": gym.spaces.Box(-np.inf, np.inf, (39,), np.float64)})
+    actions = gym.spaces.Box(-1, 1, (4,), np.float32)
+    torch.manual_seed(0)
+    kwargs = {"features_extractor_class": ModesExtractor, "features_extractor_kwargs": {"features_dim": 8}}
+    for policy_class in (PrivilegedCriticPolicy, NormedPrivilegedCriticPolicy):
+        policy = policy_class(space, actions, lambda _: 1e-3, **kwargs)
+        assert set(policy.actor.features_extractor.extractors) == {"latent", "proprio"}
+        assert set(policy.critic.features_extractor.extractors) == {"latent", "proprio", "state"}
+        assert isinstance(policy.critic, NormedCritic) == (policy_class is NormedPrivilegedCriticPolicy)
+        obs = {k: torch.as_tensor(v.sample()[None]).float().repeat(3, *([1] * len(v.shape))) for k, v in
+               space.spaces.items()}
+        moved = {**obs, "state": obs["state"] + torch.randn_like(obs["state"])}
+        torch.testing.assert_close(policy.actor(moved, deterministic=True), policy.actor(obs, deterministic=True))
+        act = policy.actor(obs, deterministic=True)
+        assert not torch.allclose(policy.critic(moved, act)[0], policy.critic(obs, act)[0])
+
+
+@pytest.mark.slow
+def test_a_latent_sac_with_a_privileged_critic_trains_in_the_dream_and_acts_in_the_real_twin(
+        model_path: str, tmp_path: Path) -> None:
+    config = AgentConfig(model=model_path, obs_mode=("latent", "proprio", "state"), start="bank", num_envs=2,
+                         total_timesteps=12, checkpoint_every=4, learning_starts=4, eval_episodes=1, out=tmp_path,
+                         progress=False, sac=SACConfig(batch_size=8, buffer_size=64, features_dim=16, critic_norm=True,
+                                                       privileged_critic=True))
+    report = train_in_dream(config)
+    agent = SAC.load(tmp_path / AGENT_FILE, device="cpu")
+    assert isinstance(agent.policy, NormedPrivilegedCriticPolicy) and len(report["agent"]["returns"]) == 1
+    assert "state" not in agent.actor.features_extractor.extractors
+    assert report["config"]["privileged_critic"] is True
 
 
 def test_agent_without_its_run_settings_is_not_resumed(tmp_path: Path) -> None:

@@ -649,6 +649,7 @@ def test_an_ensemble_transition_cuts_rollouts_where_its_members_disagree(tiny_mo
     ({"sampling_steps": 0}, "sampling_steps must be >= 1"),
     ({"sampling_precision": "float16"}, "sampling_precision must be one of"),
     ({"imagination": False, "sampling_steps": 1}, "the model-free baseline"),
+    ({"privileged_critic": True}, "privileged_critic needs obs_mode with 'state'"),
     ({"ensemble": 3}, "needs init 'seed-data'"),
     ({"total_steps": 30}, "multiple of eval_every"),
     ({"init": "scratch"}, "init must be one of"),
