@@ -124,9 +124,20 @@ def cached_models(cache_dir: str | Path | None = None) -> list[ModelEntry]:
 
 
 def catalog(cache_dir: str | Path | None = None) -> list[ModelEntry]:
-    """Every model on this machine: the shipped ones by name, then the cached ones."""
-    shipped = [entry(name, "shipped", gwm_gym.CHECKPOINTS / name) for name in gwm_gym.available_models()]
-    return [m for m in shipped if m is not None] + cached_models(cache_dir)
+    """Every model on this machine: the shipped ones by name, then the cached ones (a cached repository that holds no
+    gwm-gym checkpoint is left out).
+
+    Raises:
+        ValueError: a shipped checkpoint whose config is not a gwm-gym checkpoint's (named).
+    """
+    shipped = []
+    for name in gwm_gym.available_models():
+        model = entry(name, "shipped", gwm_gym.CHECKPOINTS / name)
+        if model is None:
+            raise ValueError(f"shipped checkpoint config {gwm_gym.CHECKPOINTS / name / CONFIG_FILE} is not a gwm-gym "
+                             "checkpoint's")
+        shipped.append(model)
+    return shipped + cached_models(cache_dir)
 
 
 def format_catalog(models: list[ModelEntry]) -> str:

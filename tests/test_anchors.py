@@ -84,3 +84,23 @@ def test_anchors_alone_are_a_set_of_points_for_sb3() -> None:
     assert policy_kwargs_for("anchors")["features_extractor_class"] is AnchorExtractor
     with pytest.raises(ValueError, match="AnchorExtractor needs anchors of 3 coordinates, got 4"):
         AnchorExtractor(gym.spaces.Box(-1, 1, (6, 4), np.float32))
+
+
+def test_dreams_observe_anchors_and_goal_in_async_vector_env_workers(tiny_model_path: Path) -> None:
+    """The reach-v3 agents' observation (tokens, their places, the hand and the goal), in two worker processes of
+    Gymnasium's default start method."""
+    def make() -> gym.Env:
+        return gym.make(DREAM, model=str(tiny_model_path), obs_mode=(*MODES, "goal"), sampling_steps=1)
+
+    M = gwm_gym.load(tiny_model_path).config.vae.num_tokens
+    workers = gym.vector.AsyncVectorEnv([make] * 2)
+    try:
+        obs, _ = workers.reset(seed=4)
+        first = obs["anchors"].copy()
+        obs, _, _, _, info = workers.step(np.zeros((2, 4), np.float32))
+        assert obs["anchors"].shape == (2, M, 3) and obs["anchors"].dtype == np.float32
+        np.testing.assert_array_equal(obs["anchors"], first)  # no hand tokens: the episode's anchors throughout
+        assert not np.array_equal(first[0], first[1])  # each worker's own layout
+        np.testing.assert_array_equal(obs["goal"], info["state"][:, 36:39])
+    finally:
+        workers.close()

@@ -86,3 +86,11 @@ def test_a_cached_hub_checkpoint_is_listed_by_its_id_and_commit(tiny_model_path:
     main(["models"])
     out = capsys.readouterr().out
     assert f"| org/tiny-reach@{COMMIT} | hub cache |" in out and "gwm-gym train --task <task>" in out
+
+
+def test_a_damaged_shipped_config_is_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "config.json").write_text("{not json")
+    monkeypatch.setattr(gwm_gym, "CHECKPOINTS", tmp_path)
+    with pytest.raises(ValueError, match=r"broken/config.json is not a gwm-gym checkpoint's"):
+        catalog(cache_dir=tmp_path / "no-cache")
