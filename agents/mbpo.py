@@ -229,7 +229,7 @@ class MBPOConfig:
 
     @property
     def captured(self) -> bool:
-        """Whether the real task is captured and the dreams draw frames (any mode but "state" and "proprio")."""
+        """Whether the real task is captured and the dreams draw frames (any mode but those of ``STATE_MODES``)."""
         return not set(obs_modes(self.obs_mode)) <= set(STATE_MODES)
 
     @property
