@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import gwm_gym
+from gwm_gym.eval_summary import STATE_ROWS
 from gwm_gym.hub import CARD_FILE
 from gwm_gym.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, stored_tasks
 
@@ -27,8 +28,8 @@ FIGURES = {
     ("moved region", "copy_last", "psnr (dB)", "h=10"): "copy_last_moved_psnr_h10",
     ("moved-region PSNR (dB)", "gwm", "psnr", "h=10"): "moved_psnr_h10",  # cards written before the stale share
     ("moved-region PSNR (dB)", "copy_last", "psnr", "h=10"): "copy_last_moved_psnr_h10",
-    ("error (cm)", "gwm (the dream's state)", "hand", "h=25"): "hand_cm_h25",
-    ("error (cm)", "constant (start state held)", "hand", "h=25"): "constant_hand_cm_h25",
+    ("error (cm)", STATE_ROWS["gwm"], "hand", "h=25"): "hand_cm_h25",
+    ("error (cm)", STATE_ROWS["constant"], "hand", "h=25"): "constant_hand_cm_h25",
 }
 """(table kind: the header's second cell, the row's method and metric, the column) -> figure name"""
 
